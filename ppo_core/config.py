@@ -1,0 +1,355 @@
+"""Every hyperparameter, declared once.
+
+Each field of :class:`PPOConfig` carries its type, default, allowed range, group and help text in its
+metadata (see :func:`hp`). That one declaration drives validation (:meth:`PPOConfig.validate`), the CLI
+flags (``--set key=value``) and the dashboard's form, so the three can never disagree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Literal, get_args, get_type_hints
+
+import yaml
+
+GROUPS = ("environment", "rollout", "optimisation", "loss", "network", "normalisation", "run")
+
+#: Hyperparameters that a running run accepts changes to; applied at the next update.
+LIVE_FIELDS = ("learning_rate", "ent_coef", "clip_coef", "target_kl")
+
+#: Old environment ids accepted for compatibility, and what they now mean.
+ENV_ALIASES = {
+    "LunarLanderContinuous-v2": "LunarLanderContinuous-v3",
+    "LunarLander-v2": "LunarLander-v3",
+    "BipedalWalker-v2": "BipedalWalker-v3",
+}
+
+_TRUE_WORDS = ("true", "1", "yes", "on")
+_FALSE_WORDS = ("false", "0", "no", "off")
+
+RewardMode = Literal["standardize_rollout", "scale_returns", "none"]
+Activation = Literal["relu", "tanh"]
+VectorMode = Literal["sync", "async"]
+
+
+class ConfigError(ValueError):
+    """A hyperparameter value that is not allowed; the message names the field, the value and the rule."""
+
+    def __init__(self, field_name: str, value: Any, allowed: str) -> None:
+        self.field_name = field_name
+        self.value = value
+        self.allowed = allowed
+        super().__init__(f"{field_name}={value!r} is not allowed: {allowed}")
+
+
+def hp(
+    default: Any,
+    help: str,
+    *,
+    group: str,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+    optional: bool = False,
+) -> Any:
+    """Declare one hyperparameter: its default, help, group and allowed range.
+
+    ``low_open``/``high_open`` make a bound exclusive (gamma lives in (0, 1]); ``optional`` lets the
+    value be ``None`` to switch the feature off (target_kl, max_grad_norm).
+    """
+    assert group in GROUPS, group
+    meta = {"help": help, "group": group, "low": low, "high": high,
+            "low_open": low_open, "high_open": high_open, "optional": optional}
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class PPOConfig:
+    """The complete description of one PPO training run."""
+
+    # environment
+    env_id: str = hp("LunarLanderContinuous-v3", "Gymnasium environment id (Box or Discrete actions).",
+                     group="environment")
+    num_envs: int = hp(16, "Environments stepped in parallel by the vector env.", group="environment",
+                       low=1, high=256)
+    vector_mode: VectorMode = hp("sync", "'sync' steps all envs in this process; 'async' in subprocesses.",
+                                 group="environment")
+    bootstrap_truncation: bool = hp(True, "At a time-limit truncation, bootstrap from the critic's value "
+                                          "of the final observation instead of treating it as a death.",
+                                    group="environment")
+    # rollout
+    num_steps: int = hp(256, "Steps per environment in each rollout (batch = num_envs * num_steps).",
+                        group="rollout", low=1, high=100_000)
+    gamma: float = hp(0.99, "Discount factor.", group="rollout", low=0.0, high=1.0, low_open=True)
+    gae_lambda: float = hp(0.95, "GAE lambda: bias/variance trade-off of the advantage.", group="rollout",
+                           low=0.0, high=1.0)
+    total_timesteps: int = hp(10_000_000, "Environment steps to train for (all envs together).",
+                              group="rollout", low=1, high=10_000_000_000)
+    # optimisation
+    learning_rate: float = hp(1e-4, "Adam step size (one optimizer shared by actor and critic).",
+                              group="optimisation", low=0.0, high=1.0, low_open=True)
+    anneal_lr: bool = hp(False, "Decay the learning rate linearly to 0 over total_timesteps.",
+                         group="optimisation")
+    update_epochs: int = hp(10, "Passes over each rollout per update.", group="optimisation",
+                            low=1, high=1000)
+    num_minibatches: int = hp(32, "Minibatches each epoch is split into; must divide the batch.",
+                              group="optimisation", low=1, high=100_000)
+    max_grad_norm: float | None = hp(None, "Clip the global gradient norm to this (None: no clipping).",
+                                     group="optimisation", low=0.0, low_open=True, optional=True)
+    target_kl: float | None = hp(None, "Stop the epochs early once approx KL exceeds this (None: never).",
+                                 group="optimisation", low=0.0, low_open=True, optional=True)
+    adam_eps: float = hp(1e-8, "Adam epsilon.", group="optimisation", low=0.0, high=1.0, low_open=True)
+    # loss
+    clip_coef: float = hp(0.2, "PPO clip epsilon of the probability ratio.", group="loss",
+                          low=0.0, high=10.0, low_open=True)
+    clip_vloss: bool = hp(False, "Clip the value update around the old value estimate (by clip_coef).",
+                          group="loss")
+    vf_coef: float = hp(0.5, "Weight of the value loss.", group="loss", low=0.0, high=100.0)
+    ent_coef: float = hp(0.001, "Weight of the entropy bonus.", group="loss", low=0.0, high=10.0)
+    norm_adv: bool = hp(True, "Standardize advantages over the rollout batch.", group="loss")
+    # network
+    hidden_size: int = hp(128, "Units in each hidden layer of actor and critic.", group="network",
+                          low=1, high=4096)
+    num_layers: int = hp(2, "Hidden layers in actor and critic.", group="network", low=1, high=8)
+    activation: Activation = hp("relu", "Hidden-layer activation.", group="network")
+    log_std_init: float = hp(-0.5, "Initial state-independent log std of the Gaussian policy.",
+                             group="network", low=-20.0, high=2.0)
+    ortho_init: bool = hp(False, "Orthogonal initialisation (gain sqrt 2, 0.01 policy head, 1 value head).",
+                          group="network")
+    # normalisation
+    norm_obs: bool = hp(False, "Running mean/std normalisation of observations (saved in checkpoints).",
+                        group="normalisation")
+    obs_clip: float = hp(10.0, "Clip normalised observations to +-this.", group="normalisation",
+                         low=0.0, low_open=True)
+    reward_mode: RewardMode = hp("standardize_rollout",
+                                 "'standardize_rollout' (the notebook: per-rollout z-score), 'scale_returns' "
+                                 "(divide by running std of discounted returns) or 'none'.",
+                                 group="normalisation")
+    reward_clip: float = hp(10.0, "With scale_returns, clip scaled rewards to +-this.",
+                            group="normalisation", low=0.0, low_open=True)
+    # run
+    seed: int = hp(0, "Seed for torch, numpy and the environments.", group="run", low=0, high=2**31 - 1)
+    target_return: float | None = hp(None, "Stop once the 100-episode mean return reaches this.",
+                                     group="run", optional=True)
+    best_min_return: float | None = hp(None, "Save best.pt only when the 100-episode mean exceeds this "
+                                             "(None: whenever it improves).", group="run", optional=True)
+    checkpoint_every: int = hp(10, "Write latest.pt every this many updates.", group="run",
+                               low=1, high=1_000_000)
+
+    # ------------------------------------------------------------------ derived sizes
+    @property
+    def batch_size(self) -> int:
+        """Transitions collected per rollout."""
+        return self.num_envs * self.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        """Transitions per gradient step."""
+        return self.batch_size // self.num_minibatches
+
+    @property
+    def num_updates(self) -> int:
+        """Rollout + update cycles needed for total_timesteps (at least one)."""
+        return max(1, math.ceil(self.total_timesteps / self.batch_size))
+
+    # ------------------------------------------------------------------ validation
+    def validate(self, check_env: bool = True) -> PPOConfig:
+        """Raise :class:`ConfigError` for the first value that is not allowed; return self."""
+        hints = get_type_hints(type(self))
+        for f in fields(self):
+            _check_field(f, hints[f.name], getattr(self, f.name))
+        if self.batch_size % self.num_minibatches:
+            raise ConfigError("num_minibatches", self.num_minibatches,
+                              f"must divide the batch num_envs*num_steps = {self.batch_size} into whole "
+                              "minibatches (divisors near it: "
+                              f"{_near_divisors(self.batch_size, self.num_minibatches)})")
+        if check_env:
+            from ppo_core.envs import check_env_supported  # late: importing gymnasium is slow
+
+            check_env_supported(self.env_id)
+        return self
+
+    # ------------------------------------------------------------------ (de)serialisation
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], validate: bool = True) -> PPOConfig:
+        """Build from a mapping; unknown keys and wrongly typed values raise ConfigError."""
+        known = {f.name for f in fields(cls)}
+        for key in data:
+            if key not in known:
+                raise ConfigError(str(key), data[key], f"unknown hyperparameter; known: {', '.join(sorted(known))}")
+        hints = get_type_hints(cls)
+        values = {k: coerce(k, hints[k], v) for k, v in data.items()}
+        cfg = cls(**values)
+        return cfg.validate() if validate else cfg
+
+    def replace(self, **changes: Any) -> PPOConfig:
+        """A copy with ``changes`` applied (coerced, not yet validated)."""
+        hints = get_type_hints(type(self))
+        for key in changes:
+            if key not in hints:
+                raise ConfigError(key, changes[key], "unknown hyperparameter")
+        return dataclasses.replace(self, **{k: coerce(k, hints[k], v) for k, v in changes.items()})
+
+    def save(self, path: str | Path) -> None:
+        path = Path(path)
+        text = (yaml.safe_dump(self.to_dict(), sort_keys=False) if path.suffix in (".yaml", ".yml")
+                else json.dumps(self.to_dict(), indent=2))
+        path.write_text(text)
+
+    @classmethod
+    def load(cls, path: str | Path) -> PPOConfig:
+        """Load a JSON or YAML file (by extension); its keys override the defaults."""
+        path = Path(path)
+        try:
+            text = path.read_text()
+            data = yaml.safe_load(text) if path.suffix in (".yaml", ".yml") else json.loads(text)
+        except (OSError, ValueError, yaml.YAMLError) as exc:
+            raise ConfigError("config", str(path), f"a readable JSON or YAML file ({exc})") from exc
+        if not isinstance(data, dict):
+            raise ConfigError("config", str(path), "a mapping of hyperparameter names to values")
+        return cls.from_dict(data)
+
+
+# ---------------------------------------------------------------------- field introspection
+@dataclass(frozen=True)
+class FieldSpec:
+    """What a form or a CLI needs to know about one hyperparameter."""
+
+    name: str
+    kind: type  # int, float, bool or str
+    default: Any
+    help: str
+    group: str
+    low: float | None
+    high: float | None
+    low_open: bool
+    high_open: bool
+    optional: bool
+    choices: tuple[str, ...] | None
+    live: bool
+
+    def range_text(self) -> str:
+        """Human-readable allowed values, e.g. '(0, 1]' or one of 'relu', 'tanh'."""
+        if self.choices:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        if self.kind is bool:
+            return "true or false"
+        if self.low is None and self.high is None:
+            text = "any number" if self.kind in (int, float) else "text"
+        else:
+            lo = "-inf" if self.low is None else _fmt(self.low)
+            hi = "inf" if self.high is None else _fmt(self.high)
+            left = "(" if self.low_open or self.low is None else "["
+            right = ")" if self.high_open or self.high is None else "]"
+            text = f"{left}{lo}, {hi}{right}"
+            if self.kind is int:
+                text = "an integer in " + text
+        return text + (" or none" if self.optional else "")
+
+
+def field_specs() -> list[FieldSpec]:
+    """All hyperparameters in declaration order, for forms and CLIs."""
+    hints = get_type_hints(PPOConfig)
+    return [_spec(f, hints[f.name]) for f in fields(PPOConfig)]
+
+
+def field_spec(name: str) -> FieldSpec:
+    for spec in field_specs():
+        if spec.name == name:
+            return spec
+    raise ConfigError(name, None, "unknown hyperparameter")
+
+
+def _spec(f: dataclasses.Field, hint: Any) -> FieldSpec:
+    kind, choices = _base_kind(hint)
+    m = f.metadata
+    return FieldSpec(f.name, kind, f.default, m["help"], m["group"], m["low"], m["high"], m["low_open"],
+                     m["high_open"], m["optional"], choices, f.name in LIVE_FIELDS)
+
+
+def _base_kind(hint: Any) -> tuple[type, tuple[str, ...] | None]:
+    args = [a for a in get_args(hint) if a is not type(None)]
+    if getattr(hint, "__origin__", None) is Literal:
+        return str, tuple(get_args(hint))
+    if args and getattr(args[0], "__origin__", None) is Literal:
+        return str, tuple(get_args(args[0]))
+    if args:
+        return args[0], None
+    return hint, None
+
+
+def coerce(name: str, hint: Any, value: Any) -> Any:
+    """Turn CLI/form/JSON text into the field's type, or raise ConfigError naming the field."""
+    spec = _spec(next(f for f in fields(PPOConfig) if f.name == name), hint)
+    if value is None or (isinstance(value, str) and value.strip().lower() in ("none", "null", "")):
+        if spec.optional:
+            return None
+        raise ConfigError(name, value, f"a value is required ({spec.range_text()})")
+    try:
+        if spec.kind is bool:
+            if isinstance(value, bool):
+                return value
+            word = value.strip().lower() if isinstance(value, str) else None
+            if word in _TRUE_WORDS or word in _FALSE_WORDS:
+                return word in _TRUE_WORDS
+            if isinstance(value, int) and value in (0, 1):
+                return bool(value)
+            raise ValueError
+        if spec.kind is int:
+            if isinstance(value, bool):
+                raise ValueError
+            as_float = float(value)
+            if not as_float.is_integer():
+                raise ValueError
+            return int(as_float)
+        if spec.kind is float:
+            if isinstance(value, bool):
+                raise ValueError
+            return float(value)
+        return str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(name, value, spec.range_text()) from None
+
+
+def _check_field(f: dataclasses.Field, hint: Any, value: Any) -> None:
+    spec = _spec(f, hint)
+    if value is None:
+        if not spec.optional:
+            raise ConfigError(f.name, value, f"a value is required ({spec.range_text()})")
+        return
+    if spec.choices is not None:
+        if value not in spec.choices:
+            raise ConfigError(f.name, value, spec.range_text())
+        return
+    if spec.kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f.name, value, spec.range_text())
+        return
+    if spec.kind in (int, float):
+        ok_type = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not ok_type or (spec.kind is int and not float(value).is_integer()) or not math.isfinite(value):
+            raise ConfigError(f.name, value, spec.range_text())
+        too_low = spec.low is not None and (value <= spec.low if spec.low_open else value < spec.low)
+        too_high = spec.high is not None and (value >= spec.high if spec.high_open else value > spec.high)
+        if too_low or too_high:
+            raise ConfigError(f.name, value, spec.range_text())
+    elif not isinstance(value, str) or not value.strip():
+        raise ConfigError(f.name, value, "non-empty text")
+
+
+def _near_divisors(n: int, around: int) -> str:
+    divs = [d for d in range(1, min(n, 4096) + 1) if n % d == 0]
+    divs.sort(key=lambda d: abs(d - around))
+    return ", ".join(str(d) for d in sorted(divs[:4]))
+
+
+def _fmt(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e12 else f"{x:g}"

@@ -1,0 +1,125 @@
+"""What training reports and how it is controlled: the contract between the trainer and its users.
+
+The trainer (``ppo_core.trainer.train``) knows nothing of SQLite, processes or Streamlit. It reports to
+any number of :class:`Sink` objects and polls one :class:`Control`. The CLI, the run manager's worker
+processes and the tests each plug in their own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+RunStatus = Literal["queued", "running", "completed", "stopped", "failed", "diverged", "interrupted"]
+CheckpointKind = Literal["latest", "best", "final"]
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One finished training episode."""
+
+    episode: int  # 0-based index over the whole run (continues across resume)
+    global_step: int  # env steps (all envs together) when it ended
+    wall_time: float  # seconds of training since the run first started (continues across resume)
+    ret: float  # undiscounted return, in the env's own reward units
+    length: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class UpdateRecord:
+    """Diagnostics of one PPO update (one rollout + its epochs)."""
+
+    update: int  # 1-based, continues across resume
+    global_step: int
+    wall_time: float
+    policy_loss: float
+    value_loss: float
+    entropy: float
+    approx_kl: float
+    clip_fraction: float
+    explained_variance: float
+    learning_rate: float
+    action_std: float  # mean std of the Gaussian policy (nan for a Discrete policy)
+    sps: float  # env steps per second over this rollout + update
+    mean_return_100: float | None  # mean of the last 100 episode returns (None before the first)
+    epochs_done: int = 0  # < update_epochs when the target-KL early stop fired
+    extra: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class CheckpointRecord:
+    kind: CheckpointKind
+    path: Path
+    global_step: int
+    mean_return_100: float | None
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """How a call to ``train`` ended."""
+
+    status: RunStatus  # completed, stopped or diverged (exceptions propagate: the caller marks failed)
+    message: str
+    global_step: int
+    best_mean_return: float | None
+    final_checkpoint: Path | None
+    run_dir: Path
+
+
+class Sink(Protocol):
+    """Receives everything a run reports. Methods are called from the training thread; keep them quick."""
+
+    def on_start(self, config: dict[str, Any], run_dir: Path, resumed_from_step: int) -> None: ...
+    def on_episodes(self, episodes: list[EpisodeRecord]) -> None: ...
+    def on_update(self, record: UpdateRecord) -> None: ...
+    def on_checkpoint(self, record: CheckpointRecord) -> None: ...
+    def on_event(self, kind: str, message: str, global_step: int, data: dict[str, Any]) -> None: ...
+    def on_end(self, result: TrainResult) -> None: ...
+
+
+class BaseSink:
+    """A sink that ignores everything; subclass and override what you need."""
+
+    def on_start(self, config: dict[str, Any], run_dir: Path, resumed_from_step: int) -> None:
+        pass
+
+    def on_episodes(self, episodes: list[EpisodeRecord]) -> None:
+        pass
+
+    def on_update(self, record: UpdateRecord) -> None:
+        pass
+
+    def on_checkpoint(self, record: CheckpointRecord) -> None:
+        pass
+
+    def on_event(self, kind: str, message: str, global_step: int, data: dict[str, Any]) -> None:
+        pass
+
+    def on_end(self, result: TrainResult) -> None:
+        pass
+
+
+class Control(Protocol):
+    """How the outside world steers a run. ``stop_requested`` is polled every vector step (keep it cheap);
+    ``take_changes`` once before each update, returning live hyperparameter changes (keys from
+    ``ppo_core.config.LIVE_FIELDS``) that have not been returned before."""
+
+    def stop_requested(self) -> bool: ...
+    def take_changes(self) -> dict[str, float | None]: ...
+
+
+class NullControl:
+    """Never stops, never changes anything."""
+
+    def stop_requested(self) -> bool:
+        return False
+
+    def take_changes(self) -> dict[str, float | None]:
+        return {}
