@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Set up everything the tests need on a fresh machine, then lint and run the whole suite.
+# The browser tests drive Debian's Chromium; it is installed here when missing (needs root, as in CI).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if ! command -v chromium >/dev/null 2>&1; then
+  export DEBIAN_FRONTEND=noninteractive
+  apt-get update -q && apt-get install -y -q chromium
+fi
+python -m pip install -q -r requirements-dev.txt
+ruff check .
+python -m pytest "$@"
