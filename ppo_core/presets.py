@@ -1,0 +1,142 @@
+"""Named starting configurations: the notebook's exact settings, our tuned fast one and small demos.
+
+Presets are plain :class:`~ppo_core.config.PPOConfig` values so the dashboard, the CLI and the benchmarks
+all start from the same numbers; :func:`get_preset` hands out copies so one caller's edits never leak into
+another's run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from ppo_core.config import ConfigError, PPOConfig
+
+# The seed notebook's run_ppo(), field by field. Every value is spelled out (not left to PPOConfig's
+# defaults) so that changing a default can never silently change what "the notebook" means.
+SEED = PPOConfig(
+    env_id="LunarLanderContinuous-v3",
+    num_envs=16,
+    vector_mode="sync",  # gym.make_vec's default for registered envs
+    bootstrap_truncation=False,  # the notebook treats a time-limit truncation as a death
+    num_steps=256,  # steps_per_rollout 4096 // 16 envs
+    gamma=0.99,
+    gae_lambda=0.95,
+    total_timesteps=10_000_000,
+    learning_rate=1e-4,
+    anneal_lr=False,
+    update_epochs=10,
+    num_minibatches=32,  # minibatch of 4096 // 32 = 128
+    max_grad_norm=None,
+    target_kl=None,
+    adam_eps=1e-8,  # torch.optim.Adam's default
+    clip_coef=0.2,
+    clip_vloss=False,
+    vf_coef=0.5,
+    ent_coef=0.001,
+    norm_adv=True,
+    hidden_size=128,
+    num_layers=2,
+    activation="relu",
+    log_std_init=-0.5,
+    ortho_init=False,
+    norm_obs=False,
+    reward_mode="standardize_rollout",  # rewards z-scored over each rollout before GAE
+    seed=0,
+    target_return=275,  # "Solved" once the 100-episode mean reaches 275
+    best_min_return=225,  # best model saved only above 225
+)
+
+# Tuned for the least wall-clock to a deterministic mean return >= 200 over 100 seeds on a 2-core CPU
+# (trials and numbers in BENCHMARKS.md). Wall-clock, not sample count, is what is optimised: the
+# update (epochs x minibatches gradient steps) costs more than stepping 16 Box2D envs, so it uses
+# few, large minibatches.
+FAST = SEED.replace(
+    bootstrap_truncation=True,
+    num_steps=128,
+    gamma=0.99,
+    gae_lambda=0.95,
+    total_timesteps=1_000_000,
+    learning_rate=1e-3,
+    anneal_lr=False,
+    update_epochs=4,
+    num_minibatches=4,
+    max_grad_norm=0.5,
+    clip_coef=0.2,
+    ent_coef=0.0,
+    hidden_size=64,
+    activation="tanh",
+    log_std_init=-0.5,
+    ortho_init=True,
+    norm_obs=True,
+    reward_mode="scale_returns",
+    target_return=None,
+    best_min_return=None,
+)
+
+# A quick continuous-control demo: Pendulum learns in about 100k steps (settings after RL Zoo's).
+PENDULUM = PPOConfig(
+    env_id="Pendulum-v1",
+    num_envs=4,
+    num_steps=512,
+    gamma=0.9,
+    gae_lambda=0.95,
+    total_timesteps=150_000,
+    learning_rate=1e-3,
+    update_epochs=10,
+    num_minibatches=32,
+    max_grad_norm=0.5,
+    ent_coef=0.0,
+    hidden_size=64,
+    activation="tanh",
+    log_std_init=0.0,
+    ortho_init=True,
+    norm_obs=True,
+    reward_mode="scale_returns",
+    bootstrap_truncation=True,
+    target_return=-200,
+)
+
+# A discrete-action demo that reaches the 500-step cap within a minute or two of CPU time.
+CARTPOLE = PPOConfig(
+    env_id="CartPole-v1",
+    num_envs=8,
+    num_steps=32,
+    gamma=0.98,
+    gae_lambda=0.8,
+    total_timesteps=100_000,
+    learning_rate=1e-3,
+    anneal_lr=True,
+    update_epochs=20,
+    num_minibatches=1,
+    max_grad_norm=0.5,
+    ent_coef=0.0,
+    hidden_size=64,
+    activation="tanh",
+    ortho_init=True,
+    norm_obs=False,
+    reward_mode="scale_returns",  # not "none": config.coerce reads the text "none" as None (reported)
+    bootstrap_truncation=True,
+    target_return=475,
+)
+
+#: Every named preset. Treat as read-only; use :func:`get_preset` for a copy you may change.
+PRESETS: dict[str, PPOConfig] = {
+    "seed": SEED,
+    "fast": FAST,
+    "pendulum": PENDULUM,
+    "cartpole": CARTPOLE,
+}
+
+
+def preset_names() -> list[str]:
+    """Known preset names, in display order (the notebook's first)."""
+    return list(PRESETS)
+
+
+def get_preset(name: str) -> PPOConfig:
+    """A fresh copy of preset ``name``; an unknown name raises ConfigError listing the known ones."""
+    try:
+        preset = PRESETS[name]
+    except (KeyError, TypeError):
+        raise ConfigError("preset", name, "one of " + ", ".join(repr(n) for n in PRESETS)) from None
+    return dataclasses.replace(preset)

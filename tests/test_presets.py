@@ -1,0 +1,131 @@
+"""Presets: `seed` must stay the notebook's run_ppo() exactly; every preset must be a valid config."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+from ppo_core.config import ConfigError, PPOConfig
+from ppo_core.presets import PRESETS, get_preset, preset_names
+
+SEED_SCRIPT = Path("/work/shared/seed/seed_ppo.py")
+
+# run_ppo() of the notebook, transcribed. Kept next to the AST check below so a change on either side
+# is caught.
+NOTEBOOK = {
+    "env_id": "LunarLanderContinuous-v3",
+    "num_envs": 16,
+    "num_steps": 256,
+    "num_minibatches": 32,
+    "update_epochs": 10,
+    "learning_rate": 1e-4,
+    "hidden_size": 128,
+    "num_layers": 2,
+    "activation": "relu",
+    "gamma": 0.99,
+    "gae_lambda": 0.95,
+    "clip_coef": 0.2,
+    "vf_coef": 0.5,
+    "ent_coef": 0.001,
+    "log_std_init": -0.5,
+    "reward_mode": "standardize_rollout",
+    "bootstrap_truncation": False,
+    "norm_adv": True,
+    "norm_obs": False,
+    "max_grad_norm": None,
+    "target_kl": None,
+    "anneal_lr": False,
+    "clip_vloss": False,
+    "ortho_init": False,
+    "total_timesteps": 10_000_000,
+    "best_min_return": 225,
+    "target_return": 275,
+    "vector_mode": "sync",
+    "adam_eps": 1e-8,
+}
+
+
+@pytest.mark.parametrize("field_name", sorted(NOTEBOOK))
+def test_seed_preset_is_the_notebook(field_name: str) -> None:
+    assert getattr(get_preset("seed"), field_name) == NOTEBOOK[field_name]
+
+
+def test_seed_preset_derived_sizes_match_the_notebook() -> None:
+    seed = get_preset("seed")
+    assert seed.batch_size == 4096  # steps_per_rollout
+    assert seed.minibatch_size == 128  # steps_per_rollout // num_mini_batches
+
+
+def _run_ppo_constants() -> dict[str, object]:
+    """Literal assignments and keyword arguments inside the seed script's run_ppo()."""
+    tree = ast.parse(SEED_SCRIPT.read_text())
+    run_ppo = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "run_ppo")
+    found: dict[str, object] = {}
+    for node in ast.walk(run_ppo):
+        if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
+            if isinstance(node.value, ast.Constant):
+                found[node.targets[0].id] = node.value.value
+        if isinstance(node, ast.keyword) and isinstance(node.value, ast.Constant) and node.arg:
+            found[node.arg] = node.value.value
+    return found
+
+
+@pytest.mark.skipif(not SEED_SCRIPT.exists(), reason="the seed notebook script is not on this machine")
+def test_seed_preset_matches_the_seed_script_source() -> None:
+    """Read the numbers out of the notebook's code itself, so a transcription slip cannot hide."""
+    consts = _run_ppo_constants()
+    seed = get_preset("seed")
+    assert consts["env_name"] == seed.env_id
+    assert consts["num_envs"] == seed.num_envs
+    assert consts["num_mini_batches"] == seed.num_minibatches
+    assert consts["total_timesteps"] == seed.total_timesteps
+    assert consts["steps_per_rollout"] == seed.batch_size
+    assert consts["lr"] == seed.learning_rate
+    assert consts["hidden_dim"] == seed.hidden_size
+    assert consts["gae_lambda"] == seed.gae_lambda
+    assert consts["epochs"] == seed.update_epochs
+
+
+@pytest.mark.parametrize("name", preset_names())
+def test_every_preset_validates_against_its_real_env(name: str) -> None:
+    cfg = get_preset(name)
+    assert cfg.validate(check_env=True) is cfg
+
+
+@pytest.mark.parametrize("name", preset_names())
+def test_presets_round_trip_through_dict(name: str) -> None:
+    cfg = get_preset(name)
+    assert PPOConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_get_preset_returns_independent_copies() -> None:
+    first = get_preset("fast")
+    first.learning_rate = 0.5
+    first.num_envs = 1
+    second = get_preset("fast")
+    assert second.learning_rate == PRESETS["fast"].learning_rate != 0.5
+    assert second.num_envs == PRESETS["fast"].num_envs != 1
+    assert first is not second is not PRESETS["fast"]
+
+
+def test_unknown_preset_names_the_field_and_the_known_presets() -> None:
+    with pytest.raises(ConfigError) as info:
+        get_preset("turbo")
+    err = info.value
+    assert err.field_name == "preset"
+    assert err.value == "turbo"
+    for name in PRESETS:
+        assert repr(name) in str(err)
+    assert str(err).startswith("preset='turbo' is not allowed: one of ")
+
+
+def test_fast_preset_differs_from_seed_where_it_claims_to() -> None:
+    fast, seed = get_preset("fast"), get_preset("seed")
+    assert fast.env_id == seed.env_id
+    assert fast.norm_obs and fast.bootstrap_truncation and fast.max_grad_norm is not None
+    # The point of `fast` is fewer, larger gradient steps per collected step.
+    assert fast.update_epochs * fast.num_minibatches / fast.batch_size < (
+        seed.update_epochs * seed.num_minibatches / seed.batch_size
+    )
