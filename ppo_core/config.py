@@ -8,8 +8,11 @@ flags (``--set key=value``) and the dashboard's form, so the three can never dis
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
 import math
+import numbers
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal, get_args, get_type_hints
@@ -181,10 +184,10 @@ class PPOConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any], validate: bool = True) -> PPOConfig:
         """Build from a mapping; unknown keys and wrongly typed values raise ConfigError."""
-        known = {f.name for f in fields(cls)}
+        if not isinstance(data, Mapping):
+            raise ConfigError("config", data, "a mapping of hyperparameter names to values")
         for key in data:
-            if key not in known:
-                raise ConfigError(str(key), data[key], f"unknown hyperparameter; known: {', '.join(sorted(known))}")
+            _check_known(key, data[key])
         hints = get_type_hints(cls)
         values = {k: coerce(k, hints[k], v) for k, v in data.items()}
         cfg = cls(**values)
@@ -194,8 +197,7 @@ class PPOConfig:
         """A copy with ``changes`` applied (coerced, not yet validated)."""
         hints = get_type_hints(type(self))
         for key in changes:
-            if key not in hints:
-                raise ConfigError(key, changes[key], "unknown hyperparameter")
+            _check_known(key, changes[key])
         return dataclasses.replace(self, **{k: coerce(k, hints[k], v) for k, v in changes.items()})
 
     def save(self, path: str | Path) -> None:
@@ -207,15 +209,37 @@ class PPOConfig:
     @classmethod
     def load(cls, path: str | Path) -> PPOConfig:
         """Load a JSON or YAML file (by extension); its keys override the defaults."""
-        path = Path(path)
-        try:
-            text = path.read_text()
-            data = yaml.safe_load(text) if path.suffix in (".yaml", ".yml") else json.loads(text)
-        except (OSError, ValueError, yaml.YAMLError) as exc:
-            raise ConfigError("config", str(path), f"a readable JSON or YAML file ({exc})") from exc
-        if not isinstance(data, dict):
-            raise ConfigError("config", str(path), "a mapping of hyperparameter names to values")
-        return cls.from_dict(data)
+        return cls.from_dict(read_config_file(path))
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """The raw mapping in a JSON or YAML config file (by extension), not yet coerced or validated.
+
+    Separate from :meth:`PPOConfig.load` so a caller can layer a file over a preset instead of over the
+    defaults (the CLI's ``--preset fast --config tweaks.yaml``).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+        data = yaml.safe_load(text) if path.suffix in (".yaml", ".yml") else json.loads(text)
+    except (OSError, UnicodeDecodeError, ValueError, yaml.YAMLError) as exc:
+        reason = " ".join(str(exc).split())  # YAML errors span several lines; keep the message on one
+        raise ConfigError("config", str(path), f"a readable JSON or YAML file ({reason})") from None
+    if not isinstance(data, dict):
+        raise ConfigError("config", str(path), "a mapping of hyperparameter names to values")
+    for key in data:
+        _check_known(key, data[key])
+    return data
+
+
+def _check_known(key: Any, value: Any) -> None:
+    """Unknown keys are typos far more often than not: name the closest real ones."""
+    known = [f.name for f in fields(PPOConfig)]
+    if key in known:
+        return
+    close = difflib.get_close_matches(str(key), known, n=3)
+    hint = f"did you mean {', '.join(close)}? " if close else ""
+    raise ConfigError(str(key), value, f"unknown hyperparameter; {hint}known: {', '.join(sorted(known))}")
 
 
 # ---------------------------------------------------------------------- field introspection
@@ -243,15 +267,14 @@ class FieldSpec:
         if self.kind is bool:
             return "true or false"
         if self.low is None and self.high is None:
-            text = "any number" if self.kind in (int, float) else "text"
+            text = {int: "any integer", float: "any number"}.get(self.kind, "non-empty text")
         else:
             lo = "-inf" if self.low is None else _fmt(self.low)
             hi = "inf" if self.high is None else _fmt(self.high)
             left = "(" if self.low_open or self.low is None else "["
             right = ")" if self.high_open or self.high is None else "]"
             text = f"{left}{lo}, {hi}{right}"
-            if self.kind is int:
-                text = "an integer in " + text
+            text = ("an integer in " if self.kind is int else "a number in ") + text
         return text + (" or none" if self.optional else "")
 
 
@@ -262,10 +285,12 @@ def field_specs() -> list[FieldSpec]:
 
 
 def field_spec(name: str) -> FieldSpec:
+    """The spec of hyperparameter ``name``; an unknown name raises ConfigError suggesting close ones."""
     for spec in field_specs():
         if spec.name == name:
             return spec
-    raise ConfigError(name, None, "unknown hyperparameter")
+    _check_known(name, None)
+    raise AssertionError("unreachable")
 
 
 def _spec(f: dataclasses.Field, hint: Any) -> FieldSpec:
@@ -289,6 +314,9 @@ def _base_kind(hint: Any) -> tuple[type, tuple[str, ...] | None]:
 def coerce(name: str, hint: Any, value: Any) -> Any:
     """Turn CLI/form/JSON text into the field's type, or raise ConfigError naming the field."""
     spec = _spec(next(f for f in fields(PPOConfig) if f.name == name), hint)
+    # A choice spelled like a null word ('none' of reward_mode) is that choice, not a missing value.
+    if spec.choices is not None and isinstance(value, str) and value.strip() in spec.choices:
+        return value.strip()
     if value is None or (isinstance(value, str) and value.strip().lower() in ("none", "null", "")):
         if spec.optional:
             return None
@@ -314,8 +342,10 @@ def coerce(name: str, hint: Any, value: Any) -> Any:
             if isinstance(value, bool):
                 raise ValueError
             return float(value)
-        return str(value)
-    except (TypeError, ValueError):
+        if not isinstance(value, str):  # 5 for env_id is a mistake, not the text "5"
+            raise TypeError
+        return value.strip()
+    except (TypeError, ValueError, OverflowError):
         raise ConfigError(name, value, spec.range_text()) from None
 
 
@@ -334,8 +364,10 @@ def _check_field(f: dataclasses.Field, hint: Any, value: Any) -> None:
             raise ConfigError(f.name, value, spec.range_text())
         return
     if spec.kind in (int, float):
-        ok_type = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if not ok_type or (spec.kind is int and not float(value).is_integer()) or not math.isfinite(value):
+        # An int field holds an int (16.0 would leak into shapes and range() calls); a float field any real.
+        allowed_types = numbers.Integral if spec.kind is int else numbers.Real
+        ok_type = isinstance(value, allowed_types) and not isinstance(value, bool)
+        if not ok_type or not math.isfinite(value):
             raise ConfigError(f.name, value, spec.range_text())
         too_low = spec.low is not None and (value <= spec.low if spec.low_open else value < spec.low)
         too_high = spec.high is not None and (value >= spec.high if spec.high_open else value > spec.high)
