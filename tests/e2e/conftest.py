@@ -1,0 +1,91 @@
+"""Fixtures of the browser tests: one real dashboard server and one real Chromium per test module.
+
+The server gets a fresh PPO_LAB_HOME so the tests never see (or touch) anyone's real runs, and it leads
+its own process group so that tearing it down also ends the training workers it started.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from .helpers import CHROMIUM, CHROMIUM_ARGS, StreamlitServer, screenshot, start_streamlit
+
+if not CHROMIUM.exists():
+    # CI installs Debian's chromium (scripts/test.sh), so there these tests always run.
+    pytest.skip(f"{CHROMIUM} is not installed (apt-get install -y chromium); browser tests skipped",
+                allow_module_level=True)
+
+from playwright.sync_api import Browser, BrowserContext, Page, sync_playwright  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def lab_home(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("ppo_lab_home")
+
+
+@pytest.fixture(scope="module")
+def server(lab_home: Path) -> Iterator[StreamlitServer]:
+    running = start_streamlit(lab_home, lab_home.parent / "streamlit.log")
+    try:
+        yield running
+    finally:
+        running.stop()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    with sync_playwright() as playwright:
+        chromium = playwright.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+        try:
+            yield chromium
+        finally:
+            chromium.close()
+
+
+@pytest.fixture(scope="module")
+def context(browser: Browser) -> Iterator[BrowserContext]:
+    ctx = browser.new_context(viewport={"width": 1400, "height": 1000}, accept_downloads=True)
+    # Generous but bounded: the 2 CPU cores are shared with training workers and other test runs.
+    ctx.set_default_timeout(30_000)
+    try:
+        yield ctx
+    finally:
+        ctx.close()
+
+
+@pytest.fixture(scope="module")
+def page(context: BrowserContext) -> Page:
+    """One tab for the whole flow, like a user clicking from page to page."""
+    return context.new_page()
+
+
+@pytest.hookimpl(wrapper=True, tryfirst=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
+    report = yield
+    if report.when == "call":
+        item.stash[_FAILED_KEY] = report.failed
+    return report
+
+
+_FAILED_KEY = pytest.StashKey[bool]()
+
+
+@pytest.fixture(autouse=True)
+def _evidence_on_failure(request: pytest.FixtureRequest) -> Iterator[None]:
+    """When a step fails, keep what it looked like and what the server said: the only clues in CI."""
+    yield
+    if not request.node.stash.get(_FAILED_KEY, False):
+        return
+    if "page" in request.fixturenames:
+        page: Page = request.getfixturevalue("page")
+        try:
+            path = screenshot(page, f"FAILED-{request.node.name}")
+            print(f"failure screenshot: {path} (url {page.url})")
+        except Exception as exc:  # the page itself may be what broke
+            print(f"no failure screenshot: {exc}")
+    if "server" in request.fixturenames:
+        running: StreamlitServer = request.getfixturevalue("server")
+        print(f"--- streamlit log (tail) ---\n{running.log_tail()}")

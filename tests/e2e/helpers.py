@@ -1,0 +1,180 @@
+"""Small tools for the browser tests: a Streamlit server in its own process group, and page probes.
+
+Kept apart from the tests so that every wait has one place where its timeout and its failure message
+are decided; a failed wait must say what it was waiting for, not just "Timeout 30000ms exceeded".
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+
+from playwright.sync_api import Error as PlaywrightError
+from playwright.sync_api import Page
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+SCREENSHOTS = REPO_ROOT / "screenshots"
+CHROMIUM = Path("/usr/bin/chromium")
+# Flags that keep a headless Chromium quiet and self-contained (no network, no sandbox in containers).
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--no-first-run"]
+
+
+def free_port() -> int:
+    """A TCP port that was free a moment ago (the OS picks it, so parallel runs do not collide)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@dataclass
+class StreamlitServer:
+    """A `streamlit run app.py` subprocess; it leads its own process group so its workers die with it."""
+
+    process: subprocess.Popen
+    url: str
+    home: Path
+    log_path: Path
+
+    def log_tail(self, chars: int = 4000) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-chars:]
+        except OSError:
+            return "(no server log)"
+
+    def stop(self, grace: float = 10.0) -> None:
+        """SIGTERM the whole group (server + training workers), SIGKILL whatever is left after `grace`."""
+        if self.process.poll() is None:
+            _signal_group(self.process.pid, signal.SIGTERM)
+            try:
+                self.process.wait(timeout=grace)
+            except subprocess.TimeoutExpired:
+                pass
+        # Training workers may outlive the server's main process; the group id still reaches them.
+        _signal_group(self.process.pid, signal.SIGKILL)
+        if self.process.poll() is None:
+            self.process.wait(timeout=grace)
+
+
+def _signal_group(pgid: int, sig: int) -> None:
+    try:
+        os.killpg(pgid, sig)
+    except ProcessLookupError:
+        pass
+
+
+def start_streamlit(home: Path, log_path: Path, startup_timeout: float = 90.0,
+                    app_dir: Path = REPO_ROOT) -> StreamlitServer:
+    """Start the dashboard on a free port with `home` as PPO_LAB_HOME and wait until it is healthy."""
+    port = free_port()
+    env = dict(os.environ)
+    env.update({
+        "PPO_LAB_HOME": str(home),
+        "SDL_VIDEODRIVER": "dummy",  # replay renders through pygame; there is no display
+        "PYTHONUNBUFFERED": "1",  # so the log is complete when a test fails
+        "OMP_NUM_THREADS": "1",  # 2 shared cores: one thread per process is the fair share
+    })
+    command = [sys.executable, "-m", "streamlit", "run", "app.py",
+               "--server.port", str(port), "--server.headless", "true", "--server.address", "127.0.0.1",
+               "--browser.gatherUsageStats", "false", "--server.fileWatcherType", "none"]
+    log = log_path.open("wb")
+    process = subprocess.Popen(command, cwd=app_dir, env=env, stdout=log, stderr=subprocess.STDOUT,
+                               start_new_session=True)
+    log.close()  # the child holds its own copy of the descriptor
+    server = StreamlitServer(process, f"http://127.0.0.1:{port}", home, log_path)
+    try:
+        wait_for_health(server, startup_timeout)
+    except BaseException:
+        server.stop()
+        raise
+    return server
+
+
+def wait_for_health(server: StreamlitServer, timeout: float) -> None:
+    """Poll /_stcore/health until it answers "ok"; fail early (with the log) if the server died."""
+    deadline = time.monotonic() + timeout
+    health = f"{server.url}/_stcore/health"
+    while time.monotonic() < deadline:
+        if server.process.poll() is not None:
+            raise RuntimeError(f"streamlit exited with code {server.process.returncode} before it was "
+                               f"healthy; log:\n{server.log_tail()}")
+        try:
+            with urllib.request.urlopen(health, timeout=2) as response:
+                if response.status == 200:
+                    return
+        except (urllib.error.URLError, ConnectionError, TimeoutError):
+            pass
+        time.sleep(0.25)
+    raise TimeoutError(f"{health} did not answer within {timeout:.0f} s; log:\n{server.log_tail()}")
+
+
+# ---------------------------------------------------------------------------------------------- page probes
+def open_page(page: Page, server: StreamlitServer, path: str, timeout_ms: float = 60_000) -> None:
+    """Navigate and wait until Streamlit has rendered its first elements (the websocket is up)."""
+    page.goto(f"{server.url}{path}", wait_until="domcontentloaded")
+    page.locator('[data-testid="stMainBlockContainer"] [data-testid="stElementContainer"]').first.wait_for(
+        state="attached", timeout=timeout_ms)
+    wait_until_script_done(page, timeout_ms)
+
+
+def wait_until_script_done(page: Page, timeout_ms: float = 60_000) -> None:
+    """Wait until the page's script run has finished (Streamlit's "Running..." status widget is gone)."""
+    page.wait_for_function("() => !document.querySelector('[data-testid=\"stStatusWidgetRunningIcon\"]')",
+                           timeout=timeout_ms)
+
+
+def exception_texts(page: Page) -> list[str]:
+    """The text of every exception box Streamlit shows (st.exception or an uncaught error)."""
+    return page.locator('[data-testid="stException"]').all_inner_texts()
+
+
+def assert_no_exception(page: Page, where: str) -> None:
+    errors = exception_texts(page)
+    assert not errors, f"{where} shows {len(errors)} exception box(es):\n" + "\n---\n".join(errors)
+
+
+def screenshot(page: Page, name: str) -> Path:
+    """A full-page screenshot at screenshots/<name>.png (the folder is git-ignored)."""
+    SCREENSHOTS.mkdir(exist_ok=True)
+    path = SCREENSHOTS / f"{name}.png"
+    page.screenshot(path=str(path), full_page=True)
+    return path
+
+
+#: Points over all traces of every plotly chart inside a keyed container; -1 when there is no chart yet.
+#: `_fullData[i]._length` is what plotly actually drew; x/y lengths are the fallback for traces without it.
+_POINTS_JS = """(key) => {
+    const plots = document.querySelectorAll('.st-key-' + key + ' .js-plotly-plot');
+    if (!plots.length) return -1;
+    let total = 0;
+    for (const plot of plots) {
+        for (const trace of (plot._fullData || [])) {
+            const n = trace._length ?? (trace.y ? trace.y.length : (trace.x ? trace.x.length : 0));
+            total += n || 0;
+        }
+    }
+    return total;
+}"""
+
+
+def chart_points(page: Page, key: str) -> int:
+    return int(page.evaluate(_POINTS_JS, key))
+
+
+def wait_for_chart_points(page: Page, key: str, more_than: int, timeout_ms: float) -> int:
+    """Wait until the chart in `.st-key-<key>` shows more than `more_than` points; return the count."""
+    try:
+        page.wait_for_function(f"([key, n]) => ({_POINTS_JS})(key) > n", arg=[key, more_than],
+                               timeout=timeout_ms, polling=500)
+    except PlaywrightError as exc:
+        raise AssertionError(f"chart .st-key-{key} still shows {chart_points(page, key)} points "
+                             f"(waited {timeout_ms / 1000:.0f} s for more than {more_than})") from exc
+    return chart_points(page, key)

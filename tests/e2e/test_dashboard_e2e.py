@@ -1,0 +1,188 @@
+"""The dashboard in a real browser: launch a run, watch it live, stop it, replay it, download it.
+
+One Streamlit server and one Chromium tab serve the whole module, and the tests run in file order as
+one user's session: each step uses the run the Train step launched. A step that cannot run because an
+earlier one failed is skipped with that reason (the earlier failure is the one to read).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from playwright.sync_api import Page, expect
+
+from .helpers import (
+    StreamlitServer,
+    assert_no_exception,
+    open_page,
+    screenshot,
+    wait_for_chart_points,
+    wait_until_script_done,
+)
+
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(300)]
+
+ENV_ID = "LunarLanderContinuous-v3"
+# A run small enough for 2 shared cores yet long enough to still be running when the test stops it:
+# 8 envs x 128 steps = 1024 transitions per update, so updates take well under a second or two, and
+# LunarLander episodes of an untrained lander end (crash) after roughly 60-200 steps, so every update
+# adds finished episodes to the reward chart. The budget is never reached: the Live step presses Stop.
+RUN_SETTINGS = {"total_timesteps": 200_000, "num_envs": 8, "num_steps": 128, "num_minibatches": 8,
+                "update_epochs": 4}
+
+
+@pytest.fixture(scope="module")
+def flow() -> dict:
+    """What one step hands to the next (the run id), like a user remembering which run they launched."""
+    return {}
+
+
+def _run_id(flow: dict) -> int:
+    if "run_id" not in flow:
+        pytest.skip("no run: the Train step did not launch one (see its failure)")
+    return flow["run_id"]
+
+
+def _set_form_field(page: Page, label: str, value: object) -> None:
+    """Type into the form field labelled `label`, opening its expander first if it is folded away."""
+    field = page.get_by_label(label, exact=True)
+    assert field.count() == 1, f"Train page: expected one field labelled {label!r}, found {field.count()}"
+    if not field.is_visible():
+        page.locator('[data-testid="stExpander"]').filter(has=field).locator("summary").click()
+    field.fill(str(value))
+    field.press("Tab")  # Streamlit commits a typed number when the field loses focus
+    expect(field).to_have_value(str(value))
+
+
+def test_home_loads(page: Page, server: StreamlitServer) -> None:
+    open_page(page, server, "/")
+    assert_no_exception(page, "Home")
+    expect(page.locator(".st-key-runs_table")).to_be_attached()
+    screenshot(page, "home_empty")
+
+
+def test_train_launch_navigates_to_live(page: Page, server: StreamlitServer, flow: dict) -> None:
+    open_page(page, server, "/Train")
+    assert_no_exception(page, "Train")
+    for label, value in RUN_SETTINGS.items():
+        _set_form_field(page, label, value)
+    screenshot(page, "train")
+    page.get_by_role("button", name="Launch training").click()
+    page.wait_for_url(re.compile(r"/Live\?(.*&)?run=\d+"), timeout=60_000)
+    flow["run_id"] = int(re.search(r"run=(\d+)", page.url).group(1))
+
+
+def test_live_chart_grows_without_reload_then_stop(page: Page, server: StreamlitServer, flow: dict) -> None:
+    _run_id(flow)
+    first = wait_for_chart_points(page, "reward_chart", more_than=0, timeout_ms=90_000)
+    assert_no_exception(page, "Live")
+    # A full reload would wipe this; Streamlit's in-place reruns keep it.
+    page.evaluate("() => { window.__ppo_lab_marker = 1; }")
+    url_before = page.url
+    grown = wait_for_chart_points(page, "reward_chart", more_than=first, timeout_ms=90_000)
+    assert grown > first
+    assert page.evaluate("() => window.__ppo_lab_marker") == 1, "the Live page reloaded to show new points"
+    assert page.url == url_before
+    expect(page.locator(".st-key-diagnostics")).to_be_attached()
+    screenshot(page, "live")
+
+    page.get_by_role("button", name="Stop").click()
+    expect(page.get_by_text(re.compile(r"\bstopped\b", re.IGNORECASE)).first).to_be_visible(timeout=30_000)
+    wait_until_script_done(page)
+    assert_no_exception(page, "Live after Stop")
+    screenshot(page, "live_stopped")
+    assert page.evaluate("() => window.__ppo_lab_marker") == 1
+
+
+def test_replay_renders_a_playing_video(page: Page, server: StreamlitServer, flow: dict) -> None:
+    run_id = _run_id(flow)
+    open_page(page, server, f"/Replay?run={run_id}")
+    assert_no_exception(page, "Replay")
+    _choose_checkpoint(page)
+    episodes = page.get_by_label("episodes", exact=True)
+    if episodes.count() == 1:
+        episodes.fill("1")
+        episodes.press("Tab")
+    page.get_by_role("button", name="Render replay").click()
+    video = page.locator(".st-key-replay_video video")
+    expect(video).to_be_attached(timeout=120_000)
+    assert_no_exception(page, "Replay after rendering")
+
+    # Muted, so autoplay rules allow play() without a user gesture.
+    duration = page.evaluate("""async () => {
+        const v = document.querySelector('.st-key-replay_video video');
+        v.muted = true;
+        if (v.readyState < 1) await new Promise(r => v.addEventListener('loadedmetadata', r, {once: true}));
+        await v.play();
+        return v.duration;
+    }""")
+    assert duration > 0 and math.isfinite(duration), f"video duration is {duration}"
+    start = page.evaluate("() => document.querySelector('.st-key-replay_video video').currentTime")
+    page.wait_for_timeout(1000)
+    state = page.evaluate("""() => { const v = document.querySelector('.st-key-replay_video video');
+        return {t: v.currentTime, error: v.error && v.error.message, w: v.videoWidth, h: v.videoHeight}; }""")
+    assert state["error"] is None, f"the video element reports an error: {state['error']}"
+    assert state["t"] > start, f"video did not advance: currentTime {start} -> {state['t']} (duration {duration})"
+    assert (state["w"], state["h"]) == (600, 400), f"video is {state['w']}x{state['h']}, expected 600x400"
+    screenshot(page, "replay")
+
+
+def _choose_checkpoint(page: Page) -> None:
+    """Pick the newest checkpoint the run has: 'latest' (written on Stop) or else 'final'."""
+    select = page.get_by_label("checkpoint", exact=True)
+    if select.count() == 0:
+        return  # the page offers a single checkpoint without asking
+    select.click()
+    options = page.get_by_role("option")
+    for wanted in ("latest", "final"):
+        option = options.filter(has_text=re.compile(wanted, re.IGNORECASE))
+        if option.count():
+            option.first.click()
+            return
+    raise AssertionError(f"Replay: no latest/final checkpoint to choose; options: {options.all_inner_texts()}")
+
+
+def test_checkpoint_download_loads_as_a_policy(page: Page, server: StreamlitServer, flow: dict,
+                                               tmp_path: Path) -> None:
+    run_id = _run_id(flow)
+    open_page(page, server, f"/Checkpoints?run={run_id}")
+    assert_no_exception(page, "Checkpoints")
+    button = page.get_by_role("button", name="Download checkpoint").first
+    expect(button).to_be_visible(timeout=30_000)
+    screenshot(page, "checkpoints")
+    with page.expect_download(timeout=60_000) as download_info:
+        button.click()
+    download = download_info.value
+    saved = tmp_path / (download.suggested_filename or "checkpoint.pt")
+    download.save_as(saved)
+    assert saved.stat().st_size > 0
+
+    import gymnasium as gym
+
+    from ppo_core import load_policy
+
+    policy = load_policy(saved)
+    assert policy.env_id == ENV_ID
+    env = gym.make(ENV_ID)
+    try:
+        obs, _ = env.reset(seed=0)
+        action = np.asarray(policy(obs))
+        assert action.shape == env.action_space.shape
+        assert np.all(np.isfinite(action))
+        assert env.action_space.contains(action.astype(env.action_space.dtype)), f"invalid action {action}"
+        env.step(action)  # the env accepts it
+    finally:
+        env.close()
+
+
+def test_home_lists_the_run(page: Page, server: StreamlitServer, flow: dict) -> None:
+    _run_id(flow)
+    open_page(page, server, "/")
+    assert_no_exception(page, "Home with a run")
+    table = page.locator(".st-key-runs_table")
+    expect(table).to_contain_text(re.compile(r"stopped", re.IGNORECASE))
+    screenshot(page, "home")
