@@ -1,0 +1,287 @@
+"""Replay a policy on chosen env seeds: rgb frames plus, per step, the actions, critic values and rewards.
+
+Used by the dashboard's Replay page (video + per-step charts) and by anyone comparing checkpoints: the env
+is reset with each given seed, so two checkpoints replayed on the same seeds start from the same states.
+Frames are aligned with the other per-step arrays: ``frames[t]`` shows the state in which ``actions[t]`` was
+chosen and ``values[t]`` estimated, and ``rewards[t]`` is what that action earned.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from ppo_core.config import ENV_ALIASES, ConfigError
+from ppo_core.video import DEFAULT_FPS, encode_mp4
+
+#: ``progress(fraction in [0, 1], message)``; the Replay page feeds it to st.progress.
+ProgressFn = Callable[[float, str], None]
+
+#: Names of each action dimension, by environment family (the id without its version).
+ACTION_LABELS: dict[str, tuple[str, ...]] = {
+    "LunarLanderContinuous": ("main engine", "lateral engine"),
+    "BipedalWalker": ("hip 1", "knee 1", "hip 2", "knee 2"),
+    "BipedalWalkerHardcore": ("hip 1", "knee 1", "hip 2", "knee 2"),
+    "Pendulum": ("torque",),
+    "MountainCarContinuous": ("force",),
+    "CarRacing": ("steering", "gas", "brake"),
+}
+#: Steps per progress report while playing (a report repaints a widget; 1000 of them would be slow).
+PROGRESS_EVERY = 25
+#: Fallback episode cap for the progress estimate when an env declares no time limit.
+ASSUMED_EPISODE_STEPS = 1000
+#: Seconds between concatenated episodes, shown as the previous episode's dimmed last frame.
+DEFAULT_GAP_SECONDS = 0.5
+MAX_SEED = 2**31 - 1
+
+
+class ReplayPolicy(Protocol):
+    """What replay needs of a policy (``ppo_core.policy.Policy`` is one)."""
+
+    env_id: str
+
+    def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray: ...
+    def value(self, obs: np.ndarray) -> np.ndarray | float: ...
+
+
+@dataclass
+class EpisodeTrace:
+    """One replayed episode. All per-step arrays have ``length`` rows; ``frames`` too when rendered."""
+
+    seed: int
+    env_id: str
+    frames: list[np.ndarray]  # uint8 HxWx3, frames[t] = the state actions[t] was chosen in ([] if not rendered)
+    actions: np.ndarray  # (length, action_dims) float32 for Box envs, (length,) int64 for Discrete
+    values: np.ndarray  # (length,) critic estimates, in the units the critic was trained on (see below)
+    rewards: np.ndarray  # (length,) env rewards, in the env's own units
+    action_labels: tuple[str, ...]  # one name per action column ("main engine", ... or "a0", "a1", ...)
+    terminated: bool  # the episode really ended (landed / crashed), rather than hitting a cap
+    truncated: bool  # stopped by the env's time limit or by max_steps
+    deterministic: bool = True
+    fps: int = DEFAULT_FPS
+    total_return: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.total_return = float(np.sum(self.rewards, dtype=np.float64))
+
+    @property
+    def length(self) -> int:
+        return len(self.rewards)
+
+    @property
+    def cumulative_returns(self) -> np.ndarray:
+        """Return collected up to and including each step, for the page's running-return chart."""
+        return np.cumsum(self.rewards, dtype=np.float64)
+
+    @property
+    def frame_size(self) -> tuple[int, int] | None:
+        """(width, height) of the frames, or None when not rendered."""
+        return (self.frames[0].shape[1], self.frames[0].shape[0]) if self.frames else None
+
+
+def play_episodes(
+    policy: ReplayPolicy,
+    seeds: Sequence[int],
+    *,
+    deterministic: bool = True,
+    render: bool = True,
+    max_steps: int | None = None,
+    progress: ProgressFn | None = None,
+) -> list[EpisodeTrace]:
+    """Play one episode per env seed with ``policy`` and record everything the Replay page shows.
+
+    Sampled actions (``deterministic=False``) come from torch's RNG seeded with each episode's seed inside
+    a forked RNG state, so stochastic replays are reproducible too and the caller's RNG is untouched.
+    ``max_steps`` caps each episode below the env's own time limit (a capped episode is ``truncated``).
+    Critic values are in the reward units the run trained on: with reward normalisation (the default
+    ``standardize_rollout``) they are not comparable with the env's returns, only with each other.
+    """
+    seeds = _check_seeds(seeds)
+    if max_steps is not None:
+        _check_int("max_steps", max_steps, 1, 1_000_000)
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame must not look for a display
+
+    import torch  # late: keeps importing this module cheap
+
+    from ppo_core.envs import make_render_env
+
+    env = make_render_env(policy.env_id)
+    try:
+        time_limit = getattr(env.spec, "max_episode_steps", None) or ASSUMED_EPISODE_STEPS
+        cap = min(max_steps, time_limit) if max_steps is not None else time_limit
+        fps = int(env.metadata.get("render_fps") or DEFAULT_FPS)
+        labels = action_labels(policy.env_id, env.action_space)
+        traces = []
+        for index, seed in enumerate(seeds):
+            report = _episode_progress(progress, index, len(seeds), seed, cap)
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed)
+                trace = _play_one(policy, env, seed, deterministic, render, max_steps, report)
+            trace.action_labels, trace.fps = labels, fps
+            traces.append(trace)
+        if progress is not None:
+            progress(1.0, f"Played {len(seeds)} episode{'s' if len(seeds) != 1 else ''}")
+        return traces
+    finally:
+        env.close()
+
+
+def _play_one(
+    policy: ReplayPolicy,
+    env: Any,
+    seed: int,
+    deterministic: bool,
+    render: bool,
+    max_steps: int | None,
+    report: Callable[[int], None],
+) -> EpisodeTrace:
+    discrete = not hasattr(env.action_space, "low")
+    frames: list[np.ndarray] = []
+    actions: list[np.ndarray] = []
+    values: list[float] = []
+    rewards: list[float] = []
+    obs, _ = env.reset(seed=seed)
+    terminated = truncated = False
+    while not (terminated or truncated):
+        if render:
+            frames.append(np.asarray(env.render(), dtype=np.uint8))
+        action = np.asarray(policy(obs, deterministic=deterministic))
+        values.append(float(np.asarray(policy.value(obs), dtype=np.float64).reshape(-1)[0]))
+        obs, reward, terminated, truncated, _ = env.step(_env_action(action, discrete))
+        actions.append(action.reshape(()) if discrete else action.reshape(-1))
+        rewards.append(float(reward))
+        if max_steps is not None and len(rewards) >= max_steps and not terminated:
+            truncated = True
+        if len(rewards) % PROGRESS_EVERY == 0:
+            report(len(rewards))
+    action_dtype = np.int64 if discrete else np.float32
+    return EpisodeTrace(
+        seed=seed, env_id=policy.env_id, frames=frames,
+        actions=np.asarray(actions, dtype=action_dtype), values=np.asarray(values, dtype=np.float64),
+        rewards=np.asarray(rewards, dtype=np.float64), action_labels=(), terminated=bool(terminated),
+        truncated=bool(truncated) and not terminated, deterministic=deterministic,
+    )
+
+
+def _env_action(action: np.ndarray, discrete: bool) -> Any:
+    """A Discrete env wants a Python int; a Box env a flat float array."""
+    return int(action.reshape(-1)[0]) if discrete else action.reshape(-1)
+
+
+def _episode_progress(progress: ProgressFn | None, index: int, count: int, seed: int,
+                      cap: int) -> Callable[[int], None]:
+    """Turn "step t of episode i" into an overall fraction; episode lengths are unknown up front, so each
+    episode is given an equal share and assumed to run to ``cap`` (the bar jumps when one ends early)."""
+    def report(step: int) -> None:
+        if progress is not None:
+            fraction = (index + min(step / cap, 1.0)) / count
+            progress(min(fraction, 0.99), f"Episode {index + 1}/{count} (seed {seed}): step {step}")
+    return report
+
+
+def action_labels(env_id: str, action_space: Any) -> tuple[str, ...]:
+    """Names for each action column: known names for known envs, else "a0", "a1", ...; "action" for
+    a Discrete space (its one column holds the chosen action's index)."""
+    if not hasattr(action_space, "low"):
+        return ("action",)
+    dims = int(np.prod(action_space.shape))
+    family = ENV_ALIASES.get(env_id, env_id).split("-v")[0]
+    known = ACTION_LABELS.get(family)
+    if known is not None and len(known) == dims:
+        return known
+    return tuple(f"a{i}" for i in range(dims))
+
+
+@dataclass(frozen=True)
+class EncodedVideo:
+    """One MP4: its bytes (for st.video / a download button), where it was written, and what it shows."""
+
+    data: bytes
+    path: Path | None
+    seeds: tuple[int, ...]
+    num_frames: int
+    fps: int
+
+
+def encode_episodes(
+    traces: Sequence[EpisodeTrace],
+    out_dir: str | Path | None = None,
+    *,
+    concatenate: bool = True,
+    gap_seconds: float = DEFAULT_GAP_SECONDS,
+    fps: int | None = None,
+    stem: str = "replay",
+    progress: ProgressFn | None = None,
+) -> list[EncodedVideo]:
+    """Encode rendered traces as one MP4 (``concatenate=True``; episodes separated by ``gap_seconds`` of the
+    previous episode's dimmed last frame) or as one MP4 per episode. With ``out_dir`` the files are written
+    there as ``<stem>.mp4`` or ``<stem>_seed<seed>.mp4``. ``fps`` defaults to the env's render fps.
+    """
+    if not traces:
+        raise ValueError("traces is not allowed to be empty: give at least one EpisodeTrace")
+    for trace in traces:
+        if not trace.frames:
+            raise ValueError(f"trace of seed {trace.seed} has no frames: play it with render=True to encode it")
+    if isinstance(gap_seconds, bool) or not isinstance(gap_seconds, (int, float)) or not 0 <= gap_seconds <= 10:
+        raise ConfigError("gap_seconds", gap_seconds, "a number of seconds in [0, 10]")
+    fps = fps if fps is not None else traces[0].fps
+    folder = Path(out_dir) if out_dir is not None else None
+    if concatenate:
+        sizes = {trace.frame_size for trace in traces}
+        if len(sizes) != 1:
+            raise ValueError(f"traces have different frame sizes {sizes}; encode them with concatenate=False")
+        gap_frames = round(gap_seconds * fps)
+        total = sum(trace.length for trace in traces) + gap_frames * (len(traces) - 1)
+        path = folder / f"{stem}.mp4" if folder is not None else None
+        data = encode_mp4(_concatenated(traces, gap_frames), path, fps, total_frames=total, progress=progress)
+        return [EncodedVideo(data, path, tuple(t.seed for t in traces), total, fps)]
+    videos = []
+    for index, trace in enumerate(traces):
+        path = folder / f"{stem}_seed{trace.seed}.mp4" if folder is not None else None
+        part = _sub_progress(progress, index / len(traces), (index + 1) / len(traces))
+        data = encode_mp4(trace.frames, path, fps, progress=part)
+        videos.append(EncodedVideo(data, path, (trace.seed,), trace.length, fps))
+    return videos
+
+
+def _concatenated(traces: Sequence[EpisodeTrace], gap_frames: int):
+    """Yield every episode's frames in order with a dimmed hold of each ending in between (lazily: the
+    frames are never copied into one big list)."""
+    for index, trace in enumerate(traces):
+        yield from trace.frames
+        if index < len(traces) - 1 and gap_frames:
+            dimmed = (trace.frames[-1] // 3).astype(np.uint8)  # dim, so the cut reads as a pause
+            for _ in range(gap_frames):
+                yield dimmed
+
+
+def _sub_progress(progress: ProgressFn | None, start: float, end: float) -> ProgressFn | None:
+    """Map a callee's 0..1 progress onto [start, end] of the caller's bar."""
+    if progress is None:
+        return None
+    return lambda fraction, message: progress(start + (end - start) * fraction, message)
+
+
+def _check_seeds(seeds: Sequence[int]) -> list[int]:
+    if isinstance(seeds, (int, np.integer)):
+        seeds = [int(seeds)]
+    seeds = list(seeds)
+    if not seeds:
+        raise ConfigError("seeds", seeds, f"at least one integer seed in [0, {MAX_SEED}]")
+    for seed in seeds:
+        _check_int("seeds", seed, 0, MAX_SEED)
+    return [int(seed) for seed in seeds]
+
+
+def _check_int(name: str, value: Any, low: int, high: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+        raise ConfigError(name, value, f"an integer in [{low}, {high}]")
+
+
+__all__ = ["EncodedVideo", "EpisodeTrace", "ReplayPolicy", "action_labels", "encode_episodes", "encode_mp4",
+           "play_episodes"]
