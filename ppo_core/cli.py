@@ -1,0 +1,364 @@
+"""``python -m ppo_core train|eval|list``: headless training and evaluation.
+
+Every hyperparameter flag is generated from :func:`ppo_core.config.field_specs`, so the CLI accepts exactly
+what the dashboard's form does, with the same ranges and messages. Runs land in the same store as the
+dashboard's (``$PPO_LAB_HOME`` or ``./checkpoints``) and show up there live.
+
+Bad input ends the process with exit code 2 and ONE line on stderr naming the field and what is allowed:
+scripts and people both read that line, and a traceback would bury it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+from typing import Any, NoReturn
+
+from ppo_core.config import ENV_ALIASES, ConfigError, FieldSpec, PPOConfig, field_specs, read_config_file
+from ppo_core.records import BaseSink, CheckpointRecord, EpisodeRecord, TrainResult, UpdateRecord
+
+EXIT_OK = 0
+EXIT_RUN_FAILED = 1  # the run itself ended badly (diverged / failed)
+EXIT_BAD_INPUT = 2  # argparse's convention for usage errors
+EXIT_ABORTED = 130  # a second Ctrl-C: the shell convention for death by SIGINT
+
+#: Checkpoint files tried, in order, when ``eval`` is given a run folder instead of a file.
+RUN_DIR_CHECKPOINTS = ("final.pt", "best.pt", "latest.pt")
+
+
+class BadInput(Exception):
+    """Input the user can fix; reported as one line, never as a traceback."""
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse prints the whole usage block before its error; we print only the error line."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+# ---------------------------------------------------------------------------------------------- parser
+def flag_name(spec: FieldSpec) -> str:
+    """The CLI flag of a hyperparameter: ``learning_rate`` -> ``--learning-rate``."""
+    return "--" + spec.name.replace("_", "-")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full command line; hyperparameter flags come from the config's field declarations."""
+    parser = _OneLineParser(prog="python -m ppo_core", description="PPO Lab: train and evaluate PPO agents.")
+    commands = parser.add_subparsers(dest="command", metavar="{train,eval,list}", parser_class=_OneLineParser)
+
+    train = commands.add_parser(
+        "train", help="train a PPO agent headless; prints the final checkpoint's path as its last line",
+        description="Train headless. Values are layered: --preset (or the defaults), then --config, then "
+                    "the hyperparameter flags, then --set. Ctrl-C stops cleanly (checkpoint saved).")
+    train.add_argument("--preset", help="start from a named preset (e.g. seed, fast)")
+    train.add_argument("--config", metavar="FILE", help="JSON or YAML file of hyperparameters")
+    train.add_argument("--set", dest="sets", metavar="KEY=VALUE", action="append", default=[],
+                       help="set any hyperparameter, e.g. --set learning_rate=3e-4 (repeatable)")
+    train.add_argument("--name", help="run name (a folder under the lab home); default: automatic")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar (for logs)")
+    groups: dict[str, argparse._ArgumentGroup] = {}
+    for spec in field_specs():
+        group = groups.get(spec.group) or train.add_argument_group(f"{spec.group} hyperparameters")
+        groups[spec.group] = group
+        flags = [flag_name(spec)] + (["--env"] if spec.name == "env_id" else [])
+        help_text = f"{spec.help} Allowed: {spec.range_text()}. Default: {spec.default}."
+        group.add_argument(*flags, dest=f"hp_{spec.name}", metavar=_metavar(spec), default=None,
+                           help=help_text.replace("%", "%%"),
+                           **({"nargs": "?", "const": "true"} if spec.kind is bool else {}))
+
+    evaluate = commands.add_parser(
+        "eval", help="deterministic mean ± std return of a checkpoint over fixed seeds",
+        description="Evaluate a checkpoint: episode i runs on env seed SEED+i.")
+    evaluate.add_argument("checkpoint", metavar="CHECKPOINT",
+                          help="a .pt file, a run folder, or a run name under the lab home")
+    evaluate.add_argument("--episodes", type=int, default=100, help="episodes to run (default 100)")
+    evaluate.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
+    evaluate.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
+    evaluate.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    commands.add_parser("list", help="list the runs in the lab home")
+    return parser
+
+
+def _metavar(spec: FieldSpec) -> str:
+    if spec.choices:
+        return "{" + ",".join(spec.choices) + "}"
+    return {bool: "BOOL", int: "INT", float: "FLOAT"}.get(spec.kind, "TEXT")
+
+
+# ---------------------------------------------------------------------------------------------- config
+def config_from_args(args: argparse.Namespace) -> tuple[PPOConfig, list[str]]:
+    """The validated config the train flags describe, plus notes for the user (e.g. an env alias)."""
+    if args.preset is not None:
+        from ppo_core.presets import get_preset
+
+        base = get_preset(args.preset)
+    else:
+        base = PPOConfig()
+    changes: dict[str, Any] = {}
+    if args.config is not None:
+        changes.update(read_config_file(args.config))
+    for spec in field_specs():
+        value = getattr(args, f"hp_{spec.name}")
+        if value is not None:
+            changes[spec.name] = value
+    changes.update(parse_sets(args.sets))
+    cfg = base.replace(**changes)
+    canonical, note = resolve_env(cfg.env_id)
+    notes = [note] if note else []
+    if canonical != cfg.env_id:
+        cfg = cfg.replace(env_id=canonical)
+    return cfg.validate(), notes
+
+
+def parse_sets(items: Sequence[str]) -> dict[str, str]:
+    """``["lr=1", ...]`` -> ``{"lr": "1"}``; values stay text for config.coerce to judge."""
+    out: dict[str, str] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError("--set", item, "KEY=VALUE with KEY a hyperparameter name, e.g. learning_rate=3e-4")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def resolve_env(env_id: str) -> tuple[str, str | None]:
+    """The canonical env id and a note when an old alias was given (envs.py decides when it exists)."""
+    try:
+        from ppo_core.envs import resolve_env_id
+    except ImportError:  # the engine has not landed: fall back to the config's alias table
+        target = ENV_ALIASES.get(env_id)
+        return (target, f"{env_id} is an old id; using {target}") if target else (env_id, None)
+    return resolve_env_id(env_id)
+
+
+# ---------------------------------------------------------------------------------------------- train
+class ProgressSink(BaseSink):
+    """A tqdm bar over env steps showing SPS and the 100-episode mean return; on stderr, so stdout's last
+    line stays the checkpoint path."""
+
+    def __init__(self, total_steps: int, enabled: bool = True) -> None:
+        self.total_steps = total_steps
+        self.enabled = enabled
+        self.bar: Any = None
+        self.last_mean: float | None = None
+
+    def on_start(self, config: dict[str, Any], run_dir: Path, resumed_from_step: int) -> None:
+        if not self.enabled:
+            return
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=self.total_steps, initial=resumed_from_step, unit="step", unit_scale=True,
+                        dynamic_ncols=True, mininterval=0.5, file=sys.stderr, desc=Path(run_dir).name)
+
+    def on_episodes(self, episodes: list[EpisodeRecord]) -> None:
+        pass
+
+    def on_update(self, record: UpdateRecord) -> None:
+        if self.bar is None:
+            return
+        self.bar.update(max(0, min(record.global_step, self.total_steps) - self.bar.n))
+        if record.mean_return_100 is not None:
+            self.last_mean = record.mean_return_100
+        postfix = {"sps": f"{record.sps:.0f}"}
+        if self.last_mean is not None:
+            postfix["mean_return_100"] = f"{self.last_mean:.1f}"
+        self.bar.set_postfix(postfix, refresh=False)
+
+    def on_checkpoint(self, record: CheckpointRecord) -> None:
+        pass
+
+    def on_end(self, result: TrainResult) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+class SignalStopControl:
+    """Ctrl-C (or SIGTERM) asks the trainer to stop at the next vector step; a second Ctrl-C aborts."""
+
+    def __init__(self) -> None:
+        self.stop = False
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> SignalStopControl:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.stop:  # the user insists: give up on the clean stop
+            raise KeyboardInterrupt
+        self.stop = True
+        print("\nstopping: saving a checkpoint (Ctrl-C again to abort without one)", file=sys.stderr)
+
+    def stop_requested(self) -> bool:
+        return self.stop
+
+    def take_changes(self) -> dict[str, float | None]:
+        return {}
+
+
+def run_training(cfg: PPOConfig, name: str | None, control: SignalStopControl,
+                 sinks: Sequence[BaseSink]) -> TrainResult:
+    """Record the run in the store (source 'cli') and train it in this process."""
+    from ppo_core.paths import check_run_name, lab_home
+
+    home = lab_home()
+    if name is not None:
+        check_run_name(name)
+    try:
+        from ppo_core.runs import execute_run
+        from ppo_core.store import RunStore
+    except ImportError:  # the store/run layer has not landed: train without recording
+        from ppo_core.paths import run_dir
+        from ppo_core.trainer import train
+
+        return train(cfg, run_dir(home, name) if name else None, sinks=sinks, control=control)
+    store = RunStore(home)
+    run_id = store.create_run(cfg, name=name, source="cli")
+    return execute_run(home, run_id, control=control, extra_sinks=tuple(sinks))
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    try:
+        cfg, notes = config_from_args(args)
+    except (ConfigError, ValueError) as exc:
+        raise BadInput(str(exc)) from None
+    for note in notes:
+        print(f"note: {note}", file=sys.stderr)
+    import torch
+
+    torch.set_num_threads(1)  # one core per run: the dashboard and other runs share the machine
+    progress = ProgressSink(cfg.total_timesteps, enabled=not args.no_progress)
+    with SignalStopControl() as control:
+        try:
+            result = run_training(cfg, args.name, control, [progress])
+        except KeyboardInterrupt:
+            progress.on_end(None)  # type: ignore[arg-type]
+            print("aborted without a final checkpoint", file=sys.stderr)
+            return EXIT_ABORTED
+        except ValueError as exc:  # a bad run name, or a name already taken
+            raise BadInput(str(exc)) from None
+    print(f"run {result.run_dir.name}: {result.status} at step {result.global_step}"
+          + (f" ({result.message})" if result.message else ""))
+    if result.final_checkpoint is None:
+        print(f"error: no checkpoint was written ({result.status})", file=sys.stderr)
+        return EXIT_RUN_FAILED
+    print(Path(result.final_checkpoint).resolve())
+    return EXIT_OK if result.status in ("completed", "stopped") else EXIT_RUN_FAILED
+
+
+# ---------------------------------------------------------------------------------------------- eval
+def resolve_checkpoint(arg: str) -> Path:
+    """A checkpoint file from a path, a run folder, or a run name under the lab home."""
+    path = Path(arg).expanduser()
+    if not path.exists():
+        from ppo_core.paths import lab_home
+
+        candidate = lab_home() / arg
+        if candidate.is_dir() and not Path(arg).is_absolute():
+            path = candidate
+    if path.is_dir():
+        for file_name in RUN_DIR_CHECKPOINTS:
+            if (path / file_name).is_file():
+                return path / file_name
+        raise BadInput(f"checkpoint={arg!r} is not allowed: the folder holds none of {', '.join(RUN_DIR_CHECKPOINTS)}")
+    if not path.is_file():
+        raise BadInput(f"checkpoint={arg!r} is not allowed: no such file (give a .pt file, a run folder or a "
+                       "run name)")
+    return path
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from ppo_core.evaluation import MAX_EPISODES, evaluate
+
+    if not 1 <= args.episodes <= MAX_EPISODES:
+        raise BadInput(f"episodes={args.episodes} is not allowed: an integer in [1, {MAX_EPISODES}]")
+    if not 0 <= args.seed <= 2**31 - 1:
+        raise BadInput(f"seed={args.seed} is not allowed: an integer in [0, {2**31 - 1}]")
+    path = resolve_checkpoint(args.checkpoint)
+    import torch
+
+    torch.set_num_threads(1)
+    from ppo_core.policy import load_policy
+
+    try:
+        policy = load_policy(path)
+    except (ValueError, OSError, KeyError) as exc:  # CheckpointError is a ValueError
+        raise BadInput(f"checkpoint={str(path)!r} is not allowed: {exc}") from None
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=args.episodes, unit="episode", file=sys.stderr, mininterval=0.5, desc="eval")
+    try:
+        result = evaluate(policy, episodes=args.episodes, seed=args.seed, deterministic=not args.stochastic,
+                          progress=(lambda done, total: bar.update(done - bar.n)) if bar else None)
+    finally:
+        if bar is not None:
+            bar.close()
+    print(f"{policy.env_id} {path}")
+    print(result.summary())
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------- list
+def cmd_list(args: argparse.Namespace) -> int:
+    """Runs in the store when it exists, else the run folders under the lab home."""
+    from ppo_core.paths import lab_home
+
+    home = lab_home()
+    try:
+        from ppo_core.store import RunStore
+    except ImportError:
+        RunStore = None  # noqa: N806 - the store has not landed
+    if RunStore is not None:
+        runs = RunStore(home).list_runs()
+        if not runs:
+            print(f"no runs in {home}")
+        for run in runs:
+            print(_run_line(run))
+        return EXIT_OK
+    dirs = sorted(p for p in home.iterdir() if p.is_dir() and any(p.glob("*.pt")))
+    if not dirs:
+        print(f"no runs in {home}")
+    for path in dirs:
+        print(f"{path.name}  {' '.join(sorted(p.name for p in path.glob('*.pt')))}")
+    return EXIT_OK
+
+
+def _run_line(run: Any) -> str:
+    """One row per run, whatever the store's row type (a mapping or an object with attributes)."""
+    get = run.get if isinstance(run, dict) else (lambda key, default=None: getattr(run, key, default))
+    mean = get("mean_return_100")
+    parts = [f"{get('id', '?'):>4}", f"{get('name', '')}", f"{get('status', '')}", f"{get('env_id', '')}",
+             f"step {get('global_step', 0) or 0}", f"mean_return_100 {mean:.1f}" if mean is not None else "",
+             f"source {get('source', '')}"]
+    return "  ".join(p for p in parts if p)
+
+
+# ---------------------------------------------------------------------------------------------- main
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m ppo_core``; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handlers = {"train": cmd_train, "eval": cmd_eval, "list": cmd_list}
+    if args.command not in handlers:
+        parser.error("choose a command: train, eval or list")
+    try:
+        return handlers[args.command](args)
+    except (BadInput, ConfigError) as exc:
+        message = " ".join(str(exc).split())  # one line, whatever the message held
+        print(f"error: {message}", file=sys.stderr)
+        return EXIT_BAD_INPUT
