@@ -1,0 +1,255 @@
+"""Plotly figures of the dashboard and the numerics behind them (smoothing, bands, downsampling).
+
+Every trace is cut to at most a few thousand points with :func:`minmax_indices` before it reaches the
+browser: a run of millions of steps has tens of thousands of episodes, and a browser redrawing that every
+second stalls. Min/max per bucket keeps the spikes (a crash, a divergence) that plain striding would hide.
+Figures carry a constant ``layout.uirevision`` so the user's zoom survives the once-a-second refresh.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import plotly.graph_objects as go
+from plotly.subplots import make_subplots
+
+from dashboard.series import DIAGNOSTIC_COLUMNS, RunSeries, XAxis, axis_title
+from dashboard.theme import EVENT_COLOUR, SOLVED_COLOUR, SOLVED_RETURN
+
+MAX_POINTS = 3000  # per trace; min/max buckets keep the visual envelope at this size
+
+DIAGNOSTIC_TITLES = {
+    "policy_loss": "policy loss",
+    "value_loss": "value loss",
+    "entropy": "entropy",
+    "approx_kl": "approx KL",
+    "clip_fraction": "clip fraction",
+    "explained_variance": "explained variance",
+    "learning_rate": "learning rate",
+    "action_std": "action std",
+    "sps": "steps / second",
+}
+
+
+# ---------------------------------------------------------------------- numerics
+def minmax_indices(y: np.ndarray, max_points: int = MAX_POINTS) -> np.ndarray:
+    """Indices of a subset of ``y`` of at most ``max_points`` that keeps each bucket's min and max.
+
+    The first and last points are always kept (so a line starts and ends where the data does); indices
+    come back sorted so x stays monotonic. NaNs never win a bucket unless the bucket is all NaN.
+    """
+    y = np.asarray(y, dtype=float)
+    n = len(y)
+    if max_points < 4:
+        raise ValueError(f"max_points={max_points} is not allowed: at least 4")
+    if n <= max_points:
+        return np.arange(n)
+    buckets = (max_points - 2) // 2
+    size = -(-n // buckets)  # ceil
+    padded = np.full(buckets * size, np.nan)
+    padded[:n] = y
+    grid = padded.reshape(buckets, size)
+    all_nan = np.isnan(grid).all(axis=1)
+    low = np.where(np.isnan(grid), np.inf, grid).argmin(axis=1)
+    high = np.where(np.isnan(grid), -np.inf, grid).argmax(axis=1)
+    low[all_nan] = 0
+    high[all_nan] = 0
+    offsets = np.arange(buckets) * size
+    picked = np.concatenate([[0, n - 1], offsets + low, offsets + high])
+    picked = picked[picked < n]
+    return np.unique(picked)
+
+
+def downsample(x: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """(x, y) cut to at most ``max_points`` by :func:`minmax_indices` of y."""
+    idx = minmax_indices(y, max_points)
+    return np.asarray(x)[idx], np.asarray(y)[idx]
+
+
+def moving_average(y: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over the last ``window`` values (fewer at the start), like 'mean of the last 100'."""
+    if window < 1:
+        raise ValueError(f"window={window} is not allowed: an integer >= 1")
+    y = np.asarray(y, dtype=float)
+    if not len(y):
+        return y
+    sums = np.cumsum(np.insert(y, 0, 0.0))
+    idx = np.arange(1, len(y) + 1)
+    start = np.maximum(idx - window, 0)
+    return (sums[idx] - sums[start]) / (idx - start)
+
+
+def ema(y: np.ndarray, weight: float) -> np.ndarray:
+    """TensorBoard's smoothing: a debiased exponential moving average; weight 0 returns y unchanged."""
+    if not 0.0 <= weight < 1.0:
+        raise ValueError(f"smoothing={weight} is not allowed: [0, 1)")
+    y = np.asarray(y, dtype=float)
+    if weight == 0.0 or not len(y):
+        return y
+    finite = np.where(np.isfinite(y), y, 0.0)
+    raw = np.fromiter(itertools.accumulate(finite, lambda acc, v: acc * weight + (1 - weight) * v, initial=0.0),
+                      dtype=float, count=len(y) + 1)[1:]
+    debias = 1.0 - weight ** np.arange(1, len(y) + 1)
+    out = raw / debias
+    out[~np.isfinite(y)] = np.nan
+    return out
+
+
+def band(curves: Sequence[tuple[np.ndarray, np.ndarray]], points: int = 400
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and std across runs of a group on a shared x grid (each curve linearly interpolated).
+
+    The grid stops where the shortest run stops, so the band never averages a seed that has not got there.
+    """
+    usable = [(np.asarray(x, float), np.asarray(y, float)) for x, y in curves if len(x) >= 1]
+    if not usable:
+        empty = np.empty(0)
+        return empty, empty, empty
+    start = max(x[0] for x, _ in usable)
+    stop = min(x[-1] for x, _ in usable)
+    if stop < start:
+        stop = start
+    grid = np.linspace(start, stop, points if stop > start else 1)
+    stacked = np.vstack([np.interp(grid, x, y) for x, y in usable])
+    return grid, stacked.mean(axis=0), stacked.std(axis=0)
+
+
+# ---------------------------------------------------------------------- figures
+@dataclass(frozen=True)
+class ShownRun:
+    """One run as drawn: its data, legend label and colour."""
+
+    series: RunSeries
+    label: str
+    colour: str
+
+
+@dataclass(frozen=True)
+class ShownGroup:
+    """Runs launched together (seeds of one config), drawn as mean ± std."""
+
+    label: str
+    colour: str
+    members: tuple[RunSeries, ...]
+
+
+@dataclass(frozen=True)
+class EventMark:
+    """A vertical marker, e.g. where hyperparameters were changed live."""
+
+    x: float
+    text: str
+
+
+def _rgba(hex_colour: str, alpha: float) -> str:
+    h = hex_colour.lstrip("#")
+    r, g, b = (int(h[i:i + 2], 16) for i in (0, 2, 4))
+    return f"rgba({r},{g},{b},{alpha})"
+
+
+def _base_layout(fig: go.Figure, revision: str, height: int) -> None:
+    fig.update_layout(
+        uirevision=revision,  # constant across refreshes: plotly keeps the user's zoom and legend toggles
+        height=height,
+        margin={"l": 10, "r": 10, "t": 36, "b": 10},
+        legend={"orientation": "h", "yanchor": "bottom", "y": 1.02, "xanchor": "left", "x": 0},
+        hovermode="x unified",
+    )
+
+
+def reward_figure(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", window: int = 100,
+                  groups: Sequence[ShownGroup] = (), events: Sequence[EventMark] = (),
+                  show_raw: bool = True, solved: float | None = SOLVED_RETURN,
+                  max_points: int = MAX_POINTS, height: int = 440) -> go.Figure:
+    """The notebook's plot, live: each episode's return (faint) and its trailing ``window`` mean (bold)."""
+    fig = go.Figure()
+    for run in runs:
+        s = run.series
+        if not s.num_episodes:
+            continue
+        x, returns = s.episode_x(x_axis), s.episodes["ret"]
+        if show_raw:
+            rx, ry = downsample(x, returns, max_points)
+            fig.add_trace(go.Scatter(x=rx, y=ry, mode="lines", name=f"{run.label} episode return",
+                                     legendgroup=run.label, showlegend=False, hoverinfo="skip",
+                                     line={"color": _rgba(run.colour, 0.28), "width": 1}))
+        mx, my = downsample(x, moving_average(returns, window), max_points)
+        fig.add_trace(go.Scatter(x=mx, y=my, mode="lines", name=f"{run.label} ({window}-episode mean)",
+                                 legendgroup=run.label, line={"color": run.colour, "width": 2.4}))
+    for group in groups:
+        curves = [(m.episode_x(x_axis), moving_average(m.episodes["ret"], window))
+                  for m in group.members if m.num_episodes]
+        grid, mean, std = band(curves)
+        if not len(grid):
+            continue
+        fig.add_trace(go.Scatter(x=np.concatenate([grid, grid[::-1]]),
+                                 y=np.concatenate([mean + std, (mean - std)[::-1]]),
+                                 fill="toself", fillcolor=_rgba(group.colour, 0.18), line={"width": 0},
+                                 hoverinfo="skip", legendgroup=group.label, showlegend=False,
+                                 name=f"{group.label} ± std"))
+        fig.add_trace(go.Scatter(x=grid, y=mean, mode="lines", legendgroup=group.label,
+                                 name=f"{group.label} mean ± std ({len(curves)} seeds)",
+                                 line={"color": group.colour, "width": 2.4}))
+    if solved is not None:
+        fig.add_hline(y=solved, line={"color": SOLVED_COLOUR, "dash": "dash", "width": 1.5},
+                      annotation_text=f"solved ({solved:g})", annotation_position="top left",
+                      annotation_font_color=SOLVED_COLOUR)
+    for mark in events:
+        fig.add_vline(x=mark.x, line={"color": EVENT_COLOUR, "dash": "dot", "width": 1})
+        fig.add_annotation(x=mark.x, y=1, yref="paper", text=mark.text, showarrow=False, textangle=-90,
+                           xanchor="right", yanchor="top", font={"size": 10, "color": EVENT_COLOUR})
+    _base_layout(fig, f"reward-{x_axis}", height)
+    fig.update_xaxes(title_text=axis_title(x_axis))
+    fig.update_yaxes(title_text="episode return")
+    return fig
+
+
+def diagnostics_figure(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", smoothing: float = 0.0,
+                       columns: Sequence[str] = DIAGNOSTIC_COLUMNS, max_points: int = MAX_POINTS // 2,
+                       cols: int = 3) -> go.Figure:
+    """Small multiples of the PPO diagnostics, one panel per quantity, every run in each panel."""
+    rows = -(-len(columns) // cols)
+    fig = make_subplots(rows=rows, cols=cols, subplot_titles=[DIAGNOSTIC_TITLES.get(c, c) for c in columns],
+                        horizontal_spacing=0.06, vertical_spacing=0.12)
+    for i, run in enumerate(runs):
+        s = run.series
+        if not len(s.metrics["global_step"]):
+            continue
+        x = s.metric_x(x_axis)
+        for j, column in enumerate(columns):
+            y = ema(s.metrics[column], smoothing)
+            if np.isnan(y).all():  # e.g. action std of a Discrete policy
+                continue
+            dx, dy = downsample(x, y, max_points)
+            fig.add_trace(go.Scatter(x=dx, y=dy, mode="lines", name=run.label, legendgroup=run.label,
+                                     showlegend=(j == 0 and i < 50), line={"color": run.colour, "width": 1.6}),
+                          row=j // cols + 1, col=j % cols + 1)
+    _base_layout(fig, f"diagnostics-{x_axis}", 250 * rows)
+    fig.update_layout(hovermode="closest")
+    fig.update_annotations(font_size=13)
+    return fig
+
+
+def replay_figure(actions: np.ndarray, values: np.ndarray, rewards: np.ndarray, *, fps: int = 50,
+                  colour: str = "#4C78A8", height: int = 520) -> go.Figure:
+    """Actions, the critic's value estimate and the reward of each step against video time in seconds."""
+    actions = np.asarray(actions, dtype=float)
+    if actions.ndim == 1:
+        actions = actions[:, None]
+    t = np.arange(len(rewards)) / float(fps)
+    fig = make_subplots(rows=3, cols=1, shared_xaxes=True, vertical_spacing=0.07,
+                        subplot_titles=("actions", "critic value estimate", "reward per step"))
+    palette = ("#4C78A8", "#F58518", "#54A24B", "#E45756", "#72B7B2", "#B279A2")
+    for d in range(actions.shape[1]):
+        fig.add_trace(go.Scatter(x=t, y=actions[:, d], mode="lines", name=f"action[{d}]",
+                                 line={"color": palette[d % len(palette)], "width": 1.4}), row=1, col=1)
+    fig.add_trace(go.Scatter(x=t, y=np.asarray(values, dtype=float), mode="lines", name="value",
+                             line={"color": colour, "width": 1.6}), row=2, col=1)
+    fig.add_trace(go.Bar(x=t, y=np.asarray(rewards, dtype=float), name="reward", marker_color=colour),
+                  row=3, col=1)
+    _base_layout(fig, "replay", height)
+    fig.update_xaxes(title_text=f"seconds of video ({fps} steps per second)", row=3, col=1)
+    return fig
