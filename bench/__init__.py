@@ -1,0 +1,1 @@
+"""Speed benchmarks: throughput against the notebook, time to solve against Stable-Baselines3."""

@@ -1,0 +1,201 @@
+"""Env steps per second of our `seed` preset against the notebook's own code, same hyperparameters.
+
+    python -m bench.throughput --updates 10 --repeats 3
+    python -m bench.throughput --profile --updates 5      # where the time of a rollout / an update goes
+
+Both sides train LunarLanderContinuous-v3 with the notebook's settings (16 envs x 256 steps, 10 epochs of
+32 minibatches) for the same number of updates, each run in a fresh single-thread process, alternating
+notebook / ours / notebook / ours, and the medians are compared.
+
+The notebook runs unchanged: /work/shared/seed/seed_ppo.py is imported from its path and its run_ppo()
+called as is. The only intervention is a wrapper around ``PPOAgent.update`` that times each update and
+ends the run (by raising) once the step budget is spent, so its 10M-step loop never needs editing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import cProfile
+import io
+import os
+import pstats
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from bench import common
+from bench.common import (
+    emit_result,
+    finish_worker,
+    log,
+    machine_info,
+    median,
+    quiet_single_thread,
+    save_results,
+    start_worker,
+)
+
+SEED_SCRIPT = Path(os.environ.get("PPO_SEED_SCRIPT", "/work/shared/seed/seed_ppo.py"))
+STEPS_PER_UPDATE = 4096  # the notebook's steps_per_rollout, = seed preset's num_envs * num_steps
+
+
+class _BudgetSpent(Exception):
+    """Raised from inside the notebook's loop to end it after the requested number of updates."""
+
+
+def run_notebook(updates: int, seed: int) -> dict[str, Any]:
+    """Run the notebook's run_ppo() unchanged for ``updates`` updates; time each rollout and update."""
+    import importlib.util
+
+    import numpy as np
+    import torch
+
+    spec = importlib.util.spec_from_file_location("seed_ppo", SEED_SCRIPT)
+    assert spec and spec.loader, SEED_SCRIPT
+    notebook = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(notebook)
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+
+    original_update = notebook.PPOAgent.update
+    marks: dict[str, Any] = {"rollout_s": [], "update_s": [], "last": None}
+
+    def timed_update(self: Any, *args: Any, **kwargs: Any) -> Any:
+        # Time since the previous update ended = rollout + reward standardisation + GAE.
+        t0 = time.perf_counter()
+        marks["rollout_s"].append(t0 - marks["last"])
+        out = original_update(self, *args, **kwargs)
+        marks["last"] = time.perf_counter()
+        marks["update_s"].append(marks["last"] - t0)
+        if len(marks["update_s"]) >= updates:
+            raise _BudgetSpent
+        return out
+
+    notebook.PPOAgent.update = timed_update
+    with tempfile.TemporaryDirectory(prefix="nb-") as cwd, contextlib.redirect_stdout(sys.stderr):
+        os.chdir(cwd)  # it saves .pth files into the working directory
+        started = time.perf_counter()
+        marks["last"] = started
+        with contextlib.suppress(_BudgetSpent):
+            notebook.run_ppo()
+        seconds = time.perf_counter() - started
+    return {"seconds": seconds, "steps": updates * STEPS_PER_UPDATE, "rollout_s": marks["rollout_s"],
+            "update_s": marks["update_s"]}
+
+
+def run_ours(updates: int, seed: int) -> dict[str, Any]:
+    """Train the `seed` preset through the public API (ppo_core.train) for the same step budget."""
+    from ppo_core import train
+    from ppo_core.presets import get_preset
+    from ppo_core.records import BaseSink, UpdateRecord
+
+    cfg = get_preset("seed").replace(total_timesteps=updates * STEPS_PER_UPDATE, seed=seed)
+    records: list[UpdateRecord] = []
+
+    class Collect(BaseSink):
+        def on_update(self, record: UpdateRecord) -> None:
+            records.append(record)
+
+    with tempfile.TemporaryDirectory(prefix="tp-") as run_dir:
+        started = time.perf_counter()
+        result = train(cfg, run_dir, sinks=[Collect()])
+        seconds = time.perf_counter() - started
+    return {"seconds": seconds, "steps": result.global_step, "status": result.status,
+            "update_wall": [r.wall_time for r in records],
+            "extra": [r.extra for r in records]}
+
+
+def profile(kind: str, updates: int, seed: int) -> dict[str, Any]:
+    """Run one side under cProfile and keep the functions that account for most of the time."""
+    profiler = cProfile.Profile()
+    profiler.enable()
+    result = run_notebook(updates, seed) if kind == "notebook" else run_ours(updates, seed)
+    profiler.disable()
+    text = io.StringIO()
+    stats = pstats.Stats(profiler, stream=text)
+    stats.sort_stats("tottime").print_stats(25)
+    stats.sort_stats("cumulative").print_stats(45)
+    result["profile"] = text.getvalue()
+    return result
+
+
+# ---------------------------------------------------------------------- orchestration
+def worker_main(args: argparse.Namespace) -> None:
+    quiet_single_thread()
+    common.LOG_TAG = f" [{args.kind}]"
+    if args.profile:
+        emit_result(profile(args.kind, args.updates, args.seed))
+    elif args.kind == "notebook":
+        emit_result(run_notebook(args.updates, args.seed))
+    else:
+        emit_result(run_ours(args.updates, args.seed))
+
+
+def orchestrate(args: argparse.Namespace) -> None:
+    info = machine_info()
+    runs: dict[str, list[dict[str, Any]]] = {"notebook": [], "ours": []}
+    worker_args = ["--updates", str(args.updates), "--seed", str(args.seed)]
+    if args.profile:
+        for kind in runs:
+            result = finish_worker(start_worker("bench.throughput", ["--kind", kind, "--profile", *worker_args]),
+                                   kind)
+            print(f"\n===== {kind}: {result['steps']:,} steps in {result['seconds']:.2f}s =====")
+            print(result["profile"])
+            runs[kind].append(result)
+        save_results("profile", {"machine": info, "runs": runs})
+        return
+    # A B A B, one process at a time: both sides see the same (shared) machine over the same minutes.
+    for repeat in range(args.repeats):
+        for kind in runs:
+            result = finish_worker(start_worker("bench.throughput", ["--kind", kind, *worker_args]), kind)
+            result["sps"] = result["steps"] / result["seconds"]
+            runs[kind].append(result)
+            log(f"repeat {repeat + 1}/{args.repeats} {kind}: {result['steps']:,} steps in "
+                f"{result['seconds']:.2f}s = {result['sps']:,.0f} steps/s")
+    payload = {"command": args.command_line, "machine": info, "updates": args.updates,
+               "repeats": args.repeats, "runs": runs}
+    path = save_results("throughput", payload)
+    print(markdown(payload))
+    log(f"results: {path}")
+
+
+def markdown(payload: dict[str, Any]) -> str:
+    runs = payload["runs"]
+    rows = ["| implementation | steps per run | median seconds | median steps/s | all runs steps/s |",
+            "|---|---|---|---|---|"]
+    med = {}
+    for kind, label in (("notebook", "notebook (seed_ppo.py, unchanged)"), ("ours", "ppo_core, `seed` preset")):
+        sps = [r["sps"] for r in runs[kind]]
+        med[kind] = median(sps)
+        rows.append(f"| {label} | {runs[kind][0]['steps']:,} | {median([r['seconds'] for r in runs[kind]]):.2f} | "
+                    f"{med[kind]:,.0f} | {', '.join(f'{s:,.0f}' for s in sps)} |")
+    nb_roll = median([x for r in runs["notebook"] for x in r["rollout_s"][1:]])
+    nb_upd = median([x for r in runs["notebook"] for x in r["update_s"]])
+    rows += ["", f"Speed-up (median steps/s, ours / notebook): **{med['ours'] / med['notebook']:.2f}x**.",
+             f"Notebook per update (median): rollout {nb_roll * 1000:.0f} ms, update {nb_upd * 1000:.0f} ms."]
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--updates", type=int, default=10, help="updates of 4096 steps per run")
+    parser.add_argument("--repeats", type=int, default=3, help="A B pairs (each in a fresh process)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--profile", action="store_true", help="cProfile one run of each instead")
+    parser.add_argument("--kind", choices=("notebook", "ours"), help=argparse.SUPPRESS)
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.updates < 1 or args.repeats < 1:
+        parser.error("--updates and --repeats must be integers >= 1")
+    args.command_line = "python -m bench.throughput " + " ".join(sys.argv[1:] if argv is None else argv)
+    if args.worker:
+        worker_main(args)
+    else:
+        orchestrate(args)
+
+
+if __name__ == "__main__":
+    main()

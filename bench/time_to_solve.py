@@ -1,0 +1,294 @@
+"""Training wall-clock until LunarLanderContinuous is solved: Stable-Baselines3 (RL Zoo settings) vs ours.
+
+"Solved" = the deterministic policy's mean return >= 200 over 100 evaluation episodes, episode i on env
+seed i (``ppo_core.evaluation.evaluate`` for every implementation, so the test is identical). Every
+implementation is evaluated on the same schedule: at the first update boundary at or after each multiple
+of ``--eval-every`` env steps. Only training time is counted: the clock pauses while evaluating.
+
+    python -m bench.time_to_solve --impl sb3,fast --seeds 0,1,2 --parallel 2
+
+Each (implementation, seed) runs in a fresh single-thread process; at most ``--parallel`` at a time, the
+job list interleaved (sb3 s0, fast s0, sb3 s1, ...) so each kind runs next to the other kind and both see
+the same load. Results: ``bench/results/time_to_solve-<stamp>.json`` and a markdown table on stdout.
+
+Implementations: ``sb3`` (PPO, MlpPolicy, RL Baselines3 Zoo's tuned LunarLanderContinuous
+hyperparameters), or any preset name of ``ppo_core.presets`` (``fast``, ``seed``) trained by
+``ppo_core.trainer.Trainer``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bench import common
+from bench.common import (
+    emit_result,
+    finish_worker,
+    log,
+    machine_info,
+    median,
+    parse_int_list,
+    quiet_single_thread,
+    save_results,
+    spread,
+    start_worker,
+)
+
+ENV_ID = "LunarLanderContinuous-v3"
+EVAL_EPISODES = 100
+EVAL_EVERY = 65_536
+#: Step caps after which a run counts as unsolved (SB3-Zoo needs ~0.65M-1M steps, so 2M is generous).
+DEFAULT_CAPS = {"sb3": 2_097_152, "default": 1_048_576}
+#: RL Baselines3 Zoo, hyperparams/ppo.yml, LunarLanderContinuous: everything else is SB3's default.
+SB3_ZOO = {"n_steps": 1024, "batch_size": 64, "gae_lambda": 0.98, "gamma": 0.999, "n_epochs": 4,
+           "ent_coef": 0.01}
+SB3_ZOO_ENVS = 16
+
+
+@dataclass
+class EvalPoint:
+    global_step: int
+    train_seconds: float
+    mean_return: float
+    std_return: float
+    eval_seconds: float
+
+
+@dataclass
+class SolveTracker:
+    """Decides when to evaluate, keeps the training clock (paused during evaluation), records the trace."""
+
+    cap: int
+    eval_every: int = EVAL_EVERY
+    episodes: int = EVAL_EPISODES
+    next_eval: int = EVAL_EVERY
+    started: float = field(default_factory=time.perf_counter)
+    eval_seconds_total: float = 0.0
+    trace: list[EvalPoint] = field(default_factory=list)
+    solved_at: EvalPoint | None = None
+    done: bool = False
+
+    def train_seconds(self) -> float:
+        return time.perf_counter() - self.started - self.eval_seconds_total
+
+    def at_update_boundary(self, global_step: int, policy_factory: Callable[[], Any]) -> None:
+        """Call after every update; evaluates if a multiple of eval_every was crossed, then checks the cap."""
+        if self.done or global_step < self.next_eval:
+            if global_step >= self.cap:
+                self.done = True
+            return
+        train_seconds = self.train_seconds()
+        t0 = time.perf_counter()
+        from ppo_core.evaluation import evaluate
+
+        result = evaluate(policy_factory(), episodes=self.episodes, seed=0, deterministic=True, num_envs=16)
+        eval_seconds = time.perf_counter() - t0
+        self.eval_seconds_total += eval_seconds
+        point = EvalPoint(global_step, train_seconds, result.mean, result.std, eval_seconds)
+        self.trace.append(point)
+        log(f"step {global_step:>9,}  train {train_seconds:7.1f}s  eval mean {result.mean:8.2f} "
+            f"± {result.std:6.2f}  ({eval_seconds:.1f}s)")
+        # The next evaluation is at the first boundary at or after the next multiple not yet passed.
+        self.next_eval = (global_step // self.eval_every + 1) * self.eval_every
+        if result.solved:
+            self.solved_at = point
+            self.done = True
+        elif global_step >= self.cap:
+            self.done = True
+
+    def result(self, impl: str, seed: int, extra: dict[str, Any]) -> dict[str, Any]:
+        solved = self.solved_at
+        return {"impl": impl, "seed": seed, "cap": self.cap, "solved": solved is not None,
+                "steps_to_solve": solved.global_step if solved else None,
+                "seconds_to_solve": solved.train_seconds if solved else None,
+                "eval_seconds_total": self.eval_seconds_total,
+                "trace": [asdict(p) for p in self.trace], **extra}
+
+
+# ---------------------------------------------------------------------- implementations (run in a worker)
+class SB3Policy:
+    """Adapts an SB3 model to what ``ppo_core.evaluation.evaluate`` calls: env_id + policy(obs)."""
+
+    def __init__(self, model: Any, env_id: str) -> None:
+        self.model = model
+        self.env_id = env_id
+
+    def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        actions, _ = self.model.predict(obs, deterministic=deterministic)  # clips Box actions itself
+        return actions
+
+
+def run_sb3(seed: int, cap: int, eval_every: int) -> dict[str, Any]:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+
+    tracker = SolveTracker(cap=cap, eval_every=eval_every, next_eval=eval_every)
+
+    class EvalCallback(BaseCallback):
+        # on_rollout_start runs right after the previous rollout's train(): an update boundary.
+        def _on_rollout_start(self) -> None:
+            tracker.at_update_boundary(self.num_timesteps, lambda: SB3Policy(self.model, ENV_ID))
+
+        def _on_step(self) -> bool:
+            return not tracker.done
+
+        def _on_training_end(self) -> None:
+            tracker.at_update_boundary(self.num_timesteps, lambda: SB3Policy(self.model, ENV_ID))
+
+    env = make_vec_env(ENV_ID, n_envs=SB3_ZOO_ENVS, seed=seed)
+    model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **SB3_ZOO)
+    model.learn(total_timesteps=cap, callback=EvalCallback())
+    env.close()
+    return tracker.result("sb3", seed, {"hyperparameters": {"n_envs": SB3_ZOO_ENVS, **SB3_ZOO},
+                                         "final_step": int(model.num_timesteps)})
+
+
+def run_ours(preset: str, seed: int, cap: int, eval_every: int, overrides: dict[str, str]) -> dict[str, Any]:
+    from ppo_core.presets import get_preset
+    from ppo_core.records import BaseSink, UpdateRecord
+    from ppo_core.trainer import Trainer
+
+    tracker = SolveTracker(cap=cap, eval_every=eval_every, next_eval=eval_every)
+    cfg = get_preset(preset).replace(seed=seed, total_timesteps=cap, target_return=None, **overrides)
+    cfg.validate()
+    holder: dict[str, Trainer] = {}
+
+    class EvalSink(BaseSink):
+        def on_update(self, record: UpdateRecord) -> None:
+            tracker.at_update_boundary(record.global_step, lambda: holder["trainer"].policy())
+
+    class StopWhenDone:
+        def stop_requested(self) -> bool:
+            return tracker.done
+
+        def take_changes(self) -> dict[str, float | None]:
+            return {}
+
+    with tempfile.TemporaryDirectory(prefix="tts-") as run_dir:
+        trainer = Trainer(cfg, run_dir, sinks=[EvalSink()], control=StopWhenDone())
+        holder["trainer"] = trainer
+        outcome = trainer.run()
+    return tracker.result(preset, seed, {"hyperparameters": cfg.to_dict(), "final_step": outcome.global_step,
+                                         "status": outcome.status})
+
+
+# ---------------------------------------------------------------------- orchestration
+def worker_main(args: argparse.Namespace) -> None:
+    quiet_single_thread()
+    impl, seed = args.impl, args.seed[0]
+    cap = args.cap or DEFAULT_CAPS.get(impl, DEFAULT_CAPS["default"])
+    overrides = dict(item.split("=", 1) for item in args.set)
+    common.LOG_TAG = f" [{impl} s{seed}]"
+    log(f"worker {impl} seed {seed} cap {cap:,} {overrides or ''}")
+    started = time.perf_counter()
+    if impl == "sb3":
+        result = run_sb3(seed, cap, args.eval_every)
+    else:
+        result = run_ours(impl, seed, cap, args.eval_every, overrides)
+    result["process_seconds"] = time.perf_counter() - started
+    result["overrides"] = overrides
+    emit_result(result)
+
+
+def orchestrate(args: argparse.Namespace) -> None:
+    impls = [name.strip() for name in args.impl.split(",") if name.strip()]
+    jobs = [(impl, seed) for seed in args.seed for impl in impls]  # interleaved so kinds run side by side
+    extra: list[str] = ["--eval-every", str(args.eval_every)]
+    if args.cap:
+        extra += ["--cap", str(args.cap)]
+    for item in args.set:
+        extra += ["--set", item]
+    log(f"{len(jobs)} jobs, {args.parallel} at a time: {jobs}")
+    started = time.time()
+    info = machine_info()
+    running: list[tuple[tuple[str, int], Any]] = []
+    results: list[dict[str, Any]] = []
+    pending = list(jobs)
+    while pending or running:
+        while pending and len(running) < args.parallel:
+            impl, seed = pending.pop(0)
+            running.append(((impl, seed), start_worker("bench.time_to_solve",
+                                                      ["--impl", impl, "--seeds", str(seed), *extra])))
+        time.sleep(1.0)
+        for job in [job for job in running if job[1].poll() is not None]:
+            running.remove(job)
+            results.append(finish_worker(job[1], f"{job[0]}"))
+            log(f"done {job[0]}: {describe(results[-1])}")
+    payload = {"command": args.command_line, "machine": info, "started_utc": time.strftime(
+        "%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)), "wall_seconds": time.time() - started,
+        "parallel": args.parallel, "eval_every": args.eval_every, "eval_episodes": EVAL_EPISODES,
+        "results": results}
+    path = save_results("time_to_solve", payload)
+    print(markdown(payload))
+    log(f"results: {path}")
+
+
+def describe(result: dict[str, Any]) -> str:
+    if not result["solved"]:
+        return f"unsolved within {result['cap']:,} steps"
+    return f"solved at {result['steps_to_solve']:,} steps after {result['seconds_to_solve']:.1f}s of training"
+
+
+def markdown(payload: dict[str, Any]) -> str:
+    """The per-seed table, the per-implementation summary and the SB3/ours ratios."""
+    results = sorted(payload["results"], key=lambda r: (r["impl"], r["seed"]))
+    lines = ["| impl | seed | solved | steps to solve | training s to solve | evals | best eval mean |",
+             "|---|---|---|---|---|---|---|"]
+    for r in results:
+        best = max((p["mean_return"] for p in r["trace"]), default=float("nan"))
+        steps = f"{r['steps_to_solve']:,}" if r["solved"] else f"> {r['cap']:,}"
+        secs = f"{r['seconds_to_solve']:.1f}" if r["solved"] else "-"
+        lines.append(f"| {r['impl']} | {r['seed']} | {'yes' if r['solved'] else 'no'} | {steps} | {secs} | "
+                     f"{len(r['trace'])} | {best:.1f} |")
+    lines += ["", "| impl | solved | median steps | steps spread | median training s | seconds spread |",
+              "|---|---|---|---|---|---|"]
+    summary: dict[str, tuple[float, float]] = {}
+    for impl in dict.fromkeys(r["impl"] for r in results):
+        rows = [r for r in results if r["impl"] == impl]
+        # An unsolved run counts as infinitely slow, so a median is only finite if most runs solved.
+        steps = [r["steps_to_solve"] if r["solved"] else math.inf for r in rows]
+        secs = [r["seconds_to_solve"] if r["solved"] else math.inf for r in rows]
+        summary[impl] = (median(steps), median(secs))
+        lines.append(f"| {impl} | {sum(r['solved'] for r in rows)}/{len(rows)} | {median(steps):,.0f} | "
+                     f"{spread(steps)} | {median(secs):.1f} | {spread(secs)} |")
+    if "sb3" in summary:
+        lines.append("")
+        for impl, (steps, secs) in summary.items():
+            if impl != "sb3":
+                lines.append(f"Ratio SB3 / {impl}: wall-clock {summary['sb3'][1] / secs:.2f}x, "
+                             f"env steps {summary['sb3'][0] / steps:.2f}x (medians).")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    import sys
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--impl", default="sb3,fast", help="comma list: sb3 and/or preset names (fast, seed)")
+    parser.add_argument("--seeds", dest="seed", type=parse_int_list, default=[0, 1, 2],
+                        help="e.g. 0,1,2 or 0-4")
+    parser.add_argument("--parallel", type=int, default=2, help="processes at a time (2 cores: at most 2)")
+    parser.add_argument("--eval-every", type=int, default=EVAL_EVERY, help="env steps between evaluations")
+    parser.add_argument("--cap", type=int, default=0, help="step cap (0: 2,097,152 for sb3, 1,048,576 ours)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a hyperparameter of our preset (tuning trials)")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    args.command_line = "python -m bench.time_to_solve " + " ".join(sys.argv[1:] if argv is None else argv)
+    if args.worker:
+        worker_main(args)
+    else:
+        orchestrate(args)
+
+
+if __name__ == "__main__":
+    main()
