@@ -114,7 +114,7 @@ CARTPOLE = PPOConfig(
     activation="tanh",
     ortho_init=True,
     norm_obs=False,
-    reward_mode="scale_returns",  # not "none": config.coerce reads the text "none" as None (reported)
+    reward_mode="none",
     bootstrap_truncation=True,
     target_return=475,
 )
