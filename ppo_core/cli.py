@@ -226,8 +226,22 @@ def run_training(cfg: PPOConfig, name: str | None, control: SignalStopControl,
 
         return train(cfg, run_dir(home, name) if name else None, sinks=sinks, control=control)
     store = RunStore(home)
-    run_id = store.create_run(cfg, name=name, source="cli")
+    run_id = store.create_run(cfg, name or auto_run_name(store, cfg), source="cli")
     return execute_run(home, run_id, control=control, extra_sinks=tuple(sinks))
+
+
+def auto_run_name(store: Any, cfg: PPOConfig) -> str:
+    """``<env>-cli-<UTC time>``, with a counter if a run of that name exists (two CLI runs in one second)."""
+    import re
+    import time
+
+    env = re.sub(r"[^A-Za-z0-9._-]+", "_", cfg.env_id).strip("._-") or "run"  # 'ALE/Pong-v5' has a '/'
+    base = f"{env}-cli-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"[:76]
+    name, counter = base, 1
+    while store.find_run(name) is not None:
+        counter += 1
+        name = f"{base}-{counter}"
+    return name
 
 
 def cmd_train(args: argparse.Namespace) -> int:
