@@ -1,0 +1,130 @@
+"""How a run is steered from outside the process that trains it: through the store.
+
+The dashboard (or a second terminal) writes a stop flag or a live change into the run's rows; the process
+executing the run polls them. Going through the database, rather than a pipe to the manager, means a run
+started from the CLI can be stopped and tuned from the dashboard exactly like one the dashboard started.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from ppo_core.records import Control
+from ppo_core.store import RunStore
+
+#: Values of runs.stop_requested. A user's stop ends the run as "stopped"; a shutting-down server's as
+#: "interrupted" (the user did not ask for it, and should resume it later).
+STOP_NONE, STOP_USER, STOP_SHUTDOWN = 0, 1, 2
+POLL_EVERY_S = 0.2  # stop flag refresh: "stop takes effect within a second" with room to spare
+HEARTBEAT_EVERY_S = 2.0
+
+
+_held_lock = threading.Lock()
+_held: dict[tuple[str, int], int] = {}
+
+
+def hold_run(home: Path, run_id: int) -> None:
+    """Note that this process is executing (or about to execute) ``run_id`` of ``home``.
+
+    A run whose recorded pid is this very process, but which nothing here holds, is a leftover of an
+    earlier server that had the same pid (common after a container restart): recovery marks it interrupted.
+    """
+    key = (str(Path(home).resolve()), int(run_id))
+    with _held_lock:
+        _held[key] = _held.get(key, 0) + 1
+
+
+def release_run(home: Path, run_id: int) -> None:
+    key = (str(Path(home).resolve()), int(run_id))
+    with _held_lock:
+        count = _held.get(key, 0) - 1
+        if count > 0:
+            _held[key] = count
+        else:
+            _held.pop(key, None)
+
+
+def held_here(home: Path, run_id: int) -> bool:
+    with _held_lock:
+        return (str(Path(home).resolve()), int(run_id)) in _held
+
+
+class RunWatcher:
+    """A daemon thread beside the training loop: refreshes the stop flag, writes heartbeats, notices orphaning.
+
+    The trainer polls ``stop_requested`` every vector step, so that must cost nothing: it only reads a
+    ``threading.Event`` that this thread sets. ``parent_pid`` (worker processes only): if the server that
+    spawned us dies, our parent changes; we then stop cleanly (checkpoint saved) as "interrupted" instead of
+    training on as an orphan no one watches.
+    """
+
+    def __init__(self, store: RunStore, run_id: int, *, parent_pid: int | None = None,
+                 poll_every: float = POLL_EVERY_S, heartbeat_every: float = HEARTBEAT_EVERY_S) -> None:
+        self.store = store
+        self.run_id = run_id
+        self.parent_pid = parent_pid
+        self.poll_every = poll_every
+        self.heartbeat_every = heartbeat_every
+        self.stop_event = threading.Event()
+        self.interrupt_reason: str | None = None  # set when the stop is not the user's request
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name=f"ppo-run-{run_id}-watcher", daemon=True)
+
+    def start(self) -> RunWatcher:
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._closed.set()
+        self._thread.join(timeout=5)
+
+    def interrupt(self, reason: str) -> None:
+        """Stop the run as "interrupted" (signals, orphaning, server shutdown)."""
+        if self.interrupt_reason is None:
+            self.interrupt_reason = reason
+        self.stop_event.set()
+
+    def _loop(self) -> None:
+        last_beat = 0.0
+        while not self._closed.wait(self.poll_every):
+            try:
+                flag = self.store.stop_flag_value(self.run_id)
+                if flag == STOP_SHUTDOWN:
+                    self.interrupt("the dashboard server shut down")
+                elif flag == STOP_USER:
+                    self.stop_event.set()
+                if self.parent_pid is not None and os.getppid() != self.parent_pid:
+                    self.interrupt(f"the dashboard server (pid {self.parent_pid}) that started this worker exited")
+                now = time.monotonic()
+                if now - last_beat >= self.heartbeat_every:
+                    self.store.heartbeat(self.run_id)
+                    last_beat = now
+            except Exception:  # noqa: BLE001 - a locked/busy database must not kill the watcher; retry next tick
+                continue
+        self.store.close()
+
+
+class StoreControl:
+    """The :class:`~ppo_core.records.Control` of a stored run: stop via the watcher, live changes via the store.
+
+    ``extra`` is an optional control of the caller's (e.g. the CLI's), combined with ours.
+    """
+
+    def __init__(self, store: RunStore, run_id: int, watcher: RunWatcher, extra: Control | None = None) -> None:
+        self.store = store
+        self.run_id = run_id
+        self.watcher = watcher
+        self.extra = extra
+
+    def stop_requested(self) -> bool:
+        return self.watcher.stop_event.is_set() or (self.extra is not None and self.extra.stop_requested())
+
+    def take_changes(self) -> dict[str, Any]:
+        changes = self.store.take_live_changes(self.run_id)
+        if self.extra is not None:
+            changes.update(self.extra.take_changes())
+        return changes

@@ -1,0 +1,140 @@
+"""Where a run's training executes: a worker process (default) or a thread of the server.
+
+The interface is deliberately small so another backend (e.g. a Ray actor) can sit beside these two:
+``start(home, run_id)`` begins executing stored run ``run_id`` (by calling
+:func:`ppo_core.runs.worker.execute_run` wherever it runs) and returns a :class:`RunHandle` the manager's
+owner thread waits on. Everything the run reports flows through the store (``StoreSink``), and stop /
+live changes flow back through it (``StoreControl``), so an executor only has to start the work and say
+how it ended. A Ray executor would call ``execute_run`` inside a remote task on a node that shares the lab
+home (or give it a sink that forwards records to the manager), and report the task's end in ``problem()``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import threading
+from pathlib import Path
+from typing import Protocol
+
+from ppo_core.runs.worker import execute_run, process_main
+
+#: Signals that mean "someone ended this worker" rather than "it crashed": the run can simply be resumed.
+_INTERRUPTING_SIGNALS = (signal.SIGKILL, signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+
+
+class RunHandle(Protocol):
+    """One executing run, as its executor sees it."""
+
+    pid: int | None  # the OS process doing the training (None if unknown, e.g. remote)
+
+    def join(self, timeout: float | None = None) -> bool:
+        """Wait up to ``timeout`` seconds (None: forever); True once the execution has ended."""
+        ...
+
+    def problem(self) -> tuple[str, str] | None:
+        """After the end: (status, message) if it ended without execute_run's own bookkeeping (killed,
+        crashed in native code), else None. Only consulted when the stored status is still "running"."""
+        ...
+
+    def kill(self) -> None:
+        """End the execution without a checkpoint (last resort; a stop request is the normal way)."""
+        ...
+
+
+class Executor(Protocol):
+    name: str
+
+    def start(self, home: Path, run_id: int) -> RunHandle: ...
+
+
+class ProcessHandle:
+    def __init__(self, process: multiprocessing.process.BaseProcess) -> None:
+        self.process = process
+        self.pid = process.pid
+
+    def join(self, timeout: float | None = None) -> bool:
+        self.process.join(timeout)
+        return not self.process.is_alive()
+
+    def problem(self) -> tuple[str, str] | None:
+        code = self.process.exitcode
+        if code is None or code == 0:
+            return None
+        if code < 0:
+            sig = signal.Signals(-code)
+            if sig in _INTERRUPTING_SIGNALS:
+                return "interrupted", f"the worker process (pid {self.pid}) was killed by {sig.name}"
+            return "failed", f"the worker process (pid {self.pid}) crashed with {sig.name}"
+        return "failed", f"the worker process (pid {self.pid}) exited with code {code} before recording an end"
+
+    def kill(self) -> None:
+        if self.process.is_alive():
+            self.process.kill()
+
+
+class ProcessExecutor:
+    """Each run in its own spawned process: runs use separate cores (no GIL sharing), and a crash in native
+    code (torch, Box2D) takes down the worker, not the dashboard. Spawn, not fork: forking a server that
+    holds threads, sockets and SQLite connections is unsafe."""
+
+    name = "process"
+
+    def __init__(self) -> None:
+        self._context = multiprocessing.get_context("spawn")
+
+    def start(self, home: Path, run_id: int) -> RunHandle:
+        process = self._context.Process(target=process_main, args=(str(home), run_id, os.getpid()),
+                                        name=f"ppo-lab-run-{run_id}", daemon=True)
+        process.start()
+        return ProcessHandle(process)
+
+
+class ThreadHandle:
+    def __init__(self, home: Path, run_id: int) -> None:
+        self.pid = os.getpid()
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, args=(home, run_id), name=f"ppo-lab-run-{run_id}",
+                                        daemon=True)
+        self._thread.start()
+
+    def _run(self, home: Path, run_id: int) -> None:
+        try:
+            execute_run(home, run_id)
+        except BaseException as exc:  # noqa: BLE001 - recorded in the store by execute_run; keep for problem()
+            self.error = exc
+
+    def join(self, timeout: float | None = None) -> bool:
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    def problem(self) -> tuple[str, str] | None:
+        if self.error is None:
+            return None
+        return "failed", f"{type(self.error).__name__}: {self.error}"
+
+    def kill(self) -> None:
+        pass  # a thread cannot be killed; it stops at the next stop request
+
+
+class ThreadExecutor:
+    """Runs in a thread of the server process: no process start-up cost, shares the GIL with the server.
+    For tests, debugging, or platforms without a usable spawn."""
+
+    name = "thread"
+
+    def start(self, home: Path, run_id: int) -> RunHandle:
+        return ThreadHandle(home, run_id)
+
+
+EXECUTORS: dict[str, type] = {"process": ProcessExecutor, "thread": ThreadExecutor}
+
+
+def make_executor(name: str | Executor) -> Executor:
+    """An executor by name ("process", "thread"), or an Executor object passed through."""
+    if not isinstance(name, str):
+        return name
+    if name not in EXECUTORS:
+        raise ValueError(f"executor={name!r} is not allowed: one of {', '.join(repr(n) for n in EXECUTORS)}")
+    return EXECUTORS[name]()

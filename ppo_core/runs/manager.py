@@ -1,0 +1,352 @@
+"""The process-wide run manager: launches runs in the background, queues them, and keeps their lifecycle right.
+
+One manager per server and lab home (``get_manager``), shared by every browser tab. Every public method
+only writes a row or two and returns: the training happens in executors (worker processes by default),
+each watched by an owner thread of the manager that records how it ended and starts the next queued run.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import socket
+import threading
+import time
+import traceback
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from ppo_core.config import LIVE_FIELDS, ConfigError, PPOConfig
+from ppo_core.paths import check_run_name, lab_home, run_dir
+from ppo_core.runs.control import STOP_SHUTDOWN, STOP_USER, held_here, hold_run, release_run
+from ppo_core.runs.executors import Executor, RunHandle, make_executor
+from ppo_core.store import ACTIVE_STATUSES, CHECKPOINT_KINDS, RunStore, process_alive, process_identity
+
+#: A running run whose heartbeat is older than this is abandoned even if its pid seems alive (pid reuse).
+STALE_AFTER_S = 120.0
+JANITOR_EVERY_S = 5.0
+RESUMABLE_STATUSES = ("stopped", "interrupted")
+#: A fork starts from a checkpoint's weights and normalisers, so whatever shapes them must stay as it was.
+FORK_FIXED_FIELDS = ("env_id", "hidden_size", "num_layers", "activation", "norm_obs", "reward_mode")
+FORKED_CHECKPOINT_NAME = "forked_from.pt"
+
+
+class RunError(ValueError):
+    """A run operation that is not possible in the run's current state; the message says why."""
+
+
+class RunManager:
+    """Launch, queue, stop, resume, fork, tune and delete runs of one lab home.
+
+    ``max_concurrent`` bounds the runs this manager executes at once (default: one per CPU); the rest wait
+    as "queued". ``executor`` is "process" (default), "thread" or an :class:`Executor` object.
+    Read the runs through ``manager.store`` (a :class:`ppo_core.store.RunStore`).
+    """
+
+    def __init__(self, home: Path | str | None = None, max_concurrent: int | None = None,
+                 executor: str | Executor = "process", janitor_every: float = JANITOR_EVERY_S) -> None:
+        self.home = Path(home).expanduser().resolve() if home is not None else lab_home()
+        if max_concurrent is None:
+            max_concurrent = os.cpu_count() or 1
+        if isinstance(max_concurrent, bool) or not isinstance(max_concurrent, int) or max_concurrent < 1:
+            raise ValueError(f"max_concurrent={max_concurrent!r} is not allowed: an integer >= 1")
+        self.max_concurrent = max_concurrent
+        self.executor = make_executor(executor)
+        self.store = RunStore(self.home)
+        self._pid, self._identity, self._host = os.getpid(), process_identity(os.getpid()), socket.gethostname()
+        self._lock = threading.RLock()
+        self._owners: dict[int, threading.Thread] = {}
+        self._handles: dict[int, RunHandle] = {}
+        self._closed = threading.Event()
+        #: Runs found abandoned by a dead process when this manager started (now "interrupted").
+        self.recovered: list[int] = self.recover()
+        self._schedule()
+        self._janitor = threading.Thread(target=self._janitor_loop, args=(janitor_every,), daemon=True,
+                                         name="ppo-lab-run-janitor")
+        self._janitor.start()
+
+    # ------------------------------------------------------------------ launching
+    def launch(self, config: PPOConfig, name: str | None = None, seeds: Sequence[int] | None = None) -> list[int]:
+        """Queue a run (or, with several ``seeds``, a group of runs differing only in seed); return the ids.
+
+        The runs start at once if a slot is free. Raises ConfigError for a bad config, ValueError for a bad
+        or taken name. A group's runs are named ``<name>-seed<seed>``.
+        """
+        config.validate()
+        seeds = [config.seed] if seeds is None else list(seeds)
+        if not seeds:
+            raise ConfigError("seeds", seeds, "at least one seed")
+        if len(set(seeds)) != len(seeds):
+            raise ConfigError("seeds", seeds, "distinct seeds")
+        configs = [config.replace(seed=seed).validate(check_env=False) for seed in seeds]
+        base = check_run_name(name) if name is not None else self._auto_name(config)
+        names = [base] if len(configs) == 1 else [f"{base}-seed{c.seed}" for c in configs]
+        for run_name in names:
+            check_run_name(run_name)
+            if self.store.find_run(run_name) is not None:
+                raise RunError(f"run name {run_name!r} is already taken; choose another or delete that run")
+        group_id = self.store.next_group_id() if len(configs) > 1 else None
+        ids = [self.store.create_run(c, n, source="dashboard", executor=self.executor.name, group_id=group_id,
+                                     owner_pid=self._pid) for c, n in zip(configs, names, strict=True)]
+        self._schedule()
+        return ids
+
+    def resume(self, run_id: int) -> None:
+        """Queue a stopped or interrupted run again; it continues from its latest.pt (same id, same curve)."""
+        run = self.store.get_run(run_id)
+        if run["status"] not in RESUMABLE_STATUSES or run_id in self._owners:
+            raise RunError(f"run {run['name']!r} is {run['status']}; only "
+                           f"{' or '.join(RESUMABLE_STATUSES)} runs can be resumed (fork it to train further)")
+        latest = run_dir(self.home, run["name"]) / "latest.pt"
+        resume_from = latest if latest.is_file() else None
+        message = "queued to resume" if resume_from else "queued to start over (no latest.pt to resume from)"
+        if not self.store.set_status(run_id, "queued", message, expect=RESUMABLE_STATUSES, queued=time.time(),
+                                     owner_pid=self._pid, owner_start=self._identity, host=self._host,
+                                     stop_requested=0, resume_from=resume_from, ended=None, traceback=None):
+            raise RunError(f"run {run['name']!r} changed state meanwhile; try again")
+        self._schedule()
+
+    def fork(self, run_id: int, checkpoint_kind: str = "latest", changes: dict[str, Any] | None = None,
+             name: str | None = None) -> int:
+        """A new run starting from ``checkpoint_kind`` (latest / best / final) of run ``run_id`` with
+        ``changes`` to its hyperparameters; it continues that checkpoint's step count. Returns the new id."""
+        parent = self.store.get_run(run_id)
+        if checkpoint_kind not in CHECKPOINT_KINDS:
+            raise ConfigError("checkpoint_kind", checkpoint_kind, f"one of {', '.join(CHECKPOINT_KINDS)}")
+        source = run_dir(self.home, parent["name"]) / f"{checkpoint_kind}.pt"
+        if not source.is_file():
+            have = [k for k in CHECKPOINT_KINDS if (source.parent / f"{k}.pt").is_file()]
+            raise RunError(f"run {parent['name']!r} has no {checkpoint_kind} checkpoint yet; it has: "
+                           f"{', '.join(have) or 'none'}")
+        parent_config = PPOConfig.from_dict(parent["config"], validate=False)
+        changes = dict(changes or {})
+        for key in FORK_FIXED_FIELDS:
+            if key in changes and changes[key] != getattr(parent_config, key):
+                raise ConfigError(key, changes[key], f"must stay {getattr(parent_config, key)!r} in a fork: the "
+                                  "checkpoint's network and normalisers depend on it (launch a new run instead)")
+        config = parent_config.replace(**changes).validate(check_env=False)
+        fork_name = check_run_name(name) if name is not None else self._fork_name(parent["name"])
+        if self.store.find_run(fork_name) is not None:
+            raise RunError(f"run name {fork_name!r} is already taken; choose another or delete that run")
+        folder = run_dir(self.home, fork_name)
+        folder.mkdir(parents=True, exist_ok=True)
+        # A private copy: the parent keeps overwriting latest.pt (and may be deleted); the fork's origin must not move.
+        start_from = folder / FORKED_CHECKPOINT_NAME
+        shutil.copy2(source, start_from)
+        new_id = self.store.create_run(config, fork_name, source="dashboard", executor=self.executor.name,
+                                       parent_run_id=run_id, parent_checkpoint=checkpoint_kind,
+                                       resume_from=start_from, owner_pid=self._pid)
+        step = next((c["global_step"] for c in self.store.checkpoints(run_id) if c["kind"] == checkpoint_kind), None)
+        changed = {k: getattr(config, k) for k in changes}
+        self.store.record_event(new_id, "forked", f"forked from {parent['name']} ({checkpoint_kind}.pt)", step,
+                                {"parent_run_id": run_id, "checkpoint": checkpoint_kind, "step": step,
+                                 "changes": changed})
+        self._schedule()
+        return new_id
+
+    # ------------------------------------------------------------------ steering
+    def stop(self, run_id: int) -> None:
+        """Stop a run: a queued one at once; a running one at its next vector step, saving latest.pt.
+        Works for runs started from the CLI too (they poll the same flag)."""
+        run = self.store.get_run(run_id)
+        if run["status"] == "queued" and self.store.set_status(run_id, "stopped", "stopped before it started",
+                                                               expect=("queued",)):
+            return
+        run = self.store.get_run(run_id)
+        if run["status"] != "running":
+            raise RunError(f"run {run['name']!r} is {run['status']}; only a queued or running run can be stopped")
+        self.store.request_stop(run_id, STOP_USER)
+
+    def set_live(self, run_id: int, changes: dict[str, Any]) -> dict[str, Any]:
+        """Change live hyperparameters (``LIVE_FIELDS``) of a running (or queued) run; returns the values as
+        applied. The trainer takes them at its next update and records an "hparam_change" event."""
+        run = self.store.get_run(run_id)
+        if not changes:
+            raise ConfigError("changes", changes, f"at least one of {', '.join(LIVE_FIELDS)}")
+        for key, value in changes.items():
+            if key not in LIVE_FIELDS:
+                raise ConfigError(key, value, f"only {', '.join(LIVE_FIELDS)} can change while a run trains "
+                                  "(fork the run to change anything else)")
+        config = PPOConfig.from_dict(run["config"], validate=False).replace(**changes).validate(check_env=False)
+        applied = {key: getattr(config, key) for key in changes}
+        if run["status"] == "queued":
+            self.store.update_run(run_id, config=config.to_dict())
+            self.store.record_event(run_id, "hparam_change", "changed before start: " + _describe(applied),
+                                    run["global_step"], {"changes": applied})
+        elif run["status"] == "running":
+            self.store.add_live_change(run_id, applied)
+        else:
+            raise RunError(f"run {run['name']!r} is {run['status']}; live changes need a running run "
+                           "(fork it with the changes instead)")
+        return applied
+
+    def delete(self, run_id: int) -> None:
+        """Remove a run's rows and its folder; refuses while it is queued or running."""
+        if run_id in self._owners:
+            raise RunError(f"run {run_id} is running; stop it before deleting it")
+        self.store.delete_run(run_id)
+
+    # ------------------------------------------------------------------ helpers for scripts and tests
+    def wait(self, run_id: int, timeout: float | None = None, poll: float = 0.1) -> dict[str, Any]:
+        """Block until the run is neither queued nor running (or ``timeout``); return its row. Not for UIs."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            run = self.store.get_run(run_id)
+            if run["status"] not in ACTIVE_STATUSES:
+                return run
+            if deadline is not None and time.monotonic() > deadline:
+                raise TimeoutError(f"run {run['name']!r} is still {run['status']} after {timeout} s")
+            time.sleep(poll)
+
+    def active(self) -> list[int]:
+        """Ids of the runs this manager is executing right now."""
+        with self._lock:
+            return sorted(self._owners)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed.is_set()
+
+    def shutdown(self, timeout: float = 10.0) -> None:
+        """Stop every run of this manager (they end "interrupted", checkpointed, resumable) and wait for them."""
+        self._closed.set()
+        with self._lock:
+            owners = dict(self._owners)
+        for run_id in owners:
+            self.store.request_stop(run_id, STOP_SHUTDOWN)
+        deadline = time.monotonic() + timeout
+        for run_id, thread in owners.items():
+            thread.join(max(0.0, deadline - time.monotonic()))
+            if thread.is_alive() and run_id in self._handles:
+                self._handles[run_id].kill()  # it did not stop in time; its owner thread records "interrupted"
+                thread.join(2.0)
+        with _managers_lock:
+            if _managers.get(self.home) is self:
+                del _managers[self.home]
+
+    # ------------------------------------------------------------------ recovery
+    def recover(self) -> list[int]:
+        """Mark runs abandoned by dead processes "interrupted"; adopt queued runs whose server died.
+
+        A running run is left alone while its process is alive on this host and its heartbeat is fresh, so a
+        CLI run training in another terminal is never touched. Returns the ids marked interrupted.
+        """
+        marked = []
+        now = time.time()
+        for run in self.store.lifecycle_rows():
+            if held_here(self.home, run["id"]):
+                continue
+            if run["status"] == "running":
+                reason = self._abandoned_because(run, now)
+                if reason and self.store.set_status(run["id"], "interrupted", reason, expect=("running",)):
+                    marked.append(run["id"])
+            elif run["host"] == self._host and (run["owner_pid"] == self._pid
+                                                or not process_alive(run["owner_pid"], run["owner_start"])):
+                self.store.update_run(run["id"], owner_pid=self._pid, owner_start=self._identity)
+        return marked
+
+    def _abandoned_because(self, run: dict[str, Any], now: float) -> str | None:
+        heartbeat = run["heartbeat"]
+        if heartbeat is None or now - heartbeat > STALE_AFTER_S:
+            return f"no heartbeat from its process (pid {run['pid']}) for over {STALE_AFTER_S:.0f} s"
+        if run["host"] != self._host:
+            return None  # another machine's process: only its heartbeat can tell
+        if run["pid"] == self._pid:
+            return f"the server process that ran it (pid {run['pid']}) restarted"
+        if not process_alive(run["pid"], run["pid_start"]):
+            return f"the process running it (pid {run['pid']}) is gone; resume to continue from latest.pt"
+        return None
+
+    # ------------------------------------------------------------------ scheduling
+    def _schedule(self) -> None:
+        """Start queued runs of this manager while slots are free (oldest queued first)."""
+        with self._lock:
+            if self._closed.is_set():
+                return
+            free = self.max_concurrent - len(self._owners)
+            for run in self.store.lifecycle_rows():
+                if free <= 0:
+                    break
+                if run["status"] != "queued" or run["owner_pid"] != self._pid or run["host"] != self._host:
+                    continue
+                claimed = self.store.set_status(run["id"], "running", f"starting ({self.executor.name} executor)",
+                                                expect=("queued",), pid=self._pid, pid_start=self._identity,
+                                                heartbeat=time.time(), executor=self.executor.name)
+                if not claimed:
+                    continue
+                hold_run(self.home, run["id"])
+                thread = threading.Thread(target=self._own, args=(run["id"],), daemon=True,
+                                          name=f"ppo-lab-owner-{run['id']}")
+                self._owners[run["id"]] = thread
+                free -= 1
+                thread.start()
+
+    def _own(self, run_id: int) -> None:
+        """Owner thread: start the run's execution, wait for it, record an end it could not record itself."""
+        try:
+            handle = self.executor.start(self.home, run_id)
+            self._handles[run_id] = handle
+            if handle.pid and handle.pid != self._pid:
+                self.store.update_run(run_id, pid=handle.pid, pid_start=process_identity(handle.pid))
+            handle.join()
+            if self.store.get_run(run_id)["status"] == "running":
+                status, message = handle.problem() or ("failed", "the run ended without recording how")
+                self.store.set_status(run_id, status, message, expect=("running",))
+        except Exception as exc:  # noqa: BLE001 - whatever went wrong, the run must not stay "running"
+            self.store.set_status(run_id, "failed", f"could not execute: {type(exc).__name__}: {exc}",
+                                  expect=("running",), traceback=traceback.format_exc())
+        finally:
+            release_run(self.home, run_id)
+            with self._lock:
+                self._owners.pop(run_id, None)
+                self._handles.pop(run_id, None)
+            self._schedule()
+
+    def _janitor_loop(self, every: float) -> None:
+        # Catches CLI runs that died without a word, and queued runs left by another server.
+        while not self._closed.wait(every):
+            try:
+                self.recover()
+                self._schedule()
+            except Exception:  # noqa: BLE001 - a busy database now and then must not end the janitor
+                continue
+
+    # ------------------------------------------------------------------ names
+    def _auto_name(self, config: PPOConfig) -> str:
+        env = re.sub(r"[^A-Za-z0-9._-]+", "_", config.env_id).strip("._-") or "run"
+        return self._free_name(f"{env}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"[:70])
+
+    def _fork_name(self, parent_name: str) -> str:
+        return self._free_name(f"{parent_name[:68]}-fork")
+
+    def _free_name(self, base: str) -> str:
+        name, counter = base, 1
+        while self.store.find_run(name) is not None or (self.home / name).exists():
+            counter += 1
+            name = f"{base}-{counter}"
+        return check_run_name(name)
+
+
+def _describe(changes: dict[str, Any]) -> str:
+    return ", ".join(f"{key}={value}" for key, value in changes.items())
+
+
+_managers_lock = threading.Lock()
+_managers: dict[Path, RunManager] = {}
+
+
+def get_manager(home: Path | str | None = None, **options: Any) -> RunManager:
+    """The process-wide manager of ``home`` (default: the lab home), created on first use.
+
+    ``options`` (max_concurrent, executor) only matter on that first call. The dashboard wraps this in
+    ``st.cache_resource``; even without that, reruns and tabs share one manager.
+    """
+    resolved = Path(home).expanduser().resolve() if home is not None else lab_home()
+    with _managers_lock:
+        manager = _managers.get(resolved)
+        if manager is None or manager.closed:
+            manager = RunManager(resolved, **options)
+            _managers[resolved] = manager
+        return manager

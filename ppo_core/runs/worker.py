@@ -1,0 +1,143 @@
+"""Execute one stored run in the current process, with the full lifecycle bookkeeping.
+
+Used by the worker processes and threads of the run manager, and by the CLI (``python -m ppo_core train``),
+so a run behaves the same, and shows up in the dashboard the same, wherever it executes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from ppo_core.config import PPOConfig
+from ppo_core.paths import run_dir
+from ppo_core.records import Control, Sink, TrainResult
+from ppo_core.runs.control import RunWatcher, StoreControl, hold_run, release_run
+from ppo_core.store import RunStore, StoreError, StoreSink, process_identity
+
+#: Statuses execute_run accepts: a fresh CLI run is "queued"; a manager has already claimed it as "running".
+EXECUTABLE_STATUSES = ("queued", "running")
+
+
+def execute_run(
+    home: Path | str,
+    run_id: int,
+    control: Control | None = None,
+    extra_sinks: Sequence[Sink] = (),
+    *,
+    parent_pid: int | None = None,
+    handle_signals: bool = False,
+) -> TrainResult:
+    """Train stored run ``run_id`` here and now; return how it ended.
+
+    Marks the run running (pid, host, heartbeat), trains it with a :class:`StoreSink` (plus ``extra_sinks``)
+    and a :class:`StoreControl` (combined with ``control``), then records the ending: completed / stopped /
+    diverged from the trainer, interrupted when a signal or the loss of the parent server stopped it, failed
+    with the traceback when it raised (the exception is re-raised after it is recorded).
+
+    ``parent_pid``: the server that spawned this worker (stop as interrupted if it goes away).
+    ``handle_signals``: turn SIGTERM/SIGINT into a clean, checkpointed stop (worker processes; the CLI has
+    its own handlers and passes them in as ``control``).
+    """
+    import torch
+
+    torch.set_num_threads(1)  # one core per run: several runs and the dashboard share the machine
+    home = Path(home).resolve()
+    store = RunStore(home)
+    run = store.get_run(run_id)
+    if run["status"] not in EXECUTABLE_STATUSES:
+        raise StoreError(f"run {run['name']!r} is {run['status']}; only a queued run can be executed "
+                         "(resume or fork it instead)")
+    hold_run(home, run_id)
+    try:
+        return _execute(store, run, control, extra_sinks, parent_pid, handle_signals)
+    finally:
+        release_run(home, run_id)
+
+
+def _execute(store: RunStore, run: dict[str, Any], control: Control | None, extra_sinks: Sequence[Sink],
+             parent_pid: int | None, handle_signals: bool) -> TrainResult:
+    run_id, home = run["id"], store.home
+    _mark_running(store, run)
+    watcher = RunWatcher(store, run_id, parent_pid=parent_pid).start()
+    restore_signals = _install_signal_handlers(watcher) if handle_signals else None
+    try:
+        from ppo_core.trainer import Trainer  # late: torch + gymnasium take seconds to import
+
+        config = PPOConfig.from_dict(run["config"])  # validates again: the row may come from anywhere
+        trainer = Trainer(config, run_dir(home, run["name"]), sinks=[StoreSink(store, run_id), *extra_sinks],
+                          control=StoreControl(store, run_id, watcher, control),
+                          resume_from=store.resolve_path(run["resume_from"]))
+        result = trainer.run()
+    except BaseException as exc:
+        status = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
+        message = "aborted by Ctrl-C" if isinstance(exc, KeyboardInterrupt) else f"{type(exc).__name__}: {exc}"
+        store.set_status(run_id, status, message, traceback=traceback.format_exc(), heartbeat=time.time())
+        raise
+    finally:
+        if restore_signals is not None:
+            restore_signals()
+        watcher.close()
+    status, message = result.status, result.message
+    if status == "stopped" and watcher.interrupt_reason is not None:
+        status, message = "interrupted", watcher.interrupt_reason
+    columns: dict[str, Any] = {"global_step": result.global_step, "heartbeat": time.time()}
+    if result.best_mean_return is not None:
+        columns["best_mean_return"] = result.best_mean_return
+    store.set_status(run_id, status, message or None, **columns)
+    return dataclasses.replace(result, status=status, message=message)
+
+
+def _mark_running(store: RunStore, run: dict[str, Any]) -> None:
+    pid = os.getpid()
+    columns = {"pid": pid, "pid_start": process_identity(pid), "host": socket.gethostname(),
+               "heartbeat": time.time(), "started": run["started"] or time.time(), "ended": None,
+               "traceback": None, "attempt": run["attempt"] + 1}
+    if run["status"] == "running":  # claimed by a manager, which already recorded the status event
+        store.update_run(run["id"], **columns)
+    else:
+        store.set_status(run["id"], "running", None, **columns)
+
+
+def _install_signal_handlers(watcher: RunWatcher) -> Any:
+    """SIGTERM (a terminating server) and SIGINT (Ctrl-C in the server's terminal reaches its workers too)
+    end the run cleanly as interrupted; a second signal aborts."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    previous = {}
+    received: list[int] = []
+
+    def handle(signum: int, frame: FrameType | None) -> None:
+        if received:  # the second signal: give up on the clean stop
+            raise KeyboardInterrupt
+        received.append(signum)
+        watcher.interrupt(f"the worker received {signal.Signals(signum).name}")
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        previous[sig] = signal.signal(sig, handle)
+
+    def restore() -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+    return restore
+
+
+def process_main(home: str, run_id: int, parent_pid: int) -> None:
+    """Entry point of a worker process (multiprocessing spawn target)."""
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    try:
+        execute_run(home, run_id, parent_pid=parent_pid, handle_signals=True)
+    except BaseException as exc:  # already recorded with its traceback; exit non-zero without a second dump
+        print(f"ppo-lab worker: run {run_id} ended with {type(exc).__name__}: {exc}", file=sys.stderr)
+        sys.exit(1)

@@ -1,0 +1,601 @@
+"""The embedded run store: one SQLite file shared by the dashboard, its worker processes and the CLI.
+
+Why SQLite: every process that trains (a dashboard worker, a CLI run) writes its own rows, and every page
+reads them, without a server to run. WAL mode lets readers and one writer work at the same time; the busy
+timeout makes concurrent writers wait instead of failing. Connections are never shared between threads or
+processes (sqlite3 objects are not safe to share), so each thread of each process opens its own.
+
+Rows, in short (all timestamps are Unix seconds, floats):
+
+- ``runs``: one row per run: identity, config JSON, lifecycle status, progress summary, process bookkeeping.
+- ``episodes``, ``metrics``: the curves (one row per finished episode / per PPO update).
+- ``events``: status changes, live hyperparameter changes, notes; the charts mark them.
+- ``checkpoints``: the newest file of each kind (latest / best / final) per run.
+- ``live_changes``: hyperparameter changes waiting for a running run to take them (the worker polls).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import socket
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+from ppo_core.config import PPOConfig
+from ppo_core.paths import check_run_name, run_dir
+from ppo_core.records import CheckpointRecord, EpisodeRecord, TrainResult, UpdateRecord
+
+DB_FILENAME = "ppo_lab.sqlite3"
+SCHEMA_VERSION = 1
+BUSY_TIMEOUT_S = 30.0
+#: Statuses in which a process is (or is about to be) working on the run.
+ACTIVE_STATUSES = ("queued", "running")
+FINISHED_STATUSES = ("completed", "stopped", "failed", "diverged", "interrupted")
+SOURCES = ("dashboard", "cli")
+CHECKPOINT_KINDS = ("latest", "best", "final")
+
+#: UpdateRecord fields stored as metrics columns ("extra" is stored as JSON next to them).
+METRIC_FIELDS = tuple(f.name for f in fields(UpdateRecord) if f.name != "extra")
+EPISODE_FIELDS = tuple(f.name for f in fields(EpisodeRecord))
+
+#: Columns of list_runs(): what a runs table needs, without the bulky config / traceback text.
+SUMMARY_COLUMNS = ("id", "name", "env_id", "status", "global_step", "best_mean_return", "last_mean_return",
+                   "sps", "created", "started", "ended", "updated", "group_id", "parent_run_id",
+                   "parent_checkpoint", "source", "executor", "message", "attempt", "total_timesteps")
+
+_SCHEMA = f"""
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS runs (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    name TEXT NOT NULL UNIQUE,
+    env_id TEXT NOT NULL,
+    config TEXT NOT NULL,
+    total_timesteps INTEGER NOT NULL,
+    status TEXT NOT NULL,
+    created REAL NOT NULL,
+    queued REAL,
+    started REAL,
+    ended REAL,
+    updated REAL,
+    parent_run_id INTEGER,
+    parent_checkpoint TEXT,
+    group_id INTEGER,
+    executor TEXT NOT NULL,
+    source TEXT NOT NULL,
+    message TEXT,
+    traceback TEXT,
+    global_step INTEGER NOT NULL DEFAULT 0,
+    best_mean_return REAL,
+    last_mean_return REAL,
+    sps REAL,
+    pid INTEGER,
+    pid_start TEXT,
+    owner_pid INTEGER,
+    owner_start TEXT,
+    host TEXT,
+    heartbeat REAL,
+    attempt INTEGER NOT NULL DEFAULT 0,
+    resume_from TEXT,
+    stop_requested INTEGER NOT NULL DEFAULT 0
+);
+CREATE INDEX IF NOT EXISTS runs_status ON runs (status);
+CREATE TABLE IF NOT EXISTS episodes (
+    run_id INTEGER NOT NULL, episode INTEGER NOT NULL, global_step INTEGER NOT NULL,
+    wall_time REAL NOT NULL, ret REAL, length INTEGER NOT NULL
+);
+CREATE INDEX IF NOT EXISTS episodes_run_step ON episodes (run_id, global_step);
+CREATE TABLE IF NOT EXISTS metrics (
+    run_id INTEGER NOT NULL, {", ".join(f'"{name}"' for name in METRIC_FIELDS)}, extra TEXT
+);
+CREATE INDEX IF NOT EXISTS metrics_run_step ON metrics (run_id, global_step);
+CREATE TABLE IF NOT EXISTS events (
+    id INTEGER PRIMARY KEY AUTOINCREMENT, run_id INTEGER NOT NULL, kind TEXT NOT NULL, message TEXT NOT NULL,
+    global_step INTEGER, data TEXT NOT NULL, created REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS events_run ON events (run_id, id);
+CREATE TABLE IF NOT EXISTS checkpoints (
+    run_id INTEGER NOT NULL, kind TEXT NOT NULL, path TEXT NOT NULL, global_step INTEGER NOT NULL,
+    mean_return_100 REAL, created REAL NOT NULL, PRIMARY KEY (run_id, kind)
+);
+CREATE TABLE IF NOT EXISTS live_changes (
+    id INTEGER PRIMARY KEY AUTOINCREMENT, run_id INTEGER NOT NULL, changes TEXT NOT NULL,
+    requested REAL NOT NULL, taken REAL
+);
+CREATE INDEX IF NOT EXISTS live_changes_run ON live_changes (run_id, taken);
+"""
+
+
+class StoreError(ValueError):
+    """A request the store cannot satisfy (unknown run, duplicate name, ...); the message says why."""
+
+
+def _finite_or_none(value: float | None) -> float | None:
+    # SQLite stores NaN as NULL anyway; doing it here keeps JSON / CSV output consistent with the rows.
+    if value is None:
+        return None
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "item"):  # numpy scalars
+        return value.item()
+    return str(value)
+
+
+def _dumps(data: Any) -> str:
+    return json.dumps(data, default=_json_default, allow_nan=True)
+
+
+def _boot_id() -> str:
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return socket.gethostname()
+
+
+_BOOT_ID = _boot_id()
+
+
+def process_identity(pid: int) -> str | None:
+    """A string that changes when ``pid`` is reused by another process (boot id + start time), if knowable.
+
+    A bare pid is not enough to tell "still running" from "dead and its number reused", which matters
+    after a container restart where the new server often gets the old server's pid.
+    """
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    # Field 22 (starttime) counts from the end of the "(comm)" field, which may itself contain spaces.
+    after_comm = stat.rsplit(")", 1)[1].split()
+    return f"{_BOOT_ID}:{after_comm[19]}"
+
+
+def process_alive(pid: int | None, identity: str | None) -> bool:
+    """Whether the process recorded as (``pid``, ``identity``) on this host still runs."""
+    if not pid:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # exists, owned by someone else
+    if identity is None:
+        return True
+    current = process_identity(pid)
+    return current is None or current == identity
+
+
+class RunStore:
+    """All reads and writes of the run database at ``home / ppo_lab.sqlite3``.
+
+    Cheap to construct; safe to use from many threads and processes (one connection per thread per process).
+    Read methods return plain ``dict``s / lists of ``dict``s (see docs/DESIGN.md, Store).
+    """
+
+    def __init__(self, home: Path | str) -> None:
+        self.home = Path(home).expanduser().resolve()
+        self.home.mkdir(parents=True, exist_ok=True)
+        self.path = self.home / DB_FILENAME
+        self._local = threading.local()
+        self._init_schema()
+
+    # ------------------------------------------------------------------ connections
+    def _conn(self) -> sqlite3.Connection:
+        conn = getattr(self._local, "conn", None)
+        if conn is None or self._local.pid != os.getpid():
+            # isolation_level=None: we issue BEGIN/COMMIT ourselves, so every write is one explicit transaction.
+            conn = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None)
+            conn.row_factory = sqlite3.Row
+            conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
+            conn.execute("PRAGMA synchronous = NORMAL")  # WAL + NORMAL: durable at checkpoints, fast commits
+            self._local.conn, self._local.pid = conn, os.getpid()
+        return conn
+
+    def close(self) -> None:
+        """Close this thread's connection (others close when their thread ends)."""
+        conn = getattr(self._local, "conn", None)
+        if conn is not None:
+            conn.close()
+            self._local.conn = None
+
+    @contextmanager
+    def _write(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction; BEGIN IMMEDIATE takes the write lock up front so it cannot deadlock later."""
+        conn = self._conn()
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            yield conn
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        conn.execute("COMMIT")
+
+    def _init_schema(self) -> None:
+        conn = self._conn()
+        if conn.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
+            conn.execute("PRAGMA journal_mode = WAL")
+        # executescript commits any open transaction first, so the script brings its own BEGIN/COMMIT.
+        conn.executescript(f"BEGIN IMMEDIATE; {_SCHEMA} INSERT OR IGNORE INTO meta (key, value) "
+                           f"VALUES ('schema_version', '{SCHEMA_VERSION}'); COMMIT;")
+
+    # ------------------------------------------------------------------ runs: writes
+    def create_run(
+        self,
+        config: PPOConfig,
+        name: str,
+        *,
+        source: str = "cli",
+        executor: str = "inline",
+        status: str = "queued",
+        group_id: int | None = None,
+        parent_run_id: int | None = None,
+        parent_checkpoint: str | None = None,
+        resume_from: Path | str | None = None,
+        owner_pid: int | None = None,
+    ) -> int:
+        """Insert a run (not started) and return its id. ``name`` must be a safe, unused run name.
+
+        The CLI calls ``create_run(cfg, name)`` then ``ppo_core.runs.execute_run(home, run_id)``;
+        ``owner_pid`` (default: this process) tells dashboards the run is looked after by a live process.
+        """
+        check_run_name(name)
+        if source not in SOURCES:
+            raise StoreError(f"source={source!r} is not allowed: one of {', '.join(SOURCES)}")
+        if status not in ("queued", "running"):
+            raise StoreError(f"status={status!r} is not allowed for a new run: 'queued' or 'running'")
+        owner_pid = os.getpid() if owner_pid is None else owner_pid
+        now = time.time()
+        with self._write() as conn:
+            if conn.execute("SELECT 1 FROM runs WHERE name = ?", (name,)).fetchone():
+                raise StoreError(f"run name {name!r} is already taken; choose another or delete that run")
+            cur = conn.execute(
+                "INSERT INTO runs (name, env_id, config, total_timesteps, status, created, queued, group_id, "
+                "parent_run_id, parent_checkpoint, executor, source, owner_pid, owner_start, host, resume_from,"
+                " heartbeat) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (name, config.env_id, _dumps(config.to_dict()), config.total_timesteps, status, now, now,
+                 group_id, parent_run_id, parent_checkpoint, executor, source, owner_pid,
+                 process_identity(owner_pid), socket.gethostname(), self._relative(resume_from), now),
+            )
+            run_id = int(cur.lastrowid)
+            self._event(conn, run_id, "status", f"created ({status})", 0, {"status": status})
+        return run_id
+
+    def next_group_id(self) -> int:
+        row = self._conn().execute("SELECT COALESCE(MAX(group_id), 0) + 1 FROM runs").fetchone()
+        return int(row[0])
+
+    def update_run(self, run_id: int, **columns: Any) -> None:
+        """Set columns of one run (no status bookkeeping; see set_status for that)."""
+        if not columns:
+            return
+        if "config" in columns and not isinstance(columns["config"], str):
+            columns["config"] = _dumps(columns["config"])
+        if "resume_from" in columns:
+            columns["resume_from"] = self._relative(columns["resume_from"])
+        assignments = ", ".join(f"{key} = ?" for key in columns)
+        with self._write() as conn:
+            conn.execute(f"UPDATE runs SET {assignments} WHERE id = ?", (*columns.values(), run_id))
+
+    def set_status(self, run_id: int, status: str, message: str | None = None, *,
+                   expect: Sequence[str] | None = None, **columns: Any) -> bool:
+        """Change a run's status (and other columns) and record a status event, in one transaction.
+
+        With ``expect``, only if the current status is one of those (returns False otherwise): this is how
+        two processes avoid both claiming the same queued run.
+        """
+        now = time.time()
+        columns = {"status": status, "message": message, **columns}
+        if "resume_from" in columns:
+            columns["resume_from"] = self._relative(columns["resume_from"])
+        if status in FINISHED_STATUSES:
+            columns.setdefault("ended", now)
+        assignments = ", ".join(f"{key} = ?" for key in columns)
+        where, params = "id = ?", [run_id]
+        if expect is not None:
+            where += f" AND status IN ({', '.join('?' for _ in expect)})"
+            params += list(expect)
+        with self._write() as conn:
+            cur = conn.execute(f"UPDATE runs SET {assignments} WHERE {where}", (*columns.values(), *params))
+            if cur.rowcount == 0:
+                return False
+            step = conn.execute("SELECT global_step FROM runs WHERE id = ?", (run_id,)).fetchone()[0]
+            text = status if not message else f"{status}: {message}"
+            self._event(conn, run_id, "status", text, step, {"status": status})
+        return True
+
+    def request_stop(self, run_id: int, value: int = 1) -> None:
+        """Raise the stop flag that the process running ``run_id`` polls (works for CLI runs too).
+
+        ``value`` 1 = the user's stop (ends "stopped"), 2 = the server is shutting down (ends "interrupted").
+        """
+        with self._write() as conn:
+            conn.execute("UPDATE runs SET stop_requested = ? WHERE id = ?", (int(value), run_id))
+
+    def stop_flag_value(self, run_id: int) -> int:
+        row = self._conn().execute("SELECT stop_requested FROM runs WHERE id = ?", (run_id,)).fetchone()
+        return int(row[0]) if row else 0
+
+    def heartbeat(self, run_id: int) -> None:
+        with self._write() as conn:
+            conn.execute("UPDATE runs SET heartbeat = ? WHERE id = ?", (time.time(), run_id))
+
+    def delete_run(self, run_id: int) -> None:
+        """Remove a run's rows and its folder. Refuses while the run is queued or running."""
+        run = self.get_run(run_id)
+        if run["status"] in ACTIVE_STATUSES:
+            raise StoreError(f"run {run['name']!r} is {run['status']}; stop it before deleting it")
+        folder = run_dir(self.home, run["name"])  # validated: never outside the home
+        with self._write() as conn:
+            for table in ("episodes", "metrics", "events", "checkpoints", "live_changes"):
+                conn.execute(f"DELETE FROM {table} WHERE run_id = ?", (run_id,))
+            conn.execute("DELETE FROM runs WHERE id = ?", (run_id,))
+        if folder.is_dir():
+            import shutil
+
+            shutil.rmtree(folder)
+
+    # ------------------------------------------------------------------ live changes
+    def add_live_change(self, run_id: int, changes: dict[str, Any]) -> None:
+        with self._write() as conn:
+            conn.execute("INSERT INTO live_changes (run_id, changes, requested) VALUES (?, ?, ?)",
+                         (run_id, _dumps(changes), time.time()))
+
+    def take_live_changes(self, run_id: int) -> dict[str, Any]:
+        """Pending changes merged in request order (later wins), marked taken so they come back only once."""
+        conn = self._conn()
+        # A read first: the common case (nothing pending) must not take the write lock.
+        if not conn.execute("SELECT 1 FROM live_changes WHERE run_id = ? AND taken IS NULL LIMIT 1",
+                            (run_id,)).fetchone():
+            return {}
+        merged: dict[str, Any] = {}
+        with self._write() as conn:
+            rows = conn.execute("SELECT id, changes FROM live_changes WHERE run_id = ? AND taken IS NULL "
+                                "ORDER BY id", (run_id,)).fetchall()
+            for row in rows:
+                merged.update(json.loads(row["changes"]))
+            conn.execute("UPDATE live_changes SET taken = ? WHERE run_id = ? AND taken IS NULL",
+                         (time.time(), run_id))
+        return merged
+
+    # ------------------------------------------------------------------ curve writes (used by StoreSink)
+    def write_update(self, run_id: int, episodes: Sequence[EpisodeRecord], record: UpdateRecord | None) -> None:
+        """Episodes since the last call plus one update's metrics and the run summary: one transaction."""
+        with self._write() as conn:
+            self._insert_episodes(conn, run_id, episodes)
+            if record is None:
+                return
+            values = [_finite_or_none(getattr(record, name)) if isinstance(getattr(record, name), float)
+                      else getattr(record, name) for name in METRIC_FIELDS]
+            conn.execute(
+                f"INSERT INTO metrics (run_id, {', '.join(f'{chr(34)}{n}{chr(34)}' for n in METRIC_FIELDS)}, "
+                f"extra) VALUES (?, {', '.join('?' for _ in METRIC_FIELDS)}, ?)",
+                (run_id, *values, _dumps(record.extra or {})),
+            )
+            mean = _finite_or_none(record.mean_return_100)
+            conn.execute(
+                "UPDATE runs SET global_step = ?, last_mean_return = ?, sps = ?, updated = ?, heartbeat = ?, "
+                "best_mean_return = CASE WHEN ? IS NULL THEN best_mean_return "
+                "WHEN best_mean_return IS NULL OR ? > best_mean_return THEN ? ELSE best_mean_return END "
+                "WHERE id = ?",
+                (record.global_step, mean, _finite_or_none(record.sps), time.time(), time.time(),
+                 mean, mean, mean, run_id),
+            )
+
+    def write_episodes(self, run_id: int, episodes: Sequence[EpisodeRecord]) -> None:
+        if episodes:
+            with self._write() as conn:
+                self._insert_episodes(conn, run_id, episodes)
+
+    @staticmethod
+    def _insert_episodes(conn: sqlite3.Connection, run_id: int, episodes: Sequence[EpisodeRecord]) -> None:
+        conn.executemany(
+            "INSERT INTO episodes (run_id, episode, global_step, wall_time, ret, length) VALUES (?, ?, ?, ?, ?, ?)",
+            [(run_id, e.episode, e.global_step, e.wall_time, _finite_or_none(e.ret), e.length) for e in episodes],
+        )
+
+    def truncate_after(self, run_id: int, global_step: int) -> None:
+        """Forget curve rows after ``global_step``: a resumed run re-plays from its checkpoint's step, so
+        rows written after that checkpoint would otherwise appear twice."""
+        with self._write() as conn:
+            conn.execute("DELETE FROM episodes WHERE run_id = ? AND global_step > ?", (run_id, global_step))
+            conn.execute("DELETE FROM metrics WHERE run_id = ? AND global_step > ?", (run_id, global_step))
+
+    def record_checkpoint(self, run_id: int, record: CheckpointRecord) -> None:
+        with self._write() as conn:
+            conn.execute(
+                "INSERT INTO checkpoints (run_id, kind, path, global_step, mean_return_100, created) "
+                "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (run_id, kind) DO UPDATE SET path = excluded.path, "
+                "global_step = excluded.global_step, mean_return_100 = excluded.mean_return_100, "
+                "created = excluded.created",
+                (run_id, record.kind, self._relative(record.path), record.global_step,
+                 _finite_or_none(record.mean_return_100), time.time()),
+            )
+
+    def record_event(self, run_id: int, kind: str, message: str, global_step: int | None = None,
+                     data: dict[str, Any] | None = None) -> None:
+        with self._write() as conn:
+            self._event(conn, run_id, kind, message, global_step, data or {})
+            if kind == "hparam_change" and (data or {}).get("changes"):
+                # Keep the stored config current, so a resume or a fork continues with the changed values.
+                row = conn.execute("SELECT config FROM runs WHERE id = ?", (run_id,)).fetchone()
+                if row:
+                    config = json.loads(row["config"])
+                    config.update(data["changes"])
+                    conn.execute("UPDATE runs SET config = ? WHERE id = ?", (_dumps(config), run_id))
+
+    @staticmethod
+    def _event(conn: sqlite3.Connection, run_id: int, kind: str, message: str, global_step: int | None,
+               data: dict[str, Any]) -> None:
+        conn.execute("INSERT INTO events (run_id, kind, message, global_step, data, created) VALUES (?, ?, ?, ?, ?, ?)",
+                     (run_id, kind, message, global_step, _dumps(data), time.time()))
+
+    # ------------------------------------------------------------------ reads
+    def list_runs(self, status: Sequence[str] | None = None) -> list[dict[str, Any]]:
+        """Every run, newest first, with the columns in SUMMARY_COLUMNS (no config, no traceback)."""
+        sql = f"SELECT {', '.join(SUMMARY_COLUMNS)} FROM runs"
+        params: list[Any] = []
+        if status:
+            sql += f" WHERE status IN ({', '.join('?' for _ in status)})"
+            params = list(status)
+        return [dict(row) for row in self._conn().execute(sql + " ORDER BY id DESC", params)]
+
+    def get_run(self, run_id: int) -> dict[str, Any]:
+        """Every column of one run; ``config`` is a dict. Unknown id -> StoreError."""
+        row = self._conn().execute("SELECT * FROM runs WHERE id = ?", (int(run_id),)).fetchone()
+        if row is None:
+            raise StoreError(f"run_id={run_id!r} is not allowed: no such run in {self.path}")
+        run = dict(row)
+        run["config"] = json.loads(run["config"])
+        return run
+
+    def lifecycle_rows(self) -> list[dict[str, Any]]:
+        """Queued and running runs with the process bookkeeping needed to tell live ones from abandoned ones."""
+        rows = self._conn().execute(
+            "SELECT id, name, status, pid, pid_start, owner_pid, owner_start, host, heartbeat, queued FROM runs "
+            f"WHERE status IN ({', '.join(repr(s) for s in ACTIVE_STATUSES)}) ORDER BY queued, id")
+        return [dict(row) for row in rows]
+
+    def find_run(self, name: str) -> dict[str, Any] | None:
+        row = self._conn().execute("SELECT id FROM runs WHERE name = ?", (name,)).fetchone()
+        return self.get_run(row[0]) if row else None
+
+    def config(self, run_id: int) -> PPOConfig:
+        return PPOConfig.from_dict(self.get_run(run_id)["config"], validate=False)
+
+    def episodes(self, run_id: int, since_step: int = -1) -> list[dict[str, Any]]:
+        """Episodes that ended after ``since_step`` (pass the last global_step you have), in order."""
+        rows = self._conn().execute(
+            f"SELECT {', '.join(EPISODE_FIELDS)} FROM episodes WHERE run_id = ? AND global_step > ? "
+            "ORDER BY global_step, episode", (run_id, since_step))
+        return [dict(row) for row in rows]
+
+    def metrics(self, run_id: int, since_step: int = -1) -> list[dict[str, Any]]:
+        """Update rows after ``since_step``, in order; every UpdateRecord field, ``extra`` as a dict."""
+        names = ", ".join(f'"{n}"' for n in METRIC_FIELDS)
+        rows = self._conn().execute(
+            f"SELECT {names}, extra FROM metrics WHERE run_id = ? AND global_step > ? ORDER BY global_step",
+            (run_id, since_step))
+        out = []
+        for row in rows:
+            item = dict(row)
+            item["extra"] = json.loads(item["extra"] or "{}")
+            out.append(item)
+        return out
+
+    def events(self, run_id: int, kinds: Sequence[str] | None = None) -> list[dict[str, Any]]:
+        """Events in order (``data`` as a dict); optionally only some kinds, e.g. ("hparam_change",)."""
+        sql, params = "SELECT id, kind, message, global_step, data, created FROM events WHERE run_id = ?", [run_id]
+        if kinds:
+            sql += f" AND kind IN ({', '.join('?' for _ in kinds)})"
+            params += list(kinds)
+        out = []
+        for row in self._conn().execute(sql + " ORDER BY id", params):
+            item = dict(row)
+            item["data"] = json.loads(item["data"])
+            out.append(item)
+        return out
+
+    def checkpoints(self, run_id: int) -> list[dict[str, Any]]:
+        """The newest checkpoint of each kind: kind, path (absolute), global_step, mean_return_100, created,
+        exists (the file may have been removed by hand)."""
+        rows = self._conn().execute(
+            "SELECT kind, path, global_step, mean_return_100, created FROM checkpoints WHERE run_id = ? "
+            "ORDER BY CASE kind WHEN 'latest' THEN 0 WHEN 'best' THEN 1 ELSE 2 END", (run_id,))
+        out = []
+        for row in rows:
+            item = dict(row)
+            path = self._absolute(item["path"])
+            item["path"], item["exists"] = str(path), path.is_file()
+            out.append(item)
+        return out
+
+    def metrics_csv(self, run_id: int) -> str:
+        """All of a run's metrics as CSV text (one row per update; extra fields as extra.<name> columns)."""
+        rows = self.metrics(run_id)
+        extra_keys = sorted({key for row in rows for key in row["extra"]})
+        buffer = io.StringIO()
+        writer = csv.writer(buffer, lineterminator="\n")
+        writer.writerow([*METRIC_FIELDS, *(f"extra.{key}" for key in extra_keys)])
+        for row in rows:
+            writer.writerow([("" if row[n] is None else row[n]) for n in METRIC_FIELDS]
+                            + [row["extra"].get(key, "") for key in extra_keys])
+        return buffer.getvalue()
+
+    # ------------------------------------------------------------------ paths
+    def _relative(self, path: Path | str | None) -> str | None:
+        """Paths inside the home are stored relative to it, so a moved home keeps working."""
+        if path is None:
+            return None
+        path = Path(path)
+        path = (path if path.is_absolute() else self.home / path).resolve()
+        try:
+            return str(path.relative_to(self.home))
+        except ValueError:
+            return str(path)
+
+    def _absolute(self, stored: str) -> Path:
+        path = Path(stored)
+        return path if path.is_absolute() else self.home / path
+
+    def resolve_path(self, stored: str | None) -> Path | None:
+        return None if stored is None else self._absolute(stored)
+
+
+class StoreSink:
+    """A :class:`ppo_core.records.Sink` writing everything a run reports into the store.
+
+    Episodes are buffered and written together with the next update's metrics (one transaction per update);
+    a buffer older than ``flush_every`` seconds is written on its own so long rollouts still show episodes.
+    """
+
+    def __init__(self, store: RunStore, run_id: int, flush_every: float = 1.0) -> None:
+        self.store = store
+        self.run_id = run_id
+        self.flush_every = flush_every
+        self._pending: list[EpisodeRecord] = []
+        self._last_flush = time.monotonic()
+
+    def on_start(self, config: dict[str, Any], run_dir: Path, resumed_from_step: int) -> None:
+        self.store.truncate_after(self.run_id, resumed_from_step)
+        self.store.update_run(self.run_id, global_step=resumed_from_step)
+        if resumed_from_step:
+            self.store.record_event(self.run_id, "resumed", f"continuing from step {resumed_from_step}",
+                                    resumed_from_step, {"step": resumed_from_step})
+
+    def on_episodes(self, episodes: list[EpisodeRecord]) -> None:
+        self._pending.extend(episodes)
+        if time.monotonic() - self._last_flush >= self.flush_every:
+            self._flush(None)
+
+    def on_update(self, record: UpdateRecord) -> None:
+        self._flush(record)
+
+    def on_checkpoint(self, record: CheckpointRecord) -> None:
+        self.store.record_checkpoint(self.run_id, record)
+
+    def on_event(self, kind: str, message: str, global_step: int, data: dict[str, Any]) -> None:
+        self.store.record_event(self.run_id, kind, message, global_step, data)
+
+    def on_end(self, result: TrainResult) -> None:
+        self._flush(None)
+
+    def _flush(self, record: UpdateRecord | None) -> None:
+        if self._pending or record is not None:
+            self.store.write_update(self.run_id, self._pending, record)
+        self._pending = []
+        self._last_flush = time.monotonic()
