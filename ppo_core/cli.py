@@ -18,7 +18,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, NoReturn
 
-from ppo_core.config import ENV_ALIASES, ConfigError, FieldSpec, PPOConfig, field_specs, read_config_file
+from ppo_core.config import ConfigError, FieldSpec, PPOConfig, field_specs, read_config_file
 from ppo_core.records import BaseSink, CheckpointRecord, EpisodeRecord, TrainResult, UpdateRecord
 
 EXIT_OK = 0
@@ -129,12 +129,9 @@ def parse_sets(items: Sequence[str]) -> dict[str, str]:
 
 
 def resolve_env(env_id: str) -> tuple[str, str | None]:
-    """The canonical env id and a note when an old alias was given (envs.py decides when it exists)."""
-    try:
-        from ppo_core.envs import resolve_env_id
-    except ImportError:  # the engine has not landed: fall back to the config's alias table
-        target = ENV_ALIASES.get(env_id)
-        return (target, f"{env_id} is an old id; using {target}") if target else (env_id, None)
+    """The canonical env id and a note when an old alias was given."""
+    from ppo_core.envs import resolve_env_id
+
     return resolve_env_id(env_id)
 
 
@@ -175,6 +172,9 @@ class ProgressSink(BaseSink):
         pass
 
     def on_end(self, result: TrainResult) -> None:
+        self.close()
+
+    def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
             self.bar = None
@@ -209,24 +209,32 @@ class SignalStopControl:
         return {}
 
 
-def run_training(cfg: PPOConfig, name: str | None, control: SignalStopControl,
-                 sinks: Sequence[BaseSink]) -> TrainResult:
-    """Record the run in the store (source 'cli') and train it in this process."""
+def create_cli_run(cfg: PPOConfig, name: str | None) -> tuple[Path, int]:
+    """Record the run in the store (source 'cli') so the dashboard lists it; return (home, run id).
+
+    A bad or taken name is the user's to fix, so it raises BadInput here, before any training starts.
+    """
     from ppo_core.paths import check_run_name, lab_home
+    from ppo_core.store import RunStore
 
     home = lab_home()
-    if name is not None:
-        check_run_name(name)
+    store = RunStore(home)
+    try:
+        if name is not None:
+            check_run_name(name)
+        return home, store.create_run(cfg, name or auto_run_name(store, cfg), source="cli")
+    except ValueError as exc:  # StoreError is a ValueError too
+        raise BadInput(str(exc)) from None
+    finally:
+        store.close()
+
+
+def execute_cli_run(home: Path, run_id: int, control: SignalStopControl, sinks: Sequence[BaseSink]) -> TrainResult:
+    """Train the stored run in this process, exactly as a dashboard worker would (same bookkeeping)."""
     try:
         from ppo_core.runs import execute_run
-        from ppo_core.store import RunStore
-    except ImportError:  # the store/run layer has not landed: train without recording
-        from ppo_core.paths import run_dir
-        from ppo_core.trainer import train
-
-        return train(cfg, run_dir(home, name) if name else None, sinks=sinks, control=control)
-    store = RunStore(home)
-    run_id = store.create_run(cfg, name or auto_run_name(store, cfg), source="cli")
+    except ImportError:  # the package's re-export is missing; the worker module is the real home
+        from ppo_core.runs.worker import execute_run
     return execute_run(home, run_id, control=control, extra_sinks=tuple(sinks))
 
 
@@ -254,16 +262,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(1)  # one core per run: the dashboard and other runs share the machine
+    home, run_id = create_cli_run(cfg, args.name)
     progress = ProgressSink(cfg.total_timesteps, enabled=not args.no_progress)
     with SignalStopControl() as control:
         try:
-            result = run_training(cfg, args.name, control, [progress])
-        except KeyboardInterrupt:
-            progress.on_end(None)  # type: ignore[arg-type]
+            result = execute_cli_run(home, run_id, control, [progress])
+        except KeyboardInterrupt:  # the second Ctrl-C; execute_run has recorded the run as interrupted
+            progress.close()
             print("aborted without a final checkpoint", file=sys.stderr)
             return EXIT_ABORTED
-        except ValueError as exc:  # a bad run name, or a name already taken
-            raise BadInput(str(exc)) from None
     print(f"run {result.run_dir.name}: {result.status} at step {result.global_step}"
           + (f" ({result.message})" if result.message else ""))
     if result.final_checkpoint is None:
@@ -329,36 +336,29 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- list
 def cmd_list(args: argparse.Namespace) -> int:
-    """Runs in the store when it exists, else the run folders under the lab home."""
+    """One line per run in the store, newest first (CLI and dashboard runs alike)."""
     from ppo_core.paths import lab_home
+    from ppo_core.store import RunStore
 
     home = lab_home()
+    store = RunStore(home)
     try:
-        from ppo_core.store import RunStore
-    except ImportError:
-        RunStore = None  # noqa: N806 - the store has not landed
-    if RunStore is not None:
-        runs = RunStore(home).list_runs()
-        if not runs:
-            print(f"no runs in {home}")
-        for run in runs:
-            print(_run_line(run))
-        return EXIT_OK
-    dirs = sorted(p for p in home.iterdir() if p.is_dir() and any(p.glob("*.pt")))
-    if not dirs:
+        runs = store.list_runs()
+    finally:
+        store.close()
+    if not runs:
         print(f"no runs in {home}")
-    for path in dirs:
-        print(f"{path.name}  {' '.join(sorted(p.name for p in path.glob('*.pt')))}")
+    for run in runs:
+        print(run_line(run))
     return EXIT_OK
 
 
-def _run_line(run: Any) -> str:
-    """One row per run, whatever the store's row type (a mapping or an object with attributes)."""
-    get = run.get if isinstance(run, dict) else (lambda key, default=None: getattr(run, key, default))
-    mean = get("mean_return_100")
-    parts = [f"{get('id', '?'):>4}", f"{get('name', '')}", f"{get('status', '')}", f"{get('env_id', '')}",
-             f"step {get('global_step', 0) or 0}", f"mean_return_100 {mean:.1f}" if mean is not None else "",
-             f"source {get('source', '')}"]
+def run_line(run: dict[str, Any]) -> str:
+    """``  3  my-run  completed  Pendulum-v1  step 4096/4096  mean_return_100 -1200.5  (cli)``."""
+    mean = run.get("last_mean_return")
+    parts = [f"{run['id']:>4}", run["name"], run["status"], run["env_id"],
+             f"step {run.get('global_step') or 0}/{run.get('total_timesteps') or '?'}",
+             f"mean_return_100 {mean:.1f}" if mean is not None else "", f"({run.get('source', '?')})"]
     return "  ".join(p for p in parts if p)
 
 

@@ -56,6 +56,18 @@ class EvalResult:
     seed: int = 0
     deterministic: bool = True
 
+    @classmethod
+    def from_episodes(cls, returns: list[float], lengths: list[int], seed: int = 0,
+                      deterministic: bool = True) -> EvalResult:
+        """Summarise finished episodes (also for callers that played them themselves, e.g. replays)."""
+        if not returns or len(returns) != len(lengths):
+            raise ValueError(f"returns and lengths must be equally long and non-empty, got {len(returns)} "
+                             f"and {len(lengths)}")
+        values = [float(r) for r in returns]
+        mean = float(np.mean(values))
+        return cls(returns=values, lengths=[int(n) for n in lengths], mean=mean, std=float(np.std(values)),
+                   solved=bool(mean >= SOLVED_THRESHOLD), seed=seed, deterministic=deterministic)
+
     @property
     def episodes(self) -> int:
         return len(self.returns)
@@ -99,9 +111,7 @@ def evaluate(
         torch.manual_seed(seed)
         returns, lengths = _run_episodes(policy, env_id, episodes, seed, deterministic,
                                          min(num_envs, episodes), progress)
-    mean = float(np.mean(returns))
-    return EvalResult(returns=returns, lengths=lengths, mean=mean, std=float(np.std(returns)),
-                      solved=bool(mean >= SOLVED_THRESHOLD), seed=seed, deterministic=deterministic)
+    return EvalResult.from_episodes(returns, lengths, seed=seed, deterministic=deterministic)
 
 
 def _run_episodes(
@@ -120,7 +130,10 @@ def _run_episodes(
     """
     import gymnasium as gym
 
-    envs = [gym.make(env_id) for _ in range(width)]
+    from ppo_core.envs import resolve_env_id
+
+    # The env checker only re-validates spaces on every step; training disables it too.
+    envs = [gym.make(resolve_env_id(env_id)[0], disable_env_checker=True) for _ in range(width)]
     returns = [math.nan] * episodes
     lengths = [0] * episodes
     # Per env: the episode it is playing (None when idle), its latest observation and running totals.
