@@ -1,0 +1,157 @@
+"""The PPO loss and one update (epochs x minibatches) over a rollout batch.
+
+Hot-loop choices, each measured to matter with networks this small on CPU:
+- the rollout batch is permuted once per epoch (one gather per tensor) and minibatches are then
+  contiguous slices (views, free) instead of six index gathers per minibatch;
+- minibatch statistics stay tensors (torch.stack per minibatch, one .tolist() per epoch) rather than
+  one .item() per value per minibatch;
+- log-probs and entropy are closed form (networks.py), no torch.distributions objects.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ppo_core.buffer import RolloutBatch
+from ppo_core.config import PPOConfig
+
+_STAT_NAMES = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
+
+
+@dataclass(frozen=True)
+class LossSettings:
+    """The hyperparameters one update needs (live-changeable ones included, as they are at this update)."""
+
+    clip_coef: float
+    ent_coef: float
+    vf_coef: float
+    clip_vloss: bool
+    norm_adv: bool
+    max_grad_norm: float | None
+    target_kl: float | None
+    update_epochs: int
+    num_minibatches: int
+
+    @classmethod
+    def from_config(cls, cfg: PPOConfig) -> LossSettings:
+        return cls(cfg.clip_coef, cfg.ent_coef, cfg.vf_coef, cfg.clip_vloss, cfg.norm_adv, cfg.max_grad_norm,
+                   cfg.target_kl, cfg.update_epochs, cfg.num_minibatches)
+
+
+@dataclass(frozen=True)
+class UpdateStats:
+    """Diagnostics of one update. Losses, entropy and clip fraction are means over every minibatch done;
+    approx_kl is the mean over the last epoch (the number compared with target_kl)."""
+
+    policy_loss: float
+    value_loss: float
+    entropy: float
+    approx_kl: float
+    clip_fraction: float
+    explained_variance: float
+    epochs_done: int
+    problem: str | None = None  # set when a loss or a parameter became NaN/inf: the run has diverged
+
+
+def clipped_surrogate_loss(log_ratio: torch.Tensor, advantages: torch.Tensor,
+                           clip_coef: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """PPO's clipped policy loss -mean(min(r A, clip(r, 1-eps, 1+eps) A)) and the ratio r.
+
+    Once the ratio has left the clip range on the side the advantage pushes towards, the clipped term is
+    the minimum and is constant in the parameters, so that sample contributes no gradient.
+    """
+    ratio = torch.exp(log_ratio)
+    unclipped = ratio * advantages
+    clipped = torch.clamp(ratio, 1.0 - clip_coef, 1.0 + clip_coef) * advantages
+    return -torch.minimum(unclipped, clipped).mean(), ratio
+
+
+def value_loss(values: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor,
+               clip_coef: float | None) -> torch.Tensor:
+    """Mean squared error to the returns; with clip_coef, the pessimistic max with a clipped update."""
+    err = (values - returns).square()
+    if clip_coef is None:
+        return err.mean()
+    clipped = old_values + torch.clamp(values - old_values, -clip_coef, clip_coef)
+    return torch.maximum(err, (clipped - returns).square()).mean()
+
+
+def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
+    """1 - Var(returns - values) / Var(returns): 1 is a perfect critic, 0 no better than a constant."""
+    var_returns = float(returns.var())
+    if var_returns == 0.0:
+        return math.nan
+    return 1.0 - float((returns - values).var()) / var_returns
+
+
+def minibatch_loss(actor: nn.Module, critic: nn.Module, obs: torch.Tensor, actions: torch.Tensor,
+                   old_log_probs: torch.Tensor, advantages: torch.Tensor, returns: torch.Tensor,
+                   old_values: torch.Tensor, settings: LossSettings) -> tuple[torch.Tensor, torch.Tensor]:
+    """The total loss of one minibatch and its detached statistics (ordered as _STAT_NAMES)."""
+    log_probs, entropy = actor.log_prob_entropy(obs, actions)
+    log_ratio = log_probs - old_log_probs
+    pg_loss, ratio = clipped_surrogate_loss(log_ratio, advantages, settings.clip_coef)
+    v_loss = value_loss(critic(obs), returns, old_values, settings.clip_coef if settings.clip_vloss else None)
+    loss = pg_loss + settings.vf_coef * v_loss - settings.ent_coef * entropy
+    with torch.no_grad():
+        approx_kl = ((ratio - 1.0) - log_ratio).mean()  # Schulman's low-variance, always >= 0 estimator
+        clip_fraction = ((ratio - 1.0).abs() > settings.clip_coef).float().mean()
+        stats = torch.stack([pg_loss, v_loss, entropy, approx_kl, clip_fraction])
+    return loss, stats
+
+
+def ppo_update(actor: nn.Module, critic: nn.Module, optimizer: torch.optim.Optimizer, batch: RolloutBatch,
+               settings: LossSettings, generator: torch.Generator) -> UpdateStats:
+    """Run the PPO epochs over ``batch``; the optimizer's learning rate must already be set.
+
+    Stops early (target-KL) once an epoch's mean approx KL exceeds target_kl, and at once, with
+    ``problem`` set, when a loss or a parameter stops being finite.
+    """
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    advantages = batch.advantages
+    if settings.norm_adv:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    tensors = (batch.obs, batch.actions, batch.log_probs, advantages, batch.returns, batch.values)
+    mb_size = batch.size // settings.num_minibatches
+    all_stats: list[torch.Tensor] = []
+    epochs_done, last_epoch_kl, problem = 0, math.nan, None
+    for epoch in range(settings.update_epochs):
+        perm = torch.randperm(batch.size, generator=generator)
+        shuffled = [t[perm] for t in tensors]
+        epoch_stats = []
+        for start in range(0, batch.size, mb_size):
+            mb = [t[start:start + mb_size] for t in shuffled]
+            loss, stats = minibatch_loss(actor, critic, *mb, settings=settings)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if settings.max_grad_norm is not None:
+                nn.utils.clip_grad_norm_(params, settings.max_grad_norm, foreach=True)
+            optimizer.step()
+            epoch_stats.append(stats)
+        epochs_done += 1
+        means = torch.stack(epoch_stats).mean(0)
+        all_stats.extend(epoch_stats)
+        problem = _first_nonfinite(means, params, epoch)
+        last_epoch_kl = float(means[3])
+        if problem or (settings.target_kl is not None and last_epoch_kl > settings.target_kl):
+            break
+    overall = torch.stack(all_stats).mean(0).tolist()
+    return UpdateStats(policy_loss=overall[0], value_loss=overall[1], entropy=overall[2],
+                       approx_kl=last_epoch_kl, clip_fraction=overall[4],
+                       explained_variance=explained_variance(batch.values, batch.returns),
+                       epochs_done=epochs_done, problem=problem)
+
+
+def _first_nonfinite(means: torch.Tensor, params: list[torch.Tensor], epoch: int) -> str | None:
+    """Name the first statistic or parameter that is NaN/inf, or None when all is well."""
+    bad = ~torch.isfinite(means)
+    if bool(bad.any()):
+        name = _STAT_NAMES[int(bad.nonzero()[0])]
+        return f"{name} became {float(means[_STAT_NAMES.index(name)])} in epoch {epoch + 1}"
+    if not bool(torch.stack([torch.isfinite(p).all() for p in params]).all()):
+        return f"the network weights became NaN/inf in epoch {epoch + 1}"
+    return None
