@@ -1,0 +1,233 @@
+"""The real ``python -m ppo_core`` in subprocesses, with PPO_LAB_HOME pointing at a temporary folder.
+
+One tiny real training run on Pendulum-v1 (a few thousand steps) is shared by the tests that need a
+checkpoint; bad input is checked for exit code, a single stderr line naming the field, and no traceback.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from ppo_core.store import RunStore
+
+REPO = Path(__file__).resolve().parents[1]
+TINY_STEPS = 2048
+RUN_NAME = "cli-tiny"
+
+# Layered on top of the pendulum preset by the tiny run: small and quick, but a real PPO run.
+TINY_YAML = """\
+num_envs: 2
+num_steps: 128
+num_minibatches: 4
+update_epochs: 2
+hidden_size: 16
+total_timesteps: 4096
+checkpoint_every: 2
+"""
+
+
+def run_cli(home: Path, *args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PPO_LAB_HOME": str(home), "SDL_VIDEODRIVER": "dummy",
+           "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    return subprocess.run([sys.executable, "-m", "ppo_core", *args], cwd=home, env=env, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def last_line(text: str) -> str:
+    lines = [line for line in text.splitlines() if line.strip()]
+    assert lines, "no output"
+    return lines[-1]
+
+
+@pytest.fixture(scope="module")
+def home(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("lab_home")
+
+
+@pytest.fixture(scope="module")
+def tiny_run(home: Path) -> subprocess.CompletedProcess[str]:
+    """``train --preset pendulum --config tiny.yaml --total-timesteps 2048 --set seed=3``: every layer."""
+    config = home / "tiny.yaml"
+    config.write_text(TINY_YAML)
+    proc = run_cli(home, "train", "--preset", "pendulum", "--config", str(config),
+                   "--total-timesteps", str(TINY_STEPS), "--set", "seed=3", "--name", RUN_NAME)
+    assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+# ---------------------------------------------------------------------------------------------- train
+def test_train_prints_an_existing_final_checkpoint_as_its_last_line(home: Path, tiny_run) -> None:
+    from ppo_core.policy import load_policy
+
+    path = Path(last_line(tiny_run.stdout))
+    assert path.is_absolute() and path.is_file()
+    assert path == (home / RUN_NAME / "final.pt").resolve()
+    policy = load_policy(path)
+    assert policy.env_id == "Pendulum-v1"
+    assert policy.global_step >= TINY_STEPS
+    assert "Traceback" not in tiny_run.stderr
+
+
+def test_train_shows_a_progress_bar_with_steps_sps_and_mean_return(tiny_run) -> None:
+    bar = tiny_run.stderr
+    assert re.search(r"\d+(\.\d+)?k?/\d+(\.\d+)?k? \[", bar), bar  # tqdm's "steps/total ["
+    assert "sps=" in bar and "mean_return_100=" in bar
+
+
+def test_train_layers_preset_then_config_file_then_flags_then_set(home: Path, tiny_run) -> None:
+    from ppo_core.presets import get_preset
+
+    store = RunStore(home)
+    config = store.get_run(store.find_run(RUN_NAME)["id"])["config"]
+    pendulum = get_preset("pendulum")
+    assert config["env_id"] == "Pendulum-v1" and config["gamma"] == pendulum.gamma  # from the preset
+    assert (config["num_envs"], config["num_steps"], config["hidden_size"]) == (2, 128, 16)  # from the file
+    assert config["total_timesteps"] == TINY_STEPS  # the flag beats the file's 4096
+    assert config["seed"] == 3  # --set
+
+
+def test_train_records_the_run_in_the_store_as_a_cli_run(home: Path, tiny_run) -> None:
+    store = RunStore(home)
+    run = store.find_run(RUN_NAME)
+    assert run is not None
+    assert run["source"] == "cli"
+    assert run["status"] == "completed"
+    assert run["global_step"] == TINY_STEPS
+    assert run["name"] in [r["name"] for r in store.list_runs()]
+    episodes = store.episodes(run["id"])
+    assert len(episodes) == TINY_STEPS // 200  # Pendulum episodes are cut at 200 steps
+    assert len(store.metrics(run["id"])) == TINY_STEPS // (2 * 128)
+    kinds = {c["kind"] for c in store.checkpoints(run["id"])}
+    assert {"final", "latest"} <= kinds
+
+
+def test_list_shows_the_run(home: Path, tiny_run) -> None:
+    proc = run_cli(home, "list")
+    assert proc.returncode == 0, proc.stderr
+    line = next(line for line in proc.stdout.splitlines() if RUN_NAME in line)
+    assert "completed" in line and "Pendulum-v1" in line and "(cli)" in line
+
+
+def test_old_env_alias_prints_what_it_maps_to_and_trains_the_new_env(home: Path) -> None:
+    proc = run_cli(home, "train", "--env", "LunarLanderContinuous-v2", "--total-timesteps", "32", "--num-envs", "1",
+                   "--num-steps", "32", "--num-minibatches", "1", "--update-epochs", "1", "--hidden-size", "8",
+                   "--name", "alias-run", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert "LunarLanderContinuous-v2" in proc.stderr and "LunarLanderContinuous-v3" in proc.stderr
+    run = RunStore(home).find_run("alias-run")
+    assert run["env_id"] == "LunarLanderContinuous-v3"
+    assert Path(last_line(proc.stdout)).is_file()
+
+
+def test_ctrl_c_stops_cleanly_saving_and_printing_a_checkpoint(home: Path) -> None:
+    from ppo_core.policy import load_policy
+
+    env = {**os.environ, "PPO_LAB_HOME": str(home), "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ppo_core", "train", "--env", "Pendulum-v1", "--total-timesteps", "10000000",
+         "--num-envs", "1", "--num-steps", "64", "--num-minibatches", "1", "--update-epochs", "1",
+         "--hidden-size", "8", "--name", "interrupted-run", "--no-progress"],
+        cwd=home, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        store = RunStore(home)
+        deadline = time.monotonic() + 120  # generous: only guards against a hang, never judges speed
+        while time.monotonic() < deadline and proc.poll() is None:
+            run = store.find_run("interrupted-run")
+            if run is not None and run["global_step"] > 0:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.communicate()[1]
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert "Traceback" not in stderr
+    path = Path(last_line(stdout))
+    assert path.is_file()
+    policy = load_policy(path)
+    run = store.find_run("interrupted-run")
+    assert run["status"] == "stopped"
+    assert 0 < policy.global_step < 10_000_000
+
+
+# ---------------------------------------------------------------------------------------------- eval
+EVAL_LINE = re.compile(r"^mean return (-?\d+\.\d\d) ± (\d+\.\d\d) over 3 episodes \(seeds 0-2, deterministic\); "
+                       r"solved \(mean >= 200\): (yes|no)$")
+
+
+def test_eval_prints_mean_plus_minus_std_over_fixed_seeds(home: Path, tiny_run) -> None:
+    from ppo_core.evaluation import evaluate
+    from ppo_core.policy import load_policy
+
+    path = last_line(tiny_run.stdout)
+    proc = run_cli(home, "eval", path, "--episodes", "3", "--seed", "0")
+    assert proc.returncode == 0, proc.stderr
+    match = EVAL_LINE.match(last_line(proc.stdout))
+    assert match, proc.stdout
+    mean, std, solved = float(match[1]), float(match[2]), match[3]
+    assert solved == "no"  # a 2k-step Pendulum policy is nowhere near 200
+    # The same numbers as evaluating the checkpoint in this process: fixed seeds, deterministic actions.
+    import torch
+
+    torch.set_num_threads(1)
+    expected = evaluate(load_policy(path), episodes=3, seed=0)
+    assert mean == pytest.approx(expected.mean, abs=0.006)
+    assert std == pytest.approx(expected.std, abs=0.006)
+
+
+def test_eval_accepts_a_run_name_under_the_lab_home(home: Path, tiny_run) -> None:
+    proc = run_cli(home, "eval", RUN_NAME, "--episodes", "3", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert EVAL_LINE.match(last_line(proc.stdout))
+    assert str((home / RUN_NAME / "final.pt").resolve()) in proc.stdout
+
+
+# ---------------------------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["train", "--preset", "turbo"], "preset='turbo' is not allowed: one of 'seed', 'fast'"),
+        (["train", "--set", "learning_rate"], "--set='learning_rate' is not allowed: KEY=VALUE"),
+        (["train", "--set", "lerning_rate=1e-3"], "lerning_rate='1e-3' is not allowed: unknown hyperparameter; "
+                                                  "did you mean learning_rate?"),
+        (["train", "--gamma", "1.5"], "gamma=1.5 is not allowed: a number in (0, 1]"),
+        (["train", "--set", "learning_rate=-1"], "learning_rate=-1.0 is not allowed: a number in (0, 1]"),
+        (["train", "--num-envs", "abc"], "num_envs='abc' is not allowed: an integer in [1, 256]"),
+        (["train", "--num-minibatches", "7"], "num_minibatches=7 is not allowed: must divide the batch"),
+        (["train", "--env", "NoSuchEnv-v0"], "env_id='NoSuchEnv-v0' is not allowed: a registered Gymnasium"),
+        (["train", "--config", "missing.yaml"], "config='missing.yaml' is not allowed: a readable JSON or YAML"),
+        (["train", "--name", "../escape"], "run name '../escape' is not allowed"),
+        (["eval", "missing.pt"], "checkpoint='missing.pt' is not allowed: no such file"),
+        (["eval", "corrupt.pt"], "checkpoint="),
+        (["eval", "corrupt.pt", "--episodes", "0"], "episodes=0 is not allowed: an integer in [1, 100000]"),
+        (["eval", "corrupt.pt", "--episodes", "many"], "argument --episodes: invalid int value: 'many'"),
+        (["fly"], "invalid choice: 'fly'"),
+    ],
+    ids=lambda v: " ".join(v) if isinstance(v, list) else None,
+)
+def test_bad_input_exits_non_zero_with_one_line_naming_the_field(home: Path, args: list[str], expected: str) -> None:
+    (home / "corrupt.pt").write_bytes(b"this is not a checkpoint")
+    proc = run_cli(home, *args, timeout=120)
+    assert proc.returncode == 2
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert expected in lines[0]
+    assert "Traceback" not in proc.stderr
+    assert proc.stdout == ""
+
+
+def test_a_taken_run_name_is_refused_before_training(home: Path, tiny_run) -> None:
+    proc = run_cli(home, "train", "--env", "Pendulum-v1", "--name", RUN_NAME)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "already taken" in proc.stderr
+    assert RunStore(home).find_run(RUN_NAME)["status"] == "completed"  # the old run is untouched
