@@ -95,8 +95,10 @@ def play_episodes(
 ) -> list[EpisodeTrace]:
     """Play one episode per env seed with ``policy`` and record everything the Replay page shows.
 
-    Sampled actions (``deterministic=False``) come from torch's RNG seeded with each episode's seed inside
-    a forked RNG state, so stochastic replays are reproducible too and the caller's RNG is untouched.
+    With ``deterministic=False`` actions are sampled by the policy. ``ppo_core.policy.Policy`` samples from
+    its own generator (seeded by ``load_policy(path, seed=...)``): load a fresh policy to repeat a stochastic
+    replay exactly. Policies that sample from torch's global RNG instead get it seeded with each episode's
+    seed inside a forked RNG state, so they are reproducible too and the caller's RNG is untouched.
     ``max_steps`` caps each episode below the env's own time limit (a capped episode is ``truncated``).
     Critic values are in the reward units the run trained on: with reward normalisation (the default
     ``standardize_rollout``) they are not comparable with the env's returns, only with each other.
