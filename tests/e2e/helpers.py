@@ -118,17 +118,27 @@ def wait_for_health(server: StreamlitServer, timeout: float) -> None:
 
 # ---------------------------------------------------------------------------------------------- page probes
 def open_page(page: Page, server: StreamlitServer, path: str, timeout_ms: float = 60_000) -> None:
-    """Navigate and wait until Streamlit has rendered its first elements (the websocket is up)."""
+    """Navigate and wait until Streamlit has connected and finished the page's first script run."""
     page.goto(f"{server.url}{path}", wait_until="domcontentloaded")
-    page.locator('[data-testid="stMainBlockContainer"] [data-testid="stElementContainer"]').first.wait_for(
-        state="attached", timeout=timeout_ms)
-    wait_until_script_done(page, timeout_ms)
+    wait_until_script_done(page, timeout_ms, settle_ms=0)
 
 
-def wait_until_script_done(page: Page, timeout_ms: float = 60_000) -> None:
-    """Wait until the page's script run has finished (Streamlit's "Running..." status widget is gone)."""
-    page.wait_for_function("() => !document.querySelector('[data-testid=\"stStatusWidgetRunningIcon\"]')",
-                           timeout=timeout_ms)
+def wait_until_script_done(page: Page, timeout_ms: float = 60_000, settle_ms: float = 250) -> None:
+    """Wait until the app is connected, its script run has finished and no element is stale.
+
+    `stApp` carries the run state in `data-test-script-state` ("initial", "running", "notRunning", ...);
+    stale elements (`data-stale="true"`) are ones the finished run has not redrawn yet. After a click the
+    rerun has not reached the server yet, so `settle_ms` gives it a moment to start before we look.
+    """
+    if settle_ms:
+        page.wait_for_timeout(settle_ms)
+    page.wait_for_function(
+        """() => {
+            const app = document.querySelector('[data-testid="stApp"]');
+            return app && app.dataset.testConnectionState === 'CONNECTED'
+                && app.dataset.testScriptState === 'notRunning'
+                && !document.querySelector('[data-stale="true"]');
+        }""", timeout=timeout_ms)
 
 
 def exception_texts(page: Page) -> list[str]:
@@ -178,3 +188,17 @@ def wait_for_chart_points(page: Page, key: str, more_than: int, timeout_ms: floa
         raise AssertionError(f"chart .st-key-{key} still shows {chart_points(page, key)} points "
                              f"(waited {timeout_ms / 1000:.0f} s for more than {more_than})") from exc
     return chart_points(page, key)
+
+
+def visible_text(page: Page, key: str) -> str:
+    """The text of `.st-key-<key>`, including st.dataframe cells.
+
+    st.dataframe paints on a canvas; its cell text only exists in the accessible <table> inside the
+    canvas, which innerText skips, so that table's cells are read separately.
+    """
+    return page.evaluate("""(key) => {
+        const box = document.querySelector('.st-key-' + key);
+        if (!box) return '';
+        const cells = Array.from(box.querySelectorAll('canvas td, canvas th')).map(c => c.textContent);
+        return box.innerText + '\\n' + cells.join('\\n');
+    }""", key)

@@ -55,6 +55,7 @@ def _set_form_field(page: Page, label: str, value: object) -> None:
         page.locator('[data-testid="stExpander"]').filter(has=field).locator("summary").click()
     field.fill(str(value))
     field.press("Tab")  # Streamlit commits a typed number when the field loses focus
+    wait_until_script_done(page)  # each change reruns the page; the next field waits for it
     expect(field).to_have_value(str(value))
 
 
