@@ -233,23 +233,58 @@ def diagnostics_figure(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", smo
     return fig
 
 
-def replay_figure(actions: np.ndarray, values: np.ndarray, rewards: np.ndarray, *, fps: int = 50,
-                  colour: str = "#4C78A8", height: int = 520) -> go.Figure:
-    """Actions, the critic's value estimate and the reward of each step against video time in seconds."""
-    actions = np.asarray(actions, dtype=float)
-    if actions.ndim == 1:
-        actions = actions[:, None]
-    t = np.arange(len(rewards)) / float(fps)
-    fig = make_subplots(rows=3, cols=1, shared_xaxes=True, vertical_spacing=0.07,
+@dataclass(frozen=True)
+class ReplayEpisode:
+    """The per-step arrays of one replayed episode, as the charts need them."""
+
+    actions: np.ndarray  # (length, dims) or (length,)
+    values: np.ndarray
+    rewards: np.ndarray
+    seed: int
+
+
+def episode_offsets(lengths: Sequence[int], gap_frames: int) -> list[int]:
+    """Frame index at which each episode starts in a video that joins them with ``gap_frames`` between."""
+    offsets, position = [], 0
+    for length in lengths:
+        offsets.append(position)
+        position += int(length) + gap_frames
+    return offsets
+
+
+def replay_figure(episodes: Sequence[ReplayEpisode], *, fps: int = 50, gap_frames: int = 0,
+                  action_labels: Sequence[str] = (), colour: str = "#4C78A8", height: int = 560,
+                  revision: str = "replay") -> go.Figure:
+    """Actions, the critic's value estimate and each step's reward against video time in seconds.
+
+    Episodes sit where they play in the joined video (``gap_frames`` of pause between them), so the
+    x axis reads in step with the player's clock.
+    """
+    fig = make_subplots(rows=3, cols=1, shared_xaxes=True, vertical_spacing=0.08,
                         subplot_titles=("actions", "critic value estimate", "reward per step"))
     palette = ("#4C78A8", "#F58518", "#54A24B", "#E45756", "#72B7B2", "#B279A2")
-    for d in range(actions.shape[1]):
-        fig.add_trace(go.Scatter(x=t, y=actions[:, d], mode="lines", name=f"action[{d}]",
-                                 line={"color": palette[d % len(palette)], "width": 1.4}), row=1, col=1)
-    fig.add_trace(go.Scatter(x=t, y=np.asarray(values, dtype=float), mode="lines", name="value",
-                             line={"color": colour, "width": 1.6}), row=2, col=1)
-    fig.add_trace(go.Bar(x=t, y=np.asarray(rewards, dtype=float), name="reward", marker_color=colour),
-                  row=3, col=1)
-    _base_layout(fig, "replay", height)
+    offsets = episode_offsets([len(e.rewards) for e in episodes], gap_frames)
+    for k, (episode, offset) in enumerate(zip(episodes, offsets, strict=True)):
+        actions = np.asarray(episode.actions, dtype=float)
+        if actions.ndim == 1:
+            actions = actions[:, None]
+        t = (offset + np.arange(len(episode.rewards))) / float(fps)
+        for d in range(actions.shape[1]):
+            name = action_labels[d] if d < len(action_labels) else f"action[{d}]"
+            fig.add_trace(go.Scatter(x=t, y=actions[:, d], mode="lines", name=name, legendgroup=name,
+                                     showlegend=(k == 0), line={"color": palette[d % len(palette)], "width": 1.4}),
+                          row=1, col=1)
+        fig.add_trace(go.Scatter(x=t, y=np.asarray(episode.values, dtype=float), mode="lines", name="value",
+                                 legendgroup="value", showlegend=(k == 0), line={"color": colour, "width": 1.6}),
+                      row=2, col=1)
+        fig.add_trace(go.Scatter(x=t, y=np.asarray(episode.rewards, dtype=float), mode="lines", name="reward",
+                                 legendgroup="reward", showlegend=(k == 0),
+                                 line={"color": "#9D755D", "width": 1.2}), row=3, col=1)
+        if k:
+            fig.add_vline(x=offset / float(fps), line={"color": EVENT_COLOUR, "dash": "dot", "width": 1})
+        fig.add_annotation(x=offset / float(fps), y=1.0, xref="x", yref="paper", showarrow=False, xanchor="left",
+                           yanchor="bottom", text=f"seed {episode.seed}", font={"size": 10, "color": EVENT_COLOUR})
+    _base_layout(fig, revision, height)
+    fig.update_layout(hovermode="x unified")
     fig.update_xaxes(title_text=f"seconds of video ({fps} steps per second)", row=3, col=1)
     return fig

@@ -1,0 +1,51 @@
+"""Every checkpoint the dashboard can offer: each run's latest / best / final, plus uploaded files."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from dashboard.theme import fmt_return, fmt_steps
+from dashboard.uploads import list_uploads
+
+KIND_ORDER = ("best", "final", "latest")  # what people replay first: the best, then the end result
+
+
+@dataclass(frozen=True)
+class CheckpointOption:
+    """One checkpoint file as a choice in a selectbox."""
+
+    path: str
+    kind: str  # latest / best / final / uploaded
+    run_id: int | None
+    run_name: str | None
+    global_step: int
+    mean_return_100: float | None
+
+    def label(self, with_run: bool = False) -> str:
+        score = f" · 100-ep mean {fmt_return(self.mean_return_100)}" if self.mean_return_100 is not None else ""
+        if self.kind == "uploaded":
+            return f"uploaded · {Path(self.path).name} · step {fmt_steps(self.global_step)}"
+        where = f"#{self.run_id} {self.run_name} · " if with_run else ""
+        return f"{where}{self.kind} · step {fmt_steps(self.global_step)}{score}"
+
+
+def run_checkpoints(store: Any, run_id: int, run_name: str | None = None) -> list[CheckpointOption]:
+    """A run's checkpoints whose files exist, best first."""
+    rows = [c for c in store.checkpoints(run_id) if c["exists"]]
+    rows.sort(key=lambda c: KIND_ORDER.index(c["kind"]) if c["kind"] in KIND_ORDER else len(KIND_ORDER))
+    return [CheckpointOption(c["path"], c["kind"], run_id, run_name, int(c["global_step"] or 0),
+                             c["mean_return_100"]) for c in rows]
+
+
+def uploaded_checkpoints(home: Path) -> list[CheckpointOption]:
+    return [CheckpointOption(str(u.path), "uploaded", None, None, u.global_step, None) for u in list_uploads(home)]
+
+
+def all_checkpoints(store: Any, runs: list[dict[str, Any]], home: Path) -> list[CheckpointOption]:
+    """Every run's checkpoints (newest run first) and then the uploads."""
+    out: list[CheckpointOption] = []
+    for run in runs:
+        out.extend(run_checkpoints(store, run["id"], run["name"]))
+    return out + uploaded_checkpoints(home)

@@ -1,0 +1,128 @@
+"""The Home page: every run at a glance, live, and the first step for someone who has none yet."""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Any
+
+import pandas as pd
+import streamlit as st
+
+from dashboard import state, theme
+from dashboard.widgets import PAGES, page_header, run_label
+from ppo_core.config import ConfigError
+from ppo_core.presets import get_preset
+
+REFRESH_SECONDS = 2  # the table is a summary; every 2 s is live enough and cheap
+QUICKSTART_PRESETS = ("seed", "fast")
+
+
+def runs_frame(runs: list[dict[str, Any]]) -> pd.DataFrame:
+    """The runs table's rows: what TensorBoard / W&B users look for first."""
+    rows = []
+    for run in runs:
+        rows.append({
+            "id": run["id"],
+            "name": run["name"],
+            "env": run["env_id"],
+            "status": [run["status"]],  # a one-item list: MultiselectColumn draws it as a coloured label
+            "steps": run["global_step"] or 0,
+            "progress": min(1.0, (run["global_step"] or 0) / max(1, run["total_timesteps"] or 1)),
+            "best 100-ep mean": run["best_mean_return"],
+            "last 100-ep mean": run["last_mean_return"],
+            "SPS": run["sps"],
+            "started": pd.to_datetime(run["started"] or run["created"], unit="s", utc=True).tz_convert(None)
+            if (run["started"] or run["created"]) else None,
+            "live view": f"/Live?run={run['id']}",
+        })
+    return pd.DataFrame(rows)
+
+
+def _column_config() -> dict[str, Any]:
+    statuses = list(theme.STATUS_CSS)
+    return {
+        "id": st.column_config.NumberColumn("id", width="small", format="%d"),
+        "name": st.column_config.TextColumn("name", width="medium"),
+        "env": st.column_config.TextColumn("env"),
+        "status": st.column_config.MultiselectColumn("status", options=statuses,
+                                                     color=[theme.STATUS_CSS[s] for s in statuses]),
+        "steps": st.column_config.NumberColumn("steps", format="compact"),
+        "progress": st.column_config.ProgressColumn("progress", min_value=0.0, max_value=1.0, format="percent"),
+        "best 100-ep mean": st.column_config.NumberColumn("best 100-ep mean", format="%.1f",
+                                                          help="Best mean return over 100 consecutive episodes"),
+        "last 100-ep mean": st.column_config.NumberColumn("last 100-ep mean", format="%.1f"),
+        "SPS": st.column_config.NumberColumn("SPS", format="%.0f", help="Environment steps per second"),
+        "started": st.column_config.DatetimeColumn("started (UTC)", format="YYYY-MM-DD HH:mm"),
+        "live view": st.column_config.LinkColumn("live view", display_text="open ↗"),
+    }
+
+
+def quickstart(preset: str) -> None:
+    """Launch a preset on LunarLanderContinuous and go straight to its live view."""
+    try:
+        run_ids = state.manager().launch(get_preset(preset))
+    except (ConfigError, ValueError) as exc:
+        st.error(f"Could not launch the {preset} preset: {exc}")
+        return
+    st.switch_page(PAGES["live"], query_params={"run": str(run_ids[0])})
+
+
+def _quickstart_panel(has_runs: bool) -> None:
+    with st.container(border=True):
+        if not has_runs:
+            st.subheader("Start here", anchor=False)
+            st.markdown("No runs yet. One click trains PPO on **LunarLanderContinuous-v3** and opens its live "
+                        "view: the **seed** preset is the notebook exactly (16 envs, 10M steps); **fast** is "
+                        "tuned to land in the least wall-clock time on a small CPU.")
+        left, middle, right = st.columns([2, 2, 3], vertical_alignment="center")
+        with left:
+            if st.button("Train LunarLanderContinuous with the seed preset", type="primary",
+                         icon=":material/rocket_launch:", key="quickstart_seed"):
+                quickstart("seed")
+        with middle:
+            if st.button("… or with the fast preset", icon=":material/bolt:", key="quickstart_fast"):
+                quickstart("fast")
+        with right:
+            st.page_link(PAGES["train"], label="Choose every hyperparameter yourself", icon=":material/tune:")
+
+
+@st.fragment(run_every=REFRESH_SECONDS)
+def _runs_table() -> None:
+    runs = state.store().list_runs()
+    with st.container(key="runs_table"):
+        if not runs:
+            st.info("Runs you launch here or with `python -m ppo_core train` appear in this table, live.",
+                    icon=":material/table_rows:")
+            return
+        counts = Counter(r["status"] for r in runs)
+        summary = st.container(horizontal=True, gap="small")
+        with summary:
+            st.markdown(f"**{len(runs)} run{'s' if len(runs) != 1 else ''}**")
+            for status, count in counts.most_common():
+                label, colour, icon = theme.status_badge(status)
+                st.badge(f"{count} {label}", color=colour, icon=icon)  # type: ignore[arg-type]
+        st.dataframe(runs_frame(runs), column_config=_column_config(), hide_index=True, width="stretch",
+                     key="runs_dataframe", on_select="rerun", selection_mode="single-row",
+                     height=min(38 + 35 * len(runs), 560))
+        selection = st.session_state.get("runs_dataframe")
+        rows = list(getattr(getattr(selection, "selection", None), "rows", []) or [])
+        chosen = runs[rows[0]] if rows and rows[0] < len(runs) else runs[0]
+        _run_actions(chosen)
+
+
+def _run_actions(run: dict[str, Any]) -> None:
+    """Shortcuts for one run (the selected row, else the newest)."""
+    with st.container(horizontal=True, gap="medium", vertical_alignment="center"):
+        st.caption(f"{run_label(run)} ({run['status']}):")
+        params = {"run": str(run["id"])}
+        st.page_link(PAGES["live"], label="Live view", icon=":material/monitoring:", query_params=params)
+        st.page_link(PAGES["replay"], label="Replay", icon=":material/movie:", query_params=params)
+        st.page_link(PAGES["checkpoints"], label="Checkpoints", icon=":material/inventory_2:", query_params=params)
+
+
+def render() -> None:
+    page_header("PPO Lab", "Every run in this lab, live. Select a row for its shortcuts; "
+                f"runs live in `{state.home()}`.")
+    has_runs = bool(state.store().list_runs())
+    _quickstart_panel(has_runs)
+    _runs_table()

@@ -1,0 +1,142 @@
+"""The Live page's controls: stop, resume, fork from a checkpoint, and live hyperparameter changes.
+
+Every action goes through the run manager and returns at once; what it causes (the run stopping, the new
+values taking effect at the next update) shows up in the status badge and the chart's event markers.
+"""
+
+from __future__ import annotations
+
+from typing import Any, get_type_hints
+
+import streamlit as st
+
+from dashboard import state, theme
+from dashboard.forms import plan_widget
+from dashboard.widgets import PAGES
+from ppo_core.config import LIVE_FIELDS, ConfigError, PPOConfig, coerce, field_spec
+
+RESUMABLE = ("stopped", "interrupted")
+# Forks usually train further or differently; these are offered as fields, the rest as name=value lines.
+FORK_FIELDS = (*LIVE_FIELDS, "total_timesteps")
+
+
+def _number_field(name: str, current: Any, key: str, disabled: bool = False) -> tuple[Any, bool]:
+    """A number input for one hyperparameter (plus a "none" box if it may be None), starting at ``current``."""
+    plan = plan_widget(field_spec(name))
+    is_none = False
+    if plan.optional:
+        left, right = st.columns([3, 1], vertical_alignment="bottom")
+        with right:
+            is_none = st.checkbox("none", value=current is None, key=f"{key}.none", disabled=disabled)
+    else:
+        left = st.container()
+    with left:
+        value = st.number_input(plan.label, min_value=plan.min_value, max_value=plan.max_value,
+                                value=plan.widget_value(current), step=plan.step, format=plan.format,
+                                key=key, help=plan.help, disabled=disabled or is_none)
+    return (None if is_none else value), is_none
+
+
+def _changed(config: PPOConfig, values: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in values.items() if getattr(config, k) != v}
+
+
+def _act(action: str, func: Any, *args: Any) -> tuple[bool, Any]:
+    """Run a manager call; a refusal (wrong state, bad value) becomes a message, never a stack trace."""
+    try:
+        return True, func(*args)
+    except (ConfigError, ValueError) as exc:
+        st.error(f"{action} refused: {exc}", icon=":material/block:")
+    return False, None
+
+
+def controls(run: dict[str, Any]) -> None:
+    """One row of buttons that match the run's status."""
+    run_id, status = run["id"], run["status"]
+    config = PPOConfig.from_dict(run["config"], validate=False)
+    active = status in theme.ACTIVE_STATUSES
+    row = st.container(horizontal=True, gap="small", vertical_alignment="center")
+    with row:
+        if active:
+            if st.button("Stop", icon=":material/stop_circle:", key="live_stop",
+                         help="Stops at the next vector step and saves latest.pt (resume it later)."):
+                if _act("Stop", state.manager().stop, run_id)[0]:
+                    st.toast(f"Stopping {run['name']}…", icon=":material/stop_circle:")
+        if status in RESUMABLE:
+            if st.button("Resume", icon=":material/play_arrow:", key="live_resume", type="primary",
+                         help="Continues from latest.pt with the same id and curve."):
+                if _act("Resume", state.manager().resume, run_id)[0]:
+                    st.rerun()
+        with st.popover("Live changes", icon=":material/tune:", disabled=not active,
+                        help="learning_rate, ent_coef, clip_coef and target_kl of a running run"):
+            _live_changes(run_id, config)
+        with st.popover("Fork…", icon=":material/call_split:",
+                        help="A new run that starts from one of this run's checkpoints, with changes"):
+            _fork(run, config)
+        st.page_link(PAGES["replay"], label="Replay", icon=":material/movie:", query_params={"run": str(run_id)})
+        st.page_link(PAGES["checkpoints"], label="Checkpoints", icon=":material/inventory_2:",
+                     query_params={"run": str(run_id)})
+
+
+def _live_changes(run_id: int, config: PPOConfig) -> None:
+    st.caption("Taken at the run's next update and marked on the chart.")
+    values = {}
+    for name in LIVE_FIELDS:
+        values[name], _ = _number_field(name, getattr(config, name), key=f"live_set.{run_id}.{name}")
+    changes = _changed(config, values)
+    problem = None
+    try:
+        config.replace(**changes).validate(check_env=False)
+    except ConfigError as exc:
+        problem = str(exc)
+    if problem:
+        st.error(problem)
+    if st.button("Apply changes", type="primary", disabled=bool(problem) or not changes, key="live_apply"):
+        ok, applied = _act("Changing hyperparameters", state.manager().set_live, run_id, changes)
+        if ok:
+            st.toast("Sent: " + ", ".join(f"{k}={v}" for k, v in applied.items()), icon=":material/tune:")
+
+
+def _parse_lines(text: str, config: PPOConfig) -> dict[str, Any]:
+    """``name=value`` per line -> typed changes (ConfigError naming the field for a bad one)."""
+    hints = get_type_hints(PPOConfig)
+    changes: dict[str, Any] = {}
+    for line in text.splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        if "=" not in line:
+            raise ConfigError("changes", line, "one name=value per line, e.g. gamma=0.995")
+        name, value = (part.strip() for part in line.split("=", 1))
+        if name not in hints:
+            raise ConfigError(name, value, "unknown hyperparameter")
+        changes[name] = coerce(name, hints[name], value)
+    return changes
+
+
+def _fork(run: dict[str, Any], config: PPOConfig) -> None:
+    run_id = run["id"]
+    kinds = [c["kind"] for c in state.store().checkpoints(run_id) if c["exists"]]
+    if not kinds:
+        st.caption("This run has no checkpoint yet; a fork needs one (latest.pt is written every "
+                   f"{config.checkpoint_every} updates and on stop).")
+        return
+    kind = st.selectbox("from checkpoint", kinds, key=f"fork_kind.{run_id}")
+    values = {}
+    for name in FORK_FIELDS:
+        values[name], _ = _number_field(name, getattr(config, name), key=f"fork.{run_id}.{name}")
+    extra = st.text_area("other changes", key=f"fork_extra.{run_id}", placeholder="gamma=0.995\nupdate_epochs=5",
+                         help="One name=value per line. The network and normalisation must stay as they are.")
+    problem = None
+    changes: dict[str, Any] = {}
+    try:
+        changes = {**_changed(config, values), **_parse_lines(extra, config)}
+        config.replace(**changes).validate(check_env=False)
+    except ConfigError as exc:
+        problem = str(exc)
+    if problem:
+        st.error(problem)
+    if st.button("Fork", type="primary", disabled=bool(problem), key="live_fork"):
+        ok, new_id = _act("Fork", state.manager().fork, run_id, kind, changes)
+        if ok:
+            st.switch_page(PAGES["live"], query_params={"run": str(new_id)})

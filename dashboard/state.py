@@ -1,0 +1,101 @@
+"""The dashboard's handles on the run layer and the per-session state of its pages.
+
+One :class:`~ppo_core.runs.RunManager` per server process (``st.cache_resource``): it owns the worker
+processes, so two browser tabs must share it rather than each start their own. The store is cheap but is
+cached the same way so every page reads the same database. Both are keyed by the lab home, which honours
+``$PPO_LAB_HOME`` (tests point it at a temporary folder).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import streamlit as st
+
+from dashboard.series import RunSeries
+from ppo_core.paths import lab_home
+
+if TYPE_CHECKING:
+    from ppo_core.runs import RunManager
+    from ppo_core.store import RunStore
+
+RUN_PARAM = "run"  # the UI contract: a page's run is chosen by ?run=<id>
+
+
+@st.cache_resource(show_spinner="Starting the run manager…")
+def _manager(home: str) -> RunManager:
+    from ppo_core.runs import get_manager  # late: only pages that control runs pay for the import
+
+    return get_manager(Path(home))
+
+
+def home() -> Path:
+    return lab_home()
+
+
+def store() -> RunStore:
+    """The run store of this server's lab home, through the manager.
+
+    Going through the manager (rather than opening the database alone) means the first page view of a
+    fresh server also runs its recovery: runs a dead server left "running" show as interrupted at once.
+    """
+    return manager().store
+
+
+def manager() -> RunManager:
+    """The process-wide run manager (created on first use, then shared by every session)."""
+    return _manager(str(home()))
+
+
+# ---------------------------------------------------------------------- the selected run
+def selected_run_id() -> int | None:
+    """The run named by ``?run=<id>``, or None when absent or not a number."""
+    raw = st.query_params.get(RUN_PARAM)
+    try:
+        return int(raw) if raw is not None else None
+    except (TypeError, ValueError):
+        return None
+
+
+def select_run(run_id: int | None) -> None:
+    """Put the run into the URL, so reloading or sharing the link shows the same run."""
+    if run_id is None:
+        st.query_params.pop(RUN_PARAM, None)
+    elif st.query_params.get(RUN_PARAM) != str(run_id):
+        st.query_params[RUN_PARAM] = str(run_id)
+
+
+def find_run(runs: list[dict[str, Any]], run_id: int | None) -> dict[str, Any] | None:
+    return next((r for r in runs if r["id"] == run_id), None)
+
+
+# ---------------------------------------------------------------------- live curves, fetched incrementally
+def run_series(run_id: int) -> RunSeries:
+    """This session's growing copy of a run's curves (survives the Live page's reruns)."""
+    cache: dict[int, RunSeries] = st.session_state.setdefault("_ppo_lab_series", {})
+    if run_id not in cache:
+        cache[run_id] = RunSeries(run_id)
+    return cache[run_id]
+
+
+def refresh_series(run_id: int, *, version: Any = None) -> RunSeries:
+    """Fetch the rows added since the last call and append them; cheap when nothing is new.
+
+    ``version`` identifies the run's history (e.g. its attempt counter): when it changes (a resume cut the
+    curves back to its checkpoint) the cached copy is dropped and refetched from scratch.
+    """
+    cache: dict[int, RunSeries] = st.session_state.setdefault("_ppo_lab_series", {})
+    versions: dict[int, Any] = st.session_state.setdefault("_ppo_lab_series_version", {})
+    if versions.get(run_id, version) != version:
+        cache.pop(run_id, None)
+    versions[run_id] = version
+    series = run_series(run_id)
+    db = store()
+    series.add_episodes(db.episodes(run_id, since_step=series.episode_cursor))
+    series.add_metrics(db.metrics(run_id, since_step=series.metric_cursor))
+    return series
+
+
+def forget_series(run_id: int) -> None:
+    st.session_state.setdefault("_ppo_lab_series", {}).pop(run_id, None)

@@ -1,0 +1,139 @@
+"""Streamlit building blocks shared by the pages: headers, badges, run pickers, empty states, the
+hyperparameter form. Pages stay short and read like a layout; the repeated details live here."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import streamlit as st
+
+from dashboard import theme
+from dashboard.forms import GROUP_BLURBS, GROUP_TITLES, WidgetPlan
+from ppo_core.config import PPOConfig
+
+PAGES = {
+    "home": "app.py",
+    "train": "pages/1_Train.py",
+    "live": "pages/2_Live.py",
+    "replay": "pages/3_Replay.py",
+    "checkpoints": "pages/4_Checkpoints.py",
+}
+# Groups open on arrival: what people tune first. The rest stay folded so the page is not a wall of inputs.
+OPEN_GROUPS = ("rollout", "optimisation", "loss")
+
+
+def page_header(title: str, caption: str) -> None:
+    st.title(title, anchor=False)
+    st.caption(caption)
+
+
+def status_badge(status: str) -> None:
+    label, colour, icon = theme.status_badge(status)
+    st.badge(label, color=colour, icon=icon)  # type: ignore[arg-type]
+
+
+def run_label(run: dict[str, Any]) -> str:
+    return f"#{run['id']} · {run['name']}"
+
+
+def run_picker(runs: Sequence[dict[str, Any]], selected: int | None, *, label: str = "run",
+               key: str = "run_picker", on_pick: Callable[[int], None] | None = None) -> dict[str, Any] | None:
+    """A selectbox of runs (newest first) defaulting to ``selected``; returns the chosen run's row."""
+    if not runs:
+        return None
+    ids = [r["id"] for r in runs]
+    by_id = {r["id"]: r for r in runs}
+    index = ids.index(selected) if selected in by_id else 0
+    # Keep the widget in step with the URL: a link to ?run=5 must win over a stale choice in session state.
+    if st.session_state.get(key) not in by_id or (selected in by_id and st.session_state.get(f"{key}.url") != selected):
+        st.session_state[key] = ids[index]
+    st.session_state[f"{key}.url"] = selected
+    chosen = st.selectbox(label, ids, key=key, format_func=lambda i: run_label(by_id[i]))
+    if on_pick is not None and chosen != selected:
+        on_pick(chosen)
+    return by_id[chosen]
+
+
+def empty_state(message: str, *, icon: str = ":material/info:", link_to: str | None = None,
+                link_label: str | None = None, link_icon: str | None = None) -> None:
+    """A friendly note with the next step, instead of a blank page."""
+    with st.container(border=True):
+        st.markdown(f"{icon} {message}")
+        if link_to:
+            st.page_link(PAGES.get(link_to, link_to), label=link_label, icon=link_icon)
+
+
+def show_failure(run: dict[str, Any]) -> None:
+    """Why a run failed or diverged: its message, and the traceback folded away."""
+    status = run.get("status")
+    if status not in ("failed", "diverged", "interrupted"):
+        return
+    headline = {"failed": "The run crashed", "diverged": "The run diverged",
+                "interrupted": "The run was interrupted"}[status]
+    message = run.get("message") or "no message was recorded"
+    if status == "interrupted":
+        st.warning(f"{headline}: {message}", icon=":material/pause_circle:")
+    else:
+        st.error(f"{headline}: {message}", icon=":material/error:")
+    if run.get("traceback"):
+        with st.expander("Traceback"):
+            st.code(run["traceback"], language="text")
+
+
+# ---------------------------------------------------------------------- the hyperparameter form
+def field_key(name: str) -> str:
+    return f"hp.{name}"
+
+
+def none_key(name: str) -> str:
+    return f"hp.{name}.none"
+
+
+def load_form(config: PPOConfig, plans: Sequence[WidgetPlan]) -> None:
+    """Put ``config``'s values into the form widgets (on first visit and when a preset is chosen)."""
+    for plan in plans:
+        value = getattr(config, plan.name)
+        st.session_state[field_key(plan.name)] = plan.widget_value(value)
+        if plan.optional:
+            st.session_state[none_key(plan.name)] = value is None
+
+
+def render_field(plan: WidgetPlan) -> tuple[Any, bool]:
+    """Draw one hyperparameter's widget with its allowed range under it; return (value, is_none)."""
+    key = field_key(plan.name)
+    is_none = False
+    if plan.optional:
+        left, right = st.columns([3, 1], vertical_alignment="bottom")
+        with right:
+            is_none = st.checkbox("none", key=none_key(plan.name), help=f"Leave {plan.name} unset (None).")
+        holder = left
+    else:
+        holder = st.container()
+    with holder:
+        if plan.kind == "checkbox":
+            value = st.checkbox(plan.label, key=key, help=plan.help)
+        elif plan.kind == "selectbox":
+            value = st.selectbox(plan.label, plan.options, key=key, help=plan.help)
+        elif plan.kind in ("int", "float"):
+            value = st.number_input(plan.label, min_value=plan.min_value, max_value=plan.max_value,
+                                    step=plan.step, format=plan.format, key=key, help=plan.help,
+                                    disabled=is_none)
+        else:
+            value = st.text_input(plan.label, key=key, help=plan.help)
+    st.caption(f"allowed: {plan.range_text}")
+    return value, is_none
+
+
+def render_form(groups: Sequence[tuple[str, Sequence[WidgetPlan]]], columns: int = 3
+                ) -> tuple[dict[str, Any], dict[str, bool]]:
+    """Every group in its own expander, fields in a grid; returns (values, none flags) by field name."""
+    values: dict[str, Any] = {}
+    nones: dict[str, bool] = {}
+    for group, plans in groups:
+        with st.expander(f"**{GROUP_TITLES[group]}** — {GROUP_BLURBS[group]}", expanded=group in OPEN_GROUPS):
+            grid = st.columns(columns, gap="medium")
+            for i, plan in enumerate(plans):
+                with grid[i % columns]:
+                    values[plan.name], nones[plan.name] = render_field(plan)
+    return values, nones

@@ -1,0 +1,131 @@
+"""Train: pick an environment and a preset, adjust any hyperparameter, launch, land on the live view.
+
+Everything is validated on every change, so an impossible combination is explained next to the Launch
+button (which is then disabled) instead of failing after launch.
+"""
+
+from __future__ import annotations
+
+import streamlit as st
+
+from dashboard import state
+from dashboard.forms import config_problem, derived_sizes, grouped_plans, seed_list
+from dashboard.theme import fmt_steps
+from dashboard.widgets import PAGES, field_key, load_form, page_header, render_form
+from ppo_core.config import ENV_ALIASES, ConfigError, PPOConfig
+from ppo_core.paths import check_run_name
+from ppo_core.presets import PRESETS, get_preset
+
+KNOWN_ENVS = ("LunarLanderContinuous-v3", "LunarLander-v3", "BipedalWalker-v3", "Pendulum-v1",
+              "MountainCarContinuous-v0", "CartPole-v1", "Acrobot-v1")
+OTHER_ENV = "other…"
+PRESET_HELP = {
+    "seed": "the notebook's settings, exactly",
+    "fast": "tuned for the least wall-clock to a solved lander",
+    "pendulum": "a quick continuous-control demo",
+    "cartpole": "a discrete-action demo",
+}
+
+PLANS = grouped_plans()
+ALL_PLANS = [plan for _, plans in PLANS for plan in plans]
+
+
+@st.cache_data(show_spinner=False, max_entries=64)
+def env_problem(env_id: str) -> str | None:
+    """Why ``env_id`` cannot be trained, or None. Cached: checking makes the env, too slow per keystroke."""
+    try:
+        from ppo_core.envs import check_env_supported
+    except ImportError:  # the envs module is not installed in this checkout; the launch itself will check
+        return None
+    try:
+        check_env_supported(env_id)
+    except (ConfigError, ValueError) as exc:
+        return str(exc)
+    return None
+
+
+def apply_preset() -> None:
+    """Preset changed: every field takes the preset's value, and the environment its env."""
+    preset = get_preset(st.session_state["preset"])
+    load_form(preset, ALL_PLANS)
+    env = ENV_ALIASES.get(preset.env_id, preset.env_id)
+    st.session_state["env_choice"] = env if env in KNOWN_ENVS else OTHER_ENV
+    st.session_state["env_other"] = env
+
+
+def ensure_form_loaded() -> None:
+    if "preset" not in st.session_state:
+        st.session_state["preset"] = "seed"
+    if field_key("num_envs") not in st.session_state:  # first visit (or widgets dropped while away)
+        apply_preset()
+
+
+page_header("Train a new run", "Start from a preset, change what you like: every field shows its allowed "
+            "range, and the launch button only lights up for a configuration that can run.")
+ensure_form_loaded()
+
+top = st.columns([3, 2, 2, 1], vertical_alignment="bottom")
+with top[0]:
+    st.selectbox("preset", list(PRESETS), key="preset", on_change=apply_preset,
+                 format_func=lambda n: f"{n} — {PRESET_HELP.get(n, '')}".rstrip(" —"),
+                 help="Loads every field below from the preset.")
+with top[1]:
+    env_choice = st.selectbox("environment", [*KNOWN_ENVS, OTHER_ENV], key="env_choice",
+                              help="Any Gymnasium id with a 1-D Box or a Discrete action space.")
+    if env_choice == OTHER_ENV:
+        env_id = st.text_input("environment id", key="env_other", placeholder="e.g. Hopper-v5").strip()
+    else:
+        env_id = env_choice
+with top[2]:
+    run_name = st.text_input("run name", key="run_name", placeholder="automatic",
+                             help="Letters, digits, '.', '_' or '-'; left empty, a name is made up.").strip()
+with top[3]:
+    seed_count = st.number_input("seeds", min_value=1, max_value=16, value=1, step=1, key="seed_count",
+                                 help="Several seeds launch a group (seed, seed+1, …) drawn as mean ± std.")
+
+values, nones = render_form(PLANS)
+
+problem: str | None = None
+config: PPOConfig | None = None
+seeds: list[int] = []
+try:
+    config = get_preset(st.session_state["preset"]).replace(env_id=env_id or "", **{
+        name: (None if nones.get(name) else value) for name, value in values.items()})
+    problem = config_problem(config, check_env=env_problem)
+    if problem is None and run_name:
+        check_run_name(run_name)
+    seeds = seed_list(config.seed, int(seed_count))
+except (ConfigError, ValueError) as exc:
+    problem = str(exc)
+
+st.divider()
+if config is not None:
+    sizes = derived_sizes(config)
+    cards = st.columns(5)
+    cards[0].metric("batch (envs × steps)", f"{sizes['batch']:,}", border=True)
+    cards[1].metric("minibatch", f"{sizes['minibatch']:,}", border=True)
+    cards[2].metric("updates", f"{sizes['updates']:,}", border=True)
+    cards[3].metric("gradient steps / update", f"{sizes['gradient steps / update']:,}", border=True)
+    cards[4].metric("total steps", fmt_steps(config.total_timesteps * len(seeds or [1])),
+                    help="Over every seed of the group.", border=True)
+
+launch_col, message_col = st.columns([1, 3], vertical_alignment="center")
+with message_col:
+    if problem:
+        st.error(problem, icon=":material/block:")
+    else:
+        group = f" as a group of {len(seeds)} seeds ({seeds[0]}–{seeds[-1]})" if len(seeds) > 1 else ""
+        st.success(f"Ready: {config.env_id}{group}, {fmt_steps(config.total_timesteps)} steps per run.",
+                   icon=":material/check_circle:")
+with launch_col:
+    launch = st.button("Launch training", type="primary", icon=":material/rocket_launch:",
+                       disabled=problem is not None, width="stretch")
+
+if launch and config is not None and problem is None:
+    try:
+        run_ids = state.manager().launch(config, name=run_name or None, seeds=seeds if len(seeds) > 1 else None)
+    except (ConfigError, ValueError) as exc:
+        with message_col:
+            st.error(f"Launch refused: {exc}", icon=":material/block:")
+    else:
+        st.switch_page(PAGES["live"], query_params={"run": str(run_ids[0])})

@@ -1,0 +1,159 @@
+"""Replay: watch a checkpoint fly, with its actions, value estimates and rewards in step with the video;
+compare two checkpoints on the same seeds; evaluate one on 100 fixed seeds."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import plotly.graph_objects as go
+import streamlit as st
+
+from dashboard import charts, replaying, state, theme
+from dashboard.catalog import CheckpointOption, all_checkpoints, run_checkpoints, uploaded_checkpoints
+from dashboard.widgets import empty_state, page_header, run_picker
+from ppo_core.config import ConfigError
+
+EVAL_EPISODES = 100
+MAX_REPLAY_EPISODES = 10
+
+page_header("Replay", "Render a checkpoint's episodes as video next to what the agent did and expected; "
+            "compare two checkpoints on the same seeds, or score one on 100 fixed seeds.")
+
+db = state.store()
+runs = db.list_runs()
+uploads = uploaded_checkpoints(state.home())
+
+# ---------------------------------------------------------------------- choosing what to replay
+pick = st.columns([2, 3, 1, 1, 2], vertical_alignment="bottom")
+with pick[0]:
+    run = run_picker(runs, state.selected_run_id(), key="replay_run", on_pick=state.select_run) if runs else None
+    if run is not None:
+        state.select_run(run["id"])
+options: list[CheckpointOption] = (run_checkpoints(db, run["id"], run["name"]) if run else []) + uploads
+if not options:
+    if run is None:
+        empty_state("No checkpoints yet: train a run (checkpoints are written as it trains) or upload a "
+                    "checkpoint on the Checkpoints page.", link_to="train", link_label="Train a run",
+                    link_icon=":material/model_training:")
+    else:
+        empty_state(f"Run #{run['id']} has no checkpoint yet: latest.pt is written every few updates and when "
+                    "the run stops.", link_to="live", link_label="Back to its live view",
+                    link_icon=":material/monitoring:")
+    st.stop()
+
+by_path = {o.path: o for o in options}
+with pick[1]:
+    chosen_path = st.selectbox("checkpoint", list(by_path), format_func=lambda p: by_path[p].label(),
+                               key=f"replay_ckpt_{run['id'] if run else 'uploads'}")
+with pick[2]:
+    env_seed = st.number_input("env seed", min_value=0, max_value=2**31 - 1, value=0, step=1, key="replay_seed",
+                               help="Episode i is played on env seed (env seed + i): the same start states for "
+                                    "every checkpoint.")
+with pick[3]:
+    n_episodes = st.number_input("episodes", min_value=1, max_value=MAX_REPLAY_EPISODES, value=3, step=1,
+                                 key="replay_episodes")
+with pick[4]:
+    deterministic = st.toggle("deterministic actions", value=True, key="replay_deterministic",
+                              help="The Gaussian mean (as evaluated) rather than sampled actions.")
+    compare = st.toggle("compare with a second checkpoint", value=False, key="replay_compare")
+
+second: CheckpointOption | None = None
+if compare:
+    everything = {o.path: o for o in all_checkpoints(db, runs, state.home())}
+    others = [p for p in everything if p != chosen_path] or list(everything)
+    second_path = st.selectbox("second checkpoint", others, format_func=lambda p: everything[p].label(with_run=True),
+                               key="replay_second")
+    second = everything[second_path]
+
+first = by_path[chosen_path]
+seeds = [int(env_seed) + i for i in range(int(n_episodes))]
+chosen = [first] + ([second] if second is not None else [])
+
+buttons = st.container(horizontal=True, gap="small")
+with buttons:
+    render_clicked = st.button("Render replay", type="primary", icon=":material/play_circle:")
+    eval_clicked = st.button(f"Evaluate on {EVAL_EPISODES} seeds", icon=":material/fact_check:",
+                             help=f"Deterministic returns on env seeds {int(env_seed)}–{int(env_seed) + 99}; "
+                                  "solved means a mean of at least 200.")
+
+
+def _progress_bar(label: str) -> Any:
+    bar = st.progress(0.0, text=label)
+    return bar, (lambda fraction, message: bar.progress(min(max(fraction, 0.0), 1.0), text=f"{label}: {message}"))
+
+
+def _render(option: CheckpointOption, slot: int) -> replaying.ReplayResult | None:
+    bar, report = _progress_bar(f"Rendering {option.label()}")
+    try:
+        return replaying.render_replay(option.path, seeds, deterministic, progress=report)
+    except (ConfigError, ValueError, OSError) as exc:
+        st.error(f"Could not replay {option.label()}: {exc}", icon=":material/error:")
+        return None
+    finally:
+        bar.empty()
+
+
+def _evaluate(option: CheckpointOption) -> Any:
+    bar = st.progress(0.0, text=f"Evaluating {option.label()} on {EVAL_EPISODES} seeds")
+
+    def report(done: int, total: int) -> None:
+        bar.progress(min(1.0, done / max(1, total)), text=f"Evaluating {option.label()}: {done}/{total} episodes")
+
+    try:
+        return replaying.evaluate_checkpoint(option.path, EVAL_EPISODES, int(env_seed), progress=report)
+    except (ConfigError, ValueError, OSError) as exc:
+        st.error(f"Could not evaluate {option.label()}: {exc}", icon=":material/error:")
+        return None
+    finally:
+        bar.empty()
+
+
+def _show_replay(result: replaying.ReplayResult, option: CheckpointOption, slot: int) -> None:
+    with st.container(key="replay_video" if slot == 0 else "replay_video_b"):
+        st.video(result.video, format="video/mp4")
+    cards = st.columns(min(len(result.returns), 5))
+    for i, (seed, ret, length, ended) in enumerate(zip(seeds, result.returns, result.lengths, result.ended,
+                                                         strict=False)):
+        cards[i % len(cards)].metric(f"seed {seed}", theme.fmt_return(ret), border=True,
+                                     delta=f"{length} steps, {ended}", delta_color="off")
+    st.download_button("Download MP4", result.video, file_name=f"replay_{option.kind}_seeds{seeds[0]}-{seeds[-1]}.mp4",
+                       mime="video/mp4", icon=":material/download:", key=f"replay_mp4_{slot}")
+    figure = charts.replay_figure(result.episodes, fps=result.fps, gap_frames=result.gap_frames,
+                                  action_labels=result.action_labels, colour=theme.run_colour(slot),
+                                  revision=f"replay-{slot}")
+    st.plotly_chart(figure, key=f"replay_plot_{slot}", config={"displaylogo": False})
+
+
+def _show_evaluation(result: Any) -> None:
+    cards = st.columns(3)
+    cards[0].metric("mean return", f"{result.mean:.1f} ± {result.std:.1f}", border=True,
+                    help=f"Over {result.episodes} deterministic episodes, seeds {result.seed}–"
+                         f"{result.seed + result.episodes - 1}")
+    cards[1].metric("solved (mean ≥ 200)", "yes" if result.solved else "no", border=True,
+                    delta=f"{result.mean - theme.SOLVED_RETURN:+.1f} vs 200",
+                    delta_color="normal")
+    cards[2].metric("worst / best episode", f"{min(result.returns):.0f} / {max(result.returns):.0f}", border=True)
+    fig = go.Figure(go.Histogram(x=np.asarray(result.returns), nbinsx=30, marker_color=theme.RUN_COLOURS[0]))
+    fig.add_vline(x=theme.SOLVED_RETURN, line={"color": theme.SOLVED_COLOUR, "dash": "dash"})
+    fig.update_layout(height=220, margin={"l": 10, "r": 10, "t": 10, "b": 10}, xaxis_title="episode return",
+                      yaxis_title="episodes", bargap=0.05)
+    st.plotly_chart(fig, config={"displaylogo": False})
+
+
+columns = st.columns(len(chosen), gap="large") if len(chosen) > 1 else [st.container()]
+for slot, (column, option) in enumerate(zip(columns, chosen, strict=True)):
+    with column:
+        if len(chosen) > 1:
+            st.subheader(option.label(with_run=option.kind != "uploaded"), anchor=False)
+        evaluation = _evaluate(option) if eval_clicked else replaying.cached_evaluation(option.path, EVAL_EPISODES,
+                                                                                      int(env_seed))
+        if evaluation is not None:
+            _show_evaluation(evaluation)
+        result = (_render(option, slot) if render_clicked
+                  else replaying.cached_replay(option.path, seeds, deterministic))
+        if result is not None:
+            _show_replay(result, option, slot)
+        elif not render_clicked and slot == 0:
+            st.info(f"Press **Render replay** to play {len(seeds)} episode{'s' if len(seeds) > 1 else ''} "
+                    f"(seeds {seeds[0]}–{seeds[-1]}) as one video at 50 fps.", icon=":material/movie:")

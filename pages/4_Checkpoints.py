@@ -1,0 +1,144 @@
+"""Checkpoints: every checkpoint of every run, to download or delete; upload one to replay it here."""
+
+from __future__ import annotations
+
+import datetime as dt
+from pathlib import Path
+from typing import Any
+
+import streamlit as st
+
+from dashboard import state, theme
+from dashboard.catalog import run_checkpoints
+from dashboard.uploads import MAX_UPLOAD_BYTES, UploadError, delete_upload, list_uploads, save_upload
+from dashboard.widgets import PAGES, empty_state, page_header, status_badge
+
+page_header("Checkpoints", "Self-contained .pt files (weights, normalisers, config): download them, "
+            "load them with `ppo_core.load_policy`, or upload one to replay it.")
+db = state.store()
+home = state.home()
+runs = db.list_runs()
+selected = state.find_run(runs, state.selected_run_id())
+
+
+def _modified(path: str) -> str:
+    try:
+        stamp = Path(path).stat().st_mtime
+    except OSError:
+        return "—"
+    return dt.datetime.fromtimestamp(stamp).strftime("%Y-%m-%d %H:%M")
+
+
+def _size(path: str) -> int | None:
+    try:
+        return Path(path).stat().st_size
+    except OSError:
+        return None
+
+
+def _read(path: str) -> bytes:
+    try:
+        return Path(path).read_bytes()
+    except OSError:
+        return b""
+
+
+def _delete_run(run: dict[str, Any]) -> None:
+    active = run["status"] in theme.ACTIVE_STATUSES
+    with st.popover("Delete run", icon=":material/delete:", disabled=active,
+                    help="Stop the run first." if active else "Removes its curves and its folder for good."):
+        st.markdown(f"Delete **{run['name']}**: its curves, events and every checkpoint in its folder.")
+        sure = st.checkbox("Yes, delete it permanently", key=f"delete_confirm_{run['id']}")
+        if st.button("Delete permanently", type="primary", disabled=not sure, key=f"delete_{run['id']}",
+                     icon=":material/delete_forever:"):
+            try:
+                state.manager().delete(run["id"])
+            except (ValueError, OSError) as exc:
+                st.error(f"Delete refused: {exc}", icon=":material/block:")
+            else:
+                state.forget_series(run["id"])
+                st.toast(f"Deleted {run['name']}", icon=":material/delete:")
+                state.select_run(None)
+                st.rerun()
+
+
+def _run_block(run: dict[str, Any]) -> None:
+    with st.container(border=True):
+        head = st.container(horizontal=True, vertical_alignment="center", gap="medium")
+        with head:
+            st.markdown(f"#### #{run['id']} · {run['name']}")
+            status_badge(run["status"])
+            st.caption(f"{run['env_id']} · {theme.fmt_steps(run['global_step'])} steps · best 100-ep mean "
+                       f"{theme.fmt_return(run['best_mean_return'])}")
+        checkpoints = run_checkpoints(db, run["id"], run["name"])
+        if not checkpoints:
+            st.caption("No checkpoint yet: latest.pt is written every few updates and when the run stops.")
+        for option in checkpoints:
+            cells = st.columns([1, 2, 2, 1, 2, 2], vertical_alignment="center")
+            cells[0].markdown(f"**{option.kind}**")
+            cells[1].markdown(f"step {option.global_step:,}")
+            cells[2].markdown(f"100-ep mean {theme.fmt_return(option.mean_return_100)}")
+            cells[3].caption(theme.fmt_bytes(_size(option.path)))
+            cells[4].caption(_modified(option.path))
+            with cells[5]:
+                st.download_button("Download checkpoint", _read(option.path),
+                                   file_name=f"{run['name']}_{option.kind}.pt", mime="application/octet-stream",
+                                   key=f"download_{run['id']}_{option.kind}", icon=":material/download:",
+                                   on_click="ignore")
+        actions = st.container(horizontal=True, gap="small", vertical_alignment="center")
+        with actions:
+            st.download_button("Download metrics CSV", lambda rid=run["id"]: db.metrics_csv(rid),
+                               file_name=f"{run['name']}_metrics.csv", mime="text/csv",
+                               key=f"csv_{run['id']}", icon=":material/table_view:", on_click="ignore")
+            params = {"run": str(run["id"])}
+            st.page_link(PAGES["replay"], label="Replay", icon=":material/movie:", query_params=params)
+            st.page_link(PAGES["live"], label="Live view", icon=":material/monitoring:", query_params=params)
+            _delete_run(run)
+
+
+def _uploads() -> None:
+    st.subheader("Uploaded checkpoints", anchor=False)
+    with st.container(border=True):
+        upload = st.file_uploader("Upload a checkpoint (.pt)", type=["pt"], key="checkpoint_upload",
+                                  max_upload_size=MAX_UPLOAD_BYTES // (1024 * 1024),
+                                  help="A PPO Lab checkpoint file. It is loaded safely (plain tensors only) "
+                                       "before it is kept.")
+        if upload is not None and st.session_state.get("_last_upload") != upload.file_id:
+            st.session_state["_last_upload"] = upload.file_id
+            try:
+                kept = save_upload(home, upload.name, upload.getvalue())
+            except (UploadError, ValueError, OSError) as exc:
+                st.error(f"Upload refused: {exc}", icon=":material/block:")
+            else:
+                st.success(f"Kept **{kept.name}** ({kept.env_id}, step {kept.global_step:,}); pick it on the "
+                           "Replay page as “uploaded”.", icon=":material/check_circle:")
+        kept_files = list_uploads(home)
+        if not kept_files:
+            st.caption("Nothing uploaded yet.")
+        for item in kept_files:
+            cells = st.columns([3, 2, 1, 2, 2], vertical_alignment="center")
+            cells[0].markdown(f"**{item.name}**")
+            cells[1].caption(f"{item.env_id} · step {item.global_step:,}")
+            cells[2].caption(theme.fmt_bytes(item.size))
+            with cells[3]:
+                st.download_button("Download checkpoint", _read(str(item.path)), file_name=item.name,
+                                   mime="application/octet-stream", key=f"download_upload_{item.name}",
+                                   icon=":material/download:", on_click="ignore")
+            with cells[4]:
+                if st.button("Remove", key=f"remove_upload_{item.name}", icon=":material/delete:"):
+                    delete_upload(home, item.name)
+                    st.rerun()
+
+
+if selected is not None:
+    with st.container(horizontal=True, gap="small"):
+        st.caption(f"Showing run #{selected['id']} only.")
+        st.page_link(PAGES["checkpoints"], label="Show every run", icon=":material/list:")
+    _run_block(selected)
+elif runs:
+    for run in runs:
+        _run_block(run)
+else:
+    empty_state("No runs yet, so no checkpoints. Train one, or upload a checkpoint below.", link_to="train",
+                link_label="Train a run", link_icon=":material/model_training:")
+_uploads()
