@@ -23,7 +23,9 @@ SOLVED_THRESHOLD = 200.0
 #: beyond ~8 the per-env Python stepping dominates, so more buys little.
 DEFAULT_EVAL_ENVS = 8
 
-#: Rows of every batch handed to the policy; episode ``i`` always sits in row ``i % POLICY_BATCH_ROWS``.
+#: Rows of every batch handed to the policy; the episode on env seed ``s`` always sits in row
+#: ``s % POLICY_BATCH_ROWS`` (replay.py acts through the same row, so a replay of seed ``s`` is bit-identical
+#: to evaluation's episode on seed ``s``).
 #: Why: a float32 matmul's rounding depends on the batch's shape and on the row's position in it (measured:
 #: the same observation gives actions differing in the 7th digit at M=1, 7 or 8), and LunarLander turns
 #: such differences into different episodes. With a fixed shape and a fixed row per episode, each
@@ -160,7 +162,7 @@ def _run_episodes(
             active = [k for k in range(width) if playing[k] is not None]
             if not active:
                 break
-            actions = _act_in_fixed_rows(policy, {k: (playing[k], obs[k]) for k in active}, deterministic)
+            actions = _act_in_fixed_rows(policy, {k: (seed + playing[k], obs[k]) for k in active}, deterministic)
             for k in active:
                 obs[k], reward, terminated, truncated, _ = envs[k].step(_one_action(actions[k]))
                 ret[k] += float(reward)
@@ -180,16 +182,16 @@ def _run_episodes(
 
 
 def _act_in_fixed_rows(
-    policy: EvaluablePolicy, playing: dict[int, tuple[int | None, Any]], deterministic: bool
+    policy: EvaluablePolicy, playing: dict[int, tuple[int, Any]], deterministic: bool
 ) -> dict[int, np.ndarray]:
-    """Actions for ``{env: (episode, obs)}``, each episode's obs in row ``episode % POLICY_BATCH_ROWS``.
+    """Actions for ``{env: (env_seed, obs)}``, each episode's obs in row ``env_seed % POLICY_BATCH_ROWS``.
 
     Two episodes wanting the same row (possible when episodes finish at very different speeds) go into
     separate batches; unused rows hold zeros, which cannot affect the other rows' results.
     """
     batches: list[dict[int, int]] = []  # per batch: row -> env
-    for k, (episode, _) in sorted(playing.items(), key=lambda item: item[1][0]):
-        row = int(episode) % POLICY_BATCH_ROWS
+    for k, (env_seed, _) in sorted(playing.items(), key=lambda item: item[1][0]):
+        row = int(env_seed) % POLICY_BATCH_ROWS
         target = next((b for b in batches if row not in b), None)
         if target is None:
             target = {}

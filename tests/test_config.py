@@ -134,7 +134,6 @@ def test_validation_agrees_with_each_declared_range(spec: Any) -> None:
 
 
 def test_unknown_env_id_is_a_config_error_naming_env_id() -> None:
-    pytest.importorskip("ppo_core.envs", reason="the engine's envs module has not landed")
     err = _error(PPOConfig(env_id="NoSuchEnvironment-v0"), check_env=True)
     assert err.field_name == "env_id"
     assert str(err).startswith("env_id='NoSuchEnvironment-v0' is not allowed: ")
@@ -160,7 +159,6 @@ if UNSUPPORTED_ENV_ID not in gym.registry:
 
 
 def test_env_with_unsupported_action_space_is_a_config_error_naming_env_id() -> None:
-    pytest.importorskip("ppo_core.envs", reason="the engine's envs module has not landed")
     err = _error(PPOConfig(env_id=UNSUPPORTED_ENV_ID), check_env=True)
     assert err.field_name == "env_id"
     assert UNSUPPORTED_ENV_ID in str(err)
@@ -169,7 +167,6 @@ def test_env_with_unsupported_action_space_is_a_config_error_naming_env_id() -> 
 
 @pytest.mark.parametrize("env_id", ["LunarLanderContinuous-v3", "Pendulum-v1", "CartPole-v1"])
 def test_supported_envs_validate_with_the_env_check(env_id: str) -> None:
-    pytest.importorskip("ppo_core.envs", reason="the engine's envs module has not landed")
     PPOConfig(env_id=env_id).validate(check_env=True)
 
 

@@ -77,6 +77,24 @@ def test_results_are_bit_identical_whatever_the_number_of_envs(env_id: str) -> N
     assert {shape[0] for shape in policy.batch_shapes} == {POLICY_BATCH_ROWS}
 
 
+def test_the_episode_on_seed_s_acts_through_batch_row_s_mod_rows() -> None:
+    """The contract replay.py relies on to reproduce evaluation's episodes exactly, for any start seed."""
+    policy = TorchMLPPolicy("LunarLanderContinuous-v3", 8, 2)
+    result = evaluate(policy, episodes=3, seed=21, num_envs=2)
+    env = gym.make("LunarLanderContinuous-v3")
+    for i, env_seed in enumerate((21, 22, 23)):
+        obs, _ = env.reset(seed=env_seed)
+        total, done = 0.0, False
+        while not done:
+            batch = np.zeros((POLICY_BATCH_ROWS, *obs.shape), dtype=obs.dtype)
+            batch[env_seed % POLICY_BATCH_ROWS] = obs
+            obs, reward, terminated, truncated, _ = env.step(policy(batch)[env_seed % POLICY_BATCH_ROWS])
+            total += float(reward)
+            done = terminated or truncated
+        assert result.returns[i] == total  # exact
+    env.close()
+
+
 def test_episode_i_runs_on_seed_plus_i() -> None:
     policy = CartPoleBalancer()
     later = evaluate(policy, episodes=3, seed=7, num_envs=2)
