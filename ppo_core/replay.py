@@ -17,6 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from ppo_core.config import ENV_ALIASES, ConfigError
+from ppo_core.evaluation import POLICY_BATCH_ROWS
 from ppo_core.video import DEFAULT_FPS, encode_mp4
 
 #: ``progress(fraction in [0, 1], message)``; the Replay page feeds it to st.progress.
@@ -152,7 +153,8 @@ def _play_one(
     while not (terminated or truncated):
         if render:
             frames.append(np.asarray(env.render(), dtype=np.uint8))
-        action = np.asarray(policy(obs, deterministic=deterministic))
+        batch = _in_evaluation_row(obs, seed)
+        action = np.asarray(policy(batch, deterministic=deterministic))[seed % POLICY_BATCH_ROWS]
         values.append(float(np.asarray(policy.value(obs), dtype=np.float64).reshape(-1)[0]))
         obs, reward, terminated, truncated, _ = env.step(_env_action(action, discrete))
         actions.append(action.reshape(()) if discrete else action.reshape(-1))
@@ -168,6 +170,20 @@ def _play_one(
         rewards=np.asarray(rewards, dtype=np.float64), action_labels=(), terminated=bool(terminated),
         truncated=bool(truncated) and not terminated, deterministic=deterministic,
     )
+
+
+def _in_evaluation_row(obs: np.ndarray, seed: int) -> np.ndarray:
+    """``obs`` in the batch shape and row that :func:`ppo_core.evaluation.evaluate` gives this seed.
+
+    A float32 matmul rounds differently for other batch shapes and rows, and LunarLander amplifies that
+    into a different episode; acting through the same row (``seed % POLICY_BATCH_ROWS``) makes a replay of
+    seed ``s`` bit-identical to evaluation's episode on seed ``s``, so the Replay page's video and its
+    "Evaluate on 100 seeds" table agree.
+    """
+    obs = np.asarray(obs)
+    batch = np.zeros((POLICY_BATCH_ROWS, *obs.shape), dtype=obs.dtype)
+    batch[seed % POLICY_BATCH_ROWS] = obs
+    return batch
 
 
 def _env_action(action: np.ndarray, discrete: bool) -> Any:
