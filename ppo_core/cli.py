@@ -268,9 +268,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         try:
             result = execute_cli_run(home, run_id, control, [progress])
         except KeyboardInterrupt:  # the second Ctrl-C; execute_run has recorded the run as interrupted
-            progress.close()
             print("aborted without a final checkpoint", file=sys.stderr)
             return EXIT_ABORTED
+        finally:
+            progress.close()  # a crash's traceback must not be interleaved with a half-drawn bar
     print(f"run {result.run_dir.name}: {result.status} at step {result.global_step}"
           + (f" ({result.message})" if result.message else ""))
     if result.final_checkpoint is None:
@@ -293,12 +294,12 @@ def resolve_checkpoint(arg: str) -> Path:
     if path.is_dir():
         for file_name in RUN_DIR_CHECKPOINTS:
             if (path / file_name).is_file():
-                return path / file_name
+                return (path / file_name).resolve()
         raise BadInput(f"checkpoint={arg!r} is not allowed: the folder holds none of {', '.join(RUN_DIR_CHECKPOINTS)}")
     if not path.is_file():
         raise BadInput(f"checkpoint={arg!r} is not allowed: no such file (give a .pt file, a run folder or a "
                        "run name)")
-    return path
+    return path.resolve()
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
