@@ -1,0 +1,222 @@
+"""The dashboard's pages driven by Streamlit's AppTest against a real store in a temporary lab home.
+
+Runs are written into the real SQLite store the way a worker would (create_run, write_update, set_status),
+so each page is tested on the rows it really reads. Only the Train test starts a real (tiny) training run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from streamlit.testing.v1 import AppTest
+
+from ppo_core.config import PPOConfig
+from ppo_core.records import CheckpointRecord, EpisodeRecord, UpdateRecord
+from ppo_core.store import RunStore
+
+APP = str(Path(__file__).resolve().parents[1] / "app.py")
+TIMEOUT = 60  # seconds per script run: the first import of torch/gymnasium on a busy 2-core box is slow
+
+
+@pytest.fixture()
+def home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    monkeypatch.setenv("PPO_LAB_HOME", str(tmp_path))
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    yield tmp_path
+    from ppo_core.runs.manager import _managers
+
+    manager = _managers.get(tmp_path.resolve())
+    if manager is not None:
+        manager.shutdown(timeout=20)
+
+
+def _update(update: int, step: int, lr: float = 1e-3) -> UpdateRecord:
+    return UpdateRecord(update=update, global_step=step, wall_time=update * 0.5, policy_loss=-0.01,
+                        value_loss=10.0 / update, entropy=2.8 - 0.01 * update, approx_kl=0.01, clip_fraction=0.1,
+                        explained_variance=0.5, learning_rate=lr, action_std=0.6, sps=2000.0,
+                        mean_return_100=-150.0 + update)
+
+
+def seed_run(home: Path, name: str, *, status: str = "completed", message: str | None = None,
+             traceback: str | None = None, updates: int = 12, checkpoint: bool = False) -> int:
+    """A run as a worker would have left it: episodes, metrics, an event, optionally a checkpoint file."""
+    store = RunStore(home)
+    config = PPOConfig(num_envs=4, num_steps=64, num_minibatches=4, total_timesteps=updates * 256)
+    run_id = store.create_run(config, name, status="running")
+    episode = 0
+    for u in range(1, updates + 1):
+        step = u * 256
+        episodes = [EpisodeRecord(episode + k, step - 10 * (2 - k), u * 0.5, -200.0 + 5 * (episode + k), 80)
+                    for k in range(3)]
+        episode += 3
+        store.write_update(run_id, episodes, _update(u, step))
+        if u == updates // 2:
+            store.record_event(run_id, "hparam_change", "learning_rate=0.0003", step,
+                               {"changes": {"learning_rate": 3e-4}})
+    if checkpoint:
+        path = home / name / "latest.pt"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"not really a checkpoint, but the page only lists and serves it")
+        store.record_checkpoint(run_id, CheckpointRecord("latest", path, updates * 256, -140.0))
+    store.set_status(run_id, status, message, traceback=traceback)
+    return run_id
+
+
+def open_app(page: str | None = None, run: int | None = None) -> AppTest:
+    at = AppTest.from_file(APP, default_timeout=TIMEOUT).run()
+    if page is not None:
+        if run is not None:
+            at.query_params["run"] = str(run)
+        at.switch_page(page).run()
+    assert not at.exception, [e.value for e in at.exception]
+    return at
+
+
+def texts(at: AppTest) -> str:
+    parts = [m.value for m in at.markdown] + [c.value for c in at.caption] + [e.value for e in at.error]
+    parts += [i.value for i in at.info] + [s.value for s in at.success] + [w.value for w in at.warning]
+    return "\n".join(str(p) for p in parts)
+
+
+# ---------------------------------------------------------------------- Home
+def test_home_empty_state_offers_the_one_click_start(home: Path) -> None:
+    at = open_app()
+    labels = [b.label for b in at.button]
+    assert "Train LunarLanderContinuous with the seed preset" in labels
+    assert "No runs yet" in texts(at)
+    assert at.get_by_key("runs_table") is not None
+    assert not at.dataframe
+
+
+def test_home_lists_runs_with_status(home: Path) -> None:
+    seed_run(home, "lander-a", status="completed")
+    seed_run(home, "lander-b", status="failed", message="boom")
+    at = open_app()
+    frame = at.dataframe[0].value
+    assert list(frame["name"]) == ["lander-b", "lander-a"]  # newest first
+    assert [s[0] for s in frame["status"]] == ["failed", "completed"]
+    assert list(frame["steps"]) == [12 * 256, 12 * 256]
+    assert frame["live view"].iloc[0].startswith("/Live?run=")
+    assert "No runs yet" not in texts(at)
+
+
+# ---------------------------------------------------------------------- Train
+def _field(at: AppTest, label: str):
+    matches = [w for w in at.number_input if w.label == label]
+    assert len(matches) == 1, f"expected one field labelled {label!r}"
+    return matches[0]
+
+
+def _launch_button(at: AppTest):
+    return next(b for b in at.button if b.label == "Launch training")
+
+
+def test_train_explains_invalid_combination_and_disables_launch(home: Path) -> None:
+    at = open_app("pages/1_Train.py")
+    assert not _launch_button(at).disabled
+    _field(at, "num_minibatches").set_value(7).run()
+    errors = [e.value for e in at.error]
+    assert any(e.startswith("num_minibatches=7 is not allowed") for e in errors), errors
+    assert _launch_button(at).disabled
+    # derived sizes follow the form
+    assert any(m.label == "batch (envs × steps)" and m.value == "4,096" for m in at.metric)
+    _field(at, "num_minibatches").set_value(8).run()
+    assert not at.error and not _launch_button(at).disabled
+
+
+def test_train_fields_are_grouped_with_ranges(home: Path) -> None:
+    at = open_app("pages/1_Train.py")
+    expanders = [e.label for e in at.expander]
+    for group in ("Rollout", "Optimisation", "Loss", "Network", "Normalisation", "Environment", "Run"):
+        assert any(group in label for label in expanders), (group, expanders)
+    assert any("allowed: an integer in [1, 256]" in c.value for c in at.caption)
+    assert {"norm_obs", "anneal_lr"} <= {c.label for c in at.checkbox}
+    assert {"activation", "reward_mode"} <= {s.label for s in at.selectbox}
+    # a preset change reloads every field
+    at.selectbox(key="preset").set_value("fast").run()
+    assert _field(at, "learning_rate").value == pytest.approx(1e-3)
+
+
+def test_train_launches_a_tiny_run_into_the_store(home: Path) -> None:
+    at = open_app("pages/1_Train.py")
+    at.selectbox(key="env_choice").set_value("CartPole-v1").run()
+    for label, value in {"total_timesteps": 256, "num_envs": 2, "num_steps": 32, "num_minibatches": 2,
+                         "update_epochs": 1, "hidden_size": 8}.items():
+        _field(at, label).set_value(value)
+    at.text_input(key="run_name").set_value("tiny-cartpole")
+    at.run()
+    assert not at.error, [e.value for e in at.error]
+    _launch_button(at).click().run()
+    runs = RunStore(home).list_runs()
+    assert [r["name"] for r in runs] == ["tiny-cartpole"]
+    assert runs[0]["env_id"] == "CartPole-v1" and runs[0]["total_timesteps"] == 256
+    assert at.query_params.get("run") == str(runs[0]["id"])  # switched to /Live?run=<id>
+    assert at.get_by_key("reward_plot") is not None
+    assert not at.exception
+
+
+# ---------------------------------------------------------------------- Live
+def test_live_draws_reward_and_diagnostics_of_a_stored_run(home: Path) -> None:
+    run_id = seed_run(home, "lander-live")
+    at = open_app("pages/2_Live.py", run=run_id)
+    reward = at.get_by_key("reward_plot")
+    assert reward is not None
+    assert at.get_by_key("diagnostics_plot") is not None
+    assert any(m.label == "episodes" and m.value == "36" for m in at.metric)
+    assert "Resume" not in [b.label for b in at.button]  # completed: nothing to resume
+    assert "Stop" not in [b.label for b in at.button]
+
+
+def test_live_shows_why_a_run_failed(home: Path) -> None:
+    run_id = seed_run(home, "lander-crash", status="failed", message="RuntimeError: mat1 and mat2 shapes",
+                      traceback="Traceback (most recent call last):\n  File 'trainer.py'\nRuntimeError: boom")
+    at = open_app("pages/2_Live.py", run=run_id)
+    assert any("The run crashed: RuntimeError: mat1 and mat2 shapes" in e.value for e in at.error)
+    assert any(e.label == "Traceback" for e in at.expander)
+    assert any("RuntimeError: boom" in c.value for c in at.code)
+
+
+def test_live_without_runs_points_to_train(home: Path) -> None:
+    at = open_app("pages/2_Live.py")
+    assert "No runs yet" in texts(at)
+
+
+def test_live_offers_resume_for_a_stopped_run(home: Path) -> None:
+    run_id = seed_run(home, "lander-stopped", status="stopped")
+    at = open_app("pages/2_Live.py", run=run_id)
+    assert "Resume" in [b.label for b in at.button]
+
+
+# ---------------------------------------------------------------------- Checkpoints
+def test_checkpoints_lists_each_file_with_a_download(home: Path) -> None:
+    run_id = seed_run(home, "lander-ckpt", checkpoint=True)
+    seed_run(home, "lander-none")
+    at = open_app("pages/4_Checkpoints.py")
+    downloads = [b for b in at.get("download_button") if b.proto.label == "Download checkpoint"]
+    assert len(downloads) == 1
+    shown = texts(at)
+    assert "#1 · lander-ckpt" in shown and "step 3,072" in shown
+    assert "No checkpoint yet" in shown  # the second run has none
+    at_one = open_app("pages/4_Checkpoints.py", run=run_id)
+    assert "lander-none" not in texts(at_one)
+
+
+def test_checkpoint_upload_refuses_a_bad_file_clearly(home: Path) -> None:
+    from dashboard.uploads import UploadError, list_uploads, save_upload
+
+    with pytest.raises(UploadError, match="not-a-checkpoint.pt"):
+        save_upload(home, "not-a-checkpoint.pt", b"hello, I am text")
+    with pytest.raises(UploadError, match="empty"):
+        save_upload(home, "empty.pt", b"")
+    with pytest.raises(UploadError, match="limited to"):
+        save_upload(home, "big.pt", b"x" * 2000, max_bytes=1000)
+    assert list_uploads(home) == []
+    assert not any(p.name.startswith(".upload-") for p in (home / "_uploads").iterdir())
+
+
+def test_replay_without_checkpoints_explains_what_to_do(home: Path) -> None:
+    run_id = seed_run(home, "lander-new")
+    at = open_app("pages/3_Replay.py", run=run_id)
+    assert "has no checkpoint yet" in texts(at)
