@@ -231,10 +231,8 @@ def create_cli_run(cfg: PPOConfig, name: str | None) -> tuple[Path, int]:
 
 def execute_cli_run(home: Path, run_id: int, control: SignalStopControl, sinks: Sequence[BaseSink]) -> TrainResult:
     """Train the stored run in this process, exactly as a dashboard worker would (same bookkeeping)."""
-    try:
-        from ppo_core.runs import execute_run
-    except ImportError:  # the package's re-export is missing; the worker module is the real home
-        from ppo_core.runs.worker import execute_run
+    from ppo_core.runs import execute_run
+
     return execute_run(home, run_id, control=control, extra_sinks=tuple(sinks))
 
 
@@ -377,3 +375,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         message = " ".join(str(exc).split())  # one line, whatever the message held
         print(f"error: {message}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except KeyboardInterrupt:  # Ctrl-C before training started (imports, setup) or during eval: nothing to save
+        print("\naborted", file=sys.stderr)
+        return EXIT_ABORTED
