@@ -56,7 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
         "train", help="train a PPO agent headless; prints the final checkpoint's path as its last line",
         description="Train headless. Values are layered: --preset (or the defaults), then --config, then "
                     "the hyperparameter flags, then --set. Ctrl-C stops cleanly (checkpoint saved).")
-    train.add_argument("--preset", help="start from a named preset (e.g. seed, fast)")
+    from ppo_core.presets import preset_names
+
+    train.add_argument("--preset", metavar="NAME", help=f"start from a named preset: {', '.join(preset_names())}")
     train.add_argument("--config", metavar="FILE", help="JSON or YAML file of hyperparameters")
     train.add_argument("--set", dest="sets", metavar="KEY=VALUE", action="append", default=[],
                        help="set any hyperparameter, e.g. --set learning_rate=3e-4 (repeatable)")
