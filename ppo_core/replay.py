@@ -8,8 +8,9 @@ chosen and ``values[t]`` estimated, and ``rewards[t]`` is what that action earne
 
 from __future__ import annotations
 
+import itertools
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -105,8 +106,74 @@ def play_episodes(
     ``standardize_rollout``) they are not comparable with the env's returns, only with each other.
     """
     seeds = _check_seeds(seeds)
-    if max_steps is not None:
-        _check_int("max_steps", max_steps, 1, 1_000_000)
+    _check_max_steps(max_steps)
+    traces: list[EpisodeTrace] = []
+    frames: list[list[np.ndarray]] = [[] for _ in seeds]
+    for index, frame in _play_stream(policy, seeds, deterministic, render, max_steps, progress, traces):
+        if frame is not None:
+            frames[index].append(frame)
+    for trace, episode_frames in zip(traces, frames, strict=True):
+        trace.frames = episode_frames
+    return traces
+
+
+def play_and_encode(
+    policy: ReplayPolicy,
+    seeds: Sequence[int],
+    path: str | Path | None = None,
+    *,
+    deterministic: bool = True,
+    max_steps: int | None = None,
+    gap_seconds: float = DEFAULT_GAP_SECONDS,
+    progress: ProgressFn | None = None,
+) -> tuple[list[EpisodeTrace], EncodedVideo]:
+    """Play the episodes and encode them into one MP4 at the same time, keeping no frames.
+
+    The same episodes and video as ``encode_episodes(play_episodes(...))``, but each frame goes to ffmpeg
+    as soon as it is rendered: memory stays at a few frames instead of 720 kB per step (a 1000-step
+    LunarLander episode is 720 MB of frames), and ffmpeg encodes on the other core while Python renders.
+    The traces come back with ``frames == []`` and everything else filled in.
+    """
+    seeds = _check_seeds(seeds)
+    _check_max_steps(max_steps)
+    _check_gap(gap_seconds)
+    traces: list[EpisodeTrace] = []
+    fps_box: list[int] = []
+
+    def frames() -> Iterator[np.ndarray]:
+        current, last = -1, None
+        # The bar stops short of 1 until ffmpeg has written the last frames too.
+        playing = _sub_progress(progress, 0.0, 0.97)
+        for index, frame in _play_stream(policy, seeds, deterministic, True, max_steps, playing, traces, fps_box):
+            if index != current and last is not None:
+                yield from _pause(last, round(gap_seconds * fps_box[0]))
+            current, last = index, frame
+            yield frame
+
+    stream = frames()
+    first = next(stream)  # opens the env, which tells the fps the video must have
+    data = encode_mp4(itertools.chain([first], stream), path, fps_box[0])
+    if progress is not None:
+        progress(1.0, f"Played and encoded {len(seeds)} episode{'s' if len(seeds) != 1 else ''}")
+    gap_frames = round(gap_seconds * fps_box[0])
+    total = sum(t.length for t in traces) + gap_frames * (len(traces) - 1)
+    video = EncodedVideo(data, Path(path) if path is not None else None, tuple(seeds), total, fps_box[0])
+    return traces, video
+
+
+def _play_stream(
+    policy: ReplayPolicy,
+    seeds: list[int],
+    deterministic: bool,
+    render: bool,
+    max_steps: int | None,
+    progress: ProgressFn | None,
+    traces: list[EpisodeTrace],
+    fps_out: list[int] | None = None,
+) -> Iterator[tuple[int, np.ndarray | None]]:
+    """Play every episode, yielding ``(episode index, frame or None)`` per step and appending each finished
+    episode's trace (without frames) to ``traces``: one generator serves both keeping frames and streaming
+    them to the encoder."""
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame must not look for a display
 
     import torch  # late: keeps importing this module cheap
@@ -118,18 +185,18 @@ def play_episodes(
         time_limit = getattr(env.spec, "max_episode_steps", None) or ASSUMED_EPISODE_STEPS
         cap = min(max_steps, time_limit) if max_steps is not None else time_limit
         fps = int(env.metadata.get("render_fps") or DEFAULT_FPS)
+        if fps_out is not None:
+            fps_out.append(fps)
         labels = action_labels(policy.env_id, env.action_space)
-        traces = []
         for index, seed in enumerate(seeds):
             report = _episode_progress(progress, index, len(seeds), seed, cap)
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed)
-                trace = _play_one(policy, env, seed, deterministic, render, max_steps, report)
+                trace = yield from _play_one(policy, env, index, seed, deterministic, render, max_steps, report)
             trace.action_labels, trace.fps = labels, fps
             traces.append(trace)
         if progress is not None:
             progress(1.0, f"Played {len(seeds)} episode{'s' if len(seeds) != 1 else ''}")
-        return traces
     finally:
         env.close()
 
@@ -137,22 +204,22 @@ def play_episodes(
 def _play_one(
     policy: ReplayPolicy,
     env: Any,
+    index: int,
     seed: int,
     deterministic: bool,
     render: bool,
     max_steps: int | None,
     report: Callable[[int], None],
-) -> EpisodeTrace:
+) -> Generator[tuple[int, np.ndarray | None], None, EpisodeTrace]:
+    """One episode; yields each step's frame (before the action), returns the trace without frames."""
     discrete = not hasattr(env.action_space, "low")
-    frames: list[np.ndarray] = []
     actions: list[np.ndarray] = []
     values: list[float] = []
     rewards: list[float] = []
     obs, _ = env.reset(seed=seed)
     terminated = truncated = False
     while not (terminated or truncated):
-        if render:
-            frames.append(np.asarray(env.render(), dtype=np.uint8))
+        yield index, (np.asarray(env.render(), dtype=np.uint8) if render else None)
         batch = _in_evaluation_row(obs, seed)
         action = np.asarray(policy(batch, deterministic=deterministic))[seed % POLICY_BATCH_ROWS]
         values.append(float(np.asarray(policy.value(obs), dtype=np.float64).reshape(-1)[0]))
@@ -165,7 +232,7 @@ def _play_one(
             report(len(rewards))
     action_dtype = np.int64 if discrete else np.float32
     return EpisodeTrace(
-        seed=seed, env_id=policy.env_id, frames=frames,
+        seed=seed, env_id=policy.env_id, frames=[],
         actions=np.asarray(actions, dtype=action_dtype), values=np.asarray(values, dtype=np.float64),
         rewards=np.asarray(rewards, dtype=np.float64), action_labels=(), terminated=bool(terminated),
         truncated=bool(truncated) and not terminated, deterministic=deterministic,
@@ -245,8 +312,7 @@ def encode_episodes(
     for trace in traces:
         if not trace.frames:
             raise ValueError(f"trace of seed {trace.seed} has no frames: play it with render=True to encode it")
-    if isinstance(gap_seconds, bool) or not isinstance(gap_seconds, (int, float)) or not 0 <= gap_seconds <= 10:
-        raise ConfigError("gap_seconds", gap_seconds, "a number of seconds in [0, 10]")
+    _check_gap(gap_seconds)
     fps = fps if fps is not None else traces[0].fps
     folder = Path(out_dir) if out_dir is not None else None
     if concatenate:
@@ -267,15 +333,20 @@ def encode_episodes(
     return videos
 
 
-def _concatenated(traces: Sequence[EpisodeTrace], gap_frames: int):
-    """Yield every episode's frames in order with a dimmed hold of each ending in between (lazily: the
-    frames are never copied into one big list)."""
+def _concatenated(traces: Sequence[EpisodeTrace], gap_frames: int) -> Iterator[np.ndarray]:
+    """Yield every episode's frames in order with a pause between them (lazily: the frames are never
+    copied into one big list)."""
     for index, trace in enumerate(traces):
+        if index:
+            yield from _pause(traces[index - 1].frames[-1], gap_frames)
         yield from trace.frames
-        if index < len(traces) - 1 and gap_frames:
-            dimmed = (trace.frames[-1] // 3).astype(np.uint8)  # dim, so the cut reads as a pause
-            for _ in range(gap_frames):
-                yield dimmed
+
+
+def _pause(last_frame: np.ndarray, count: int) -> Iterator[np.ndarray]:
+    """``count`` copies of an episode's last frame, dimmed so the cut to the next episode reads as a pause."""
+    dimmed = last_frame // 3
+    for _ in range(count):
+        yield dimmed
 
 
 def _sub_progress(progress: ProgressFn | None, start: float, end: float) -> ProgressFn | None:
@@ -296,10 +367,20 @@ def _check_seeds(seeds: Sequence[int]) -> list[int]:
     return [int(seed) for seed in seeds]
 
 
+def _check_max_steps(max_steps: int | None) -> None:
+    if max_steps is not None:
+        _check_int("max_steps", max_steps, 1, 1_000_000)
+
+
+def _check_gap(gap_seconds: float) -> None:
+    if isinstance(gap_seconds, bool) or not isinstance(gap_seconds, (int, float)) or not 0 <= gap_seconds <= 10:
+        raise ConfigError("gap_seconds", gap_seconds, "a number of seconds in [0, 10]")
+
+
 def _check_int(name: str, value: Any, low: int, high: int) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
         raise ConfigError(name, value, f"an integer in [{low}, {high}]")
 
 
 __all__ = ["EncodedVideo", "EpisodeTrace", "ReplayPolicy", "action_labels", "encode_episodes", "encode_mp4",
-           "play_episodes"]
+           "play_and_encode", "play_episodes"]

@@ -20,7 +20,7 @@ import torch
 from ppo_core.config import ConfigError, PPOConfig
 from ppo_core.evaluation import evaluate
 from ppo_core.policy import load_policy
-from ppo_core.replay import EpisodeTrace, action_labels, encode_episodes, play_episodes
+from ppo_core.replay import EpisodeTrace, action_labels, encode_episodes, play_and_encode, play_episodes
 from ppo_core.trainer import train
 from ppo_core.video import encode_mp4, macro_block_size, side_by_side_frames
 
@@ -150,6 +150,21 @@ def test_bad_replay_input_names_the_field(policy, kwargs, field) -> None:
     assert info.value.field_name == field and "[" in str(info.value)
 
 
+@pytest.mark.parametrize(("env_id", "labels", "size"), [("CartPole-v1", ("action",), (600, 400)),
+                                                      ("Pendulum-v1", ("torque",), (500, 500))])
+def test_other_action_spaces_replay_and_encode(env_id, labels, size, tmp_path: Path) -> None:
+    """A Discrete env (int actions) and a Box env with bounds other than [-1, 1] and a 500x500 picture."""
+    config = PPOConfig(**{**TINY, "env_id": env_id, "reward_mode": "none"})
+    policy = load_policy(train(config, tmp_path / "run").final_checkpoint)
+    (trace,) = play_episodes(policy, [3], max_steps=30)
+    space = gym.make(env_id).action_space
+    assert trace.action_labels == labels and trace.frame_size == size
+    assert all(space.contains(int(a) if trace.actions.ndim == 1 else a) for a in trace.actions)
+    assert trace.actions.dtype == (np.int64 if labels == ("action",) else np.float32)
+    meta, frames = read_mp4(encode_mp4(trace.frames, None, fps=trace.fps))
+    assert meta["size"] == size and len(frames) == trace.length
+
+
 def test_action_labels_known_generic_and_discrete() -> None:
     box3 = gym.spaces.Box(-1, 1, (3,))
     assert action_labels("LunarLanderContinuous-v2", gym.spaces.Box(-1, 1, (2,))) == ("main engine",
@@ -188,6 +203,19 @@ def test_encode_episodes_concatenated_with_gap_and_one_per_episode(traces, tmp_p
     for video, trace in zip(separate, traces, strict=True):
         meta, frames = read_mp4(video.data)
         assert len(frames) == trace.length and meta["size"] == (600, 400)
+
+
+def test_play_and_encode_streams_the_same_episodes_and_video(policy, traces) -> None:
+    reports: list[float] = []
+    streamed, video = play_and_encode(policy, [0, 1], gap_seconds=0.2, progress=lambda f, m: reports.append(f))
+    for kept, lean in zip(traces, streamed, strict=True):
+        assert lean.frames == [] and lean.seed == kept.seed
+        np.testing.assert_array_equal(lean.actions, kept.actions)
+        assert lean.total_return == kept.total_return and lean.action_labels == kept.action_labels
+    assert video.num_frames == traces[0].length + 10 + traces[1].length
+    # Same frames, same encoder settings: byte for byte the video encode_episodes makes from kept frames.
+    assert video.data == encode_episodes(traces, gap_seconds=0.2)[0].data
+    assert reports == sorted(reports) and reports[-1] == 1.0
 
 
 def test_side_by_side_keeps_both_frames_at_full_size(traces) -> None:
