@@ -59,7 +59,7 @@ class EpisodeTrace:
     env_id: str
     frames: list[np.ndarray]  # uint8 HxWx3, frames[t] = the state actions[t] was chosen in ([] if not rendered)
     actions: np.ndarray  # (length, action_dims) float32 for Box envs, (length,) int64 for Discrete
-    values: np.ndarray  # (length,) critic estimates, in the units the critic was trained on (see below)
+    values: np.ndarray  # (length,) critic estimates, in the critic's training units (see play_episodes)
     rewards: np.ndarray  # (length,) env rewards, in the env's own units
     action_labels: tuple[str, ...]  # one name per action column ("main engine", ... or "a0", "a1", ...)
     terminated: bool  # the episode really ended (landed / crashed), rather than hitting a cap

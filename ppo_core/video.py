@@ -53,17 +53,18 @@ def encode_mp4(
     fps = _check_fps(fps)
     if total_frames is None and hasattr(frames, "__len__"):
         total_frames = len(frames)  # type: ignore[arg-type]
-    if path is None:
-        handle, temp_name = tempfile.mkstemp(prefix="ppo-lab-", suffix=".mp4")
-        os.close(handle)
-        temp_path, final_path = Path(temp_name), None
-    else:
-        final_path = Path(path)
+    final_path = Path(path) if path is not None else None
+    if final_path is not None:
         if final_path.suffix.lower() != ".mp4":
             raise ValueError(f"path={str(final_path)!r} is not allowed: a file name ending in .mp4")
         final_path.parent.mkdir(parents=True, exist_ok=True)
-        # ffmpeg chooses the container from the extension, so the temporary name must end in .mp4 too.
-        temp_path = final_path.with_name(f".{final_path.stem}.{os.getpid()}.tmp.mp4")
+    # A unique temporary name (two page sessions may encode at once); it must end in .mp4 because ffmpeg
+    # picks the container from the extension. Beside the target, so the final rename stays atomic.
+    handle, temp_name = tempfile.mkstemp(
+        prefix=f".{final_path.stem}." if final_path else "ppo-lab-", suffix=".tmp.mp4",
+        dir=final_path.parent if final_path else None)
+    os.close(handle)
+    temp_path = Path(temp_name)
     try:
         count = _write_stream(iter(frames), temp_path, fps, total_frames, progress)
         data = temp_path.read_bytes() if temp_path.exists() else b""
