@@ -15,6 +15,7 @@ import multiprocessing
 import os
 import signal
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol
 
@@ -81,11 +82,14 @@ class ProcessExecutor:
 
     name = "process"
 
-    def __init__(self) -> None:
+    def __init__(self, target: Callable[[str, int, int], None] = process_main) -> None:
+        # ``target`` (a picklable module-level function calling process_main) lets a caller prepare the
+        # worker first, e.g. import a module that registers custom Gymnasium environments.
+        self.target = target
         self._context = multiprocessing.get_context("spawn")
 
     def start(self, home: Path, run_id: int) -> RunHandle:
-        process = self._context.Process(target=process_main, args=(str(home), run_id, os.getpid()),
+        process = self._context.Process(target=self.target, args=(str(home), run_id, os.getpid()),
                                         name=f"ppo-lab-run-{run_id}", daemon=True)
         process.start()
         return ProcessHandle(process)

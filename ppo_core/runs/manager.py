@@ -29,7 +29,7 @@ STALE_AFTER_S = 120.0
 JANITOR_EVERY_S = 5.0
 RESUMABLE_STATUSES = ("stopped", "interrupted")
 #: A fork starts from a checkpoint's weights and normalisers, so whatever shapes them must stay as it was.
-FORK_FIXED_FIELDS = ("env_id", "hidden_size", "num_layers", "activation", "norm_obs", "reward_mode")
+FORK_FIXED_FIELDS = ("env_id", "hidden_size", "num_layers", "activation", "norm_obs")
 FORKED_CHECKPOINT_NAME = "forked_from.pt"
 
 
@@ -96,7 +96,7 @@ class RunManager:
     def resume(self, run_id: int) -> None:
         """Queue a stopped or interrupted run again; it continues from its latest.pt (same id, same curve)."""
         run = self.store.get_run(run_id)
-        if run["status"] not in RESUMABLE_STATUSES or run_id in self._owners:
+        if run["status"] not in RESUMABLE_STATUSES:
             raise RunError(f"run {run['name']!r} is {run['status']}; only "
                            f"{' or '.join(RESUMABLE_STATUSES)} runs can be resumed (fork it to train further)")
         latest = run_dir(self.home, run["name"]) / "latest.pt"
@@ -271,6 +271,8 @@ class RunManager:
                     break
                 if run["status"] != "queued" or run["owner_pid"] != self._pid or run["host"] != self._host:
                     continue
+                if run["id"] in self._owners:
+                    continue  # resumed while its last worker is still exiting; its owner reschedules when done
                 claimed = self.store.set_status(run["id"], "running", f"starting ({self.executor.name} executor)",
                                                 expect=("queued",), pid=self._pid, pid_start=self._identity,
                                                 heartbeat=time.time(), executor=self.executor.name)
