@@ -71,6 +71,11 @@ def top_level_boxes(data: bytes) -> list[str]:
     return types
 
 
+def count_frames(path: Path) -> int:
+    """Frames in the file, counted by ffmpeg itself (decodes without piping rgb frames into Python)."""
+    return imageio_ffmpeg.count_frames_and_secs(str(path))[0]
+
+
 # ---------------------------------------------------------------------------------------------- play_episodes
 def test_trace_holds_frames_actions_values_rewards_for_each_seed(traces: list[EpisodeTrace]) -> None:
     space = gym.make(ENV_ID).action_space
@@ -196,13 +201,13 @@ def test_encode_episodes_concatenated_with_gap_and_one_per_episode(traces, tmp_p
     gap = 10  # 0.2 s at 50 fps
     assert joined.path == tmp_path / "replay.mp4" and joined.seeds == (0, 1)
     assert joined.num_frames == traces[0].length + gap + traces[1].length
-    assert len(read_mp4(joined.path)[1]) == joined.num_frames
+    assert count_frames(joined.path) == joined.num_frames
 
     separate = encode_episodes(traces, tmp_path, concatenate=False, stem="ep")
     assert [v.path.name for v in separate] == ["ep_seed0.mp4", "ep_seed1.mp4"]
     for video, trace in zip(separate, traces, strict=True):
-        meta, frames = read_mp4(video.data)
-        assert len(frames) == trace.length and meta["size"] == (600, 400)
+        assert iio.immeta(video.path, plugin="FFMPEG")["size"] == (600, 400)
+        assert video.data == video.path.read_bytes() and count_frames(video.path) == trace.length
 
 
 def test_play_and_encode_streams_the_same_episodes_and_video(policy, traces) -> None:
@@ -288,6 +293,5 @@ def test_a_1000_step_episode_renders_and_encodes(policy, tmp_path: Path, record_
     assert trace.length == 1000 and trace.truncated and len(trace.frames) == 1000
     assert np.all(np.isfinite(trace.values))
     meta = iio.immeta(video.path, plugin="FFMPEG")
-    # Counting through ffmpeg's null muxer decodes without piping 1000 rgb frames back into Python.
-    frame_count, _ = imageio_ffmpeg.count_frames_and_secs(str(video.path))
-    assert meta["codec"] == "h264" and meta["size"] == (600, 400) and meta["fps"] == 50 and frame_count == 1000
+    assert meta["codec"] == "h264" and meta["size"] == (600, 400) and meta["fps"] == 50
+    assert count_frames(video.path) == 1000
