@@ -151,8 +151,11 @@ def play_and_encode(
             yield frame
 
     stream = frames()
-    first = next(stream)  # opens the env, which tells the fps the video must have
-    data = encode_mp4(itertools.chain([first], stream), path, fps_box[0])
+    try:
+        first = next(stream)  # opens the env, which tells the fps the video must have
+        data = encode_mp4(itertools.chain([first], stream), path, fps_box[0])
+    finally:
+        stream.close()  # closes the env even when encoding failed half way
     if progress is not None:
         progress(1.0, f"Played and encoded {len(seeds)} episode{'s' if len(seeds) != 1 else ''}")
     gap_frames = round(gap_seconds * fps_box[0])
