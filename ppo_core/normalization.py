@@ -25,13 +25,14 @@ class RunningMeanStd:
         b_mean, b_var, b_count = batch.mean(axis=0), batch.var(axis=0), batch.shape[0]
         delta = b_mean - self.mean
         total = self.count + b_count
-        self.mean = self.mean + delta * b_count / total
+        self.mean = np.asarray(self.mean + delta * b_count / total)
         m2 = self.var * self.count + b_var * b_count + np.square(delta) * self.count * b_count / total
-        self.var = m2 / total
+        self.var = np.asarray(m2 / total)
         self.count = total
 
     def state_dict(self) -> dict[str, torch.Tensor | float]:
-        return {"mean": torch.from_numpy(self.mean.copy()), "var": torch.from_numpy(self.var.copy()),
+        return {"mean": torch.tensor(np.asarray(self.mean, dtype=np.float64)),
+                "var": torch.tensor(np.asarray(self.var, dtype=np.float64)),
                 "count": float(self.count)}
 
     def load_state_dict(self, state: dict[str, torch.Tensor | float]) -> None:

@@ -1,0 +1,391 @@
+"""The PPO training loop: rollouts, updates, checkpoints, reporting to sinks, obeying a control.
+
+Speed notes (what each trick buys; measured on the `seed` preset, see the engine report):
+- ``torch.set_num_threads(1)``: intra-op threads only add synchronisation to matrices this small, and
+  several runs share the cores.
+- rollout inference in ``torch.inference_mode`` with the trainer's own generator; observations reach
+  torch through ``torch.from_numpy`` (no copy) and land in preallocated buffers (buffer.py).
+- per-env bookkeeping (episode returns/lengths) is numpy over the vector, no per-env Python loop.
+- SyncVectorEnv with ``copy=False`` and no passive env checker (envs.py).
+- the update's own tricks are listed in ppo.py; fused Adam in networks.py.
+
+Randomness: network init uses torch's generator seeded with ``seed`` inside ``fork_rng`` (the caller's
+global RNG is left alone); action sampling, minibatch shuffling and env reset seeds each come from a
+generator the trainer owns and saves in checkpoints, so runs are repeatable and resumes continue them.
+"""
+
+from __future__ import annotations
+
+import copy
+import random
+import re
+import time
+import warnings
+from collections import deque
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+import ppo_core
+from ppo_core.buffer import RolloutBatch, RolloutBuffer
+from ppo_core.checkpoint import FORMAT, FORMAT_VERSION, CheckpointError, load_checkpoint, save_checkpoint
+from ppo_core.config import LIVE_FIELDS, ConfigError, PPOConfig
+from ppo_core.envs import check_env_supported, make_vec_env, resolve_env_id, to_env_actions
+from ppo_core.networks import build_networks, build_optimizer
+from ppo_core.normalization import ObsNormalizer, ReturnScaler
+from ppo_core.paths import lab_home
+from ppo_core.paths import run_dir as named_run_dir
+from ppo_core.policy import Policy
+from ppo_core.ppo import LossSettings, UpdateStats, ppo_update
+from ppo_core.records import (
+    CheckpointKind,
+    CheckpointRecord,
+    Control,
+    EpisodeRecord,
+    NullControl,
+    RunStatus,
+    Sink,
+    TrainResult,
+    UpdateRecord,
+)
+
+
+class Trainer:
+    """One PPO run. Build it, call :meth:`run` once; :meth:`policy` snapshots the current policy."""
+
+    def __init__(self, config: PPOConfig, run_dir: Path | str | None, *, sinks: Sequence[Sink] = (),
+                 control: Control | None = None, resume_from: Path | str | None = None) -> None:
+        torch.set_num_threads(1)
+        self.config = config.validate()
+        self.env_id, self.alias_note = resolve_env_id(config.env_id)
+        self.spec = check_env_supported(config.env_id)
+        self.run_dir = Path(run_dir) if run_dir is not None else named_run_dir(lab_home(), _auto_name(config))
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.sinks = list(sinks)
+        self.control: Control = control if control is not None else NullControl()
+
+        cfg = self.config
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            self.actor, self.critic = build_networks(self.spec, cfg)
+        self.optimizer = build_optimizer(self.actor, self.critic, cfg)
+        self.params = list(self.actor.parameters()) + list(self.critic.parameters())
+        self.action_generator = torch.Generator().manual_seed(cfg.seed)
+        # Separate from action sampling so that an update's minibatch order depends only on the checkpoint,
+        # not on how many actions were sampled since (what makes the resume test exact).
+        self.shuffle_generator = torch.Generator().manual_seed(cfg.seed + 1)
+        self.np_rng = np.random.default_rng(cfg.seed)  # env reset seeds after a resume
+        self.obs_normalizer = ObsNormalizer(self.spec.obs_dim, cfg.obs_clip) if cfg.norm_obs else None
+        self.return_scaler = (ReturnScaler(cfg.num_envs, cfg.gamma, cfg.reward_clip)
+                              if cfg.reward_mode == "scale_returns" else None)
+        self.buffer = RolloutBuffer(cfg.num_steps, cfg.num_envs, self.spec.obs_dim, self.spec.action_dim,
+                                    self.spec.discrete)
+        self.settings = LossSettings.from_config(cfg)
+        self.base_learning_rate = cfg.learning_rate
+
+        self.global_step = 0
+        self.update = 0  # updates completed
+        self.episodes = 0  # episodes finished
+        self.best_mean_return: float | None = None
+        self.recent_returns: deque[float] = deque(maxlen=100)
+        self.resumed_from_step = 0
+        self._wall_offset = 0.0  # wall time of earlier sessions of this run
+        self._session_start = time.perf_counter()
+        self._envs: Any = None
+        self._obs: torch.Tensor | None = None  # current (normalised) observations, [num_envs, obs_dim]
+        self._ep_returns = np.zeros(cfg.num_envs, dtype=np.float64)
+        self._ep_lengths = np.zeros(cfg.num_envs, dtype=np.int64)
+        if resume_from is not None:
+            self._restore(load_checkpoint(resume_from))
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> TrainResult:
+        """Train until total_timesteps, target_return, a stop request or divergence."""
+        cfg = self.config
+        self._session_start = time.perf_counter()
+        self._emit("on_start", cfg.to_dict(), self.run_dir, self.resumed_from_step)
+        if self.alias_note:
+            warnings.warn(self.alias_note, stacklevel=2)
+            self._event("note", self.alias_note)
+        cfg.save(self.run_dir / "config.json")
+        try:
+            self.open_envs()
+            while self.update < cfg.num_updates:
+                started, steps_before = time.perf_counter(), self.global_step
+                batch = self.collect_rollout()
+                if batch is None:
+                    return self._end("stopped", f"stopped on request at step {self.global_step}")
+                rollout_seconds = time.perf_counter() - started
+                if not (torch.isfinite(self.buffer.rewards).all() and torch.isfinite(self.buffer.obs).all()):
+                    return self._diverged("the environment returned NaN/inf observations or rewards in this rollout")
+                self._apply_live_changes(self.control.take_changes())
+                learning_rate = self.current_learning_rate()
+                stats = self.apply_update(batch)
+                if stats.problem:
+                    return self._diverged(stats.problem)
+                seconds = time.perf_counter() - started
+                mean100 = self.mean_return_100()
+                self._emit("on_update", UpdateRecord(
+                    update=self.update, global_step=self.global_step, wall_time=self.wall_time(),
+                    policy_loss=stats.policy_loss, value_loss=stats.value_loss, entropy=stats.entropy,
+                    approx_kl=stats.approx_kl, clip_fraction=stats.clip_fraction,
+                    explained_variance=stats.explained_variance, learning_rate=learning_rate,
+                    action_std=self.actor.action_std(), sps=(self.global_step - steps_before) / max(seconds, 1e-9),
+                    mean_return_100=mean100, epochs_done=stats.epochs_done,
+                    extra={"rollout_seconds": rollout_seconds, "update_seconds": seconds - rollout_seconds}))
+                self._checkpoint_after_update(mean100)
+                if cfg.target_return is not None and mean100 is not None and mean100 >= cfg.target_return:
+                    return self._end("completed", f"reached target_return {cfg.target_return:g}: mean return "
+                                                  f"of the last {len(self.recent_returns)} episodes is {mean100:.2f}")
+            return self._end("completed", f"trained {self.global_step} steps ({self.update} updates)")
+        finally:
+            self.close_envs()
+
+    def open_envs(self) -> None:
+        """Create and reset the vector env (first session: seed = cfg.seed; after a resume: a fresh seed)."""
+        if self._envs is not None:
+            return
+        self._envs = make_vec_env(self.config, self.config.seed)
+        reset_seed = self.config.seed if self.update == 0 else int(self.np_rng.integers(2**31 - 1))
+        obs, _ = self._envs.reset(seed=reset_seed)
+        self._set_obs(obs)
+        self._ep_returns[:] = 0.0
+        self._ep_lengths[:] = 0
+
+    def close_envs(self) -> None:
+        if self._envs is not None:
+            self._envs.close()
+            self._envs = None
+
+    def collect_rollout(self) -> RolloutBatch | None:
+        """Step the envs num_steps times; None if a stop was requested (polled before every vector step)."""
+        cfg, buf, envs = self.config, self.buffer, self._envs
+        assert envs is not None and self._obs is not None, "call open_envs() first"
+        for t in range(cfg.num_steps):
+            if self.control.stop_requested():
+                return None
+            obs = self._obs
+            with torch.inference_mode():
+                actions, log_probs = self.actor.sample(obs, self.action_generator)
+                values = self.critic(obs)
+            buf.store_step(t, obs, actions, log_probs, values)
+            next_obs, rewards, terminated, truncated, info = envs.step(to_env_actions(actions.numpy(), self.spec))
+            self.global_step += cfg.num_envs
+            dones = terminated | truncated
+            train_rewards = self.return_scaler.scale(rewards, dones) if self.return_scaler else rewards
+            buf.store_outcome(t, train_rewards, dones)
+            if cfg.bootstrap_truncation:
+                self._bootstrap_truncations(t, truncated & ~terminated, info)
+            self._track_episodes(rewards, dones)
+            self._set_obs(next_obs)
+        with torch.inference_mode():
+            last_value = self.critic(self._obs)
+        return buf.batch(last_value, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
+                         standardize=cfg.reward_mode == "standardize_rollout")
+
+    def apply_update(self, batch: RolloutBatch) -> UpdateStats:
+        """One PPO update on ``batch`` at the current learning rate; counts it unless it diverged."""
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.current_learning_rate()
+        stats = ppo_update(self.actor, self.critic, self.optimizer, batch, self.settings, self.shuffle_generator)
+        if stats.problem is None:
+            self.update += 1
+        return stats
+
+    # ------------------------------------------------------------------ rollout helpers
+    def _set_obs(self, raw_obs: np.ndarray) -> None:
+        if self.obs_normalizer is not None:
+            self.obs_normalizer.update(raw_obs)  # statistics move only here, during rollouts
+            obs = self.obs_normalizer.normalize(raw_obs)
+        else:
+            obs = np.array(raw_obs, dtype=np.float32)  # a copy: SyncVectorEnv(copy=False) reuses its array
+        self._obs = torch.from_numpy(obs)
+
+    def _bootstrap_truncations(self, t: int, truncated_only: np.ndarray, info: dict[str, Any]) -> None:
+        """reward += gamma * V(final_obs) where a time limit, not the task, ended the episode (as SB3)."""
+        if not truncated_only.any():
+            return
+        idx = np.flatnonzero(truncated_only)
+        final = np.stack([np.asarray(info["final_obs"][i], dtype=np.float64) for i in idx])
+        if self.obs_normalizer is not None:
+            final = self.obs_normalizer.normalize(final)
+        with torch.inference_mode():
+            values = self.critic(torch.from_numpy(np.asarray(final, dtype=np.float32)))
+        self.buffer.bootstrap[t, torch.from_numpy(idx)] = self.config.gamma * values
+
+    def _track_episodes(self, rewards: np.ndarray, dones: np.ndarray) -> None:
+        self._ep_returns += rewards
+        self._ep_lengths += 1
+        if not dones.any():
+            return
+        now = self.wall_time()
+        records = []
+        for i in np.flatnonzero(dones):  # loops over finished episodes only (rare), not over envs
+            ret = float(self._ep_returns[i])
+            records.append(EpisodeRecord(self.episodes, self.global_step, now, ret, int(self._ep_lengths[i])))
+            self.recent_returns.append(ret)
+            self.episodes += 1
+        self._ep_returns[dones] = 0.0
+        self._ep_lengths[dones] = 0
+        self._emit("on_episodes", records)
+
+    # ------------------------------------------------------------------ schedule and live changes
+    def current_learning_rate(self) -> float:
+        """The learning rate of the next update: the base, linearly annealed to 0 when anneal_lr."""
+        if not self.config.anneal_lr:
+            return self.base_learning_rate
+        return self.base_learning_rate * max(0.0, 1.0 - self.update / self.config.num_updates)
+
+    def _apply_live_changes(self, changes: dict[str, float | None]) -> None:
+        if not changes:
+            return
+        accepted: dict[str, float | None] = {}
+        for name, value in changes.items():
+            try:
+                if name not in LIVE_FIELDS:
+                    raise ConfigError(name, value, "not changeable during a run; live fields: "
+                                                   + ", ".join(LIVE_FIELDS))
+                candidate = self.config.replace(**{name: value}).validate(check_env=False)
+            except ConfigError as exc:
+                self._event("hparam_rejected", str(exc), {"field": name, "value": value})
+                continue
+            accepted[name] = getattr(candidate, name)
+            self.config = candidate
+        if not accepted:
+            return
+        self.settings = LossSettings.from_config(self.config)
+        self.base_learning_rate = self.config.learning_rate  # a live learning rate replaces the schedule's base
+        text = ", ".join(f"{k}={v!r}" for k, v in accepted.items())
+        self._event("hparam_change", f"applied at update {self.update + 1}: {text}", {"changes": accepted})
+
+    # ------------------------------------------------------------------ statistics
+    def wall_time(self) -> float:
+        """Seconds of training over all sessions of this run."""
+        return self._wall_offset + (time.perf_counter() - self._session_start)
+
+    def mean_return_100(self) -> float | None:
+        """The notebook's rule: the mean of the last min(100, n) episode returns (None before the first)."""
+        return float(np.mean(self.recent_returns)) if self.recent_returns else None
+
+    def policy(self) -> Policy:
+        """A snapshot of the current policy (copied weights, frozen observation statistics)."""
+        normalizer = self.obs_normalizer.frozen_copy() if self.obs_normalizer is not None else None
+        return Policy(copy.deepcopy(self.actor), copy.deepcopy(self.critic), self.spec, self.config, normalizer,
+                      self.global_step, seed=self.config.seed)
+
+    # ------------------------------------------------------------------ checkpoints
+    def checkpoint_payload(self) -> dict[str, Any]:
+        """Everything needed to resume this run or replay its policy (see DESIGN.md, Checkpoints)."""
+        return {
+            "format": FORMAT, "format_version": FORMAT_VERSION, "library_version": ppo_core.__version__,
+            "config": self.config.to_dict(), "spaces": self.spec.to_dict(),
+            "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "obs_rms": self.obs_normalizer.state_dict() if self.obs_normalizer is not None else None,
+            "return_rms": self.return_scaler.state_dict() if self.return_scaler is not None else None,
+            "global_step": self.global_step, "update": self.update, "episodes": self.episodes,
+            "wall_time": self.wall_time(), "best_mean_return": self.best_mean_return,
+            "mean_return_100": self.mean_return_100(), "recent_returns": list(self.recent_returns),
+            "rng": {"torch": torch.get_rng_state(), "action_generator": self.action_generator.get_state(),
+                    "shuffle_generator": self.shuffle_generator.get_state(),
+                    "numpy": _plain(self.np_rng.bit_generator.state), "python": random.getstate()},
+        }
+
+    def save(self, kind: CheckpointKind) -> Path:
+        """Write run_dir/<kind>.pt and tell the sinks."""
+        path = save_checkpoint(self.run_dir / f"{kind}.pt", self.checkpoint_payload())
+        self._emit("on_checkpoint", CheckpointRecord(kind, path, self.global_step, self.mean_return_100()))
+        return path
+
+    def _checkpoint_after_update(self, mean100: float | None) -> None:
+        if self.update % self.config.checkpoint_every == 0:
+            self.save("latest")
+        floor = self.config.best_min_return
+        improved = mean100 is not None and (self.best_mean_return is None or mean100 > self.best_mean_return)
+        if improved and (floor is None or mean100 > floor):
+            self.best_mean_return = mean100
+            self.save("best")
+
+    def _restore(self, payload: dict[str, Any]) -> None:
+        saved = payload["config"]
+        for name in ("env_id", "norm_obs", "hidden_size", "num_layers", "activation"):
+            if resolve_env_id(str(saved.get(name)))[0] != resolve_env_id(str(getattr(self.config, name)))[0]:
+                raise ConfigError(name, getattr(self.config, name),
+                                  f"must match the checkpoint being resumed ({saved.get(name)!r})")
+        try:
+            self.actor.load_state_dict(payload["actor"])
+            self.critic.load_state_dict(payload["critic"])
+            self.optimizer.load_state_dict(payload["optimizer"])
+            if self.obs_normalizer is not None:
+                self.obs_normalizer.load_state_dict(payload["obs_rms"])
+            if self.return_scaler is not None and payload["return_rms"] is not None:
+                self.return_scaler.load_state_dict(payload["return_rms"])
+            rng = payload["rng"]
+            self.action_generator.set_state(rng["action_generator"])
+            self.shuffle_generator.set_state(rng["shuffle_generator"])
+            self.np_rng.bit_generator.state = rng["numpy"]
+        except (KeyError, RuntimeError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"cannot resume from this checkpoint: {type(exc).__name__}: "
+                                  f"{str(exc).splitlines()[0] if str(exc) else ''}") from None
+        self.global_step = int(payload["global_step"])
+        self.update = int(payload["update"])
+        self.episodes = int(payload["episodes"])
+        self._wall_offset = float(payload["wall_time"])
+        self.best_mean_return = payload["best_mean_return"]
+        self.recent_returns.extend(float(r) for r in payload["recent_returns"])
+        self.resumed_from_step = self.global_step
+
+    # ------------------------------------------------------------------ endings and reporting
+    def _end(self, status: RunStatus, message: str) -> TrainResult:
+        self.save("latest")
+        final = self.save("final")
+        return self._result(status, message, final)
+
+    def _diverged(self, problem: str) -> TrainResult:
+        # The weights in memory are NaN now: no checkpoint is written, the last good latest.pt stays.
+        message = (f"diverged at update {self.update + 1} (step {self.global_step}): {problem}; "
+                   f"the last good checkpoint is kept. Try a lower learning_rate (now "
+                   f"{self.current_learning_rate():g}), max_grad_norm, or norm_obs")
+        self._event("diverged", message)
+        latest = self.run_dir / "latest.pt"
+        return self._result("diverged", message, latest if latest.exists() else None)
+
+    def _result(self, status: RunStatus, message: str, final: Path | None) -> TrainResult:
+        result = TrainResult(status, message, self.global_step, self.best_mean_return, final, self.run_dir)
+        self._emit("on_end", result)
+        return result
+
+    def _event(self, kind: str, message: str, data: dict[str, Any] | None = None) -> None:
+        self._emit("on_event", kind, message, self.global_step, data or {})
+
+    def _emit(self, method: str, *args: Any) -> None:
+        for sink in self.sinks:
+            getattr(sink, method)(*args)
+
+
+def train(config: PPOConfig, run_dir: Path | str | None = None, *, sinks: Sequence[Sink] = (),
+          control: Control | None = None, resume_from: Path | str | None = None) -> TrainResult:
+    """Train ``config`` to the end (see Trainer); run_dir=None puts the run under the lab home."""
+    return Trainer(config, run_dir, sinks=sinks, control=control, resume_from=resume_from).run()
+
+
+def _auto_name(cfg: PPOConfig) -> str:
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    env = re.sub(r"[^A-Za-z0-9._-]", "_", resolve_env_id(cfg.env_id)[0])[:50]
+    return f"{env}-s{cfg.seed}-{stamp}"
+
+
+def _plain(value: Any) -> Any:
+    """numpy's bit-generator state as plain dicts/ints (loadable with weights_only=True)."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    return value
+
+
+__all__ = ["Trainer", "train"]

@@ -1,0 +1,121 @@
+"""Networks and the closed-form distribution maths, checked against torch.distributions."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch.distributions import Categorical, Normal
+
+from ppo_core.config import PPOConfig
+from ppo_core.envs import SpaceSpec, to_env_actions
+from ppo_core.networks import (
+    CategoricalActor,
+    GaussianActor,
+    build_networks,
+    build_optimizer,
+    categorical_entropy,
+    categorical_log_prob,
+    gaussian_entropy,
+    gaussian_log_prob,
+)
+
+BOX = SpaceSpec(obs_dim=8, discrete=False, action_dim=2, low=(-1.0, -1.0), high=(1.0, 1.0))
+PENDULUM = SpaceSpec(obs_dim=3, discrete=False, action_dim=1, low=(-2.0,), high=(2.0,))
+DISCRETE = SpaceSpec(obs_dim=4, discrete=True, action_dim=3)
+
+
+def test_gaussian_log_prob_and_entropy_match_torch_normal() -> None:
+    g = torch.Generator().manual_seed(0)
+    mean = torch.randn(64, 3, generator=g)
+    log_std = torch.tensor([-1.5, 0.0, 0.7])
+    actions = mean + 3 * torch.randn(64, 3, generator=g)  # far outside the std too
+    ref = Normal(mean, log_std.exp())
+    assert torch.allclose(gaussian_log_prob(mean, log_std, actions), ref.log_prob(actions).sum(-1), atol=1e-5)
+    assert torch.allclose(gaussian_entropy(log_std), ref.entropy().sum(-1)[0], atol=1e-6)
+
+
+def test_gaussian_log_prob_gradients_match_torch_normal() -> None:
+    mean = torch.randn(16, 2, requires_grad=True)
+    log_std = torch.tensor([-0.5, 0.3], requires_grad=True)
+    actions = torch.randn(16, 2)
+    gaussian_log_prob(mean, log_std, actions).sum().backward()
+    ours = (mean.grad.clone(), log_std.grad.clone())
+    mean.grad = log_std.grad = None
+    Normal(mean, log_std.exp()).log_prob(actions).sum().backward()
+    assert torch.allclose(ours[0], mean.grad, atol=1e-5) and torch.allclose(ours[1], log_std.grad, atol=1e-5)
+
+
+def test_categorical_log_prob_and_entropy_match_torch_categorical() -> None:
+    g = torch.Generator().manual_seed(1)
+    logits = 4 * torch.randn(50, 5, generator=g)
+    actions = torch.randint(0, 5, (50,), generator=g)
+    ref = Categorical(logits=logits)
+    assert torch.allclose(categorical_log_prob(logits, actions), ref.log_prob(actions), atol=1e-5)
+    assert torch.allclose(categorical_entropy(logits), ref.entropy(), atol=1e-5)
+
+
+def test_gaussian_actor_is_tanh_mean_with_state_independent_log_std() -> None:
+    actor = GaussianActor(8, 2, hidden_size=16, num_layers=2, activation="relu", log_std_init=-0.5)
+    obs = 100 * torch.randn(32, 8)
+    mean = actor(obs)
+    assert mean.shape == (32, 2) and mean.abs().max() <= 1.0
+    assert torch.equal(actor.log_std.data, torch.full((2,), -0.5))
+    assert actor.action_std() == pytest.approx(math.exp(-0.5))
+    log_probs, entropy = actor.log_prob_entropy(obs, mean)
+    assert log_probs.shape == (32,) and entropy.shape == ()
+
+
+def test_sampling_follows_the_generator_and_returns_log_probs_of_the_raw_action() -> None:
+    actor = GaussianActor(8, 2, hidden_size=16, num_layers=1, activation="tanh", log_std_init=0.5)
+    obs = torch.randn(256, 8)
+    a1, lp1 = actor.sample(obs, torch.Generator().manual_seed(3))
+    a2, lp2 = actor.sample(obs, torch.Generator().manual_seed(3))
+    assert torch.equal(a1, a2) and torch.equal(lp1, lp2)
+    assert a1.abs().max() > 1.0  # raw samples are not clipped (the env conversion clips)
+    ref = Normal(actor(obs), actor.log_std.exp()).log_prob(a1).sum(-1)
+    assert torch.allclose(lp1, ref, atol=1e-5)
+
+
+def test_categorical_actor_samples_valid_actions_with_matching_frequencies() -> None:
+    actor = CategoricalActor(4, 3, hidden_size=8, num_layers=1, activation="relu")
+    obs = torch.zeros(20000, 4)
+    actions, log_probs = actor.sample(obs, torch.Generator().manual_seed(0))
+    probs = torch.softmax(actor(obs[:1]), -1)[0]
+    freq = torch.bincount(actions, minlength=3).float() / len(actions)
+    assert actions.dtype == torch.int64 and set(actions.unique().tolist()) <= {0, 1, 2}
+    assert torch.allclose(freq, probs, atol=0.02)
+    assert torch.allclose(log_probs, probs.log()[actions], atol=1e-5)
+
+
+def test_build_networks_for_box_and_discrete_and_orthogonal_init() -> None:
+    cfg = PPOConfig(hidden_size=32, num_layers=3, ortho_init=True)
+    actor, critic = build_networks(BOX, cfg)
+    assert isinstance(actor, GaussianActor) and critic(torch.zeros(5, 8)).shape == (5,)
+    linears = [m for m in actor.net if isinstance(m, torch.nn.Linear)]
+    assert len(linears) == 4 and all(torch.count_nonzero(m.bias) == 0 for m in linears)
+    w = linears[1].weight.detach()  # orthogonal with gain sqrt 2: W W^T = 2 I
+    assert torch.allclose(w @ w.T, 2 * torch.eye(32), atol=1e-4)
+    head = linears[-1].weight.detach()
+    assert head.abs().max() < 0.05  # the policy head starts near zero (gain 0.01)
+    d_actor, _ = build_networks(DISCRETE, PPOConfig())
+    assert isinstance(d_actor, CategoricalActor) and d_actor(torch.zeros(1, 4)).shape == (1, 3)
+
+
+def test_one_adam_over_actor_and_critic() -> None:
+    actor, critic = build_networks(BOX, PPOConfig())
+    opt = build_optimizer(actor, critic, PPOConfig(learning_rate=3e-4, adam_eps=1e-5))
+    params = opt.param_groups[0]["params"]
+    assert len(opt.param_groups) == 1 and opt.param_groups[0]["eps"] == 1e-5
+    assert {id(p) for p in params} == {id(p) for p in [*actor.parameters(), *critic.parameters()]}
+
+
+def test_env_actions_are_clipped_and_rescaled_to_the_box() -> None:
+    raw = np.array([[-3.0, 0.5], [0.2, 7.0]], dtype=np.float32)
+    assert np.allclose(to_env_actions(raw, BOX), [[-1.0, 0.5], [0.2, 1.0]])
+    # Pendulum's torque lives in [-2, 2]: the [-1, 1] policy output is stretched onto it, then clipped.
+    pend = to_env_actions(np.array([[-1.0], [0.25], [1.5]], dtype=np.float32), PENDULUM)
+    assert pend.ravel().tolist() == pytest.approx([-2.0, 0.5, 2.0])
+    assert to_env_actions(np.array([2, 0]), DISCRETE).dtype == np.int64

@@ -1,0 +1,257 @@
+"""The trainer on real Gymnasium envs: learning, determinism, stop, divergence, live changes, resume."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from ppo_core.checkpoint import load_checkpoint
+from ppo_core.config import PPOConfig
+from ppo_core.records import BaseSink, EpisodeRecord, UpdateRecord
+from ppo_core.trainer import Trainer, train
+
+TINY = dict(env_id="LunarLanderContinuous-v3", num_envs=2, num_steps=32, num_minibatches=2, update_epochs=2,
+            hidden_size=32, total_timesteps=64 * 3)
+
+
+class Recorder(BaseSink):
+    """Keeps everything a run reports."""
+
+    def __init__(self) -> None:
+        self.episodes: list[EpisodeRecord] = []
+        self.updates: list[UpdateRecord] = []
+        self.events: list[tuple[str, str, int, dict[str, Any]]] = []
+        self.checkpoints: list[Any] = []
+        self.ends: list[Any] = []
+
+    def on_episodes(self, episodes: list[EpisodeRecord]) -> None:
+        self.episodes.extend(episodes)
+
+    def on_update(self, record: UpdateRecord) -> None:
+        self.updates.append(record)
+
+    def on_checkpoint(self, record: Any) -> None:
+        self.checkpoints.append(record)
+
+    def on_event(self, kind: str, message: str, global_step: int, data: dict[str, Any]) -> None:
+        self.events.append((kind, message, global_step, data))
+
+    def on_end(self, result: Any) -> None:
+        self.ends.append(result)
+
+
+class StopAfterPolls:
+    """Asks to stop on the n-th poll; counts polls so the test knows how far training got."""
+
+    def __init__(self, n: int) -> None:
+        self.n, self.polls = n, 0
+
+    def stop_requested(self) -> bool:
+        self.polls += 1
+        return self.polls >= self.n
+
+    def take_changes(self) -> dict[str, float | None]:
+        return {}
+
+
+def learning_metrics(rec: Recorder) -> list[tuple]:
+    """Every reported number that does not depend on timing."""
+    return [(u.update, u.global_step, u.policy_loss, u.value_loss, u.entropy, u.approx_kl, u.clip_fraction,
+             u.explained_variance, u.learning_rate, u.action_std, u.mean_return_100) for u in rec.updates]
+
+
+@pytest.mark.slow
+def test_pendulum_return_clearly_improves(tmp_path: Path) -> None:
+    # About 20 s: random torque scores about -1170 per episode; these settings reach about -200 by 30k
+    # steps for every seed tried (0-3). The asserted margin is far outside episode-to-episode noise.
+    cfg = PPOConfig(env_id="Pendulum-v1", num_envs=8, num_steps=128, num_minibatches=8, update_epochs=10,
+                    learning_rate=1e-3, gamma=0.98, hidden_size=64, norm_obs=True, reward_mode="scale_returns",
+                    ent_coef=0.0, log_std_init=0.0, bootstrap_truncation=True, total_timesteps=30 * 1024)
+    rec = Recorder()
+    result = train(cfg, tmp_path, sinks=[rec])
+    returns = [e.ret for e in rec.episodes]
+    first, last = np.mean(returns[:16]), np.mean(returns[-16:])
+    assert result.status == "completed" and len(returns) == 8 * (30 * 128 // 200)  # one episode per 200 steps
+    assert last > first + 600 and last > -500, (first, last)
+
+
+def test_two_identical_runs_report_identical_numbers(tmp_path: Path) -> None:
+    runs = []
+    for name in ("a", "b"):
+        rec = Recorder()
+        train(PPOConfig(**TINY, seed=7, norm_obs=True), tmp_path / name, sinks=[rec])
+        runs.append(rec)
+    assert learning_metrics(runs[0]) == learning_metrics(runs[1]) and len(runs[0].updates) == 3
+    assert [(e.ret, e.length, e.global_step) for e in runs[0].episodes] == \
+           [(e.ret, e.length, e.global_step) for e in runs[1].episodes]
+    weights = [load_checkpoint(tmp_path / n / "final.pt")["actor"] for n in ("a", "b")]
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    other = Recorder()
+    train(PPOConfig(**TINY, seed=8, norm_obs=True), tmp_path / "c", sinks=[other])
+    assert learning_metrics(other) != learning_metrics(runs[0])
+
+
+def test_async_vector_env_gives_the_same_numbers_as_sync(tmp_path: Path) -> None:
+    recs = []
+    for mode in ("sync", "async"):
+        rec = Recorder()
+        train(PPOConfig(**{**TINY, "total_timesteps": 64}, vector_mode=mode), tmp_path / mode, sinks=[rec])
+        recs.append(rec)
+    assert learning_metrics(recs[0]) == learning_metrics(recs[1])
+
+
+def test_stop_is_obeyed_within_one_vector_step_and_checkpointed(tmp_path: Path) -> None:
+    control = StopAfterPolls(40)  # the 40th vector step is not taken: 39 steps = 1 update + 7 steps
+    rec = Recorder()
+    result = train(PPOConfig(**{**TINY, "total_timesteps": 10_000}), tmp_path, sinks=[rec], control=control)
+    assert result.status == "stopped" and result.global_step == 39 * 2
+    assert (tmp_path / "latest.pt").exists() and result.final_checkpoint == tmp_path / "final.pt"
+    saved = load_checkpoint(tmp_path / "final.pt")
+    assert saved["global_step"] == 78 and saved["update"] == 1
+    assert {c.kind for c in rec.checkpoints} >= {"latest", "final"} and rec.ends == [result]
+
+
+def test_discrete_cartpole_trains_and_acts(tmp_path: Path) -> None:
+    rec = Recorder()
+    result = train(PPOConfig(**{**TINY, "env_id": "CartPole-v1"}, reward_mode="none"), tmp_path, sinks=[rec])
+    assert result.status == "completed" and rec.episodes
+    assert all(math.isnan(u.action_std) for u in rec.updates)
+    policy = Trainer(PPOConfig(**{**TINY, "env_id": "CartPole-v1"}), tmp_path / "x").policy()
+    action = policy(np.zeros(4, dtype=np.float32))
+    assert isinstance(action, int) and gym.make("CartPole-v1").action_space.contains(action)
+
+
+def test_old_env_id_is_mapped_with_a_visible_note(tmp_path: Path) -> None:
+    rec = Recorder()
+    with pytest.warns(UserWarning, match="LunarLanderContinuous-v3"):
+        result = train(PPOConfig(**{**TINY, "env_id": "LunarLanderContinuous-v2", "total_timesteps": 64}),
+                       tmp_path, sinks=[rec])
+    assert result.status == "completed"
+    notes = [e for e in rec.events if e[0] == "note"]
+    assert len(notes) == 1 and "LunarLanderContinuous-v2" in notes[0][1]
+
+
+class NaNRewardAfter(gym.Wrapper):
+    """Pendulum that starts returning NaN rewards after some steps: a broken env or reward function."""
+
+    def __init__(self, env: gym.Env, after: int = 100) -> None:
+        super().__init__(env)
+        self.after, self.steps = after, 0
+
+    def step(self, action: Any) -> Any:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.steps += 1
+        return obs, (float("nan") if self.steps > self.after else reward), terminated, truncated, info
+
+
+gym.register("PPOLabTest/NaNPendulum-v0", entry_point=lambda **kw: NaNRewardAfter(gym.make("Pendulum-v1")),
+             max_episode_steps=200)
+
+
+def test_nan_from_the_env_ends_the_run_diverged_and_keeps_the_good_checkpoint(tmp_path: Path) -> None:
+    cfg = PPOConfig(**{**TINY, "env_id": "PPOLabTest/NaNPendulum-v0", "total_timesteps": 10_000},
+                    checkpoint_every=1)
+    rec = Recorder()
+    result = train(cfg, tmp_path, sinks=[rec])  # NaN from env step 101: the 4th rollout of 32 steps
+    assert result.status == "diverged" and "NaN/inf observations or rewards" in result.message
+    assert "update 4" in result.message
+    good = load_checkpoint(tmp_path / "latest.pt")
+    assert good["update"] == 3 and all(torch.isfinite(v).all() for v in good["actor"].values())
+    assert not (tmp_path / "final.pt").exists() and [e[0] for e in rec.events] == ["diverged"]
+
+
+class PoisonCritic:
+    """Sets the critic's weights to NaN just before update 2 (as a runaway update would)."""
+
+    def __init__(self, trainer_box: dict) -> None:
+        self.box, self.calls = trainer_box, 0
+
+    def stop_requested(self) -> bool:
+        return False
+
+    def take_changes(self) -> dict[str, float | None]:
+        self.calls += 1
+        if self.calls == 2:
+            with torch.no_grad():
+                next(self.box["trainer"].critic.parameters()).fill_(float("nan"))
+        return {}
+
+
+def test_nan_in_a_loss_ends_the_run_diverged_with_the_quantity_named(tmp_path: Path) -> None:
+    box: dict = {}
+    trainer = Trainer(PPOConfig(**{**TINY, "total_timesteps": 10_000}, checkpoint_every=1), tmp_path,
+                      control=PoisonCritic(box))
+    box["trainer"] = trainer
+    result = trainer.run()
+    assert result.status == "diverged"
+    assert "update 2" in result.message and "value_loss became nan" in result.message
+    assert load_checkpoint(tmp_path / "latest.pt")["update"] == 1
+
+
+class LiveChanges:
+    def __init__(self, at_call: int, changes: dict[str, Any]) -> None:
+        self.at_call, self.changes, self.calls = at_call, changes, 0
+
+    def stop_requested(self) -> bool:
+        return False
+
+    def take_changes(self) -> dict[str, float | None]:
+        self.calls += 1
+        return self.changes if self.calls == self.at_call else {}
+
+
+def test_live_changes_apply_at_the_next_update_and_replace_the_annealing_base(tmp_path: Path) -> None:
+    cfg = PPOConfig(**{**TINY, "total_timesteps": 64 * 4}, anneal_lr=True, learning_rate=1e-3)
+    rec = Recorder()
+    control = LiveChanges(3, {"learning_rate": 4e-3, "ent_coef": 0.05, "target_kl": 0.5, "gamma": 0.5})
+    train(cfg, tmp_path, sinks=[rec], control=control)
+    lrs = [u.learning_rate for u in rec.updates]
+    assert lrs == pytest.approx([1e-3, 0.75e-3, 4e-3 * 0.5, 4e-3 * 0.25])
+    changes = [e for e in rec.events if e[0] == "hparam_change"]
+    assert len(changes) == 1 and changes[0][3]["changes"] == {"learning_rate": 4e-3, "ent_coef": 0.05,
+                                                              "target_kl": 0.5}
+    rejected = [e for e in rec.events if e[0] == "hparam_rejected"]
+    assert len(rejected) == 1 and rejected[0][1].startswith("gamma=0.5 is not allowed")
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["env_id"] == "LunarLanderContinuous-v3"
+    assert load_checkpoint(tmp_path / "final.pt")["config"]["ent_coef"] == 0.05
+
+
+def test_invalid_live_value_names_the_field_and_range(tmp_path: Path) -> None:
+    rec = Recorder()
+    train(PPOConfig(**{**TINY, "total_timesteps": 64}), tmp_path, sinks=[rec],
+          control=LiveChanges(1, {"clip_coef": -1.0}))
+    (kind, message, _, data), = [e for e in rec.events if e[0].startswith("hparam")]
+    assert kind == "hparam_rejected" and message.startswith("clip_coef=-1.0 is not allowed: a number in (0, 10]")
+
+
+def test_truncated_steps_get_the_critic_bootstrap(tmp_path: Path) -> None:
+    # Pendulum always truncates at 200 steps: with 2 envs, vector step 199 of the first rollout.
+    cfg = PPOConfig(env_id="Pendulum-v1", num_envs=2, num_steps=200, num_minibatches=2, update_epochs=1,
+                    hidden_size=16, reward_mode="none", gamma=0.9, total_timesteps=400)
+    trainer = Trainer(cfg, tmp_path)
+    trainer.open_envs()
+    trainer.collect_rollout()
+    buf = trainer.buffer
+    assert buf.dones[:199].sum() == 0 and buf.dones[199].tolist() == [1.0, 1.0]
+    assert torch.count_nonzero(buf.bootstrap[:199]) == 0 and torch.count_nonzero(buf.bootstrap[199]) == 2
+    assert not torch.allclose(buf.bootstrap[199], 0.9 * buf.values[199])  # V(final_obs), not V(s_199)
+    trainer.close_envs()
+    off = Trainer(cfg.replace(bootstrap_truncation=False), tmp_path / "off")
+    off.open_envs()
+    off.collect_rollout()
+    assert torch.count_nonzero(off.buffer.bootstrap) == 0
+    off.close_envs()
+
+
+def test_run_dir_none_goes_under_the_lab_home(lab_home: Path) -> None:
+    result = train(PPOConfig(**{**TINY, "total_timesteps": 64}))
+    assert result.run_dir.parent == lab_home.resolve() and (result.run_dir / "final.pt").exists()
+    assert (result.run_dir / "config.json").exists()
