@@ -190,3 +190,22 @@ def test_bad_arguments_name_the_argument_and_the_range(kwargs: dict, message: st
     with pytest.raises(ConfigError) as info:
         evaluate(CartPoleBalancer(), **kwargs)
     assert str(info.value) == message
+
+
+@pytest.mark.parametrize("preset", ["fast", "cartpole"])
+def test_the_projects_own_policy_class_evaluates_identically_at_any_width(preset: str) -> None:
+    """ppo_core.policy.Policy (untrained weights, real networks and action conversion), Box and Discrete."""
+    from ppo_core.envs import check_env_supported
+    from ppo_core.networks import build_networks
+    from ppo_core.policy import Policy
+    from ppo_core.presets import get_preset
+
+    cfg = get_preset(preset)
+    torch.manual_seed(0)
+    spec = check_env_supported(cfg.env_id)
+    actor, critic = build_networks(spec, cfg)
+    policy = Policy(actor, critic, spec, cfg)
+    narrow = evaluate(policy, episodes=4, seed=0, num_envs=1)
+    wide = evaluate(policy, episodes=4, seed=0, num_envs=4)
+    assert narrow.returns == wide.returns and narrow.lengths == wide.lengths
+    assert all(np.isfinite(narrow.returns)) and all(n > 0 for n in narrow.lengths)
