@@ -145,6 +145,8 @@ def test_ctrl_c_stops_cleanly_saving_and_printing_a_checkpoint(home: Path) -> No
                 break
             time.sleep(0.2)
         assert proc.poll() is None, proc.communicate()[1]
+        # Visible in the store while it trains, which is what the dashboard's runs table reads.
+        assert (run["status"], run["source"]) == ("running", "cli")
         proc.send_signal(signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=120)
     finally:
@@ -231,3 +233,10 @@ def test_a_taken_run_name_is_refused_before_training(home: Path, tiny_run) -> No
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "already taken" in proc.stderr
     assert RunStore(home).find_run(RUN_NAME)["status"] == "completed"  # the old run is untouched
+
+
+def test_eval_stochastic_says_so(home: Path, tiny_run) -> None:
+    proc = run_cli(home, "eval", RUN_NAME, "--episodes", "2", "--seed", "10", "--stochastic", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert re.match(r"^mean return -?\d+\.\d\d ± \d+\.\d\d over 2 episodes \(seeds 10-11, stochastic\); ",
+                    last_line(proc.stdout))
