@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
 import tempfile
 import zipfile
 from collections.abc import Mapping
@@ -58,15 +59,17 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
         raise CheckpointError(f"{path} is not a file")
     if path.stat().st_size == 0:
         raise CheckpointError(f"{path} is empty (0 bytes): not a checkpoint")
+    if not zipfile.is_zipfile(path):  # torch.save always writes a zip archive; anything else is damaged
+        raise CheckpointError(f"{path} is truncated or corrupt (not a torch zip archive)")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path} holds objects other than plain data and tensors, or is corrupt; "
-                              f"refusing to load it ({first_line})") from None
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
+        what = f"it contains a {found.group(1)}" if found else _first_line(exc)
+        raise CheckpointError(f"{path} holds objects other than plain data and tensors; refusing to unpickle "
+                              f"it ({what})") from None
     except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError, KeyError, IndexError) as exc:
-        raise CheckpointError(f"{path} is truncated or corrupt ({type(exc).__name__}: "
-                              f"{str(exc).strip().splitlines()[0] if str(exc).strip() else 'no detail'})") from None
+        raise CheckpointError(f"{path} is truncated or corrupt ({_first_line(exc)})") from None
     return check_payload(data, path)
 
 
@@ -82,6 +85,11 @@ def check_payload(data: Any, path: Path | str = "<checkpoint>") -> dict[str, Any
     if missing:
         raise CheckpointError(f"{path} is an incomplete PPO Lab checkpoint: missing {', '.join(missing)}")
     return data
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
 
 
 def _describe_foreign(data: Any) -> str:

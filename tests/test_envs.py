@@ -1,0 +1,103 @@
+"""Environment ids, supported spaces and the vector env the trainer steps."""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from ppo_core.config import ConfigError, PPOConfig
+from ppo_core.envs import check_env_supported, make_render_env, make_vec_env, resolve_env_id
+
+
+class MultiDiscreteActions(gym.Env):
+    """Flat observations but a MultiDiscrete action space: something the PPO Lab policies cannot drive."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (3,))
+    action_space = gym.spaces.MultiDiscrete([2, 3])
+
+    def reset(self, *, seed: int | None = None, options: Any = None) -> Any:
+        super().reset(seed=seed)
+        return np.zeros(3, dtype=np.float32), {}
+
+    def step(self, action: Any) -> Any:
+        return np.zeros(3, dtype=np.float32), 0.0, True, False, {}
+
+
+gym.register("PPOLabTest/MultiDiscrete-v0", entry_point=MultiDiscreteActions)
+
+
+def test_old_ids_map_to_the_new_ones_with_a_note() -> None:
+    assert resolve_env_id("LunarLanderContinuous-v3") == ("LunarLanderContinuous-v3", None)
+    canonical, note = resolve_env_id("LunarLanderContinuous-v2")
+    assert canonical == "LunarLanderContinuous-v3" and "LunarLanderContinuous-v2" in note
+    assert check_env_supported("LunarLanderContinuous-v2") == check_env_supported("LunarLanderContinuous-v3")
+    PPOConfig(env_id="LunarLanderContinuous-v2").validate()  # accepted, not a ConfigError
+
+
+@pytest.mark.parametrize(("env_id", "discrete", "dims"), [
+    ("LunarLanderContinuous-v3", False, (8, 2)), ("Pendulum-v1", False, (3, 1)),
+    ("MountainCarContinuous-v0", False, (2, 1)), ("BipedalWalker-v3", False, (24, 4)),
+    ("LunarLander-v3", True, (8, 4)), ("CartPole-v1", True, (4, 2)),
+])
+def test_supported_envs(env_id: str, discrete: bool, dims: tuple[int, int]) -> None:
+    spec = check_env_supported(env_id)
+    assert spec.discrete is discrete and (spec.obs_dim, spec.action_dim) == dims
+    assert spec.rescales is (env_id == "Pendulum-v1")
+
+
+@pytest.mark.parametrize(("env_id", "reason"), [
+    ("PPOLabTest/MultiDiscrete-v0", "1-D Box or a Discrete action space"),
+    ("Blackjack-v1", "flat (1-D Box) observations"),  # Tuple observations
+    ("NoSuchEnv-v0", "registered Gymnasium environment id"),
+    ("LunarLanderContinuous-v1", "registered Gymnasium environment id"),
+    ("", "non-empty text"),
+])
+def test_unsupported_envs_raise_config_error_naming_env_id(env_id: str, reason: str) -> None:
+    with pytest.raises(ConfigError, match=re.escape(reason)) as info:
+        PPOConfig(env_id=env_id).validate()
+    assert info.value.field_name == "env_id" and str(info.value).startswith(f"env_id={env_id!r} is not allowed")
+
+
+def test_vector_env_resets_in_the_same_step_and_keeps_the_final_observation() -> None:
+    envs = make_vec_env(PPOConfig(env_id="CartPole-v1", num_envs=3), seed=0)
+    try:
+        obs, _ = envs.reset(seed=0)
+        for _ in range(500):
+            obs, _, terminated, truncated, info = envs.step(np.ones(3, dtype=np.int64))  # always push right
+            done = terminated | truncated
+            if done.any():
+                break
+        assert done.any() and info["_final_obs"].tolist() == done.tolist()
+        i = int(np.flatnonzero(done)[0])
+        # The returned obs is already the new episode's first one; the end of the old one is in info.
+        assert np.abs(obs[i]).max() <= 0.05 < np.abs(info["final_obs"][i]).max()
+    finally:
+        envs.close()
+
+
+def test_same_seed_same_episodes_sync_and_async() -> None:
+    traces = []
+    for mode in ("sync", "async"):
+        envs = make_vec_env(PPOConfig(env_id="Pendulum-v1", num_envs=2, vector_mode=mode), seed=5)
+        try:
+            obs, _ = envs.reset(seed=5)
+            steps = [obs.copy()] + [envs.step(np.full((2, 1), 0.5, dtype=np.float32))[0].copy() for _ in range(5)]
+            traces.append(np.stack(steps))
+        finally:
+            envs.close()
+    assert np.array_equal(traces[0], traces[1])
+    assert not np.array_equal(traces[0][:, 0], traces[0][:, 1])  # env i is seeded seed + i
+
+
+def test_render_env_gives_rgb_frames_for_old_ids_too() -> None:
+    env = make_render_env("LunarLanderContinuous-v2")
+    try:
+        env.reset(seed=0)
+        frame = env.render()
+        assert frame.dtype == np.uint8 and frame.shape == (400, 600, 3)
+    finally:
+        env.close()
