@@ -117,10 +117,15 @@ def wait_for_health(server: StreamlitServer, timeout: float) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- page probes
-def open_page(page: Page, server: StreamlitServer, path: str, timeout_ms: float = 60_000) -> None:
-    """Navigate and wait until Streamlit has connected and finished the page's first script run."""
+def open_page(page: Page, server: StreamlitServer, path: str, ready: str, timeout_ms: float = 60_000) -> None:
+    """Navigate, wait for the page's first script run to finish and for `ready` (a selector) to show.
+
+    The script state turns "notRunning" a little before the browser has drawn everything the run sent,
+    so each page names an element drawn late in its script (`ready`) as the sign that it is complete.
+    """
     page.goto(f"{server.url}{path}", wait_until="domcontentloaded")
     wait_until_script_done(page, timeout_ms, settle_ms=0)
+    page.locator(ready).first.wait_for(state="attached", timeout=timeout_ms)
 
 
 def wait_until_script_done(page: Page, timeout_ms: float = 60_000, settle_ms: float = 250) -> None:
@@ -152,10 +157,25 @@ def assert_no_exception(page: Page, where: str) -> None:
 
 
 def screenshot(page: Page, name: str) -> Path:
-    """A full-page screenshot at screenshots/<name>.png (the folder is git-ignored)."""
+    """A full-page screenshot at screenshots/<name>.png (the folder is git-ignored).
+
+    Streamlit scrolls inside its main container, not the document, so Playwright's `full_page` alone
+    would only capture the viewport: the viewport is stretched to the content's height for the shot.
+    """
     SCREENSHOTS.mkdir(exist_ok=True)
     path = SCREENSHOTS / f"{name}.png"
-    page.screenshot(path=str(path), full_page=True)
+    viewport = page.viewport_size or {"width": 1400, "height": 1000}
+    height = page.evaluate("""() => {
+        const main = document.querySelector('[data-testid="stMain"]');
+        if (main) main.scrollTop = 0;
+        return Math.max(document.documentElement.scrollHeight, main ? main.scrollHeight : 0);
+    }""")
+    page.set_viewport_size({"width": viewport["width"], "height": min(max(height, viewport["height"]), 12_000)})
+    try:
+        page.wait_for_timeout(300)  # let charts and the layout settle into the new size
+        page.screenshot(path=str(path), full_page=True)
+    finally:
+        page.set_viewport_size(viewport)
     return path
 
 

@@ -27,6 +27,10 @@ from .helpers import (
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(300)]
 
 ENV_ID = "LunarLanderContinuous-v3"
+# Selectors of an element each page draws late in its script: seen, the page is complete.
+LAUNCH_BUTTON = 'button:has-text("Launch training")'
+RENDER_BUTTON = 'button:has-text("Render replay")'
+DOWNLOAD_BUTTON = 'button:has-text("Download checkpoint")'
 # A run small enough for 2 shared cores yet long enough to still be running when the test stops it:
 # 8 envs x 128 steps = 1024 transitions per update, so updates take well under a second or two, and
 # LunarLander episodes of an untrained lander end (crash) after roughly 60-200 steps, so every update
@@ -50,24 +54,24 @@ def _run_id(flow: dict) -> int:
 def _set_form_field(page: Page, label: str, value: object) -> None:
     """Type into the form field labelled `label`, opening its expander first if it is folded away."""
     field = page.get_by_label(label, exact=True)
-    assert field.count() == 1, f"Train page: expected one field labelled {label!r}, found {field.count()}"
+    expect(field, f"Train page: one field labelled {label!r}").to_have_count(1)
     if not field.is_visible():
         page.locator('[data-testid="stExpander"]').filter(has=field).locator("summary").click()
     field.fill(str(value))
-    field.press("Tab")  # Streamlit commits a typed number when the field loses focus
+    field.press("Enter")  # commits the number (Tab would park the focus on a help icon and open its tooltip)
     wait_until_script_done(page)  # each change reruns the page; the next field waits for it
     expect(field).to_have_value(str(value))
 
 
 def test_home_loads(page: Page, server: StreamlitServer) -> None:
-    open_page(page, server, "/")
+    open_page(page, server, "/", ready=".st-key-runs_table")
     assert_no_exception(page, "Home")
     expect(page.locator(".st-key-runs_table")).to_be_attached()
     screenshot(page, "home_empty")
 
 
 def test_train_launch_navigates_to_live(page: Page, server: StreamlitServer, flow: dict) -> None:
-    open_page(page, server, "/Train")
+    open_page(page, server, "/Train", ready=LAUNCH_BUTTON)
     assert_no_exception(page, "Train")
     for label, value in RUN_SETTINGS.items():
         _set_form_field(page, label, value)
@@ -101,13 +105,14 @@ def test_live_chart_grows_without_reload_then_stop(page: Page, server: Streamlit
 
 def test_replay_renders_a_playing_video(page: Page, server: StreamlitServer, flow: dict) -> None:
     run_id = _run_id(flow)
-    open_page(page, server, f"/Replay?run={run_id}")
+    open_page(page, server, f"/Replay?run={run_id}", ready=RENDER_BUTTON)
     assert_no_exception(page, "Replay")
     _choose_checkpoint(page)
     episodes = page.get_by_label("episodes", exact=True)
     if episodes.count() == 1:
         episodes.fill("1")
-        episodes.press("Tab")
+        episodes.press("Enter")
+        wait_until_script_done(page)
     page.get_by_role("button", name="Render replay").click()
     video = page.locator(".st-key-replay_video video")
     expect(video).to_be_attached(timeout=120_000)
@@ -150,7 +155,7 @@ def _choose_checkpoint(page: Page) -> None:
 def test_checkpoint_download_loads_as_a_policy(page: Page, server: StreamlitServer, flow: dict,
                                                tmp_path: Path) -> None:
     run_id = _run_id(flow)
-    open_page(page, server, f"/Checkpoints?run={run_id}")
+    open_page(page, server, f"/Checkpoints?run={run_id}", ready=DOWNLOAD_BUTTON)
     assert_no_exception(page, "Checkpoints")
     button = page.get_by_role("button", name="Download checkpoint").first
     expect(button).to_be_visible(timeout=30_000)
@@ -182,7 +187,7 @@ def test_checkpoint_download_loads_as_a_policy(page: Page, server: StreamlitServ
 
 def test_home_lists_the_run(page: Page, server: StreamlitServer, flow: dict) -> None:
     _run_id(flow)
-    open_page(page, server, "/")
+    open_page(page, server, "/", ready=".st-key-runs_table")
     assert_no_exception(page, "Home with a run")
     table = page.locator(".st-key-runs_table")
     expect(table).to_contain_text(re.compile(r"stopped", re.IGNORECASE))
