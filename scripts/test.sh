@@ -8,5 +8,7 @@ if ! command -v chromium >/dev/null 2>&1; then
   apt-get update -q && apt-get install -y -q chromium
 fi
 python -m pip install -q -r requirements-dev.txt
+# Ray is an optional extra; CI installs it so the Ray executor and sweep tests run too.
+python -m pip install -q -r requirements-ray.txt
 ruff check .
 python -m pytest "$@"
