@@ -136,8 +136,14 @@ def _install_signal_handlers(watcher: RunWatcher) -> Any:
 def process_main(home: str, run_id: int, parent_pid: int) -> None:
     """Entry point of a worker process (multiprocessing spawn target)."""
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    code = 0
     try:
         execute_run(home, run_id, parent_pid=parent_pid, handle_signals=True)
     except BaseException as exc:  # already recorded with its traceback; exit non-zero without a second dump
         print(f"ppo-lab worker: run {run_id} ended with {type(exc).__name__}: {exc}", file=sys.stderr)
-        sys.exit(1)
+        code = 1
+    # Everything is committed; skip the interpreter's teardown of torch & co., which takes seconds on a busy
+    # machine and would hold the run's slot (and delay a resume) for nothing.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

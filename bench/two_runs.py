@@ -1,0 +1,134 @@
+"""Do two dashboard runs really train in parallel? One run alone, then two at once, through the run manager.
+
+Each run is a worker process launched by ``RunManager`` exactly as the dashboard launches it (same config:
+the notebook's ``seed`` preset on LunarLanderContinuous-v3, a fixed step budget). The throughput of each run
+is its steady-state steps per second, from the store's metrics rows: steps between its first and last
+update divided by the training wall time between them (process start-up and the first update's warm-up
+excluded). With one core per worker, each of the two runs should keep >= 0.8 of the solo throughput.
+
+    python -m bench.two_runs                  # 10 updates (40,960 steps) per run
+    python -m bench.two_runs --steps 81920 --repeats 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):  # run as a file: make the repo importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from ppo_core.config import PPOConfig
+from ppo_core.presets import get_preset
+from ppo_core.runs import RunManager
+from ppo_core.store import RunStore
+
+TARGET_RATIO = 0.8
+
+
+def steady_sps(store: RunStore, run_id: int) -> float:
+    """Steps per second between the first and the last update of a run (the first one includes warm-up)."""
+    rows = store.metrics(run_id)
+    if len(rows) < 2:
+        raise RuntimeError(f"run {run_id} has {len(rows)} updates; give it a larger --steps")
+    first, last = rows[0], rows[-1]
+    return (last["global_step"] - first["global_step"]) / (last["wall_time"] - first["wall_time"])
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of a live process (Linux), to tell "slow" from "starved by neighbours"."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def run_batch(manager: RunManager, config: PPOConfig, names: list[str]) -> tuple[list[float], list[float]]:
+    """Launch ``names`` at once with the same config, wait for all; each run's steady SPS and CPU share
+    (CPU seconds of its worker / wall seconds it was running: 1.0 = it had a whole core)."""
+    ids = [manager.launch(config, name=name)[0] for name in names]
+    cpu: dict[int, float] = {}
+    while any(manager.store.get_run(i)["status"] in ("queued", "running") for i in ids):
+        for run_id in ids:
+            pid = manager.store.get_run(run_id)["pid"]
+            used = cpu_seconds(pid) if pid and pid != os.getpid() else None
+            if used is not None:
+                cpu[run_id] = used
+        time.sleep(0.2)
+    shares = []
+    for run_id in ids:
+        run = manager.store.get_run(run_id)
+        if run["status"] != "completed":
+            raise RuntimeError(f"run {run['name']} ended {run['status']}: {run['message']}")
+        shares.append(cpu.get(run_id, float("nan")) / (run["ended"] - run["started"]))
+    return [steady_sps(manager.store, run_id) for run_id in ids], shares
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", default="seed", help="preset to train (default: seed, the notebook's)")
+    parser.add_argument("--steps", type=int, default=40_960, help="env steps per run (default 40960)")
+    parser.add_argument("--repeats", type=int, default=1, help="solo + pair rounds (median reported)")
+    parser.add_argument("--executor", default="process", choices=("process", "thread"))
+    parser.add_argument("--json", action="store_true", help="also print the result as one JSON line")
+    args = parser.parse_args(argv)
+
+    config = get_preset(args.preset).replace(total_timesteps=args.steps, target_return=None)
+    config.validate()
+    load_before = os.getloadavg()[0]
+    solo: list[float] = []
+    pairs: list[list[float]] = []
+    shares: list[float] = []
+    started = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="ppo-lab-two-runs-") as home:
+        manager = RunManager(Path(home), max_concurrent=2, executor=args.executor)
+        try:
+            for round_ in range(args.repeats):
+                sps, share = run_batch(manager, config, [f"solo-{round_}"])
+                solo += sps
+                print(f"round {round_ + 1}: solo {sps[0]:,.0f} SPS (cpu share {share[0]:.2f})", file=sys.stderr,
+                      flush=True)
+                sps, share = run_batch(manager, config, [f"pair-{round_}-a", f"pair-{round_}-b"])
+                pairs.append(sps)
+                shares += share
+                print(f"round {round_ + 1}: pair {sps[0]:,.0f} + {sps[1]:,.0f} SPS (cpu share {share[0]:.2f}, "
+                      f"{share[1]:.2f})", file=sys.stderr, flush=True)
+        finally:
+            manager.shutdown()
+    solo_sps = statistics.median(solo)
+    pair_a = statistics.median(p[0] for p in pairs)
+    pair_b = statistics.median(p[1] for p in pairs)
+    ratios = [pair_a / solo_sps, pair_b / solo_sps]
+    ok = all(r >= TARGET_RATIO for r in ratios)
+    result: dict[str, Any] = {
+        "preset": args.preset, "env_id": config.env_id, "steps_per_run": args.steps, "repeats": args.repeats,
+        "executor": args.executor, "solo_sps": round(solo_sps, 1), "pair_sps": [round(pair_a, 1), round(pair_b, 1)],
+        "ratio_vs_solo": [round(r, 3) for r in ratios], "target": TARGET_RATIO, "pass": ok,
+        "pair_cpu_share_median": round(statistics.median(shares), 2), "cpu_count": os.cpu_count(),
+        "load_avg_before": round(load_before, 2),
+        "load_avg_after": round(os.getloadavg()[0], 2), "seconds": round(time.monotonic() - started, 1),
+    }
+    print(f"two runs at once vs one alone ({args.preset} preset, {config.env_id}, {args.steps:,} steps per run, "
+          f"{args.executor} executor, {args.repeats} round(s), {os.cpu_count()} CPUs)")
+    print(f"  solo run          {solo_sps:10,.0f} SPS")
+    for label, sps, ratio in (("pair run a", pair_a, ratios[0]), ("pair run b", pair_b, ratios[1])):
+        print(f"  {label}        {sps:10,.0f} SPS   ratio {ratio:.2f}")
+    print(f"  target >= {TARGET_RATIO} each: {'PASS' if ok else 'FAIL'}")
+    print(f"  pair workers' CPU share (CPU s / wall s, 1.0 = a whole core): median "
+          f"{result['pair_cpu_share_median']:.2f}; load average {load_before:.1f} before, "
+          f"{result['load_avg_after']:.1f} after (other processes on the machine lower both)")
+    if args.json:
+        print(json.dumps(result))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
