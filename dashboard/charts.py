@@ -20,6 +20,8 @@ from dashboard.series import DIAGNOSTIC_COLUMNS, RunSeries, XAxis, axis_title
 from dashboard.theme import EVENT_COLOUR, SOLVED_COLOUR, SOLVED_RETURN
 
 MAX_POINTS = 3000  # per trace; min/max buckets keep the visual envelope at this size
+# Schedules, not noisy measurements: smoothing would only blur where they change.
+UNSMOOTHED = ("learning_rate",)
 
 DIAGNOSTIC_TITLES = {
     "policy_loss": "policy loss",
@@ -220,7 +222,7 @@ def diagnostics_figure(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", smo
             continue
         x = s.metric_x(x_axis)
         for j, column in enumerate(columns):
-            y = ema(s.metrics[column], smoothing)
+            y = s.metrics[column] if column in UNSMOOTHED else ema(s.metrics[column], smoothing)
             if np.isnan(y).all():  # e.g. action std of a Discrete policy
                 continue
             dx, dy = downsample(x, y, max_points)
@@ -228,7 +230,8 @@ def diagnostics_figure(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", smo
                                      showlegend=(j == 0 and i < 50), line={"color": run.colour, "width": 1.6}),
                           row=j // cols + 1, col=j % cols + 1)
     _base_layout(fig, f"diagnostics-{x_axis}", 250 * rows)
-    fig.update_layout(hovermode="closest")
+    fig.update_layout(hovermode="closest", showlegend=len(runs) > 1, margin={"t": 56 if len(runs) > 1 else 30})
+    fig.update_yaxes(tickformat=".3~g", exponentformat="e")
     fig.update_annotations(font_size=13)
     return fig
 
@@ -262,7 +265,7 @@ def replay_figure(episodes: Sequence[ReplayEpisode], *, fps: int = 50, gap_frame
     """
     fig = make_subplots(rows=3, cols=1, shared_xaxes=True, vertical_spacing=0.08,
                         subplot_titles=("actions", "critic value estimate", "reward per step"))
-    palette = ("#4C78A8", "#F58518", "#54A24B", "#E45756", "#72B7B2", "#B279A2")
+    palette = ("#F58518", "#54A24B", "#B279A2", "#E45756", "#72B7B2", "#EECA3B")  # not the value's blue
     offsets = episode_offsets([len(e.rewards) for e in episodes], gap_frames)
     for k, (episode, offset) in enumerate(zip(episodes, offsets, strict=True)):
         actions = np.asarray(episode.actions, dtype=float)
@@ -280,11 +283,10 @@ def replay_figure(episodes: Sequence[ReplayEpisode], *, fps: int = 50, gap_frame
         fig.add_trace(go.Scatter(x=t, y=np.asarray(episode.rewards, dtype=float), mode="lines", name="reward",
                                  legendgroup="reward", showlegend=(k == 0),
                                  line={"color": "#9D755D", "width": 1.2}), row=3, col=1)
-        if k:
+        if k:  # where the next episode starts in the video
             fig.add_vline(x=offset / float(fps), line={"color": EVENT_COLOUR, "dash": "dot", "width": 1})
-        fig.add_annotation(x=offset / float(fps), y=1.0, xref="x", yref="paper", showarrow=False, xanchor="left",
-                           yanchor="bottom", text=f"seed {episode.seed}", font={"size": 10, "color": EVENT_COLOUR})
     _base_layout(fig, revision, height)
-    fig.update_layout(hovermode="x unified")
+    fig.update_layout(hovermode="x unified", margin={"l": 10, "r": 10, "t": 64, "b": 10},
+                      legend={"y": 1.08})
     fig.update_xaxes(title_text=f"seconds of video ({fps} steps per second)", row=3, col=1)
     return fig

@@ -27,9 +27,8 @@ def runs_frame(runs: list[dict[str, Any]]) -> pd.DataFrame:
             "env": run["env_id"],
             "status": [run["status"]],  # a one-item list: MultiselectColumn draws it as a coloured label
             "steps": run["global_step"] or 0,
-            "progress": min(1.0, (run["global_step"] or 0) / max(1, run["total_timesteps"] or 1)),
+            "progress": 100.0 * min(1.0, (run["global_step"] or 0) / max(1, run["total_timesteps"] or 1)),
             "best 100-ep mean": run["best_mean_return"],
-            "last 100-ep mean": run["last_mean_return"],
             "SPS": run["sps"],
             "started": pd.to_datetime(run["started"] or run["created"], unit="s", utc=True).tz_convert(None)
             if (run["started"] or run["created"]) else None,
@@ -41,17 +40,17 @@ def runs_frame(runs: list[dict[str, Any]]) -> pd.DataFrame:
 def _column_config() -> dict[str, Any]:
     statuses = list(theme.STATUS_CSS)
     return {
-        "id": st.column_config.NumberColumn("id", width="small", format="%d"),
+        "id": st.column_config.NumberColumn("id", width=40, format="%d"),
         "name": st.column_config.TextColumn("name", width="medium"),
-        "env": st.column_config.TextColumn("env"),
-        "status": st.column_config.MultiselectColumn("status", options=statuses,
+        "env": st.column_config.TextColumn("env", width="medium"),
+        "status": st.column_config.MultiselectColumn("status", options=statuses, width=100,
                                                      color=[theme.STATUS_CSS[s] for s in statuses]),
-        "steps": st.column_config.NumberColumn("steps", format="compact"),
-        "progress": st.column_config.ProgressColumn("progress", min_value=0.0, max_value=1.0, format="percent"),
-        "best 100-ep mean": st.column_config.NumberColumn("best 100-ep mean", format="%.1f",
+        "steps": st.column_config.NumberColumn("steps", format="compact", width=70),
+        "progress": st.column_config.ProgressColumn("progress", min_value=0.0, max_value=100.0, format="%.0f%%",
+                                                    width=110),
+        "best 100-ep mean": st.column_config.NumberColumn("best 100-ep mean", format="%.1f", width=120,
                                                           help="Best mean return over 100 consecutive episodes"),
-        "last 100-ep mean": st.column_config.NumberColumn("last 100-ep mean", format="%.1f"),
-        "SPS": st.column_config.NumberColumn("SPS", format="%.0f", help="Environment steps per second"),
+        "SPS": st.column_config.NumberColumn("SPS", format="%.0f", width=60, help="Environment steps per second"),
         "started": st.column_config.DatetimeColumn("started (UTC)", format="YYYY-MM-DD HH:mm"),
         "live view": st.column_config.LinkColumn("live view", display_text="open ↗"),
     }
@@ -74,15 +73,12 @@ def _quickstart_panel(has_runs: bool) -> None:
             st.markdown("No runs yet. One click trains PPO on **LunarLanderContinuous-v3** and opens its live "
                         "view: the **seed** preset is the notebook exactly (16 envs, 10M steps); **fast** is "
                         "tuned to land in the least wall-clock time on a small CPU.")
-        left, middle, right = st.columns([2, 2, 3], vertical_alignment="center")
-        with left:
+        with st.container(horizontal=True, gap="medium", vertical_alignment="center"):
             if st.button("Train LunarLanderContinuous with the seed preset", type="primary",
                          icon=":material/rocket_launch:", key="quickstart_seed"):
                 quickstart("seed")
-        with middle:
             if st.button("… or with the fast preset", icon=":material/bolt:", key="quickstart_fast"):
                 quickstart("fast")
-        with right:
             st.page_link(PAGES["train"], label="Choose every hyperparameter yourself", icon=":material/tune:")
 
 

@@ -25,7 +25,7 @@ def _number_field(name: str, current: Any, key: str, disabled: bool = False) -> 
     plan = plan_widget(field_spec(name))
     is_none = False
     if plan.optional:
-        left, right = st.columns([3, 1], vertical_alignment="bottom")
+        left, right = st.columns([5, 2], vertical_alignment="bottom", gap="small")
         with right:
             is_none = st.checkbox("none", value=current is None, key=f"{key}.none", disabled=disabled)
     else:

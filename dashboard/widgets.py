@@ -19,8 +19,33 @@ PAGES = {
     "replay": "pages/3_Replay.py",
     "checkpoints": "pages/4_Checkpoints.py",
 }
+# (page key, title, icon) in navigation order. Streamlit's own sidebar list is switched off in config.toml
+# (it would call the entry point "app"); this one gives every page a proper title and icon.
+NAVIGATION = (
+    ("home", "Home", ":material/home:"),
+    ("train", "Train", ":material/model_training:"),
+    ("live", "Live", ":material/monitoring:"),
+    ("replay", "Replay", ":material/movie:"),
+    ("checkpoints", "Checkpoints", ":material/inventory_2:"),
+)
 # Groups open on arrival: what people tune first. The rest stay folded so the page is not a wall of inputs.
 OPEN_GROUPS = ("rollout", "optimisation", "loss")
+
+
+def page_setup(title: str) -> None:
+    """Wide layout, the tab title and icon, and the sidebar navigation; the first call of every page."""
+    icon = next(i for _, t, i in NAVIGATION if t == title)
+    st.set_page_config(page_title=f"{title} · PPO Lab", page_icon=icon, layout="wide",
+                       initial_sidebar_state="expanded")
+    with st.sidebar:
+        st.markdown("### :material/rocket_launch: PPO Lab")
+        for key, label, page_icon in NAVIGATION:
+            # The selected run follows the user from page to page (except Home and Train, which have none).
+            run = st.query_params.get("run")
+            params = {"run": run} if run and key not in ("home", "train") else None
+            st.page_link(PAGES[key], label=label, icon=page_icon, query_params=params)
+        st.divider()
+        st.caption("Train, watch and replay PPO agents on Gymnasium environments.")
 
 
 def page_header(title: str, caption: str) -> None:
@@ -104,9 +129,9 @@ def render_field(plan: WidgetPlan) -> tuple[Any, bool]:
     key = field_key(plan.name)
     is_none = False
     if plan.optional:
-        left, right = st.columns([3, 1], vertical_alignment="bottom")
+        left, right = st.columns([5, 2], vertical_alignment="bottom", gap="small")
         with right:
-            is_none = st.checkbox("none", key=none_key(plan.name), help=f"Leave {plan.name} unset (None).")
+            is_none = st.checkbox("none", key=none_key(plan.name))
         holder = left
     else:
         holder = st.container()

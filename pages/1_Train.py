@@ -11,7 +11,7 @@ import streamlit as st
 from dashboard import state
 from dashboard.forms import config_problem, derived_sizes, grouped_plans, seed_list
 from dashboard.theme import fmt_steps
-from dashboard.widgets import PAGES, field_key, load_form, page_header, render_form
+from dashboard.widgets import PAGES, field_key, load_form, page_header, page_setup, render_form
 from ppo_core.config import ENV_ALIASES, ConfigError, PPOConfig
 from ppo_core.paths import check_run_name
 from ppo_core.presets import PRESETS, get_preset
@@ -60,6 +60,7 @@ def ensure_form_loaded() -> None:
         apply_preset()
 
 
+page_setup("Train")
 page_header("Train a new run", "Start from a preset, change what you like: every field shows its allowed "
             "range, and the launch button only lights up for a configuration that can run.")
 ensure_form_loaded()

@@ -13,12 +13,13 @@ import streamlit as st
 
 from dashboard import charts, state, theme
 from dashboard.live_controls import controls
-from dashboard.series import X_AXES, RunSeries
-from dashboard.widgets import empty_state, page_header, run_label, run_picker, show_failure, status_badge
+from dashboard.series import X_AXES, RunSeries, XAxis
+from dashboard.widgets import empty_state, page_header, page_setup, run_label, run_picker, show_failure, status_badge
 
 REFRESH_SECONDS = 1
 MARKED_EVENTS = ("hparam_change", "resumed", "forked")
 
+page_setup("Live")
 page_header("Live", "Episode returns with their moving average, PPO diagnostics and the run's controls; "
             "updates every second without losing your zoom.")
 runs = state.store().list_runs()
@@ -27,34 +28,41 @@ if not runs:
                 link_label="Train a run", link_icon=":material/model_training:")
     st.stop()
 
-picked = run_picker(runs, state.selected_run_id(), key="live_run", on_pick=state.select_run)
+head = st.columns([2, 3], vertical_alignment="bottom", gap="medium")
+with head[0]:
+    picked = run_picker(runs, state.selected_run_id(), key="live_run", on_pick=state.select_run)
 assert picked is not None
 run_id = picked["id"]
 state.select_run(run_id)
 run = state.store().get_run(run_id)
 st.session_state["_live_seen"] = (run_id, run["status"])
+with head[1]:
+    controls(run)
 
-# ---------------------------------------------------------------------- what to draw
-others = [r for r in runs if r["id"] != run_id]
-group_mates = [r["id"] for r in others if run["group_id"] is not None and r["group_id"] == run["group_id"]]
-options = st.columns([3, 2, 2, 2, 2], vertical_alignment="bottom")
-with options[0]:
-    compare_ids = st.multiselect("compare with", [r["id"] for r in others], default=group_mates,
+
+def _chart_options(current: dict[str, Any], others: list[dict[str, Any]]) -> dict[str, Any]:
+    """What to draw. Inside the fragment, so touching an option only redraws the charts."""
+    mates = [r["id"] for r in others if current["group_id"] is not None and r["group_id"] == current["group_id"]]
+    row = st.columns([3, 3, 2, 2, 2], vertical_alignment="bottom", gap="medium")
+    with row[0]:
+        compare = st.multiselect("compare with", [r["id"] for r in others], default=mates,
                                  format_func=lambda i: run_label(next(r for r in others if r["id"] == i)),
                                  key=f"live_compare_{run_id}", placeholder="overlay other runs…")
-with options[1]:
-    x_axis = st.segmented_control("x axis", X_AXES, default="steps", key="live_x_axis") or "steps"
-with options[2]:
-    window = st.slider("moving average (episodes)", 1, 500, 100, key="live_window",
-                       help="Trailing mean over this many episodes; 100 is the notebook's and the solved rule's.")
-with options[3]:
-    smoothing = st.slider("diagnostics smoothing", 0.0, 0.99, 0.6, 0.01, key="live_smoothing",
-                          help="Exponential moving average weight, as in TensorBoard (0 = raw).")
-with options[4]:
-    show_raw = st.toggle("episode returns", value=True, key="live_raw", help="Each episode's return, faint.")
-    as_bands = st.toggle("seed groups as mean ± std", value=True, key="live_bands")
-
-controls(run)
+    with row[1]:
+        x_axis = st.segmented_control("x axis", X_AXES, default="steps", key="live_x_axis") or "steps"
+    with row[2]:
+        window = st.slider("moving average", 1, 500, 100, key="live_window", format="%d episodes",
+                           help="Trailing mean over this many episodes; 100 is the notebook's and the solved rule's.")
+    with row[3]:
+        smoothing = st.slider("smoothing", 0.0, 0.99, 0.6, 0.01, key="live_smoothing",
+                              help="Of the diagnostics: exponential moving average weight, as in TensorBoard "
+                                   "(0 = raw).")
+    with row[4]:
+        show_raw = st.toggle("each episode", value=True, key="live_raw", help="Every episode's return, faint.")
+        as_bands = st.toggle("seed bands", value=True, key="live_bands",
+                             help="Runs launched together (several seeds) drawn as mean ± std.")
+    return {"compare": compare, "x_axis": x_axis, "window": window, "smoothing": smoothing,
+            "show_raw": show_raw, "as_bands": as_bands}
 
 
 def _version(rid: int, attempt: Any) -> tuple[Any, int]:
@@ -62,8 +70,8 @@ def _version(rid: int, attempt: Any) -> tuple[Any, int]:
     return attempt, len(state.store().events(rid, kinds=("resumed",)))
 
 
-def _shown(rows: list[dict[str, Any]]) -> tuple[list[charts.ShownRun], list[charts.ShownGroup]]:
-    """Every shown run as its own line, or (with bands on) seeds of one group as a mean ± std band."""
+def _shown(rows: list[dict[str, Any]], as_bands: bool) -> tuple[list[charts.ShownRun], list[charts.ShownGroup]]:
+    """Every shown run as its own line, or (with bands on) the seeds of one group as a mean ± std band."""
     series: dict[int, RunSeries] = {r["id"]: state.refresh_series(r["id"], version=_version(r["id"], r["attempt"]))
                                     for r in rows}
     by_group: dict[int, list[dict[str, Any]]] = {}
@@ -83,7 +91,7 @@ def _shown(rows: list[dict[str, Any]]) -> tuple[list[charts.ShownRun], list[char
     return lines, bands
 
 
-def _event_marks(series: RunSeries) -> list[charts.EventMark]:
+def _event_marks(series: RunSeries, x_axis: XAxis) -> list[charts.EventMark]:
     events = [e for e in state.store().events(run_id, kinds=MARKED_EVENTS) if e["global_step"] is not None]
     if not events:
         return []
@@ -96,57 +104,58 @@ def _event_marks(series: RunSeries) -> list[charts.EventMark]:
     return marks
 
 
-def _summary(run: dict[str, Any], series: RunSeries) -> None:
+def _summary(current: dict[str, Any], series: RunSeries) -> None:
     with st.container(horizontal=True, vertical_alignment="center", gap="medium"):
-        status_badge(run["status"])
-        st.caption(f"{run['env_id']} · started {theme.fmt_time(run['started'] or run['created'])}"
-                   + (f" · forked from run #{run['parent_run_id']} ({run['parent_checkpoint']})"
-                      if run["parent_run_id"] else ""))
-    total = max(1, run["total_timesteps"] or 1)
-    step = run["global_step"] or 0
+        status_badge(current["status"])
+        parent = (f" · forked from run #{current['parent_run_id']} ({current['parent_checkpoint']})"
+                  if current["parent_run_id"] else "")
+        st.caption(f"{current['env_id']} · started {theme.fmt_time(current['started'] or current['created'])}"
+                   f"{parent}")
+    total = max(1, current["total_timesteps"] or 1)
+    step = current["global_step"] or 0
     st.progress(min(1.0, step / total), text=f"{theme.fmt_steps(step)} of {theme.fmt_steps(total)} steps")
     wall = series.metrics["wall_time"][-1] if len(series.metrics["wall_time"]) else (
         series.episodes["wall_time"][-1] if series.num_episodes else None)
-    last_mean = run["last_mean_return"]
+    last_mean = current["last_mean_return"]
     if last_mean is None and series.num_episodes:
         last_mean = float(np.mean(series.episodes["ret"][-100:]))
     cards = st.columns(5)
     cards[0].metric("episodes", f"{series.num_episodes:,}", border=True)
     cards[1].metric("last 100-ep mean", theme.fmt_return(last_mean), border=True,
-                    delta=None if last_mean is None else f"{last_mean - theme.SOLVED_RETURN:+.0f} vs solved",
-                    delta_color="normal")
-    cards[2].metric("best 100-ep mean", theme.fmt_return(run["best_mean_return"]), border=True)
-    cards[3].metric("steps / second", theme.fmt_sps(run["sps"]), border=True)
+                    delta=None if last_mean is None else f"{last_mean - theme.SOLVED_RETURN:+.0f} vs solved")
+    cards[2].metric("best 100-ep mean", theme.fmt_return(current["best_mean_return"]), border=True)
+    cards[3].metric("steps / second", theme.fmt_sps(current["sps"]), border=True)
     cards[4].metric("training time", theme.fmt_duration(wall), border=True)
 
 
 @st.fragment(run_every=REFRESH_SECONDS)
-def live_panel(compare: list[int]) -> None:
+def live_panel() -> None:
     db = state.store()
     current = db.get_run(run_id)
     if st.session_state.get("_live_seen") != (run_id, current["status"]):
         st.rerun()  # the status changed: redraw the whole page so the controls match it
-    rows = [current] + [db.get_run(i) for i in compare if i != run_id and state.find_run(runs, i)]
-    lines, bands = _shown(rows)
-    series = state.run_series(run_id)
+    series = state.refresh_series(run_id, version=_version(run_id, current["attempt"]))
     _summary(current, series)
     show_failure(current)
 
+    others = [r for r in db.list_runs() if r["id"] != run_id]
+    opts = _chart_options(current, others)
+    rows = [current] + [db.get_run(i) for i in opts["compare"] if state.find_run(others, i)]
+    lines, bands = _shown(rows, opts["as_bands"])
     with st.container(key="reward_chart"):
-        figure = charts.reward_figure(lines, groups=bands, x_axis=x_axis, window=window, show_raw=show_raw,
-                                      events=_event_marks(series))
+        figure = charts.reward_figure(lines, groups=bands, x_axis=opts["x_axis"], window=opts["window"],
+                                      show_raw=opts["show_raw"], events=_event_marks(series, opts["x_axis"]))
         st.plotly_chart(figure, key="reward_plot", config={"displaylogo": False})
         if not series.num_episodes:
             st.caption("Waiting for the first finished episode…" if current["status"] in theme.ACTIVE_STATUSES
                        else "This run recorded no episodes.")
     st.subheader("Diagnostics", anchor=False)
     with st.container(key="diagnostics"):
-        if not any(len(line.series.metrics["global_step"]) for line in lines) and not bands:
+        shown = lines + [charts.ShownRun(m, f"{g.label} #{m.run_id}", g.colour) for g in bands for m in g.members]
+        if not any(len(s.series.metrics["global_step"]) for s in shown):
             st.caption("Diagnostics appear after the first PPO update.")
-        figure = charts.diagnostics_figure(lines + [charts.ShownRun(m, f"{g.label} #{m.run_id}", g.colour)
-                                                    for g in bands for m in g.members],
-                                           x_axis=x_axis, smoothing=smoothing)
+        figure = charts.diagnostics_figure(shown, x_axis=opts["x_axis"], smoothing=opts["smoothing"])
         st.plotly_chart(figure, key="diagnostics_plot", config={"displaylogo": False})
 
 
-live_panel(list(compare_ids))
+live_panel()

@@ -11,12 +11,13 @@ import streamlit as st
 
 from dashboard import charts, replaying, state, theme
 from dashboard.catalog import CheckpointOption, all_checkpoints, run_checkpoints, uploaded_checkpoints
-from dashboard.widgets import empty_state, page_header, run_picker
+from dashboard.widgets import empty_state, page_header, page_setup, run_picker
 from ppo_core.config import ConfigError
 
 EVAL_EPISODES = 100
 MAX_REPLAY_EPISODES = 10
 
+page_setup("Replay")
 page_header("Replay", "Render a checkpoint's episodes as video next to what the agent did and expected; "
             "compare two checkpoints on the same seeds, or score one on 100 fixed seeds.")
 
@@ -56,7 +57,8 @@ with pick[3]:
 with pick[4]:
     deterministic = st.toggle("deterministic actions", value=True, key="replay_deterministic",
                               help="The Gaussian mean (as evaluated) rather than sampled actions.")
-    compare = st.toggle("compare with a second checkpoint", value=False, key="replay_compare")
+    compare = st.toggle("compare", value=False, key="replay_compare",
+                        help="Replay a second checkpoint on the same seeds, side by side.")
 
 second: CheckpointOption | None = None
 if compare:
@@ -109,20 +111,29 @@ def _evaluate(option: CheckpointOption) -> Any:
         bar.empty()
 
 
-def _show_replay(result: replaying.ReplayResult, option: CheckpointOption, slot: int) -> None:
-    with st.container(key="replay_video" if slot == 0 else "replay_video_b"):
-        st.video(result.video, format="video/mp4")
-    cards = st.columns(min(len(result.returns), 5))
-    for i, (seed, ret, length, ended) in enumerate(zip(seeds, result.returns, result.lengths, result.ended,
-                                                         strict=False)):
-        cards[i % len(cards)].metric(f"seed {seed}", theme.fmt_return(ret), border=True,
-                                     delta=f"{length} steps, {ended}", delta_color="off")
-    st.download_button("Download MP4", result.video, file_name=f"replay_{option.kind}_seeds{seeds[0]}-{seeds[-1]}.mp4",
-                       mime="video/mp4", icon=":material/download:", key=f"replay_mp4_{slot}")
-    figure = charts.replay_figure(result.episodes, fps=result.fps, gap_frames=result.gap_frames,
-                                  action_labels=result.action_labels, colour=theme.run_colour(slot),
-                                  revision=f"replay-{slot}")
-    st.plotly_chart(figure, key=f"replay_plot_{slot}", config={"displaylogo": False})
+def _show_replay(result: replaying.ReplayResult, option: CheckpointOption, slot: int, side_by_side: bool) -> None:
+    """The video with each episode's return under it, and the per-step charts (beside it when there is room)."""
+    if side_by_side:
+        video_col, chart_col = st.container(), st.container()
+    else:
+        video_col, chart_col = st.columns([1, 1], gap="large")
+    with video_col:
+        with st.container(key="replay_video" if slot == 0 else "replay_video_b"):
+            st.video(result.video, format="video/mp4")
+        cards = st.columns(min(len(result.returns), 4 if side_by_side else 5))
+        for i, (seed, ret, length, ended) in enumerate(zip(seeds, result.returns, result.lengths, result.ended,
+                                                             strict=False)):
+            cards[i % len(cards)].metric(f"seed {seed}", theme.fmt_return(ret), border=True, delta_arrow="off",
+                                         delta=f"{length} steps" + (", time limit" if ended == "time limit" else ""),
+                                         delta_color="off")
+        st.download_button("Download MP4", result.video, file_name=f"replay_{option.kind}_seeds{seeds[0]}-"
+                           f"{seeds[-1]}.mp4", mime="video/mp4", icon=":material/download:", key=f"replay_mp4_{slot}",
+                           on_click="ignore")
+    with chart_col:
+        figure = charts.replay_figure(result.episodes, fps=result.fps, gap_frames=result.gap_frames,
+                                      action_labels=result.action_labels, colour=theme.run_colour(slot),
+                                      revision=f"replay-{slot}")
+        st.plotly_chart(figure, key=f"replay_plot_{slot}", config={"displaylogo": False})
 
 
 def _show_evaluation(result: Any) -> None:
@@ -153,7 +164,7 @@ for slot, (column, option) in enumerate(zip(columns, chosen, strict=True)):
         result = (_render(option, slot) if render_clicked
                   else replaying.cached_replay(option.path, seeds, deterministic))
         if result is not None:
-            _show_replay(result, option, slot)
+            _show_replay(result, option, slot, side_by_side=len(chosen) > 1)
         elif not render_clicked and slot == 0:
             st.info(f"Press **Render replay** to play {len(seeds)} episode{'s' if len(seeds) > 1 else ''} "
                     f"(seeds {seeds[0]}–{seeds[-1]}) as one video at 50 fps.", icon=":material/movie:")

@@ -11,8 +11,9 @@ import streamlit as st
 from dashboard import state, theme
 from dashboard.catalog import run_checkpoints
 from dashboard.uploads import MAX_UPLOAD_BYTES, UploadError, delete_upload, list_uploads, save_upload
-from dashboard.widgets import PAGES, empty_state, page_header, status_badge
+from dashboard.widgets import PAGES, empty_state, page_header, page_setup, status_badge
 
+page_setup("Checkpoints")
 page_header("Checkpoints", "Self-contained .pt files (weights, normalisers, config): download them, "
             "load them with `ppo_core.load_policy`, or upload one to replay it.")
 db = state.store()
@@ -74,7 +75,7 @@ def _run_block(run: dict[str, Any]) -> None:
         if not checkpoints:
             st.caption("No checkpoint yet: latest.pt is written every few updates and when the run stops.")
         for option in checkpoints:
-            cells = st.columns([1, 2, 2, 1, 2, 2], vertical_alignment="center")
+            cells = st.columns([1, 2, 2, 1, 2, 3], vertical_alignment="center")
             cells[0].markdown(f"**{option.kind}**")
             cells[1].markdown(f"step {option.global_step:,}")
             cells[2].markdown(f"100-ep mean {theme.fmt_return(option.mean_return_100)}")
