@@ -1,0 +1,437 @@
+"""Executor "ray": each run trains in a Ray actor on a cluster, while the manager keeps the books here.
+
+Why an actor plus a bridge thread, rather than ``execute_run`` inside a Ray task: a cluster node need not
+see this machine's disk. So the actor trains into a private temporary folder and queues everything the
+trainer reports (episodes, metrics, events, checkpoint *bytes*, the ending); a bridge thread on the
+manager's side polls it every 0.2 s, writes those records into the same SQLite store as local runs (through
+:class:`~ppo_core.store.StoreSink`), writes the checkpoint bytes atomically into ``<home>/<run>/``, and hands
+the actor the run's stop flag and pending live changes on each poll. Resume and fork ship the starting
+checkpoint's bytes to the actor. If the actor, its worker process or its node is lost, the poll raises and
+the run is marked ``interrupted`` (resumable from its last shipped ``latest.pt``), like a SIGKILLed worker.
+
+Ray stays optional: this module imports ``ray`` only inside functions, and nothing else in ``ppo_core``
+imports this module at import time. Register it with ``RunManager(executor=RayExecutor(address))``.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import tempfile
+import threading
+import time
+import traceback
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+from ppo_core.records import CheckpointRecord, EpisodeRecord, TrainResult, UpdateRecord
+
+RAY_MISSING = "the 'ray' executor needs Ray, which is not installed: pip install -r requirements-ray.txt"
+POLL_EVERY_S = 0.2  # the same stop latency as a local run's watcher
+HEARTBEAT_EVERY_S = 2.0
+POLL_TIMEOUT_S = 30.0  # one poll answer; a busy node may be slow, so a timeout alone is not a loss
+LOST_AFTER_S = 120.0  # no answer for this long: the worker is gone for all we can tell (matches STALE_AFTER_S)
+
+_init_lock = threading.Lock()
+
+
+def require_ray() -> ModuleType:
+    """The ``ray`` module, or a RuntimeError saying how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError(RAY_MISSING) from None
+    return ray
+
+
+def project_root() -> Path:
+    """The folder holding the ``ppo_core`` package (put on the workers' PYTHONPATH for a local instance)."""
+    return Path(__file__).resolve().parents[2]
+
+
+def default_runtime_env(address: str | None) -> dict[str, Any]:
+    """How the workers get our code: a local instance shares this disk, so PYTHONPATH is enough; a remote
+    cluster gets the ``ppo_core`` package uploaded (``py_modules``), since no shared filesystem is assumed."""
+    if address in (None, "", "local"):
+        return {"env_vars": {"PYTHONPATH": str(project_root())}}
+    return {"py_modules": [str(project_root() / "ppo_core")]}
+
+
+def ensure_ray(address: str | None = None, runtime_env: dict[str, Any] | None = None, **init_kwargs: Any) -> None:
+    """Connect to the cluster at ``address`` (None: start a local instance) unless Ray is already initialised.
+
+    An existing connection wins (tests and scripts may call ``ray.init`` themselves with their own options).
+    """
+    ray = require_ray()
+    with _init_lock:
+        if ray.is_initialized():
+            return
+        env = default_runtime_env(address) if runtime_env is None else runtime_env
+        options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, **init_kwargs}
+        ray.init(address=address or None, runtime_env=env, **options)
+
+
+# ---------------------------------------------------------------------- the remote side
+class RunActor:
+    """Trains one run inside a Ray worker; everything it reports waits in a queue for the manager's polls.
+
+    Plain class (``ray.remote`` is applied in :meth:`RayExecutor.start`) so importing this module never
+    needs Ray. Training runs in a thread so that ``poll`` keeps answering while the trainer works.
+    """
+
+    def __init__(self) -> None:
+        import torch
+
+        torch.set_num_threads(1)  # one core per run, as with local workers
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+        self._lock = threading.Lock()
+        self._outbox: list[tuple[Any, ...]] = []
+        self._stop = threading.Event()
+        self._changes: dict[str, Any] = {}
+        self._folder = Path(tempfile.mkdtemp(prefix="ppo-lab-ray-"))
+        self._thread: threading.Thread | None = None
+
+    def describe(self) -> dict[str, Any]:
+        """Where this actor runs: pid (+ start identity, computed here, on its own host) and host name."""
+        from ppo_core.store import process_identity
+
+        pid = os.getpid()
+        return {"pid": pid, "pid_start": process_identity(pid), "host": socket.gethostname()}
+
+    def start(self, config: dict[str, Any], run_name: str, resume_bytes: bytes | None) -> dict[str, Any]:
+        """Begin training ``config`` (from ``resume_bytes``, a checkpoint file's content, if given)."""
+        resume_from = None
+        if resume_bytes is not None:
+            resume_from = self._folder / "resume_from.pt"
+            resume_from.write_bytes(resume_bytes)
+        self._thread = threading.Thread(target=self._train, args=(config, run_name, resume_from),
+                                        name="ppo-lab-ray-train", daemon=True)
+        self._thread.start()
+        return self.describe()
+
+    def poll(self, stop: bool, changes: dict[str, Any]) -> list[tuple[Any, ...]]:
+        """Take the manager's stop request and live changes; return what was reported since the last poll."""
+        with self._lock:
+            if stop:
+                self._stop.set()
+            self._changes.update(changes)
+            out, self._outbox = self._outbox, []
+        return out
+
+    def close(self) -> None:
+        shutil.rmtree(self._folder, ignore_errors=True)
+
+    # -- called from the training thread
+    def _train(self, config: dict[str, Any], run_name: str, resume_from: Path | None) -> None:
+        try:
+            from ppo_core.config import PPOConfig
+            from ppo_core.trainer import Trainer
+
+            trainer = Trainer(PPOConfig.from_dict(config), self._folder / run_name, sinks=[_QueueSink(self)],
+                              control=_ActorControl(self), resume_from=resume_from)
+            result = trainer.run()
+            self._send(("end", result.status, result.message, result.global_step, result.best_mean_return))
+        except BaseException as exc:  # noqa: BLE001 - reported to the manager, which records it as "failed"
+            self._send(("error", type(exc).__name__, str(exc), traceback.format_exc()))
+
+    def _send(self, item: tuple[Any, ...]) -> None:
+        with self._lock:
+            if item[0] == "checkpoint":
+                # Only the newest file of a kind matters (the store keeps one row per kind): do not ship stale ones.
+                self._outbox = [i for i in self._outbox if not (i[0] == "checkpoint" and i[1] == item[1])]
+            self._outbox.append(item)
+
+    def _take_changes(self) -> dict[str, Any]:
+        with self._lock:
+            changes, self._changes = self._changes, {}
+        return changes
+
+
+class _QueueSink:
+    """The actor's Sink: turns each report into a picklable item for the manager (checkpoints as bytes)."""
+
+    def __init__(self, actor: RunActor) -> None:
+        self.actor = actor
+
+    def on_start(self, config: dict[str, Any], run_dir: Path, resumed_from_step: int) -> None:
+        self.actor._send(("start", config, resumed_from_step))
+
+    def on_episodes(self, episodes: list[EpisodeRecord]) -> None:
+        self.actor._send(("episodes", list(episodes)))
+
+    def on_update(self, record: UpdateRecord) -> None:
+        self.actor._send(("update", record))
+
+    def on_checkpoint(self, record: CheckpointRecord) -> None:
+        data = Path(record.path).read_bytes()
+        self.actor._send(("checkpoint", record.kind, data, record.global_step, record.mean_return_100))
+
+    def on_event(self, kind: str, message: str, global_step: int, data: dict[str, Any]) -> None:
+        self.actor._send(("event", kind, message, global_step, data))
+
+    def on_end(self, result: TrainResult) -> None:
+        pass  # the ending is sent by RunActor._train after run() returns, after every other item
+
+
+class _ActorControl:
+    def __init__(self, actor: RunActor) -> None:
+        self.actor = actor
+
+    def stop_requested(self) -> bool:
+        return self.actor._stop.is_set()
+
+    def take_changes(self) -> dict[str, Any]:
+        return self.actor._take_changes()
+
+
+# ---------------------------------------------------------------------- the manager side
+def write_atomically(path: Path, data: bytes) -> None:
+    """Temp file beside ``path`` + fsync + os.replace: a reader never sees half a checkpoint."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+class RayExecutor:
+    """Runs as Ray actors on the cluster at ``address`` (None: a local Ray instance on this machine).
+
+    ``num_cpus`` is what each run reserves on the cluster; ``runtime_env`` overrides how the workers get
+    the code (default: :func:`default_runtime_env`); ``init_kwargs`` go to ``ray.init`` if this executor
+    is the one that connects. Ray is connected on the first ``start``, not at construction, so a
+    dashboard that never launches a Ray run never pays for it.
+    """
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, *, num_cpus: float = 1.0,
+                 runtime_env: dict[str, Any] | None = None, init_kwargs: dict[str, Any] | None = None,
+                 poll_every: float = POLL_EVERY_S, lost_after: float = LOST_AFTER_S) -> None:
+        require_ray()  # fail at configuration time, with the install hint, not when the first run starts
+        if not num_cpus > 0:
+            raise ValueError(f"num_cpus={num_cpus!r} is not allowed: a number > 0")
+        self.address = address or None
+        self.num_cpus = num_cpus
+        self.runtime_env = runtime_env
+        self.init_kwargs = dict(init_kwargs or {})
+        self.poll_every = poll_every
+        self.lost_after = lost_after
+        self._actor_class: Any = None
+
+    def actor_class(self) -> Any:
+        if self._actor_class is None:
+            ray = require_ray()
+            # max_restarts=0: a restarted actor would have lost the run's state; resume from latest.pt instead.
+            self._actor_class = ray.remote(num_cpus=self.num_cpus, max_restarts=0)(RunActor)
+        return self._actor_class
+
+    def start(self, home: Path, run_id: int) -> RayRunHandle:
+        ensure_ray(self.address, self.runtime_env, **self.init_kwargs)
+        return RayRunHandle(self, Path(home), run_id)
+
+
+class RayRunHandle:
+    """One run on the cluster, seen from the manager: a bridge thread that relays between actor and store."""
+
+    def __init__(self, executor: RayExecutor, home: Path, run_id: int) -> None:
+        self.executor = executor
+        self.home = home
+        self.run_id = run_id
+        self.pid: int | None = None  # the actor's pid is on another host maybe; the bridge records it itself
+        self.actor: Any = None
+        self.actor_info: dict[str, Any] | None = None
+        self._problem: tuple[str, str] | None = None
+        self._killed = False
+        self._interrupt_reason: str | None = None
+        self._thread = threading.Thread(target=self._bridge, name=f"ppo-lab-ray-{run_id}", daemon=True)
+        self._thread.start()
+
+    # -- RunHandle
+    def join(self, timeout: float | None = None) -> bool:
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    def problem(self) -> tuple[str, str] | None:
+        return self._problem
+
+    def kill(self) -> None:
+        """End the actor without a checkpoint; the bridge then records the run as interrupted."""
+        self._killed = True
+        actor = self.actor
+        if actor is not None:
+            try:
+                require_ray().kill(actor, no_restart=True)
+            except Exception:  # noqa: BLE001 - already gone is fine
+                pass
+
+    # -- the bridge thread
+    def _bridge(self) -> None:
+        from ppo_core.store import RunStore
+
+        store = RunStore(self.home)
+        try:
+            self._relay(store)
+        except BaseException as exc:  # noqa: BLE001 - whatever happened, say how the run ended
+            status, message, trace = self._classify(exc)
+            self._problem = (status, message)
+            try:
+                store.set_status(self.run_id, status, message, expect=("running",), traceback=trace,
+                                 heartbeat=time.time())
+            except Exception:  # noqa: BLE001 - the manager's owner thread falls back on problem()
+                pass
+        finally:
+            self._release_actor()
+            store.close()
+
+    def _relay(self, store: Any) -> None:
+        from ppo_core.paths import run_dir
+        from ppo_core.runs.control import STOP_NONE, STOP_SHUTDOWN
+        from ppo_core.store import StoreSink
+
+        ray = require_ray()
+        run = store.get_run(self.run_id)
+        self._mark_running(store, run)
+        folder = run_dir(self.home, run["name"])
+        folder.mkdir(parents=True, exist_ok=True)
+        resume_path = store.resolve_path(run["resume_from"])
+        resume_bytes = resume_path.read_bytes() if resume_path is not None and resume_path.is_file() else None
+
+        self.actor = self.executor.actor_class().remote()
+        started = self.actor.start.remote(run["config"], run["name"], resume_bytes)
+        while not ray.wait([started], timeout=self.executor.poll_every)[0]:
+            # Waiting for a free slot on the cluster: keep the run alive in the store, and stoppable.
+            store.heartbeat(self.run_id)
+            if store.stop_flag_value(self.run_id) != STOP_NONE or self._killed:
+                status = "interrupted" if self._killed or store.stop_flag_value(self.run_id) == STOP_SHUTDOWN \
+                    else "stopped"
+                store.set_status(self.run_id, status, "stopped before a Ray worker took it", expect=("running",))
+                return
+        self.actor_info = info = ray.get(started)
+        store.update_run(self.run_id, pid=info["pid"], pid_start=info["pid_start"], host=info["host"],
+                         heartbeat=time.time())
+
+        sink = StoreSink(store, self.run_id)
+        last_answer = last_beat = time.monotonic()
+        while True:
+            flag = store.stop_flag_value(self.run_id)
+            if flag == STOP_SHUTDOWN and self._interrupt_reason is None:
+                self._interrupt_reason = "the dashboard server shut down"
+            changes = store.take_live_changes(self.run_id)
+            try:
+                items = ray.get(self.actor.poll.remote(flag != STOP_NONE, changes),
+                                timeout=POLL_TIMEOUT_S)
+            except (ray.exceptions.GetTimeoutError, ray.exceptions.ActorUnavailableError):
+                if changes:
+                    store.add_live_change(self.run_id, changes)  # not delivered: offer them again next poll
+                if time.monotonic() - last_answer > self.executor.lost_after:
+                    raise _WorkerLost(f"its Ray worker did not answer for {self.executor.lost_after:.0f} s") from None
+                continue
+            last_answer = time.monotonic()
+            for item in items:
+                if self._apply(store, sink, folder, item):
+                    return
+            if last_answer - last_beat >= HEARTBEAT_EVERY_S:
+                store.heartbeat(self.run_id)
+                last_beat = last_answer
+            time.sleep(self.executor.poll_every)
+
+    def _apply(self, store: Any, sink: Any, folder: Path, item: tuple[Any, ...]) -> bool:
+        """Write one reported item; True once the run has ended (its ending recorded)."""
+        kind = item[0]
+        if kind == "start":
+            _, config, resumed_from_step = item
+            from ppo_core.config import PPOConfig
+
+            PPOConfig.from_dict(config, validate=False).save(folder / "config.json")
+            sink.on_start(config, folder, resumed_from_step)
+        elif kind == "episodes":
+            sink.on_episodes(item[1])
+        elif kind == "update":
+            sink.on_update(item[1])
+        elif kind == "checkpoint":
+            _, ckpt_kind, data, global_step, mean = item
+            path = folder / f"{ckpt_kind}.pt"
+            write_atomically(path, data)
+            sink.on_checkpoint(CheckpointRecord(ckpt_kind, path, global_step, mean))
+        elif kind == "event":
+            _, event_kind, message, global_step, data = item
+            sink.on_event(event_kind, message, global_step, data)
+        elif kind == "end":
+            _, status, message, global_step, best = item
+            sink.on_end(TrainResult(status, message, global_step, best, None, folder))  # flushes buffered episodes
+            if status == "stopped" and self._interrupt_reason is not None:
+                status, message = "interrupted", self._interrupt_reason
+            columns: dict[str, Any] = {"global_step": global_step, "heartbeat": time.time()}
+            if best is not None:
+                columns["best_mean_return"] = best
+            store.set_status(self.run_id, status, message or None, **columns)
+            return True
+        elif kind == "error":
+            _, type_name, text, trace = item
+            sink.on_end(TrainResult("failed", text, 0, None, None, folder))  # flushes buffered episodes
+            store.set_status(self.run_id, "failed", f"{type_name}: {text}", traceback=trace, heartbeat=time.time())
+            return True
+        return False
+
+    def _mark_running(self, store: Any, run: dict[str, Any]) -> None:
+        columns = {"heartbeat": time.time(), "started": run["started"] or time.time(), "ended": None,
+                   "traceback": None, "attempt": run["attempt"] + 1, "executor": self.executor.name}
+        if run["status"] == "running":  # claimed by a manager, which already recorded the status event
+            store.update_run(self.run_id, **columns)
+        else:
+            store.set_status(self.run_id, "running", "starting on Ray", **columns)
+
+    def _classify(self, exc: BaseException) -> tuple[str, str, str | None]:
+        """(status, message, traceback) of a bridge that ended by an exception."""
+        if self._killed:
+            return "interrupted", "its Ray actor was killed before it could save a checkpoint; resume to " \
+                                  "continue from the last latest.pt", None
+        if isinstance(exc, _WorkerLost):
+            return "interrupted", f"{exc}; resume to continue from the last latest.pt", None
+        try:
+            ray_exceptions = require_ray().exceptions
+            lost = (ray_exceptions.RayActorError, ray_exceptions.WorkerCrashedError, ray_exceptions.NodeDiedError,
+                    ray_exceptions.LocalRayletDiedError, ray_exceptions.ObjectLostError)
+        except RuntimeError:
+            lost = ()
+        if lost and isinstance(exc, lost):
+            first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            return "interrupted", (f"its Ray worker was lost ({type(exc).__name__}: {first_line[:200]}); resume "
+                                   "to continue from the last latest.pt"), None
+        return "failed", f"could not execute on Ray: {type(exc).__name__}: {exc}", traceback.format_exc()
+
+    def _release_actor(self) -> None:
+        actor, self.actor = self.actor, None
+        if actor is None:
+            return
+        ray = require_ray()
+        try:
+            ray.get(actor.close.remote(), timeout=5)
+        except Exception:  # noqa: BLE001 - a dead actor has nothing left to clean
+            pass
+        try:
+            ray.kill(actor, no_restart=True)  # frees its CPU on the cluster now rather than at garbage collection
+        except Exception:  # noqa: BLE001
+            pass
+
+
+class _WorkerLost(RuntimeError):
+    """The actor stopped answering without Ray noticing its death (network partition, frozen node)."""
+
+
+def make_ray_executor(address: str | None = None, **options: Any) -> RayExecutor:
+    """The "ray" executor for ``RunManager(executor=...)``; a RuntimeError with the install hint without Ray."""
+    return RayExecutor(address, **options)
+
+
+__all__ = ["RAY_MISSING", "RayExecutor", "RayRunHandle", "RunActor", "default_runtime_env", "ensure_ray",
+           "make_ray_executor", "require_ray", "write_atomically"]
