@@ -159,11 +159,70 @@ def build_networks(spec: SpaceSpec, cfg: PPOConfig) -> tuple[Actor, Critic]:
     return actor, critic
 
 
-def build_optimizer(actor: nn.Module, critic: nn.Module, cfg: PPOConfig) -> torch.optim.Adam:
-    """One Adam over both networks, like the notebook.
+class FlatAdam:
+    """Adam (the same update as torch.optim.Adam) over actor and critic stored as ONE contiguous vector.
 
-    fused=True runs the whole Adam step as one kernel per parameter instead of a Python loop of small
-    ops; on CPU that is a measurable part of every minibatch step.
+    Why: with networks this small a minibatch step is dominated by per-tensor overhead, not arithmetic.
+    Making every parameter a view into one flat buffer (and every .grad a view into one flat gradient)
+    turns zero_grad, gradient-norm clipping, the Adam step and the NaN check into a handful of ops on one
+    tensor instead of a Python loop over 13+ tensors; autograd accumulates straight into the views.
+    The modules keep their normal parameters (state_dict, load_state_dict and deepcopy work as usual).
     """
-    params = list(actor.parameters()) + list(critic.parameters())
-    return torch.optim.Adam(params, lr=cfg.learning_rate, eps=cfg.adam_eps, fused=True)
+
+    def __init__(self, modules: list[nn.Module], lr: float, eps: float = 1e-8,
+                 betas: tuple[float, float] = (0.9, 0.999)) -> None:
+        params = [p for m in modules for p in m.parameters()]
+        total = sum(p.numel() for p in params)
+        self.flat = torch.empty(total)
+        self.grad = torch.zeros(total)
+        offset = 0
+        for p in params:
+            n = p.numel()
+            self.flat[offset:offset + n].copy_(p.detach().reshape(-1))
+            p.data = self.flat[offset:offset + n].view_as(p)
+            p.grad = self.grad[offset:offset + n].view_as(p)  # never set to None: backward adds in place
+            offset += n
+        self.lr, self.eps, self.betas = lr, eps, betas
+        self.steps = 0
+        self.exp_avg = torch.zeros(total)
+        self.exp_avg_sq = torch.zeros(total)
+
+    def zero_grad(self) -> None:
+        self.grad.zero_()
+
+    def clip_grad_norm(self, max_norm: float) -> torch.Tensor:
+        """Scale the gradient to global L2 norm <= max_norm (as nn.utils.clip_grad_norm_); return the norm."""
+        norm = torch.linalg.vector_norm(self.grad)
+        self.grad.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
+        return norm
+
+    def step(self) -> None:
+        beta1, beta2 = self.betas
+        self.steps += 1
+        self.exp_avg.lerp_(self.grad, 1.0 - beta1)
+        self.exp_avg_sq.mul_(beta2).addcmul_(self.grad, self.grad, value=1.0 - beta2)
+        bias1 = 1.0 - beta1 ** self.steps
+        bias2_sqrt = math.sqrt(1.0 - beta2 ** self.steps)
+        denom = (self.exp_avg_sq.sqrt() / bias2_sqrt).add_(self.eps)
+        self.flat.addcdiv_(self.exp_avg, denom, value=-self.lr / bias1)
+
+    def params_finite(self) -> bool:
+        return bool(torch.isfinite(self.flat).all())
+
+    def state_dict(self) -> dict[str, object]:
+        return {"kind": "flat_adam", "steps": self.steps, "lr": self.lr, "eps": self.eps,
+                "betas": list(self.betas), "exp_avg": self.exp_avg.clone(), "exp_avg_sq": self.exp_avg_sq.clone()}
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        if state.get("kind") != "flat_adam" or state["exp_avg"].shape != self.exp_avg.shape:
+            raise ValueError("optimizer state does not match these networks")
+        self.steps = int(state["steps"])
+        self.lr, self.eps = float(state["lr"]), float(state["eps"])
+        self.betas = (float(state["betas"][0]), float(state["betas"][1]))
+        self.exp_avg.copy_(state["exp_avg"])
+        self.exp_avg_sq.copy_(state["exp_avg_sq"])
+
+
+def build_optimizer(actor: nn.Module, critic: nn.Module, cfg: PPOConfig) -> FlatAdam:
+    """One Adam over both networks, like the notebook (see FlatAdam for why it is flat)."""
+    return FlatAdam([actor, critic], lr=cfg.learning_rate, eps=cfg.adam_eps)

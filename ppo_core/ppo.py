@@ -5,7 +5,9 @@ Hot-loop choices, each measured to matter with networks this small on CPU:
   contiguous slices (views, free) instead of six index gathers per minibatch;
 - minibatch statistics stay tensors (torch.stack per minibatch, one .tolist() per epoch) rather than
   one .item() per value per minibatch;
-- log-probs and entropy are closed form (networks.py), no torch.distributions objects.
+- log-probs and entropy are closed form (networks.py), no torch.distributions objects;
+- actor and critic parameters live in one flat vector (networks.FlatAdam): zero_grad, clipping, the Adam
+  step and the NaN check are a few ops on one tensor.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from torch import nn
 
 from ppo_core.buffer import RolloutBatch
 from ppo_core.config import PPOConfig
+from ppo_core.networks import FlatAdam
 
 _STAT_NAMES = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
 
@@ -104,14 +107,13 @@ def minibatch_loss(actor: nn.Module, critic: nn.Module, obs: torch.Tensor, actio
     return loss, stats
 
 
-def ppo_update(actor: nn.Module, critic: nn.Module, optimizer: torch.optim.Optimizer, batch: RolloutBatch,
+def ppo_update(actor: nn.Module, critic: nn.Module, optimizer: FlatAdam, batch: RolloutBatch,
                settings: LossSettings, generator: torch.Generator) -> UpdateStats:
     """Run the PPO epochs over ``batch``; the optimizer's learning rate must already be set.
 
     Stops early (target-KL) once an epoch's mean approx KL exceeds target_kl, and at once, with
     ``problem`` set, when a loss or a parameter stops being finite.
     """
-    params = [p for group in optimizer.param_groups for p in group["params"]]
     advantages = batch.advantages
     if settings.norm_adv:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
@@ -126,16 +128,16 @@ def ppo_update(actor: nn.Module, critic: nn.Module, optimizer: torch.optim.Optim
         for start in range(0, batch.size, mb_size):
             mb = [t[start:start + mb_size] for t in shuffled]
             loss, stats = minibatch_loss(actor, critic, *mb, settings=settings)
-            optimizer.zero_grad(set_to_none=True)
+            optimizer.zero_grad()
             loss.backward()
             if settings.max_grad_norm is not None:
-                nn.utils.clip_grad_norm_(params, settings.max_grad_norm, foreach=True)
+                optimizer.clip_grad_norm(settings.max_grad_norm)
             optimizer.step()
             epoch_stats.append(stats)
         epochs_done += 1
         means = torch.stack(epoch_stats).mean(0)
         all_stats.extend(epoch_stats)
-        problem = _first_nonfinite(means, params, epoch)
+        problem = _first_nonfinite(means, optimizer, epoch)
         last_epoch_kl = float(means[3])
         if problem or (settings.target_kl is not None and last_epoch_kl > settings.target_kl):
             break
@@ -146,12 +148,12 @@ def ppo_update(actor: nn.Module, critic: nn.Module, optimizer: torch.optim.Optim
                        epochs_done=epochs_done, problem=problem)
 
 
-def _first_nonfinite(means: torch.Tensor, params: list[torch.Tensor], epoch: int) -> str | None:
+def _first_nonfinite(means: torch.Tensor, optimizer: FlatAdam, epoch: int) -> str | None:
     """Name the first statistic or parameter that is NaN/inf, or None when all is well."""
     bad = ~torch.isfinite(means)
     if bool(bad.any()):
         name = _STAT_NAMES[int(bad.nonzero()[0])]
         return f"{name} became {float(means[_STAT_NAMES.index(name)])} in epoch {epoch + 1}"
-    if not bool(torch.stack([torch.isfinite(p).all() for p in params]).all()):
+    if not optimizer.params_finite():
         return f"the network weights became NaN/inf in epoch {epoch + 1}"
     return None

@@ -7,7 +7,7 @@ Speed notes (what each trick buys; measured on the `seed` preset, see the engine
   torch through ``torch.from_numpy`` (no copy) and land in preallocated buffers (buffer.py).
 - per-env bookkeeping (episode returns/lengths) is numpy over the vector, no per-env Python loop.
 - SyncVectorEnv with ``copy=False`` and no passive env checker (envs.py).
-- the update's own tricks are listed in ppo.py; fused Adam in networks.py.
+- the update's own tricks are listed in ppo.py; the flat-parameter Adam in networks.py.
 
 Randomness: network init uses torch's generator seeded with ``seed`` inside ``fork_rng`` (the caller's
 global RNG is left alone); action sampling, minibatch shuffling and env reset seeds each come from a
@@ -73,7 +73,6 @@ class Trainer:
             torch.manual_seed(cfg.seed)
             self.actor, self.critic = build_networks(self.spec, cfg)
         self.optimizer = build_optimizer(self.actor, self.critic, cfg)
-        self.params = list(self.actor.parameters()) + list(self.critic.parameters())
         self.action_generator = torch.Generator().manual_seed(cfg.seed)
         # Separate from action sampling so that an update's minibatch order depends only on the checkpoint,
         # not on how many actions were sampled since (what makes the resume test exact).
@@ -189,8 +188,7 @@ class Trainer:
 
     def apply_update(self, batch: RolloutBatch) -> UpdateStats:
         """One PPO update on ``batch`` at the current learning rate; counts it unless it diverged."""
-        for group in self.optimizer.param_groups:
-            group["lr"] = self.current_learning_rate()
+        self.optimizer.lr = self.current_learning_rate()
         stats = ppo_update(self.actor, self.critic, self.optimizer, batch, self.settings, self.shuffle_generator)
         if stats.problem is None:
             self.update += 1
@@ -283,7 +281,8 @@ class Trainer:
         return {
             "format": FORMAT, "format_version": FORMAT_VERSION, "library_version": ppo_core.__version__,
             "config": self.config.to_dict(), "spaces": self.spec.to_dict(),
-            "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+            # clones: the parameters are views into one flat vector, and saving a view would save it all
+            "actor": _cloned(self.actor.state_dict()), "critic": _cloned(self.critic.state_dict()),
             "optimizer": self.optimizer.state_dict(),
             "obs_rms": self.obs_normalizer.state_dict() if self.obs_normalizer is not None else None,
             "return_rms": self.return_scaler.state_dict() if self.return_scaler is not None else None,
@@ -377,6 +376,10 @@ def _auto_name(cfg: PPOConfig) -> str:
     stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
     env = re.sub(r"[^A-Za-z0-9._-]", "_", resolve_env_id(cfg.env_id)[0])[:50]
     return f"{env}-s{cfg.seed}-{stamp}"
+
+
+def _cloned(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {key: value.detach().clone() for key, value in state.items()}
 
 
 def _plain(value: Any) -> Any:

@@ -68,10 +68,9 @@ def test_resume_applies_the_same_next_update_as_the_uninterrupted_run(tmp_path: 
     stats_b = b.apply_update(batch.clone())
     assert stats_a == stats_b and b.update == a.update == 3
     assert all(torch.equal(x, y) for x, y in zip(params_of(a), params_of(b), strict=True))
-    opt_a, opt_b = a.optimizer.state_dict()["state"], b.optimizer.state_dict()["state"]
-    assert opt_a.keys() == opt_b.keys()
-    for key in opt_a:
-        assert all(torch.equal(opt_a[key][name], opt_b[key][name]) for name in opt_a[key])
+    opt_a, opt_b = a.optimizer.state_dict(), b.optimizer.state_dict()
+    assert opt_a["steps"] == opt_b["steps"] == 3 * CFG.update_epochs * CFG.num_minibatches
+    assert torch.equal(opt_a["exp_avg"], opt_b["exp_avg"]) and torch.equal(opt_a["exp_avg_sq"], opt_b["exp_avg_sq"])
     assert torch.equal(a.shuffle_generator.get_state(), b.shuffle_generator.get_state())
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -104,12 +105,31 @@ def test_build_networks_for_box_and_discrete_and_orthogonal_init() -> None:
     assert isinstance(d_actor, CategoricalActor) and d_actor(torch.zeros(1, 4)).shape == (1, 3)
 
 
-def test_one_adam_over_actor_and_critic() -> None:
-    actor, critic = build_networks(BOX, PPOConfig())
-    opt = build_optimizer(actor, critic, PPOConfig(learning_rate=3e-4, adam_eps=1e-5))
-    params = opt.param_groups[0]["params"]
-    assert len(opt.param_groups) == 1 and opt.param_groups[0]["eps"] == 1e-5
-    assert {id(p) for p in params} == {id(p) for p in [*actor.parameters(), *critic.parameters()]}
+def test_flat_adam_matches_torch_adam_and_trains_the_modules_in_place() -> None:
+    torch.manual_seed(0)
+    actor, critic = build_networks(BOX, PPOConfig(hidden_size=16))
+    ref_actor, ref_critic = copy.deepcopy(actor), copy.deepcopy(critic)
+    initial = actor.net[0].weight.detach().clone()
+    opt = build_optimizer(actor, critic, PPOConfig(learning_rate=3e-3, adam_eps=1e-5))
+    ref_params = [*ref_actor.parameters(), *ref_critic.parameters()]
+    ref = torch.optim.Adam(ref_params, lr=3e-3, eps=1e-5, foreach=False)
+    obs = torch.randn(64, 8)
+    for step in range(5):
+        for a, c, zero, clip in ((actor, critic, opt.zero_grad, opt.clip_grad_norm),
+                                 (ref_actor, ref_critic, ref.zero_grad,
+                                  lambda n: torch.nn.utils.clip_grad_norm_(ref_params, n))):
+            zero()
+            (a(obs).square().sum() + c(obs).sum() + a.log_std.sum()).backward()
+            clip(0.5 if step % 2 else 1e6)  # clipping active on odd steps only
+        opt.step()
+        ref.step()
+    ours = [*actor.parameters(), *critic.parameters()]
+    assert all(torch.allclose(x, y, atol=1e-6) for x, y in zip(ours, ref_params, strict=True))
+    assert not torch.equal(actor.net[0].weight, initial)  # the module's own parameters were trained
+    assert opt.flat.numel() == sum(p.numel() for p in ours) and opt.params_finite()
+    with torch.no_grad():
+        critic.net[0].bias[0] = float("nan")  # a parameter is a view into the flat vector
+    assert not opt.params_finite()
 
 
 def test_env_actions_are_clipped_and_rescaled_to_the_box() -> None:
