@@ -414,6 +414,8 @@ class RunStore:
         with self._write() as conn:
             conn.execute("DELETE FROM episodes WHERE run_id = ? AND global_step > ?", (run_id, global_step))
             conn.execute("DELETE FROM metrics WHERE run_id = ? AND global_step > ?", (run_id, global_step))
+            conn.execute("UPDATE runs SET best_mean_return = (SELECT MAX(mean_return_100) FROM metrics "
+                         "WHERE run_id = ?) WHERE id = ?", (run_id, run_id))
 
     def record_checkpoint(self, run_id: int, record: CheckpointRecord) -> None:
         with self._write() as conn:

@@ -348,6 +348,9 @@ def test_stopping_a_queued_run_and_bad_requests(managers: list, tmp_path: Path) 
     assert manager.store.find_run("waiting") is None
     manager.stop(blocker)
     manager.wait(blocker, timeout=HANG_GUARD_S)
+    manager.shutdown()
+    with pytest.raises(RunError, match="shut down"):
+        manager.launch(TINY)
 
 
 def test_get_manager_is_one_per_home(tmp_path: Path) -> None:

@@ -148,6 +148,7 @@ def test_resume_forgets_rows_after_the_checkpoint(store: RunStore, tmp_path: Pat
     assert [m["global_step"] for m in store.metrics(run_id)] == [256, 512]
     assert [e["episode"] for e in store.episodes(run_id)] == [1, 2]
     assert store.get_run(run_id)["global_step"] == 512
+    assert store.get_run(run_id)["best_mean_return"] == 2.0  # the best of the rows that remain
     assert store.events(run_id, kinds=("resumed",))[0]["data"] == {"step": 512}
 
 

@@ -74,6 +74,7 @@ class RunManager:
         The runs start at once if a slot is free. Raises ConfigError for a bad config, ValueError for a bad
         or taken name. A group's runs are named ``<name>-seed<seed>``.
         """
+        self._check_open()
         config.validate()
         seeds = [config.seed] if seeds is None else list(seeds)
         if not seeds:
@@ -95,6 +96,7 @@ class RunManager:
 
     def resume(self, run_id: int) -> None:
         """Queue a stopped or interrupted run again; it continues from its latest.pt (same id, same curve)."""
+        self._check_open()
         run = self.store.get_run(run_id)
         if run["status"] not in RESUMABLE_STATUSES:
             raise RunError(f"run {run['name']!r} is {run['status']}; only "
@@ -112,6 +114,7 @@ class RunManager:
              name: str | None = None) -> int:
         """A new run starting from ``checkpoint_kind`` (latest / best / final) of run ``run_id`` with
         ``changes`` to its hyperparameters; it continues that checkpoint's step count. Returns the new id."""
+        self._check_open()
         parent = self.store.get_run(run_id)
         if checkpoint_kind not in CHECKPOINT_KINDS:
             raise ConfigError("checkpoint_kind", checkpoint_kind, f"one of {', '.join(CHECKPOINT_KINDS)}")
@@ -204,6 +207,10 @@ class RunManager:
         """Ids of the runs this manager is executing right now."""
         with self._lock:
             return sorted(self._owners)
+
+    def _check_open(self) -> None:
+        if self._closed.is_set():
+            raise RunError("this run manager has been shut down; use get_manager() for a new one")
 
     @property
     def closed(self) -> bool:

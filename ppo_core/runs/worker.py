@@ -91,10 +91,9 @@ def _execute(store: RunStore, run: dict[str, Any], control: Control | None, extr
     status, message = result.status, result.message
     if status == "stopped" and watcher.interrupt_reason is not None:
         status, message = "interrupted", watcher.interrupt_reason
-    columns: dict[str, Any] = {"global_step": result.global_step, "heartbeat": time.time()}
-    if result.best_mean_return is not None:
-        columns["best_mean_return"] = result.best_mean_return
-    store.set_status(run_id, status, message or None, **columns)
+    # best_mean_return stays the store's running max over this run's own metrics rows (the trainer's value
+    # only counts means above best_min_return, and a fork's includes its parent's).
+    store.set_status(run_id, status, message or None, global_step=result.global_step, heartbeat=time.time())
     return dataclasses.replace(result, status=status, message=message)
 
 
@@ -136,6 +135,7 @@ def _install_signal_handlers(watcher: RunWatcher) -> Any:
 def process_main(home: str, run_id: int, parent_pid: int) -> None:
     """Entry point of a worker process (multiprocessing spawn target)."""
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # before torch loads: no OpenMP pool beyond our one core
     code = 0
     try:
         execute_run(home, run_id, parent_pid=parent_pid, handle_signals=True)
