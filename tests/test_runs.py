@@ -221,7 +221,9 @@ def test_server_death_marks_its_run_interrupted_but_not_a_live_cli_run(managers:
         assert after["status"] == "interrupted" and f"pid {served['pid']}" in after["message"]
         assert status(store, cli_run["id"]) == "running"  # alive in its own process: left alone
 
-        # the dashboard's stop reaches the CLI process through the store
+        # the dashboard's live changes and stop reach the CLI process through the store
+        manager.set_live(cli_run["id"], {"learning_rate": 2e-4})
+        wait_until(lambda: store.metrics(cli_run["id"])[-1]["learning_rate"] == 2e-4, "the CLI run's new lr")
         manager.stop(cli_run["id"])
         assert cli.communicate(timeout=HANG_GUARD_S)[0].strip() == "stopped"
         assert status(store, cli_run["id"]) == "stopped"
