@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -24,7 +25,7 @@ from ppo_core.config import ConfigError, PPOConfig
 from ppo_core.runs import RunError, RunManager, get_manager
 from ppo_core.runs.executors import ProcessExecutor
 from ppo_core.runs.worker import process_main
-from ppo_core.store import RunStore
+from ppo_core.store import RunStore, process_identity
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 TINY = PPOConfig(env_id="Pendulum-v1", num_envs=2, num_steps=64, num_minibatches=2, update_epochs=2,
@@ -187,7 +188,7 @@ CLI_SCRIPT = """
 import json, sys
 from ppo_core.config import PPOConfig
 from ppo_core.runs import execute_run
-from ppo_core.store import RunStore
+from ppo_core.store import RunStore, process_identity
 store = RunStore(sys.argv[1])
 run_id = store.create_run(PPOConfig.from_dict(json.loads(sys.argv[2])), "from-cli", source="cli")
 result = execute_run(sys.argv[1], run_id)
@@ -367,3 +368,37 @@ def test_get_manager_is_one_per_home(tmp_path: Path) -> None:
         first.shutdown()
     assert get_manager(tmp_path / "a", executor="thread") is not first
     get_manager(tmp_path / "a").shutdown()
+
+
+def test_recovery_tells_abandoned_rows_from_live_ones(managers: list, tmp_path: Path) -> None:
+    """Rows as other processes leave them; only the abandoned ones become interrupted."""
+    store = RunStore(tmp_path)
+    parent = os.getppid()  # alive, and not this process
+    now = time.time()
+    cases = {
+        "live-elsewhere": dict(pid=parent, pid_start=process_identity(parent), host=socket.gethostname()),
+        "pid-reused": dict(pid=parent, pid_start="another-boot:1", host=socket.gethostname()),
+        "dead-pid": dict(pid=dead_pid(), pid_start=None, host=socket.gethostname()),
+        "old-me": dict(pid=os.getpid(), pid_start=process_identity(os.getpid()), host=socket.gethostname()),
+        "remote-fresh": dict(pid=1, pid_start=None, host="another-machine"),
+        "remote-silent": dict(pid=1, pid_start=None, host="another-machine", heartbeat=now - 3600),
+    }
+    ids = {}
+    for name, columns in cases.items():
+        ids[name] = store.create_run(TINY, name)
+        store.set_status(ids[name], "running", **{"heartbeat": now, **columns})
+    orphan_queued = store.create_run(TINY.replace(total_timesteps=2 * BATCH), "queued-by-dead-server",
+                                     owner_pid=dead_pid())
+
+    manager = make_manager(managers, tmp_path, executor="thread")
+    interrupted = {name for name, run_id in ids.items() if status(store, run_id) == "interrupted"}
+    assert interrupted == {"pid-reused", "dead-pid", "old-me", "remote-silent"}
+    assert sorted(manager.recovered) == sorted(ids[name] for name in interrupted)
+    # a queued run whose server died is adopted and trained by this one
+    assert manager.wait(orphan_queued, timeout=HANG_GUARD_S)["status"] == "completed"
+
+
+def dead_pid() -> int:
+    finished = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                              text=True, check=True)
+    return int(finished.stdout)

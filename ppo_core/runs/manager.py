@@ -24,7 +24,7 @@ from ppo_core.runs.control import STOP_SHUTDOWN, STOP_USER, held_here, hold_run,
 from ppo_core.runs.executors import Executor, RunHandle, make_executor
 from ppo_core.store import ACTIVE_STATUSES, CHECKPOINT_KINDS, RunStore, process_alive, process_identity
 
-#: A running run whose heartbeat is older than this is abandoned even if its pid seems alive (pid reuse).
+#: A running run whose process cannot be checked (another host, no /proc) is abandoned after this silence.
 STALE_AFTER_S = 120.0
 JANITOR_EVERY_S = 5.0
 RESUMABLE_STATUSES = ("stopped", "interrupted")
@@ -255,15 +255,17 @@ class RunManager:
         return marked
 
     def _abandoned_because(self, run: dict[str, Any], now: float) -> str | None:
+        if run["host"] == self._host:
+            if run["pid"] == self._pid:
+                return f"the server process that ran it (pid {run['pid']}) restarted"
+            if not process_alive(run["pid"], run["pid_start"]):
+                return f"the process running it (pid {run['pid']}) is gone; resume to continue from latest.pt"
+            if run["pid_start"] is not None:
+                return None  # the very process that started it still runs (a suspended laptop, a busy CLI run)
+        # Another machine's process, or one we cannot identify: only its heartbeat can tell.
         heartbeat = run["heartbeat"]
         if heartbeat is None or now - heartbeat > STALE_AFTER_S:
             return f"no heartbeat from its process (pid {run['pid']}) for over {STALE_AFTER_S:.0f} s"
-        if run["host"] != self._host:
-            return None  # another machine's process: only its heartbeat can tell
-        if run["pid"] == self._pid:
-            return f"the server process that ran it (pid {run['pid']}) restarted"
-        if not process_alive(run["pid"], run["pid_start"]):
-            return f"the process running it (pid {run['pid']}) is gone; resume to continue from latest.pt"
         return None
 
     # ------------------------------------------------------------------ scheduling
