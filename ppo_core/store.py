@@ -596,6 +596,10 @@ class StoreSink:
     def on_end(self, result: TrainResult) -> None:
         self._flush(None)
 
+    def flush(self) -> None:
+        """Write buffered episodes now (the trainer raised, so on_end will not come)."""
+        self._flush(None)
+
     def _flush(self, record: UpdateRecord | None) -> None:
         if self._pending or record is not None:
             self.store.write_update(self.run_id, self._pending, record)

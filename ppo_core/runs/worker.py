@@ -71,15 +71,20 @@ def _execute(store: RunStore, run: dict[str, Any], control: Control | None, extr
     _mark_running(store, run)
     watcher = RunWatcher(store, run_id, parent_pid=parent_pid).start()
     restore_signals = _install_signal_handlers(watcher) if handle_signals else None
+    sink = StoreSink(store, run_id)
     try:
         from ppo_core.trainer import Trainer  # late: torch + gymnasium take seconds to import
 
         config = PPOConfig.from_dict(run["config"])  # validates again: the row may come from anywhere
-        trainer = Trainer(config, run_dir(home, run["name"]), sinks=[StoreSink(store, run_id), *extra_sinks],
+        trainer = Trainer(config, run_dir(home, run["name"]), sinks=[sink, *extra_sinks],
                           control=StoreControl(store, run_id, watcher, control),
                           resume_from=store.resolve_path(run["resume_from"]))
         result = trainer.run()
     except BaseException as exc:
+        try:
+            sink.flush()  # keep the episodes that finished before the failure
+        except Exception:  # noqa: BLE001 - recording the failure matters more than those rows
+            pass
         status = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
         message = "aborted by Ctrl-C" if isinstance(exc, KeyboardInterrupt) else f"{type(exc).__name__}: {exc}"
         store.set_status(run_id, status, message, traceback=traceback.format_exc(), heartbeat=time.time())
