@@ -341,6 +341,9 @@ def test_stopping_a_queued_run_and_bad_requests(managers: list, tmp_path: Path) 
         manager.launch(TINY, name="../x")
     with pytest.raises(RunError, match="'blocker' is already taken"):
         manager.launch(TINY, name="blocker")
+    (tmp_path / "leftover").mkdir()
+    with pytest.raises(RunError, match="'leftover' is not free: the folder .* exists"):
+        manager.launch(TINY, name="leftover")
     with pytest.raises(ConfigError, match="num_envs=0 is not allowed"):
         manager.launch(TINY.replace(num_envs=0))
     with pytest.raises(ConfigError, match="seeds=.* is not allowed: distinct seeds"):

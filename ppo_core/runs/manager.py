@@ -85,9 +85,7 @@ class RunManager:
         base = check_run_name(name) if name is not None else self._auto_name(config)
         names = [base] if len(configs) == 1 else [f"{base}-seed{c.seed}" for c in configs]
         for run_name in names:
-            check_run_name(run_name)
-            if self.store.find_run(run_name) is not None:
-                raise RunError(f"run name {run_name!r} is already taken; choose another or delete that run")
+            self._check_free(run_name)
         group_id = self.store.next_group_id() if len(configs) > 1 else None
         ids = [self.store.create_run(c, n, source="dashboard", executor=self.executor.name, group_id=group_id,
                                      owner_pid=self._pid) for c, n in zip(configs, names, strict=True)]
@@ -130,9 +128,7 @@ class RunManager:
                 raise ConfigError(key, changes[key], f"must stay {getattr(parent_config, key)!r} in a fork: the "
                                   "checkpoint's network and normalisers depend on it (launch a new run instead)")
         config = parent_config.replace(**changes).validate(check_env=False)
-        fork_name = check_run_name(name) if name is not None else self._fork_name(parent["name"])
-        if self.store.find_run(fork_name) is not None:
-            raise RunError(f"run name {fork_name!r} is already taken; choose another or delete that run")
+        fork_name = self._check_free(name) if name is not None else self._fork_name(parent["name"])
         folder = run_dir(self.home, fork_name)
         folder.mkdir(parents=True, exist_ok=True)
         # A private copy: the parent keeps overwriting latest.pt (and may be deleted); the fork's origin must not move.
@@ -331,6 +327,16 @@ class RunManager:
 
     def _fork_name(self, parent_name: str) -> str:
         return self._free_name(f"{parent_name[:68]}-fork")
+
+    def _check_free(self, name: str) -> str:
+        """``name`` if it is safe and unused; a leftover folder counts as used (its checkpoints would mix)."""
+        folder = run_dir(self.home, name)
+        if self.store.find_run(name) is not None:
+            raise RunError(f"run name {name!r} is already taken; choose another or delete that run")
+        if folder.exists():
+            raise RunError(f"run name {name!r} is not free: the folder {folder} exists (left by an earlier run); "
+                           "choose another name or remove that folder")
+        return name
 
     def _free_name(self, base: str) -> str:
         name, counter = base, 1
