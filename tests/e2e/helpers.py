@@ -7,6 +7,7 @@ are decided; a failed wait must say what it was waiting for, not just "Timeout 3
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from playwright.sync_api import Error as PlaywrightError
-from playwright.sync_api import Page
+from playwright.sync_api import Locator, Page
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SCREENSHOTS = REPO_ROOT / "screenshots"
@@ -156,6 +157,16 @@ def assert_no_exception(page: Page, where: str) -> None:
     assert not errors, f"{where} shows {len(errors)} exception box(es):\n" + "\n---\n".join(errors)
 
 
+def status_badge(page: Page, status: str) -> Locator:
+    """The st.badge showing `status` in the page's main area.
+
+    A badge's text is its Material icon's ligature name followed by the label ("stop_circle stopped"),
+    so the label is matched as the badge's last word.
+    """
+    return page.locator('[data-testid="stMainBlockContainer"] .stMarkdownBadge').filter(
+        has_text=re.compile(rf"(^|\s){re.escape(status)}\s*$")).first
+
+
 def screenshot(page: Page, name: str) -> Path:
     """A full-page screenshot at screenshots/<name>.png (the folder is git-ignored).
 
@@ -164,6 +175,7 @@ def screenshot(page: Page, name: str) -> Path:
     """
     SCREENSHOTS.mkdir(exist_ok=True)
     path = SCREENSHOTS / f"{name}.png"
+    page.mouse.move(0, 0)  # a hovered button would show its tooltip in the picture
     viewport = page.viewport_size or {"width": 1400, "height": 1000}
     height = page.evaluate("""() => {
         const main = document.querySelector('[data-testid="stMain"]');
@@ -210,15 +222,25 @@ def wait_for_chart_points(page: Page, key: str, more_than: int, timeout_ms: floa
     return chart_points(page, key)
 
 
-def visible_text(page: Page, key: str) -> str:
-    """The text of `.st-key-<key>`, including st.dataframe cells.
+def table_cells(page: Page, key: str) -> list[str]:
+    """The cell texts of the st.dataframe inside `.st-key-<key>`.
 
-    st.dataframe paints on a canvas; its cell text only exists in the accessible <table> inside the
-    canvas, which innerText skips, so that table's cells are read separately.
+    st.dataframe paints on a canvas; its text only exists in the accessible <table> inside the canvas,
+    which innerText (and so Playwright's text assertions) skips.
     """
-    return page.evaluate("""(key) => {
-        const box = document.querySelector('.st-key-' + key);
-        if (!box) return '';
-        const cells = Array.from(box.querySelectorAll('canvas td, canvas th')).map(c => c.textContent);
-        return box.innerText + '\\n' + cells.join('\\n');
-    }""", key)
+    return page.evaluate("""(key) => Array.from(
+        document.querySelectorAll('.st-key-' + key + ' canvas td, .st-key-' + key + ' canvas th'))
+        .map(c => c.textContent.trim())""", key)
+
+
+def wait_for_table_cells(page: Page, key: str, wanted: list[str], timeout_ms: float = 30_000) -> list[str]:
+    """Wait until every text in `wanted` is one of the table's cells; return the cells."""
+    try:
+        page.wait_for_function("""([key, wanted]) => {
+            const cells = Array.from(document.querySelectorAll('.st-key-' + key + ' canvas td'))
+                .map(c => c.textContent.trim());
+            return wanted.every(w => cells.includes(w));
+        }""", arg=[key, wanted], timeout=timeout_ms, polling=250)
+    except PlaywrightError as exc:
+        raise AssertionError(f"table .st-key-{key} lacks some of {wanted}; cells: {table_cells(page, key)}") from exc
+    return table_cells(page, key)

@@ -9,18 +9,23 @@ from __future__ import annotations
 
 import math
 import re
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from playwright.sync_api import Page, expect
 
+from ppo_core.store import RunStore
+
 from .helpers import (
     StreamlitServer,
     assert_no_exception,
     open_page,
     screenshot,
+    status_badge,
     wait_for_chart_points,
+    wait_for_table_cells,
     wait_until_script_done,
 )
 
@@ -82,23 +87,29 @@ def test_train_launch_navigates_to_live(page: Page, server: StreamlitServer, flo
 
 
 def test_live_chart_grows_without_reload_then_stop(page: Page, server: StreamlitServer, flow: dict) -> None:
-    _run_id(flow)
+    run_id = _run_id(flow)
+    launched = time.monotonic()
     first = wait_for_chart_points(page, "reward_chart", more_than=0, timeout_ms=90_000)
+    print(f"Live: first {first} chart points {time.monotonic() - launched:.1f} s after landing on the page")
     assert_no_exception(page, "Live")
     # A full reload would wipe this; Streamlit's in-place reruns keep it.
     page.evaluate("() => { window.__ppo_lab_marker = 1; }")
     url_before = page.url
     grown = wait_for_chart_points(page, "reward_chart", more_than=first, timeout_ms=90_000)
     assert grown > first
+    print(f"Live: chart grew from {first} to {grown} points in place")
     assert page.evaluate("() => window.__ppo_lab_marker") == 1, "the Live page reloaded to show new points"
     assert page.url == url_before
     expect(page.locator(".st-key-diagnostics")).to_be_attached()
     screenshot(page, "live")
 
+    stop_clicked = time.monotonic()
     page.get_by_role("button", name="Stop").click()
-    expect(page.get_by_text(re.compile(r"\bstopped\b", re.IGNORECASE)).first).to_be_visible(timeout=30_000)
-    wait_until_script_done(page)
+    expect(status_badge(page, "stopped")).to_be_visible(timeout=60_000)  # a loaded CI box is slow
+    print(f"Live: 'stopped' shown {time.monotonic() - stop_clicked:.1f} s after clicking Stop")
+    expect(page.get_by_role("button", name="Resume")).to_be_visible()  # the controls follow the status
     assert_no_exception(page, "Live after Stop")
+    assert RunStore(server.home).get_run(run_id)["status"] == "stopped", "the store does not record the stop"
     screenshot(page, "live_stopped")
     assert page.evaluate("() => window.__ppo_lab_marker") == 1
 
@@ -109,13 +120,16 @@ def test_replay_renders_a_playing_video(page: Page, server: StreamlitServer, flo
     assert_no_exception(page, "Replay")
     _choose_checkpoint(page)
     episodes = page.get_by_label("episodes", exact=True)
-    if episodes.count() == 1:
-        episodes.fill("1")
-        episodes.press("Enter")
-        wait_until_script_done(page)
+    expect(episodes, "Replay: a field labelled 'episodes'").to_have_count(1)
+    episodes.fill("1")
+    episodes.press("Enter")
+    wait_until_script_done(page)
+    expect(episodes).to_have_value("1")
+    render_clicked = time.monotonic()
     page.get_by_role("button", name="Render replay").click()
     video = page.locator(".st-key-replay_video video")
     expect(video).to_be_attached(timeout=120_000)
+    print(f"Replay: video shown {time.monotonic() - render_clicked:.1f} s after clicking Render replay")
     assert_no_exception(page, "Replay after rendering")
 
     # Muted, so autoplay rules allow play() without a user gesture.
@@ -140,14 +154,16 @@ def test_replay_renders_a_playing_video(page: Page, server: StreamlitServer, flo
 def _choose_checkpoint(page: Page) -> None:
     """Pick the newest checkpoint the run has: 'latest' (written on Stop) or else 'final'."""
     select = page.get_by_label("checkpoint", exact=True)
-    if select.count() == 0:
-        return  # the page offers a single checkpoint without asking
+    expect(select, "Replay: a selectbox labelled 'checkpoint'").to_have_count(1)
     select.click()
     options = page.get_by_role("option")
     for wanted in ("latest", "final"):
         option = options.filter(has_text=re.compile(wanted, re.IGNORECASE))
         if option.count():
+            label = option.first.inner_text()
             option.first.click()
+            wait_until_script_done(page)
+            expect(select).to_have_value(label)  # the combobox shows the chosen option
             return
     raise AssertionError(f"Replay: no latest/final checkpoint to choose; options: {options.all_inner_texts()}")
 
@@ -157,6 +173,7 @@ def test_checkpoint_download_loads_as_a_policy(page: Page, server: StreamlitServ
     run_id = _run_id(flow)
     open_page(page, server, f"/Checkpoints?run={run_id}", ready=DOWNLOAD_BUTTON)
     assert_no_exception(page, "Checkpoints")
+    expect(status_badge(page, "stopped")).to_be_visible()
     button = page.get_by_role("button", name="Download checkpoint").first
     expect(button).to_be_visible(timeout=30_000)
     screenshot(page, "checkpoints")
@@ -165,7 +182,10 @@ def test_checkpoint_download_loads_as_a_policy(page: Page, server: StreamlitServ
     download = download_info.value
     saved = tmp_path / (download.suggested_filename or "checkpoint.pt")
     download.save_as(saved)
-    assert saved.stat().st_size > 0
+    on_disk = [Path(c["path"]) for c in RunStore(server.home).checkpoints(run_id) if c["exists"]]
+    assert on_disk, f"the store lists no checkpoint file of run {run_id}"
+    assert any(saved.read_bytes() == path.read_bytes() for path in on_disk), (
+        f"the downloaded {download.suggested_filename!r} is none of the run's checkpoints {on_disk}")
 
     import gymnasium as gym
 
@@ -186,9 +206,10 @@ def test_checkpoint_download_loads_as_a_policy(page: Page, server: StreamlitServ
 
 
 def test_home_lists_the_run(page: Page, server: StreamlitServer, flow: dict) -> None:
-    _run_id(flow)
+    run_id = _run_id(flow)
     open_page(page, server, "/", ready=".st-key-runs_table")
     assert_no_exception(page, "Home with a run")
-    table = page.locator(".st-key-runs_table")
-    expect(table).to_contain_text(re.compile(r"stopped", re.IGNORECASE))
+    run = RunStore(server.home).get_run(run_id)
+    cells = wait_for_table_cells(page, "runs_table", [str(run_id), run["name"], "stopped"])
+    assert "stopped" in cells
     screenshot(page, "home")
