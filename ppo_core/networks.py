@@ -11,6 +11,7 @@ import math
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from ppo_core.config import PPOConfig
 from ppo_core.envs import SpaceSpec
@@ -44,7 +45,28 @@ def categorical_entropy(logits: torch.Tensor) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------- networks
-def mlp(in_dim: int, out_dim: int, hidden_size: int, num_layers: int, activation: str) -> nn.Sequential:
+class MLP(nn.Sequential):
+    """Linear/activation layers with a lean forward.
+
+    Still an nn.Sequential (state_dict keys ``net.0.weight``..., iteration, printing), but forward calls
+    F.linear on the layers' parameters directly: that skips the hooks machinery of one Module.__call__ per
+    layer, a measurable share of a minibatch step and of every rollout step with layers this small.
+    Same arithmetic as calling the layers (nn.Linear.forward is F.linear).
+    """
+
+    def __init__(self, layers: list[nn.Module], activation: str) -> None:
+        super().__init__(*layers)
+        self._activation = torch.relu if activation == "relu" else torch.tanh
+        self._linears = [m for m in layers if isinstance(m, nn.Linear)]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        *hidden, last = self._linears
+        for layer in hidden:
+            x = self._activation(F.linear(x, layer.weight, layer.bias))
+        return F.linear(x, last.weight, last.bias)
+
+
+def mlp(in_dim: int, out_dim: int, hidden_size: int, num_layers: int, activation: str) -> MLP:
     """num_layers hidden layers of hidden_size units, then a linear output layer."""
     layers: list[nn.Module] = []
     width = in_dim
@@ -52,7 +74,7 @@ def mlp(in_dim: int, out_dim: int, hidden_size: int, num_layers: int, activation
         layers += [nn.Linear(width, hidden_size), _ACTIVATIONS[activation]()]
         width = hidden_size
     layers.append(nn.Linear(width, out_dim))
-    return nn.Sequential(*layers)
+    return MLP(layers, activation)
 
 
 def orthogonal_init(net: nn.Sequential, head_gain: float) -> None:

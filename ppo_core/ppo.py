@@ -3,8 +3,8 @@
 Hot-loop choices, each measured to matter with networks this small on CPU:
 - the rollout batch is permuted once per epoch (one gather per tensor) and minibatches are then
   contiguous slices (views, free) instead of six index gathers per minibatch;
-- minibatch statistics stay tensors (torch.stack per minibatch, one .tolist() per epoch) rather than
-  one .item() per value per minibatch;
+- minibatch statistics stay tensors (one torch.stack per minibatch; KL and clip fraction once per epoch
+  from the stored log-ratios; one sync per epoch) rather than .item() calls per minibatch;
 - log-probs and entropy are closed form (networks.py), no torch.distributions objects;
 - actor and critic parameters live in one flat vector (networks.FlatAdam): zero_grad, clipping, the Adam
   step and the NaN check are a few ops on one tensor.
@@ -93,18 +93,23 @@ def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
 
 def minibatch_loss(actor: nn.Module, critic: nn.Module, obs: torch.Tensor, actions: torch.Tensor,
                    old_log_probs: torch.Tensor, advantages: torch.Tensor, returns: torch.Tensor,
-                   old_values: torch.Tensor, settings: LossSettings) -> tuple[torch.Tensor, torch.Tensor]:
-    """The total loss of one minibatch and its detached statistics (ordered as _STAT_NAMES)."""
+                   old_values: torch.Tensor, settings: LossSettings
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The total loss of one minibatch, its detached [policy_loss, value_loss, entropy] and log-ratios."""
     log_probs, entropy = actor.log_prob_entropy(obs, actions)
     log_ratio = log_probs - old_log_probs
-    pg_loss, ratio = clipped_surrogate_loss(log_ratio, advantages, settings.clip_coef)
+    pg_loss, _ = clipped_surrogate_loss(log_ratio, advantages, settings.clip_coef)
     v_loss = value_loss(critic(obs), returns, old_values, settings.clip_coef if settings.clip_vloss else None)
     loss = pg_loss + settings.vf_coef * v_loss - settings.ent_coef * entropy
     with torch.no_grad():
-        approx_kl = ((ratio - 1.0) - log_ratio).mean()  # Schulman's low-variance, always >= 0 estimator
-        clip_fraction = ((ratio - 1.0).abs() > settings.clip_coef).float().mean()
-        stats = torch.stack([pg_loss, v_loss, entropy, approx_kl, clip_fraction])
-    return loss, stats
+        losses = torch.stack([pg_loss, v_loss, entropy])
+    return loss, losses, log_ratio.detach()
+
+
+def ratio_stats(log_ratio: torch.Tensor, clip_coef: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Approx KL ((r - 1) - log r, Schulman's low-variance estimator, always >= 0) and clip fraction."""
+    ratio = torch.exp(log_ratio)
+    return ((ratio - 1.0) - log_ratio).mean(), ((ratio - 1.0).abs() > clip_coef).float().mean()
 
 
 def ppo_update(actor: nn.Module, critic: nn.Module, optimizer: FlatAdam, batch: RolloutBatch,
@@ -119,33 +124,35 @@ def ppo_update(actor: nn.Module, critic: nn.Module, optimizer: FlatAdam, batch: 
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     tensors = (batch.obs, batch.actions, batch.log_probs, advantages, batch.returns, batch.values)
     mb_size = batch.size // settings.num_minibatches
-    all_stats: list[torch.Tensor] = []
-    epochs_done, last_epoch_kl, problem = 0, math.nan, None
+    # Each minibatch's log-ratios (taken before its step) land here; KL and clip fraction are then computed
+    # once per epoch over the whole batch instead of with ~10 small ops per minibatch.
+    log_ratios = torch.empty(batch.size)
+    epoch_means: list[torch.Tensor] = []
+    problem = None
     for epoch in range(settings.update_epochs):
         perm = torch.randperm(batch.size, generator=generator)
-        shuffled = [t[perm] for t in tensors]
-        epoch_stats = []
-        for start in range(0, batch.size, mb_size):
-            mb = [t[start:start + mb_size] for t in shuffled]
-            loss, stats = minibatch_loss(actor, critic, *mb, settings=settings)
+        minibatches = zip(*(t[perm].split(mb_size) for t in tensors), strict=True)
+        losses = []
+        for i, mb in enumerate(minibatches):
+            loss, mb_losses, log_ratio = minibatch_loss(actor, critic, *mb, settings=settings)
             optimizer.zero_grad()
             loss.backward()
             if settings.max_grad_norm is not None:
                 optimizer.clip_grad_norm(settings.max_grad_norm)
             optimizer.step()
-            epoch_stats.append(stats)
-        epochs_done += 1
-        means = torch.stack(epoch_stats).mean(0)
-        all_stats.extend(epoch_stats)
+            losses.append(mb_losses)
+            log_ratios[i * mb_size:(i + 1) * mb_size] = log_ratio
+        approx_kl, clip_fraction = ratio_stats(log_ratios, settings.clip_coef)
+        means = torch.cat([torch.stack(losses).mean(0), approx_kl.view(1), clip_fraction.view(1)])
+        epoch_means.append(means)
         problem = _first_nonfinite(means, optimizer, epoch)
-        last_epoch_kl = float(means[3])
-        if problem or (settings.target_kl is not None and last_epoch_kl > settings.target_kl):
+        if problem or (settings.target_kl is not None and float(approx_kl) > settings.target_kl):
             break
-    overall = torch.stack(all_stats).mean(0).tolist()
+    overall = torch.stack(epoch_means).mean(0).tolist()
     return UpdateStats(policy_loss=overall[0], value_loss=overall[1], entropy=overall[2],
-                       approx_kl=last_epoch_kl, clip_fraction=overall[4],
+                       approx_kl=float(epoch_means[-1][3]), clip_fraction=overall[4],
                        explained_variance=explained_variance(batch.values, batch.returns),
-                       epochs_done=epochs_done, problem=problem)
+                       epochs_done=len(epoch_means), problem=problem)
 
 
 def _first_nonfinite(means: torch.Tensor, optimizer: FlatAdam, epoch: int) -> str | None:
