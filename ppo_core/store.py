@@ -46,6 +46,7 @@ CHECKPOINT_KINDS = ("latest", "best", "final")
 
 #: UpdateRecord fields stored as metrics columns ("extra" is stored as JSON next to them).
 METRIC_FIELDS = tuple(f.name for f in fields(UpdateRecord) if f.name != "extra")
+_METRIC_COLUMNS_SQL = ", ".join(f'"{name}"' for name in METRIC_FIELDS)  # quoted: "update" is an SQL keyword
 EPISODE_FIELDS = tuple(f.name for f in fields(EpisodeRecord))
 
 #: Columns of list_runs(): what a runs table needs, without the bulky config / traceback text.
@@ -94,9 +95,7 @@ CREATE TABLE IF NOT EXISTS episodes (
     wall_time REAL NOT NULL, ret REAL, length INTEGER NOT NULL
 );
 CREATE INDEX IF NOT EXISTS episodes_run_step ON episodes (run_id, global_step);
-CREATE TABLE IF NOT EXISTS metrics (
-    run_id INTEGER NOT NULL, {", ".join(f'"{name}"' for name in METRIC_FIELDS)}, extra TEXT
-);
+CREATE TABLE IF NOT EXISTS metrics (run_id INTEGER NOT NULL, {_METRIC_COLUMNS_SQL}, extra TEXT);
 CREATE INDEX IF NOT EXISTS metrics_run_step ON metrics (run_id, global_step);
 CREATE TABLE IF NOT EXISTS events (
     id INTEGER PRIMARY KEY AUTOINCREMENT, run_id INTEGER NOT NULL, kind TEXT NOT NULL, message TEXT NOT NULL,
@@ -379,11 +378,11 @@ class RunStore:
             self._insert_episodes(conn, run_id, episodes)
             if record is None:
                 return
-            values = [_finite_or_none(getattr(record, name)) if isinstance(getattr(record, name), float)
-                      else getattr(record, name) for name in METRIC_FIELDS]
+            values = [_finite_or_none(v) if isinstance(v, float) else v
+                      for v in (getattr(record, name) for name in METRIC_FIELDS)]
             conn.execute(
-                f"INSERT INTO metrics (run_id, {', '.join(f'{chr(34)}{n}{chr(34)}' for n in METRIC_FIELDS)}, "
-                f"extra) VALUES (?, {', '.join('?' for _ in METRIC_FIELDS)}, ?)",
+                f"INSERT INTO metrics (run_id, {_METRIC_COLUMNS_SQL}, extra) "
+                f"VALUES (?, {', '.join('?' for _ in METRIC_FIELDS)}, ?)",
                 (run_id, *values, _dumps(record.extra or {})),
             )
             mean = _finite_or_none(record.mean_return_100)
@@ -488,10 +487,9 @@ class RunStore:
 
     def metrics(self, run_id: int, since_step: int = -1) -> list[dict[str, Any]]:
         """Update rows after ``since_step``, in order; every UpdateRecord field, ``extra`` as a dict."""
-        names = ", ".join(f'"{n}"' for n in METRIC_FIELDS)
         rows = self._conn().execute(
-            f"SELECT {names}, extra FROM metrics WHERE run_id = ? AND global_step > ? ORDER BY global_step",
-            (run_id, since_step))
+            f"SELECT {_METRIC_COLUMNS_SQL}, extra FROM metrics WHERE run_id = ? AND global_step > ? "
+            "ORDER BY global_step", (run_id, since_step))
         out = []
         for row in rows:
             item = dict(row)
