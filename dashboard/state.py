@@ -8,6 +8,8 @@ cached the same way so every page reads the same database. Both are keyed by the
 
 from __future__ import annotations
 
+import importlib.machinery
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -21,6 +23,21 @@ if TYPE_CHECKING:
     from ppo_core.store import RunStore
 
 RUN_PARAM = "run"  # the UI contract: a page's run is chosen by ?run=<id>
+
+
+def protect_worker_spawns() -> None:
+    """Keep worker processes from re-running the page script.
+
+    Streamlit installs the running script (app.py) as ``sys.modules["__main__"]`` with a ``__file__`` but no
+    ``__spec__``. A run's worker is started with multiprocessing's "spawn", which re-executes such a main
+    file in the child; there the whole dashboard ran again in bare mode, created a second RunManager inside
+    the worker, and its recovery marked the worker's own run "interrupted". A spec named "__main__" is what
+    multiprocessing reads as "nothing to re-import" (as for ``python -m pkg``), so the child only imports
+    ppo_core. Called by every page on every run, because Streamlit makes a new main module per rerun.
+    """
+    main = sys.modules.get("__main__")
+    if main is not None and getattr(main, "__spec__", None) is None:
+        main.__spec__ = importlib.machinery.ModuleSpec("__main__", None)
 
 
 @st.cache_resource(show_spinner="Starting the run manager…")

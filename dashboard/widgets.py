@@ -8,7 +8,7 @@ from typing import Any
 
 import streamlit as st
 
-from dashboard import theme
+from dashboard import state, theme
 from dashboard.forms import GROUP_BLURBS, GROUP_TITLES, WidgetPlan
 from ppo_core.config import PPOConfig
 
@@ -34,6 +34,7 @@ OPEN_GROUPS = ("rollout", "optimisation", "loss")
 
 def page_setup(title: str) -> None:
     """Wide layout, the tab title and icon, and the sidebar navigation; the first call of every page."""
+    state.protect_worker_spawns()
     icon = next(i for _, t, i in NAVIGATION if t == title)
     st.set_page_config(page_title=f"{title} · PPO Lab", page_icon=icon, layout="wide",
                        initial_sidebar_state="expanded")
