@@ -311,14 +311,19 @@ class Trainer:
 
     def _restore(self, payload: dict[str, Any]) -> None:
         saved = payload["config"]
-        for name in ("env_id", "norm_obs", "hidden_size", "num_layers", "activation"):
-            if resolve_env_id(str(saved.get(name)))[0] != resolve_env_id(str(getattr(self.config, name)))[0]:
+        # What the saved weights and statistics mean; everything else may change on resume or fork.
+        if resolve_env_id(str(saved.get("env_id")))[0] != self.env_id:
+            raise ConfigError("env_id", self.config.env_id,
+                              f"must match the checkpoint being resumed ({saved.get('env_id')!r})")
+        for name in ("norm_obs", "hidden_size", "num_layers", "activation"):
+            if saved.get(name) != getattr(self.config, name):
                 raise ConfigError(name, getattr(self.config, name),
                                   f"must match the checkpoint being resumed ({saved.get(name)!r})")
         try:
             self.actor.load_state_dict(payload["actor"])
             self.critic.load_state_dict(payload["critic"])
             self.optimizer.load_state_dict(payload["optimizer"])
+            self.optimizer.eps = self.config.adam_eps  # a fork may change it; the moments carry over
             if self.obs_normalizer is not None:
                 self.obs_normalizer.load_state_dict(payload["obs_rms"])
             if self.return_scaler is not None and payload["return_rms"] is not None:
