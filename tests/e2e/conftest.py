@@ -10,15 +10,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from playwright.sync_api import Browser, BrowserContext, Page, sync_playwright
+
+from ppo_core.store import RunStore
 
 from .helpers import CHROMIUM, CHROMIUM_ARGS, StreamlitServer, screenshot, start_streamlit
-
-if not CHROMIUM.exists():
-    # CI installs Debian's chromium (scripts/test.sh), so there these tests always run.
-    pytest.skip(f"{CHROMIUM} is not installed (apt-get install -y chromium); browser tests skipped",
-                allow_module_level=True)
-
-from playwright.sync_api import Browser, BrowserContext, Page, sync_playwright  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +29,16 @@ def server(lab_home: Path) -> Iterator[StreamlitServer]:
         yield running
     finally:
         running.stop()
+
+
+@pytest.fixture(scope="module")
+def run_store(server: StreamlitServer) -> Iterator[RunStore]:
+    """The server's own store, opened by the test process to check what the UI claims."""
+    store = RunStore(server.home)
+    try:
+        yield store
+    finally:
+        store.close()
 
 
 @pytest.fixture(scope="module")

@@ -46,10 +46,13 @@ class StreamlitServer:
     log_path: Path
 
     def log_tail(self, chars: int = 4000) -> str:
+        """The end of the server's output, without Streamlit's repeated bare-mode warnings."""
         try:
-            return self.log_path.read_text(errors="replace")[-chars:]
+            lines = self.log_path.read_text(errors="replace").splitlines()
         except OSError:
             return "(no server log)"
+        kept = [line for line in lines if "missing ScriptRunContext" not in line]
+        return "\n".join(kept)[-chars:]
 
     def stop(self, grace: float = 10.0) -> None:
         """SIGTERM the whole group (server + training workers), SIGKILL whatever is left after `grace`."""

@@ -19,6 +19,7 @@ from playwright.sync_api import Page, expect
 from ppo_core.store import RunStore
 
 from .helpers import (
+    CHROMIUM,
     StreamlitServer,
     assert_no_exception,
     open_page,
@@ -29,7 +30,12 @@ from .helpers import (
     wait_until_script_done,
 )
 
-pytestmark = [pytest.mark.e2e, pytest.mark.timeout(300)]
+pytestmark = [
+    pytest.mark.e2e,
+    pytest.mark.timeout(300),
+    # CI installs Debian's chromium (scripts/test.sh), so there these tests always run.
+    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} is not installed (apt-get install -y chromium)"),
+]
 
 ENV_ID = "LunarLanderContinuous-v3"
 # Selectors of an element each page draws late in its script: seen, the page is complete.
@@ -86,7 +92,7 @@ def test_train_launch_navigates_to_live(page: Page, server: StreamlitServer, flo
     flow["run_id"] = int(re.search(r"run=(\d+)", page.url).group(1))
 
 
-def test_live_chart_grows_without_reload_then_stop(page: Page, server: StreamlitServer, flow: dict) -> None:
+def test_live_chart_grows_without_reload_then_stop(page: Page, flow: dict, run_store: RunStore) -> None:
     run_id = _run_id(flow)
     launched = time.monotonic()
     first = wait_for_chart_points(page, "reward_chart", more_than=0, timeout_ms=90_000)
@@ -109,7 +115,7 @@ def test_live_chart_grows_without_reload_then_stop(page: Page, server: Streamlit
     print(f"Live: 'stopped' shown {time.monotonic() - stop_clicked:.1f} s after clicking Stop")
     expect(page.get_by_role("button", name="Resume")).to_be_visible()  # the controls follow the status
     assert_no_exception(page, "Live after Stop")
-    assert RunStore(server.home).get_run(run_id)["status"] == "stopped", "the store does not record the stop"
+    assert run_store.get_run(run_id)["status"] == "stopped", "the store does not record the stop"
     screenshot(page, "live_stopped")
     assert page.evaluate("() => window.__ppo_lab_marker") == 1
 
@@ -142,7 +148,7 @@ def test_replay_renders_a_playing_video(page: Page, server: StreamlitServer, flo
     }""")
     assert duration > 0 and math.isfinite(duration), f"video duration is {duration}"
     start = page.evaluate("() => document.querySelector('.st-key-replay_video video').currentTime")
-    page.wait_for_timeout(1000)
+    page.wait_for_timeout(1000)  # the brief's "advances over ~1 s"; a stalled decoder stays at `start`
     state = page.evaluate("""() => { const v = document.querySelector('.st-key-replay_video video');
         return {t: v.currentTime, error: v.error && v.error.message, w: v.videoWidth, h: v.videoHeight}; }""")
     assert state["error"] is None, f"the video element reports an error: {state['error']}"
@@ -169,7 +175,7 @@ def _choose_checkpoint(page: Page) -> None:
 
 
 def test_checkpoint_download_loads_as_a_policy(page: Page, server: StreamlitServer, flow: dict,
-                                               tmp_path: Path) -> None:
+                                               run_store: RunStore, tmp_path: Path) -> None:
     run_id = _run_id(flow)
     open_page(page, server, f"/Checkpoints?run={run_id}", ready=DOWNLOAD_BUTTON)
     assert_no_exception(page, "Checkpoints")
@@ -182,7 +188,7 @@ def test_checkpoint_download_loads_as_a_policy(page: Page, server: StreamlitServ
     download = download_info.value
     saved = tmp_path / (download.suggested_filename or "checkpoint.pt")
     download.save_as(saved)
-    on_disk = [Path(c["path"]) for c in RunStore(server.home).checkpoints(run_id) if c["exists"]]
+    on_disk = [Path(c["path"]) for c in run_store.checkpoints(run_id) if c["exists"]]
     assert on_disk, f"the store lists no checkpoint file of run {run_id}"
     assert any(saved.read_bytes() == path.read_bytes() for path in on_disk), (
         f"the downloaded {download.suggested_filename!r} is none of the run's checkpoints {on_disk}")
@@ -205,11 +211,11 @@ def test_checkpoint_download_loads_as_a_policy(page: Page, server: StreamlitServ
         env.close()
 
 
-def test_home_lists_the_run(page: Page, server: StreamlitServer, flow: dict) -> None:
+def test_home_lists_the_run(page: Page, server: StreamlitServer, flow: dict, run_store: RunStore) -> None:
     run_id = _run_id(flow)
     open_page(page, server, "/", ready=".st-key-runs_table")
     assert_no_exception(page, "Home with a run")
-    run = RunStore(server.home).get_run(run_id)
+    run = run_store.get_run(run_id)
     cells = wait_for_table_cells(page, "runs_table", [str(run_id), run["name"], "stopped"])
     assert "stopped" in cells
     screenshot(page, "home")
