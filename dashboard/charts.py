@@ -19,6 +19,7 @@ from plotly.subplots import make_subplots
 from dashboard.series import DIAGNOSTIC_COLUMNS, RunSeries, XAxis, axis_title
 from dashboard.theme import EVENT_COLOUR, SOLVED_COLOUR, SOLVED_RETURN
 
+DASHES = ("solid", "dot", "dash", "longdash", "dashdot")
 MAX_POINTS = 3000  # per trace; min/max buckets keep the visual envelope at this size
 # Schedules, not noisy measurements: smoothing would only blur where they change.
 UNSMOOTHED = ("learning_rate",)
@@ -127,6 +128,7 @@ class ShownRun:
     series: RunSeries
     label: str
     colour: str
+    dash: str = "solid"  # seeds of one group share a colour; the dash tells them apart in the diagnostics
 
 
 @dataclass(frozen=True)
@@ -227,11 +229,16 @@ def diagnostics_figure(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", smo
                 continue
             dx, dy = downsample(x, y, max_points)
             fig.add_trace(go.Scatter(x=dx, y=dy, mode="lines", name=run.label, legendgroup=run.label,
-                                     showlegend=(j == 0 and i < 50), line={"color": run.colour, "width": 1.6}),
+                                     showlegend=(j == 0 and i < 50),
+                                     line={"color": run.colour, "width": 1.6, "dash": run.dash}),
                           row=j // cols + 1, col=j % cols + 1)
+            flat = _flat_range(y)
+            if flat is not None and len(runs) == 1:
+                # A constant (the learning rate without annealing) would get plotly's ±1 range around it
+                # and read as 0; frame it around its own value instead.
+                fig.update_yaxes(range=flat, row=j // cols + 1, col=j % cols + 1)
     _base_layout(fig, f"diagnostics-{x_axis}", 250 * rows)
     fig.update_layout(hovermode="closest", showlegend=len(runs) > 1, margin={"t": 56 if len(runs) > 1 else 30})
-    fig.update_yaxes(tickformat=".3~g", exponentformat="e")
     fig.update_annotations(font_size=13)
     return fig
 
@@ -253,6 +260,19 @@ def episode_offsets(lengths: Sequence[int], gap_frames: int) -> list[int]:
         offsets.append(position)
         position += int(length) + gap_frames
     return offsets
+
+
+def _flat_range(y: np.ndarray) -> list[float] | None:
+    """[low, high] framing a series that does not vary, or None when it does (or is empty)."""
+    finite = y[np.isfinite(y)]
+    if not len(finite):
+        return None
+    low, high = float(finite.min()), float(finite.max())
+    scale = max(abs(low), abs(high))
+    if high - low > 1e-9 * max(scale, 1e-30):
+        return None
+    pad = 0.5 * scale if scale else 1.0
+    return [low - pad, high + pad]
 
 
 def replay_figure(episodes: Sequence[ReplayEpisode], *, fps: int = 50, gap_frames: int = 0,

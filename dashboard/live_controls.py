@@ -73,9 +73,6 @@ def controls(run: dict[str, Any]) -> None:
         with st.popover("Fork…", icon=":material/call_split:",
                         help="A new run that starts from one of this run's checkpoints, with changes"):
             _fork(run, config)
-        st.page_link(PAGES["replay"], label="Replay", icon=":material/movie:", query_params={"run": str(run_id)})
-        st.page_link(PAGES["checkpoints"], label="Checkpoints", icon=":material/inventory_2:",
-                     query_params={"run": str(run_id)})
 
 
 def _live_changes(run_id: int, config: PPOConfig) -> None:

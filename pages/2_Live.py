@@ -14,7 +14,16 @@ import streamlit as st
 from dashboard import charts, state, theme
 from dashboard.live_controls import controls
 from dashboard.series import X_AXES, RunSeries, XAxis
-from dashboard.widgets import empty_state, page_header, page_setup, run_label, run_picker, show_failure, status_badge
+from dashboard.widgets import (
+    PAGES,
+    empty_state,
+    page_header,
+    page_setup,
+    run_label,
+    run_picker,
+    show_failure,
+    status_badge,
+)
 
 REFRESH_SECONDS = 1
 MARKED_EVENTS = ("hparam_change", "resumed", "forked")
@@ -43,13 +52,14 @@ with head[1]:
 def _chart_options(current: dict[str, Any], others: list[dict[str, Any]]) -> dict[str, Any]:
     """What to draw. Inside the fragment, so touching an option only redraws the charts."""
     mates = [r["id"] for r in others if current["group_id"] is not None and r["group_id"] == current["group_id"]]
-    row = st.columns([3, 3, 2, 2, 2], vertical_alignment="bottom", gap="medium")
+    row = st.columns([5, 4, 4, 4, 3], vertical_alignment="bottom", gap="medium")
     with row[0]:
         compare = st.multiselect("compare with", [r["id"] for r in others], default=mates,
                                  format_func=lambda i: run_label(next(r for r in others if r["id"] == i)),
                                  key=f"live_compare_{run_id}", placeholder="overlay other runs…")
     with row[1]:
-        x_axis = st.segmented_control("x axis", X_AXES, default="steps", key="live_x_axis") or "steps"
+        x_axis = st.segmented_control("x axis", X_AXES, default="steps", key="live_x_axis",
+                                      format_func=lambda a: "time" if a == "wall time" else a) or "steps"
     with row[2]:
         window = st.slider("moving average", 1, 500, 100, key="live_window", format="%d episodes",
                            help="Trailing mean over this many episodes; 100 is the notebook's and the solved rule's.")
@@ -58,9 +68,9 @@ def _chart_options(current: dict[str, Any], others: list[dict[str, Any]]) -> dic
                               help="Of the diagnostics: exponential moving average weight, as in TensorBoard "
                                    "(0 = raw).")
     with row[4]:
-        show_raw = st.toggle("each episode", value=True, key="live_raw", help="Every episode's return, faint.")
-        as_bands = st.toggle("seed bands", value=True, key="live_bands",
-                             help="Runs launched together (several seeds) drawn as mean ± std.")
+        # No help icons here: the column is narrow and the labels say enough.
+        show_raw = st.toggle("raw returns", value=True, key="live_raw")
+        as_bands = st.toggle("seed bands", value=True, key="live_bands")
     return {"compare": compare, "x_axis": x_axis, "window": window, "smoothing": smoothing,
             "show_raw": show_raw, "as_bands": as_bands}
 
@@ -111,6 +121,9 @@ def _summary(current: dict[str, Any], series: RunSeries) -> None:
                   if current["parent_run_id"] else "")
         st.caption(f"{current['env_id']} · started {theme.fmt_time(current['started'] or current['created'])}"
                    f"{parent}")
+        params = {"run": str(run_id)}
+        st.page_link(PAGES["replay"], label="Replay", icon=":material/movie:", query_params=params)
+        st.page_link(PAGES["checkpoints"], label="Checkpoints", icon=":material/inventory_2:", query_params=params)
     total = max(1, current["total_timesteps"] or 1)
     step = current["global_step"] or 0
     st.progress(min(1.0, step / total), text=f"{theme.fmt_steps(step)} of {theme.fmt_steps(total)} steps")
@@ -151,7 +164,9 @@ def live_panel() -> None:
                        else "This run recorded no episodes.")
     st.subheader("Diagnostics", anchor=False)
     with st.container(key="diagnostics"):
-        shown = lines + [charts.ShownRun(m, f"{g.label} #{m.run_id}", g.colour) for g in bands for m in g.members]
+        shown = lines + [charts.ShownRun(m, f"{g.label} #{m.run_id}", g.colour,
+                                         dash=charts.DASHES[k % len(charts.DASHES)])
+                         for g in bands for k, m in enumerate(g.members)]
         if not any(len(s.series.metrics["global_step"]) for s in shown):
             st.caption("Diagnostics appear after the first PPO update.")
         figure = charts.diagnostics_figure(shown, x_axis=opts["x_axis"], smoothing=opts["smoothing"])
