@@ -49,8 +49,7 @@ def machine_info() -> dict[str, Any]:
     except OSError:
         pass
     info = {"nproc": os.cpu_count(), "cpu": cpu, "python": platform.python_version(),
-            "torch": torch.__version__, "gymnasium": gymnasium.__version__, "numpy": numpy.__version__,
-            "torch_threads": torch.get_num_threads()}
+            "torch": torch.__version__, "gymnasium": gymnasium.__version__, "numpy": numpy.__version__}
     try:
         import stable_baselines3
 

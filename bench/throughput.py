@@ -77,12 +77,13 @@ def run_notebook(updates: int, seed: int) -> dict[str, Any]:
     notebook.PPOAgent.update = timed_update
     with tempfile.TemporaryDirectory(prefix="nb-") as cwd, contextlib.redirect_stdout(sys.stderr):
         os.chdir(cwd)  # it saves .pth files into the working directory
-        started = time.perf_counter()
+        started, started_cpu = time.perf_counter(), time.process_time()
         marks["last"] = started
         with contextlib.suppress(_BudgetSpent):
             notebook.run_ppo()
-        seconds = time.perf_counter() - started
-    return {"seconds": seconds, "steps": updates * STEPS_PER_UPDATE, "rollout_s": marks["rollout_s"],
+        seconds, cpu_seconds = time.perf_counter() - started, time.process_time() - started_cpu
+    return {"seconds": seconds, "cpu_seconds": cpu_seconds, "steps": updates * STEPS_PER_UPDATE,
+            "rollout_s": marks["rollout_s"],
             "update_s": marks["update_s"]}
 
 
@@ -100,10 +101,10 @@ def run_ours(updates: int, seed: int) -> dict[str, Any]:
             records.append(record)
 
     with tempfile.TemporaryDirectory(prefix="tp-") as run_dir:
-        started = time.perf_counter()
+        started, started_cpu = time.perf_counter(), time.process_time()
         result = train(cfg, run_dir, sinks=[Collect()])
-        seconds = time.perf_counter() - started
-    return {"seconds": seconds, "steps": result.global_step, "status": result.status,
+        seconds, cpu_seconds = time.perf_counter() - started, time.process_time() - started_cpu
+    return {"seconds": seconds, "cpu_seconds": cpu_seconds, "steps": result.global_step, "status": result.status,
             "update_wall": [r.wall_time for r in records],
             "extra": [r.extra for r in records]}
 
@@ -152,9 +153,10 @@ def orchestrate(args: argparse.Namespace) -> None:
         for kind in runs:
             result = finish_worker(start_worker("bench.throughput", ["--kind", kind, *worker_args]), kind)
             result["sps"] = result["steps"] / result["seconds"]
+            result["cpu_sps"] = result["steps"] / result["cpu_seconds"]
             runs[kind].append(result)
             log(f"repeat {repeat + 1}/{args.repeats} {kind}: {result['steps']:,} steps in "
-                f"{result['seconds']:.2f}s = {result['sps']:,.0f} steps/s")
+                f"{result['seconds']:.2f}s = {result['sps']:,.0f} steps/s ({result['cpu_sps']:,.0f} per CPU second)")
     payload = {"command": args.command_line, "machine": info, "updates": args.updates,
                "repeats": args.repeats, "runs": runs}
     path = save_results("throughput", payload)
@@ -164,18 +166,24 @@ def orchestrate(args: argparse.Namespace) -> None:
 
 def markdown(payload: dict[str, Any]) -> str:
     runs = payload["runs"]
-    rows = ["| implementation | steps per run | median seconds | median steps/s | all runs steps/s |",
-            "|---|---|---|---|---|"]
-    med = {}
+    rows = ["| implementation | steps per run | median wall s | median steps/s | steps/s of each run | "
+            "median steps per CPU s |", "|---|---|---|---|---|---|"]
+    med, med_cpu = {}, {}
     for kind, label in (("notebook", "notebook (seed_ppo.py, unchanged)"), ("ours", "ppo_core, `seed` preset")):
         sps = [r["sps"] for r in runs[kind]]
         med[kind] = median(sps)
+        med_cpu[kind] = median([r["cpu_sps"] for r in runs[kind]])
         rows.append(f"| {label} | {runs[kind][0]['steps']:,} | {median([r['seconds'] for r in runs[kind]]):.2f} | "
-                    f"{med[kind]:,.0f} | {', '.join(f'{s:,.0f}' for s in sps)} |")
+                    f"{med[kind]:,.0f} | {', '.join(f'{s:,.0f}' for s in sps)} | {med_cpu[kind]:,.0f} |")
     nb_roll = median([x for r in runs["notebook"] for x in r["rollout_s"][1:]])
     nb_upd = median([x for r in runs["notebook"] for x in r["update_s"]])
-    rows += ["", f"Speed-up (median steps/s, ours / notebook): **{med['ours'] / med['notebook']:.2f}x**.",
-             f"Notebook per update (median): rollout {nb_roll * 1000:.0f} ms, update {nb_upd * 1000:.0f} ms."]
+    ours_roll = median([e["rollout_seconds"] for r in runs["ours"] for e in r["extra"][1:]])
+    ours_upd = median([e["update_seconds"] for r in runs["ours"] for e in r["extra"]])
+    rows += ["", f"Speed-up, ours / notebook (median steps/s): **{med['ours'] / med['notebook']:.2f}x** wall-clock, "
+             f"{med_cpu['ours'] / med_cpu['notebook']:.2f}x per CPU second.",
+             f"Per update of 4096 steps (medians, first rollout excluded): notebook rollout "
+             f"{nb_roll * 1000:.0f} ms + update {nb_upd * 1000:.0f} ms; ours rollout {ours_roll * 1000:.0f} ms + "
+             f"update {ours_upd * 1000:.0f} ms."]
     return "\n".join(rows)
 
 

@@ -24,6 +24,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -57,6 +58,7 @@ SB3_ZOO_ENVS = 16
 class EvalPoint:
     global_step: int
     train_seconds: float
+    train_cpu_seconds: float  # this process's CPU time: robust to other jobs on the machine
     mean_return: float
     std_return: float
     eval_seconds: float
@@ -71,7 +73,9 @@ class SolveTracker:
     episodes: int = EVAL_EPISODES
     next_eval: int = EVAL_EVERY
     started: float = field(default_factory=time.perf_counter)
+    started_cpu: float = field(default_factory=time.process_time)
     eval_seconds_total: float = 0.0
+    eval_cpu_total: float = 0.0
     trace: list[EvalPoint] = field(default_factory=list)
     solved_at: EvalPoint | None = None
     done: bool = False
@@ -79,23 +83,27 @@ class SolveTracker:
     def train_seconds(self) -> float:
         return time.perf_counter() - self.started - self.eval_seconds_total
 
+    def train_cpu_seconds(self) -> float:
+        return time.process_time() - self.started_cpu - self.eval_cpu_total
+
     def at_update_boundary(self, global_step: int, policy_factory: Callable[[], Any]) -> None:
         """Call after every update; evaluates if a multiple of eval_every was crossed, then checks the cap."""
         if self.done or global_step < self.next_eval:
             if global_step >= self.cap:
                 self.done = True
             return
-        train_seconds = self.train_seconds()
-        t0 = time.perf_counter()
+        train_seconds, train_cpu = self.train_seconds(), self.train_cpu_seconds()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         from ppo_core.evaluation import evaluate
 
         result = evaluate(policy_factory(), episodes=self.episodes, seed=0, deterministic=True, num_envs=16)
         eval_seconds = time.perf_counter() - t0
         self.eval_seconds_total += eval_seconds
-        point = EvalPoint(global_step, train_seconds, result.mean, result.std, eval_seconds)
+        self.eval_cpu_total += time.process_time() - cpu0
+        point = EvalPoint(global_step, train_seconds, train_cpu, result.mean, result.std, eval_seconds)
         self.trace.append(point)
-        log(f"step {global_step:>9,}  train {train_seconds:7.1f}s  eval mean {result.mean:8.2f} "
-            f"± {result.std:6.2f}  ({eval_seconds:.1f}s)")
+        log(f"step {global_step:>9,}  train {train_seconds:7.1f}s (cpu {train_cpu:6.1f}s)  "
+            f"eval mean {result.mean:8.2f} ± {result.std:6.2f}  ({eval_seconds:.1f}s)")
         # The next evaluation is at the first boundary at or after the next multiple not yet passed.
         self.next_eval = (global_step // self.eval_every + 1) * self.eval_every
         if result.solved:
@@ -109,6 +117,7 @@ class SolveTracker:
         return {"impl": impl, "seed": seed, "cap": self.cap, "solved": solved is not None,
                 "steps_to_solve": solved.global_step if solved else None,
                 "seconds_to_solve": solved.train_seconds if solved else None,
+                "cpu_seconds_to_solve": solved.train_cpu_seconds if solved else None,
                 "eval_seconds_total": self.eval_seconds_total,
                 "trace": [asdict(p) for p in self.trace], **extra}
 
@@ -152,7 +161,8 @@ def run_sb3(seed: int, cap: int, eval_every: int) -> dict[str, Any]:
                                          "final_step": int(model.num_timesteps)})
 
 
-def run_ours(preset: str, seed: int, cap: int, eval_every: int, overrides: dict[str, str]) -> dict[str, Any]:
+def run_ours(preset: str, seed: int, cap: int, eval_every: int, overrides: dict[str, str],
+             keep_dir: str | None = None) -> dict[str, Any]:
     from ppo_core.presets import get_preset
     from ppo_core.records import BaseSink, UpdateRecord
     from ppo_core.trainer import Trainer
@@ -173,7 +183,9 @@ def run_ours(preset: str, seed: int, cap: int, eval_every: int, overrides: dict[
         def take_changes(self) -> dict[str, float | None]:
             return {}
 
-    with tempfile.TemporaryDirectory(prefix="tts-") as run_dir:
+    with tempfile.TemporaryDirectory(prefix="tts-") as tmp:
+        # --keep-runs keeps final.pt (the evaluated weights: the stop comes before any further update).
+        run_dir = Path(keep_dir) / f"{preset}-s{seed}-{time.strftime('%H%M%S')}" if keep_dir else Path(tmp)
         trainer = Trainer(cfg, run_dir, sinks=[EvalSink()], control=StopWhenDone())
         holder["trainer"] = trainer
         outcome = trainer.run()
@@ -193,7 +205,7 @@ def worker_main(args: argparse.Namespace) -> None:
     if impl == "sb3":
         result = run_sb3(seed, cap, args.eval_every)
     else:
-        result = run_ours(impl, seed, cap, args.eval_every, overrides)
+        result = run_ours(impl, seed, cap, args.eval_every, overrides, args.keep_runs)
     result["process_seconds"] = time.perf_counter() - started
     result["overrides"] = overrides
     emit_result(result)
@@ -207,6 +219,8 @@ def orchestrate(args: argparse.Namespace) -> None:
         extra += ["--cap", str(args.cap)]
     for item in args.set:
         extra += ["--set", item]
+    if args.keep_runs:
+        extra += ["--keep-runs", args.keep_runs]
     log(f"{len(jobs)} jobs, {args.parallel} at a time: {jobs}")
     started = time.time()
     info = machine_info()
@@ -241,31 +255,34 @@ def describe(result: dict[str, Any]) -> str:
 def markdown(payload: dict[str, Any]) -> str:
     """The per-seed table, the per-implementation summary and the SB3/ours ratios."""
     results = sorted(payload["results"], key=lambda r: (r["impl"], r["seed"]))
-    lines = ["| impl | seed | solved | steps to solve | training s to solve | evals | best eval mean |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| impl | seed | solved | steps to solve | training s to solve | training CPU s | evals | "
+             "best eval mean |", "|---|---|---|---|---|---|---|---|"]
     for r in results:
         best = max((p["mean_return"] for p in r["trace"]), default=float("nan"))
         steps = f"{r['steps_to_solve']:,}" if r["solved"] else f"> {r['cap']:,}"
         secs = f"{r['seconds_to_solve']:.1f}" if r["solved"] else "-"
-        lines.append(f"| {r['impl']} | {r['seed']} | {'yes' if r['solved'] else 'no'} | {steps} | {secs} | "
+        cpu = f"{r['cpu_seconds_to_solve']:.1f}" if r["solved"] else "-"
+        lines.append(f"| {r['impl']} | {r['seed']} | {'yes' if r['solved'] else 'no'} | {steps} | {secs} | {cpu} | "
                      f"{len(r['trace'])} | {best:.1f} |")
-    lines += ["", "| impl | solved | median steps | steps spread | median training s | seconds spread |",
-              "|---|---|---|---|---|---|"]
-    summary: dict[str, tuple[float, float]] = {}
+    lines += ["", "| impl | solved | median steps | steps spread | median training s | seconds spread | "
+              "median CPU s |", "|---|---|---|---|---|---|---|"]
+    summary: dict[str, tuple[float, float, float]] = {}
     for impl in dict.fromkeys(r["impl"] for r in results):
         rows = [r for r in results if r["impl"] == impl]
         # An unsolved run counts as infinitely slow, so a median is only finite if most runs solved.
         steps = [r["steps_to_solve"] if r["solved"] else math.inf for r in rows]
         secs = [r["seconds_to_solve"] if r["solved"] else math.inf for r in rows]
-        summary[impl] = (median(steps), median(secs))
+        cpus = [r["cpu_seconds_to_solve"] if r["solved"] else math.inf for r in rows]
+        summary[impl] = (median(steps), median(secs), median(cpus))
         lines.append(f"| {impl} | {sum(r['solved'] for r in rows)}/{len(rows)} | {median(steps):,.0f} | "
-                     f"{spread(steps)} | {median(secs):.1f} | {spread(secs)} |")
+                     f"{spread(steps)} | {median(secs):.1f} | {spread(secs)} | {median(cpus):.1f} |")
     if "sb3" in summary:
         lines.append("")
-        for impl, (steps, secs) in summary.items():
+        sb3 = summary["sb3"]
+        for impl, (steps, secs, cpus) in summary.items():
             if impl != "sb3":
-                lines.append(f"Ratio SB3 / {impl}: wall-clock {summary['sb3'][1] / secs:.2f}x, "
-                             f"env steps {summary['sb3'][0] / steps:.2f}x (medians).")
+                lines.append(f"Ratio SB3 / {impl} (medians): wall-clock **{sb3[1] / secs:.2f}x**, "
+                             f"CPU time {sb3[2] / cpus:.2f}x, env steps {sb3[0] / steps:.2f}x.")
     return "\n".join(lines)
 
 
@@ -281,6 +298,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--cap", type=int, default=0, help="step cap (0: 2,097,152 for sb3, 1,048,576 ours)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a hyperparameter of our preset (tuning trials)")
+    parser.add_argument("--keep-runs", metavar="DIR", help="keep our runs' checkpoints under DIR (to re-check)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     args.command_line = "python -m bench.time_to_solve " + " ".join(sys.argv[1:] if argv is None else argv)
