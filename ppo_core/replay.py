@@ -69,7 +69,9 @@ class EpisodeTrace:
     total_return: float = field(init=False)
 
     def __post_init__(self) -> None:
-        self.total_return = float(np.sum(self.rewards, dtype=np.float64))
+        # Summed in step order (cumsum, not np.sum's pairwise order), the way evaluation and training
+        # accumulate a return, so the same episode reports the very same number everywhere.
+        self.total_return = float(self.cumulative_returns[-1]) if len(self.rewards) else 0.0
 
     @property
     def length(self) -> int:

@@ -90,7 +90,7 @@ def test_trace_holds_frames_actions_values_rewards_for_each_seed(traces: list[Ep
         assert all(space.contains(a) for a in trace.actions)
         assert np.all(np.isfinite(trace.values)) and np.all(np.isfinite(trace.rewards))
         assert trace.total_return == pytest.approx(float(np.sum(trace.rewards)))
-        assert trace.cumulative_returns[-1] == pytest.approx(trace.total_return)
+        assert trace.cumulative_returns[-1] == trace.total_return
         assert trace.action_labels == ("main engine", "lateral engine")
 
 
