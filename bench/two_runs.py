@@ -52,23 +52,30 @@ def cpu_seconds(pid: int) -> float | None:
 
 
 def run_batch(manager: RunManager, config: PPOConfig, names: list[str]) -> tuple[list[float], list[float]]:
-    """Launch ``names`` at once with the same config, wait for all; each run's steady SPS and CPU share
-    (CPU seconds of its worker / wall seconds it was running: 1.0 = it had a whole core)."""
+    """Launch ``names`` at once with the same config, wait for all; return each run's steady SPS and CPU
+    share: CPU seconds its worker used per wall second from its first update on (1.0 = a whole core).
+    A share well below 1 means other processes took the core, not that the runs slowed each other."""
     ids = [manager.launch(config, name=name)[0] for name in names]
-    cpu: dict[int, float] = {}
+    first: dict[int, tuple[float, float]] = {}  # run -> (wall, cpu) at its first metrics row
+    last: dict[int, tuple[float, float]] = {}  # run -> latest (wall, cpu) sample while it ran
     while any(manager.store.get_run(i)["status"] in ("queued", "running") for i in ids):
         for run_id in ids:
             pid = manager.store.get_run(run_id)["pid"]
             used = cpu_seconds(pid) if pid and pid != os.getpid() else None
-            if used is not None:
-                cpu[run_id] = used
+            if used is None:
+                continue
+            sample = (time.monotonic(), used)
+            if run_id not in first and manager.store.metrics(run_id):
+                first[run_id] = sample
+            last[run_id] = sample
         time.sleep(0.2)
     shares = []
     for run_id in ids:
         run = manager.store.get_run(run_id)
         if run["status"] != "completed":
             raise RuntimeError(f"run {run['name']} ended {run['status']}: {run['message']}")
-        shares.append(cpu.get(run_id, float("nan")) / (run["ended"] - run["started"]))
+        (w0, c0), (w1, c1) = first.get(run_id, (0.0, 0.0)), last.get(run_id, (0.0, 0.0))
+        shares.append((c1 - c0) / (w1 - w0) if w1 > w0 else float("nan"))
     return [steady_sps(manager.store, run_id) for run_id in ids], shares
 
 
@@ -86,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     load_before = os.getloadavg()[0]
     solo: list[float] = []
     pairs: list[list[float]] = []
+    solo_shares: list[float] = []
     shares: list[float] = []
     started = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="ppo-lab-two-runs-") as home:
@@ -94,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             for round_ in range(args.repeats):
                 sps, share = run_batch(manager, config, [f"solo-{round_}"])
                 solo += sps
+                solo_shares += share
                 print(f"round {round_ + 1}: solo {sps[0]:,.0f} SPS (cpu share {share[0]:.2f})", file=sys.stderr,
                       flush=True)
                 sps, share = run_batch(manager, config, [f"pair-{round_}-a", f"pair-{round_}-b"])
@@ -108,11 +117,20 @@ def main(argv: list[str] | None = None) -> int:
     pair_b = statistics.median(p[1] for p in pairs)
     ratios = [pair_a / solo_sps, pair_b / solo_sps]
     ok = all(r >= TARGET_RATIO for r in ratios)
+    # Diagnostic, not the target: throughput per CPU-second, pair vs solo. Near 1.0 means the two runs do
+    # not slow each other down per unit of CPU (no shared lock, no shared GIL); the wall-clock ratio then
+    # only drops when neighbours take CPU away.
+    solo_per_cpu = statistics.median(sps / share for sps, share in zip(solo, solo_shares, strict=True))
+    pair_flat = [sps for pair in pairs for sps in pair]
+    pair_per_cpu = statistics.median(sps / share for sps, share in zip(pair_flat, shares, strict=True))
+    per_cpu_ratio = pair_per_cpu / solo_per_cpu
     result: dict[str, Any] = {
         "preset": args.preset, "env_id": config.env_id, "steps_per_run": args.steps, "repeats": args.repeats,
         "executor": args.executor, "solo_sps": round(solo_sps, 1), "pair_sps": [round(pair_a, 1), round(pair_b, 1)],
         "ratio_vs_solo": [round(r, 3) for r in ratios], "target": TARGET_RATIO, "pass": ok,
-        "pair_cpu_share_median": round(statistics.median(shares), 2), "cpu_count": os.cpu_count(),
+        "solo_cpu_share_median": round(statistics.median(solo_shares), 2),
+        "pair_cpu_share_median": round(statistics.median(shares), 2),
+        "sps_per_cpu_second_ratio": round(per_cpu_ratio, 3), "cpu_count": os.cpu_count(),
         "load_avg_before": round(load_before, 2),
         "load_avg_after": round(os.getloadavg()[0], 2), "seconds": round(time.monotonic() - started, 1),
     }
@@ -122,9 +140,11 @@ def main(argv: list[str] | None = None) -> int:
     for label, sps, ratio in (("pair run a", pair_a, ratios[0]), ("pair run b", pair_b, ratios[1])):
         print(f"  {label}        {sps:10,.0f} SPS   ratio {ratio:.2f}")
     print(f"  target >= {TARGET_RATIO} each: {'PASS' if ok else 'FAIL'}")
-    print(f"  pair workers' CPU share (CPU s / wall s, 1.0 = a whole core): median "
-          f"{result['pair_cpu_share_median']:.2f}; load average {load_before:.1f} before, "
-          f"{result['load_avg_after']:.1f} after (other processes on the machine lower both)")
+    print(f"  CPU share of the workers (CPU s / wall s, 1.0 = a whole core): solo "
+          f"{result['solo_cpu_share_median']:.2f}, pair {result['pair_cpu_share_median']:.2f}; load average "
+          f"{load_before:.1f} before, {result['load_avg_after']:.1f} after")
+    print(f"  diagnostic: SPS per CPU-second, pair vs solo: {per_cpu_ratio:.2f} (near 1 = the runs do not slow "
+          "each other; a low wall-clock ratio with this near 1 means neighbours took the CPU)")
     if args.json:
         print(json.dumps(result))
     return 0 if ok else 1
