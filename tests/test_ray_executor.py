@@ -1,0 +1,155 @@
+"""The "ray" executor against a real local Ray instance (loopback, 2 CPUs, no dashboard, a temp dir).
+
+Ray starts once for the module (it takes ~10 s); every test then runs real PPO on tiny Pendulum configs in
+Ray actors, with the manager's bridge writing into a real SQLite store under tmp_path. Skipped, with the
+reason, when Ray is not installed (``pip install -r requirements-ray.txt``; CI installs it).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -r requirements-ray.txt)")
+
+from ppo_core.checkpoint import load_checkpoint  # noqa: E402 - after the skip: nothing to import without Ray
+from ppo_core.config import PPOConfig  # noqa: E402
+from ppo_core.policy import load_policy  # noqa: E402
+from ppo_core.runs import RunManager  # noqa: E402
+from ppo_core.runs.ray_executor import RayExecutor, default_runtime_env  # noqa: E402
+from ppo_core.store import RunStore  # noqa: E402
+from ppo_core.sweep import SweepStore, launch_sweep, parse_sweep, sweep_table  # noqa: E402
+
+TINY = {"env_id": "Pendulum-v1", "num_envs": 2, "num_steps": 64, "num_minibatches": 2, "update_epochs": 2,
+        "hidden_size": 32, "checkpoint_every": 2}
+LONG = PPOConfig(**TINY, total_timesteps=10_000_000)  # runs until stopped
+HANG_GUARD_S = 90.0
+
+
+@pytest.fixture(scope="module", autouse=True)
+def local_ray() -> Iterator[None]:
+    temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # Ray's socket paths must stay short
+    ray.init(address="local", num_cpus=2, include_dashboard=False, _temp_dir=temp_dir, log_to_driver=False,
+             _node_ip_address="127.0.0.1", runtime_env=default_runtime_env(None))
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture
+def manager(tmp_path: Path) -> Iterator[RunManager]:
+    created = RunManager(tmp_path / "lab", max_concurrent=2, executor=RayExecutor())
+    yield created
+    created.shutdown(timeout=20)
+
+
+def wait_until(condition: Callable[[], Any], what: str, timeout: float = HANG_GUARD_S) -> Any:
+    deadline = time.monotonic() + timeout
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"gave up waiting for {what} after {timeout} s")
+        time.sleep(0.05)
+
+
+def running_on_ray(store: RunStore, run_id: int) -> dict[str, Any]:
+    """The run's row once its actor reported in (the bridge records the actor's pid)."""
+    def reported_in() -> dict[str, Any] | None:
+        run = store.get_run(run_id)
+        on_ray = run["status"] == "running" and run["pid"] not in (None, os.getpid())
+        return run if on_ray and len(store.metrics(run_id)) >= 3 else None
+
+    return wait_until(reported_in, "the run to train on Ray")
+
+
+def test_two_run_sweep_completes_with_metrics_and_checkpoints_in_the_store(manager: RunManager) -> None:
+    spec = parse_sweep({"name": "raysweep", "config": TINY, "budget": 1024,
+                        "grid": {"learning_rate": [1e-3, 3e-4]}, "seeds": [0], "executor": "ray",
+                        "max_concurrent": 2})
+    sweep_id = launch_sweep(manager, spec)
+    runs = SweepStore(manager.home).runs(sweep_id)
+    assert [r["params"] for r in runs] == [{"learning_rate": 1e-3}, {"learning_rate": 3e-4}]
+    store = manager.store
+    for run in runs:
+        done = manager.wait(run["id"], timeout=HANG_GUARD_S)
+        assert done["status"] == "completed", done["message"]
+        assert done["executor"] == "ray" and done["global_step"] == 1024
+        assert done["pid"] != os.getpid()  # trained in a Ray worker, not here
+        assert [m["update"] for m in store.metrics(run["id"])] == list(range(1, 9))
+        assert store.episodes(run["id"]) and done["best_mean_return"] is not None
+        checkpoints = {c["kind"]: c for c in store.checkpoints(run["id"])}
+        assert set(checkpoints) == {"latest", "best", "final"}
+        folder = manager.home / done["name"]
+        for kind, row in checkpoints.items():
+            assert Path(row["path"]) == folder / f"{kind}.pt" and row["exists"]
+            assert load_checkpoint(row["path"])["global_step"] == row["global_step"]
+        policy = load_policy(checkpoints["final"]["path"])
+        assert policy.global_step == 1024 and policy.config.learning_rate == run["params"]["learning_rate"]
+        assert (folder / "config.json").is_file()
+        assert not [p for p in folder.iterdir() if p.name.startswith(".")]  # no temp files left by atomic writes
+    table = sweep_table(manager.home, sweep_id)
+    assert {r["run_id"] for r in table} == {r["id"] for r in runs}
+    assert all(r["status"] == "completed" and r["time_to_solve_s"] is None for r in table)  # Pendulum never hits 200
+
+
+def test_stop_and_live_change_reach_the_actor_and_resume_continues(manager: RunManager) -> None:
+    [run_id] = manager.launch(LONG, name="stoppable")
+    store = manager.store
+    running_on_ray(store, run_id)
+    manager.set_live(run_id, {"learning_rate": 3e-4})
+    wait_until(lambda: store.events(run_id, kinds=("hparam_change",)), "the live change to be applied")
+    manager.stop(run_id)
+    stopped = manager.wait(run_id, timeout=HANG_GUARD_S)
+    assert stopped["status"] == "stopped", stopped["message"]
+    change = store.events(run_id, kinds=("hparam_change",))[0]
+    assert change["data"]["changes"] == {"learning_rate": 3e-4}
+    assert stopped["config"]["learning_rate"] == 3e-4  # the stored config follows the change
+    latest = load_checkpoint(manager.home / "stoppable" / "latest.pt")
+    assert latest["global_step"] == stopped["global_step"]  # the stop checkpoint came back from the actor
+    assert latest["config"]["learning_rate"] == 3e-4
+
+    manager.resume(run_id)
+    wait_until(lambda: store.events(run_id, kinds=("resumed",)), "the resumed run to report in")
+    resumed = store.events(run_id, kinds=("resumed",))[0]
+    assert resumed["data"]["step"] == stopped["global_step"]  # the checkpoint bytes were shipped to the actor
+    wait_until(lambda: store.get_run(run_id)["global_step"] > stopped["global_step"], "training past the stop")
+    manager.stop(run_id)
+    assert manager.wait(run_id, timeout=HANG_GUARD_S)["status"] == "stopped"
+
+
+def test_a_killed_worker_marks_the_run_interrupted_and_resumable(manager: RunManager) -> None:
+    [run_id] = manager.launch(LONG, name="doomed")
+    store = manager.store
+    wait_until(lambda: any(c["kind"] == "latest" for c in store.checkpoints(run_id)), "a latest checkpoint")
+    pid = running_on_ray(store, run_id)["pid"]
+    os.kill(pid, signal.SIGKILL)  # the Ray worker process dies without a word, as on a lost node
+    lost = manager.wait(run_id, timeout=HANG_GUARD_S)
+    assert lost["status"] == "interrupted", lost["message"]
+    assert "Ray worker was lost" in lost["message"] and "resume" in lost["message"]
+    saved_step = load_checkpoint(manager.home / "doomed" / "latest.pt")["global_step"]
+
+    manager.resume(run_id)
+    wait_until(lambda: store.events(run_id, kinds=("resumed",)), "the resumed run to report in")
+    assert store.events(run_id, kinds=("resumed",))[0]["data"]["step"] == saved_step
+    manager.stop(run_id)
+    assert manager.wait(run_id, timeout=HANG_GUARD_S)["status"] == "stopped"
+
+
+def test_a_failure_in_the_actor_is_recorded_with_its_traceback(manager: RunManager) -> None:
+    store = manager.store
+    garbage = manager.home / "not-a-checkpoint.pt"
+    garbage.write_bytes(b"these bytes are no checkpoint")
+    run_id = store.create_run(LONG, "broken", source="dashboard", executor="ray", resume_from=garbage)
+    # queued under this process's manager, which claims it at its next scheduling pass (within 5 s)
+    failed = manager.wait(run_id, timeout=HANG_GUARD_S)
+    assert failed["status"] == "failed"
+    assert failed["message"].startswith("CheckpointError: ")
+    assert "Traceback" in failed["traceback"] and "CheckpointError" in failed["traceback"]
