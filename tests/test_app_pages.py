@@ -136,7 +136,11 @@ def test_train_fields_are_grouped_with_ranges(home: Path) -> None:
     assert {"activation", "reward_mode"} <= {s.label for s in at.selectbox}
     # a preset change reloads every field
     at.selectbox(key="preset").set_value("fast").run()
-    assert _field(at, "learning_rate").value == pytest.approx(1e-3)
+    from ppo_core.presets import get_preset
+
+    fast = get_preset("fast")
+    assert _field(at, "learning_rate").value == pytest.approx(fast.learning_rate)
+    assert _field(at, "num_minibatches").value == fast.num_minibatches
 
 
 def test_train_launches_a_tiny_run_into_the_store(home: Path) -> None:
@@ -220,3 +224,55 @@ def test_replay_without_checkpoints_explains_what_to_do(home: Path) -> None:
     run_id = seed_run(home, "lander-new")
     at = open_app("pages/3_Replay.py", run=run_id)
     assert "has no checkpoint yet" in texts(at)
+
+
+# ---------------------------------------------------------------------- with a real checkpoint
+@pytest.fixture(scope="module")
+def real_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A genuine (tiny, untrained) CartPole checkpoint written by the trainer, for upload / replay / eval."""
+    import torch
+
+    from ppo_core.trainer import train
+
+    torch.set_num_threads(1)
+    folder = tmp_path_factory.mktemp("tiny_run")
+    config = PPOConfig(env_id="CartPole-v1", num_envs=2, num_steps=16, num_minibatches=2, update_epochs=1,
+                       hidden_size=8, total_timesteps=64)
+    result = train(config, folder)
+    assert result.final_checkpoint is not None
+    return Path(result.final_checkpoint)
+
+
+def test_upload_keeps_a_good_checkpoint_and_replay_renders_and_evaluates_it(home: Path,
+                                                                             real_checkpoint: Path) -> None:
+    at = open_app("pages/4_Checkpoints.py")
+    at.file_uploader(key="checkpoint_upload").set_value(("my policy.pt", real_checkpoint.read_bytes(),
+                                                         "application/octet-stream")).run()
+    assert not at.exception and not at.error, [e.value for e in at.error]
+    assert any("Kept **my-policy.pt** (CartPole-v1" in s.value for s in at.success)
+    assert (home / "_uploads" / "my-policy.pt").is_file()
+
+    at = open_app("pages/3_Replay.py")
+    checkpoint = at.selectbox(key="replay_ckpt_uploads")
+    assert checkpoint.value.endswith("my-policy.pt")
+    at.number_input(key="replay_episodes").set_value(2).run()
+    next(b for b in at.button if b.label == "Render replay").click().run()
+    assert not at.exception and not at.error, [e.value for e in at.error]
+    assert at.get_by_key("replay_video") is not None
+    assert len(at.get("video")) == 1
+    assert {m.label for m in at.metric} >= {"seed 0", "seed 1"}
+    assert at.get_by_key("replay_plot_0") is not None
+
+    next(b for b in at.button if b.label == "Evaluate on 100 seeds").click().run()
+    assert not at.exception and not at.error, [e.value for e in at.error]
+    cards = {m.label: m.value for m in at.metric}
+    assert " ± " in cards["mean return"]
+    assert cards["solved (mean ≥ 200)"] == "no"  # 64 steps of training do not balance a pole for 200 steps
+
+
+def test_upload_of_a_bad_file_shows_why_on_the_page(home: Path) -> None:
+    at = open_app("pages/4_Checkpoints.py")
+    at.file_uploader(key="checkpoint_upload").set_value(("notes.pt", b"just some text", "text/plain")).run()
+    assert not at.exception
+    assert any(e.value.startswith("Upload refused: ") and "notes.pt" in e.value for e in at.error)
+    assert not (home / "_uploads").exists() or not list((home / "_uploads").glob("*.pt"))
