@@ -18,13 +18,14 @@ from .helpers import CHROMIUM, CHROMIUM_ARGS, StreamlitServer, screenshot, start
 
 
 @pytest.fixture(scope="module")
-def lab_home(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def e2e_home(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The server's PPO_LAB_HOME: a fresh folder, so the tests never see or touch real runs."""
     return tmp_path_factory.mktemp("ppo_lab_home")
 
 
 @pytest.fixture(scope="module")
-def server(lab_home: Path) -> Iterator[StreamlitServer]:
-    running = start_streamlit(lab_home, lab_home.parent / "streamlit.log")
+def server(e2e_home: Path) -> Iterator[StreamlitServer]:
+    running = start_streamlit(e2e_home, e2e_home.with_name(f"{e2e_home.name}-streamlit.log"))
     try:
         yield running
     finally:
