@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib.machinery
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -116,3 +117,17 @@ def refresh_series(run_id: int, *, version: Any = None) -> RunSeries:
 
 def forget_series(run_id: int) -> None:
     st.session_state.setdefault("_ppo_lab_series", {}).pop(run_id, None)
+
+
+def memo(name: str, key: Any, build: Callable[[], Any]) -> Any:
+    """``build()`` once per distinct ``key`` for this session (the last result only).
+
+    The Live page reruns every second, but new metrics arrive once per PPO update: rebuilding a
+    nine-panel plotly figure (~0.1-0.4 s of CPU) when nothing changed would steal CPU from training.
+    """
+    slot: dict[str, tuple[Any, Any]] = st.session_state.setdefault("_ppo_lab_memo", {})
+    if name in slot and slot[name][0] == key:
+        return slot[name][1]
+    value = build()
+    slot[name] = (key, value)
+    return value

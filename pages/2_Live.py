@@ -114,6 +114,15 @@ def _event_marks(series: RunSeries, x_axis: XAxis) -> list[charts.EventMark]:
     return marks
 
 
+def _data_key(lines: list[charts.ShownRun], bands: list[charts.ShownGroup], table: str) -> tuple[Any, ...]:
+    """What a figure depends on: which runs, drawn how, with how many rows each."""
+    def rows(s: RunSeries) -> int:
+        return s.num_episodes if table == "episodes" else len(s.metrics["global_step"])
+
+    return (tuple((ln.series.run_id, ln.label, ln.colour, ln.dash, rows(ln.series)) for ln in lines),
+            tuple((g.label, g.colour, tuple((m.run_id, rows(m)) for m in g.members)) for g in bands))
+
+
 def _summary(current: dict[str, Any], series: RunSeries) -> None:
     with st.container(horizontal=True, vertical_alignment="center", gap="medium"):
         status_badge(current["status"])
@@ -144,7 +153,11 @@ def _summary(current: dict[str, Any], series: RunSeries) -> None:
 @st.fragment(run_every=REFRESH_SECONDS)
 def live_panel() -> None:
     db = state.store()
-    current = db.get_run(run_id)
+    try:
+        current = db.get_run(run_id)
+    except ValueError:  # deleted meanwhile (another tab, the CLI): the full rerun picks a run that exists
+        state.select_run(None)
+        st.rerun()
     if st.session_state.get("_live_seen") != (run_id, current["status"]):
         st.rerun()  # the status changed: redraw the whole page so the controls match it
     series = state.refresh_series(run_id, version=_version(run_id, current["attempt"]))
@@ -156,8 +169,11 @@ def live_panel() -> None:
     rows = [current] + [db.get_run(i) for i in opts["compare"] if state.find_run(others, i)]
     lines, bands = _shown(rows, opts["as_bands"])
     with st.container(key="reward_chart"):
-        figure = charts.reward_figure(lines, groups=bands, x_axis=opts["x_axis"], window=opts["window"],
-                                      show_raw=opts["show_raw"], events=_event_marks(series, opts["x_axis"]))
+        marks = _event_marks(series, opts["x_axis"])
+        key = (_data_key(lines, bands, "episodes"), tuple(marks), opts["x_axis"], opts["window"], opts["show_raw"])
+        figure = state.memo("reward", key, lambda: charts.reward_figure(
+            lines, groups=bands, x_axis=opts["x_axis"], window=opts["window"], show_raw=opts["show_raw"],
+            events=marks))
         st.plotly_chart(figure, key="reward_plot", config={"displaylogo": False})
         if not series.num_episodes:
             st.caption("Waiting for the first finished episode…" if current["status"] in theme.ACTIVE_STATUSES
@@ -169,7 +185,9 @@ def live_panel() -> None:
                          for g in bands for k, m in enumerate(g.members)]
         if not any(len(s.series.metrics["global_step"]) for s in shown):
             st.caption("Diagnostics appear after the first PPO update.")
-        figure = charts.diagnostics_figure(shown, x_axis=opts["x_axis"], smoothing=opts["smoothing"])
+        key = (_data_key(shown, [], "metrics"), opts["x_axis"], opts["smoothing"])
+        figure = state.memo("diagnostics", key, lambda: charts.diagnostics_figure(
+            shown, x_axis=opts["x_axis"], smoothing=opts["smoothing"]))
         st.plotly_chart(figure, key="diagnostics_plot", config={"displaylogo": False})
 
 
