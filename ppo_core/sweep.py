@@ -152,7 +152,11 @@ def parse_sweep(data: Any, *, default_name: str = "sweep", base_dir: Path | None
             hint = f"did you mean {', '.join(close)}? " if close else ""
             raise ConfigError(str(key), data[key], f"unknown sweep key; {hint}known: {', '.join(SWEEP_KEYS)}")
     name = _name(data.get("name"), default_name)
-    base, preset = _base_config(data, base_dir)
+    data = dict(data)
+    if isinstance(data.get("config"), str):  # a config file: inline it, so the recorded sweep stands on its own
+        path = Path(data["config"])
+        data["config"] = read_config_file(path if path.is_absolute() or base_dir is None else base_dir / path)
+    base, preset = _base_config(data)
     if data.get("grid") is not None and data.get("random") is not None:
         raise ConfigError("random", data["random"], "not together with grid: a sweep is a grid or a random search")
     grid = _grid(data["grid"]) if data.get("grid") is not None else None
@@ -187,7 +191,7 @@ def parse_sweep(data: Any, *, default_name: str = "sweep", base_dir: Path | None
     base.validate(check_env=True)  # the env once: the swept values cannot change it
     return SweepSpec(name=name, base=base, trials=trials, seeds=tuple(seeds), executor=executor,
                      max_concurrent=max_concurrent, ray_address=ray_address.strip() if ray_address else None,
-                     grid=grid, random=rand, sample_seed=sample_seed, preset=preset, source=dict(data))
+                     grid=grid, random=rand, sample_seed=sample_seed, preset=preset, source=data)
 
 
 def _name(value: Any, default: str) -> str:
@@ -203,15 +207,12 @@ def _name(value: Any, default: str) -> str:
     return name
 
 
-def _base_config(data: Mapping[str, Any], base_dir: Path | None) -> tuple[PPOConfig, str | None]:
+def _base_config(data: Mapping[str, Any]) -> tuple[PPOConfig, str | None]:
     from ppo_core.presets import get_preset
 
     preset = data.get("preset")
     base = get_preset(preset) if preset is not None else PPOConfig()
     overrides = data.get("config") or {}
-    if isinstance(overrides, str):
-        path = Path(overrides)
-        overrides = read_config_file(path if path.is_absolute() or base_dir is None else base_dir / path)
     if not isinstance(overrides, Mapping):
         raise ConfigError("config", overrides, "a mapping of hyperparameter names to values, or a config file path")
     base = base.replace(**overrides)

@@ -1,0 +1,255 @@
+"""Sweep files, their validation, the sweeps tables, time to solve, and real tiny sweeps through the CLI entry.
+
+No Ray needed here: the real sweeps use the thread executor (the Ray executor has its own test file).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from ppo_core.config import ConfigError
+from ppo_core.policy import load_policy
+from ppo_core.runs import RunManager
+from ppo_core.store import RunStore
+from ppo_core.sweep import (
+    SweepStore,
+    best_run,
+    launch_sweep,
+    load_sweep_file,
+    parse_sweep,
+    stop_sweep,
+    sweep_main,
+    sweep_table,
+    time_to_solve,
+)
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+TINY = {"env_id": "Pendulum-v1", "num_envs": 2, "num_steps": 64, "num_minibatches": 2, "update_epochs": 2,
+        "hidden_size": 32, "checkpoint_every": 2}
+
+
+def sweep(**extra: Any) -> dict[str, Any]:
+    return {"name": "s", "config": dict(TINY), "budget": 512, **extra}
+
+
+# ---------------------------------------------------------------------------------------------- the file
+def test_grid_is_every_combination_times_every_seed() -> None:
+    spec = parse_sweep(sweep(grid={"learning_rate": [1e-3, 3e-4], "ent_coef": [0, 0.01], "activation": ["tanh"]},
+                             seeds=[0, 7]))
+    assert spec.params == ["learning_rate", "ent_coef", "activation"]
+    assert [t.params for t in spec.trials] == [
+        {"learning_rate": 1e-3, "ent_coef": 0.0, "activation": "tanh"},
+        {"learning_rate": 1e-3, "ent_coef": 0.01, "activation": "tanh"},
+        {"learning_rate": 3e-4, "ent_coef": 0.0, "activation": "tanh"},
+        {"learning_rate": 3e-4, "ent_coef": 0.01, "activation": "tanh"},
+    ]
+    assert spec.seeds == (0, 7) and spec.num_runs == 8
+    assert spec.base.total_timesteps == 512 and spec.base.num_envs == 2
+    assert spec.trial_config(spec.trials[3]).learning_rate == 3e-4
+
+
+def test_random_search_is_reproducible_and_stays_in_its_ranges() -> None:
+    space = {"learning_rate": {"low": 1e-5, "high": 1e-2, "log": True}, "gae_lambda": {"low": 0.8, "high": 0.99},
+             "hidden_size": {"low": 16, "high": 64}, "activation": ["relu", "tanh"]}
+    spec = parse_sweep(sweep(random=space, trials=40, sample_seed=3))
+    again = parse_sweep(sweep(random=space, trials=40, sample_seed=3))
+    other = parse_sweep(sweep(random=space, trials=40, sample_seed=4))
+    draws = [t.params for t in spec.trials]
+    assert draws == [t.params for t in again.trials] and draws != [t.params for t in other.trials]
+    assert len(draws) == 40
+    for params in draws:
+        assert 1e-5 <= params["learning_rate"] <= 1e-2 and 0.8 <= params["gae_lambda"] <= 0.99
+        assert isinstance(params["hidden_size"], int) and 16 <= params["hidden_size"] <= 64
+        assert params["activation"] in ("relu", "tanh")
+    # log: true spreads draws over the decades (uniform would put ~90% in the top one)
+    decades = {math.floor(math.log10(p["learning_rate"])) for p in draws}
+    assert len(decades) >= 3
+
+
+def test_a_sweep_of_seeds_only_is_one_trial_of_the_base() -> None:
+    spec = parse_sweep({"preset": "pendulum", "seeds": [1, 2, 3]})
+    assert [t.params for t in spec.trials] == [{}] and spec.num_runs == 3
+    assert spec.base.env_id == "Pendulum-v1" and spec.preset == "pendulum"
+
+
+@pytest.mark.parametrize(("data", "field", "allowed"), [
+    (sweep(grid={"learnin_rate": [1e-3]}), "learnin_rate", "did you mean learning_rate"),
+    (sweep(grid={"learning_rate": [2.0]}), "learning_rate", "a number in (0, 1]"),
+    (sweep(grid={"learning_rate": []}), "grid.learning_rate", "a non-empty list"),
+    (sweep(grid={"seed": [1, 2]}), "seed", "list the seeds under seeds"),
+    (sweep(grid={"num_minibatches": [3]}), "num_minibatches", "must divide the batch"),
+    (sweep(random={"learning_rate": {"low": 0.0, "high": 0.1, "log": True}}, trials=2), "random.learning_rate.low",
+     "> 0 with log"),
+    (sweep(random={"learning_rate": {"low": 0.1, "high": 0.01}}, trials=2), "random.learning_rate", "low < high"),
+    (sweep(random={"num_envs": {"low": 1, "high": 1000}}, trials=2), "random.num_envs", "an integer in [1, 256]"),
+    (sweep(random={"activation": {"low": 0, "high": 1}}, trials=2), "random.activation", "a list of choices"),
+    (sweep(random={"learning_rate": [1e-3]}), "trials", "required"),
+    (sweep(grid={"learning_rate": [1e-3]}, trials=3), "trials", "only with random"),
+    (sweep(grid={"learning_rate": [1e-3]}, random={"ent_coef": [0.0]}, trials=1), "random", "not together"),
+    (sweep(seeds=[1, 1]), "seeds", "distinct"),
+    (sweep(seeds=[-1]), "seeds", "integers in [0, 2147483647]"),
+    (sweep(executor="cluster"), "executor", "one of process, thread, ray"),
+    (sweep(max_concurrent=0), "max_concurrent", "an integer in [1, 256]"),
+    (sweep(budget=0), "budget", "env steps per run"),
+    (sweep(name="../evil"), "name", "letters, digits"),
+    (sweep(grids={"learning_rate": [1e-3]}), "grids", "did you mean grid"),
+    ({**sweep(), "preset": "nope"}, "preset", "seed"),
+    ({**sweep(), "config": {"env_id": "NoSuchEnv-v9"}}, "env_id", ""),
+    (sweep(grid={"ent_coef": [0.0] * 1001}), "grid", "at most 1000 runs"),
+])
+def test_bad_sweeps_name_the_field_and_what_is_allowed(data: dict[str, Any], field: str, allowed: str) -> None:
+    with pytest.raises(ConfigError) as caught:
+        parse_sweep(data)
+    assert caught.value.field_name == field
+    assert allowed in str(caught.value)
+    assert str(caught.value).startswith(f"{field}=")
+
+
+def test_yaml_and_json_files_and_a_config_file_beside_them(tmp_path: Path) -> None:
+    (tmp_path / "base.json").write_text(json.dumps(TINY))
+    (tmp_path / "lr.yaml").write_text("config: base.json\nbudget: 256\ngrid:\n  learning_rate: [0.001, 0.0003]\n")
+    spec = load_sweep_file(tmp_path / "lr.yaml")
+    assert spec.name == "lr" and spec.base.hidden_size == 32 and len(spec.trials) == 2
+    (tmp_path / "lr.json").write_text(json.dumps({"name": "other", "config": TINY, "grid": {"ent_coef": [0, 1]}}))
+    assert load_sweep_file(tmp_path / "lr.json").name == "other"
+    (tmp_path / "broken.yaml").write_text("grid: [unclosed\n")
+    with pytest.raises(ConfigError, match=r"^sweep=.*a readable YAML or JSON sweep file"):
+        load_sweep_file(tmp_path / "broken.yaml")
+    changed = spec.with_options(executor="thread", max_concurrent=3, name="renamed")
+    assert (changed.executor, changed.max_concurrent, changed.name) == ("thread", 3, "renamed")
+    with pytest.raises(ConfigError, match="^max_concurrent=0"):
+        spec.with_options(max_concurrent=0)
+
+
+# ---------------------------------------------------------------------------------------------- time to solve
+def test_time_to_solve_is_the_first_full_100_episode_mean_at_200() -> None:
+    def episodes(returns: list[float]) -> list[dict[str, Any]]:
+        return [{"ret": r, "wall_time": float(i)} for i, r in enumerate(returns)]
+
+    assert time_to_solve(episodes([300.0] * 99)) is None  # a mean over fewer than 100 episodes does not count
+    assert time_to_solve(episodes([300.0] * 100)) == 99.0
+    # 100 bad, then good ones: the window mean crosses 200 once 2/3 of it are 300s (-> 67 good episodes)
+    assert time_to_solve(episodes([0.0] * 100 + [300.0] * 100)) == 100.0 + 66
+    assert time_to_solve(episodes([199.0] * 500)) is None
+    assert time_to_solve(episodes([10.0] * 100), threshold=10.0, window=100) == 99.0
+
+
+# ---------------------------------------------------------------------------------------------- real sweeps
+def test_sweep_on_a_manager_is_recorded_with_its_runs_and_results(tmp_path: Path) -> None:
+    manager = RunManager(tmp_path, max_concurrent=1, executor="thread")
+    try:
+        spec = parse_sweep(sweep(grid={"learning_rate": [1e-3, 3e-4]}, seeds=[0, 1]))
+        sweep_id = launch_sweep(manager, spec)
+        runs = SweepStore(tmp_path).runs(sweep_id)
+        assert [(r["trial"], r["seed"], r["name"]) for r in runs] == [
+            (0, 0, "s-t000-seed0"), (0, 1, "s-t000-seed1"), (1, 0, "s-t001-seed0"), (1, 1, "s-t001-seed1")]
+        assert runs[0]["group_id"] == runs[1]["group_id"] != runs[2]["group_id"]  # a trial = a run group
+        for run in runs:
+            done = manager.wait(run["id"], timeout=120)
+            assert done["status"] == "completed" and done["global_step"] == 512
+            assert done["config"]["learning_rate"] == run["params"]["learning_rate"]
+            assert done["config"]["seed"] == run["seed"]
+        table = sweep_table(tmp_path, sweep_id)
+        assert len(table) == 4 and {"learning_rate", "best_mean_return", "time_to_solve_s"} <= set(table[0])
+        bests = [r["best_mean_return"] for r in table]
+        assert bests == sorted(bests, reverse=True)  # best first
+        assert best_run(tmp_path, sweep_id)["run_id"] == table[0]["run_id"]
+        recorded = SweepStore(tmp_path).get(sweep_id)
+        assert recorded["params"] == ["learning_rate"] and recorded["spec"]["grid"] == {"learning_rate": [1e-3, 3e-4]}
+        assert SweepStore(tmp_path).list()[0]["completed"] == 4
+        # the same name again is refused before anything is queued
+        with pytest.raises(ConfigError, match="^name='s'"):
+            launch_sweep(manager, spec)
+        assert len(manager.store.list_runs()) == 4
+        # fork the best: an ordinary fork of its best checkpoint
+        fork_id = manager.fork(table[0]["run_id"], "best", {"total_timesteps": 1024})
+        assert manager.wait(fork_id, timeout=120)["status"] == "completed"
+    finally:
+        manager.shutdown()
+
+
+def test_stopping_a_sweep_stops_its_queued_and_running_runs(tmp_path: Path) -> None:
+    manager = RunManager(tmp_path, max_concurrent=1, executor="thread")
+    try:
+        spec = parse_sweep(sweep(budget=10_000_000, grid={"learning_rate": [1e-3, 3e-4, 1e-4]}))
+        sweep_id = launch_sweep(manager, spec)
+        runs = SweepStore(tmp_path).runs(sweep_id)
+        first = runs[0]["id"]
+        deadline = time.monotonic() + 60
+        while not manager.store.metrics(first) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        # max_concurrent=1: the first trains, the others wait in the queue
+        assert [r["status"] for r in SweepStore(tmp_path).runs(sweep_id)][1:] == ["queued", "queued"]
+        assert sorted(stop_sweep(manager, sweep_id)) == sorted(r["id"] for r in runs)
+        ended = [manager.wait(r["id"], timeout=60) for r in runs]
+        assert [r["status"] for r in ended] == ["stopped", "stopped", "stopped"]
+        assert load_policy(tmp_path / ended[0]["name"] / "latest.pt").global_step == ended[0]["global_step"]
+    finally:
+        manager.shutdown()
+
+
+def test_sweep_main_runs_a_file_to_the_end(tmp_path: Path, lab_home: Path, capsys: pytest.CaptureFixture) -> None:
+    path = tmp_path / "cli.yaml"
+    path.write_text(json.dumps(sweep(name="cli", grid={"learning_rate": [1e-3, 3e-4]})))
+    assert sweep_main([str(path), "--executor", "thread", "--max-concurrent", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "sweep cli (id 1): 2 runs, 2 at a time on thread" in out
+    assert "cli-t000: completed" in out and "cli-t001: completed" in out and "best: cli-t00" in out
+    store = RunStore(lab_home)
+    assert sorted(r["name"] for r in store.list_runs()) == ["cli-t000", "cli-t001"]
+    assert all(r["status"] == "completed" for r in store.list_runs())
+
+
+def test_sweep_main_bad_input_is_one_line_and_exit_2(tmp_path: Path, lab_home: Path,
+                                                       capsys: pytest.CaptureFixture) -> None:
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(sweep(grid={"learning_rate": [5.0]})))
+    assert sweep_main([str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err == "error: learning_rate=5.0 is not allowed: a number in (0, 1]\n"
+    assert sweep_main([str(tmp_path / "missing.yaml")]) == 2
+    assert "sweep=" in capsys.readouterr().err
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps(sweep(grid={"learning_rate": [1e-3]})))
+    assert sweep_main([str(good), "--max-concurrent", "0"]) == 2
+    assert capsys.readouterr().err.startswith("error: max_concurrent=0 is not allowed")
+    assert sweep_main([str(good), "--dry-run"]) == 0
+    assert "trial 0: learning_rate=0.001 x seeds 0" in capsys.readouterr().out
+    assert not RunStore(lab_home).list_runs()  # nothing was queued by any of these
+
+
+# ---------------------------------------------------------------------------------------------- Ray stays optional
+def test_nothing_imports_ray_and_a_missing_ray_gives_the_install_hint(tmp_path: Path) -> None:
+    code = (
+        "import sys\n"
+        "sys.modules['ray'] = None  # as if Ray were not installed: import ray raises ImportError\n"
+        "import ppo_core, ppo_core.runs, ppo_core.store, ppo_core.sweep, ppo_core.runs.ray_executor as rx\n"
+        "from ppo_core.config import ConfigError\n"
+        "try:\n"
+        "    rx.RayExecutor()\n"
+        "except RuntimeError as exc:\n"
+        "    print('hint:', exc)\n"
+        "try:\n"
+        "    ppo_core.sweep.make_executor('ray')\n"
+        "except ConfigError as exc:\n"
+        "    print('config:', exc)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60,
+                            env={"PYTHONPATH": str(REPO_ROOT), "PATH": "/usr/bin:/bin"})
+    assert result.returncode == 0, result.stderr
+    assert "hint: the 'ray' executor needs Ray, which is not installed: pip install -r requirements-ray.txt" \
+        in result.stdout
+    assert "config: executor='ray' is not allowed: the 'ray' executor needs Ray" in result.stdout
+    # and with Ray installed, importing everything still does not import it
+    check = subprocess.run([sys.executable, "-c", "import sys, ppo_core.sweep, ppo_core.runs.ray_executor, "
+                            "ppo_core.runs; print('ray' in sys.modules)"], cwd=REPO_ROOT, capture_output=True,
+                           text=True, timeout=60, env={"PYTHONPATH": str(REPO_ROOT), "PATH": "/usr/bin:/bin"})
+    assert check.stdout.strip() == "False", check.stderr
