@@ -139,7 +139,8 @@ def test_group_runs_in_two_processes_stop_with_checkpoint_and_resume(managers: l
 def test_failing_worker_keeps_traceback_while_another_run_trains(managers: list, tmp_path: Path) -> None:
     manager = make_manager(managers, tmp_path, max_concurrent=2,
                            executor=ProcessExecutor(target=worker_knowing_faulty_env))
-    [healthy] = manager.launch(TINY, name="healthy")
+    # async: the healthy worker runs its envs in child processes of its own (workers must not be daemonic)
+    [healthy] = manager.launch(TINY.replace(vector_mode="async"), name="healthy")
     [faulty] = manager.launch(TINY.replace(env_id=FAULTY_ENV_ID), name="faulty")
     store = manager.store
     failed = manager.wait(faulty, timeout=HANG_GUARD_S)
@@ -182,6 +183,18 @@ from ppo_core.runs import RunManager
 manager = RunManager(sys.argv[1], executor=sys.argv[2])
 manager.launch(PPOConfig.from_dict(json.loads(sys.argv[3])), name=sys.argv[4])
 time.sleep(600)
+"""
+
+EXITING_SERVER_SCRIPT = """
+import json, sys, time
+from ppo_core.config import PPOConfig
+from ppo_core.runs import RunManager
+if __name__ == "__main__":
+    manager = RunManager(sys.argv[1])
+    [run_id] = manager.launch(PPOConfig.from_dict(json.loads(sys.argv[2])), name="left-running")
+    while not manager.store.metrics(run_id):
+        time.sleep(0.05)
+    # and now the server just exits, without calling shutdown()
 """
 
 CLI_SCRIPT = """
@@ -237,6 +250,15 @@ def test_server_death_marks_its_run_interrupted_but_not_a_live_cli_run(managers:
             if process.poll() is None:
                 process.kill()
             process.wait(30)
+
+
+def test_exiting_server_stops_its_runs_with_a_checkpoint(tmp_path: Path) -> None:
+    server = start_script(EXITING_SERVER_SCRIPT, str(tmp_path), json.dumps(TINY.to_dict()))
+    assert server.wait(HANG_GUARD_S) == 0  # does not wait for the (non-daemonic) worker to finish training
+    run = RunStore(tmp_path).find_run("left-running")
+    assert run["status"] == "interrupted" and run["message"] == "the dashboard server shut down"
+    latest = {c["kind"]: c for c in RunStore(tmp_path).checkpoints(run["id"])}["latest"]
+    assert latest["exists"] and latest["global_step"] == run["global_step"]
 
 
 def test_orphaned_worker_stops_itself_with_a_checkpoint(tmp_path: Path) -> None:

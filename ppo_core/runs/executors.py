@@ -78,7 +78,12 @@ class ProcessHandle:
 class ProcessExecutor:
     """Each run in its own spawned process: runs use separate cores (no GIL sharing), and a crash in native
     code (torch, Box2D) takes down the worker, not the dashboard. Spawn, not fork: forking a server that
-    holds threads, sockets and SQLite connections is unsafe."""
+    holds threads, sockets and SQLite connections is unsafe.
+
+    Workers are not daemonic, because a daemonic process may not start children and vector_mode="async"
+    runs its environments in child processes. So that an exiting server does not wait for them forever,
+    the manager stops its runs at interpreter exit (atexit); a worker whose server vanished without that
+    notices it and stops itself (see RunWatcher)."""
 
     name = "process"
 
@@ -90,7 +95,7 @@ class ProcessExecutor:
 
     def start(self, home: Path, run_id: int) -> RunHandle:
         process = self._context.Process(target=self.target, args=(str(home), run_id, os.getpid()),
-                                        name=f"ppo-lab-run-{run_id}", daemon=True)
+                                        name=f"ppo-lab-run-{run_id}", daemon=False)
         process.start()
         return ProcessHandle(process)
 

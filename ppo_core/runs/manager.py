@@ -7,6 +7,8 @@ each watched by an owner thread of the manager that records how it ended and sta
 
 from __future__ import annotations
 
+import atexit
+import multiprocessing.util  # noqa: F401 - imported before our atexit hook, so its own exit hook runs after ours
 import os
 import re
 import shutil
@@ -14,6 +16,7 @@ import socket
 import threading
 import time
 import traceback
+import weakref
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -60,6 +63,7 @@ class RunManager:
         self._owners: dict[int, threading.Thread] = {}
         self._handles: dict[int, RunHandle] = {}
         self._closed = threading.Event()
+        _open_managers.add(self)
         #: Runs found abandoned by a dead process when this manager started (now "interrupted").
         self.recovered: list[int] = self.recover()
         self._schedule()
@@ -228,6 +232,7 @@ class RunManager:
         with _managers_lock:
             if _managers.get(self.home) is self:
                 del _managers[self.home]
+        _open_managers.discard(self)
 
     # ------------------------------------------------------------------ recovery
     def recover(self) -> list[int]:
@@ -352,6 +357,18 @@ def _describe(changes: dict[str, Any]) -> str:
 
 _managers_lock = threading.Lock()
 _managers: dict[Path, RunManager] = {}
+_open_managers: weakref.WeakSet[RunManager] = weakref.WeakSet()
+
+
+@atexit.register
+def _shutdown_open_managers() -> None:
+    """At interpreter exit, stop every run still going (they end "interrupted", with a checkpoint).
+
+    Worker processes are not daemonic (see ProcessExecutor), so without this multiprocessing's own exit
+    hook would wait for them to finish training.
+    """
+    for manager in list(_open_managers):
+        manager.shutdown(timeout=15.0)
 
 
 def get_manager(home: Path | str | None = None, **options: Any) -> RunManager:
