@@ -323,7 +323,9 @@ class RunStore:
         ``value`` 1 = the user's stop (ends "stopped"), 2 = the server is shutting down (ends "interrupted").
         """
         with self._write() as conn:
-            conn.execute("UPDATE runs SET stop_requested = ? WHERE id = ?", (int(value), run_id))
+            # The first reason wins: a user's stop followed by a server shutdown still ends "stopped".
+            conn.execute("UPDATE runs SET stop_requested = ? WHERE id = ? AND stop_requested = 0",
+                         (int(value), run_id))
 
     def stop_flag_value(self, run_id: int) -> int:
         row = self._conn().execute("SELECT stop_requested FROM runs WHERE id = ?", (run_id,)).fetchone()
