@@ -6,6 +6,10 @@ Hot-loop choices, each measured to matter with networks this small on CPU:
 - minibatch statistics stay tensors (one torch.stack per minibatch; KL and clip fraction once per epoch
   from the stored log-ratios; one sync per epoch) rather than .item() calls per minibatch;
 - log-probs and entropy are closed form (networks.py), no torch.distributions objects;
+- denormal floats are flushed to zero while the update runs: Adam's first moment of weights whose gradient
+  is exactly 0 (dead ReLU units) decays into denormals within a few updates, and each op touching a
+  denormal runs tens of times slower on x86 (measured: the Adam ops 3x faster with ~5% denormals). Scoped
+  to the update so that callers' own numerics (evaluation, replay) never depend on whether it ran;
 - actor and critic parameters live in one flat vector (networks.FlatAdam): zero_grad, clipping, the Adam
   step and the NaN check are a few ops on one tensor.
 """
@@ -119,6 +123,15 @@ def ppo_update(actor: nn.Module, critic: nn.Module, optimizer: FlatAdam, batch: 
     Stops early (target-KL) once an epoch's mean approx KL exceeds target_kl, and at once, with
     ``problem`` set, when a loss or a parameter stops being finite.
     """
+    torch.set_flush_denormal(True)
+    try:
+        return _run_epochs(actor, critic, optimizer, batch, settings, generator)
+    finally:
+        torch.set_flush_denormal(False)  # the process default; nothing else in PPO Lab sets it
+
+
+def _run_epochs(actor: nn.Module, critic: nn.Module, optimizer: FlatAdam, batch: RolloutBatch,
+                settings: LossSettings, generator: torch.Generator) -> UpdateStats:
     advantages = batch.advantages
     if settings.norm_adv:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)

@@ -3,10 +3,7 @@
 Speed notes (what each trick buys; measured on the `seed` preset, see the engine report):
 - ``torch.set_num_threads(1)``: intra-op threads only add synchronisation to matrices this small, and
   several runs share the cores.
-- ``torch.set_flush_denormal(True)`` in the training thread: Adam's first moment of weights whose gradient
-  is exactly 0 (dead ReLU units) decays into denormal floats within a few updates, and every op that
-  touches a denormal runs tens of times slower on x86. Flushing them to 0 changes nothing that matters
-  numerically and keeps the Adam step fast (measured: the same ops 3x faster with ~5% denormals).
+- denormal floats are flushed to zero during updates (ppo.py says why).
 - rollout inference in ``torch.inference_mode`` with the trainer's own generator; observations reach
   torch through ``torch.from_numpy`` (no copy) and land in preallocated buffers (buffer.py).
 - per-env bookkeeping (episode returns/lengths) is numpy over the vector, no per-env Python loop.
@@ -64,7 +61,6 @@ class Trainer:
     def __init__(self, config: PPOConfig, run_dir: Path | str | None, *, sinks: Sequence[Sink] = (),
                  control: Control | None = None, resume_from: Path | str | None = None) -> None:
         torch.set_num_threads(1)
-        torch.set_flush_denormal(True)
         self.config = config.validate()
         self.env_id, self.alias_note = resolve_env_id(config.env_id)
         self.spec = check_env_supported(config.env_id)
@@ -110,7 +106,6 @@ class Trainer:
     def run(self) -> TrainResult:
         """Train until total_timesteps, target_return, a stop request or divergence."""
         cfg = self.config
-        torch.set_flush_denormal(True)  # the flag is per thread: run() may be called from another one
         self._session_start = time.perf_counter()
         self._emit("on_start", cfg.to_dict(), self.run_dir, self.resumed_from_step)
         if self.alias_note:
@@ -194,7 +189,6 @@ class Trainer:
 
     def apply_update(self, batch: RolloutBatch) -> UpdateStats:
         """One PPO update on ``batch`` at the current learning rate; counts it unless it diverged."""
-        torch.set_flush_denormal(True)  # cheap; keeps direct callers (tests, benches) on the same numerics
         self.optimizer.lr = self.current_learning_rate()
         stats = ppo_update(self.actor, self.critic, self.optimizer, batch, self.settings, self.shuffle_generator)
         if stats.problem is None:
