@@ -40,19 +40,19 @@ def runs_frame(runs: list[dict[str, Any]]) -> pd.DataFrame:
 def _column_config() -> dict[str, Any]:
     statuses = list(theme.STATUS_CSS)
     return {
-        "id": st.column_config.NumberColumn("id", width=40, format="%d"),
-        "name": st.column_config.TextColumn("name", width="medium"),
-        "env": st.column_config.TextColumn("env", width="medium"),
-        "status": st.column_config.MultiselectColumn("status", options=statuses, width=100,
+        "id": st.column_config.NumberColumn("id", width=36, format="%d"),
+        "name": st.column_config.TextColumn("name", width=170),
+        "env": st.column_config.TextColumn("env", width=165),
+        "status": st.column_config.MultiselectColumn("status", options=statuses, width=95,
                                                      color=[theme.STATUS_CSS[s] for s in statuses]),
-        "steps": st.column_config.NumberColumn("steps", format="compact", width=70),
+        "steps": st.column_config.NumberColumn("steps", format="compact", width=60),
         "progress": st.column_config.ProgressColumn("progress", min_value=0.0, max_value=100.0, format="%.0f%%",
-                                                    width=110),
-        "best 100-ep mean": st.column_config.NumberColumn("best 100-ep mean", format="%.1f", width=120,
+                                                    width=80, help="Steps done of total_timesteps"),
+        "best 100-ep mean": st.column_config.NumberColumn("best mean", format="%.1f", width=80,
                                                           help="Best mean return over 100 consecutive episodes"),
-        "SPS": st.column_config.NumberColumn("SPS", format="%.0f", width=60, help="Environment steps per second"),
-        "started": st.column_config.DatetimeColumn("started (UTC)", format="YYYY-MM-DD HH:mm"),
-        "live view": st.column_config.LinkColumn("live view", display_text="open ↗"),
+        "SPS": st.column_config.NumberColumn("SPS", format="%.0f", width=55, help="Environment steps per second"),
+        "started": st.column_config.DatetimeColumn("started (UTC)", format="MM-DD HH:mm", width=90),
+        "live view": st.column_config.LinkColumn("live", display_text="open ↗", width=55),
     }
 
 
