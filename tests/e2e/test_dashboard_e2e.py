@@ -81,15 +81,20 @@ def test_home_loads(page: Page, server: StreamlitServer) -> None:
     screenshot(page, "home_empty")
 
 
-def test_train_launch_navigates_to_live(page: Page, server: StreamlitServer, flow: dict) -> None:
+def test_train_launch_navigates_to_live(page: Page, server: StreamlitServer, flow: dict,
+                                        run_store: RunStore) -> None:
     open_page(page, server, "/Train", ready=LAUNCH_BUTTON)
     assert_no_exception(page, "Train")
+    expect(page.get_by_label("environment", exact=True)).to_have_value(ENV_ID)  # the seed preset's env
     for label, value in RUN_SETTINGS.items():
         _set_form_field(page, label, value)
     screenshot(page, "train")
     page.get_by_role("button", name="Launch training").click()
     page.wait_for_url(re.compile(r"/Live\?(.*&)?run=\d+"), timeout=60_000)
     flow["run_id"] = int(re.search(r"run=(\d+)", page.url).group(1))
+    launched = run_store.get_run(flow["run_id"])["config"]
+    assert launched["env_id"] == ENV_ID
+    assert {k: launched[k] for k in RUN_SETTINGS} == RUN_SETTINGS, "the launched run lost the form's values"
 
 
 def test_live_chart_grows_without_reload_then_stop(page: Page, flow: dict, run_store: RunStore) -> None:
