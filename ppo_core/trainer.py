@@ -129,14 +129,8 @@ class Trainer:
                     return self._diverged(stats.problem)
                 seconds = time.perf_counter() - started
                 mean100 = self.mean_return_100()
-                self._emit("on_update", UpdateRecord(
-                    update=self.update, global_step=self.global_step, wall_time=self.wall_time(),
-                    policy_loss=stats.policy_loss, value_loss=stats.value_loss, entropy=stats.entropy,
-                    approx_kl=stats.approx_kl, clip_fraction=stats.clip_fraction,
-                    explained_variance=stats.explained_variance, learning_rate=learning_rate,
-                    action_std=self.actor.action_std(), sps=(self.global_step - steps_before) / max(seconds, 1e-9),
-                    mean_return_100=mean100, epochs_done=stats.epochs_done,
-                    extra={"rollout_seconds": rollout_seconds, "update_seconds": seconds - rollout_seconds}))
+                self._emit("on_update", self._update_record(stats, learning_rate, self.global_step - steps_before,
+                                                            rollout_seconds, seconds))
                 self._checkpoint_after_update(mean100)
                 if cfg.target_return is not None and mean100 is not None and mean100 >= cfg.target_return:
                     return self._end("completed", f"reached target_return {cfg.target_return:g}: mean return "
@@ -194,6 +188,17 @@ class Trainer:
         if stats.problem is None:
             self.update += 1
         return stats
+
+    def _update_record(self, stats: UpdateStats, learning_rate: float, steps: int, rollout_seconds: float,
+                       seconds: float) -> UpdateRecord:
+        return UpdateRecord(
+            update=self.update, global_step=self.global_step, wall_time=self.wall_time(),
+            policy_loss=stats.policy_loss, value_loss=stats.value_loss, entropy=stats.entropy,
+            approx_kl=stats.approx_kl, clip_fraction=stats.clip_fraction,
+            explained_variance=stats.explained_variance, learning_rate=learning_rate,
+            action_std=self.actor.action_std(), sps=steps / max(seconds, 1e-9),
+            mean_return_100=self.mean_return_100(), epochs_done=stats.epochs_done,
+            extra={"rollout_seconds": rollout_seconds, "update_seconds": seconds - rollout_seconds})
 
     # ------------------------------------------------------------------ rollout helpers
     def _set_obs(self, raw_obs: np.ndarray) -> None:
