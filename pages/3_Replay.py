@@ -131,32 +131,38 @@ def _show_replay(result: replaying.ReplayResult, option: CheckpointOption, slot:
                            on_click="ignore")
     with chart_col:
         figure = charts.replay_figure(result.episodes, fps=result.fps, gap_frames=result.gap_frames,
-                                      action_labels=result.action_labels, colour=theme.run_colour(slot),
+                                      action_labels=result.action_labels, colour=theme.run_colour(0),
                                       revision=f"replay-{slot}")
         st.plotly_chart(figure, key=f"replay_plot_{slot}", config={"displaylogo": False})
 
 
 def _show_evaluation(result: Any) -> None:
-    cards = st.columns(3)
-    cards[0].metric("mean return", f"{result.mean:.1f} ± {result.std:.1f}", border=True,
-                    help=f"Over {result.episodes} deterministic episodes, seeds {result.seed}–"
-                         f"{result.seed + result.episodes - 1}")
-    cards[1].metric("solved (mean ≥ 200)", "yes" if result.solved else "no", border=True,
-                    delta=f"{result.mean - theme.SOLVED_RETURN:+.1f} vs 200",
-                    delta_color="normal")
-    cards[2].metric("worst / best episode", f"{min(result.returns):.0f} / {max(result.returns):.0f}", border=True)
-    fig = go.Figure(go.Histogram(x=np.asarray(result.returns), nbinsx=30, marker_color=theme.RUN_COLOURS[0]))
-    fig.add_vline(x=theme.SOLVED_RETURN, line={"color": theme.SOLVED_COLOUR, "dash": "dash"})
-    fig.update_layout(height=220, margin={"l": 10, "r": 10, "t": 10, "b": 10}, xaxis_title="episode return",
-                      yaxis_title="episodes", bargap=0.05)
-    st.plotly_chart(fig, config={"displaylogo": False})
+    """Mean ± std over the fixed seeds, solved or not, and the spread of returns, compact enough for a column."""
+    with st.container(border=True):
+        left, right = st.columns([2, 3], vertical_alignment="center")
+        with left:
+            st.metric(f"mean return over {result.episodes} seeds", f"{result.mean:.1f} ± {result.std:.1f}",
+                      help=f"Deterministic episodes on env seeds {result.seed}–{result.seed + result.episodes - 1}")
+            if result.solved:
+                st.badge("solved (mean ≥ 200)", color="green", icon=":material/check_circle:")
+            else:
+                st.badge(f"not solved: {result.mean - theme.SOLVED_RETURN:+.1f} vs 200", color="red",
+                         icon=":material/cancel:")
+            st.caption(f"worst {min(result.returns):.0f} · best {max(result.returns):.0f} · "
+                       f"{sum(r >= theme.SOLVED_RETURN for r in result.returns)} episodes ≥ 200")
+        with right:
+            fig = go.Figure(go.Histogram(x=np.asarray(result.returns), nbinsx=30, marker_color=theme.RUN_COLOURS[0]))
+            fig.add_vline(x=theme.SOLVED_RETURN, line={"color": theme.SOLVED_COLOUR, "dash": "dash"})
+            fig.update_layout(height=180, margin={"l": 10, "r": 10, "t": 10, "b": 10}, xaxis_title="episode return",
+                              yaxis_title="episodes", bargap=0.05)
+            st.plotly_chart(fig, config={"displaylogo": False})
 
 
 columns = st.columns(len(chosen), gap="large") if len(chosen) > 1 else [st.container()]
 for slot, (column, option) in enumerate(zip(columns, chosen, strict=True)):
     with column:
         if len(chosen) > 1:
-            st.subheader(option.label(with_run=option.kind != "uploaded"), anchor=False)
+            st.markdown(f"**{'AB'[slot]}** · {option.label(with_run=option.kind != 'uploaded')}")
         evaluation = _evaluate(option) if eval_clicked else replaying.cached_evaluation(option.path, EVAL_EPISODES,
                                                                                       int(env_seed))
         if evaluation is not None:

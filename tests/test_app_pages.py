@@ -266,8 +266,9 @@ def test_upload_keeps_a_good_checkpoint_and_replay_renders_and_evaluates_it(home
     next(b for b in at.button if b.label == "Evaluate on 100 seeds").click().run()
     assert not at.exception and not at.error, [e.value for e in at.error]
     cards = {m.label: m.value for m in at.metric}
-    assert " ± " in cards["mean return"]
-    assert cards["solved (mean ≥ 200)"] == "no"  # 64 steps of training do not balance a pole for 200 steps
+    assert " ± " in cards["mean return over 100 seeds"]
+    # 64 steps of training do not balance a pole for 200 steps
+    assert "not solved" in texts(at) and "solved (mean ≥ 200)" not in texts(at)
 
 
 def test_upload_of_a_bad_file_shows_why_on_the_page(home: Path) -> None:
