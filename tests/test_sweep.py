@@ -253,3 +253,51 @@ def test_nothing_imports_ray_and_a_missing_ray_gives_the_install_hint(tmp_path: 
                             "ppo_core.runs; print('ray' in sys.modules)"], cwd=REPO_ROOT, capture_output=True,
                            text=True, timeout=60, env={"PYTHONPATH": str(REPO_ROOT), "PATH": "/usr/bin:/bin"})
     assert check.stdout.strip() == "False", check.stderr
+
+
+# ---------------------------------------------------------------------------------------------- the Sweeps page
+def test_sweeps_page_validates_launches_a_runner_shows_results_and_forks_the_best(lab_home: Path) -> None:
+    from streamlit.testing.v1 import AppTest
+
+    from ppo_core.runs.manager import _managers
+
+    at = AppTest.from_file(str(REPO_ROOT / "app.py"), default_timeout=90).run()
+    at.switch_page("pages/5_Sweeps.py").run()
+    assert not at.exception
+    assert any("No sweeps yet" in m.value for m in at.markdown)
+    at.text_area(key="sweep_text").set_value("grid: {learning_rate: [3.0]}\n").run()
+    assert [e.value for e in at.error] == ["learning_rate=3.0 is not allowed: a number in (0, 1]"]
+    assert at.button(key="sweep_launch_disabled").disabled
+
+    text = json.dumps(sweep(name="ui", grid={"learning_rate": [1e-3, 3e-4]}))
+    at.text_area(key="sweep_text").set_value(text)
+    at.selectbox(key="sweep_exec").set_value("thread")
+    at.run()
+    assert not at.error and any("2 runs" in c.value for c in at.caption)
+    at.button(key="sweep_launch").click().run()  # starts `python -m ppo_core.sweep` and waits for its record
+    assert not at.exception and not at.error
+    sweep_id = SweepStore(lab_home).find("ui")["id"]
+    assert at.query_params["sweep"] == str(sweep_id)  # the page now shows the new sweep
+    assert (lab_home / "sweeps" / "ui.json").is_file()
+
+    store = RunStore(lab_home)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (
+            len(store.list_runs()) == 2 and all(r["status"] == "completed" for r in store.list_runs())):
+        time.sleep(0.2)
+    assert [r["status"] for r in store.list_runs()] == ["completed", "completed"]
+    at.run()
+    assert not at.exception
+    table = at.dataframe[-1].value
+    assert sorted(table["name"]) == ["ui-t000", "ui-t001"] and "learning_rate" in table.columns
+    assert at.metric[0].value == "2" and at.metric[2].value == "2"
+    best = best_run(lab_home, sweep_id)
+    try:
+        at.button(key="sweep_fork").click().run()
+        assert not at.exception and not at.error
+        fork = store.find_run(f"{best['name']}-fork")
+        assert fork is not None and fork["parent_run_id"] == best["run_id"] and fork["parent_checkpoint"] == "best"
+    finally:  # the fork trains under the page's (process-wide) manager: stop it with the test
+        manager = _managers.get(lab_home.resolve())
+        if manager is not None:
+            manager.shutdown(timeout=20)
