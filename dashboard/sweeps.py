@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import os
 import subprocess
 import sys
@@ -101,6 +102,10 @@ def _dimension(label: str, values: list[Any]) -> dict[str, Any]:
     """A parallel-coordinates axis; text values (activation, reward_mode) become ticks at 0, 1, ..."""
     if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values if v is not None):
         numbers = [float("nan") if v is None else float(v) for v in values]
+        known = [n for n in numbers if math.isfinite(n)]
+        if known and min(known) > 0 and max(known) / min(known) >= 100:
+            # Learning rates and the like span decades: on a linear axis all but the largest sit at the bottom.
+            return {"label": f"log10 {label}", "values": [math.log10(n) if n > 0 else float("nan") for n in numbers]}
         return {"label": label, "values": numbers}
     names = sorted({str(v) for v in values})
     return {"label": label, "values": [names.index(str(v)) for v in values], "tickvals": list(range(len(names))),

@@ -23,7 +23,7 @@ from ppo_core.checkpoint import load_checkpoint  # noqa: E402 - after the skip: 
 from ppo_core.config import PPOConfig  # noqa: E402
 from ppo_core.policy import load_policy  # noqa: E402
 from ppo_core.runs import RunManager  # noqa: E402
-from ppo_core.runs.ray_executor import RayExecutor, default_runtime_env  # noqa: E402
+from ppo_core.runs.ray_executor import RayExecutor, RunActor, default_runtime_env  # noqa: E402
 from ppo_core.store import RunStore  # noqa: E402
 from ppo_core.sweep import SweepStore, launch_sweep, parse_sweep, sweep_table  # noqa: E402
 
@@ -106,8 +106,10 @@ def test_stop_and_live_change_reach_the_actor_and_resume_continues(manager: RunM
     running_on_ray(store, run_id)
     manager.set_live(run_id, {"learning_rate": 3e-4})
     wait_until(lambda: store.events(run_id, kinds=("hparam_change",)), "the live change to be applied")
+    asked = time.monotonic()
     manager.stop(run_id)
     stopped = manager.wait(run_id, timeout=HANG_GUARD_S)
+    print(f"stop on Ray took {time.monotonic() - asked:.2f} s")  # measured, reported; not asserted (machine load)
     assert stopped["status"] == "stopped", stopped["message"]
     change = store.events(run_id, kinds=("hparam_change",))[0]
     assert change["data"]["changes"] == {"learning_rate": 3e-4}
@@ -153,3 +155,28 @@ def test_a_failure_in_the_actor_is_recorded_with_its_traceback(manager: RunManag
     assert failed["status"] == "failed"
     assert failed["message"].startswith("CheckpointError: ")
     assert "Traceback" in failed["traceback"] and "CheckpointError" in failed["traceback"]
+
+
+def test_the_actor_writes_nothing_outside_its_own_temp_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """No shared filesystem assumed: the actor (here driven in-process, without Ray) sends checkpoint bytes
+    and never touches the lab home; its private folder goes away on close."""
+    home = tmp_path / "lab"
+    home.mkdir()
+    monkeypatch.setenv("PPO_LAB_HOME", str(home))
+    actor = RunActor()
+    folder = actor._folder
+    assert home not in folder.parents
+    actor.start(PPOConfig(**TINY, total_timesteps=512).to_dict(), "isolated", None)
+    items: list[tuple[Any, ...]] = []
+    wait_until(lambda: items.extend(actor.poll(False, {})) or (items and items[-1][0] in ("end", "error")),
+               "the actor's training to end")
+    assert items[-1][:2] == ("end", "completed"), items[-1]
+    checkpoints = {i[1]: i for i in items if i[0] == "checkpoint"}
+    assert set(checkpoints) == {"latest", "best", "final"}
+    final = tmp_path / "final.pt"
+    final.write_bytes(checkpoints["final"][2])
+    assert load_policy(final).global_step == 512
+    assert [i[0] for i in items].count("update") == 4 and items[0][0] == "start"
+    assert list(home.iterdir()) == []  # nothing was written into the lab home
+    actor.close()
+    assert not folder.exists()

@@ -301,3 +301,18 @@ def test_sweeps_page_validates_launches_a_runner_shows_results_and_forks_the_bes
         manager = _managers.get(lab_home.resolve())
         if manager is not None:
             manager.shutdown(timeout=20)
+
+
+def test_parallel_coordinates_has_an_axis_per_param_seed_and_result() -> None:
+    from dashboard.sweeps import parallel_coordinates
+
+    rows = [{"learning_rate": 1e-5, "activation": "tanh", "seed": 0, "best_mean_return": -3.0},
+            {"learning_rate": 1e-3, "activation": "relu", "seed": 1, "best_mean_return": 5.0},
+            {"learning_rate": 1e-4, "activation": "relu", "seed": 2, "best_mean_return": None}]  # no episode yet
+    figure = parallel_coordinates(rows, ["learning_rate", "activation"])
+    dims = {d.label: d for d in figure.data[0].dimensions}
+    assert list(dims) == ["log10 learning_rate", "activation", "seed", "best mean return"]
+    assert dims["log10 learning_rate"].values == (-5.0, -3.0)  # decades apart: a log axis
+    assert dims["activation"].ticktext == ("relu", "tanh") and dims["activation"].values == (1, 0)
+    assert list(figure.data[0].line.color) == [-3.0, 5.0]
+    assert not parallel_coordinates([rows[2]], ["learning_rate"]).data  # nothing scored: an empty figure
