@@ -8,6 +8,7 @@ reason, when Ray is not installed (``pip install -r requirements-ray.txt``; CI i
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import tempfile
 import time
@@ -35,11 +36,14 @@ HANG_GUARD_S = 90.0
 
 @pytest.fixture(scope="module", autouse=True)
 def local_ray() -> Iterator[None]:
-    temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # Ray's socket paths must stay short
+    # address="local": always a fresh instance of this machine (never a cluster named by $RAY_ADDRESS), bound to
+    # this host only. Ray's socket paths must stay short, hence /tmp rather than pytest's deep tmp_path.
+    temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")
     ray.init(address="local", num_cpus=2, include_dashboard=False, _temp_dir=temp_dir, log_to_driver=False,
-             _node_ip_address="127.0.0.1", runtime_env=default_runtime_env(None))
+             runtime_env=default_runtime_env(None))
     yield
     ray.shutdown()
+    shutil.rmtree(temp_dir, ignore_errors=True)
 
 
 @pytest.fixture
