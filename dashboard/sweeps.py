@@ -119,7 +119,8 @@ def parallel_coordinates(rows: list[dict[str, Any]], params: list[str]) -> go.Fi
     if scored:
         best = [r["best_mean_return"] for r in scored]
         dims = [_dimension(p, [r.get(p) for r in scored]) for p in params]
-        dims.append(_dimension("seed", [r["seed"] for r in scored]))
+        if len({r["seed"] for r in scored}) > 1:  # one seed for all: an axis that says nothing
+            dims.append(_dimension("seed", [r["seed"] for r in scored]))
         dims.append({"label": "best mean return", "values": best})
         fig.add_trace(go.Parcoords(line={"color": best, "colorscale": "Viridis", "showscale": True,
                                          "colorbar": {"title": {"text": "best mean"}}}, dimensions=dims))

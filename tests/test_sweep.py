@@ -316,3 +316,5 @@ def test_parallel_coordinates_has_an_axis_per_param_seed_and_result() -> None:
     assert dims["activation"].ticktext == ("relu", "tanh") and dims["activation"].values == (1, 0)
     assert list(figure.data[0].line.color) == [-3.0, 5.0]
     assert not parallel_coordinates([rows[2]], ["learning_rate"]).data  # nothing scored: an empty figure
+    one_seed = [{**r, "seed": 0} for r in rows]
+    assert "seed" not in [d.label for d in parallel_coordinates(one_seed, ["activation"]).data[0].dimensions]
