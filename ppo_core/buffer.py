@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch import nn
 
 from ppo_core.gae import compute_gae, standardize_rewards
 
@@ -48,13 +49,26 @@ class RolloutBuffer:
         self.bootstrap = torch.zeros(shape)  # gamma * V(final_obs) at truncations (bootstrap_truncation)
         self.num_steps = num_steps
 
-    def store_step(self, t: int, obs: torch.Tensor, actions: torch.Tensor, log_probs: torch.Tensor,
-                   values: torch.Tensor) -> None:
-        """What the agent saw and did at step t."""
+    def store_step(self, t: int, obs: torch.Tensor, actions: torch.Tensor) -> None:
+        """What the agent saw and did at step t (log-probs and values are filled in per rollout)."""
         self.obs[t] = obs
         self.actions[t] = actions
-        self.log_probs[t] = log_probs
-        self.values[t] = values
+
+    def evaluate(self, actor: nn.Module, critic: nn.Module) -> None:
+        """Fill log_probs and values for the whole rollout in one batched pass.
+
+        The weights do not change during a rollout, so this gives what per-step evaluation would (up to
+        float rounding), for about a third of the rollout's inference cost: at each vector step only the
+        actor's forward and the sampling remain.
+        """
+        num_steps, num_envs = self.log_probs.shape
+        obs = self.obs.reshape(num_steps * num_envs, -1)
+        actions = self.actions.reshape(num_steps * num_envs, *self.actions.shape[2:])
+        with torch.inference_mode():
+            log_probs, _ = actor.log_prob_entropy(obs, actions)
+            values = critic(obs)
+        self.log_probs.copy_(log_probs.reshape(num_steps, num_envs))
+        self.values.copy_(values.reshape(num_steps, num_envs))
 
     def store_outcome(self, t: int, rewards: np.ndarray, dones: np.ndarray) -> None:
         """What the env answered at step t."""

@@ -100,8 +100,14 @@ class GaussianActor(nn.Module):
         """The mean action, in [-1, 1]."""
         return torch.tanh(self.net(obs))
 
+    def sample_actions(self, obs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """Raw sampled actions, not clipped: their log-prob is what the update compares against."""
+        mean = self(obs)
+        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        return mean + noise * torch.exp(self.log_std)
+
     def sample(self, obs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-        """Sampled raw actions (not clipped: their log-prob is what the update compares against) + log-probs."""
+        """Sampled raw actions and their log-probs."""
         mean = self(obs)
         noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
         actions = mean + noise * torch.exp(self.log_std)
@@ -132,10 +138,12 @@ class CategoricalActor(nn.Module):
         """The logits."""
         return self.net(obs)
 
+    def sample_actions(self, obs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        return torch.multinomial(torch.softmax(self(obs), dim=-1), 1, generator=generator).squeeze(-1)
+
     def sample(self, obs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         logits = self(obs)
-        probs = torch.softmax(logits, dim=-1)
-        actions = torch.multinomial(probs, 1, generator=generator).squeeze(-1)
+        actions = torch.multinomial(torch.softmax(logits, dim=-1), 1, generator=generator).squeeze(-1)
         return actions, categorical_log_prob(logits, actions)
 
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:

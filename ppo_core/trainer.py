@@ -4,8 +4,10 @@ Speed notes (what each trick buys; measured on the `seed` preset, see the engine
 - ``torch.set_num_threads(1)``: intra-op threads only add synchronisation to matrices this small, and
   several runs share the cores.
 - denormal floats are flushed to zero during updates (ppo.py says why).
-- rollout inference in ``torch.inference_mode`` with the trainer's own generator; observations reach
-  torch through ``torch.from_numpy`` (no copy) and land in preallocated buffers (buffer.py).
+- rollout inference in ``torch.inference_mode`` with the trainer's own generator; per vector step only the
+  actor's forward and the sampling run, log-probs and values come from one batched pass per rollout
+  (buffer.RolloutBuffer.evaluate: about half of the per-step inference cost saved); observations reach
+  torch through ``torch.from_numpy`` and land in preallocated buffers (buffer.py).
 - per-env bookkeeping (episode returns/lengths) is numpy over the vector, no per-env Python loop.
 - SyncVectorEnv with ``copy=False`` and no passive env checker (envs.py).
 - the update's own tricks are listed in ppo.py; the flat-parameter Adam in networks.py.
@@ -164,9 +166,8 @@ class Trainer:
                 return None
             obs = self._obs
             with torch.inference_mode():
-                actions, log_probs = self.actor.sample(obs, self.action_generator)
-                values = self.critic(obs)
-            buf.store_step(t, obs, actions, log_probs, values)
+                actions = self.actor.sample_actions(obs, self.action_generator)
+            buf.store_step(t, obs, actions)
             next_obs, rewards, terminated, truncated, info = envs.step(to_env_actions(actions.numpy(), self.spec))
             self.global_step += cfg.num_envs
             dones = terminated | truncated
@@ -176,6 +177,7 @@ class Trainer:
                 self._bootstrap_truncations(t, truncated & ~terminated, info)
             self._track_episodes(rewards, dones)
             self._set_obs(next_obs)
+        buf.evaluate(self.actor, self.critic)
         with torch.inference_mode():
             last_value = self.critic(self._obs)
         return buf.batch(last_value, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,

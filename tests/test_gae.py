@@ -49,7 +49,8 @@ def test_lambda_one_gives_discounted_returns_and_lambda_zero_one_step_targets() 
 
 def fill(buffer: RolloutBuffer, rewards: list[float], dones: list[float], values: list[float]) -> None:
     for t, (r, d, v) in enumerate(zip(rewards, dones, values, strict=True)):
-        buffer.store_step(t, torch.zeros(1, 2), torch.zeros(1, 1), torch.zeros(1), torch.tensor([v]))
+        buffer.store_step(t, torch.zeros(1, 2), torch.zeros(1, 1))
+        buffer.values[t] = v
         buffer.store_outcome(t, np.array([r]), np.array([d]))
 
 

@@ -255,3 +255,17 @@ def test_run_dir_none_goes_under_the_lab_home(lab_home: Path) -> None:
     result = train(PPOConfig(**{**TINY, "total_timesteps": 64}))
     assert result.run_dir.parent == lab_home.resolve() and (result.run_dir / "final.pt").exists()
     assert (result.run_dir / "config.json").exists()
+
+
+def test_rollout_log_probs_and_values_match_per_step_evaluation(tmp_path: Path) -> None:
+    trainer = Trainer(PPOConfig(**TINY), tmp_path)
+    trainer.open_envs()
+    batch = trainer.collect_rollout()
+    trainer.close_envs()
+    buf = trainer.buffer
+    with torch.no_grad():
+        for t in (0, 17, 31):  # the batched pass must equal what the policy gave at that step
+            log_probs, _ = trainer.actor.log_prob_entropy(buf.obs[t], buf.actions[t])
+            assert torch.allclose(buf.log_probs[t], log_probs, atol=1e-5)
+            assert torch.allclose(buf.values[t], trainer.critic(buf.obs[t]), atol=1e-5)
+    assert torch.equal(batch.log_probs, buf.log_probs.reshape(-1)) and batch.size == 64
