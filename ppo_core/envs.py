@@ -42,6 +42,11 @@ class SpaceSpec:
         finite = all(np.isfinite(self.low)) and all(np.isfinite(self.high))
         return finite and (any(x != -1.0 for x in self.low) or any(x != 1.0 for x in self.high))
 
+    @functools.cached_property
+    def _box_arrays(self) -> tuple[np.ndarray, np.ndarray, bool]:
+        # Built once: to_env_actions runs at every vector step.
+        return np.asarray(self.low, dtype=np.float32), np.asarray(self.high, dtype=np.float32), self.rescales
+
     def to_dict(self) -> dict[str, Any]:
         return {"obs_dim": self.obs_dim, "discrete": self.discrete, "action_dim": self.action_dim,
                 "low": list(self.low) if self.low is not None else None,
@@ -114,9 +119,8 @@ def to_env_actions(actions: np.ndarray, spec: SpaceSpec) -> np.ndarray:
         return actions.astype(np.int64) + spec.start
     if spec.low is None or spec.high is None:
         return actions
-    low = np.asarray(spec.low, dtype=np.float32)
-    high = np.asarray(spec.high, dtype=np.float32)
-    if spec.rescales:
+    low, high, rescales = spec._box_arrays
+    if rescales:
         actions = low + (actions + 1.0) * 0.5 * (high - low)
     return np.clip(actions, low, high).astype(np.float32, copy=False)
 
