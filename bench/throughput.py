@@ -42,6 +42,19 @@ SEED_SCRIPT = Path(os.environ.get("PPO_SEED_SCRIPT", "/work/shared/seed/seed_ppo
 STEPS_PER_UPDATE = 4096  # the notebook's steps_per_rollout, = seed preset's num_envs * num_steps
 
 
+def warm_up_imports() -> None:
+    """Pay one-off lazy imports before the clock starts, identically for both sides.
+
+    The first torch.optim.Adam imports torch._dynamo (~1-4 s here) and the first LunarLander imports Box2D;
+    that is start-up cost, not training speed, and it would otherwise land on whichever side hits it first.
+    """
+    import gymnasium as gym
+    import torch
+
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+    gym.make("LunarLanderContinuous-v3").close()
+
+
 class _BudgetSpent(Exception):
     """Raised from inside the notebook's loop to end it after the requested number of updates."""
 
@@ -127,6 +140,7 @@ def profile(kind: str, updates: int, seed: int) -> dict[str, Any]:
 def worker_main(args: argparse.Namespace) -> None:
     quiet_single_thread()
     common.LOG_TAG = f" [{args.kind}]"
+    warm_up_imports()
     if args.profile:
         emit_result(profile(args.kind, args.updates, args.seed))
     elif args.kind == "notebook":

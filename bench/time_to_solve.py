@@ -19,6 +19,7 @@ hyperparameters), or any preset name of ``ppo_core.presets`` (``fast``, ``seed``
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import tempfile
 import time
@@ -223,9 +224,12 @@ def orchestrate(args: argparse.Namespace) -> None:
         extra += ["--keep-runs", args.keep_runs]
     log(f"{len(jobs)} jobs, {args.parallel} at a time: {jobs}")
     started = time.time()
-    info = machine_info()
+    payload: dict[str, Any] = {
+        "command": args.command_line, "machine": machine_info(),
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)), "parallel": args.parallel,
+        "eval_every": args.eval_every, "eval_episodes": EVAL_EPISODES, "results": []}
+    path = save_results("time_to_solve", payload)
     running: list[tuple[tuple[str, int], Any]] = []
-    results: list[dict[str, Any]] = []
     pending = list(jobs)
     while pending or running:
         while pending and len(running) < args.parallel:
@@ -235,18 +239,23 @@ def orchestrate(args: argparse.Namespace) -> None:
         time.sleep(1.0)
         for job in [job for job in running if job[1].poll() is not None]:
             running.remove(job)
-            results.append(finish_worker(job[1], f"{job[0]}"))
-            log(f"done {job[0]}: {describe(results[-1])}")
-    payload = {"command": args.command_line, "machine": info, "started_utc": time.strftime(
-        "%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)), "wall_seconds": time.time() - started,
-        "parallel": args.parallel, "eval_every": args.eval_every, "eval_episodes": EVAL_EPISODES,
-        "results": results}
-    path = save_results("time_to_solve", payload)
+            (impl, seed) = job[0]
+            try:
+                result = finish_worker(job[1], f"{job[0]}")
+            except (RuntimeError, ValueError) as exc:  # one broken run must not lose the others' results
+                result = {"impl": impl, "seed": seed, "solved": False, "error": str(exc), "trace": [],
+                          "cap": args.cap or DEFAULT_CAPS.get(impl, DEFAULT_CAPS["default"])}
+            payload["results"].append(result)
+            payload["wall_seconds"] = time.time() - started
+            path.write_text(json.dumps(payload, indent=2))  # after every job: partial results survive a crash
+            log(f"done {job[0]}: {describe(result)}")
     print(markdown(payload))
     log(f"results: {path}")
 
 
 def describe(result: dict[str, Any]) -> str:
+    if result.get("error"):
+        return f"FAILED: {result['error']}"
     if not result["solved"]:
         return f"unsolved within {result['cap']:,} steps"
     return f"solved at {result['steps_to_solve']:,} steps after {result['seconds_to_solve']:.1f}s of training"
