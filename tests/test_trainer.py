@@ -69,8 +69,8 @@ def learning_metrics(rec: Recorder) -> list[tuple]:
 
 @pytest.mark.slow
 def test_pendulum_return_clearly_improves(tmp_path: Path) -> None:
-    # About 20 s: random torque scores about -1170 per episode; these settings reach about -200 by 30k
-    # steps for every seed tried (0-3). The asserted margin is far outside episode-to-episode noise.
+    # 6 s on an idle machine (25 s under load). Random torque scores about -1170 per episode; these settings
+    # reach about -200 by 30k steps for every seed tried (0-3): the margin is far outside episode noise.
     cfg = PPOConfig(env_id="Pendulum-v1", num_envs=8, num_steps=128, num_minibatches=8, update_epochs=10,
                     learning_rate=1e-3, gamma=0.98, hidden_size=64, norm_obs=True, reward_mode="scale_returns",
                     ent_coef=0.0, log_std_init=0.0, bootstrap_truncation=True, total_timesteps=30 * 1024)
