@@ -580,6 +580,10 @@ def _run(spec: SweepSpec, executor: Any) -> int:
             interrupted.wait(1.0)
         if interrupted.is_set():
             print("interrupted: stopping the sweep's runs (resumable)", file=sys.stderr)
+            for run in sweeps.runs(sweep_id):  # else another manager would adopt and train them after we exit
+                if run["status"] == "queued":
+                    manager.store.set_status(run["id"], "stopped", "the sweep was interrupted before it started",
+                                             expect=("queued",))
             return EXIT_ABORTED
         bad = [r for r in sweeps.runs(sweep_id) if r["status"] in ("failed", "diverged", "interrupted")]
         best = best_run(manager.home, sweep_id)

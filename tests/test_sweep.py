@@ -318,3 +318,32 @@ def test_parallel_coordinates_has_an_axis_per_param_seed_and_result() -> None:
     assert not parallel_coordinates([rows[2]], ["learning_rate"]).data  # nothing scored: an empty figure
     one_seed = [{**r, "seed": 0} for r in rows]
     assert "seed" not in [d.label for d in parallel_coordinates(one_seed, ["activation"]).data[0].dimensions]
+
+
+def test_ctrl_c_in_a_sweep_runner_interrupts_its_runs_and_stops_the_queued_ones(tmp_path: Path) -> None:
+    import os
+    import signal
+
+    home = tmp_path / "lab"
+    path = tmp_path / "long.json"
+    path.write_text(json.dumps(sweep(name="long", budget=10_000_000, grid={"learning_rate": [1e-3, 3e-4, 1e-4]},
+                                     executor="thread", max_concurrent=1)))
+    env = dict(os.environ, PPO_LAB_HOME=str(home), PYTHONPATH=str(REPO_ROOT), SDL_VIDEODRIVER="dummy")
+    runner = subprocess.Popen([sys.executable, "-m", "ppo_core.sweep", str(path)], cwd=REPO_ROOT, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not (home / "long-t000" / "latest.pt").is_file():
+            time.sleep(0.1)
+        assert (home / "long-t000" / "latest.pt").is_file(), "the first run never checkpointed"
+        runner.send_signal(signal.SIGINT)
+        out, err = runner.communicate(timeout=60)
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+    assert runner.returncode == 130, err
+    assert "interrupted: stopping the sweep's runs (resumable)" in err
+    runs = {r["name"]: r for r in RunStore(home).list_runs()}
+    assert runs["long-t000"]["status"] == "interrupted"  # checkpointed and resumable
+    assert [runs[n]["status"] for n in ("long-t001", "long-t002")] == ["stopped", "stopped"]
+    assert runs["long-t001"]["message"] == "the sweep was interrupted before it started"

@@ -264,7 +264,10 @@ class RayRunHandle:
         return self._problem
 
     def kill(self) -> None:
-        """End the actor without a checkpoint; the bridge then records the run as interrupted."""
+        """End the actor without a checkpoint and record the run as interrupted right here: the caller (a
+        manager shutting down) may exit before the bridge thread gets to write it."""
+        from ppo_core.store import RunStore
+
         self._killed = True
         actor = self.actor
         if actor is not None:
@@ -272,6 +275,12 @@ class RayRunHandle:
                 require_ray().kill(actor, no_restart=True)
             except Exception:  # noqa: BLE001 - already gone is fine
                 pass
+        store = RunStore(self.home)
+        try:
+            store.set_status(self.run_id, "interrupted", self._classify(RuntimeError("killed"))[1],
+                             expect=("running",), heartbeat=time.time())
+        finally:
+            store.close()
 
     # -- the bridge thread
     def _bridge(self) -> None:
@@ -303,7 +312,8 @@ class RayRunHandle:
         folder = run_dir(self.home, run["name"])
         folder.mkdir(parents=True, exist_ok=True)
         resume_path = store.resolve_path(run["resume_from"])
-        resume_bytes = resume_path.read_bytes() if resume_path is not None and resume_path.is_file() else None
+        # A missing resume file fails the run, as it does locally: never start over silently.
+        resume_bytes = resume_path.read_bytes() if resume_path is not None else None
 
         self.actor = self.executor.actor_class().remote()
         started = self.actor.start.remote(run["config"], run["name"], resume_bytes)
@@ -324,7 +334,7 @@ class RayRunHandle:
         while True:
             flag = store.stop_flag_value(self.run_id)
             if flag == STOP_SHUTDOWN and self._interrupt_reason is None:
-                self._interrupt_reason = "the dashboard server shut down"
+                self._interrupt_reason = f"the run manager that started it (pid {os.getpid()}) shut down"
             changes = store.take_live_changes(self.run_id)
             try:
                 items = ray.get(self.actor.poll.remote(flag != STOP_NONE, changes),
@@ -334,6 +344,7 @@ class RayRunHandle:
                     store.add_live_change(self.run_id, changes)  # not delivered: offer them again next poll
                 if time.monotonic() - last_answer > self.executor.lost_after:
                     raise _WorkerLost(f"its Ray worker did not answer for {self.executor.lost_after:.0f} s") from None
+                time.sleep(self.executor.poll_every)  # "unavailable" can come back at once: do not spin
                 continue
             last_answer = time.monotonic()
             for item in items:
