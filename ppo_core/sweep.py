@@ -592,6 +592,10 @@ def _run(spec: SweepSpec, executor: Any) -> int:
         return EXIT_RUNS_FAILED if bad else EXIT_OK
     finally:
         manager.shutdown()
+        if spec.executor == "ray":
+            from ppo_core.runs.ray_executor import shutdown_ray
+
+            shutdown_ray()  # this process owns its Ray session: end it (and a local instance) cleanly now
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import shutil
 import socket
+import sys
 import tempfile
 import threading
 import time
@@ -60,17 +61,28 @@ def default_runtime_env(address: str | None) -> dict[str, Any]:
 
 
 def ensure_ray(address: str | None = None, runtime_env: dict[str, Any] | None = None, **init_kwargs: Any) -> None:
-    """Connect to the cluster at ``address`` (None: start a local instance) unless Ray is already initialised.
+    """Connect to the cluster at ``address`` unless Ray is already initialised.
 
-    An existing connection wins (tests and scripts may call ``ray.init`` themselves with their own options).
+    No address: ``$RAY_ADDRESS`` if set (Ray's own setting, so ``RAY_ADDRESS=ray://head:10001 streamlit run
+    app.py`` points the whole dashboard at a cluster), else a new local instance. An existing connection
+    wins (tests and scripts may call ``ray.init`` themselves with their own options).
     """
     ray = require_ray()
     with _init_lock:
         if ray.is_initialized():
             return
+        address = address or os.environ.get("RAY_ADDRESS") or None
         env = default_runtime_env(address) if runtime_env is None else runtime_env
         options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, **init_kwargs}
-        ray.init(address=address or None, runtime_env=env, **options)
+        ray.init(address=address, runtime_env=env, **options)
+
+
+def shutdown_ray() -> None:
+    """Disconnect from Ray (and stop the local instance this process started), if connected. For processes
+    that own their Ray session, like the sweep runner; a no-op when Ray was never imported."""
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        ray.shutdown()
 
 
 # ---------------------------------------------------------------------- the remote side
@@ -445,4 +457,4 @@ def make_ray_executor(address: str | None = None, **options: Any) -> RayExecutor
 
 
 __all__ = ["RAY_MISSING", "RayExecutor", "RayRunHandle", "RunActor", "default_runtime_env", "ensure_ray",
-           "make_ray_executor", "require_ray", "write_atomically"]
+           "make_ray_executor", "require_ray", "shutdown_ray", "write_atomically"]
