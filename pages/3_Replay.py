@@ -136,20 +136,20 @@ def _show_replay(result: replaying.ReplayResult, option: CheckpointOption, slot:
         st.plotly_chart(figure, key=f"replay_plot_{slot}", config={"displaylogo": False})
 
 
-def _show_evaluation(result: Any) -> None:
-    """Mean ± std over the fixed seeds, solved or not, and the spread of returns, compact enough for a column."""
+def _show_evaluation(result: Any, narrow: bool) -> None:
+    """Mean ± std over the fixed seeds, solved or not, and the spread of returns (stacked in a narrow column)."""
     with st.container(border=True):
-        left, right = st.columns([2, 3], vertical_alignment="center")
+        left, right = (st.container(), st.container()) if narrow else st.columns([2, 3], vertical_alignment="center")
         with left:
             st.metric(f"mean return over {result.episodes} seeds", f"{result.mean:.1f} ± {result.std:.1f}",
                       help=f"Deterministic episodes on env seeds {result.seed}–{result.seed + result.episodes - 1}")
             if result.solved:
                 st.badge("solved (mean ≥ 200)", color="green", icon=":material/check_circle:")
             else:
-                st.badge(f"not solved: {result.mean - theme.SOLVED_RETURN:+.1f} vs 200", color="red",
-                         icon=":material/cancel:")
-            st.caption(f"worst {min(result.returns):.0f} · best {max(result.returns):.0f} · "
-                       f"{sum(r >= theme.SOLVED_RETURN for r in result.returns)} episodes ≥ 200")
+                st.badge("not solved", color="red", icon=":material/cancel:")
+            st.caption(f"{result.mean - theme.SOLVED_RETURN:+.1f} vs 200 · worst {min(result.returns):.0f} · "
+                       f"best {max(result.returns):.0f} · {sum(r >= theme.SOLVED_RETURN for r in result.returns)} "
+                       "episodes ≥ 200")
         with right:
             fig = go.Figure(go.Histogram(x=np.asarray(result.returns), nbinsx=30, marker_color=theme.RUN_COLOURS[0]))
             fig.add_vline(x=theme.SOLVED_RETURN, line={"color": theme.SOLVED_COLOUR, "dash": "dash"})
@@ -166,7 +166,7 @@ for slot, (column, option) in enumerate(zip(columns, chosen, strict=True)):
         evaluation = _evaluate(option) if eval_clicked else replaying.cached_evaluation(option.path, EVAL_EPISODES,
                                                                                       int(env_seed))
         if evaluation is not None:
-            _show_evaluation(evaluation)
+            _show_evaluation(evaluation, narrow=len(chosen) > 1)
         result = (_render(option, slot) if render_clicked
                   else replaying.cached_replay(option.path, seeds, deterministic))
         if result is not None:
