@@ -8,6 +8,7 @@ a minibatch step with networks this small. tests/test_networks.py checks them ag
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import nn
@@ -17,6 +18,8 @@ from ppo_core.config import PPOConfig
 from ppo_core.envs import SpaceSpec
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+#: backward(g_log_probs [B], g_entropy) of a manual actor pass: writes the actor's .grad tensors.
+Backward = Callable[[torch.Tensor, float], None]
 _ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
 
@@ -64,6 +67,30 @@ class MLP(nn.Sequential):
         for layer in hidden:
             x = self._activation(F.linear(x, layer.weight, layer.bias))
         return F.linear(x, last.weight, last.bias)
+
+    # Hand-written backward (see ppo.minibatch_grads for why): forward_keep + backward_into compute the
+    # same gradients autograd would (tests/test_ppo_loss.py compares them) with a third fewer ops.
+    def forward_keep(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Like forward (call it under no_grad), also returning each linear layer's input for backward_into."""
+        inputs = []
+        *hidden, last = self._linears
+        for layer in hidden:
+            inputs.append(x)
+            x = self._activation(torch.addmm(layer.bias, x, layer.weight.t()))
+        inputs.append(x)
+        return torch.addmm(last.bias, x, last.weight.t()), inputs
+
+    def backward_into(self, inputs: list[torch.Tensor], grad_out: torch.Tensor) -> None:
+        """Write dL/dW and dL/db of every layer into its .grad (overwriting), given dL/d(output)."""
+        g = grad_out
+        for i in range(len(self._linears) - 1, -1, -1):
+            layer = self._linears[i]
+            torch.mm(g.t(), inputs[i], out=layer.weight.grad)
+            torch.sum(g, 0, out=layer.bias.grad)
+            if i:
+                h = inputs[i]  # this layer's input = the previous layer's activation output
+                g = g @ layer.weight
+                g = g.mul_(h > 0) if self._activation is torch.relu else g.mul_(1.0 - h * h)
 
 
 def mlp(in_dim: int, out_dim: int, hidden_size: int, num_layers: int, activation: str) -> MLP:
@@ -123,6 +150,25 @@ class GaussianActor(nn.Module):
     def action_std(self) -> float:
         return float(torch.exp(self.log_std.detach()).mean())
 
+    def log_prob_entropy_manual(self, obs: torch.Tensor, actions: torch.Tensor
+                                ) -> tuple[torch.Tensor, torch.Tensor, Backward]:
+        """log_prob_entropy without autograd, plus backward(g_log_probs, g_entropy) writing the .grads."""
+        z, inputs = self.net.forward_keep(obs)
+        mean = torch.tanh(z)
+        inv_std = torch.exp(-self.log_std)
+        scaled = (actions - mean) * inv_std
+        sq = scaled.square()
+        log_probs = -0.5 * sq.sum(-1) - self.log_std.sum() - _HALF_LOG_2PI * mean.shape[-1]
+
+        def backward(g_log_probs: torch.Tensor, g_entropy: float) -> None:
+            g = g_log_probs.unsqueeze(-1)
+            # d lp/d log_std = scaled^2 - 1 and d entropy/d log_std = 1; d lp/d mean = scaled / std
+            torch.sum(g * (sq - 1.0), 0, out=self.log_std.grad)
+            self.log_std.grad.add_(g_entropy)
+            self.net.backward_into(inputs, (g * scaled * inv_std).mul_(1.0 - mean * mean))  # through tanh
+
+        return log_probs, gaussian_entropy(self.log_std), backward
+
 
 class CategoricalActor(nn.Module):
     """Categorical policy over a Discrete action space: the MLP outputs the logits."""
@@ -156,6 +202,24 @@ class CategoricalActor(nn.Module):
     def action_std(self) -> float:
         return math.nan
 
+    def log_prob_entropy_manual(self, obs: torch.Tensor, actions: torch.Tensor
+                                ) -> tuple[torch.Tensor, torch.Tensor, Backward]:
+        """log_prob_entropy without autograd, plus backward(g_log_probs, g_entropy) writing the .grads."""
+        logits, inputs = self.net.forward_keep(obs)
+        log_p = torch.log_softmax(logits, dim=-1)
+        p = log_p.exp()
+        index = actions.long().unsqueeze(-1)
+        row_entropy = -(p * log_p).sum(-1)
+
+        def backward(g_log_probs: torch.Tensor, g_entropy: float) -> None:
+            g = g_log_probs.unsqueeze(-1)
+            # d log p[a]/d logits = onehot(a) - p;  d H/d logits = -p (log p + H), H averaged over the batch
+            g_logits = (p * (log_p + row_entropy.unsqueeze(-1))).mul_(-g_entropy / len(logits)).sub_(p * g)
+            g_logits.scatter_add_(-1, index, g)
+            self.net.backward_into(inputs, g_logits)
+
+        return log_p.gather(-1, index).squeeze(-1), row_entropy.mean(), backward
+
 
 Actor = GaussianActor | CategoricalActor
 
@@ -169,6 +233,11 @@ class Critic(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.net(obs).squeeze(-1)
+
+    def value_manual(self, obs: torch.Tensor) -> tuple[torch.Tensor, Callable[[torch.Tensor], None]]:
+        """Values without autograd, plus backward(g_values) writing the .grads."""
+        out, inputs = self.net.forward_keep(obs)
+        return out.squeeze(-1), lambda g_values: self.net.backward_into(inputs, g_values.unsqueeze(-1))
 
 
 def build_networks(spec: SpaceSpec, cfg: PPOConfig) -> tuple[Actor, Critic]:

@@ -6,6 +6,8 @@ Hot-loop choices, each measured to matter with networks this small on CPU:
 - minibatch statistics stay tensors (one torch.stack per minibatch; KL and clip fraction once per epoch
   from the stored log-ratios; one sync per epoch) rather than .item() calls per minibatch;
 - log-probs and entropy are closed form (networks.py), no torch.distributions objects;
+- gradients are computed by hand (minibatch_grads; minibatch_loss is the autograd reference it is tested
+  against): no autograd graph per minibatch;
 - denormal floats are flushed to zero while the update runs: Adam's first moment of weights whose gradient
   is exactly 0 (dead ReLU units) decays into denormals within a few updates, and each op touching a
   denormal runs tens of times slower on x86 (measured: the Adam ops 3x faster with ~5% denormals). Scoped
@@ -110,6 +112,50 @@ def minibatch_loss(actor: nn.Module, critic: nn.Module, obs: torch.Tensor, actio
     return loss, losses, log_ratio.detach()
 
 
+@torch.no_grad()
+def minibatch_grads(actor: nn.Module, critic: nn.Module, obs: torch.Tensor, actions: torch.Tensor,
+                    old_log_probs: torch.Tensor, advantages: torch.Tensor, returns: torch.Tensor,
+                    old_values: torch.Tensor, settings: LossSettings) -> tuple[torch.Tensor, torch.Tensor]:
+    """minibatch_loss's gradients, written straight into the parameters' .grad, without autograd.
+
+    Why: for two small MLPs a minibatch step is mostly per-op overhead, and autograd's engine (graph
+    building, one node per op, grad accumulation) was the largest share of it; the hand-derived backward
+    is the same maths with fewer, bigger ops (measured: the minibatch step about 1.45x faster).
+    tests/test_ppo_loss.py checks every gradient against autograd on minibatch_loss, for Gaussian and
+    categorical policies, relu and tanh, with and without value clipping. Returns the same detached
+    [policy_loss, value_loss, entropy] and log-ratios as minibatch_loss.
+    """
+    n = obs.shape[0]
+    log_probs, entropy, actor_backward = actor.log_prob_entropy_manual(obs, actions)
+    log_ratio = log_probs - old_log_probs
+    ratio = torch.exp(log_ratio)
+    clip = settings.clip_coef
+    unclipped, clipped = ratio * advantages, torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * advantages
+    pg_loss = -torch.minimum(unclipped, clipped).mean()
+    # d(-mean(min(r A, clip(r) A)))/dr: -A/n where the unclipped term is the minimum or r is inside the clip
+    # range (there both terms move with r); 0 where the clipped term is the minimum and r is outside it.
+    in_range = (ratio >= 1.0 - clip) & (ratio <= 1.0 + clip)
+    g_ratio = torch.where((unclipped <= clipped) | in_range, advantages, 0.0).mul_(-1.0 / n)
+    actor_backward(g_ratio.mul_(ratio), -settings.ent_coef)  # d r/d log_prob = r
+
+    values, critic_backward = critic.value_manual(obs)
+    err = values - returns
+    if settings.clip_vloss:
+        delta = values - old_values
+        clipped_err = old_values + torch.clamp(delta, -clip, clip) - returns
+        sq, sq_clipped = err.square(), clipped_err.square()
+        v_loss = torch.maximum(sq, sq_clipped).mean()
+        # torch.maximum's gradient: to the larger side, split in half on ties; the clamp passes it inside
+        w_plain = (sq > sq_clipped).float() + 0.5 * (sq == sq_clipped).float()
+        w_clipped = (1.0 - w_plain) * (delta.abs() <= clip).float()
+        g_values = (w_plain * err + w_clipped * clipped_err).mul_(2.0 * settings.vf_coef / n)
+    else:
+        v_loss = err.square().mean()
+        g_values = err.mul(2.0 * settings.vf_coef / n)
+    critic_backward(g_values)
+    return torch.stack([pg_loss, v_loss, entropy]), log_ratio
+
+
 def ratio_stats(log_ratio: torch.Tensor, clip_coef: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Approx KL ((r - 1) - log r, Schulman's low-variance estimator, always >= 0) and clip fraction."""
     ratio = torch.exp(log_ratio)
@@ -147,9 +193,7 @@ def _run_epochs(actor: nn.Module, critic: nn.Module, optimizer: FlatAdam, batch:
         minibatches = zip(*(t[perm].split(mb_size) for t in tensors), strict=True)
         losses = []
         for i, mb in enumerate(minibatches):
-            loss, mb_losses, log_ratio = minibatch_loss(actor, critic, *mb, settings=settings)
-            optimizer.zero_grad()
-            loss.backward()
+            mb_losses, log_ratio = minibatch_grads(actor, critic, *mb, settings=settings)  # fills the .grads
             if settings.max_grad_norm is not None:
                 optimizer.clip_grad_norm(settings.max_grad_norm)
             optimizer.step()

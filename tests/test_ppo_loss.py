@@ -11,7 +11,15 @@ from ppo_core.buffer import RolloutBatch
 from ppo_core.config import PPOConfig
 from ppo_core.envs import SpaceSpec
 from ppo_core.networks import build_networks, build_optimizer
-from ppo_core.ppo import LossSettings, clipped_surrogate_loss, explained_variance, ppo_update, value_loss
+from ppo_core.ppo import (
+    LossSettings,
+    clipped_surrogate_loss,
+    explained_variance,
+    minibatch_grads,
+    minibatch_loss,
+    ppo_update,
+    value_loss,
+)
 
 EPS = 0.2
 
@@ -108,3 +116,45 @@ def test_non_finite_loss_is_reported_not_raised() -> None:
     stats = ppo_update(actor, critic, opt, poisoned, LossSettings.from_config(cfg), torch.Generator().manual_seed(0))
     assert stats.problem is not None and stats.problem.startswith("value_loss became nan")
     assert stats.epochs_done == 1
+
+
+def autograd_and_manual_grads(spec: SpaceSpec, cfg: PPOConfig, seed: int) -> tuple[torch.Tensor, ...]:
+    torch.manual_seed(seed)
+    actor, critic = build_networks(spec, cfg)
+    opt = build_optimizer(actor, critic, cfg)
+    g = torch.Generator().manual_seed(seed)
+    n = 64
+    obs = torch.randn(n, spec.obs_dim, generator=g)
+    with torch.no_grad():
+        actions, log_probs = actor.sample(obs, g)
+    # Old log-probs far from the current ones, so that many ratios sit outside the clip range.
+    old_log_probs = log_probs + 0.5 * torch.randn(n, generator=g)
+    advantages, returns = torch.randn(n, generator=g), torch.randn(n, generator=g)
+    old_values = critic(obs).detach() + 0.3 * torch.randn(n, generator=g)
+    settings = LossSettings.from_config(cfg)
+    args = (obs, actions, old_log_probs, advantages, returns, old_values)
+    opt.zero_grad()
+    loss, losses, log_ratio = minibatch_loss(actor, critic, *args, settings=settings)
+    loss.backward()
+    reference = opt.grad.clone()
+    opt.grad.fill_(123.0)  # the manual pass must overwrite every gradient, not add to it
+    manual_losses, manual_log_ratio = minibatch_grads(actor, critic, *args, settings=settings)
+    clipped = ((log_ratio.exp() - 1).abs() > cfg.clip_coef).float().mean()
+    return reference, opt.grad.clone(), losses, manual_losses, log_ratio, manual_log_ratio, clipped
+
+
+@pytest.mark.parametrize(("spec", "overrides"), [
+    (SPEC, dict()),
+    (SPEC, dict(activation="tanh", num_layers=3, clip_vloss=True)),
+    (SpaceSpec(obs_dim=4, discrete=True, action_dim=3), dict(ent_coef=0.1)),
+    (SpaceSpec(obs_dim=4, discrete=True, action_dim=3), dict(activation="tanh", num_layers=1, clip_vloss=True)),
+])
+def test_hand_written_gradients_equal_autograd(spec: SpaceSpec, overrides: dict) -> None:
+    cfg = PPOConfig(num_envs=4, num_steps=16, hidden_size=16, vf_coef=0.7, **{"ent_coef": 0.01, **overrides})
+    for seed in range(3):
+        ref, manual, losses, manual_losses, log_ratio, manual_log_ratio, clipped = \
+            autograd_and_manual_grads(spec, cfg, seed)
+        assert 0.1 < clipped < 0.9  # both branches of the clipped surrogate are exercised
+        assert torch.allclose(manual, ref, atol=1e-6, rtol=1e-4), (manual - ref).abs().max()
+        assert torch.allclose(manual_losses, losses, atol=1e-6) and torch.allclose(manual_log_ratio, log_ratio,
+                                                                                    atol=1e-6)
