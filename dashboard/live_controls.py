@@ -14,6 +14,7 @@ from dashboard import state, theme
 from dashboard.forms import plan_widget
 from dashboard.widgets import PAGES
 from ppo_core.config import LIVE_FIELDS, ConfigError, PPOConfig, coerce, field_spec
+from ppo_core.runs import FORK_FIXED_FIELDS
 
 RESUMABLE = ("stopped", "interrupted")
 # Forks usually train further or differently; these are offered as fields, the rest as name=value lines.
@@ -113,7 +114,8 @@ def _parse_lines(text: str, config: PPOConfig) -> dict[str, Any]:
 
 def _fork(run: dict[str, Any], config: PPOConfig) -> None:
     run_id = run["id"]
-    kinds = [c["kind"] for c in state.store().checkpoints(run_id) if c["exists"]]
+    checkpoints = {c["kind"]: c for c in state.store().checkpoints(run_id) if c["exists"]}
+    kinds = list(checkpoints)
     if not kinds:
         st.caption("This run has no checkpoint yet; a fork needs one (latest.pt is written every "
                    f"{config.checkpoint_every} updates and on stop).")
@@ -126,9 +128,17 @@ def _fork(run: dict[str, Any], config: PPOConfig) -> None:
                          help="One name=value per line. The network and normalisation must stay as they are.")
     problem = None
     changes: dict[str, Any] = {}
+    start_step = int(checkpoints[kind]["global_step"] or 0)
     try:
         changes = {**_changed(config, values), **_parse_lines(extra, config)}
-        config.replace(**changes).validate(check_env=False)
+        forked = config.replace(**changes).validate(check_env=False)
+        for name in FORK_FIXED_FIELDS:  # the checkpoint's networks and normalisers were built with these
+            if getattr(forked, name) != getattr(config, name):
+                raise ConfigError(name, getattr(forked, name), f"must stay {getattr(config, name)!r} in a fork "
+                                  "(the checkpoint's network and normalisers depend on it); launch a new run")
+        if forked.total_timesteps <= start_step:
+            raise ConfigError("total_timesteps", forked.total_timesteps,
+                              f"more than the checkpoint's step {start_step:,}: a fork continues from there")
     except ConfigError as exc:
         problem = str(exc)
     if problem:

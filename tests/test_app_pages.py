@@ -193,6 +193,22 @@ def test_live_offers_resume_for_a_stopped_run(home: Path) -> None:
     assert "Resume" in [b.label for b in at.button]
 
 
+def test_live_fork_explains_a_change_the_checkpoint_cannot_take(home: Path) -> None:
+    run_id = seed_run(home, "lander-parent", status="stopped", checkpoint=True)
+    at = open_app("pages/2_Live.py", run=run_id)
+    # the parent ran its whole budget, so an unchanged fork would end at once: explained, and refused
+    assert any(e.value.startswith("total_timesteps=3072 is not allowed: more than the checkpoint's step")
+               for e in at.error)
+    assert next(b for b in at.button if b.label == "Fork").disabled
+    at.number_input(key=f"fork.{run_id}.total_timesteps").set_value(10_000).run()
+    assert not at.error and not next(b for b in at.button if b.label == "Fork").disabled
+    at.text_area(key=f"fork_extra.{run_id}").set_value("gamma=0.995\nhidden_size=256").run()
+    assert any(e.value.startswith("hidden_size=256 is not allowed: must stay 128") for e in at.error)
+    assert next(b for b in at.button if b.label == "Fork").disabled
+    at.text_area(key=f"fork_extra.{run_id}").set_value("gamma=2").run()
+    assert any(e.value.startswith("gamma=2.0 is not allowed") for e in at.error)
+
+
 # ---------------------------------------------------------------------- Checkpoints
 def test_checkpoints_lists_each_file_with_a_download(home: Path) -> None:
     run_id = seed_run(home, "lander-ckpt", checkpoint=True)
