@@ -6,6 +6,9 @@ is its steady-state steps per second, from the store's metrics rows: steps betwe
 update divided by the training wall time between them (process start-up and the first update's warm-up
 excluded). With one core per worker, each of the two runs should keep >= 0.8 of the solo throughput.
 
+The machine may be shared, so it also reports each worker's CPU share (CPU seconds per wall second) and
+which rounds were undisturbed (every worker had >= 0.9 of a core): only those measure our parallelism.
+
     python -m bench.two_runs                  # 10 updates (40,960 steps) per run
     python -m bench.two_runs --steps 81920 --repeats 2
 """
@@ -31,6 +34,7 @@ from ppo_core.runs import RunManager
 from ppo_core.store import RunStore
 
 TARGET_RATIO = 0.8
+UNDISTURBED_SHARE = 0.9  # CPU seconds per wall second a worker needs for its round to count as undisturbed
 
 
 def steady_sps(store: RunStore, run_id: int) -> float:
@@ -145,6 +149,17 @@ def main(argv: list[str] | None = None) -> int:
           f"{load_before:.1f} before, {result['load_avg_after']:.1f} after")
     print(f"  diagnostic: SPS per CPU-second, pair vs solo: {per_cpu_ratio:.2f} (near 1 = the runs do not slow "
           "each other; a low wall-clock ratio with this near 1 means neighbours took the CPU)")
+    # On a shared machine a round only says something about our runs if nothing else took their cores.
+    rounds = [{"solo_sps": round(solo[i], 1), "pair_sps": [round(x, 1) for x in pairs[i]],
+               "ratios": [round(x / solo[i], 3) for x in pairs[i]],
+               "cpu_shares": [round(solo_shares[i], 2), *(round(x, 2) for x in shares[2 * i:2 * i + 2])]}
+              for i in range(args.repeats)]
+    undisturbed = [r for r in rounds if min(r["cpu_shares"]) >= UNDISTURBED_SHARE]
+    result["rounds"] = rounds
+    result["undisturbed_rounds"] = len(undisturbed)
+    print(f"  undisturbed rounds (every worker had >= {UNDISTURBED_SHARE} of a core): {len(undisturbed)} of "
+          f"{len(rounds)}" + "".join(f"; ratios {r['ratios'][0]:.2f}, {r['ratios'][1]:.2f} (solo "
+                                      f"{r['solo_sps']:,.0f} SPS)" for r in undisturbed))
     if args.json:
         print(json.dumps(result))
     return 0 if ok else 1
