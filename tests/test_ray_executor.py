@@ -24,7 +24,7 @@ from ppo_core.checkpoint import load_checkpoint  # noqa: E402 - after the skip: 
 from ppo_core.config import PPOConfig  # noqa: E402
 from ppo_core.policy import load_policy  # noqa: E402
 from ppo_core.runs import RunManager  # noqa: E402
-from ppo_core.runs.ray_executor import RayExecutor, RunActor, default_runtime_env  # noqa: E402
+from ppo_core.runs.ray_executor import KILLED_MESSAGE, RayExecutor, RunActor, default_runtime_env  # noqa: E402
 from ppo_core.store import RunStore  # noqa: E402
 from ppo_core.sweep import SweepStore, launch_sweep, parse_sweep, sweep_table  # noqa: E402
 
@@ -147,6 +147,15 @@ def test_a_killed_worker_marks_the_run_interrupted_and_resumable(manager: RunMan
     assert store.events(run_id, kinds=("resumed",))[0]["data"]["step"] == saved_step
     manager.stop(run_id)
     assert manager.wait(run_id, timeout=HANG_GUARD_S)["status"] == "stopped"
+
+
+def test_a_manager_that_cannot_wait_kills_its_actors_and_they_end_interrupted(manager: RunManager) -> None:
+    [run_id] = manager.launch(LONG, name="cut-short")
+    running_on_ray(manager.store, run_id)
+    manager.shutdown(timeout=0.0)  # no time for a clean stop: the actor is killed, the status written at once
+    ended = manager.store.get_run(run_id)
+    assert ended["status"] == "interrupted", ended["message"]
+    assert ended["message"] in (KILLED_MESSAGE, f"the run manager that started it (pid {os.getpid()}) shut down")
 
 
 def test_a_failure_in_the_actor_is_recorded_with_its_traceback(manager: RunManager) -> None:

@@ -34,6 +34,8 @@ POLL_EVERY_S = 0.2  # the same stop latency as a local run's watcher
 HEARTBEAT_EVERY_S = 2.0
 POLL_TIMEOUT_S = 30.0  # one poll answer; a busy node may be slow, so a timeout alone is not a loss
 LOST_AFTER_S = 120.0  # no answer for this long: the worker is gone for all we can tell (matches STALE_AFTER_S)
+KILLED_MESSAGE = ("its Ray actor was killed before it could save a checkpoint; resume to continue from the last "
+                  "latest.pt")
 
 _init_lock = threading.Lock()
 
@@ -289,8 +291,7 @@ class RayRunHandle:
                 pass
         store = RunStore(self.home)
         try:
-            store.set_status(self.run_id, "interrupted", self._classify(RuntimeError("killed"))[1],
-                             expect=("running",), heartbeat=time.time())
+            store.set_status(self.run_id, "interrupted", KILLED_MESSAGE, expect=("running",), heartbeat=time.time())
         finally:
             store.close()
 
@@ -329,9 +330,12 @@ class RayRunHandle:
 
         self.actor = self.executor.actor_class().remote()
         started = self.actor.start.remote(run["config"], run["name"], resume_bytes)
+        last_beat = time.monotonic()
         while not ray.wait([started], timeout=self.executor.poll_every)[0]:
             # Waiting for a free slot on the cluster: keep the run alive in the store, and stoppable.
-            store.heartbeat(self.run_id)
+            if time.monotonic() - last_beat >= HEARTBEAT_EVERY_S:
+                store.heartbeat(self.run_id)
+                last_beat = time.monotonic()
             if store.stop_flag_value(self.run_id) != STOP_NONE or self._killed:
                 status = "interrupted" if self._killed or store.stop_flag_value(self.run_id) == STOP_SHUTDOWN \
                     else "stopped"
@@ -416,8 +420,7 @@ class RayRunHandle:
     def _classify(self, exc: BaseException) -> tuple[str, str, str | None]:
         """(status, message, traceback) of a bridge that ended by an exception."""
         if self._killed:
-            return "interrupted", "its Ray actor was killed before it could save a checkpoint; resume to " \
-                                  "continue from the last latest.pt", None
+            return "interrupted", KILLED_MESSAGE, None
         if isinstance(exc, _WorkerLost):
             return "interrupted", f"{exc}; resume to continue from the last latest.pt", None
         try:
