@@ -164,7 +164,7 @@ def _results(sweep: dict[str, Any]) -> None:
 _new_sweep_form()
 recorded = sweep_store.list()
 if not recorded:
-    empty_state("No sweeps yet. Describe one above, or run `python -m ppo_core sweep FILE` in a terminal.")
+    empty_state("No sweeps yet. Describe one above, or run `python -m ppo_core.sweep FILE` in a terminal.")
     st.stop()
 
 chosen_id = _selected_sweep_id(recorded)
