@@ -52,7 +52,7 @@ with head[1]:
 def _chart_options(current: dict[str, Any], others: list[dict[str, Any]]) -> dict[str, Any]:
     """What to draw. Inside the fragment, so touching an option only redraws the charts."""
     mates = [r["id"] for r in others if current["group_id"] is not None and r["group_id"] == current["group_id"]]
-    row = st.columns([5, 4, 4, 4, 3], vertical_alignment="bottom", gap="medium")
+    row = st.columns([4, 4, 3, 3, 3], vertical_alignment="bottom", gap="small")
     with row[0]:
         compare = st.multiselect("compare with", [r["id"] for r in others], default=mates,
                                  format_func=lambda i: run_label(next(r for r in others if r["id"] == i)),
