@@ -89,8 +89,9 @@ class MLP(nn.Sequential):
             torch.sum(g, 0, out=layer.bias.grad)
             if i:
                 h = inputs[i]  # this layer's input = the previous layer's activation output
-                g = g @ layer.weight
-                g = g.mul_(h > 0) if self._activation is torch.relu else g.mul_(1.0 - h * h)
+                # aten's own activation backwards: one fused op each (a bool-mask multiply costs three)
+                g = (torch.ops.aten.threshold_backward(g @ layer.weight, h, 0.0) if self._activation is torch.relu
+                     else torch.ops.aten.tanh_backward(g @ layer.weight, h))
 
 
 def mlp(in_dim: int, out_dim: int, hidden_size: int, num_layers: int, activation: str) -> MLP:
@@ -285,6 +286,7 @@ class FlatAdam:
         self.steps = 0
         self.exp_avg = torch.zeros(total)
         self.exp_avg_sq = torch.zeros(total)
+        self._denom = torch.zeros(total)
 
     def zero_grad(self) -> None:
         self.grad.zero_()
@@ -302,11 +304,16 @@ class FlatAdam:
         self.exp_avg_sq.mul_(beta2).addcmul_(self.grad, self.grad, value=1.0 - beta2)
         bias1 = 1.0 - beta1 ** self.steps
         bias2_sqrt = math.sqrt(1.0 - beta2 ** self.steps)
-        denom = (self.exp_avg_sq.sqrt() / bias2_sqrt).add_(self.eps)
-        self.flat.addcdiv_(self.exp_avg, denom, value=-self.lr / bias1)
+        # lr/b1 * m / (sqrt(v)/sqrt(b2) + eps) rewritten as (lr sqrt(b2)/b1) * m / (sqrt(v) + eps sqrt(b2)):
+        # the same step with one op fewer over the whole vector.
+        # Into a preallocated buffer: a fresh vector this size per step is a fresh mmap + page faults.
+        denom = torch.sqrt(self.exp_avg_sq, out=self._denom).add_(self.eps * bias2_sqrt)
+        self.flat.addcdiv_(self.exp_avg, denom, value=-self.lr * bias2_sqrt / bias1)
 
     def params_finite(self) -> bool:
-        return bool(torch.isfinite(self.flat).all())
+        # One reduction: any NaN/inf makes the sum NaN/inf (finite weights near 1e38 would too, and are no
+        # better). Elementwise isfinite over the vector costs more.
+        return math.isfinite(float(self.flat.sum()))
 
     def state_dict(self) -> dict[str, object]:
         return {"kind": "flat_adam", "steps": self.steps, "lr": self.lr, "eps": self.eps,
