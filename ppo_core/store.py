@@ -83,6 +83,7 @@ CREATE TABLE IF NOT EXISTS runs (
     pid_start TEXT,
     owner_pid INTEGER,
     owner_start TEXT,
+    owner_manager TEXT,
     host TEXT,
     heartbeat REAL,
     attempt INTEGER NOT NULL DEFAULT 0,
@@ -112,6 +113,10 @@ CREATE TABLE IF NOT EXISTS live_changes (
 );
 CREATE INDEX IF NOT EXISTS live_changes_run ON live_changes (run_id, taken);
 """
+
+
+#: (column, type) of runs columns newer than the first schema; _add_missing_columns adds them to old files.
+_ADDED_RUN_COLUMNS = (("owner_manager", "TEXT"),)
 
 
 class StoreError(ValueError):
@@ -231,6 +236,19 @@ class RunStore:
         # executescript commits any open transaction first, so the script brings its own BEGIN/COMMIT.
         conn.executescript(f"BEGIN IMMEDIATE; {_SCHEMA} INSERT OR IGNORE INTO meta (key, value) "
                            f"VALUES ('schema_version', '{SCHEMA_VERSION}'); COMMIT;")
+        self._add_missing_columns(conn)
+
+    @staticmethod
+    def _add_missing_columns(conn: sqlite3.Connection) -> None:
+        """Columns added after a database was first created (additive migrations, safe to race)."""
+        for column, kind in _ADDED_RUN_COLUMNS:
+            present = {row[1] for row in conn.execute("PRAGMA table_info(runs)")}
+            if column not in present:
+                try:
+                    conn.execute(f"ALTER TABLE runs ADD COLUMN {column} {kind}")
+                except sqlite3.OperationalError as exc:  # another process added it a moment ago
+                    if "duplicate column" not in str(exc):
+                        raise
 
     # ------------------------------------------------------------------ runs: writes
     def create_run(
@@ -246,11 +264,13 @@ class RunStore:
         parent_checkpoint: str | None = None,
         resume_from: Path | str | None = None,
         owner_pid: int | None = None,
+        owner_manager: str | None = None,
     ) -> int:
         """Insert a run (not started) and return its id. ``name`` must be a safe, unused run name.
 
         The CLI calls ``create_run(cfg, name)`` then ``ppo_core.runs.execute_run(home, run_id)``;
-        ``owner_pid`` (default: this process) tells dashboards the run is looked after by a live process.
+        ``owner_pid`` (default: this process) tells dashboards the run is looked after by a live process;
+        ``owner_manager`` is the token of the RunManager that will start it (None: none, e.g. the CLI).
         """
         check_run_name(name)
         if source not in SOURCES:
@@ -264,11 +284,12 @@ class RunStore:
                 raise StoreError(f"run name {name!r} is already taken; choose another or delete that run")
             cur = conn.execute(
                 "INSERT INTO runs (name, env_id, config, total_timesteps, status, created, queued, group_id, "
-                "parent_run_id, parent_checkpoint, executor, source, owner_pid, owner_start, host, resume_from,"
-                " heartbeat) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "parent_run_id, parent_checkpoint, executor, source, owner_pid, owner_start, owner_manager, host,"
+                " resume_from, heartbeat) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (name, config.env_id, _dumps(config.to_dict()), config.total_timesteps, status, now, now,
                  group_id, parent_run_id, parent_checkpoint, executor, source, owner_pid,
-                 process_identity(owner_pid), socket.gethostname(), self._relative(resume_from), now),
+                 process_identity(owner_pid), owner_manager, socket.gethostname(), self._relative(resume_from),
+                 now),
             )
             run_id = int(cur.lastrowid)
             self._event(conn, run_id, "status", f"created ({status})", 0, {"status": status})
@@ -469,7 +490,8 @@ class RunStore:
     def lifecycle_rows(self) -> list[dict[str, Any]]:
         """Queued and running runs with the process bookkeeping needed to tell live ones from abandoned ones."""
         rows = self._conn().execute(
-            "SELECT id, name, status, pid, pid_start, owner_pid, owner_start, host, heartbeat, queued FROM runs "
+            "SELECT id, name, status, pid, pid_start, owner_pid, owner_start, owner_manager, host, heartbeat, queued "
+            "FROM runs "
             f"WHERE status IN ({', '.join(repr(s) for s in ACTIVE_STATUSES)}) ORDER BY queued, id")
         return [dict(row) for row in rows]
 

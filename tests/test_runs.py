@@ -427,3 +427,18 @@ def dead_pid() -> int:
     finished = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                               text=True, check=True)
     return int(finished.stdout)
+
+
+def test_two_managers_in_one_process_keep_their_own_queues(managers: list, tmp_path: Path) -> None:
+    busy = make_manager(managers, tmp_path, executor="thread", max_concurrent=1)
+    idle = make_manager(managers, tmp_path, executor="thread", max_concurrent=1)
+    short = TINY.replace(total_timesteps=3 * BATCH)
+    [running] = busy.launch(TINY, name="busy-first")
+    [waiting] = busy.launch(short, name="busy-second")
+    idle.poll()  # a free manager of the same process must not take the other's queued run
+    assert status(idle.store, waiting) == "queued" and idle.active() == []
+    # once its manager is shut down, its queued run is adopted by the one still open
+    busy.shutdown()
+    assert status(busy.store, running) == "interrupted" and status(busy.store, waiting) == "queued"
+    idle.poll()
+    assert idle.wait(waiting, timeout=HANG_GUARD_S)["status"] == "completed"

@@ -222,3 +222,12 @@ def test_process_liveness_sees_pid_reuse() -> None:
                               text=True, check=True)
     assert not process_alive(int(finished.stdout), None)
     assert not process_alive(None, None)
+
+
+def test_an_older_database_gains_the_newer_columns(tmp_path: Path) -> None:
+    RunStore(tmp_path).create_run(CONFIG, "old-run")
+    with sqlite3.connect(tmp_path / DB_FILENAME) as conn:  # as the first schema left it
+        conn.execute("ALTER TABLE runs DROP COLUMN owner_manager")
+    store = RunStore(tmp_path)
+    assert store.find_run("old-run")["owner_manager"] is None
+    assert store.get_run(store.create_run(CONFIG, "new-run", owner_manager="m1"))["owner_manager"] == "m1"

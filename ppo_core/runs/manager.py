@@ -16,6 +16,7 @@ import socket
 import threading
 import time
 import traceback
+import uuid
 import weakref
 from collections.abc import Sequence
 from pathlib import Path
@@ -59,6 +60,9 @@ class RunManager:
         self.executor = make_executor(executor)
         self.store = RunStore(self.home)
         self._pid, self._identity, self._host = os.getpid(), process_identity(os.getpid()), socket.gethostname()
+        # Queued runs carry the token of the manager that will start them, so two managers in one process
+        # (the dashboard's and a sweep's, say) each keep their own queue and concurrency limit.
+        self.token = uuid.uuid4().hex
         self._lock = threading.RLock()
         self._owners: dict[int, threading.Thread] = {}
         self._handles: dict[int, RunHandle] = {}
@@ -92,7 +96,8 @@ class RunManager:
             self._check_free(run_name)
         group_id = self.store.next_group_id() if len(configs) > 1 else None
         ids = [self.store.create_run(c, n, source="dashboard", executor=self.executor.name, group_id=group_id,
-                                     owner_pid=self._pid) for c, n in zip(configs, names, strict=True)]
+                                     owner_pid=self._pid, owner_manager=self.token)
+               for c, n in zip(configs, names, strict=True)]
         self._schedule()
         return ids
 
@@ -107,7 +112,8 @@ class RunManager:
         resume_from = latest if latest.is_file() else None
         message = "queued to resume" if resume_from else "queued to start over (no latest.pt to resume from)"
         if not self.store.set_status(run_id, "queued", message, expect=RESUMABLE_STATUSES, queued=time.time(),
-                                     owner_pid=self._pid, owner_start=self._identity, host=self._host,
+                                     owner_pid=self._pid, owner_start=self._identity, owner_manager=self.token,
+                                     host=self._host,
                                      stop_requested=0, resume_from=resume_from, ended=None, traceback=None):
             raise RunError(f"run {run['name']!r} changed state meanwhile; try again")
         self._schedule()
@@ -140,7 +146,7 @@ class RunManager:
         shutil.copy2(source, start_from)
         new_id = self.store.create_run(config, fork_name, source="dashboard", executor=self.executor.name,
                                        parent_run_id=run_id, parent_checkpoint=checkpoint_kind,
-                                       resume_from=start_from, owner_pid=self._pid)
+                                       resume_from=start_from, owner_pid=self._pid, owner_manager=self.token)
         step = next((c["global_step"] for c in self.store.checkpoints(run_id) if c["kind"] == checkpoint_kind), None)
         changed = {k: getattr(config, k) for k in changes}
         self.store.record_event(new_id, "forked", f"forked from {parent['name']} ({checkpoint_kind}.pt)", step,
@@ -250,10 +256,16 @@ class RunManager:
                 reason = self._abandoned_because(run, now)
                 if reason and self.store.set_status(run["id"], "interrupted", reason, expect=("running",)):
                     marked.append(run["id"])
-            elif run["host"] == self._host and (run["owner_pid"] == self._pid
-                                                or not process_alive(run["owner_pid"], run["owner_start"])):
-                self.store.update_run(run["id"], owner_pid=self._pid, owner_start=self._identity)
+            elif run["host"] == self._host and run["owner_manager"] != self.token and self._orphaned_queue(run):
+                self.store.update_run(run["id"], owner_pid=self._pid, owner_start=self._identity,
+                                      owner_manager=self.token)
         return marked
+
+    def _orphaned_queue(self, run: dict[str, Any]) -> bool:
+        """A queued run nobody will start: its owner process died, or its manager here was shut down."""
+        if run["owner_pid"] == self._pid:
+            return run["owner_manager"] not in {m.token for m in list(_open_managers)}
+        return not process_alive(run["owner_pid"], run["owner_start"])
 
     def _abandoned_because(self, run: dict[str, Any], now: float) -> str | None:
         if run["host"] == self._host:
@@ -279,7 +291,7 @@ class RunManager:
             for run in self.store.lifecycle_rows():
                 if free <= 0:
                     break
-                if run["status"] != "queued" or run["owner_pid"] != self._pid or run["host"] != self._host:
+                if run["status"] != "queued" or run["owner_manager"] != self.token:
                     continue
                 if run["id"] in self._owners:
                     continue  # resumed while its last worker is still exiting; its owner reschedules when done
@@ -316,12 +328,16 @@ class RunManager:
                 self._handles.pop(run_id, None)
             self._schedule()
 
+    def poll(self) -> None:
+        """Recover abandoned runs and start queued ones now (the janitor thread does this every 5 s)."""
+        self.recover()
+        self._schedule()
+
     def _janitor_loop(self, every: float) -> None:
         # Catches CLI runs that died without a word, and queued runs left by another server.
         while not self._closed.wait(every):
             try:
-                self.recover()
-                self._schedule()
+                self.poll()
             except Exception:  # noqa: BLE001 - a busy database now and then must not end the janitor
                 continue
 
