@@ -126,6 +126,15 @@ def test_train_explains_invalid_combination_and_disables_launch(home: Path) -> N
     assert not at.error and not _launch_button(at).disabled
 
 
+def test_train_explains_an_unknown_environment_before_launch(home: Path) -> None:
+    at = open_app("pages/1_Train.py")
+    at.selectbox(key="env_choice").set_value("other…").run()
+    at.text_input(key="env_other").set_value("NoSuchEnv-v0").run()
+    assert any(e.value.startswith("env_id='NoSuchEnv-v0' is not allowed") for e in at.error), \
+        [e.value for e in at.error]
+    assert _launch_button(at).disabled
+
+
 def test_train_fields_are_grouped_with_ranges(home: Path) -> None:
     at = open_app("pages/1_Train.py")
     expanders = [e.label for e in at.expander]
