@@ -12,7 +12,7 @@ Hot-loop choices, each measured to matter with networks this small on CPU:
   is exactly 0 (dead ReLU units) decays into denormals within a few updates, and each op touching a
   denormal runs tens of times slower on x86 (measured: the Adam ops 3x faster with ~5% denormals). Scoped
   to the update so that callers' own numerics (evaluation, replay) never depend on whether it ran;
-- actor and critic parameters live in one flat vector (networks.FlatAdam): zero_grad, clipping, the Adam
+- actor and critic parameters live in one flat vector (networks.FlatAdam): gradient clipping, the Adam
   step and the NaN check are a few ops on one tensor.
 """
 
