@@ -117,8 +117,8 @@ def _run_actions(run: dict[str, Any]) -> None:
 
 
 def render() -> None:
-    page_header("PPO Lab", "Every run in this lab, live. Select a row for its shortcuts; "
-                f"runs live in `{state.home()}`.")
     has_runs = bool(state.store().list_runs())
+    hint = "Select a row for its shortcuts; runs" if has_runs else "Runs and their checkpoints"
+    page_header("PPO Lab", f"Every run in this lab, live. {hint} live in `{state.home()}`.")
     _quickstart_panel(has_runs)
     _runs_table()
