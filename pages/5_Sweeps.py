@@ -34,11 +34,6 @@ def _setup() -> None:
         st.page_link("pages/5_Sweeps.py", label="Sweeps", icon=":material/tune:")
 
 
-_setup()
-page_header("Sweeps", "A grid or random search over chosen hyperparameters × seeds, queued on an executor "
-            "with a concurrency limit; compare the runs, then fork the best.")
-home = state.home()
-sweep_store = SweepStore(home)
 
 
 def _selected_sweep_id(recorded: list[dict[str, Any]]) -> int | None:
@@ -52,7 +47,8 @@ def _selected_sweep_id(recorded: list[dict[str, Any]]) -> int | None:
 
 
 def _new_sweep_form() -> None:
-    with st.expander("New sweep", icon=":material/add:", expanded=not sweep_store.list()):
+    home = state.home()
+    with st.expander("New sweep", icon=":material/add:", expanded=not SweepStore(home).list()):
         text = st.text_area("sweep (YAML or JSON)", sweeps.EXAMPLE_SWEEP, height=230, key="sweep_text",
                             help="Keys: name, preset, config, budget (steps per run), grid {param: [values]} or "
                                  "random {param: {low, high, log} or [choices]} + trials, seeds, sample_seed.")
@@ -124,7 +120,7 @@ def _fork_best(best: dict[str, Any] | None) -> None:
 
 
 def _results(sweep: dict[str, Any]) -> None:
-    rows = sweep_table(home, sweep["id"])
+    rows = sweep_table(state.home(), sweep["id"])
     active = [r for r in rows if r["status"] in theme.ACTIVE_STATUSES]
     done = sum(r["status"] == "completed" for r in rows)
     cols = st.columns(4)
@@ -161,26 +157,31 @@ def _results(sweep: dict[str, Any]) -> None:
         st.toast(f"Stopping {len(stopped)} runs")
 
 
-_new_sweep_form()
-recorded = sweep_store.list()
-if not recorded:
-    empty_state("No sweeps yet. Describe one above, or run `python -m ppo_core.sweep FILE` in a terminal.")
-    st.stop()
+def render() -> None:
+    _setup()
+    page_header("Sweeps", "A grid or random search over chosen hyperparameters × seeds, queued on an executor "
+                "with a concurrency limit; compare the runs, then fork the best.")
+    _new_sweep_form()
+    recorded = SweepStore(state.home()).list()
+    if not recorded:
+        empty_state("No sweeps yet. Describe one above, or run `python -m ppo_core.sweep FILE` in a terminal.")
+        return
+    chosen_id = _selected_sweep_id(recorded)
+    by_id = {s["id"]: s for s in recorded}
+    picked = st.selectbox("sweep", list(by_id), index=list(by_id).index(chosen_id), key="sweep_picker",
+                          format_func=lambda i: f"#{i} · {by_id[i]['name']} ({by_id[i]['executor']}, "
+                                                f"{by_id[i]['runs']} runs)")
+    if st.query_params.get(sweeps.SWEEP_PARAM) != str(picked):
+        st.query_params[sweeps.SWEEP_PARAM] = str(picked)
 
-chosen_id = _selected_sweep_id(recorded)
-by_id = {s["id"]: s for s in recorded}
-picked = st.selectbox("sweep", list(by_id), index=list(by_id).index(chosen_id), key="sweep_picker",
-                      format_func=lambda i: f"#{i} · {by_id[i]['name']} ({by_id[i]['executor']}, "
-                                            f"{by_id[i]['runs']} runs)")
-if st.query_params.get(sweeps.SWEEP_PARAM) != str(picked):
-    st.query_params[sweeps.SWEEP_PARAM] = str(picked)
-current = by_id[picked]
-live = bool(current["active"])
+    @st.fragment(run_every=REFRESH_SECONDS if by_id[picked]["active"] else None)
+    def live_results() -> None:
+        _results(SweepStore(state.home()).get(picked))
+
+    live_results()
 
 
-@st.fragment(run_every=REFRESH_SECONDS if live else None)
-def _live_results() -> None:
-    _results(sweep_store.get(picked))
-
-
-_live_results()
+# A worker process that multiprocessing spawns while this page is Streamlit's __main__ re-runs this file as
+# __mp_main__ before it starts its run; there it must not draw anything or start a run manager of its own.
+if __name__ != "__mp_main__":
+    render()

@@ -259,8 +259,12 @@ def test_nothing_imports_ray_and_a_missing_ray_gives_the_install_hint(tmp_path: 
 def test_sweeps_page_validates_launches_a_runner_shows_results_and_forks_the_best(lab_home: Path) -> None:
     from streamlit.testing.v1 import AppTest
 
+    from ppo_core.runs import get_manager
     from ppo_core.runs.manager import _managers
 
+    # The page's manager (state.manager() -> get_manager) trains the fork; a thread executor keeps it in this
+    # process (a spawned worker would re-run whichever page is Streamlit's __main__ as __mp_main__).
+    get_manager(lab_home, executor="thread")
     at = AppTest.from_file(str(REPO_ROOT / "app.py"), default_timeout=90).run()
     at.switch_page("pages/5_Sweeps.py").run()
     assert not at.exception
@@ -297,6 +301,7 @@ def test_sweeps_page_validates_launches_a_runner_shows_results_and_forks_the_bes
         assert not at.exception and not at.error
         fork = store.find_run(f"{best['name']}-fork")
         assert fork is not None and fork["parent_run_id"] == best["run_id"] and fork["parent_checkpoint"] == "best"
+        assert _managers[lab_home.resolve()].wait(fork["id"], timeout=120)["status"] == "completed"
     finally:  # the fork trains under the page's (process-wide) manager: stop it with the test
         manager = _managers.get(lab_home.resolve())
         if manager is not None:
