@@ -18,6 +18,7 @@ PAGES = {
     "live": "pages/2_Live.py",
     "replay": "pages/3_Replay.py",
     "checkpoints": "pages/4_Checkpoints.py",
+    "sweeps": "pages/5_Sweeps.py",
 }
 # (page key, title, icon) in navigation order. Streamlit's own sidebar list is switched off in config.toml
 # (it would call the entry point "app"); this one gives every page a proper title and icon.
@@ -27,6 +28,7 @@ NAVIGATION = (
     ("live", "Live", ":material/monitoring:"),
     ("replay", "Replay", ":material/movie:"),
     ("checkpoints", "Checkpoints", ":material/inventory_2:"),
+    ("sweeps", "Sweeps", ":material/tune:"),
 )
 # Groups open on arrival: what people tune first. The rest stay folded so the page is not a wall of inputs.
 OPEN_GROUPS = ("rollout", "optimisation", "loss")
@@ -41,9 +43,9 @@ def page_setup(title: str) -> None:
     with st.sidebar:
         st.markdown("### :material/rocket_launch: PPO Lab")
         for key, label, page_icon in NAVIGATION:
-            # The selected run follows the user from page to page (except Home and Train, which have none).
+            # The selected run follows the user between the pages that show one run.
             run = st.query_params.get("run")
-            params = {"run": run} if run and key not in ("home", "train") else None
+            params = {"run": run} if run and key in ("live", "replay", "checkpoints") else None
             st.page_link(PAGES[key], label=label, icon=page_icon, query_params=params)
         st.divider()
         st.caption("Train, watch and replay PPO agents on Gymnasium environments.")
