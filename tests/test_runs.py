@@ -261,6 +261,30 @@ def test_exiting_server_stops_its_runs_with_a_checkpoint(tmp_path: Path) -> None
     assert latest["exists"] and latest["global_step"] == run["global_step"]
 
 
+UNGUARDED_MAIN = """
+import json, sys
+from ppo_core.config import PPOConfig
+from ppo_core.runs import get_manager
+
+manager = get_manager(sys.argv[1])  # at import, like a Streamlit page that AppTest runs as __main__
+if __name__ == "__main__":
+    [run_id] = manager.launch(PPOConfig.from_dict(json.loads(sys.argv[2])), name="from-page")
+    print(manager.wait(run_id)["status"])
+    manager.shutdown()
+"""
+
+
+def test_worker_reimporting_an_unguarded_main_module_keeps_its_run(tmp_path: Path) -> None:
+    # spawn re-imports the parent's main file in every worker; the manager that import creates must not
+    # take the worker's own run (same pid) for a leftover of a restarted server.
+    script = tmp_path / "page.py"
+    script.write_text(UNGUARDED_MAIN)
+    done = subprocess.run([sys.executable, str(script), str(tmp_path / "lab"), json.dumps(TINY.replace(
+        total_timesteps=3 * BATCH).to_dict())], cwd=REPO_ROOT, env=python_env(), capture_output=True, text=True,
+        timeout=HANG_GUARD_S)
+    assert done.stdout.strip() == "completed", done.stderr
+
+
 def test_orphaned_worker_stops_itself_with_a_checkpoint(tmp_path: Path) -> None:
     server = start_script(SERVER_SCRIPT, str(tmp_path), "process", json.dumps(TINY.to_dict()), "orphan")
     try:

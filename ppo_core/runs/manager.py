@@ -8,6 +8,7 @@ each watched by an owner thread of the manager that records how it ended and sta
 from __future__ import annotations
 
 import atexit
+import multiprocessing
 import multiprocessing.util  # noqa: F401 - imported before our atexit hook, so its own exit hook runs after ours
 import os
 import re
@@ -67,9 +68,16 @@ class RunManager:
         self._owners: dict[int, threading.Thread] = {}
         self._handles: dict[int, RunHandle] = {}
         self._closed = threading.Event()
+        self.recovered: list[int] = []
+        if _starting_worker_process():
+            # multiprocessing is re-importing the parent's main module inside a new worker (a Streamlit page
+            # under AppTest, a script without a __main__ guard). A live manager here would take the worker's
+            # own run, whose pid is this process, for a leftover of a restarted server: stay inert instead.
+            self._closed.set()
+            return
         _open_managers.add(self)
         #: Runs found abandoned by a dead process when this manager started (now "interrupted").
-        self.recovered: list[int] = self.recover()
+        self.recovered = self.recover()
         self._schedule()
         self._janitor = threading.Thread(target=self._janitor_loop, args=(janitor_every,), daemon=True,
                                          name="ppo-lab-run-janitor")
@@ -365,6 +373,11 @@ class RunManager:
             counter += 1
             name = f"{base}-{counter}"
         return check_run_name(name)
+
+
+def _starting_worker_process() -> bool:
+    """True while a multiprocessing child is still bootstrapping (importing its parent's main module)."""
+    return bool(getattr(multiprocessing.current_process(), "_inheriting", False))
 
 
 def _describe(changes: dict[str, Any]) -> str:
