@@ -60,7 +60,8 @@ def _new_sweep_form() -> None:
                                     help=None if ray_ok else "ray: install the extra (requirements-ray.txt)")
         with cols[1]:
             max_concurrent = st.number_input("max_concurrent", 1, 256, 2, key="sweep_max_concurrent",
-                                             help="Runs of this sweep training at once.")
+                                             help="Runs of this sweep training at once (this form's executor and "
+                                                  "max_concurrent win over the same keys in the text).")
         with cols[2]:
             address = st.text_input("ray address", "", key="sweep_ray_address", disabled=executor != "ray",
                                     placeholder="empty: a local Ray instance; e.g. ray://head:10001 or auto")

@@ -105,7 +105,7 @@ class SweepSpec:
     random: dict[str, RandomParam] | None = None
     sample_seed: int = 0
     preset: str | None = None
-    source: dict[str, Any] = field(default_factory=dict)  # the file's mapping, as given (recorded with the sweep)
+    source: dict[str, Any] = field(default_factory=dict)  # the file's mapping (a config file inlined): recorded
 
     @property
     def params(self) -> list[str]:
@@ -185,10 +185,12 @@ def parse_sweep(data: Any, *, default_name: str = "sweep", base_dir: Path | None
         raise ConfigError("grid" if grid is not None else "trials", len(combos),
                           f"at most {MAX_RUNS} runs per sweep (trials x seeds = {len(combos)} x {len(seeds)})")
     trials = tuple(Trial(i, combo) for i, combo in enumerate(combos))
+    env_ids = {base.env_id}
     for trial in trials:  # every run's config, before anything is queued
         for seed in seeds:
-            base.replace(**trial.params, seed=seed).validate(check_env=False)
-    base.validate(check_env=True)  # the env once: the swept values cannot change it
+            env_ids.add(base.replace(**trial.params, seed=seed).validate(check_env=False).env_id)
+    for env_id in sorted(env_ids):  # making an env is slow: each distinct one once (env_id may be swept too)
+        base.replace(env_id=env_id).validate(check_env=True)
     return SweepSpec(name=name, base=base, trials=trials, seeds=tuple(seeds), executor=executor,
                      max_concurrent=max_concurrent, ray_address=ray_address.strip() if ray_address else None,
                      grid=grid, random=rand, sample_seed=sample_seed, preset=preset, source=data)

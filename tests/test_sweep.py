@@ -102,7 +102,8 @@ def test_a_sweep_of_seeds_only_is_one_trial_of_the_base() -> None:
     (sweep(name="../evil"), "name", "letters, digits"),
     (sweep(grids={"learning_rate": [1e-3]}), "grids", "did you mean grid"),
     ({**sweep(), "preset": "nope"}, "preset", "seed"),
-    ({**sweep(), "config": {"env_id": "NoSuchEnv-v9"}}, "env_id", ""),
+    ({**sweep(), "config": {"env_id": "NoSuchEnv-v9"}}, "env_id", "registered Gymnasium environment"),
+    (sweep(grid={"env_id": ["Pendulum-v1", "NoSuchEnv-v9"]}), "env_id", "registered Gymnasium environment"),
     (sweep(grid={"ent_coef": [0.0] * 1001}), "grid", "at most 1000 runs"),
 ])
 def test_bad_sweeps_name_the_field_and_what_is_allowed(data: dict[str, Any], field: str, allowed: str) -> None:
