@@ -185,3 +185,15 @@ def seed_list(first_seed: int, count: int) -> list[int]:
     if first_seed + count - 1 > 2**31 - 1:
         raise ConfigError("seed", first_seed, f"an integer in [0, {2**31 - count}] for a group of {count}")
     return [first_seed + i for i in range(count)]
+
+
+def cli_command(preset_name: str, preset: PPOConfig, config: PPOConfig, name: str | None = None) -> str:
+    """The ``python -m ppo_core train`` line that trains the same configuration (one seed) headless."""
+    parts = ["python -m ppo_core train", f"--preset {preset_name}"]
+    if name:
+        parts.append(f"--name {name}")
+    for key, value in config.to_dict().items():
+        if value != getattr(preset, key):
+            text = "none" if value is None else (str(value).lower() if isinstance(value, bool) else f"{value}")
+            parts.append(f"--set {key}={text}")
+    return " \\\n    ".join(parts)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import streamlit as st
 
 from dashboard import state
-from dashboard.forms import config_problem, derived_sizes, grouped_plans, seed_list
+from dashboard.forms import cli_command, config_problem, derived_sizes, grouped_plans, seed_list
 from dashboard.theme import fmt_steps
 from dashboard.widgets import PAGES, field_key, load_form, page_header, page_setup, render_form
 from ppo_core.config import ENV_ALIASES, ConfigError, PPOConfig
@@ -121,6 +121,12 @@ with message_col:
 with launch_col:
     launch = st.button("Launch training", type="primary", icon=":material/rocket_launch:",
                        disabled=problem is not None, width="stretch")
+
+if config is not None:
+    with st.expander("The same run from the command line"):
+        st.code(cli_command(st.session_state["preset"], get_preset(st.session_state["preset"]), config,
+                            run_name or None), language="bash")
+        st.caption("One seed per command; CLI runs land in the same store and show up here live.")
 
 if launch and config is not None and problem is None:
     try:

@@ -202,3 +202,14 @@ def test_formatting_helpers():
     assert theme.fmt_steps(1_234_567) == "1.2M" and theme.fmt_steps(950) == "950" and theme.fmt_steps(None) == "—"
     assert theme.fmt_duration(3725) == "1h 02m" and theme.fmt_duration(65) == "1m 05s"
     assert theme.status_badge("failed")[1] == "red"
+
+
+def test_cli_command_names_only_what_differs_from_the_preset():
+    from ppo_core.presets import get_preset
+
+    seed = get_preset("seed")
+    changed = seed.replace(num_envs=8, target_kl=None, norm_obs=True, env_id="Pendulum-v1")
+    line = forms.cli_command("seed", seed, changed, name="my-run")
+    assert line.startswith("python -m ppo_core train \\\n    --preset seed \\\n    --name my-run")
+    assert "--set num_envs=8" in line and "--set norm_obs=true" in line and "--set env_id=Pendulum-v1" in line
+    assert "target_kl" not in line and "gamma" not in line
