@@ -129,3 +129,24 @@ def test_fast_preset_differs_from_seed_where_it_claims_to() -> None:
     assert fast.update_epochs * fast.num_minibatches / fast.batch_size < (
         seed.update_epochs * seed.num_minibatches / seed.batch_size
     )
+
+
+@pytest.mark.parametrize("name", preset_names())
+def test_every_preset_trains_with_the_real_engine(name: str, tmp_path: Path) -> None:
+    """Two real updates on the real env: the preset is accepted end to end, not only by validate()."""
+    from ppo_core.records import BaseSink, UpdateRecord
+    from ppo_core.trainer import train
+
+    cfg = get_preset(name)
+    cfg = cfg.replace(total_timesteps=2 * cfg.batch_size, target_return=None)
+    updates: list[UpdateRecord] = []
+
+    class Collect(BaseSink):
+        def on_update(self, record: UpdateRecord) -> None:
+            updates.append(record)
+
+    result = train(cfg, tmp_path / name, sinks=[Collect()])
+    assert result.status == "completed", result.message
+    assert result.global_step == 2 * cfg.batch_size
+    assert [u.update for u in updates] == [1, 2]
+    assert (tmp_path / name / "final.pt").is_file()
