@@ -104,19 +104,16 @@ def render_replay(path: str | Path, seeds: Sequence[int], deterministic: bool = 
         return hit
     _quiet_torch()
     from ppo_core.policy import load_policy
-    from ppo_core.replay import encode_episodes, play_episodes
-
-    def stage(start: float, end: float) -> ProgressFn | None:
-        if progress is None:
-            return None
-        return lambda fraction, message: progress(start + (end - start) * fraction, message)
+    from ppo_core.replay import play_and_encode
 
     policy = load_policy(path)
-    traces = play_episodes(policy, list(seeds), deterministic=deterministic, progress=stage(0.0, 0.7))
+    # Streaming: each frame goes to ffmpeg as it is rendered, so memory stays at a few frames (keeping
+    # them all costs 720 kB a step: ~7 GB for ten 1000-step episodes) and encoding overlaps rendering.
+    traces, video = play_and_encode(policy, list(seeds), deterministic=deterministic, gap_seconds=GAP_SECONDS,
+                                    progress=progress)
     fps = traces[0].fps
-    videos = encode_episodes(traces, gap_seconds=GAP_SECONDS, progress=stage(0.7, 1.0))
     result = ReplayResult(
-        video=videos[0].data,
+        video=video.data,
         episodes=tuple(ReplayEpisode(t.actions, t.values, t.rewards, t.seed) for t in traces),
         returns=tuple(t.total_return for t in traces),
         lengths=tuple(t.length for t in traces),
