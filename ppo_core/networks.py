@@ -81,7 +81,10 @@ class MLP(nn.Sequential):
         return torch.addmm(last.bias, x, last.weight.t()), inputs
 
     def backward_into(self, inputs: list[torch.Tensor], grad_out: torch.Tensor) -> None:
-        """Write dL/dW and dL/db of every layer into its .grad (overwriting), given dL/d(output)."""
+        """Write dL/dW and dL/db of every layer into its .grad (overwriting), given dL/d(output).
+
+        The .grad tensors must exist (FlatAdam creates them as views of its flat gradient).
+        """
         g = grad_out
         for i in range(len(self._linears) - 1, -1, -1):
             layer = self._linears[i]
