@@ -50,7 +50,7 @@ def flag_name(spec: FieldSpec) -> str:
 def build_parser() -> argparse.ArgumentParser:
     """The full command line; hyperparameter flags come from the config's field declarations."""
     parser = _OneLineParser(prog="python -m ppo_core", description="PPO Lab: train and evaluate PPO agents.")
-    commands = parser.add_subparsers(dest="command", metavar="{train,eval,list}", parser_class=_OneLineParser)
+    commands = parser.add_subparsers(dest="command", metavar="{train,eval,list,sweep}", parser_class=_OneLineParser)
 
     train = commands.add_parser(
         "train", help="train a PPO agent headless; prints the final checkpoint's path as its last line",
@@ -85,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     commands.add_parser("list", help="list the runs in the lab home")
+    # Listed for --help only: main() hands `sweep ...` to ppo_core.sweep, which owns its own flags.
+    commands.add_parser("sweep", help="run a grid or random hyperparameter sweep from a YAML/JSON file",
+                        add_help=False)
     return parser
 
 
@@ -366,11 +369,16 @@ def run_line(run: dict[str, Any]) -> str:
 # ---------------------------------------------------------------------------------------------- main
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m ppo_core``; returns the process exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["sweep"]:
+        from ppo_core.sweep import sweep_main
+
+        return sweep_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"train": cmd_train, "eval": cmd_eval, "list": cmd_list}
     if args.command not in handlers:
-        parser.error("choose a command: train, eval or list")
+        parser.error("choose a command: train, eval, list or sweep")
     try:
         return handlers[args.command](args)
     except (BadInput, ConfigError) as exc:
