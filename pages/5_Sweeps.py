@@ -101,19 +101,34 @@ def _best_curves(rows: list[dict[str, Any]], count: int) -> None:
 
 
 def _fork_best(best: dict[str, Any] | None) -> None:
+    """Continue the winner: a fork of its chosen checkpoint, trained on to a new total_timesteps."""
     if best is None:
         st.caption("Fork the best: waits for a run with a finished episode.")
         return
-    cols = st.columns([3, 2, 2], vertical_alignment="bottom")
+    checkpoints = {c["kind"]: c for c in state.store().checkpoints(best["run_id"]) if c["exists"]}
+    if not checkpoints:
+        st.caption(f"Fork the best: #{best['run_id']} has no checkpoint yet.")
+        return
+    cols = st.columns([3, 2, 2, 2], vertical_alignment="bottom")
     with cols[0]:
         st.markdown(f"**Best:** #{best['run_id']} {best['name']} — best mean "
                     f"{theme.fmt_return(best['best_mean_return'])}")
     with cols[1]:
-        kind = st.selectbox("checkpoint", ("best", "latest", "final"), key="sweep_fork_kind")
+        kinds = list(checkpoints)
+        kind = st.selectbox("checkpoint", kinds, index=kinds.index("best") if "best" in kinds else 0,
+                            key="sweep_fork_kind")
+    start_step = int(checkpoints[kind]["global_step"] or 0)
+    parent_total = int(state.store().get_run(best["run_id"])["total_timesteps"])
     with cols[2]:
+        # By default twice the sweep's budget: a sweep ranks short runs; the winner deserves a longer one.
+        total = st.number_input("total_timesteps", min_value=start_step + 1, max_value=10_000_000_000,
+                                value=max(2 * parent_total, start_step + 1), step=parent_total,
+                                key=f"sweep_fork_total.{best['run_id']}.{kind}",
+                                help=f"The fork continues from step {start_step:,} of {kind}.pt.")
+    with cols[3]:
         if st.button("Fork the best", icon=":material/call_split:", key="sweep_fork"):
             try:
-                new_id = state.manager().fork(best["run_id"], kind)
+                new_id = state.manager().fork(best["run_id"], kind, {"total_timesteps": int(total)})
             except (ConfigError, RunError, StoreError) as exc:
                 st.error(str(exc), icon=":material/error:")
                 return

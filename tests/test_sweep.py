@@ -298,10 +298,12 @@ def test_sweeps_page_validates_launches_a_runner_shows_results_and_forks_the_bes
     assert at.metric[0].value == "2" and at.metric[2].value == "2"
     best = best_run(lab_home, sweep_id)
     try:
-        at.button(key="sweep_fork").click().run()
-        assert not at.exception and not at.error
+        at.button(key="sweep_fork").click().run()  # forks, then switches to the Live page of the fork
+        assert not at.exception, [e.value for e in at.exception]
         fork = store.find_run(f"{best['name']}-fork")
         assert fork is not None and fork["parent_run_id"] == best["run_id"] and fork["parent_checkpoint"] == "best"
+        assert at.query_params["run"] == str(fork["id"])
+        assert fork["total_timesteps"] == 2 * 512  # by default twice the sweep's budget
         assert _managers[lab_home.resolve()].wait(fork["id"], timeout=120)["status"] == "completed"
     finally:  # the fork trains under the page's (process-wide) manager: stop it with the test
         manager = _managers.get(lab_home.resolve())
