@@ -1,10 +1,11 @@
 """The Sweeps page's helpers: read a sweep from the form, start its runner process, draw its results.
 
 Why a runner process (``python -m ppo_core.sweep FILE``) instead of queueing on the dashboard's manager: a
-sweep chooses its own executor (e.g. Ray) and concurrency limit, and one process must not hold two run
-managers (each claims every queued run of its process). The runner is exactly the CLI's sweep, so a sweep
-started here and one started in a terminal behave the same; both land in the same store, and their runs
-can be stopped and tuned from the Live page like any other (the store carries the stop flag).
+sweep chooses its own executor (e.g. Ray, whose driver session then lives outside the Streamlit server) and
+its own concurrency limit, and it goes on through page reruns and browser tabs closing. The runner is exactly
+the CLI's sweep, so a sweep started here and one started in a terminal behave the same; both land in the
+same store, and their runs can be stopped and tuned from the Live page like any other (the store carries the
+stop flag).
 """
 
 from __future__ import annotations

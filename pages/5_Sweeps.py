@@ -10,8 +10,8 @@ from typing import Any
 
 import streamlit as st
 
-from dashboard import charts, state, sweeps, theme, widgets
-from dashboard.widgets import PAGES, empty_state, page_header
+from dashboard import charts, state, sweeps, theme
+from dashboard.widgets import PAGES, empty_state, page_header, page_setup
 from ppo_core.config import ConfigError
 from ppo_core.runs import RunError
 from ppo_core.store import StoreError
@@ -19,21 +19,6 @@ from ppo_core.sweep import EXECUTOR_NAMES, SweepStore, stop_sweep, sweep_table
 
 REFRESH_SECONDS = 2
 CURVE_WINDOW = 100
-
-
-def _setup() -> None:
-    """The shared page setup, once the navigation lists this page; until then the same look without it."""
-    if any(title == "Sweeps" for _, title, _ in widgets.NAVIGATION):
-        widgets.page_setup("Sweeps")
-        return
-    st.set_page_config(page_title="Sweeps · PPO Lab", page_icon=":material/tune:", layout="wide")
-    with st.sidebar:
-        st.markdown("### :material/rocket_launch: PPO Lab")
-        for key, label, icon in widgets.NAVIGATION:
-            st.page_link(PAGES[key], label=label, icon=icon)
-        st.page_link("pages/5_Sweeps.py", label="Sweeps", icon=":material/tune:")
-
-
 
 
 def _selected_sweep_id(recorded: list[dict[str, Any]]) -> int | None:
@@ -174,7 +159,7 @@ def _results(sweep: dict[str, Any]) -> None:
 
 
 def render() -> None:
-    _setup()
+    page_setup("Sweeps")
     page_header("Sweeps", "A grid or random search over chosen hyperparameters × seeds, queued on an executor "
                 "with a concurrency limit; compare the runs, then fork the best.")
     _new_sweep_form()

@@ -264,7 +264,7 @@ def test_sweeps_page_validates_launches_a_runner_shows_results_and_forks_the_bes
     from ppo_core.runs.manager import _managers
 
     # The page's manager (state.manager() -> get_manager) trains the fork; a thread executor keeps it in this
-    # process (a spawned worker would re-run whichever page is Streamlit's __main__ as __mp_main__).
+    # process: no worker start-up to wait for, and the test stops it on the way out.
     get_manager(lab_home, executor="thread")
     at = AppTest.from_file(str(REPO_ROOT / "app.py"), default_timeout=90).run()
     at.switch_page("pages/5_Sweeps.py").run()
