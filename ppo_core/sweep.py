@@ -42,7 +42,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import Any, NoReturn, get_type_hints
 
 import yaml
 
@@ -518,9 +518,16 @@ def make_executor(name: str, ray_address: str | None = None) -> Any:
     return name
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """Usage errors as one stderr line (exit 2), like the rest of the CLI, not the whole usage block."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m ppo_core sweep",
-                                     description="Run a grid or random hyperparameter sweep (YAML or JSON file).")
+    parser = _OneLineParser(prog="python -m ppo_core sweep",
+                            description="Run a grid or random hyperparameter sweep (YAML or JSON file).")
     parser.add_argument("file", help="the sweep file (see ppo_core/sweep.py for its keys)")
     parser.add_argument("--executor", choices=EXECUTOR_NAMES, help="where the runs train (overrides the file)")
     parser.add_argument("--ray-address", help="with --executor ray: the cluster address (default: a local Ray)")

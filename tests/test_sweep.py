@@ -222,6 +222,10 @@ def test_sweep_main_bad_input_is_one_line_and_exit_2(tmp_path: Path, lab_home: P
     good.write_text(json.dumps(sweep(grid={"learning_rate": [1e-3]})))
     assert sweep_main([str(good), "--max-concurrent", "0"]) == 2
     assert capsys.readouterr().err.startswith("error: max_concurrent=0 is not allowed")
+    with pytest.raises(SystemExit) as exited:
+        sweep_main([str(good), "--executor", "bogus"])
+    assert exited.value.code == 2
+    assert capsys.readouterr().err.count("\n") == 1  # one line, not argparse's usage block
     assert sweep_main([str(good), "--dry-run"]) == 0
     assert "trial 0: learning_rate=0.001 x seeds 0" in capsys.readouterr().out
     assert not RunStore(lab_home).list_runs()  # nothing was queued by any of these
