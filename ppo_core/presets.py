@@ -47,9 +47,9 @@ SEED = PPOConfig(
 )
 
 # Tuned for the least wall-clock to a deterministic mean return >= 200 over 100 seeds on a 2-core CPU
-# (trials and numbers in BENCHMARKS.md). Wall-clock, not sample count, is what is optimised: the
-# update (epochs x minibatches gradient steps) costs more than stepping 16 Box2D envs, so it uses
-# few, large minibatches.
+# (trials and numbers in BENCHMARKS.md). Stepping 16 Box2D envs costs more CPU than this update (10 epochs
+# x 8 minibatches of 256 on 64-unit nets), so sample efficiency is the lever: the long horizon below is what
+# turns a hovering agent into a landing one, and observation/return normalisation keep lr 3e-4 stable.
 FAST = SEED.replace(
     bootstrap_truncation=True,
     num_steps=128,
