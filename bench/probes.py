@@ -1,0 +1,114 @@
+"""Small in-process measurements behind the tuning decisions in BENCHMARKS.md.
+
+    python -m bench.probes env-floor                     # CPU cost of stepping 16 LunarLanders, no learner
+    python -m bench.probes split --set num_minibatches=8  # CPU of one rollout vs one update of `fast`
+    python -m bench.probes vector-modes                  # sync vs async vector env, wall-clock
+
+Each answers one question ("what dominates?", "does async help?") in seconds, so it can be re-run on another
+machine before trusting the tuning there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import tempfile
+import time
+
+from bench.common import quiet_single_thread
+
+ENV_ID = "LunarLanderContinuous-v3"
+
+
+def env_floor(num_envs: int = 16, steps: int = 256, repeats: int = 3) -> list[float]:
+    """CPU ms to step ``num_envs`` envs ``steps`` times with random actions: the floor any learner pays."""
+    import gymnasium as gym
+    import numpy as np
+    from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+    fns = [functools.partial(gym.make, ENV_ID, disable_env_checker=True) for _ in range(num_envs)]
+    envs = SyncVectorEnv(fns, copy=False, autoreset_mode=AutoresetMode.SAME_STEP)
+    envs.reset(seed=0)
+    rng = np.random.default_rng(0)
+    times = []
+    for _ in range(repeats):
+        started = time.process_time()
+        for _ in range(steps):
+            envs.step(rng.uniform(-1, 1, (num_envs, 2)).astype(np.float32))
+        times.append((time.process_time() - started) * 1000)
+    envs.close()
+    return times
+
+
+def split(overrides: dict[str, str], updates: int = 5) -> tuple[float, float, int]:
+    """Mean CPU ms of one rollout and of one update of the `fast` preset (+ overrides), after a warm-up."""
+    from ppo_core.presets import get_preset
+    from ppo_core.trainer import Trainer
+
+    cfg = get_preset("fast").replace(**overrides)
+    rollout = update = 0.0
+    with tempfile.TemporaryDirectory() as run_dir:
+        trainer = Trainer(cfg, run_dir)
+        trainer.open_envs()
+        trainer.apply_update(trainer.collect_rollout())
+        for _ in range(updates):
+            c0 = time.process_time()
+            batch = trainer.collect_rollout()
+            c1 = time.process_time()
+            trainer.apply_update(batch)
+            rollout += c1 - c0
+            update += time.process_time() - c1
+        trainer.close_envs()
+    return rollout / updates * 1000, update / updates * 1000, cfg.batch_size
+
+
+def vector_modes(updates: int = 8, repeats: int = 2) -> list[tuple[str, float]]:
+    """Wall-clock env steps/s of `fast` with sync and async vector envs, alternating.
+
+    Wall-clock, not CPU: async moves the env stepping into child processes, whose CPU this process does
+    not see.
+    """
+    from ppo_core.presets import get_preset
+    from ppo_core.trainer import Trainer
+
+    results = []
+    for _ in range(repeats):
+        for mode in ("sync", "async"):
+            cfg = get_preset("fast").replace(vector_mode=mode)
+            with tempfile.TemporaryDirectory() as run_dir:
+                trainer = Trainer(cfg, run_dir)
+                trainer.open_envs()
+                trainer.apply_update(trainer.collect_rollout())
+                started = time.perf_counter()
+                for _ in range(updates):
+                    trainer.apply_update(trainer.collect_rollout())
+                seconds = time.perf_counter() - started
+                trainer.close_envs()
+            results.append((mode, updates * cfg.batch_size / seconds))
+    return results
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="probe", required=True)
+    sub.add_parser("env-floor", help="CPU ms to step 16 envs x 256 steps with random actions")
+    split_parser = sub.add_parser("split", help="CPU ms of a rollout vs an update of the fast preset")
+    split_parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    sub.add_parser("vector-modes", help="sync vs async vector env, env steps/s wall-clock")
+    args = parser.parse_args(argv)
+    quiet_single_thread()
+    if args.probe == "env-floor":
+        times = env_floor()
+        print(f"16 envs x 256 steps (4,096 env steps): {', '.join(f'{t:.0f}' for t in times)} ms CPU")
+    elif args.probe == "split":
+        overrides = dict(item.split("=", 1) for item in args.set)
+        rollout, update, batch = split(overrides)
+        print(f"fast {overrides or ''}: rollout {rollout:.0f} ms + update {update:.0f} ms CPU per {batch:,} steps "
+              f"= {batch / (rollout + update) * 1000:,.0f} steps per CPU second")
+    else:
+        for mode, sps in vector_modes():
+            print(f"{mode}: {sps:,.0f} env steps/s wall-clock")
+
+
+if __name__ == "__main__":
+    main()
