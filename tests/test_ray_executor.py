@@ -11,6 +11,7 @@ import os
 import shutil
 import signal
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -24,7 +25,13 @@ from ppo_core.checkpoint import load_checkpoint  # noqa: E402 - after the skip: 
 from ppo_core.config import PPOConfig  # noqa: E402
 from ppo_core.policy import load_policy  # noqa: E402
 from ppo_core.runs import RunManager  # noqa: E402
-from ppo_core.runs.ray_executor import KILLED_MESSAGE, RayExecutor, RunActor, default_runtime_env  # noqa: E402
+from ppo_core.runs.ray_executor import (  # noqa: E402
+    KILLED_MESSAGE,
+    RayExecutor,
+    RunActor,
+    default_runtime_env,
+    ensure_ray,
+)
 from ppo_core.store import RunStore  # noqa: E402
 from ppo_core.sweep import SweepStore, launch_sweep, parse_sweep, sweep_table  # noqa: E402
 
@@ -39,8 +46,14 @@ def local_ray() -> Iterator[None]:
     # address="local": always a fresh instance of this machine (never a cluster named by $RAY_ADDRESS), bound to
     # this host only. Ray's socket paths must stay short, hence /tmp rather than pytest's deep tmp_path.
     temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")
-    ray.init(address="local", num_cpus=2, include_dashboard=False, _temp_dir=temp_dir, log_to_driver=False,
-             runtime_env=default_runtime_env(None))
+    # Started from a thread that ends at once, as the executor does from a run's owner thread: Ray's processes
+    # die with the thread that started them unless ensure_ray hands the init to a long-lived thread. Every
+    # test below then relies on that.
+    starter = threading.Thread(target=ensure_ray, args=("local", default_runtime_env(None)),
+                               kwargs={"num_cpus": 2, "include_dashboard": False, "_temp_dir": temp_dir})
+    starter.start()
+    starter.join()
+    assert ray.is_initialized() and ray.cluster_resources().get("CPU") == 2
     yield
     ray.shutdown()
     shutil.rmtree(temp_dir, ignore_errors=True)

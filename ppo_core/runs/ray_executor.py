@@ -23,6 +23,7 @@ import tempfile
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -76,7 +77,36 @@ def ensure_ray(address: str | None = None, runtime_env: dict[str, Any] | None = 
         address = address or os.environ.get("RAY_ADDRESS") or None
         env = default_runtime_env(address) if runtime_env is None else runtime_env
         options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, **init_kwargs}
-        ray.init(address=address, runtime_env=env, **options)
+        if threading.current_thread() is threading.main_thread():
+            ray.init(address=address, runtime_env=env, **options)
+        else:
+            _init_in_keeper_thread(lambda: ray.init(address=address, runtime_env=env, **options))
+
+
+def _init_in_keeper_thread(init: Callable[[], Any]) -> None:
+    """Run ``ray.init`` in a thread that lives as long as the process.
+
+    Why: a local instance's processes (GCS, raylet) share the fate of the *thread* that started them (Linux's
+    parent-death signal fires when that thread ends). Executors start runs from short-lived owner threads
+    (or a Streamlit script thread), so initialising there killed Ray as soon as the first run ended.
+    """
+    ready = threading.Event()
+    failure: list[BaseException] = []
+
+    def keep() -> None:
+        try:
+            init()
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller below
+            failure.append(exc)
+            ready.set()
+            return
+        ready.set()
+        threading.Event().wait()  # never set: this thread (and so the Ray processes) lives until the process exits
+
+    threading.Thread(target=keep, name="ppo-lab-ray-keeper", daemon=True).start()
+    ready.wait()
+    if failure:
+        raise failure[0]
 
 
 def shutdown_ray() -> None:
