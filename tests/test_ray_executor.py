@@ -176,7 +176,7 @@ def test_a_failure_in_the_actor_is_recorded_with_its_traceback(manager: RunManag
     garbage = manager.home / "not-a-checkpoint.pt"
     garbage.write_bytes(b"these bytes are no checkpoint")
     run_id = store.create_run(LONG, "broken", source="dashboard", executor="ray", resume_from=garbage)
-    # queued under this process's manager, which claims it at its next scheduling pass (within 5 s)
+    manager.poll()  # adopt and start it now rather than at the janitor's next pass
     failed = manager.wait(run_id, timeout=HANG_GUARD_S)
     assert failed["status"] == "failed"
     assert failed["message"].startswith("CheckpointError: ")
