@@ -141,9 +141,13 @@ EXECUTORS: dict[str, type] = {"process": ProcessExecutor, "thread": ThreadExecut
 
 
 def make_executor(name: str | Executor) -> Executor:
-    """An executor by name ("process", "thread"), or an Executor object passed through."""
+    """An executor by name ("process", "thread", "ray"), or an Executor object passed through."""
     if not isinstance(name, str):
         return name
+    if name == "ray":  # an optional extra: imported only when asked for, so the app runs without Ray
+        from ppo_core.runs.ray_executor import RayExecutor
+
+        return RayExecutor()
     if name not in EXECUTORS:
-        raise ValueError(f"executor={name!r} is not allowed: one of {', '.join(repr(n) for n in EXECUTORS)}")
+        raise ValueError(f"executor={name!r} is not allowed: one of {', '.join(repr(n) for n in (*EXECUTORS, 'ray'))}")
     return EXECUTORS[name]()
