@@ -394,8 +394,8 @@ def test_stopping_a_queued_run_and_bad_requests(managers: list, tmp_path: Path) 
         manager.launch(TINY.replace(num_envs=0))
     with pytest.raises(ConfigError, match="seeds=.* is not allowed: distinct seeds"):
         manager.launch(TINY, seeds=[3, 3])
-    with pytest.raises(ValueError, match="executor='ray' is not allowed"):
-        RunManager(tmp_path / "other", executor="ray")
+    with pytest.raises(ValueError, match="executor='slurm' is not allowed: one of 'process', 'thread', 'ray'"):
+        RunManager(tmp_path / "other", executor="slurm")
     manager.delete(waiting)
     assert manager.store.find_run("waiting") is None
     manager.stop(blocker)
