@@ -7,16 +7,16 @@ ends in one CheckpointError with a one-line message saying what is wrong with wh
 
 from __future__ import annotations
 
-import os
 import pickle
 import re
-import tempfile
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from ppo_core.atomic import atomic_write
 
 FORMAT = "ppo-lab-checkpoint"
 FORMAT_VERSION = 1
@@ -30,23 +30,10 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(path: Path | str, payload: Mapping[str, Any]) -> Path:
-    """Write ``payload`` to ``path`` atomically: readers see the old file or the new one, never half.
-
-    The temp file lives in the same folder so that os.replace is a rename on one filesystem; the fsync
-    makes sure the bytes are on disk before the name points at them (a crash cannot leave an empty file).
-    """
+    """Write ``payload`` to ``path`` atomically: readers see the old file or the new one, never half."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(dict(payload), fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as handle:
+        torch.save(dict(payload), handle)
     return path
 
 

@@ -28,6 +28,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from ppo_core.atomic import atomic_write
 from ppo_core.records import CheckpointRecord, EpisodeRecord, TrainResult, UpdateRecord
 
 RAY_MISSING = "the 'ray' executor needs Ray, which is not installed: pip install -r requirements-ray.txt"
@@ -233,17 +234,8 @@ class _ActorControl:
 # ---------------------------------------------------------------------- the manager side
 def write_atomically(path: Path, data: bytes) -> None:
     """Temp file beside ``path`` + fsync + os.replace: a reader never sees half a checkpoint."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as handle:
+        handle.write(data)
 
 
 class RayExecutor:
