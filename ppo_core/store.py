@@ -210,6 +210,10 @@ class RunStore:
             self._local.conn, self._local.pid = conn, os.getpid()
         return conn
 
+    def connection(self) -> sqlite3.Connection:
+        """This thread's connection, for modules that keep their own tables in the same file (sweeps)."""
+        return self._conn()
+
     def close(self) -> None:
         """Close this thread's connection (others close when their thread ends)."""
         conn = getattr(self._local, "conn", None)

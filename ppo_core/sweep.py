@@ -332,29 +332,20 @@ class SweepStore:
     """The sweeps tables, in the lab's SQLite file next to the run store's tables (one connection per thread)."""
 
     def __init__(self, home: Path | str) -> None:
-        from ppo_core.store import BUSY_TIMEOUT_S, DB_FILENAME, RunStore
+        from ppo_core.store import DB_FILENAME, RunStore
 
         self.home = Path(home).expanduser().resolve()
-        RunStore(self.home).close()  # the runs tables (and WAL mode) first: sweep_runs refer to runs
+        # The run store's per-thread connections serve the sweep tables too; its tables (and WAL mode)
+        # come first because sweep_runs refer to runs.
+        self._runs = RunStore(self.home)
         self.path = self.home / DB_FILENAME
-        self._timeout = BUSY_TIMEOUT_S
-        self._local = threading.local()
         self._conn().executescript(f"BEGIN IMMEDIATE; {_SCHEMA} COMMIT;")
 
     def _conn(self) -> sqlite3.Connection:
-        conn = getattr(self._local, "conn", None)
-        if conn is None or self._local.pid != os.getpid():
-            conn = sqlite3.connect(self.path, timeout=self._timeout, isolation_level=None)
-            conn.row_factory = sqlite3.Row
-            conn.execute(f"PRAGMA busy_timeout = {int(self._timeout * 1000)}")
-            self._local.conn, self._local.pid = conn, os.getpid()
-        return conn
+        return self._runs.connection()
 
     def close(self) -> None:
-        conn = getattr(self._local, "conn", None)
-        if conn is not None:
-            conn.close()
-            self._local.conn = None
+        self._runs.close()
 
     def create(self, spec: SweepSpec) -> int:
         """Record a sweep (its runs are added with add_runs); a taken name is a ConfigError naming ``name``."""
