@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib.machinery
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -119,15 +120,21 @@ def forget_series(run_id: int) -> None:
     st.session_state.setdefault("_ppo_lab_series", {}).pop(run_id, None)
 
 
-def memo(name: str, key: Any, build: Callable[[], Any]) -> Any:
+def memo(name: str, key: Any, build: Callable[[], Any], min_interval: float = 0.0) -> Any:
     """``build()`` once per distinct ``key`` for this session (the last result only).
 
     The Live page reruns every second, but new metrics arrive once per PPO update: rebuilding a
     nine-panel plotly figure (~0.1-0.4 s of CPU) when nothing changed would steal CPU from training.
+    Handing Streamlit the very same figure also spares the browser: an unchanged chart is not redrawn.
+    With ``min_interval``, a changed key is rebuilt only once that many seconds have passed since the last
+    build (the caller passes 0 once nothing changes any more, so the final state is always drawn).
     """
-    slot: dict[str, tuple[Any, Any]] = st.session_state.setdefault("_ppo_lab_memo", {})
-    if name in slot and slot[name][0] == key:
-        return slot[name][1]
+    slot: dict[str, tuple[Any, Any, float]] = st.session_state.setdefault("_ppo_lab_memo", {})
+    now = time.monotonic()
+    if name in slot:
+        old_key, value, built_at = slot[name]
+        if old_key == key or now - built_at < min_interval:
+            return value
     value = build()
-    slot[name] = (key, value)
+    slot[name] = (key, value, now)
     return value

@@ -26,6 +26,10 @@ from dashboard.widgets import (
 )
 
 REFRESH_SECONDS = 1
+# While a run trains, the diagnostics panels (nine plots) redraw at most this often. Each redraw costs the
+# browser ~0.4 of a core at 1 Hz, taken from training on a 2-core machine (bench/dashboard_sps.py); the
+# reward chart and the cards still refresh every second.
+DIAGNOSTICS_EVERY_SECONDS = 3
 MARKED_EVENTS = ("hparam_change", "resumed", "forked")
 
 page_setup("Live")
@@ -186,8 +190,9 @@ def live_panel() -> None:
         if not any(len(s.series.metrics["global_step"]) for s in shown):
             st.caption("Diagnostics appear after the first PPO update.")
         key = (_data_key(shown, [], "metrics"), opts["x_axis"], opts["smoothing"])
+        throttle = DIAGNOSTICS_EVERY_SECONDS if current["status"] in theme.ACTIVE_STATUSES else 0.0
         figure = state.memo("diagnostics", key, lambda: charts.diagnostics_figure(
-            shown, x_axis=opts["x_axis"], smoothing=opts["smoothing"]))
+            shown, x_axis=opts["x_axis"], smoothing=opts["smoothing"]), min_interval=throttle)
         st.plotly_chart(figure, key="diagnostics_plot", config={"displaylogo": False})
 
 
