@@ -213,3 +213,25 @@ def test_cli_command_names_only_what_differs_from_the_preset():
     assert line.startswith("python -m ppo_core train \\\n    --preset seed \\\n    --name my-run")
     assert "--set num_envs=8" in line and "--set norm_obs=true" in line and "--set env_id=Pendulum-v1" in line
     assert "target_kl" not in line and "gamma" not in line
+
+
+def test_memo_throttle_holds_a_changed_figure_until_the_interval_passes(monkeypatch):
+    """While a run trains the Live page hands Streamlit the same figure for a few seconds (the browser then
+    skips the redraw); a call with no throttle (the run has ended) always draws the latest data."""
+    import dashboard.state as state
+
+    clock = [100.0]
+    monkeypatch.setattr(state.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(state.st, "session_state", {})
+    built: list[int] = []
+
+    def build(n: int):
+        return lambda: built.append(n) or n
+
+    assert state.memo("fig", 1, build(1), min_interval=3) == 1
+    clock[0] += 1
+    assert state.memo("fig", 2, build(2), min_interval=3) == 1  # changed, but held
+    assert state.memo("fig", 2, build(2), min_interval=0) == 2  # the run ended: the final state shows at once
+    clock[0] += 5
+    assert state.memo("fig", 3, build(3), min_interval=3) == 3  # interval passed: rebuilt
+    assert state.memo("fig", 3, build(3), min_interval=3) == 3 and built == [1, 2, 3]  # same key: cached
