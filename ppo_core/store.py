@@ -50,6 +50,9 @@ _METRIC_COLUMNS_SQL = ", ".join(f'"{name}"' for name in METRIC_FIELDS)  # quoted
 EPISODE_FIELDS = tuple(f.name for f in fields(EpisodeRecord))
 
 #: Columns of list_runs(): what a runs table needs, without the bulky config / traceback text.
+# best_mean_return raised to the bound value when that is larger (NULL leaves it alone); binds it 3 times.
+_RAISE_BEST_SQL = ("CASE WHEN ? IS NULL THEN best_mean_return "
+                   "WHEN best_mean_return IS NULL OR ? > best_mean_return THEN ? ELSE best_mean_return END")
 SUMMARY_COLUMNS = ("id", "name", "env_id", "status", "global_step", "best_mean_return", "last_mean_return",
                    "sps", "created", "started", "ended", "updated", "group_id", "parent_run_id",
                    "parent_checkpoint", "source", "executor", "message", "attempt", "total_timesteps")
@@ -415,9 +418,7 @@ class RunStore:
             mean = _finite_or_none(record.mean_return_100)
             conn.execute(
                 "UPDATE runs SET global_step = ?, last_mean_return = ?, sps = ?, updated = ?, heartbeat = ?, "
-                "best_mean_return = CASE WHEN ? IS NULL THEN best_mean_return "
-                "WHEN best_mean_return IS NULL OR ? > best_mean_return THEN ? ELSE best_mean_return END "
-                "WHERE id = ?",
+                f"best_mean_return = {_RAISE_BEST_SQL} WHERE id = ?",
                 (record.global_step, mean, _finite_or_none(record.sps), time.time(), time.time(),
                  mean, mean, mean, run_id),
             )
@@ -453,6 +454,12 @@ class RunStore:
                 (run_id, record.kind, self._relative(record.path), record.global_step,
                  _finite_or_none(record.mean_return_100), time.time()),
             )
+            # A checkpoint written at a stop covers episodes that finished after the last update: let the
+            # run's summary agree with it (the runs table showed a best below its own final checkpoint).
+            mean = _finite_or_none(record.mean_return_100)
+            if mean is not None:
+                conn.execute(f"UPDATE runs SET last_mean_return = ?, best_mean_return = {_RAISE_BEST_SQL} "
+                             "WHERE id = ? AND global_step <= ?", (mean, mean, mean, mean, run_id, record.global_step))
 
     def record_event(self, run_id: int, kind: str, message: str, global_step: int | None = None,
                      data: dict[str, Any] | None = None) -> None:

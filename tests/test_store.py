@@ -120,6 +120,20 @@ def test_checkpoints_keep_the_newest_of_each_kind(store: RunStore) -> None:
         assert conn.execute("SELECT path FROM checkpoints WHERE kind='latest'").fetchone()[0] == "ckpt/latest.pt"
 
 
+def test_a_checkpoint_at_stop_raises_the_runs_summary_to_its_own_mean(store: RunStore) -> None:
+    """The final checkpoint of a stopped run counts episodes after its last update; the runs table must not
+    show a best mean below that checkpoint's own mean (nor let a worse one lower it)."""
+    run_id = store.create_run(CONFIG, "summary")
+    sink = StoreSink(store, run_id)
+    sink.on_update(update(1, 4096, -120.0))
+    sink.on_checkpoint(CheckpointRecord("final", store.home / "summary" / "final.pt", 4200, -114.7))
+    run = store.get_run(run_id)
+    assert run["best_mean_return"] == pytest.approx(-114.7) and run["last_mean_return"] == pytest.approx(-114.7)
+    sink.on_checkpoint(CheckpointRecord("latest", store.home / "summary" / "latest.pt", 4300, -130.0))
+    run = store.get_run(run_id)
+    assert run["best_mean_return"] == pytest.approx(-114.7) and run["last_mean_return"] == pytest.approx(-130.0)
+
+
 def test_hparam_change_event_updates_the_stored_config(store: RunStore) -> None:
     run_id = store.create_run(CONFIG, "live")
     StoreSink(store, run_id).on_event("hparam_change", "learning_rate 0.0001 -> 0.0003", 512,
