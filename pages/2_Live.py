@@ -34,7 +34,8 @@ MARKED_EVENTS = ("hparam_change", "resumed", "forked")
 
 page_setup("Live")
 page_header("Live", "Episode returns with their moving average, PPO diagnostics and the run's controls; "
-            "updates every second without losing your zoom.")
+            "the curves update every second (the diagnostics every few seconds while training) "
+            "without losing your zoom.")
 runs = state.store().list_runs()
 if not runs:
     empty_state("No runs yet. Launch one and it shows up here, live.", link_to="train",
