@@ -13,7 +13,7 @@ import signal
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -34,11 +34,11 @@ from ppo_core.runs.ray_executor import (  # noqa: E402
 )
 from ppo_core.store import RunStore  # noqa: E402
 from ppo_core.sweep import SweepStore, launch_sweep, parse_sweep, sweep_table  # noqa: E402
+from tests.waiting import HANG_GUARD_S, wait_until  # noqa: E402
 
 TINY = {"env_id": "Pendulum-v1", "num_envs": 2, "num_steps": 64, "num_minibatches": 2, "update_epochs": 2,
         "hidden_size": 32, "checkpoint_every": 2}
 LONG = PPOConfig(**TINY, total_timesteps=10_000_000)  # runs until stopped
-HANG_GUARD_S = 90.0
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -64,17 +64,6 @@ def manager(tmp_path: Path) -> Iterator[RunManager]:
     created = RunManager(tmp_path / "lab", max_concurrent=2, executor=RayExecutor())
     yield created
     created.shutdown(timeout=20)
-
-
-def wait_until(condition: Callable[[], Any], what: str, timeout: float = HANG_GUARD_S) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = condition()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"gave up waiting for {what} after {timeout} s")
-        time.sleep(0.05)
 
 
 def running_on_ray(store: RunStore, run_id: int) -> dict[str, Any]:

@@ -13,7 +13,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,12 +26,12 @@ from ppo_core.runs import RunError, RunManager, get_manager
 from ppo_core.runs.executors import ProcessExecutor
 from ppo_core.runs.worker import process_main
 from ppo_core.store import RunStore, process_identity
+from tests.waiting import HANG_GUARD_S, wait_until
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 TINY = PPOConfig(env_id="Pendulum-v1", num_envs=2, num_steps=64, num_minibatches=2, update_epochs=2,
                  hidden_size=32, learning_rate=1e-3, checkpoint_every=2, total_timesteps=10_000_000)
 BATCH = TINY.batch_size
-HANG_GUARD_S = 90.0
 
 
 class FaultyPendulum(PendulumEnv):
@@ -57,17 +57,6 @@ def worker_knowing_faulty_env(home: str, run_id: int, parent_pid: int) -> None:
     """A worker entry point in this module: unpickling it in the spawned worker imports this module, which
     registers FaultyPendulum-v0 there too. Then it is the ordinary worker."""
     process_main(home, run_id, parent_pid)
-
-
-def wait_until(condition: Callable[[], Any], what: str, timeout: float = HANG_GUARD_S) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = condition()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"gave up waiting for {what} after {timeout} s")
-        time.sleep(0.05)
 
 
 def status(store: RunStore, run_id: int) -> str:
