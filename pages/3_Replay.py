@@ -144,12 +144,13 @@ def _show_evaluation(result: Any, narrow: bool) -> None:
             st.metric(f"mean return over {result.episodes} seeds", f"{result.mean:.1f} ± {result.std:.1f}",
                       help=f"Deterministic episodes on env seeds {result.seed}–{result.seed + result.episodes - 1}")
             if result.solved:
-                st.badge("solved (mean ≥ 200)", color="green", icon=":material/check_circle:")
+                st.badge(f"solved (mean ≥ {theme.SOLVED_RETURN:g})", color="green", icon=":material/check_circle:")
             else:
                 st.badge("not solved", color="red", icon=":material/cancel:")
-            st.caption(f"{result.mean - theme.SOLVED_RETURN:+.1f} vs 200 · worst {min(result.returns):.0f} · "
+            st.caption(f"{result.mean - theme.SOLVED_RETURN:+.1f} vs {theme.SOLVED_RETURN:g} · "
+                       f"worst {min(result.returns):.0f} · "
                        f"best {max(result.returns):.0f} · {sum(r >= theme.SOLVED_RETURN for r in result.returns)} "
-                       "episodes ≥ 200")
+                       f"episodes ≥ {theme.SOLVED_RETURN:g}")
         with right:
             fig = go.Figure(go.Histogram(x=np.asarray(result.returns), nbinsx=30, marker_color=theme.RUN_COLOURS[0]))
             fig.add_vline(x=theme.SOLVED_RETURN, line={"color": theme.SOLVED_COLOUR, "dash": "dash"})

@@ -47,13 +47,13 @@ from typing import Any, NoReturn, get_type_hints
 import yaml
 
 from ppo_core.config import ConfigError, PPOConfig, coerce, field_spec, read_config_file
+from ppo_core.evaluation import SOLVED_THRESHOLD
 from ppo_core.paths import check_run_name, lab_home
 
 EXECUTOR_NAMES = ("process", "thread", "ray")
 SWEEP_KEYS = ("name", "preset", "config", "budget", "grid", "random", "trials", "seeds", "executor",
               "max_concurrent", "ray_address", "sample_seed")
 MAX_RUNS = 1000  # a typo like a 100-value grid of 5 params must not queue ten billion runs
-SOLVED_THRESHOLD = 200.0  # LunarLander's "solved" (ppo_core.evaluation.SOLVED_THRESHOLD)
 SOLVED_WINDOW = 100  # episodes in the moving mean that must reach the threshold
 EXIT_OK, EXIT_RUNS_FAILED, EXIT_BAD_INPUT, EXIT_ABORTED = 0, 1, 2, 130
 
