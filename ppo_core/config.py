@@ -82,6 +82,9 @@ class PPOConfig:
                        low=1, high=256)
     vector_mode: VectorMode = hp("sync", "'sync' steps all envs in this process; 'async' in subprocesses.",
                                  group="environment")
+    workers: int = hp(1, "Processes (cores) one run uses. 2: a second process steps half of the envs and "
+                         "trains the critic, about 1.6x the steps/s with the same numbers; leave 1 when other "
+                         "runs or the dashboard share the machine's cores.", group="environment", low=1, high=2)
     bootstrap_truncation: bool = hp(True, "At a time-limit truncation, bootstrap from the critic's value "
                                           "of the final observation instead of treating it as a death.",
                                     group="environment")
@@ -171,11 +174,28 @@ class PPOConfig:
                               f"must divide the batch num_envs*num_steps = {self.batch_size} into whole "
                               "minibatches (divisors near it: "
                               f"{_near_divisors(self.batch_size, self.num_minibatches)})")
+        self._check_workers()
         if check_env:
             from ppo_core.envs import check_env_supported  # late: importing gymnasium is slow
 
             check_env_supported(self.env_id)
         return self
+
+    def _check_workers(self) -> None:
+        """workers=2 splits the envs between two processes (parallel.py); refuse what would then differ."""
+        if self.workers == 1:
+            return
+        problems = [
+            (self.num_envs < 2, "needs num_envs >= 2 (the envs are split between the two processes)"),
+            (self.vector_mode != "sync", "needs vector_mode='sync' (each process steps its envs itself)"),
+            (self.norm_obs, "needs norm_obs=false (each process would update the running observation "
+                            "statistics with only its own envs)"),
+            (self.reward_mode == "scale_returns", "needs reward_mode 'standardize_rollout' or 'none' "
+                                                  "(scale_returns keeps running statistics per step)"),
+        ]
+        for broken, rule in problems:
+            if broken:
+                raise ConfigError("workers", self.workers, rule)
 
     # ------------------------------------------------------------------ (de)serialisation
     def to_dict(self) -> dict[str, Any]:

@@ -131,8 +131,9 @@ def _make_one(env_id: str) -> gym.Env:
     return gym.make(env_id, disable_env_checker=True)
 
 
-def make_vec_env(cfg: PPOConfig, seed: int) -> VectorEnv:
-    """The vector env of a training run: cfg.num_envs copies, SAME_STEP autoreset, seeded spaces.
+def make_vec_env(cfg: PPOConfig, seed: int, num_envs: int | None = None) -> VectorEnv:
+    """The vector env of a training run: cfg.num_envs copies (or ``num_envs``: one shard's share of them),
+    SAME_STEP autoreset, seeded spaces.
 
     SAME_STEP puts a finished episode's last observation in ``info["final_obs"]`` and returns the reset
     observation at once, so every stored transition is real (no "ghost" reset steps). The caller seeds
@@ -141,7 +142,7 @@ def make_vec_env(cfg: PPOConfig, seed: int) -> VectorEnv:
     """
     canonical, _ = resolve_env_id(cfg.env_id)
     check_env_supported(cfg.env_id)
-    fns = [functools.partial(_make_one, canonical) for _ in range(cfg.num_envs)]
+    fns = [functools.partial(_make_one, canonical) for _ in range(num_envs or cfg.num_envs)]
     if cfg.vector_mode == "async":
         envs: VectorEnv = AsyncVectorEnv(fns, shared_memory=True, copy=True, autoreset_mode=AutoresetMode.SAME_STEP)
     else:

@@ -137,6 +137,10 @@ class GaussianActor(nn.Module):
         noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
         return mean + noise * torch.exp(self.log_std)
 
+    def actions_from_noise(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """sample_actions with the standard normal noise drawn beforehand (see rollout.draw_noise for why)."""
+        return torch.tanh(self.net(obs)).addcmul_(noise, torch.exp(self.log_std))
+
     def sample(self, obs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """Sampled raw actions and their log-probs."""
         mean = self(obs)
@@ -190,6 +194,10 @@ class CategoricalActor(nn.Module):
 
     def sample_actions(self, obs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         return torch.multinomial(torch.softmax(self(obs), dim=-1), 1, generator=generator).squeeze(-1)
+
+    def actions_from_noise(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """A categorical sample by the Gumbel-max trick: argmax(logits + Gumbel noise drawn beforehand)."""
+        return (self(obs) + noise).argmax(-1)
 
     def sample(self, obs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         logits = self(obs)
@@ -262,6 +270,34 @@ def build_networks(spec: SpaceSpec, cfg: PPOConfig) -> tuple[Actor, Critic]:
     return actor, critic
 
 
+def bind_to_flat(modules: list[nn.Module], flat: torch.Tensor, grad: torch.Tensor, *, copy_values: bool) -> None:
+    """Make every parameter of ``modules`` (in order) a view into ``flat`` and its .grad a view into ``grad``.
+
+    ``copy_values`` first copies the parameters' current values into ``flat`` (building an optimizer);
+    without it the parameters take the values already in ``flat`` (a second process attaching to the
+    shared weights of a run, parallel.py).
+    """
+    offset = 0
+    for p in (p for m in modules for p in m.parameters()):
+        n = p.numel()
+        if copy_values:
+            flat[offset:offset + n].copy_(p.detach().reshape(-1))
+        p.data = flat[offset:offset + n].view_as(p)
+        p.grad = grad[offset:offset + n].view_as(p)  # never set to None: backward adds in place
+        offset += n
+    if offset != flat.numel():
+        raise ValueError(f"the modules have {offset} parameters, the flat vector {flat.numel()}")
+
+
+def combined_norm(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+    """The L2 norm of two vectors together, from their norms (one formula for one process or two)."""
+    return torch.sqrt(first * first + second * second)
+
+
+def num_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
 class FlatAdam:
     """Adam (the same update as torch.optim.Adam) over actor and critic stored as ONE contiguous vector.
 
@@ -274,29 +310,70 @@ class FlatAdam:
 
     def __init__(self, modules: list[nn.Module], lr: float, eps: float = 1e-8,
                  betas: tuple[float, float] = (0.9, 0.999)) -> None:
-        params = [p for m in modules for p in m.parameters()]
-        total = sum(p.numel() for p in params)
+        total = sum(num_parameters(m) for m in modules)
         self.flat = torch.empty(total)
         self.grad = torch.zeros(total)
-        offset = 0
-        for p in params:
-            n = p.numel()
-            self.flat[offset:offset + n].copy_(p.detach().reshape(-1))
-            p.data = self.flat[offset:offset + n].view_as(p)
-            p.grad = self.grad[offset:offset + n].view_as(p)  # never set to None: backward adds in place
-            offset += n
+        bind_to_flat(modules, self.flat, self.grad, copy_values=True)
+        # Where the first module (the actor) ends: the gradient norm is taken per module and then combined,
+        # the same arithmetic whether one process holds both or two processes one each (parallel.py).
+        self.split = num_parameters(modules[0]) if len(modules) > 1 else total
         self.lr, self.eps, self.betas = lr, eps, betas
         self.steps = 0
         self.exp_avg = torch.zeros(total)
         self.exp_avg_sq = torch.zeros(total)
         self._denom = torch.zeros(total)
 
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """Weights, gradient and moments by name: what a second process attaches to (:meth:`attach`)."""
+        return {"flat": self.flat, "grad": self.grad, "exp_avg": self.exp_avg, "exp_avg_sq": self.exp_avg_sq}
+
+    @classmethod
+    def attach(cls, tensors: dict[str, torch.Tensor], lr: float, eps: float, steps: int,
+               betas: tuple[float, float] = (0.9, 0.999)) -> FlatAdam:
+        """An optimizer over existing (shared) tensors from :meth:`tensors`; parameters are bound separately
+        with :func:`bind_to_flat`."""
+        opt = object.__new__(cls)
+        opt.flat, opt.grad = tensors["flat"], tensors["grad"]
+        opt.exp_avg, opt.exp_avg_sq = tensors["exp_avg"], tensors["exp_avg_sq"]
+        opt._denom = torch.zeros_like(opt.flat)
+        opt.lr, opt.eps, opt.betas, opt.steps = lr, eps, betas, steps
+        opt.split = opt.flat.numel()
+        return opt
+
+    def share_memory_(self) -> FlatAdam:
+        """Move weights, gradient and moments to shared memory in place (the parameter views follow), so a
+        second process can train part of them (parallel.py)."""
+        for t in (self.flat, self.grad, self.exp_avg, self.exp_avg_sq):
+            t.share_memory_()
+        return self
+
+    def part(self, start: int, stop: int) -> FlatAdam:
+        """An Adam over elements [start, stop) only, sharing this one's tensors and hyperparameters.
+
+        Adam is elementwise, so stepping the actor's part and the critic's part separately (in two
+        processes) is the same update as one step over the whole vector, provided both parts take the same
+        number of steps. The part keeps its own step count; the caller sets this one's afterwards.
+        """
+        return FlatAdam.attach({name: t[start:stop] for name, t in self.tensors().items()}, self.lr, self.eps,
+                               self.steps, self.betas)
+
     def zero_grad(self) -> None:
         self.grad.zero_()
 
-    def clip_grad_norm(self, max_norm: float) -> torch.Tensor:
-        """Scale the gradient to global L2 norm <= max_norm (as nn.utils.clip_grad_norm_); return the norm."""
-        norm = torch.linalg.vector_norm(self.grad)
+    def clip_grad_norm(self, max_norm: float,
+                       combine: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+        """Scale the gradient to global L2 norm <= max_norm (as nn.utils.clip_grad_norm_); return the norm.
+
+        ``combine`` turns this vector's norm into the global one when this is a :meth:`part` (the other
+        part's gradient counts too, parallel.py).
+        """
+        if combine is not None:
+            norm = combine(torch.linalg.vector_norm(self.grad))
+        elif self.split < self.grad.numel():
+            norm = combined_norm(torch.linalg.vector_norm(self.grad[:self.split]),
+                                 torch.linalg.vector_norm(self.grad[self.split:]))
+        else:
+            norm = torch.linalg.vector_norm(self.grad)
         self.grad.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
         return norm
 

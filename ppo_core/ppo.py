@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 from torch import nn
@@ -125,6 +126,16 @@ def minibatch_grads(actor: nn.Module, critic: nn.Module, obs: torch.Tensor, acti
     categorical policies, relu and tanh, with and without value clipping. Returns the same detached
     [policy_loss, value_loss, entropy] and log-ratios as minibatch_loss.
     """
+    pg_loss, entropy, log_ratio = actor_grads(actor, obs, actions, old_log_probs, advantages, settings)
+    v_loss = critic_grads(critic, obs, returns, old_values, settings)
+    return torch.stack([pg_loss, v_loss, entropy]), log_ratio
+
+
+@torch.no_grad()
+def actor_grads(actor: nn.Module, obs: torch.Tensor, actions: torch.Tensor, old_log_probs: torch.Tensor,
+                advantages: torch.Tensor, settings: LossSettings) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The policy half of minibatch_grads (the loss's terms that depend on the actor's weights):
+    writes the actor's .grads, returns policy loss, entropy and log-ratios."""
     n = obs.shape[0]
     log_probs, entropy, actor_backward = actor.log_prob_entropy_manual(obs, actions)
     log_ratio = log_probs - old_log_probs
@@ -137,7 +148,16 @@ def minibatch_grads(actor: nn.Module, critic: nn.Module, obs: torch.Tensor, acti
     in_range = (ratio >= 1.0 - clip) & (ratio <= 1.0 + clip)
     g_ratio = torch.where((unclipped <= clipped) | in_range, advantages, 0.0).mul_(-1.0 / n)
     actor_backward(g_ratio.mul_(ratio), -settings.ent_coef)  # d r/d log_prob = r
+    return pg_loss, entropy, log_ratio
 
+
+@torch.no_grad()
+def critic_grads(critic: nn.Module, obs: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor,
+                 settings: LossSettings) -> torch.Tensor:
+    """The value half of minibatch_grads: writes the critic's .grads (of vf_coef * value loss), returns
+    the value loss."""
+    n = obs.shape[0]
+    clip = settings.clip_coef
     values, critic_backward = critic.value_manual(obs)
     err = values - returns
     if settings.clip_vloss:
@@ -153,13 +173,31 @@ def minibatch_grads(actor: nn.Module, critic: nn.Module, obs: torch.Tensor, acti
         v_loss = err.square().mean()
         g_values = err.mul(2.0 * settings.vf_coef / n)
     critic_backward(g_values)
-    return torch.stack([pg_loss, v_loss, entropy]), log_ratio
+    return v_loss
 
 
 def ratio_stats(log_ratio: torch.Tensor, clip_coef: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Approx KL ((r - 1) - log r, Schulman's low-variance estimator, always >= 0) and clip fraction."""
     ratio = torch.exp(log_ratio)
     return ((ratio - 1.0) - log_ratio).mean(), ((ratio - 1.0).abs() > clip_coef).float().mean()
+
+
+class Partner(Protocol):
+    """The process training the other network of a split update (parallel.py); both call these in step."""
+
+    def combined_grad_norm(self, own_norm: torch.Tensor) -> torch.Tensor:
+        """The global gradient norm from this side's norm and the other side's."""
+        ...
+
+    def agree_to_stop(self, stop: bool) -> bool:
+        """After each epoch: True if either side wants to stop (target-KL reached, a NaN)."""
+        ...
+
+
+def minibatch_orders(batch_size: int, epochs: int, generator: torch.Generator) -> torch.Tensor:
+    """Every epoch's permutation of the batch, [epochs, batch_size], drawn before the update starts: so
+    that a split update's two sides share them, and an early stop does not change what comes next."""
+    return torch.stack([torch.randperm(batch_size, generator=generator) for _ in range(epochs)])
 
 
 def ppo_update(actor: nn.Module, critic: nn.Module, optimizer: FlatAdam, batch: RolloutBatch,
@@ -169,41 +207,62 @@ def ppo_update(actor: nn.Module, critic: nn.Module, optimizer: FlatAdam, batch: 
     Stops early (target-KL) once an epoch's mean approx KL exceeds target_kl, and at once, with
     ``problem`` set, when a loss or a parameter stops being finite.
     """
+    orders = minibatch_orders(batch.size, settings.update_epochs, generator)
+    return update_part(actor, critic, optimizer, batch, settings, orders)
+
+
+def update_part(actor: nn.Module | None, critic: nn.Module | None, optimizer: FlatAdam, batch: RolloutBatch,
+                settings: LossSettings, orders: torch.Tensor, partner: Partner | None = None) -> UpdateStats:
+    """The update of the networks given (both, or one of them with ``partner`` doing the other's in another
+    process, ``optimizer`` then being this network's part). Statistics of the other network are 0 here."""
     torch.set_flush_denormal(True)
     try:
-        return _run_epochs(actor, critic, optimizer, batch, settings, generator)
+        return _run_epochs(actor, critic, optimizer, batch, settings, orders, partner)
     finally:
         torch.set_flush_denormal(False)  # the process default; nothing else in PPO Lab sets it
 
 
-def _run_epochs(actor: nn.Module, critic: nn.Module, optimizer: FlatAdam, batch: RolloutBatch,
-                settings: LossSettings, generator: torch.Generator) -> UpdateStats:
+def _run_epochs(actor: nn.Module | None, critic: nn.Module | None, optimizer: FlatAdam, batch: RolloutBatch,
+                settings: LossSettings, orders: torch.Tensor, partner: Partner | None) -> UpdateStats:
     advantages = batch.advantages
-    if settings.norm_adv:
+    if settings.norm_adv and actor is not None:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-    tensors = (batch.obs, batch.actions, batch.log_probs, advantages, batch.returns, batch.values)
+    tensors = ((batch.obs, batch.actions, batch.log_probs, advantages) if actor is not None else ()) + (
+        (batch.returns, batch.values) if critic is not None else ())
+    if actor is None:
+        tensors = (batch.obs,) + tensors
+    owned = [actor is not None, critic is not None, actor is not None, actor is not None, actor is not None]
+    zero = torch.zeros(())
+    combine = partner.combined_grad_norm if partner is not None else None
     mb_size = batch.size // settings.num_minibatches
     # Each minibatch's log-ratios (taken before its step) land here; KL and clip fraction are then computed
     # once per epoch over the whole batch instead of with ~10 small ops per minibatch.
-    log_ratios = torch.empty(batch.size)
+    log_ratios = torch.zeros(batch.size)
     epoch_means: list[torch.Tensor] = []
     problem = None
     for epoch in range(settings.update_epochs):
-        perm = torch.randperm(batch.size, generator=generator)
-        minibatches = zip(*(t[perm].split(mb_size) for t in tensors), strict=True)
+        minibatches = zip(*(t[orders[epoch]].split(mb_size) for t in tensors), strict=True)
         losses = []
         for i, mb in enumerate(minibatches):
-            mb_losses, log_ratio = minibatch_grads(actor, critic, *mb, settings=settings)  # fills the .grads
+            pg_loss = entropy = v_loss = zero
+            if actor is not None:
+                pg_loss, entropy, log_ratio = actor_grads(actor, *mb[:4], settings)
+                log_ratios[i * mb_size:(i + 1) * mb_size] = log_ratio
+            if critic is not None:
+                v_loss = critic_grads(critic, mb[0], *mb[-2:], settings)
             if settings.max_grad_norm is not None:
-                optimizer.clip_grad_norm(settings.max_grad_norm)
+                optimizer.clip_grad_norm(settings.max_grad_norm, combine)
             optimizer.step()
-            losses.append(mb_losses)
-            log_ratios[i * mb_size:(i + 1) * mb_size] = log_ratio
+            losses.append(torch.stack([pg_loss, v_loss, entropy]))
         approx_kl, clip_fraction = ratio_stats(log_ratios, settings.clip_coef)
         means = torch.cat([torch.stack(losses).mean(0), approx_kl.view(1), clip_fraction.view(1)])
         epoch_means.append(means)
-        problem = _first_nonfinite(means, optimizer, epoch)
-        if problem or (settings.target_kl is not None and float(approx_kl) > settings.target_kl):
+        problem = _first_nonfinite(means, owned, optimizer, epoch)
+        stop = problem is not None or (settings.target_kl is not None and actor is not None
+                                       and float(approx_kl) > settings.target_kl)
+        if partner is not None:
+            stop = partner.agree_to_stop(stop)
+        if stop:
             break
     overall = torch.stack(epoch_means).mean(0).tolist()
     return UpdateStats(policy_loss=overall[0], value_loss=overall[1], entropy=overall[2],
@@ -212,9 +271,9 @@ def _run_epochs(actor: nn.Module, critic: nn.Module, optimizer: FlatAdam, batch:
                        epochs_done=len(epoch_means), problem=problem)
 
 
-def _first_nonfinite(means: torch.Tensor, optimizer: FlatAdam, epoch: int) -> str | None:
-    """Name the first statistic or parameter that is NaN/inf, or None when all is well."""
-    bad = ~torch.isfinite(means)
+def _first_nonfinite(means: torch.Tensor, owned: list[bool], optimizer: FlatAdam, epoch: int) -> str | None:
+    """Name the first statistic (of the ``owned`` ones) or parameter that is NaN/inf, or None when all is well."""
+    bad = ~torch.isfinite(means) & torch.tensor(owned)
     if bool(bad.any()):
         name = _STAT_NAMES[int(bad.nonzero()[0])]
         return f"{name} became {float(means[_STAT_NAMES.index(name)])} in epoch {epoch + 1}"

@@ -20,6 +20,7 @@ generator the trainer owns and saves in checkpoints, so runs are repeatable and 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import random
 import re
 import time
@@ -37,13 +38,14 @@ import ppo_core
 from ppo_core.buffer import RolloutBatch, RolloutBuffer
 from ppo_core.checkpoint import FORMAT, FORMAT_VERSION, CheckpointError, load_checkpoint, save_checkpoint
 from ppo_core.config import LIVE_FIELDS, ConfigError, PPOConfig
-from ppo_core.envs import check_env_supported, make_vec_env, resolve_env_id, to_env_actions
-from ppo_core.networks import build_networks, build_optimizer
+from ppo_core.envs import check_env_supported, resolve_env_id
+from ppo_core.networks import build_networks, build_optimizer, num_parameters
 from ppo_core.normalization import ObsNormalizer, ReturnScaler
+from ppo_core.parallel import SecondWorker
 from ppo_core.paths import lab_home
 from ppo_core.paths import run_dir as named_run_dir
 from ppo_core.policy import Policy
-from ppo_core.ppo import LossSettings, UpdateStats, ppo_update
+from ppo_core.ppo import LossSettings, UpdateStats, minibatch_orders, ppo_update, update_part
 from ppo_core.records import (
     CheckpointKind,
     CheckpointRecord,
@@ -55,6 +57,7 @@ from ppo_core.records import (
     TrainResult,
     UpdateRecord,
 )
+from ppo_core.rollout import RolloutShard, draw_noise
 
 
 class Trainer:
@@ -97,8 +100,11 @@ class Trainer:
         self.resumed_from_step = 0
         self._wall_offset = 0.0  # wall time of earlier sessions of this run
         self._session_start = time.perf_counter()
-        self._envs: Any = None
-        self._obs: torch.Tensor | None = None  # current (normalised) observations, [num_envs, obs_dim]
+        # Envs [0, own) are stepped here; with workers=2 the rest by a second process (parallel.py).
+        own = cfg.num_envs if cfg.workers == 1 else cfg.num_envs // 2
+        self._shard = RolloutShard(cfg, self.spec, self.buffer, self.actor, self.critic, 0, own,
+                                   obs_normalizer=self.obs_normalizer, return_scaler=self.return_scaler)
+        self._second: SecondWorker | None = None
         self._ep_returns = np.zeros(cfg.num_envs, dtype=np.float64)
         self._ep_lengths = np.zeros(cfg.num_envs, dtype=np.int64)
         if resume_from is not None:
@@ -142,54 +148,72 @@ class Trainer:
             self.close_envs()
 
     def open_envs(self) -> None:
-        """Create and reset the vector env (first session: seed = cfg.seed; after a resume: a fresh seed)."""
-        if self._envs is not None:
+        """Create and reset the envs (first session: seed = cfg.seed; after a resume: a fresh seed); with
+        workers=2 start the second process, which resets its share of them."""
+        if self._shard.is_open:
             return
-        self._envs = make_vec_env(self.config, self.config.seed)
         reset_seed = self.config.seed if self.update == 0 else int(self.np_rng.integers(2**31 - 1))
-        obs, _ = self._envs.reset(seed=reset_seed)
-        self._set_obs(obs)
+        if self.config.workers > 1:
+            self._second = SecondWorker(self.config, self.spec, self.buffer, self.optimizer,
+                                        num_parameters(self.actor), self._shard.count, reset_seed)
+        self._shard.open(reset_seed)
         self._ep_returns[:] = 0.0
         self._ep_lengths[:] = 0
 
     def close_envs(self) -> None:
-        if self._envs is not None:
-            self._envs.close()
-            self._envs = None
+        self._shard.close()
+        if self._second is not None:
+            self._second.close()
+            self._second = None
 
     def collect_rollout(self) -> RolloutBatch | None:
-        """Step the envs num_steps times; None if a stop was requested (polled before every vector step)."""
-        cfg, buf, envs = self.config, self.buffer, self._envs
-        assert envs is not None and self._obs is not None, "call open_envs() first"
-        for t in range(cfg.num_steps):
-            if self.control.stop_requested():
-                return None
-            obs = self._obs
-            with torch.inference_mode():
-                actions = self.actor.sample_actions(obs, self.action_generator)
-            buf.store_step(t, obs, actions)
-            next_obs, rewards, terminated, truncated, info = envs.step(to_env_actions(actions.numpy(), self.spec))
-            self.global_step += cfg.num_envs
-            dones = terminated | truncated
-            train_rewards = self.return_scaler.scale(rewards, dones) if self.return_scaler else rewards
-            buf.store_outcome(t, train_rewards, dones)
-            if cfg.bootstrap_truncation:
-                self._bootstrap_truncations(t, truncated & ~terminated, info)
-            self._track_episodes(rewards, dones)
-            self._set_obs(next_obs)
-        buf.evaluate(self.actor, self.critic)
-        with torch.inference_mode():
-            last_value = self.critic(self._obs)
-        return buf.batch(last_value, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
-                         standardize=cfg.reward_mode == "standardize_rollout")
+        """Step the envs num_steps times; None if a stop was requested (polled before every vector step).
+
+        A stopped rollout is dropped whole: the run's steps, episodes and checkpoint stay those of its last
+        update (a resume starts fresh episodes anyway, the envs' physics cannot be saved).
+        """
+        cfg, second = self.config, self._second
+        assert self._shard.is_open, "call open_envs() first"
+        draw_noise(self.buffer, self.action_generator, self.spec.discrete)
+        if second is not None:
+            second.begin_collect()
+        complete = self._shard.collect(self.control.stop_requested)
+        if second is not None:
+            complete = second.end_collect(stop=not complete) and complete
+        if not complete:
+            return None
+        if second is None:
+            self.buffer.evaluate(self.actor, self.critic)
+        else:
+            second.begin_values()
+            self.buffer.evaluate(self.actor, None)
+            second.end_values()
+        self._record_episodes()
+        return self.buffer.batch(gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
+                                 standardize=cfg.reward_mode == "standardize_rollout")
 
     def apply_update(self, batch: RolloutBatch) -> UpdateStats:
         """One PPO update on ``batch`` at the current learning rate; counts it unless it diverged."""
         self.optimizer.lr = self.current_learning_rate()
-        stats = ppo_update(self.actor, self.critic, self.optimizer, batch, self.settings, self.shuffle_generator)
+        if self._second is None:
+            stats = ppo_update(self.actor, self.critic, self.optimizer, batch, self.settings, self.shuffle_generator)
+        else:
+            stats = self._split_update(batch, self._second)
         if stats.problem is None:
             self.update += 1
         return stats
+
+    def _split_update(self, batch: RolloutBatch, second: SecondWorker) -> UpdateStats:
+        """ppo_update with the critic's gradient steps in the second process (parallel.py says why)."""
+        orders = minibatch_orders(batch.size, self.settings.update_epochs, self.shuffle_generator)
+        second.begin_update(self.settings, self.optimizer, orders)
+        actor_part = self.optimizer.part(0, num_parameters(self.actor))
+        try:
+            stats = update_part(self.actor, None, actor_part, batch, self.settings, orders, second.partner)
+        finally:
+            critic = second.end_update()
+        self.optimizer.steps = actor_part.steps
+        return dataclasses.replace(stats, value_loss=critic.value_loss, problem=stats.problem or critic.problem)
 
     def _update_record(self, stats: UpdateStats, learning_rate: float, steps: int, rollout_seconds: float,
                        seconds: float) -> UpdateRecord:
@@ -203,41 +227,28 @@ class Trainer:
             extra={"rollout_seconds": rollout_seconds, "update_seconds": seconds - rollout_seconds})
 
     # ------------------------------------------------------------------ rollout helpers
-    def _set_obs(self, raw_obs: np.ndarray) -> None:
-        if self.obs_normalizer is not None:
-            self.obs_normalizer.update(raw_obs)  # statistics move only here, during rollouts
-            obs = self.obs_normalizer.normalize(raw_obs)
-        else:
-            obs = np.array(raw_obs, dtype=np.float32)  # a copy: SyncVectorEnv(copy=False) reuses its array
-        self._obs = torch.from_numpy(obs)
-
-    def _bootstrap_truncations(self, t: int, truncated_only: np.ndarray, info: dict[str, Any]) -> None:
-        """reward += gamma * V(final_obs) where a time limit, not the task, ended the episode (as SB3)."""
-        if not truncated_only.any():
-            return
-        idx = np.flatnonzero(truncated_only)
-        final = np.stack([np.asarray(info["final_obs"][i], dtype=np.float64) for i in idx])
-        if self.obs_normalizer is not None:
-            final = self.obs_normalizer.normalize(final)
-        with torch.inference_mode():
-            values = self.critic(torch.from_numpy(np.asarray(final, dtype=np.float32)))
-        self.buffer.bootstrap[t, torch.from_numpy(idx)] = self.config.gamma * values
-
-    def _track_episodes(self, rewards: np.ndarray, dones: np.ndarray) -> None:
-        self._ep_returns += rewards
-        self._ep_lengths += 1
-        if not dones.any():
-            return
-        now = self.wall_time()
-        records = []
-        for i in np.flatnonzero(dones):  # loops over finished episodes only (rare), not over envs
-            ret = float(self._ep_returns[i])
-            records.append(EpisodeRecord(self.episodes, self.global_step, now, ret, int(self._ep_lengths[i])))
-            self.recent_returns.append(ret)
-            self.episodes += 1
-        self._ep_returns[dones] = 0.0
-        self._ep_lengths[dones] = 0
-        self._emit("on_episodes", records)
+    def _record_episodes(self) -> None:
+        """Count the rollout's steps and report its finished episodes, step by step in env order (so the
+        records do not depend on which process stepped which env), stamped with the step's wall time."""
+        num_envs, start_step = self.config.num_envs, self.global_step
+        rewards, dones = self.buffer.raw_rewards.numpy(), self.buffer.dones.numpy() > 0.5
+        offset = self._wall_offset - self._session_start
+        for t in range(self.config.num_steps):
+            self._ep_returns += rewards[t]
+            self._ep_lengths += 1
+            self.global_step = start_step + (t + 1) * num_envs
+            if not dones[t].any():
+                continue
+            now = offset + float(self._shard.step_clock[t])
+            records = []
+            for i in np.flatnonzero(dones[t]):  # loops over finished episodes only (rare), not over envs
+                ret = float(self._ep_returns[i])
+                records.append(EpisodeRecord(self.episodes, self.global_step, now, ret, int(self._ep_lengths[i])))
+                self.recent_returns.append(ret)
+                self.episodes += 1
+            self._ep_returns[dones[t]] = 0.0
+            self._ep_lengths[dones[t]] = 0
+            self._emit("on_episodes", records)
 
     # ------------------------------------------------------------------ schedule and live changes
     def current_learning_rate(self) -> float:

@@ -109,7 +109,7 @@ def test_optional_fields_accept_none_and_boundaries_follow_open_and_closed_ends(
 
 def _bound_base() -> PPOConfig:
     # A batch of 100_000 divides every num_minibatches bound; one minibatch divides everything else.
-    return PPOConfig(num_envs=1, num_steps=100_000, num_minibatches=1)
+    return PPOConfig(num_envs=2, num_steps=50_000, num_minibatches=1)
 
 
 @pytest.mark.parametrize("spec", [s for s in field_specs() if s.kind in (int, float) and s.low is not None],

@@ -60,12 +60,13 @@ def test_truncation_bootstrap_is_added_to_the_truncated_steps_reward() -> None:
     buffer = RolloutBuffer(3, 1, obs_dim=2, action_dim=1, discrete=False)
     fill(buffer, [1, 2, 3], [0, 1, 0], [0.5, 1.0, 1.5])
     buffer.bootstrap[1, 0] = GAMMA * 4.0
-    batch = buffer.batch(torch.tensor([2.0]), gamma=GAMMA, gae_lambda=LAM, standardize=False)
+    buffer.last_value.fill_(2.0)
+    batch = buffer.batch(gamma=GAMMA, gae_lambda=LAM, standardize=False)
     assert batch.advantages.tolist() == pytest.approx([4.712, 4.6, 3.3])
     assert batch.returns.tolist() == pytest.approx([5.212, 5.6, 4.8])
     # Without the bootstrap (the notebook's rule) the truncation is treated like a death.
     buffer.bootstrap.zero_()
-    plain = buffer.batch(torch.tensor([2.0]), gamma=GAMMA, gae_lambda=LAM, standardize=False)
+    plain = buffer.batch(gamma=GAMMA, gae_lambda=LAM, standardize=False)
     assert plain.advantages.tolist() == pytest.approx([2.12, 1.0, 3.3])
 
 
@@ -73,7 +74,8 @@ def test_standardized_rewards_get_the_bootstrap_after_standardizing() -> None:
     buffer = RolloutBuffer(3, 1, obs_dim=2, action_dim=1, discrete=False)
     fill(buffer, [1, 2, 3], [0, 1, 0], [0.0, 0.0, 0.0])
     buffer.bootstrap[1, 0] = 0.5
-    batch = buffer.batch(torch.tensor([0.0]), gamma=GAMMA, gae_lambda=LAM, standardize=True)
+    buffer.last_value.fill_(0.0)
+    batch = buffer.batch(gamma=GAMMA, gae_lambda=LAM, standardize=True)
     z = [-1.0, 0.5, 1.0]  # (r - 2) / std([1, 2, 3]) = (r - 2) / 1, plus the bootstrap on step 1
     assert batch.advantages.tolist() == pytest.approx([z[0] + 0.72 * z[1], z[1], z[2]], abs=1e-6)
 

@@ -108,13 +108,16 @@ def test_async_vector_env_gives_the_same_numbers_as_sync(tmp_path: Path) -> None
 
 
 def test_stop_is_obeyed_within_one_vector_step_and_checkpointed(tmp_path: Path) -> None:
-    control = StopAfterPolls(40)  # the 40th vector step is not taken: 39 steps = 1 update + 7 steps
+    # The 40th vector step is not taken: 39 steps = 1 update of 32 steps + 7 steps of a rollout that is
+    # dropped whole, so the run ends at the state of its first update.
+    control = StopAfterPolls(40)
     rec = Recorder()
     result = train(PPOConfig(**{**TINY, "total_timesteps": 10_000}), tmp_path, sinks=[rec], control=control)
-    assert result.status == "stopped" and result.global_step == 39 * 2
+    assert control.polls == 40
+    assert result.status == "stopped" and result.global_step == 32 * 2
     assert (tmp_path / "latest.pt").exists() and result.final_checkpoint == tmp_path / "final.pt"
     saved = load_checkpoint(tmp_path / "final.pt")
-    assert saved["global_step"] == 78 and saved["update"] == 1
+    assert saved["global_step"] == 64 and saved["update"] == 1
     assert {c.kind for c in rec.checkpoints} >= {"latest", "final"} and rec.ends == [result]
 
 

@@ -1,0 +1,239 @@
+"""workers=2: a second process that steps half of a run's envs and trains its critic, on the second core.
+
+Why: on this 2-core machine one process can reach about 2x the notebook's speed, no more. Stepping the
+Box2D envs is about a third of a `seed` update's CPU and the actor's and critic's gradient steps most of
+the rest, and all of it is single-threaded Python + small matrices. So the work is split where it
+splits exactly:
+- rollout: env columns [0, k) are stepped by the trainer's process and [k, num_envs) by this one, into
+  one buffer in shared memory, with the same pre-drawn noise (rollout.draw_noise), so every transition
+  is what one process would have produced;
+- update: the loss is a sum of an actor term and a critic term and Adam is elementwise, so the trainer's
+  process takes the actor's gradient steps and this one the critic's, on the same minibatch orders, over
+  one flat weight vector in shared memory (networks.FlatAdam.part). The two sides meet only where the
+  maths couples them: the global gradient norm when max_grad_norm clips (one exchange per minibatch)
+  and the decision to stop after an epoch (target-KL, NaN).
+Same seed, same numbers as workers=1 up to float rounding (tests/test_parallel.py). The cost: both cores
+busy, so two such runs side by side, or a dashboard on the same machine, slow each other down; that is
+why it is opt-in.
+"""
+
+from __future__ import annotations
+
+import traceback
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import Any
+
+import torch
+import torch.multiprocessing as mp
+
+from ppo_core.buffer import RolloutBatch, RolloutBuffer
+from ppo_core.config import PPOConfig
+from ppo_core.envs import SpaceSpec
+from ppo_core.networks import FlatAdam, bind_to_flat, build_networks, combined_norm
+from ppo_core.ppo import LossSettings, update_part
+from ppo_core.rollout import RolloutShard
+
+#: How long one side of a split update waits for the other at a meeting point before giving up. Normal
+#: waits are microseconds; this only bounds the hang when the other process died mid-update.
+MEET_TIMEOUT_SECONDS = 60.0
+_START_TIMEOUT_SECONDS = 300.0  # importing torch + gymnasium on a loaded machine
+
+
+class SecondWorkerError(RuntimeError):
+    """The second process failed or died; the message says what it reported."""
+
+
+class SharedPartner:
+    """One side's end of the meeting points of a split update: a shared [2, 2] float64 tensor and a
+    2-party barrier. Rows alternate, so a side can write the next value while the other is still reading
+    the previous row, and a single barrier per exchange suffices."""
+
+    def __init__(self, side: int, slots: torch.Tensor, barrier: Any) -> None:
+        self.side, self.slots, self.barrier = side, slots, barrier
+        self._round = 0
+
+    def _exchange(self, value: float) -> float:
+        row = self._round % 2
+        self._round += 1
+        self.slots[row, self.side] = value
+        try:
+            self.barrier.wait(MEET_TIMEOUT_SECONDS)
+        except Exception as exc:  # threading.BrokenBarrierError: the other side is gone or stuck
+            raise SecondWorkerError(f"the other process of this run did not reach the update's meeting point "
+                                    f"within {MEET_TIMEOUT_SECONDS:.0f} s ({type(exc).__name__})") from None
+        return float(self.slots[row, 1 - self.side])
+
+    def combined_grad_norm(self, own_norm: torch.Tensor) -> torch.Tensor:
+        other = torch.tensor(self._exchange(float(own_norm)), dtype=own_norm.dtype)  # float32 -> 64 -> 32: exact
+        return combined_norm(own_norm, other) if self.side == 0 else combined_norm(other, own_norm)
+
+    def agree_to_stop(self, stop: bool) -> bool:
+        return bool(self._exchange(1.0 if stop else 0.0)) or stop
+
+
+@dataclass(frozen=True)
+class CriticResult:
+    """What the second process reports after its half of an update."""
+
+    value_loss: float
+    problem: str | None
+    epochs_done: int
+
+
+def _shared(shape: tuple[int, ...], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    return torch.zeros(shape, dtype=dtype).share_memory_()
+
+
+class SecondWorker:
+    """The trainer's handle on the second process: start it, hand it rollouts and updates, close it."""
+
+    def __init__(self, config: PPOConfig, spec: SpaceSpec, buffer: RolloutBuffer, optimizer: FlatAdam,
+                 actor_size: int, first: int, reset_seed: int) -> None:
+        """Start the process (the buffer and the optimizer are moved to shared memory) and wait until its
+        envs are reset. Envs [first, num_envs) are its share; the first ``actor_size`` weights are the
+        actor's, the rest the critic's."""
+        ctx = mp.get_context("spawn")  # never fork a process that holds torch and Box2D state
+        buffer.share_memory_()
+        optimizer.share_memory_()
+        self._actor_size = actor_size
+        self._stop_flag = _shared((1,), torch.int32)
+        self._orders = _shared((config.update_epochs, config.batch_size), torch.int64)
+        barrier = ctx.Barrier(2)
+        slots = _shared((2, 2), torch.float64)
+        self.partner = SharedPartner(0, slots, barrier)
+        self._conn, child_conn = ctx.Pipe()
+        self._process = ctx.Process(
+            target=_second_main, name="ppo-lab-second-worker", daemon=True,
+            args=(child_conn, config.to_dict(), spec.to_dict(), buffer.tensors(), optimizer.tensors(), actor_size,
+                  first, config.num_envs - first, reset_seed, self._stop_flag, self._orders, slots, barrier))
+        self._process.start()
+        child_conn.close()
+        self._busy: str | None = "start"
+        self._receive(timeout=_START_TIMEOUT_SECONDS)
+
+    # ------------------------------------------------------------------ rollouts
+    def begin_collect(self) -> None:
+        """Start stepping this worker's envs through the rollout whose noise is already in the buffer."""
+        self._stop_flag[0] = 0
+        self._send("collect")
+
+    def end_collect(self, stop: bool) -> bool:
+        """Wait for the rollout (asking it to stop first if ``stop``); True if it ran to its end."""
+        if stop:
+            self._stop_flag[0] = 1
+        return bool(self._receive())
+
+    def begin_values(self) -> None:
+        """Start filling the rollout's values and last values (the critic's half of RolloutBuffer.evaluate)."""
+        self._send("values")
+
+    def end_values(self) -> None:
+        self._receive()
+
+    # ------------------------------------------------------------------ updates
+    def begin_update(self, settings: LossSettings, optimizer: FlatAdam, orders: torch.Tensor) -> None:
+        """Start the critic's half of an update: same minibatch orders, learning rate and Adam step count."""
+        self._orders.copy_(orders)
+        self._send("update", settings, optimizer.lr, optimizer.eps, optimizer.steps)
+
+    def end_update(self) -> CriticResult:
+        return self._receive()
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        """Stop the process (it also exits by itself when this end of the pipe closes)."""
+        self._stop_flag[0] = 1
+        try:
+            self._conn.send(("close",))
+        except (BrokenPipeError, OSError):
+            pass
+        self._process.join(timeout=5.0)
+        if self._process.is_alive():
+            self._process.terminate()
+            self._process.join(timeout=5.0)
+        self._conn.close()
+
+    def _send(self, *message: Any) -> None:
+        assert self._busy is None, f"the second worker is still busy with {self._busy}"
+        try:
+            self._conn.send(message)
+        except (BrokenPipeError, OSError):
+            raise SecondWorkerError(self._death_note()) from None
+        self._busy = str(message[0])
+
+    def _receive(self, timeout: float | None = None) -> Any:
+        try:
+            if timeout is not None and not self._conn.poll(timeout):
+                raise SecondWorkerError(f"the second worker did not start within {timeout:.0f} s")
+            status, value = self._conn.recv()
+        except (EOFError, OSError):
+            raise SecondWorkerError(self._death_note()) from None
+        finally:
+            self._busy = None
+        if status == "error":
+            raise SecondWorkerError(f"the second worker failed: {value}")
+        return value
+
+    def _death_note(self) -> str:
+        self._process.join(timeout=1.0)
+        note = f"the second worker process (workers=2) died (exit code {self._process.exitcode})"
+        if self._busy == "start":  # the usual cause: a script without a main guard, re-run by the spawn
+            note += ("; it is started with multiprocessing's 'spawn', so a script that trains must do so under "
+                     "`if __name__ == '__main__':`")
+        return note
+
+
+def _critic_batch(buffer: RolloutBuffer) -> RolloutBatch:
+    """What the critic's half of the update reads: the rollout's observations, values and returns (the
+    fields the actor needs are left empty)."""
+    obs = buffer.obs.reshape(-1, buffer.obs.shape[-1])
+    empty = torch.zeros(0)
+    return RolloutBatch(obs, empty, empty, buffer.values.reshape(-1), empty, buffer.returns.reshape(-1))
+
+
+def _second_main(conn: Connection, config: dict[str, Any], spec: dict[str, Any],
+                 buffer_tensors: dict[str, torch.Tensor], adam_tensors: dict[str, torch.Tensor], actor_size: int,
+                 first: int, count: int, reset_seed: int,
+                 stop_flag: torch.Tensor, orders: torch.Tensor, slots: torch.Tensor, barrier: Any) -> None:
+    """The second process: attach to the shared buffer and weights, then serve commands until closed."""
+    torch.set_num_threads(1)
+    shard = None
+    try:
+        cfg, space = PPOConfig.from_dict(config), SpaceSpec.from_dict(spec)
+        actor, critic = build_networks(space, cfg)  # the structure; the values are the shared weights
+        bind_to_flat([actor, critic], adam_tensors["flat"], adam_tensors["grad"], copy_values=False)
+        buffer = RolloutBuffer.from_tensors(buffer_tensors)
+        shard = RolloutShard(cfg, space, buffer, actor, critic, first, count)
+        shard.open(reset_seed)
+        partner = SharedPartner(1, slots, barrier)
+        total = adam_tensors["flat"].numel()
+        conn.send(("ok", None))
+        while True:
+            try:
+                command, *args = conn.recv()
+            except EOFError:  # the trainer's process is gone
+                return
+            if command == "close":
+                return
+            try:
+                if command == "collect":
+                    result: Any = shard.collect(lambda: bool(stop_flag[0]))
+                elif command == "values":
+                    result = buffer.evaluate(None, critic)
+                else:  # "update"
+                    settings, lr, eps, steps = args
+                    part = FlatAdam.attach(adam_tensors, lr, eps, steps).part(actor_size, total)
+                    stats = update_part(None, critic, part, _critic_batch(buffer), settings, orders, partner)
+                    result = CriticResult(stats.value_loss, stats.problem, stats.epochs_done)
+                conn.send(("ok", result))
+            except Exception as exc:
+                conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=3)}"))
+    except Exception as exc:
+        try:
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        except (BrokenPipeError, OSError):
+            pass
+    finally:
+        if shard is not None:
+            shard.close()

@@ -1,0 +1,119 @@
+"""Rollout collection: a shard of a run's envs stepped num_steps times into its columns of the buffer.
+
+One process runs one shard over all envs (workers=1); with workers=2 the trainer's process and a second
+process (parallel.py) each run one shard over half of them, at the same time, into a shared buffer. The
+shard code is the same either way, and so are the numbers, bit for bit:
+- the sampling noise of the whole rollout is drawn up front (:func:`draw_noise`), so env i's actions at
+  step t depend only on the run's generator and the weights, not on which process steps env i;
+- every forward pass has the shape it has with one shard ([num_envs, obs_dim], env i in row i; the rows
+  of the other shard's envs are zeros). A float32 matmul's rounding depends on the batch's shape and the
+  row's position in it (evaluation.POLICY_BATCH_ROWS has the measurement), and LunarLander turns a
+  difference in the 7th digit into a different episode.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ppo_core.buffer import RolloutBuffer
+from ppo_core.config import PPOConfig
+from ppo_core.envs import SpaceSpec, make_vec_env, to_env_actions
+from ppo_core.normalization import ObsNormalizer, ReturnScaler
+
+_TINY = torch.finfo(torch.float32).tiny
+
+
+def draw_noise(buffer: RolloutBuffer, generator: torch.Generator, discrete: bool) -> None:
+    """Draw the sampling noise of a whole rollout: N(0, 1) per action component, or Gumbel(0, 1) per choice
+    for a categorical policy (argmax(logits + Gumbel) is an exact categorical sample)."""
+    if discrete:
+        uniform = torch.rand(buffer.noise.shape, generator=generator).clamp_(min=_TINY)
+        torch.log(uniform, out=buffer.noise).neg_().log_().neg_()
+    else:
+        torch.randn(buffer.noise.shape, generator=generator, out=buffer.noise)
+
+
+class RolloutShard:
+    """Envs [first, first + count) of a run: their vector env, current observations and rollout stepping.
+
+    ``obs_normalizer``/``return_scaler`` see the observations and rewards of this shard only, so they are
+    allowed only on a shard over all envs (config.validate refuses them with workers=2).
+    """
+
+    def __init__(self, config: PPOConfig, spec: SpaceSpec, buffer: RolloutBuffer, actor: nn.Module,
+                 critic: nn.Module, first: int, count: int, *, obs_normalizer: ObsNormalizer | None = None,
+                 return_scaler: ReturnScaler | None = None) -> None:
+        self.config, self.spec, self.buffer = config, spec, buffer
+        self.actor, self.critic = actor, critic
+        self.first, self.count = first, count
+        self.columns = slice(first, first + count)
+        self.obs_normalizer, self.return_scaler = obs_normalizer, return_scaler
+        self.step_clock = np.zeros(config.num_steps)  # perf_counter() after each vector step
+        self._envs: Any = None
+        # Current (normalised) observations in the rows of this shard's envs, [num_envs, obs_dim]: the
+        # forward passes' input at the full shape (the module docstring says why).
+        self._obs = torch.zeros(config.num_envs, spec.obs_dim)
+
+    @property
+    def is_open(self) -> bool:
+        return self._envs is not None
+
+    def open(self, reset_seed: int) -> None:
+        """Create and reset this shard's envs; env i of the run is reset with seed reset_seed + i."""
+        self._envs = make_vec_env(self.config, reset_seed, num_envs=self.count)
+        obs, _ = self._envs.reset(seed=reset_seed + self.first)
+        self.set_obs(obs)
+
+    def close(self) -> None:
+        if self._envs is not None:
+            self._envs.close()
+            self._envs = None
+
+    def collect(self, stop_requested: Callable[[], bool]) -> bool:
+        """Step num_steps times (polling ``stop_requested`` before each step) and leave the observations
+        that follow in buffer.next_obs. False if stopped: the buffer's contents are then partial.
+        Log-probs and values are filled afterwards for all shards at once (RolloutBuffer.evaluate)."""
+        cfg, buf, envs, cols = self.config, self.buffer, self._envs, self.columns
+        assert envs is not None, "call open() first"
+        for t in range(cfg.num_steps):
+            if stop_requested():
+                return False
+            with torch.inference_mode():
+                actions = self.actor.actions_from_noise(self._obs, buf.noise[t])[cols]
+            buf.store_step(t, self._obs[cols], actions, cols)
+            next_obs, rewards, terminated, truncated, info = envs.step(to_env_actions(actions.numpy(), self.spec))
+            dones = terminated | truncated
+            train_rewards = self.return_scaler.scale(rewards, dones) if self.return_scaler else None
+            buf.store_outcome(t, rewards, dones, train_rewards, cols)
+            if cfg.bootstrap_truncation:
+                self._bootstrap_truncations(t, truncated & ~terminated, info)
+            self.step_clock[t] = time.perf_counter()
+            self.set_obs(next_obs)
+        buf.next_obs[cols] = self._obs[cols]
+        return True
+
+    def set_obs(self, raw_obs: np.ndarray) -> None:
+        if self.obs_normalizer is not None:
+            self.obs_normalizer.update(raw_obs)  # statistics move only here, during rollouts
+            raw_obs = self.obs_normalizer.normalize(raw_obs)
+        self._obs.numpy()[self.columns] = raw_obs  # a copy: SyncVectorEnv(copy=False) reuses its array
+
+    def _bootstrap_truncations(self, t: int, truncated_only: np.ndarray, info: dict[str, Any]) -> None:
+        """reward += gamma * V(final_obs) where a time limit, not the task, ended the episode (as SB3)."""
+        if not truncated_only.any():
+            return
+        idx = np.flatnonzero(truncated_only)
+        final = np.zeros((self.config.num_envs, self.spec.obs_dim), dtype=np.float64)  # full shape, see above
+        final[idx + self.first] = np.stack([np.asarray(info["final_obs"][i], dtype=np.float64) for i in idx])
+        if self.obs_normalizer is not None:
+            final = self.obs_normalizer.normalize(final)
+        with torch.inference_mode():
+            values = self.critic(torch.from_numpy(np.asarray(final, dtype=np.float32)))
+        rows = torch.from_numpy(idx + self.first)
+        self.buffer.bootstrap[t, rows] = self.config.gamma * values[rows]

@@ -1,0 +1,158 @@
+"""workers=2 (a second process steps half of the envs and trains the critic) against workers=1, on real envs.
+
+The claim in ppo_core/parallel.py is strong: same seed, same numbers, bit for bit. These tests hold it to
+that on every path where the two processes have to meet (clipped gradient norms, target-KL early stops,
+truncation bootstraps, categorical sampling, a resume), and check that a stop, a dead second process
+and a run started from the run layer behave.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from ppo_core.checkpoint import load_checkpoint
+from ppo_core.config import ConfigError, PPOConfig
+from ppo_core.parallel import SecondWorkerError
+from ppo_core.records import BaseSink, UpdateRecord
+from ppo_core.runs.manager import RunManager
+from tests.test_trainer import Recorder, StopAfterPolls, learning_metrics
+from tests.waiting import HANG_GUARD_S, wait_until
+
+SMALL = PPOConfig(env_id="LunarLanderContinuous-v3", num_envs=4, num_steps=64, num_minibatches=4,
+                  update_epochs=3, hidden_size=32, total_timesteps=4 * 64 * 3)
+
+
+def episodes_of(rec: Recorder) -> list[tuple]:
+    return [(e.episode, e.global_step, e.ret, e.length) for e in rec.episodes]
+
+
+def weights_of(run_dir: Path) -> dict[str, torch.Tensor]:
+    saved = load_checkpoint(run_dir / "final.pt")
+    return {**{f"actor.{k}": v for k, v in saved["actor"].items()},
+            **{f"critic.{k}": v for k, v in saved["critic"].items()},
+            "exp_avg": saved["optimizer"]["exp_avg"], "exp_avg_sq": saved["optimizer"]["exp_avg_sq"]}
+
+
+def train_both(tmp_path: Path, config: PPOConfig, **kwargs: Any) -> tuple[Recorder, Recorder]:
+    """Train ``config`` with workers=1 and workers=2; assert the same records and the same final weights."""
+    from ppo_core.trainer import train
+
+    recs = []
+    for workers in (1, 2):
+        rec = Recorder()
+        result = train(config.replace(workers=workers), tmp_path / f"w{workers}", sinks=[rec], **kwargs)
+        assert result.status == "completed", result.message
+        recs.append(rec)
+    one, two = recs
+    assert learning_metrics(two) == learning_metrics(one)
+    assert episodes_of(two) == episodes_of(one)
+    w1, w2 = weights_of(tmp_path / "w1"), weights_of(tmp_path / "w2")
+    assert all(torch.equal(w1[k], w2[k]) for k in w1), [k for k in w1 if not torch.equal(w1[k], w2[k])]
+    return one, two
+
+
+def test_two_workers_train_exactly_like_one(tmp_path: Path) -> None:
+    # The seed preset's kind of run: standardized rewards, no clipping, no target-KL. Enough steps for
+    # LunarLander episodes to end in the middle of rollouts (so env bookkeeping across shards is exercised).
+    one, _ = train_both(tmp_path, SMALL.replace(total_timesteps=4 * 64 * 6))
+    assert len(one.episodes) >= 4 and len(one.updates) == 6
+
+
+def test_clipped_gradient_norm_and_target_kl_meet_exactly(tmp_path: Path) -> None:
+    # A tiny max_grad_norm clips every minibatch (the global norm needs both processes' gradients); a
+    # tiny target_kl with a large learning rate stops the epochs early (both processes must agree).
+    config = SMALL.replace(max_grad_norm=0.05, target_kl=1e-4, learning_rate=3e-3, update_epochs=6)
+    one, _ = train_both(tmp_path, config)
+    assert any(u.epochs_done < 6 for u in one.updates), [u.epochs_done for u in one.updates]
+
+
+def test_truncation_bootstrap_and_value_clipping_on_pendulum(tmp_path: Path) -> None:
+    # Pendulum always ends by its 200-step time limit: every episode end is a bootstrap from the critic.
+    config = PPOConfig(env_id="Pendulum-v1", num_envs=3, num_steps=100, num_minibatches=3, update_epochs=2,
+                       hidden_size=16, total_timesteps=3 * 100 * 5, bootstrap_truncation=True, clip_vloss=True,
+                       reward_mode="none")
+    one, _ = train_both(tmp_path, config)
+    assert len(one.episodes) >= 6
+
+
+def test_categorical_policy_samples_the_same_actions(tmp_path: Path) -> None:
+    config = SMALL.replace(env_id="CartPole-v1", reward_mode="none", total_timesteps=4 * 64 * 4)
+    one, _ = train_both(tmp_path, config)
+    assert len(one.episodes) >= 8
+
+
+def test_a_resume_continues_the_same_way_with_either_worker_count(tmp_path: Path) -> None:
+    from ppo_core.trainer import train
+
+    first = SMALL.replace(total_timesteps=4 * 64 * 2)
+    train(first, tmp_path / "start")
+    resumed = []
+    for workers in (1, 2):
+        rec = Recorder()
+        train(first.replace(total_timesteps=4 * 64 * 4, workers=workers), tmp_path / f"r{workers}", sinks=[rec],
+              resume_from=tmp_path / "start" / "final.pt")
+        resumed.append(rec)
+    assert [u.update for u in resumed[0].updates] == [3, 4]
+    assert learning_metrics(resumed[1]) == learning_metrics(resumed[0])
+
+
+def test_stop_mid_rollout_keeps_the_last_update_and_ends_the_second_process(tmp_path: Path) -> None:
+    from ppo_core.trainer import train
+
+    control = StopAfterPolls(64 + 10)  # one full rollout of 64 steps, then 9 steps of the next
+    result = train(SMALL.replace(workers=2, total_timesteps=10_000), tmp_path, control=control)
+    assert result.status == "stopped" and result.global_step == 4 * 64
+    assert load_checkpoint(tmp_path / "final.pt")["update"] == 1
+    assert not [p for p in multiprocessing.active_children() if p.name == "ppo-lab-second-worker"]
+
+
+class KillSecondWorkerAfterFirstUpdate(BaseSink):
+    def on_update(self, record: UpdateRecord) -> None:
+        for process in multiprocessing.active_children():
+            if process.name == "ppo-lab-second-worker":
+                os.kill(process.pid, signal.SIGKILL)
+                process.join(10)
+
+
+def test_a_dead_second_process_fails_the_run_with_a_message_instead_of_hanging(tmp_path: Path) -> None:
+    from ppo_core.trainer import train
+
+    with pytest.raises(SecondWorkerError, match=r"second worker process \(workers=2\) died \(exit code -9\)"):
+        train(SMALL.replace(workers=2, total_timesteps=10_000, checkpoint_every=1), tmp_path,
+              sinks=[KillSecondWorkerAfterFirstUpdate()])
+    assert load_checkpoint(tmp_path / "latest.pt")["update"] == 1  # what was saved before stays good
+
+
+@pytest.mark.parametrize(("change", "says"), [
+    ({"num_envs": 1}, "num_envs >= 2"),
+    ({"norm_obs": True}, "norm_obs=false"),
+    ({"reward_mode": "scale_returns"}, "scale_returns"),
+    ({"vector_mode": "async"}, "vector_mode='sync'"),
+    ({"workers": 3}, "an integer in [1, 2]"),
+])
+def test_combinations_two_workers_cannot_run_exactly_are_refused_up_front(change: dict, says: str) -> None:
+    config = SMALL.replace(workers=2, num_minibatches=1).replace(**change)
+    with pytest.raises(ConfigError, match="^workers=") as err:
+        config.validate(check_env=False)
+    assert says in str(err.value)
+
+
+def test_a_run_layer_run_with_two_workers_trains_and_stops(tmp_path: Path) -> None:
+    manager = RunManager(tmp_path)
+    try:
+        [run_id] = manager.launch(SMALL.replace(workers=2, total_timesteps=10_000_000), name="two-cores")
+        store = manager.store
+        wait_until(lambda: len(store.metrics(run_id)) >= 2, "two updates of the workers=2 run")
+        manager.stop(run_id)
+        stopped = manager.wait(run_id, timeout=HANG_GUARD_S)
+        assert stopped["status"] == "stopped"
+        assert {c["kind"]: c for c in store.checkpoints(run_id)}["latest"]["global_step"] == stopped["global_step"]
+    finally:
+        manager.shutdown(timeout=15)
