@@ -1,11 +1,16 @@
 """Env steps per second of our `seed` preset against the notebook's own code, same hyperparameters.
 
-    python -m bench.throughput --updates 10 --repeats 3
+    python -m bench.throughput --updates 30 --repeats 3
     python -m bench.throughput --profile --updates 5      # where the time of a rollout / an update goes
 
 Both sides train LunarLanderContinuous-v3 with the notebook's settings (16 envs x 256 steps, 10 epochs of
 32 minibatches) for the same number of updates, each run in a fresh single-thread process, alternating
-notebook / ours / notebook / ours, and the medians are compared.
+notebook / ours with workers=1 / ours with workers=2 / notebook / ..., and the medians are compared.
+
+Two rates per run: steady-state (updates 2..n: the wall time between the first and the last update's end,
+over their steps; what a long run trains at) and whole-run (all steps over the whole call, start-up
+included: env creation, and with workers=2 starting the second process, ~1-2 s). The verdict uses the
+steady-state rate; the whole-run one is printed next to it. CPU seconds include the second process's.
 
 The notebook runs unchanged: /work/shared/seed/seed_ppo.py is imported from its path and its run_ppo()
 called as is. The only intervention is a wrapper around ``PPOAgent.update`` that times each update and
@@ -95,18 +100,21 @@ def run_notebook(updates: int, seed: int) -> dict[str, Any]:
         with contextlib.suppress(_BudgetSpent):
             notebook.run_ppo()
         seconds, cpu_seconds = time.perf_counter() - started, time.process_time() - started_cpu
+    steady = sum(marks["rollout_s"][1:]) + sum(marks["update_s"][1:])
     return {"seconds": seconds, "cpu_seconds": cpu_seconds, "steps": updates * STEPS_PER_UPDATE,
-            "rollout_s": marks["rollout_s"],
+            "steady_sps": STEPS_PER_UPDATE * (updates - 1) / steady, "rollout_s": marks["rollout_s"],
             "update_s": marks["update_s"]}
 
 
-def run_ours(updates: int, seed: int) -> dict[str, Any]:
+def run_ours(updates: int, seed: int, workers: int) -> dict[str, Any]:
     """Train the `seed` preset through the public API (ppo_core.train) for the same step budget."""
+    import resource
+
     from ppo_core import train
     from ppo_core.presets import get_preset
     from ppo_core.records import BaseSink, UpdateRecord
 
-    cfg = get_preset("seed").replace(total_timesteps=updates * STEPS_PER_UPDATE, seed=seed)
+    cfg = get_preset("seed").replace(total_timesteps=updates * STEPS_PER_UPDATE, seed=seed, workers=workers)
     records: list[UpdateRecord] = []
 
     class Collect(BaseSink):
@@ -114,19 +122,23 @@ def run_ours(updates: int, seed: int) -> dict[str, Any]:
             records.append(record)
 
     with tempfile.TemporaryDirectory(prefix="tp-") as run_dir:
-        started, started_cpu = time.perf_counter(), time.process_time()
+        children = resource.getrusage(resource.RUSAGE_CHILDREN)  # the second process, once joined
+        started, started_cpu = time.perf_counter(), time.process_time() + children.ru_utime + children.ru_stime
         result = train(cfg, run_dir, sinks=[Collect()])
-        seconds, cpu_seconds = time.perf_counter() - started, time.process_time() - started_cpu
+        children = resource.getrusage(resource.RUSAGE_CHILDREN)
+        seconds = time.perf_counter() - started
+        cpu_seconds = time.process_time() + children.ru_utime + children.ru_stime - started_cpu
+    walls = [r.wall_time for r in records]
     return {"seconds": seconds, "cpu_seconds": cpu_seconds, "steps": result.global_step, "status": result.status,
-            "update_wall": [r.wall_time for r in records],
-            "extra": [r.extra for r in records]}
+            "steady_sps": STEPS_PER_UPDATE * (len(walls) - 1) / (walls[-1] - walls[0]),
+            "update_wall": walls, "extra": [r.extra for r in records]}
 
 
 def profile(kind: str, updates: int, seed: int) -> dict[str, Any]:
     """Run one side under cProfile and keep the functions that account for most of the time."""
     profiler = cProfile.Profile()
     profiler.enable()
-    result = run_notebook(updates, seed) if kind == "notebook" else run_ours(updates, seed)
+    result = run_notebook(updates, seed) if kind == "notebook" else run_ours(updates, seed, _workers_of(kind))
     profiler.disable()
     text = io.StringIO()
     stats = pstats.Stats(profiler, stream=text)
@@ -146,12 +158,16 @@ def worker_main(args: argparse.Namespace) -> None:
     elif args.kind == "notebook":
         emit_result(run_notebook(args.updates, args.seed))
     else:
-        emit_result(run_ours(args.updates, args.seed))
+        emit_result(run_ours(args.updates, args.seed, _workers_of(args.kind)))
+
+
+def _workers_of(kind: str) -> int:
+    return int(kind.removeprefix("ours-w"))
 
 
 def orchestrate(args: argparse.Namespace) -> None:
     info = machine_info()
-    runs: dict[str, list[dict[str, Any]]] = {"notebook": [], "ours": []}
+    runs: dict[str, list[dict[str, Any]]] = {"notebook": [], **{f"ours-w{w}": [] for w in args.workers}}
     worker_args = ["--updates", str(args.updates), "--seed", str(args.seed)]
     if args.profile:
         for kind in runs:
@@ -170,7 +186,8 @@ def orchestrate(args: argparse.Namespace) -> None:
             result["cpu_sps"] = result["steps"] / result["cpu_seconds"]
             runs[kind].append(result)
             log(f"repeat {repeat + 1}/{args.repeats} {kind}: {result['steps']:,} steps in "
-                f"{result['seconds']:.2f}s = {result['sps']:,.0f} steps/s ({result['cpu_sps']:,.0f} per CPU second)")
+                f"{result['seconds']:.2f}s = {result['sps']:,.0f} steps/s whole run, {result['steady_sps']:,.0f} "
+                f"steady ({result['cpu_sps']:,.0f} per CPU second)")
     payload = {"command": args.command_line, "machine": info, "updates": args.updates,
                "repeats": args.repeats, "runs": runs}
     path = save_results("throughput", payload)
@@ -180,38 +197,54 @@ def orchestrate(args: argparse.Namespace) -> None:
 
 def markdown(payload: dict[str, Any]) -> str:
     runs = payload["runs"]
-    rows = ["| implementation | steps per run | median wall s | median steps/s | steps/s of each run | "
-            "median steps per CPU s |", "|---|---|---|---|---|---|"]
-    med, med_cpu = {}, {}
-    for kind, label in (("notebook", "notebook (seed_ppo.py, unchanged)"), ("ours", "ppo_core, `seed` preset")):
-        sps = [r["sps"] for r in runs[kind]]
-        med[kind] = median(sps)
-        med_cpu[kind] = median([r["cpu_sps"] for r in runs[kind]])
-        rows.append(f"| {label} | {runs[kind][0]['steps']:,} | {median([r['seconds'] for r in runs[kind]]):.2f} | "
-                    f"{med[kind]:,.0f} | {', '.join(f'{s:,.0f}' for s in sps)} | {med_cpu[kind]:,.0f} |")
+    rows = ["| implementation | steps per run | median steady steps/s | steady steps/s of each run | "
+            "median whole-run steps/s | median steps per CPU s |", "|---|---|---|---|---|---|"]
+    steady, whole, cpu = {}, {}, {}
+    for kind, group in runs.items():
+        label = ("notebook (seed_ppo.py, unchanged)" if kind == "notebook"
+                 else f"ppo_core, `seed` preset, workers={_workers_of(kind)}")
+        steady[kind] = median([r["steady_sps"] for r in group])
+        whole[kind] = median([r["sps"] for r in group])
+        cpu[kind] = median([r["cpu_sps"] for r in group])
+        each = ", ".join(f"{r['steady_sps']:,.0f}" for r in group)
+        rows.append(f"| {label} | {group[0]['steps']:,} | {steady[kind]:,.0f} | {each} | {whole[kind]:,.0f} | "
+                    f"{cpu[kind]:,.0f} |")
+    rows.append("")
+    for kind in runs:
+        if kind == "notebook":
+            continue
+        rows.append(f"Speed-up, {kind} / notebook: **{steady[kind] / steady['notebook']:.2f}x** steady-state, "
+                    f"{whole[kind] / whole['notebook']:.2f}x whole run, {cpu[kind] / cpu['notebook']:.2f}x per CPU "
+                    "second.")
     nb_roll = median([x for r in runs["notebook"] for x in r["rollout_s"][1:]])
     nb_upd = median([x for r in runs["notebook"] for x in r["update_s"]])
-    ours_roll = median([e["rollout_seconds"] for r in runs["ours"] for e in r["extra"][1:]])
-    ours_upd = median([e["update_seconds"] for r in runs["ours"] for e in r["extra"]])
-    rows += ["", f"Speed-up, ours / notebook (median steps/s): **{med['ours'] / med['notebook']:.2f}x** wall-clock, "
-             f"{med_cpu['ours'] / med_cpu['notebook']:.2f}x per CPU second.",
-             f"Per update of 4096 steps (medians, first rollout excluded): notebook rollout "
-             f"{nb_roll * 1000:.0f} ms + update {nb_upd * 1000:.0f} ms; ours rollout {ours_roll * 1000:.0f} ms + "
-             f"update {ours_upd * 1000:.0f} ms."]
+    parts = [f"notebook rollout {nb_roll * 1000:.0f} ms + update {nb_upd * 1000:.0f} ms"]
+    for kind in runs:
+        if kind != "notebook":
+            roll = median([e["rollout_seconds"] for r in runs[kind] for e in r["extra"][1:]])
+            upd = median([e["update_seconds"] for r in runs[kind] for e in r["extra"]])
+            parts.append(f"{kind} rollout {roll * 1000:.0f} ms + update {upd * 1000:.0f} ms")
+    rows.append("Per update of 4096 steps (medians, first rollout excluded): " + "; ".join(parts) + ".")
     return "\n".join(rows)
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--updates", type=int, default=10, help="updates of 4096 steps per run")
+    parser.add_argument("--updates", type=int, default=30, help="updates of 4096 steps per run")
     parser.add_argument("--repeats", type=int, default=3, help="A B pairs (each in a fresh process)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--profile", action="store_true", help="cProfile one run of each instead")
-    parser.add_argument("--kind", choices=("notebook", "ours"), help=argparse.SUPPRESS)
+    parser.add_argument("--workers", default="1,2", help="ppo_core workers settings to compare (default 1,2)")
+    parser.add_argument("--kind", help=argparse.SUPPRESS)
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.updates < 1 or args.repeats < 1:
-        parser.error("--updates and --repeats must be integers >= 1")
+    if args.updates < 2 or args.repeats < 1:
+        parser.error("--updates must be an integer >= 2 (the first is excluded) and --repeats >= 1")
+    try:
+        args.workers = sorted({int(w) for w in args.workers.split(",")})
+        assert all(w in (1, 2) for w in args.workers)
+    except (ValueError, AssertionError):
+        parser.error(f"--workers must be a comma-separated list of 1 and/or 2, got {args.workers!r}")
     args.command_line = "python -m bench.throughput " + " ".join(sys.argv[1:] if argv is None else argv)
     if args.worker:
         worker_main(args)

@@ -173,7 +173,8 @@ class GaussianActor(nn.Module):
             # d lp/d log_std = scaled^2 - 1 and d entropy/d log_std = 1; d lp/d mean = scaled / std
             torch.sum(g * (sq - 1.0), 0, out=self.log_std.grad)
             self.log_std.grad.add_(g_entropy)
-            self.net.backward_into(inputs, (g * scaled * inv_std).mul_(1.0 - mean * mean))  # through tanh
+            # through tanh: aten's fused tanh_backward, g * (1 - mean^2) in one op instead of three
+            self.net.backward_into(inputs, torch.ops.aten.tanh_backward((g * scaled).mul_(inv_std), mean))
 
         return log_probs, gaussian_entropy(self.log_std), backward
 
@@ -318,10 +319,19 @@ class FlatAdam:
         # the same arithmetic whether one process holds both or two processes one each (parallel.py).
         self.split = num_parameters(modules[0]) if len(modules) > 1 else total
         self.lr, self.eps, self.betas = lr, eps, betas
-        self.steps = 0
+        self._step_count = torch.zeros(())  # a tensor: what torch's fused Adam kernel reads
+        self._pieces: list[list[torch.Tensor]] | None = None
         self.exp_avg = torch.zeros(total)
         self.exp_avg_sq = torch.zeros(total)
-        self._denom = torch.zeros(total)
+
+    @property
+    def steps(self) -> int:
+        """Adam steps taken (what the bias correction uses)."""
+        return int(self._step_count)
+
+    @steps.setter
+    def steps(self, value: int) -> None:
+        self._step_count.fill_(value)
 
     def tensors(self) -> dict[str, torch.Tensor]:
         """Weights, gradient and moments by name: what a second process attaches to (:meth:`attach`)."""
@@ -335,8 +345,9 @@ class FlatAdam:
         opt = object.__new__(cls)
         opt.flat, opt.grad = tensors["flat"], tensors["grad"]
         opt.exp_avg, opt.exp_avg_sq = tensors["exp_avg"], tensors["exp_avg_sq"]
-        opt._denom = torch.zeros_like(opt.flat)
-        opt.lr, opt.eps, opt.betas, opt.steps = lr, eps, betas, steps
+        opt._step_count = torch.tensor(float(steps))
+        opt._pieces = None
+        opt.lr, opt.eps, opt.betas = lr, eps, betas
         opt.split = opt.flat.numel()
         return opt
 
@@ -378,17 +389,18 @@ class FlatAdam:
         return norm
 
     def step(self) -> None:
+        """One Adam step with torch's fused CPU kernel (what torch.optim.Adam(fused=True) runs): one pass
+        over the vector instead of six ops, each reading and writing it (measured: about 2x faster)."""
         beta1, beta2 = self.betas
-        self.steps += 1
-        self.exp_avg.lerp_(self.grad, 1.0 - beta1)
-        self.exp_avg_sq.mul_(beta2).addcmul_(self.grad, self.grad, value=1.0 - beta2)
-        bias1 = 1.0 - beta1 ** self.steps
-        bias2_sqrt = math.sqrt(1.0 - beta2 ** self.steps)
-        # lr/b1 * m / (sqrt(v)/sqrt(b2) + eps) rewritten as (lr sqrt(b2)/b1) * m / (sqrt(v) + eps sqrt(b2)):
-        # the same step with one op fewer over the whole vector.
-        # Into a preallocated buffer: a fresh vector this size per step is a fresh mmap + page faults.
-        denom = torch.sqrt(self.exp_avg_sq, out=self._denom).add_(self.eps * bias2_sqrt)
-        self.flat.addcdiv_(self.exp_avg, denom, value=-self.lr * bias2_sqrt / bias1)
+        self._step_count += 1  # the kernel reads the count of the step it takes (as torch.optim.Adam does)
+        if self._pieces is None:
+            # Actor and critic as two pieces: the kernel's vector/tail split then falls on the same elements
+            # as when two processes step one piece each (parallel.py), so both give the same bits. Views, made
+            # once: they stay valid when the tensors move to shared memory or load a checkpoint in place.
+            bounds = [(0, self.split), (self.split, None)] if self.split < self.flat.numel() else [(0, None)]
+            self._pieces = [[t[a:b] for a, b in bounds] for t in (self.flat, self.grad, self.exp_avg, self.exp_avg_sq)]
+        torch._fused_adam_(*self._pieces, [], [self._step_count] * len(self._pieces[0]), lr=self.lr, beta1=beta1,
+                           beta2=beta2, weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
 
     def params_finite(self) -> bool:
         # One reduction: any NaN/inf makes the sum NaN/inf (finite weights near 1e38 would too, and are no

@@ -143,11 +143,11 @@ def actor_grads(actor: nn.Module, obs: torch.Tensor, actions: torch.Tensor, old_
     clip = settings.clip_coef
     unclipped, clipped = ratio * advantages, torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * advantages
     pg_loss = -torch.minimum(unclipped, clipped).mean()
-    # d(-mean(min(r A, clip(r) A)))/dr: -A/n where the unclipped term is the minimum or r is inside the clip
-    # range (there both terms move with r); 0 where the clipped term is the minimum and r is outside it.
-    in_range = (ratio >= 1.0 - clip) & (ratio <= 1.0 + clip)
-    g_ratio = torch.where((unclipped <= clipped) | in_range, advantages, 0.0).mul_(-1.0 / n)
-    actor_backward(g_ratio.mul_(ratio), -settings.ent_coef)  # d r/d log_prob = r
+    # d(-mean(min(r A, clip(r) A)))/dr = -A/n where the unclipped term is the minimum (inside the clip range
+    # both terms are equal, so that includes it) and 0 where the clipped, constant one is. With
+    # d r/d log_prob = r, the gradient per log-prob is -r A/n = -unclipped/n there.
+    g_log_probs = torch.where(unclipped <= clipped, unclipped, 0.0).mul_(-1.0 / n)
+    actor_backward(g_log_probs, -settings.ent_coef)
     return pg_loss, entropy, log_ratio
 
 
