@@ -64,6 +64,7 @@ class RolloutBuffer:
         """Move the storage to shared memory, so that a second process can fill some env columns."""
         for tensor in self.tensors().values():
             tensor.share_memory_()
+        vars(self).pop("_views", None)
         return self
 
     @classmethod
@@ -103,10 +104,20 @@ class RolloutBuffer:
 
         Written through numpy views of the tensors: one cast-and-copy each, no temporary tensors.
         """
-        self.raw_rewards.numpy()[t, columns] = rewards
-        self.rewards.numpy()[t, columns] = rewards if train_rewards is None else train_rewards
-        self.dones.numpy()[t, columns] = dones
-        self.bootstrap[t, columns] = 0.0
+        raw, train, done, bootstrap = self._numpy_views()
+        raw[t, columns] = rewards
+        train[t, columns] = rewards if train_rewards is None else train_rewards
+        done[t, columns] = dones
+        bootstrap[t, columns] = 0.0
+
+    def _numpy_views(self) -> tuple[np.ndarray, ...]:
+        # Made once (a .numpy() call per tensor per step costs more than the write it serves); dropped by
+        # share_memory_, which moves the storage they would still point at.
+        views = vars(self).get("_views")
+        if views is None:
+            views = self._views = tuple(t.numpy() for t in (self.raw_rewards, self.rewards, self.dones,
+                                                           self.bootstrap))
+        return views
 
     def batch(self, *, gamma: float, gae_lambda: float, standardize: bool) -> RolloutBatch:
         """Transform rewards, add truncation bootstraps, run GAE and flatten everything.

@@ -12,7 +12,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorEnv
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorEnv
 
 from ppo_core.config import ENV_ALIASES, ConfigError, PPOConfig
 
@@ -131,26 +131,73 @@ def _make_one(env_id: str) -> gym.Env:
     return gym.make(env_id, disable_env_checker=True)
 
 
-def make_vec_env(cfg: PPOConfig, seed: int, num_envs: int | None = None) -> VectorEnv:
-    """The vector env of a training run: cfg.num_envs copies (or ``num_envs``: one shard's share of them),
-    SAME_STEP autoreset, seeded spaces.
+class SameStepVectorEnv:
+    """Gymnasium's ``SyncVectorEnv(autoreset_mode=SAME_STEP)`` for what the trainer uses of it, leaner.
+
+    Why: SyncVectorEnv's step is written for every autoreset mode and space (per-env mode checks,
+    ``iterate`` over the action space, ``_add_info`` merging per env, ``concatenate``), about 48 us per
+    vector step of 8 LunarLanders here, ~12 ms of a `seed` rollout per process. This loop does the same for
+    flat Box observations: step each env (its wrappers from gym.make, TimeLimit included, untouched); where
+    one ended, keep its last observation in ``info["final_obs"]`` (mask ``info["_final_obs"]``) and reset
+    it at once. tests/test_envs.py checks it against SyncVectorEnv step by step (observations, rewards,
+    terminations, truncations, final observations) on LunarLander, Pendulum and CartPole.
+    The arrays it returns are reused by the next step (like SyncVectorEnv(copy=False)).
+    """
+
+    def __init__(self, env_fns: list[Any]) -> None:
+        self.envs = [fn() for fn in env_fns]
+        self.num_envs = len(self.envs)
+        first = self.envs[0]
+        self.single_observation_space, self.single_action_space = first.observation_space, first.action_space
+        self._obs = np.zeros((self.num_envs, *first.observation_space.shape), dtype=first.observation_space.dtype)
+        self._rewards = np.zeros(self.num_envs, dtype=np.float64)
+        self._terminated = np.zeros(self.num_envs, dtype=np.bool_)
+        self._truncated = np.zeros(self.num_envs, dtype=np.bool_)
+
+    def reset(self, *, seed: int | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset every env; env i gets ``seed + i`` (as SyncVectorEnv)."""
+        for i, env in enumerate(self.envs):
+            self._obs[i], _ = env.reset(seed=None if seed is None else seed + i)
+        return self._obs, {}
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        info: dict[str, Any] = {}
+        obs, rewards, terminated, truncated = self._obs, self._rewards, self._terminated, self._truncated
+        for i, env in enumerate(self.envs):
+            ob, rewards[i], terminated[i], truncated[i], _ = env.step(actions[i])
+            if terminated[i] or truncated[i]:
+                if not info:
+                    info = {"final_obs": np.full(self.num_envs, None, dtype=object),
+                            "_final_obs": np.zeros(self.num_envs, dtype=np.bool_)}
+                info["final_obs"][i], info["_final_obs"][i] = ob, True
+                ob, _ = env.reset()
+            obs[i] = ob
+        return obs, rewards, terminated, truncated, info
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def make_vec_env(cfg: PPOConfig, seed: int, num_envs: int | None = None) -> VectorEnv | SameStepVectorEnv:
+    """The vector env of a training run: cfg.num_envs copies (or ``num_envs``: one shard's share of them)
+    with SAME_STEP autoreset: SameStepVectorEnv for 'sync', Gymnasium's AsyncVectorEnv (spaces seeded with
+    ``seed``) for 'async'.
 
     SAME_STEP puts a finished episode's last observation in ``info["final_obs"]`` and returns the reset
     observation at once, so every stored transition is real (no "ghost" reset steps). The caller seeds
-    the episodes with ``envs.reset(seed=seed)`` (env i gets seed + i); here only the spaces are seeded.
-    Sync and async give identical numbers for the same seed.
+    the episodes with ``envs.reset(seed=seed)`` (env i gets seed + i). Sync and async give identical
+    numbers for the same seed.
     """
     canonical, _ = resolve_env_id(cfg.env_id)
     check_env_supported(cfg.env_id)
     fns = [functools.partial(_make_one, canonical) for _ in range(num_envs or cfg.num_envs)]
     if cfg.vector_mode == "async":
-        envs: VectorEnv = AsyncVectorEnv(fns, shared_memory=True, copy=True, autoreset_mode=AutoresetMode.SAME_STEP)
-    else:
-        # copy=False: the trainer copies observations into its own buffers anyway; skip gymnasium's deepcopy.
-        envs = SyncVectorEnv(fns, copy=False, autoreset_mode=AutoresetMode.SAME_STEP)
-    envs.action_space.seed(seed)
-    envs.observation_space.seed(seed)
-    return envs
+        envs = AsyncVectorEnv(fns, shared_memory=True, copy=True, autoreset_mode=AutoresetMode.SAME_STEP)
+        envs.action_space.seed(seed)
+        envs.observation_space.seed(seed)
+        return envs
+    return SameStepVectorEnv(fns)
 
 
 def make_render_env(env_id: str) -> gym.Env:

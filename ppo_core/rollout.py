@@ -81,28 +81,32 @@ class RolloutShard:
         Log-probs and values are filled afterwards for all shards at once (RolloutBuffer.evaluate)."""
         cfg, buf, envs, cols = self.config, self.buffer, self._envs, self.columns
         assert envs is not None, "call open() first"
-        for t in range(cfg.num_steps):
-            if stop_requested():
-                return False
-            with torch.inference_mode():
-                actions = self.actor.actions_from_noise(self._obs, buf.noise[t])[cols]
-            buf.store_step(t, self._obs[cols], actions, cols)
-            next_obs, rewards, terminated, truncated, info = envs.step(to_env_actions(actions.numpy(), self.spec))
-            dones = terminated | truncated
-            train_rewards = self.return_scaler.scale(rewards, dones) if self.return_scaler else None
-            buf.store_outcome(t, rewards, dones, train_rewards, cols)
-            if cfg.bootstrap_truncation:
-                self._bootstrap_truncations(t, truncated & ~terminated, info)
-            self.step_clock[t] = time.perf_counter()
-            self.set_obs(next_obs)
+        with torch.inference_mode():  # once for the rollout, not per step (entering it costs a few us)
+            for t in range(cfg.num_steps):
+                if stop_requested():
+                    return False
+                self._step(t, envs, cols)
         buf.next_obs[cols] = self._obs[cols]
         return True
+
+    def _step(self, t: int, envs: Any, cols: slice) -> None:
+        cfg, buf = self.config, self.buffer
+        actions = self.actor.actions_from_noise(self._obs, buf.noise[t])[cols]
+        buf.store_step(t, self._obs[cols], actions, cols)
+        next_obs, rewards, terminated, truncated, info = envs.step(to_env_actions(actions.numpy(), self.spec))
+        dones = terminated | truncated
+        train_rewards = self.return_scaler.scale(rewards, dones) if self.return_scaler else None
+        buf.store_outcome(t, rewards, dones, train_rewards, cols)
+        if cfg.bootstrap_truncation:
+            self._bootstrap_truncations(t, truncated & ~terminated, info)
+        self.step_clock[t] = time.perf_counter()
+        self.set_obs(next_obs)
 
     def set_obs(self, raw_obs: np.ndarray) -> None:
         if self.obs_normalizer is not None:
             self.obs_normalizer.update(raw_obs)  # statistics move only here, during rollouts
             raw_obs = self.obs_normalizer.normalize(raw_obs)
-        self._obs.numpy()[self.columns] = raw_obs  # a copy: SyncVectorEnv(copy=False) reuses its array
+        self._obs.numpy()[self.columns] = raw_obs  # a copy: the vector env reuses its array
 
     def _bootstrap_truncations(self, t: int, truncated_only: np.ndarray, info: dict[str, Any]) -> None:
         """reward += gamma * V(final_obs) where a time limit, not the task, ended the episode (as SB3)."""
@@ -113,7 +117,6 @@ class RolloutShard:
         final[idx + self.first] = np.stack([np.asarray(info["final_obs"][i], dtype=np.float64) for i in idx])
         if self.obs_normalizer is not None:
             final = self.obs_normalizer.normalize(final)
-        with torch.inference_mode():
-            values = self.critic(torch.from_numpy(np.asarray(final, dtype=np.float32)))
+        values = self.critic(torch.from_numpy(np.asarray(final, dtype=np.float32)))  # (in inference mode)
         rows = torch.from_numpy(idx + self.first)
         self.buffer.bootstrap[t, rows] = self.config.gamma * values[rows]

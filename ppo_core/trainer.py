@@ -9,7 +9,8 @@ Speed notes (what each trick buys; measured on the `seed` preset, see the engine
   (buffer.RolloutBuffer.evaluate: about half of the per-step inference cost saved); observations reach
   torch through ``torch.from_numpy`` and land in preallocated buffers (buffer.py).
 - per-env bookkeeping (episode returns/lengths) is numpy over the vector, no per-env Python loop.
-- SyncVectorEnv with ``copy=False`` and no passive env checker (envs.py).
+- envs.SameStepVectorEnv (Gymnasium's SAME_STEP autoreset without SyncVectorEnv's generality) and no
+  passive env checker (envs.py).
 - the update's own tricks are listed in ppo.py; the flat-parameter Adam in networks.py.
 
 Randomness: network init uses torch's generator seeded with ``seed`` inside ``fork_rng`` (the caller's

@@ -79,6 +79,44 @@ def test_vector_env_resets_in_the_same_step_and_keeps_the_final_observation() ->
         envs.close()
 
 
+@pytest.mark.parametrize(("env_id", "num_envs", "steps"), [
+    ("LunarLanderContinuous-v3", 3, 600),  # falls and crashes or lands: terminated
+    ("Pendulum-v1", 2, 450),  # every episode ends by truncation at 200 steps
+    ("CartPole-v1", 4, 300),
+])
+def test_the_lean_vector_env_steps_exactly_like_gymnasiums_sync_vector_env(env_id: str, num_envs: int,
+                                                                           steps: int) -> None:
+    from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+    ours = make_vec_env(PPOConfig(env_id=env_id, num_envs=num_envs), seed=3)
+    theirs = SyncVectorEnv([lambda: gym.make(env_id) for _ in range(num_envs)], autoreset_mode=AutoresetMode.SAME_STEP)
+    rng = np.random.default_rng(0)
+    try:
+        assert type(ours).__name__ == "SameStepVectorEnv"
+        assert np.array_equal(ours.reset(seed=3)[0], theirs.reset(seed=3)[0])
+        ends = {"terminated": 0, "truncated": 0}
+        for _ in range(steps):
+            actions = (rng.integers(0, 2, num_envs) if env_id == "CartPole-v1"
+                       else rng.uniform(-1, 1, (num_envs, *theirs.single_action_space.shape)).astype(np.float32))
+            if env_id.startswith("Lunar"):
+                actions[:, 0] = -1.0  # main engine off: the lander falls and lands or crashes sometimes
+            a, b = ours.step(actions), theirs.step(actions)
+            for mine, gyms in zip(a[:4], b[:4], strict=True):
+                assert np.array_equal(mine, gyms)
+            assert np.array_equal(a[4].get("_final_obs", np.zeros(num_envs, bool)),
+                                  b[4].get("_final_obs", np.zeros(num_envs, bool)))
+            for i in np.flatnonzero(b[4].get("_final_obs", [])):
+                assert np.array_equal(a[4]["final_obs"][i], b[4]["final_obs"][i])
+            ends["terminated"] += int(b[2].sum())
+            ends["truncated"] += int(b[3].sum())
+        expected = {"LunarLanderContinuous-v3": ("terminated",), "Pendulum-v1": ("truncated",),
+                    "CartPole-v1": ("terminated",)}[env_id]
+        assert all(ends[kind] > 0 for kind in expected), ends  # both kinds of ending were compared
+    finally:
+        ours.close()
+        theirs.close()
+
+
 def test_same_seed_same_episodes_sync_and_async() -> None:
     traces = []
     for mode in ("sync", "async"):
