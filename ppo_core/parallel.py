@@ -90,9 +90,10 @@ class SecondWorker:
 
     def __init__(self, config: PPOConfig, spec: SpaceSpec, buffer: RolloutBuffer, optimizer: FlatAdam,
                  actor_size: int, first: int, reset_seed: int) -> None:
-        """Start the process (the buffer and the optimizer are moved to shared memory) and wait until its
-        envs are reset. Envs [first, num_envs) are its share; the first ``actor_size`` weights are the
-        actor's, the rest the critic's."""
+        """Start the process (the buffer and the optimizer are moved to shared memory); :meth:`wait_ready`
+        waits until its envs are reset (it needs ~1-2 s to import torch and gymnasium, which the caller can
+        overlap with its own set-up). Envs [first, num_envs) are its share; the first ``actor_size``
+        weights are the actor's, the rest the critic's."""
         ctx = mp.get_context("spawn")  # never fork a process that holds torch and Box2D state
         buffer.share_memory_()
         optimizer.share_memory_()
@@ -110,6 +111,8 @@ class SecondWorker:
         self._process.start()
         child_conn.close()
         self._busy: str | None = "start"
+
+    def wait_ready(self) -> None:
         self._receive(timeout=_START_TIMEOUT_SECONDS)
 
     # ------------------------------------------------------------------ rollouts

@@ -158,6 +158,8 @@ class Trainer:
             self._second = SecondWorker(self.config, self.spec, self.buffer, self.optimizer,
                                         num_parameters(self.actor), self._shard.count, reset_seed)
         self._shard.open(reset_seed)
+        if self._second is not None:
+            self._second.wait_ready()
         self._ep_returns[:] = 0.0
         self._ep_lengths[:] = 0
 
