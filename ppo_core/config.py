@@ -83,7 +83,7 @@ class PPOConfig:
     vector_mode: VectorMode = hp("sync", "'sync' steps all envs in this process; 'async' in subprocesses.",
                                  group="environment")
     workers: int = hp(1, "Processes (cores) one run uses. 2: a second process steps half of the envs and "
-                         "trains the critic, about 1.6x the steps/s with the same numbers; leave 1 when other "
+                         "trains the critic, about 1.4x the steps/s with the same numbers; leave 1 when other "
                          "runs or the dashboard share the machine's cores.", group="environment", low=1, high=2)
     bootstrap_truncation: bool = hp(True, "At a time-limit truncation, bootstrap from the critic's value "
                                           "of the final observation instead of treating it as a death.",
