@@ -13,6 +13,12 @@ from ppo_core.config import ConfigError, PPOConfig
 
 # The seed notebook's run_ppo(), field by field. Every value is spelled out (not left to PPOConfig's
 # defaults) so that changing a default can never silently change what "the notebook" means.
+# Two things the notebook does are deliberately not reproduced, because they are bugs rather than settings:
+# it stores the clipped action but the log-prob of the unclipped sample (so an update's first ratio is not
+# 1 wherever an action was clipped), and gym.make_vec's default NEXT_STEP autoreset gives it one "ghost"
+# step after every episode end (the action ignored, reward 0, not done, GAE bootstrapping from the terminal
+# to the reset observation). Ours stores the raw action with its log-prob and uses SAME_STEP; with those
+# two fixes this preset learns faster than the notebook on the same budget (BENCHMARKS.md section 7).
 SEED = PPOConfig(
     env_id="LunarLanderContinuous-v3",
     num_envs=16,
