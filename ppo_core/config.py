@@ -182,16 +182,12 @@ class PPOConfig:
         return self
 
     def _check_workers(self) -> None:
-        """workers=2 splits the envs between two processes (parallel.py); refuse what would then differ."""
+        """workers=2 splits the envs between two processes (parallel.py); refuse what it cannot split."""
         if self.workers == 1:
             return
         problems = [
             (self.num_envs < 2, "needs num_envs >= 2 (the envs are split between the two processes)"),
             (self.vector_mode != "sync", "needs vector_mode='sync' (each process steps its envs itself)"),
-            (self.norm_obs, "needs norm_obs=false (each process would update the running observation "
-                            "statistics with only its own envs)"),
-            (self.reward_mode == "scale_returns", "needs reward_mode 'standardize_rollout' or 'none' "
-                                                  "(scale_returns keeps running statistics per step)"),
         ]
         for broken, rule in problems:
             if broken:

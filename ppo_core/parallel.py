@@ -11,7 +11,8 @@ splits exactly:
   process takes the actor's gradient steps and this one the critic's, on the same minibatch orders, over
   one flat weight vector in shared memory (networks.FlatAdam.part). The two sides meet only where the
   maths couples them: the global gradient norm when max_grad_norm clips (one exchange per minibatch)
-  and the decision to stop after an epoch (target-KL, NaN).
+  and the decision to stop after an epoch (target-KL, NaN); with norm_obs or scale_returns also after every
+  vector step of the rollout (rollout.Lockstep).
 Same seed, same numbers as workers=1 up to float rounding (tests/test_parallel.py). The cost: both cores
 busy, so two such runs side by side, or a dashboard on the same machine, slow each other down; that is
 why it is opt-in.
@@ -19,6 +20,7 @@ why it is opt-in.
 
 from __future__ import annotations
 
+import time
 import traceback
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
@@ -31,8 +33,9 @@ from ppo_core.buffer import RolloutBatch, RolloutBuffer
 from ppo_core.config import PPOConfig
 from ppo_core.envs import SpaceSpec
 from ppo_core.networks import FlatAdam, bind_to_flat, build_networks, combined_norm
+from ppo_core.normalization import ObsNormalizer, ReturnScaler
 from ppo_core.ppo import LossSettings, update_part
-from ppo_core.rollout import RolloutShard
+from ppo_core.rollout import Lockstep, RolloutShard
 
 #: How long one side of a split update waits for the other at a meeting point before giving up. Normal
 #: waits are microseconds; this only bounds the hang when the other process died mid-update.
@@ -45,24 +48,42 @@ class SecondWorkerError(RuntimeError):
 
 
 class SharedPartner:
-    """One side's end of the meeting points of a split update: a shared [2, 2] float64 tensor and a
-    2-party barrier. Rows alternate, so a side can write the next value while the other is still reading
-    the previous row, and a single barrier per exchange suffices."""
+    """One side's end of the meeting points of the two processes: a value slot and a round counter per side
+    in shared memory, polled by spinning.
 
-    def __init__(self, side: int, slots: torch.Tensor, barrier: Any) -> None:
-        self.side, self.slots, self.barrier = side, slots, barrier
+    Why spinning, not a multiprocessing.Barrier: the meetings are frequent (every vector step in lockstep,
+    every minibatch when max_grad_norm clips) and short, and a Barrier's semaphores plus waking a sleeping
+    process cost ~0.2-0.5 ms per meeting here, more than an env step (measured: the `fast` preset's
+    lockstep rollout 880 us per step with a Barrier). Spinning on a counter answers in about a microsecond
+    while both processes run; after a short spin the waiter yields its core, so a descheduled partner
+    is not starved. Rows alternate with the round's parity, so a side can write round r+1 while the other
+    still reads round r (the counters keep them at most one round apart). x86 keeps stores in order, so a
+    counter never becomes visible before the value written before it.
+    """
+
+    _SPIN_ROUNDS = 20_000  # ~1-2 ms of polling before yielding the core between polls
+
+    def __init__(self, side: int, slots: torch.Tensor, rounds: torch.Tensor) -> None:
+        self.side = side
+        self._slots, self._rounds = slots.numpy(), rounds.numpy()  # views of the shared memory
         self._round = 0
 
     def _exchange(self, value: float) -> float:
-        row = self._round % 2
+        row, other = self._round % 2, 1 - self.side
         self._round += 1
-        self.slots[row, self.side] = value
-        try:
-            self.barrier.wait(MEET_TIMEOUT_SECONDS)
-        except Exception as exc:  # threading.BrokenBarrierError: the other side is gone or stuck
-            raise SecondWorkerError(f"the other process of this run did not reach the update's meeting point "
-                                    f"within {MEET_TIMEOUT_SECONDS:.0f} s ({type(exc).__name__})") from None
-        return float(self.slots[row, 1 - self.side])
+        self._slots[row, self.side] = value
+        self._rounds[self.side] = self._round  # after the value: the other side reads the value once it sees this
+        target, spins, deadline = self._round, 0, None
+        while self._rounds[other] < target:
+            spins += 1
+            if spins > self._SPIN_ROUNDS:
+                if deadline is None:
+                    deadline = time.monotonic() + MEET_TIMEOUT_SECONDS
+                elif time.monotonic() > deadline:
+                    raise SecondWorkerError(f"the other process of this run did not reach the meeting point "
+                                            f"within {MEET_TIMEOUT_SECONDS:.0f} s")
+                time.sleep(0)  # yield the core
+        return float(self._slots[row, other])
 
     def combined_grad_norm(self, own_norm: torch.Tensor) -> torch.Tensor:
         other = torch.tensor(self._exchange(float(own_norm)), dtype=own_norm.dtype)  # float32 -> 64 -> 32: exact
@@ -89,7 +110,8 @@ class SecondWorker:
     """The trainer's handle on the second process: start it, hand it rollouts and updates, close it."""
 
     def __init__(self, config: PPOConfig, spec: SpaceSpec, buffer: RolloutBuffer, optimizer: FlatAdam,
-                 actor_size: int, first: int, reset_seed: int) -> None:
+                 actor_size: int, first: int, reset_seed: int, obs_normalizer: ObsNormalizer | None = None,
+                 return_scaler: ReturnScaler | None = None) -> None:
         """Start the process (the buffer and the optimizer are moved to shared memory); :meth:`wait_ready`
         waits until its envs are reset (it needs ~1-2 s to import torch and gymnasium, which the caller can
         overlap with its own set-up). Envs [first, num_envs) are its share; the first ``actor_size``
@@ -100,14 +122,21 @@ class SecondWorker:
         self._actor_size = actor_size
         self._stop_flag = _shared((1,), torch.int32)
         self._orders = _shared((config.update_epochs, config.batch_size), torch.int64)
-        barrier = ctx.Barrier(2)
-        slots = _shared((2, 2), torch.float64)
-        self.partner = SharedPartner(0, slots, barrier)
+        slots, rounds = _shared((2, 2), torch.float64), _shared((2,), torch.int64)
+        self.partner = SharedPartner(0, slots, rounds)
+        # Running statistics that move every step (norm_obs, scale_returns) put the two shards in lockstep.
+        self.lockstep: Lockstep | None = None
+        statistics: dict[str, Any] = {"obs_rms": None, "return_rms": None}
+        if obs_normalizer is not None or return_scaler is not None:
+            self.lockstep = Lockstep(self.partner, _shared((2, config.num_envs, spec.obs_dim), torch.float64))
+            statistics = {"obs_rms": obs_normalizer.state_dict() if obs_normalizer is not None else None,
+                          "return_rms": return_scaler.state_dict() if return_scaler is not None else None}
         self._conn, child_conn = ctx.Pipe()
         self._process = ctx.Process(
             target=_second_main, name="ppo-lab-second-worker", daemon=True,
             args=(child_conn, config.to_dict(), spec.to_dict(), buffer.tensors(), optimizer.tensors(), actor_size,
-                  first, config.num_envs - first, reset_seed, self._stop_flag, self._orders, slots, barrier))
+                  first, config.num_envs - first, reset_seed, self._stop_flag, self._orders, slots, rounds,
+                  statistics, self.lockstep.raw_obs if self.lockstep is not None else None))
         self._process.start()
         child_conn.close()
         self._busy: str | None = "start"
@@ -198,7 +227,8 @@ def _critic_batch(buffer: RolloutBuffer) -> RolloutBatch:
 def _second_main(conn: Connection, config: dict[str, Any], spec: dict[str, Any],
                  buffer_tensors: dict[str, torch.Tensor], adam_tensors: dict[str, torch.Tensor], actor_size: int,
                  first: int, count: int, reset_seed: int,
-                 stop_flag: torch.Tensor, orders: torch.Tensor, slots: torch.Tensor, barrier: Any) -> None:
+                 stop_flag: torch.Tensor, orders: torch.Tensor, slots: torch.Tensor, rounds: torch.Tensor,
+                 statistics: dict[str, Any], raw_obs: torch.Tensor | None) -> None:
     """The second process: attach to the shared buffer and weights, then serve commands until closed."""
     torch.set_num_threads(1)
     shard = None
@@ -207,9 +237,19 @@ def _second_main(conn: Connection, config: dict[str, Any], spec: dict[str, Any],
         actor, critic = build_networks(space, cfg)  # the structure; the values are the shared weights
         bind_to_flat([actor, critic], adam_tensors["flat"], adam_tensors["grad"], copy_values=False)
         buffer = RolloutBuffer.from_tensors(buffer_tensors)
-        shard = RolloutShard(cfg, space, buffer, actor, critic, first, count)
+        partner = SharedPartner(1, slots, rounds)
+        normalizer = scaler = None
+        if statistics["obs_rms"] is not None:  # this process's copy, kept equal by equal updates (rollout.py)
+            normalizer = ObsNormalizer(space.obs_dim, cfg.obs_clip)
+            normalizer.load_state_dict(statistics["obs_rms"])
+        if statistics["return_rms"] is not None:
+            scaler = ReturnScaler(cfg.num_envs, cfg.gamma, cfg.reward_clip)
+            scaler.load_state_dict(statistics["return_rms"])
+        shard = RolloutShard(cfg, space, buffer, actor, critic, first, count, obs_normalizer=normalizer,
+                             return_scaler=scaler)
+        if raw_obs is not None:
+            shard.lockstep = Lockstep(partner, raw_obs)
         shard.open(reset_seed)
-        partner = SharedPartner(1, slots, barrier)
         total = adam_tensors["flat"].numel()
         conn.send(("ok", None))
         while True:

@@ -8,14 +8,19 @@ shard code is the same either way, and so are the numbers, bit for bit:
 - every forward pass has the shape it has with one shard ([num_envs, obs_dim], env i in row i; the rows
   of the other shard's envs are zeros). A float32 matmul's rounding depends on the batch's shape and the
   row's position in it (evaluation.POLICY_BATCH_ROWS has the measurement), and LunarLander turns a
-  difference in the 7th digit into a different episode.
+  difference in the 7th digit into a different episode;
+- running statistics that move every step with all envs' data (norm_obs, reward_mode scale_returns) put
+  the shards in lockstep (:class:`Lockstep`): after each env step both publish what their envs returned,
+  meet, and each applies the same update to its own copy of the statistics with every env's data, in env
+  order, as one shard over all envs would.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -39,6 +44,21 @@ def draw_noise(buffer: RolloutBuffer, generator: torch.Generator, discrete: bool
         torch.randn(buffer.noise.shape, generator=generator, out=buffer.noise)
 
 
+class Meeting(Protocol):
+    """A two-process meeting point (parallel.SharedPartner)."""
+
+    def agree_to_stop(self, stop: bool) -> bool: ...
+
+
+@dataclass
+class Lockstep:
+    """What two shards share to step in lockstep: the meeting point and, double-buffered by step parity
+    (the meeting keeps the shards at most one step apart), every env's raw next observation."""
+
+    meeting: Meeting
+    raw_obs: torch.Tensor  # [2, num_envs, obs_dim] float64 (holds any env's dtype exactly), shared memory
+
+
 class RolloutShard:
     """Envs [first, first + count) of a run: their vector env, current observations and rollout stepping.
 
@@ -55,6 +75,7 @@ class RolloutShard:
         self.columns = slice(first, first + count)
         self.obs_normalizer, self.return_scaler = obs_normalizer, return_scaler
         self.step_clock = np.zeros(config.num_steps)  # perf_counter() after each vector step
+        self.lockstep: Lockstep | None = None  # set when another process runs the other shard and statistics move
         self._envs: Any = None
         # Current (normalised) observations in the rows of this shard's envs, [num_envs, obs_dim]: the
         # forward passes' input at the full shape (the module docstring says why).
@@ -68,7 +89,16 @@ class RolloutShard:
         """Create and reset this shard's envs; env i of the run is reset with seed reset_seed + i."""
         self._envs = make_vec_env(self.config, reset_seed, num_envs=self.count)
         obs, _ = self._envs.reset(seed=reset_seed + self.first)
-        self.set_obs(obs)
+        if self.lockstep is not None and self.obs_normalizer is not None:
+            # the first observations count for the statistics too: meet with the other shard's (in slot 1,
+            # the parity of "step -1")
+            slot = self.lockstep.raw_obs[1].numpy()
+            slot[self.columns] = obs
+            self.lockstep.meeting.agree_to_stop(False)
+            self.obs_normalizer.update(slot.astype(obs.dtype))
+            self._obs.numpy()[self.columns] = self.obs_normalizer.normalize(obs)
+        else:
+            self.set_obs(obs)
 
     def close(self) -> None:
         if self._envs is not None:
@@ -78,14 +108,18 @@ class RolloutShard:
     def collect(self, stop_requested: Callable[[], bool]) -> bool:
         """Step num_steps times (polling ``stop_requested`` before each step) and leave the observations
         that follow in buffer.next_obs. False if stopped: the buffer's contents are then partial.
-        Log-probs and values are filled afterwards for all shards at once (RolloutBuffer.evaluate)."""
+        Log-probs and values are filled afterwards for all shards at once (RolloutBuffer.evaluate).
+        In lockstep both shards stop at the same step: the poll's answer is agreed at the meeting."""
         cfg, buf, envs, cols = self.config, self.buffer, self._envs, self.columns
         assert envs is not None, "call open() first"
         with torch.inference_mode():  # once for the rollout, not per step (entering it costs a few us)
             for t in range(cfg.num_steps):
-                if stop_requested():
+                if self.lockstep is None:
+                    if stop_requested():
+                        return False
+                    self._step(t, envs, cols)
+                elif not self._step_in_lockstep(t, envs, cols, stop_requested, self.lockstep):
                     return False
-                self._step(t, envs, cols)
         buf.next_obs[cols] = self._obs[cols]
         return True
 
@@ -101,6 +135,33 @@ class RolloutShard:
             self._bootstrap_truncations(t, truncated & ~terminated, info)
         self.step_clock[t] = time.perf_counter()
         self.set_obs(next_obs)
+
+    def _step_in_lockstep(self, t: int, envs: Any, cols: slice, stop_requested: Callable[[], bool],
+                          lockstep: Lockstep) -> bool:
+        """_step with the statistics updated from both shards' envs; False if either side asked to stop
+        (polled at the step's meeting, so both shards end the rollout at the same step)."""
+        cfg, buf = self.config, self.buffer
+        actions = self.actor.actions_from_noise(self._obs, buf.noise[t])[cols]
+        buf.store_step(t, self._obs[cols], actions, cols)
+        next_obs, rewards, terminated, truncated, info = envs.step(to_env_actions(actions.numpy(), self.spec))
+        dones = terminated | truncated
+        buf.store_outcome(t, rewards, dones, None, cols)
+        slot = lockstep.raw_obs[t % 2].numpy()
+        slot[cols] = next_obs
+        stop = lockstep.meeting.agree_to_stop(stop_requested())  # both shards' step t is now published
+        if self.return_scaler is not None:
+            # every env's reward and done of step t, as a shard over all envs would pass them
+            all_train = self.return_scaler.scale(buf.raw_rewards[t].numpy(), buf.dones[t].numpy() > 0.5)
+            buf.rewards.numpy()[t, cols] = all_train[cols]
+        if cfg.bootstrap_truncation:
+            self._bootstrap_truncations(t, truncated & ~terminated, info)
+        self.step_clock[t] = time.perf_counter()
+        if self.obs_normalizer is not None:
+            self.obs_normalizer.update(slot.astype(next_obs.dtype))  # the env's own dtype, as one shard sees it
+            self._obs.numpy()[cols] = self.obs_normalizer.normalize(next_obs)
+        else:
+            self._obs.numpy()[cols] = next_obs
+        return not stop
 
     def set_obs(self, raw_obs: np.ndarray) -> None:
         if self.obs_normalizer is not None:

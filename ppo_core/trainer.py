@@ -156,7 +156,9 @@ class Trainer:
         reset_seed = self.config.seed if self.update == 0 else int(self.np_rng.integers(2**31 - 1))
         if self.config.workers > 1:
             self._second = SecondWorker(self.config, self.spec, self.buffer, self.optimizer,
-                                        num_parameters(self.actor), self._shard.count, reset_seed)
+                                        num_parameters(self.actor), self._shard.count, reset_seed,
+                                        self.obs_normalizer, self.return_scaler)
+            self._shard.lockstep = self._second.lockstep
         self._shard.open(reset_seed)
         if self._second is not None:
             self._second.wait_ready()
@@ -165,6 +167,7 @@ class Trainer:
 
     def close_envs(self) -> None:
         self._shard.close()
+        self._shard.lockstep = None
         if self._second is not None:
             self._second.close()
             self._second = None

@@ -88,10 +88,32 @@ def test_categorical_policy_samples_the_same_actions(tmp_path: Path) -> None:
     assert len(one.episodes) >= 8
 
 
+def test_running_statistics_put_the_two_processes_in_lockstep_exactly(tmp_path: Path) -> None:
+    # The fast preset's kind of run: observation normalisation and return scaling (statistics that move
+    # every step with every env's data), truncation bootstraps, clipped gradients, an annealed rate.
+    from ppo_core.presets import get_preset
+
+    config = get_preset("fast").replace(num_envs=4, num_steps=64, num_minibatches=4, update_epochs=2,
+                                        total_timesteps=4 * 64 * 5)
+    one, _ = train_both(tmp_path, config)
+    assert len(one.episodes) >= 2
+    obs_rms = [load_checkpoint(tmp_path / f"w{w}" / "final.pt")["obs_rms"] for w in (1, 2)]
+    assert all(torch.equal(obs_rms[0][k], obs_rms[1][k]) for k in ("mean", "var"))
+
+
+def test_a_stop_in_lockstep_ends_both_processes_at_the_same_step(tmp_path: Path) -> None:
+    from ppo_core.trainer import train
+
+    control = StopAfterPolls(64 + 10)
+    result = train(SMALL.replace(workers=2, norm_obs=True, total_timesteps=10_000), tmp_path, control=control)
+    assert result.status == "stopped" and result.global_step == 4 * 64
+    assert not [p for p in multiprocessing.active_children() if p.name == "ppo-lab-second-worker"]
+
+
 def test_a_resume_continues_the_same_way_with_either_worker_count(tmp_path: Path) -> None:
     from ppo_core.trainer import train
 
-    first = SMALL.replace(total_timesteps=4 * 64 * 2)
+    first = SMALL.replace(total_timesteps=4 * 64 * 2, norm_obs=True)  # the second process must load obs_rms
     train(first, tmp_path / "start")
     resumed = []
     for workers in (1, 2):
@@ -132,8 +154,6 @@ def test_a_dead_second_process_fails_the_run_with_a_message_instead_of_hanging(t
 
 @pytest.mark.parametrize(("change", "says"), [
     ({"num_envs": 1}, "num_envs >= 2"),
-    ({"norm_obs": True}, "norm_obs=false"),
-    ({"reward_mode": "scale_returns"}, "scale_returns"),
     ({"vector_mode": "async"}, "vector_mode='sync'"),
     ({"workers": 3}, "an integer in [1, 2]"),
 ])
