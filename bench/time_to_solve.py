@@ -5,7 +5,7 @@ seed i (``ppo_core.evaluation.evaluate`` for every implementation, so the test i
 implementation is evaluated on the same schedule: at the first update boundary at or after each multiple
 of ``--eval-every`` env steps. Only training time is counted: the clock pauses while evaluating.
 
-    python -m bench.time_to_solve --impl sb3,fast --seeds 0,1,2 --parallel 2
+    python -m bench.time_to_solve --impl sb3,fast --seeds 0,1,2,3,4 --parallel 2
 
 Each (implementation, seed) runs in a fresh single-thread process; at most ``--parallel`` at a time, the
 job list interleaved (sb3 s0, fast s0, sb3 s1, ...) so each kind runs next to the other kind and both see
