@@ -8,16 +8,19 @@ Figures carry a constant ``layout.uirevision`` so the user's zoom survives the o
 
 from __future__ import annotations
 
+import copy
+import functools
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
 from dashboard.series import DIAGNOSTIC_COLUMNS, RunSeries, XAxis, axis_title
-from dashboard.theme import EVENT_COLOUR, SOLVED_COLOUR, SOLVED_RETURN
+from dashboard.theme import EVENT_COLOUR, PLOTLY_TEMPLATE, SOLVED_COLOUR, SOLVED_RETURN
 
 DASHES = ("solid", "dot", "dash", "longdash", "dashdot")
 MAX_POINTS = 3000  # per trace; min/max buckets keep the visual envelope at this size
@@ -154,70 +157,103 @@ def _rgba(hex_colour: str, alpha: float) -> str:
     return f"rgba({r},{g},{b},{alpha})"
 
 
-def _base_layout(fig: go.Figure, revision: str, height: int) -> None:
-    fig.update_layout(
-        uirevision=revision,  # constant across refreshes: plotly keeps the user's zoom and legend toggles
-        height=height,
-        margin={"l": 10, "r": 10, "t": 36, "b": 10},
-        legend={"orientation": "h", "yanchor": "bottom", "y": 1.02, "xanchor": "left", "x": 0},
-        hovermode="x unified",
-    )
+def _layout(revision: str, height: int) -> dict[str, Any]:
+    """What every dashboard figure shares: the theme, the user's zoom kept across refreshes, the legend."""
+    return {
+        "template": PLOTLY_TEMPLATE,
+        "uirevision": revision,  # constant across refreshes: plotly keeps the user's zoom and legend toggles
+        "height": height,
+        "margin": {"l": 10, "r": 10, "t": 36, "b": 10},
+        "legend": {"orientation": "h", "yanchor": "bottom", "y": 1.02, "xanchor": "left", "x": 0},
+        "hovermode": "x unified",
+    }
 
 
-def reward_figure(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", window: int = 100,
-                  groups: Sequence[ShownGroup] = (), events: Sequence[EventMark] = (),
-                  show_raw: bool = True, solved: float | None = SOLVED_RETURN,
-                  max_points: int = MAX_POINTS, height: int = 440) -> go.Figure:
-    """The notebook's plot, live: each episode's return (faint) and its trailing ``window`` mean (bold)."""
-    fig = go.Figure()
+def _line(x: np.ndarray, y: np.ndarray, **props: Any) -> dict[str, Any]:
+    return {"type": "scatter", "mode": "lines", "x": np.asarray(x, dtype=float), "y": np.asarray(y, dtype=float),
+            **props}
+
+
+def reward_spec(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", window: int = 100,
+                groups: Sequence[ShownGroup] = (), events: Sequence[EventMark] = (),
+                show_raw: bool = True, solved: float | None = SOLVED_RETURN,
+                max_points: int = MAX_POINTS, height: int = 440) -> dict[str, Any]:
+    """The notebook's plot, live: each episode's return (faint) and its trailing ``window`` mean (bold).
+
+    A plain figure dict (numpy arrays for the data), not a ``go.Figure``: the Live page rebuilds it every
+    second while a run trains, and plotly's validating objects took most of the server's time doing so.
+    """
+    data: list[dict[str, Any]] = []
     for run in runs:
         s = run.series
         if not s.num_episodes:
             continue
         x, returns = s.episode_x(x_axis), s.episodes["ret"]
         if show_raw:
-            rx, ry = downsample(x, returns, max_points)
-            fig.add_trace(go.Scatter(x=rx, y=ry, mode="lines", name=f"{run.label} episode return",
-                                     legendgroup=run.label, showlegend=False, hoverinfo="skip",
-                                     line={"color": _rgba(run.colour, 0.28), "width": 1}))
-        mx, my = downsample(x, moving_average(returns, window), max_points)
-        fig.add_trace(go.Scatter(x=mx, y=my, mode="lines", name=f"{run.label} ({window}-episode mean)",
-                                 legendgroup=run.label, line={"color": run.colour, "width": 2.4}))
+            data.append(_line(*downsample(x, returns, max_points), name=f"{run.label} episode return",
+                              legendgroup=run.label, showlegend=False, hoverinfo="skip",
+                              line={"color": _rgba(run.colour, 0.28), "width": 1}))
+        data.append(_line(*downsample(x, moving_average(returns, window), max_points),
+                          name=f"{run.label} ({window}-episode mean)", legendgroup=run.label,
+                          line={"color": run.colour, "width": 2.4}))
     for group in groups:
         curves = [(m.episode_x(x_axis), moving_average(m.episodes["ret"], window))
                   for m in group.members if m.num_episodes]
         grid, mean, std = band(curves)
         if not len(grid):
             continue
-        fig.add_trace(go.Scatter(x=np.concatenate([grid, grid[::-1]]),
-                                 y=np.concatenate([mean + std, (mean - std)[::-1]]),
-                                 fill="toself", fillcolor=_rgba(group.colour, 0.18), line={"width": 0},
-                                 hoverinfo="skip", legendgroup=group.label, showlegend=False,
-                                 name=f"{group.label} ± std"))
-        fig.add_trace(go.Scatter(x=grid, y=mean, mode="lines", legendgroup=group.label,
-                                 name=f"{group.label} mean ± std ({len(curves)} seeds)",
-                                 line={"color": group.colour, "width": 2.4}))
+        data.append(_line(np.concatenate([grid, grid[::-1]]), np.concatenate([mean + std, (mean - std)[::-1]]),
+                          fill="toself", fillcolor=_rgba(group.colour, 0.18), line={"width": 0},
+                          hoverinfo="skip", legendgroup=group.label, showlegend=False,
+                          name=f"{group.label} ± std"))
+        data.append(_line(grid, mean, legendgroup=group.label, name=f"{group.label} mean ± std ({len(curves)} seeds)",
+                          line={"color": group.colour, "width": 2.4}))
+    shapes: list[dict[str, Any]] = []
+    annotations: list[dict[str, Any]] = []
     if solved is not None:
-        fig.add_hline(y=solved, line={"color": SOLVED_COLOUR, "dash": "dash", "width": 1.5},
-                      annotation_text=f"solved ({solved:g})", annotation_position="top left",
-                      annotation_font_color=SOLVED_COLOUR)
+        shapes.append({"type": "line", "xref": "x domain", "x0": 0, "x1": 1, "yref": "y", "y0": solved, "y1": solved,
+                       "line": {"color": SOLVED_COLOUR, "dash": "dash", "width": 1.5}})
+        annotations.append({"text": f"solved ({solved:g})", "xref": "x domain", "x": 0, "xanchor": "left",
+                            "yref": "y", "y": solved, "yanchor": "bottom", "showarrow": False,
+                            "font": {"color": SOLVED_COLOUR}})
     for mark in events:
-        fig.add_vline(x=mark.x, line={"color": EVENT_COLOUR, "dash": "dot", "width": 1})
-        fig.add_annotation(x=mark.x, y=1, yref="paper", text=mark.text, showarrow=False, textangle=-90,
-                           xanchor="right", yanchor="top", font={"size": 10, "color": EVENT_COLOUR})
-    _base_layout(fig, f"reward-{x_axis}", height)
-    fig.update_xaxes(title_text=axis_title(x_axis))
-    fig.update_yaxes(title_text="episode return")
-    return fig
+        shapes.append({"type": "line", "xref": "x", "x0": mark.x, "x1": mark.x, "yref": "y domain", "y0": 0, "y1": 1,
+                       "line": {"color": EVENT_COLOUR, "dash": "dot", "width": 1}})
+        annotations.append({"x": mark.x, "y": 1, "yref": "paper", "text": mark.text, "showarrow": False,
+                            "textangle": -90, "xanchor": "right", "yanchor": "top",
+                            "font": {"size": 10, "color": EVENT_COLOUR}})
+    layout = _layout(f"reward-{x_axis}", height)
+    layout.update(shapes=shapes, annotations=annotations, xaxis={"title": {"text": axis_title(x_axis)}},
+                  yaxis={"title": {"text": "episode return"}})
+    return {"data": data, "layout": layout}
 
 
-def diagnostics_figure(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", smoothing: float = 0.0,
-                       columns: Sequence[str] = DIAGNOSTIC_COLUMNS, max_points: int = MAX_POINTS // 2,
-                       cols: int = 3) -> go.Figure:
+def reward_figure(runs: Sequence[ShownRun], **options: Any) -> go.Figure:
+    """:func:`reward_spec` as a ``go.Figure`` (for ``st.plotly_chart``, e.g. the Sweeps page)."""
+    return go.Figure(reward_spec(runs, **options))
+
+
+@functools.lru_cache(maxsize=8)
+def _grid_layout(titles: tuple[str, ...], cols: int) -> dict[str, Any]:
+    """make_subplots' axes domains and panel titles for ``titles`` (built once: make_subplots is slow)."""
+    rows = -(-len(titles) // cols)
+    grid = make_subplots(rows=rows, cols=cols, subplot_titles=titles, horizontal_spacing=0.06,
+                         vertical_spacing=0.12)
+    layout = grid.layout.to_plotly_json()
+    layout.pop("template", None)  # plotly's default look, not the dashboard's
+    for annotation in layout["annotations"]:
+        annotation["font"] = {"size": 13}
+    return layout
+
+
+def diagnostics_spec(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", smoothing: float = 0.0,
+                     columns: Sequence[str] = DIAGNOSTIC_COLUMNS, max_points: int = MAX_POINTS // 2,
+                     cols: int = 3) -> dict[str, Any]:
     """Small multiples of the PPO diagnostics, one panel per quantity, every run in each panel."""
     rows = -(-len(columns) // cols)
-    fig = make_subplots(rows=rows, cols=cols, subplot_titles=[DIAGNOSTIC_TITLES.get(c, c) for c in columns],
-                        horizontal_spacing=0.06, vertical_spacing=0.12)
+    layout = _layout(f"diagnostics-{x_axis}", 250 * rows)
+    layout.update(copy.deepcopy(_grid_layout(tuple(DIAGNOSTIC_TITLES.get(c, c) for c in columns), cols)))
+    data: list[dict[str, Any]] = []
     for i, run in enumerate(runs):
         s = run.series
         if not len(s.metrics["global_step"]):
@@ -227,20 +263,23 @@ def diagnostics_figure(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", smo
             y = s.metrics[column] if column in UNSMOOTHED else ema(s.metrics[column], smoothing)
             if np.isnan(y).all():  # e.g. action std of a Discrete policy
                 continue
-            dx, dy = downsample(x, y, max_points)
-            fig.add_trace(go.Scatter(x=dx, y=dy, mode="lines", name=run.label, legendgroup=run.label,
-                                     showlegend=(j == 0 and i < 50),
-                                     line={"color": run.colour, "width": 1.6, "dash": run.dash}),
-                          row=j // cols + 1, col=j % cols + 1)
+            axis = "" if j == 0 else str(j + 1)
+            data.append(_line(*downsample(x, y, max_points), name=run.label, legendgroup=run.label,
+                              showlegend=(j == 0 and i < 50), xaxis=f"x{axis}", yaxis=f"y{axis}",
+                              line={"color": run.colour, "width": 1.6, "dash": run.dash}))
             flat = _flat_range(y)
             if flat is not None and len(runs) == 1:
                 # A constant (the learning rate without annealing) would get plotly's ±1 range around it
                 # and read as 0; frame it around its own value instead.
-                fig.update_yaxes(range=flat, row=j // cols + 1, col=j % cols + 1)
-    _base_layout(fig, f"diagnostics-{x_axis}", 250 * rows)
-    fig.update_layout(hovermode="closest", showlegend=len(runs) > 1, margin={"t": 56 if len(runs) > 1 else 30})
-    fig.update_annotations(font_size=13)
-    return fig
+                layout[f"yaxis{axis}"]["range"] = flat
+    layout.update(hovermode="closest", showlegend=len(runs) > 1,
+                  margin={**layout["margin"], "t": 56 if len(runs) > 1 else 30})
+    return {"data": data, "layout": layout}
+
+
+def diagnostics_figure(runs: Sequence[ShownRun], **options: Any) -> go.Figure:
+    """:func:`diagnostics_spec` as a ``go.Figure``."""
+    return go.Figure(diagnostics_spec(runs, **options))
 
 
 @dataclass(frozen=True)
@@ -305,7 +344,7 @@ def replay_figure(episodes: Sequence[ReplayEpisode], *, fps: int = 50, gap_frame
                                  line={"color": "#9D755D", "width": 1.2}), row=3, col=1)
         if k:  # where the next episode starts in the video
             fig.add_vline(x=offset / float(fps), line={"color": EVENT_COLOUR, "dash": "dot", "width": 1})
-    _base_layout(fig, revision, height)
+    fig.update_layout(**_layout(revision, height))
     fig.update_layout(hovermode="x unified", margin={"l": 10, "r": 10, "t": 64, "b": 10},
                       legend={"y": 1.08})
     fig.update_xaxes(title_text=f"seconds of video ({fps} steps per second)", row=3, col=1)

@@ -36,6 +36,23 @@ STATUS_CSS: dict[str, str] = {
 }
 ACTIVE_STATUSES = ("queued", "running")
 
+# The look st.plotly_chart gives a figure with this app's light theme (Streamlit's plotly theme, as the
+# browser applies it), written out for the Live page's charts: those are drawn by dashboard/live_plot.js,
+# which Streamlit does not theme. st.plotly_chart still lays its own theme over this one.
+_MUTED, _GRID = "#808495", "#e6eaf1"
+_AXIS = {"gridcolor": _GRID, "zerolinecolor": _GRID, "tickcolor": _GRID, "automargin": True,
+         "tickfont": {"color": _MUTED, "size": 12}, "title": {"font": {"color": _MUTED, "size": 14}}}
+PLOTLY_TEMPLATE: dict = {"layout": {
+    "font": {"family": '"Source Sans", sans-serif', "color": _MUTED, "size": 12},
+    "paper_bgcolor": "#FFFFFF",
+    "plot_bgcolor": "#FFFFFF",
+    "colorway": list(RUN_COLOURS),
+    "legend": {"font": {"size": 12, "color": "#262730"}, "borderwidth": 0},
+    "hoverlabel": {"font": {"family": '"Source Sans", sans-serif'}},
+    "xaxis": {**_AXIS, "showgrid": False, "zeroline": False, "title": {**_AXIS["title"], "standoff": 20}},
+    "yaxis": {**_AXIS, "ticklabelposition": "outside", "title": {**_AXIS["title"], "standoff": 24}},
+}}
+
 
 def run_colour(index: int) -> str:
     """The colour of the index-th run shown, cycling through the palette."""

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import streamlit as st
 
-from dashboard import charts, state, theme
+from dashboard import charts, live_plot, state, theme
 from dashboard.live_controls import controls
 from dashboard.series import X_AXES, RunSeries, XAxis
 from dashboard.widgets import (
@@ -176,10 +176,10 @@ def live_panel() -> None:
     with st.container(key="reward_chart"):
         marks = _event_marks(series, opts["x_axis"])
         key = (_data_key(lines, bands, "episodes"), tuple(marks), opts["x_axis"], opts["window"], opts["show_raw"])
-        figure = state.memo("reward", key, lambda: charts.reward_figure(
+        figure = state.memo("reward", key, lambda: live_plot.encode(charts.reward_spec(
             lines, groups=bands, x_axis=opts["x_axis"], window=opts["window"], show_raw=opts["show_raw"],
-            events=marks))
-        st.plotly_chart(figure, key="reward_plot", config={"displaylogo": False})
+            events=marks)))
+        live_plot.live_plot(figure, key="reward_plot")
         if not series.num_episodes:
             st.caption("Waiting for the first finished episode…" if current["status"] in theme.ACTIVE_STATUSES
                        else "This run recorded no episodes.")
@@ -192,9 +192,9 @@ def live_panel() -> None:
             st.caption("Diagnostics appear after the first PPO update.")
         key = (_data_key(shown, [], "metrics"), opts["x_axis"], opts["smoothing"])
         throttle = DIAGNOSTICS_EVERY_SECONDS if current["status"] in theme.ACTIVE_STATUSES else 0.0
-        figure = state.memo("diagnostics", key, lambda: charts.diagnostics_figure(
-            shown, x_axis=opts["x_axis"], smoothing=opts["smoothing"]), min_interval=throttle)
-        st.plotly_chart(figure, key="diagnostics_plot", config={"displaylogo": False})
+        figure = state.memo("diagnostics", key, lambda: live_plot.encode(charts.diagnostics_spec(
+            shown, x_axis=opts["x_axis"], smoothing=opts["smoothing"])), min_interval=throttle)
+        live_plot.live_plot(figure, key="diagnostics_plot")
 
 
 live_panel()

@@ -154,6 +154,36 @@ def test_diagnostics_figure_one_panel_per_quantity():
     assert "approx KL" in titles and "explained variance" in titles
 
 
+def test_live_plot_encoding_is_strict_json_with_exact_arrays_and_nan_gaps():
+    """The Live charts' wire format: valid JSON (no NaN literals, which JSON.parse rejects) whose arrays are
+    plotly.js typed-array specs that decode to exactly the drawn values, a NaN staying a gap."""
+    import base64
+    import json
+
+    from dashboard import live_plot
+
+    s = RunSeries(run_id=1)
+    s.add_episodes(_episode_rows(0, 50))
+    s.episodes["ret"][10] = np.nan
+    spec = charts.reward_spec([charts.ShownRun(s, "run 1", "#4C78A8")], window=5)
+    wire = json.loads(live_plot.encode(spec))
+    assert wire["plotly_url"].endswith("/plotly.min.js") and wire["config"]["displaylogo"] is False
+    raw = wire["figure"]["data"][0]
+    assert raw["x"]["dtype"] == "f8"
+    y = np.frombuffer(base64.b64decode(raw["y"]["bdata"]), dtype="<f8")
+    assert np.array_equal(y, spec["data"][0]["y"], equal_nan=True) and np.isnan(y[10])
+    assert wire["figure"]["layout"]["uirevision"] == "reward-steps"
+
+
+def test_reward_spec_carries_the_dashboard_theme_and_keeps_zoom_per_axis():
+    s = RunSeries(run_id=1)
+    s.add_episodes(_episode_rows(0, 50))
+    shown = [charts.ShownRun(s, "run 1", "#4C78A8")]
+    steps, episodes = charts.reward_spec(shown), charts.reward_spec(shown, x_axis="episodes")
+    assert steps["layout"]["template"] is theme.PLOTLY_TEMPLATE
+    assert steps["layout"]["uirevision"] != episodes["layout"]["uirevision"]  # a new axis starts unzoomed
+
+
 # ---------------------------------------------------------------------- form planning
 
 

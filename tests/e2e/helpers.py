@@ -225,6 +225,27 @@ def wait_for_chart_points(page: Page, key: str, more_than: int, timeout_ms: floa
     return chart_points(page, key)
 
 
+def chart_x_range(page: Page, key: str) -> list[float]:
+    """The x range the first plotly chart in `.st-key-<key>` shows now."""
+    return page.evaluate("""(key) => Array.from(
+        document.querySelector('.st-key-' + key + ' .js-plotly-plot')._fullLayout.xaxis.range)""", key)
+
+
+def drag_zoom(page: Page, key: str) -> list[float]:
+    """Box-zoom the first plotly chart in `.st-key-<key>` as a user does (drag across the middle of its plot
+    area); return the x range it shows afterwards."""
+    area = page.locator(f".st-key-{key} .js-plotly-plot .nsewdrag").first
+    area.scroll_into_view_if_needed()
+    box = area.bounding_box()
+    assert box is not None, f"chart .st-key-{key} has no plot area on screen"
+    x0, y0 = box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.3
+    page.mouse.move(x0, y0)
+    page.mouse.down()
+    page.mouse.move(x0 + box["width"] * 0.3, y0 + box["height"] * 0.4, steps=5)
+    page.mouse.up()
+    return chart_x_range(page, key)
+
+
 def table_cells(page: Page, key: str) -> list[str]:
     """The cell texts of the st.dataframe inside `.st-key-<key>`.
 

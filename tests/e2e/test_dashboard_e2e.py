@@ -22,6 +22,8 @@ from .helpers import (
     CHROMIUM,
     StreamlitServer,
     assert_no_exception,
+    chart_x_range,
+    drag_zoom,
     open_page,
     screenshot,
     status_badge,
@@ -111,8 +113,17 @@ def test_live_chart_grows_without_reload_then_stop(page: Page, flow: dict, run_s
     print(f"Live: chart grew from {first} to {grown} points in place")
     assert page.evaluate("() => window.__ppo_lab_marker") == 1, "the Live page reloaded to show new points"
     assert page.url == url_before
-    expect(page.locator(".st-key-diagnostics")).to_be_attached()
+    expect(page.locator(".st-key-diagnostics .js-plotly-plot")).to_be_attached()
     screenshot(page, "live")
+
+    # The user's zoom survives new points, and the chart takes them in place (not drawn anew).
+    zoomed = drag_zoom(page, "reward_chart")
+    full = wait_for_chart_points(page, "reward_chart", more_than=0, timeout_ms=5_000)
+    page.evaluate("() => { document.querySelector('.st-key-reward_chart .js-plotly-plot').__ppo_lab_kept = 1; }")
+    wait_for_chart_points(page, "reward_chart", more_than=full, timeout_ms=90_000)
+    assert chart_x_range(page, "reward_chart") == zoomed, "new points reset the user's zoom"
+    assert page.evaluate("() => document.querySelector('.st-key-reward_chart .js-plotly-plot').__ppo_lab_kept") == 1, \
+        "the reward chart was mounted anew to show new points"
 
     stop_clicked = time.monotonic()
     page.get_by_role("button", name="Stop").click()
