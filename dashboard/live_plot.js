@@ -32,11 +32,16 @@ function plotOf(parentElement, height) {
   if (!state) {
     const div = document.createElement("div");
     div.style.width = "100%";
+    // Size, layout, style and paint containment: plotly.js measures text as it draws, and each measurement
+    // forces a layout; contained, that layout stays inside this box instead of the whole Streamlit page.
+    div.style.contain = "strict";
     parentElement.appendChild(div);
     state = { div, drawn: null, turn: 0 };
     // The column can change width without the window resizing (e.g. the sidebar folding away).
     state.resize = new ResizeObserver(() => {
-      if (state.drawn && window.Plotly) window.Plotly.Plots.resize(div);
+      if (!state.drawn || !window.Plotly || div.clientWidth === state.width) return;
+      state.width = div.clientWidth;
+      window.Plotly.Plots.resize(div);
     });
     state.resize.observe(div);
     parentElement.__ppoLabPlot = state;
@@ -62,5 +67,6 @@ export default async function ({ data, parentElement }) {
   if (turn !== state.turn) return cleanup; // newer data came while plotly.js loaded: that render draws
   await Plotly.react(state.div, spec.figure.data, spec.figure.layout, spec.config);
   state.drawn = data;
+  state.width = state.div.clientWidth;
   return cleanup;
 }

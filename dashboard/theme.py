@@ -40,7 +40,10 @@ ACTIVE_STATUSES = ("queued", "running")
 # browser applies it), written out for the Live page's charts: those are drawn by dashboard/live_plot.js,
 # which Streamlit does not theme. st.plotly_chart still lays its own theme over this one.
 _MUTED, _GRID = "#808495", "#e6eaf1"
+# ticklabeloverflow "allow": plotly's default ("hide past div") measures every tick label once per label
+# drawn (a forced layout of the whole page each time); automargin already keeps the labels inside.
 _AXIS = {"gridcolor": _GRID, "zerolinecolor": _GRID, "tickcolor": _GRID, "automargin": True,
+         "ticklabeloverflow": "allow",
          "tickfont": {"color": _MUTED, "size": 12}, "title": {"font": {"color": _MUTED, "size": 14}}}
 PLOTLY_TEMPLATE: dict = {"layout": {
     "font": {"family": '"Source Sans", sans-serif', "color": _MUTED, "size": 12},

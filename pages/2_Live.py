@@ -26,9 +26,12 @@ from dashboard.widgets import (
 )
 
 REFRESH_SECONDS = 1
-# While a run trains, the diagnostics panels (nine plots) redraw at most this often. Each redraw costs the
-# browser ~0.4 of a core at 1 Hz, taken from training on a 2-core machine (bench/dashboard_sps.py); the
-# reward chart and the cards still refresh every second.
+# A run that is not training changes only when someone resumes it elsewhere (another tab, the CLI); its page
+# looks for that less often, since every tick costs the browser and the server CPU a training run may need.
+IDLE_REFRESH_SECONDS = 5
+# While a run trains, the diagnostics panels (nine plots) redraw at most this often. One redraw costs the
+# browser ~0.1 s of CPU (Plotly.react in the page), taken from training on a 2-core machine
+# (bench/dashboard_sps.py); the reward chart and the cards still refresh every second.
 DIAGNOSTICS_EVERY_SECONDS = 3
 MARKED_EVENTS = ("hparam_change", "resumed", "forked")
 
@@ -155,7 +158,6 @@ def _summary(current: dict[str, Any], series: RunSeries) -> None:
     cards[4].metric("training time", theme.fmt_duration(wall), border=True)
 
 
-@st.fragment(run_every=REFRESH_SECONDS)
 def live_panel() -> None:
     db = state.store()
     try:
@@ -197,4 +199,5 @@ def live_panel() -> None:
         live_plot.live_plot(figure, key="diagnostics_plot")
 
 
-live_panel()
+refresh = REFRESH_SECONDS if run["status"] in theme.ACTIVE_STATUSES else IDLE_REFRESH_SECONDS
+st.fragment(run_every=refresh)(live_panel)()
