@@ -26,7 +26,7 @@ if __package__ in (None, ""):  # run as a file: make the repo importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import log, machine_info, save_results
-from bench.two_runs import steady_sps
+from bench.two_runs import cpu_seconds, steady_sps
 from ppo_core.store import RunStore
 from tests.e2e.helpers import CHROMIUM, CHROMIUM_ARGS, start_streamlit
 
@@ -59,27 +59,61 @@ def finish(proc: subprocess.Popen, name: str) -> None:
         raise RuntimeError(f"{name} exited with {proc.returncode}: {err[-2000:]}")
 
 
-def round_alone(home: Path, name: str, preset: str, steps: int) -> float:
+def _descendants(root: int) -> set[int]:
+    """Every live process below ``root`` (Linux /proc)."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry.name))
+    found: set[int] = set()
+    todo = [root]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            if child not in found:
+                found.add(child)
+                todo.append(child)
+    return found
+
+
+def dashboard_cpu(trainer: subprocess.Popen) -> float:
+    """CPU seconds used so far by this benchmark's other children: the Streamlit server, Playwright, Chromium.
+
+    The wall-clock ratio moves by +-0.1 from round to round on a shared machine; what the dashboard burns
+    meanwhile is steadier, and it is what it takes from the trainer.
+    """
+    return sum(cpu_seconds(pid) or 0.0 for pid in _descendants(os.getpid()) - {trainer.pid})
+
+
+def round_alone(home: Path, name: str, preset: str, steps: int) -> tuple[float, float]:
+    """Train with the browser on about:blank; returns (steps/s, cores the dashboard side used meanwhile)."""
     store = RunStore(home)
     proc = train_cli(home, name, preset, steps)
     run_id = run_id_of(store, name)
+    used, started = dashboard_cpu(proc), time.monotonic()
     finish(proc, name)
-    return steady_sps(store, run_id)
+    return steady_sps(store, run_id), (dashboard_cpu(proc) - used) / (time.monotonic() - started)
 
 
-def round_watched(home: Path, name: str, preset: str, steps: int, page) -> tuple[float, int]:
-    """Train while the browser shows the run's Live page; returns (steps/s, chart points seen at the end)."""
+def round_watched(home: Path, name: str, preset: str, steps: int, page) -> tuple[float, int, float]:
+    """Train while the browser shows the run's Live page; returns (steps/s, chart points seen at the end,
+    cores the server and the browser used from opening the page to the end of training)."""
     store = RunStore(home)
     proc = train_cli(home, name, preset, steps)
     run_id = run_id_of(store, name)
+    used, started = dashboard_cpu(proc), time.monotonic()
     page.goto(f"{page.context.server_url}/Live?run={run_id}")
     points = 0
     while proc.poll() is None:
         time.sleep(1.0)
         points = page.evaluate("""() => { const el = document.querySelector('.st-key-reward_chart .js-plotly-plot');
             return el && el._fullData ? el._fullData.reduce((n, t) => n + (t._length || 0), 0) : 0; }""")
+    cores = (dashboard_cpu(proc) - used) / (time.monotonic() - started)
     finish(proc, name)
-    return steady_sps(store, run_id), int(points)
+    return steady_sps(store, run_id), int(points), cores
 
 
 def main() -> int:
@@ -92,6 +126,8 @@ def main() -> int:
 
     alone: list[float] = []
     watched: list[float] = []
+    idle_cores: list[float] = []
+    watched_cores: list[float] = []
     with tempfile.TemporaryDirectory(prefix="ppo-lab-dash-bench-") as tmp:
         home = Path(tmp)
         server = start_streamlit(home, home / "streamlit.log")
@@ -103,12 +139,16 @@ def main() -> int:
                 page = context.new_page()
                 page.goto(server.url)  # warm the server (imports) before the first timed round
                 for k in range(args.repeats):
-                    alone.append(round_alone(home, f"alone-{k}", args.preset, args.steps))
-                    log(f"round {k + 1}: CLI alone            {alone[-1]:,.0f} steps/s")
+                    sps, cores = round_alone(home, f"alone-{k}", args.preset, args.steps)
+                    alone.append(sps)
+                    idle_cores.append(cores)
+                    log(f"round {k + 1}: CLI alone            {sps:,.0f} steps/s (dashboard side {cores:.2f} cores)")
                     page.goto("about:blank")
-                    sps, points = round_watched(home, f"watched-{k}", args.preset, args.steps, page)
+                    sps, points, cores = round_watched(home, f"watched-{k}", args.preset, args.steps, page)
                     watched.append(sps)
-                    log(f"round {k + 1}: CLI + dashboard open {sps:,.0f} steps/s (chart had {points} points)")
+                    watched_cores.append(cores)
+                    log(f"round {k + 1}: CLI + dashboard open {sps:,.0f} steps/s (chart had {points} points; "
+                        f"server + browser {cores:.2f} cores)")
                     if points == 0:
                         raise RuntimeError("the Live page never drew the run's reward chart: not a fair B round")
                     page.goto("about:blank")
@@ -121,9 +161,13 @@ def main() -> int:
           f"| CLI alone | {', '.join(f'{v:,.0f}' for v in alone)} | {statistics.median(alone):,.0f} |\n"
           f"| CLI + dashboard Live page open | {', '.join(f'{v:,.0f}' for v in watched)} | "
           f"{statistics.median(watched):,.0f} |\n\n"
-          f"Ratio with dashboard / alone: **{ratio:.2f}** ({verdict} the {TARGET_RATIO} target)")
+          f"Ratio with dashboard / alone: **{ratio:.2f}** ({verdict} the {TARGET_RATIO} target)\n"
+          f"Server + browser CPU while watched (page load included): "
+          f"{', '.join(f'{c:.2f}' for c in watched_cores)} cores (median {statistics.median(watched_cores):.2f}; "
+          f"{statistics.median(idle_cores):.2f} with the browser on about:blank)")
     save_results("dashboard_sps", {"machine": machine_info(), "preset": args.preset, "steps": args.steps,
-                                   "alone": alone, "watched": watched, "ratio": ratio})
+                                   "alone": alone, "watched": watched, "ratio": ratio,
+                                   "watched_dashboard_cores": watched_cores, "alone_dashboard_cores": idle_cores})
     return 0
 
 
