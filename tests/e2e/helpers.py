@@ -188,6 +188,8 @@ def screenshot(page: Page, name: str) -> Path:
     page.set_viewport_size({"width": viewport["width"], "height": min(max(height, viewport["height"]), 12_000)})
     try:
         page.wait_for_timeout(300)  # let charts and the layout settle into the new size
+        # Live charts draw once in view (dashboard/live_plot.js): wait until none is left half done.
+        page.wait_for_function("() => !document.querySelector('[data-live-plot=\"pending\"]')", timeout=10_000)
         page.screenshot(path=str(path), full_page=True)
     finally:
         page.set_viewport_size(viewport)

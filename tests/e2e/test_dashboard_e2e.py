@@ -113,6 +113,8 @@ def test_live_chart_grows_without_reload_then_stop(page: Page, flow: dict, run_s
     print(f"Live: chart grew from {first} to {grown} points in place")
     assert page.evaluate("() => window.__ppo_lab_marker") == 1, "the Live page reloaded to show new points"
     assert page.url == url_before
+    # Below the fold the diagnostics wait; scrolled into view they are drawn.
+    page.locator(".st-key-diagnostics").scroll_into_view_if_needed()
     expect(page.locator(".st-key-diagnostics .js-plotly-plot")).to_be_attached()
     screenshot(page, "live")
 
