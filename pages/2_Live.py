@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import streamlit as st
 
-from dashboard import charts, state, theme
+from dashboard import charts, live_plot, state, theme
 from dashboard.live_controls import controls
 from dashboard.series import X_AXES, RunSeries, XAxis
 from dashboard.widgets import (
@@ -26,9 +26,12 @@ from dashboard.widgets import (
 )
 
 REFRESH_SECONDS = 1
-# While a run trains, the diagnostics panels (nine plots) redraw at most this often. Each redraw costs the
-# browser ~0.4 of a core at 1 Hz, taken from training on a 2-core machine (bench/dashboard_sps.py); the
-# reward chart and the cards still refresh every second.
+# A run that is not training changes only when someone resumes it elsewhere (another tab, the CLI); its page
+# looks for that less often, since every tick costs the browser and the server CPU a training run may need.
+IDLE_REFRESH_SECONDS = 5
+# While a run trains, the diagnostics panels (nine plots) redraw at most this often. One redraw costs the
+# browser ~0.1 s of CPU (Plotly.react in the page), taken from training on a 2-core machine
+# (bench/dashboard_sps.py); the reward chart and the cards still refresh every second.
 DIAGNOSTICS_EVERY_SECONDS = 3
 MARKED_EVENTS = ("hparam_change", "resumed", "forked")
 
@@ -155,7 +158,6 @@ def _summary(current: dict[str, Any], series: RunSeries) -> None:
     cards[4].metric("training time", theme.fmt_duration(wall), border=True)
 
 
-@st.fragment(run_every=REFRESH_SECONDS)
 def live_panel() -> None:
     db = state.store()
     try:
@@ -176,10 +178,10 @@ def live_panel() -> None:
     with st.container(key="reward_chart"):
         marks = _event_marks(series, opts["x_axis"])
         key = (_data_key(lines, bands, "episodes"), tuple(marks), opts["x_axis"], opts["window"], opts["show_raw"])
-        figure = state.memo("reward", key, lambda: charts.reward_figure(
+        figure = state.memo("reward", key, lambda: live_plot.encode(charts.reward_spec(
             lines, groups=bands, x_axis=opts["x_axis"], window=opts["window"], show_raw=opts["show_raw"],
-            events=marks))
-        st.plotly_chart(figure, key="reward_plot", config={"displaylogo": False})
+            events=marks)))
+        live_plot.live_plot(figure, key="reward_plot")
         if not series.num_episodes:
             st.caption("Waiting for the first finished episode…" if current["status"] in theme.ACTIVE_STATUSES
                        else "This run recorded no episodes.")
@@ -192,9 +194,10 @@ def live_panel() -> None:
             st.caption("Diagnostics appear after the first PPO update.")
         key = (_data_key(shown, [], "metrics"), opts["x_axis"], opts["smoothing"])
         throttle = DIAGNOSTICS_EVERY_SECONDS if current["status"] in theme.ACTIVE_STATUSES else 0.0
-        figure = state.memo("diagnostics", key, lambda: charts.diagnostics_figure(
-            shown, x_axis=opts["x_axis"], smoothing=opts["smoothing"]), min_interval=throttle)
-        st.plotly_chart(figure, key="diagnostics_plot", config={"displaylogo": False})
+        figure = state.memo("diagnostics", key, lambda: live_plot.encode(charts.diagnostics_spec(
+            shown, x_axis=opts["x_axis"], smoothing=opts["smoothing"])), min_interval=throttle)
+        live_plot.live_plot(figure, key="diagnostics_plot")
 
 
-live_panel()
+refresh = REFRESH_SECONDS if run["status"] in theme.ACTIVE_STATUSES else IDLE_REFRESH_SECONDS
+st.fragment(run_every=refresh)(live_panel)()
