@@ -31,14 +31,14 @@ REFRESH_SECONDS = 1
 IDLE_REFRESH_SECONDS = 5
 # While a run trains, the diagnostics panels (nine plots) redraw at most this often. One redraw costs the
 # browser ~0.1 s of CPU (Plotly.react in the page), taken from training on a 2-core machine
-# (bench/dashboard_sps.py); the reward chart and the cards still refresh every second.
-DIAGNOSTICS_EVERY_SECONDS = 3
+# (bench/dashboard_sps.py), but only while they are in view (the chart component skips charts out of view);
+# the issue asks for charts that update at least once a second, so they do.
+DIAGNOSTICS_EVERY_SECONDS = 1
 MARKED_EVENTS = ("hparam_change", "resumed", "forked")
 
 page_setup("Live")
 page_header("Live", "Episode returns with their moving average, PPO diagnostics and the run's controls; "
-            "the curves update every second (the diagnostics every few seconds while training) "
-            "without losing your zoom.")
+            "the curves update every second without losing your zoom.")
 runs = state.store().list_runs()
 if not runs:
     empty_state("No runs yet. Launch one and it shows up here, live.", link_to="train",
