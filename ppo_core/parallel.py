@@ -1,6 +1,6 @@
 """workers=2: a second process that steps half of a run's envs and trains its critic, on the second core.
 
-Why: on this 2-core machine one process can reach about 2x the notebook's speed, no more. Stepping the
+Why: on this 2-core machine one process reaches about 2.2x the notebook's speed at its settings, no more. Stepping the
 Box2D envs is about a third of a `seed` update's CPU and the actor's and critic's gradient steps most of
 the rest, and all of it is single-threaded Python + small matrices. So the work is split where it
 splits exactly:
@@ -13,7 +13,7 @@ splits exactly:
   maths couples them: the global gradient norm when max_grad_norm clips (one exchange per minibatch)
   and the decision to stop after an epoch (target-KL, NaN); with norm_obs or scale_returns also after every
   vector step of the rollout (rollout.Lockstep).
-Same seed, same numbers as workers=1 up to float rounding (tests/test_parallel.py). The cost: both cores
+Same seed, same numbers as workers=1, bit for bit (tests/test_parallel.py). The cost: both cores
 busy, so two such runs side by side, or a dashboard on the same machine, slow each other down; that is
 why it is opt-in.
 """
@@ -37,8 +37,8 @@ from ppo_core.normalization import ObsNormalizer, ReturnScaler
 from ppo_core.ppo import LossSettings, update_part
 from ppo_core.rollout import Lockstep, RolloutShard
 
-#: How long one side of a split update waits for the other at a meeting point before giving up. Normal
-#: waits are microseconds; this only bounds the hang when the other process died mid-update.
+#: How long one side waits for the other at a meeting point before giving up. Normal waits are
+#: microseconds; this only bounds the hang when the other process died mid-rollout or mid-update.
 MEET_TIMEOUT_SECONDS = 60.0
 _START_TIMEOUT_SECONDS = 300.0  # importing torch + gymnasium on a loaded machine
 
