@@ -11,7 +11,7 @@ import streamlit as st
 from dashboard import state
 from dashboard.forms import cli_command, config_problem, derived_sizes, grouped_plans, seed_list
 from dashboard.theme import fmt_steps
-from dashboard.widgets import PAGES, field_key, load_form, page_header, page_setup, render_form
+from dashboard.widgets import PAGES, field_key, load_form, none_key, page_header, page_setup, render_form
 from ppo_core.config import ENV_ALIASES, ConfigError, PPOConfig
 from ppo_core.paths import check_run_name
 from ppo_core.presets import PRESETS, get_preset
@@ -28,6 +28,13 @@ PRESET_HELP = {
 
 PLANS = grouped_plans()
 ALL_PLANS = [plan for _, plans in PLANS for plan in plans]
+# Streamlit drops a widget's state when a run of the app does not draw it, i.e. as soon as the user opens
+# another page. The form's values are therefore also kept under a key that is no widget's, and put back
+# when the user returns.
+SAVED_FORM = "train.saved_form"
+FORM_KEYS = ("preset", "env_choice", "env_other", "run_name", "seed_count",
+             *(field_key(plan.name) for plan in ALL_PLANS),
+             *(none_key(plan.name) for plan in ALL_PLANS if plan.optional))
 
 
 @st.cache_data(show_spinner=False, max_entries=64)
@@ -54,10 +61,18 @@ def apply_preset() -> None:
 
 
 def ensure_form_loaded() -> None:
-    if "preset" not in st.session_state:
-        st.session_state["preset"] = "seed"
-    if field_key("num_envs") not in st.session_state:  # first visit (or widgets dropped while away)
-        apply_preset()
+    if field_key("num_envs") not in st.session_state:  # first visit, or back from another page
+        saved = st.session_state.get(SAVED_FORM)
+        if saved:
+            st.session_state.update(saved)
+        else:
+            st.session_state["preset"] = st.session_state.get("preset", "seed")
+            st.session_state["seed_count"] = 1
+            apply_preset()
+
+
+def save_form() -> None:
+    st.session_state[SAVED_FORM] = {key: st.session_state[key] for key in FORM_KEYS if key in st.session_state}
 
 
 page_setup("Train")
@@ -81,10 +96,11 @@ with top[2]:
     run_name = st.text_input("run name", key="run_name", placeholder="automatic",
                              help="Letters, digits, '.', '_' or '-'; left empty, a name is made up.").strip()
 with top[3]:
-    seed_count = st.number_input("seeds", min_value=1, max_value=16, value=1, step=1, key="seed_count",
+    seed_count = st.number_input("seeds", min_value=1, max_value=16, step=1, key="seed_count",
                                  help="Several seeds launch a group (seed, seed+1, …) drawn as mean ± std.")
 
 values, nones = render_form(PLANS)
+save_form()
 
 problem: str | None = None
 config: PPOConfig | None = None

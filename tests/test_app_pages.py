@@ -126,6 +126,21 @@ def test_train_explains_invalid_combination_and_disables_launch(home: Path) -> N
     assert not at.error and not _launch_button(at).disabled
 
 
+def test_train_keeps_the_users_values_across_a_visit_to_another_page(home: Path) -> None:
+    at = open_app("pages/1_Train.py")
+    at.selectbox(key="preset").set_value("fast").run()
+    _field(at, "num_minibatches").set_value(16).run()
+    at.text_input(key="run_name").set_value("my-run").run()
+    at.number_input(key="seed_count").set_value(3).run()
+    at.switch_page("pages/4_Checkpoints.py").run()  # Streamlit drops the state of widgets not drawn
+    at.switch_page("pages/1_Train.py").run()
+    assert not at.exception, [e.value for e in at.exception]
+    assert at.selectbox(key="preset").value == "fast"
+    assert _field(at, "num_minibatches").value == 16 and _field(at, "gamma").value == 0.999  # fast's, kept
+    assert at.text_input(key="run_name").value == "my-run" and at.number_input(key="seed_count").value == 3
+    assert not at.warning  # no "default value and Session State" clash
+
+
 def test_train_explains_an_unknown_environment_before_launch(home: Path) -> None:
     at = open_app("pages/1_Train.py")
     at.selectbox(key="env_choice").set_value("other…").run()
