@@ -19,6 +19,26 @@ from typing import Any
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RESULTS_DIR = REPO_ROOT / "bench" / "results"
+#: The seed notebook's code as a runnable script; imported from its path, never copied into the project.
+SEED_SCRIPT = Path(os.environ.get("PPO_SEED_SCRIPT", "/work/shared/seed/seed_ppo.py"))
+STEPS_PER_UPDATE = 4096  # the notebook's steps_per_rollout, = the seed preset's num_envs * num_steps
+
+
+def load_seed_notebook(seed: int) -> Any:
+    """Import seed_ppo.py from its path as a fresh module and seed torch and numpy as the benches do (the
+    notebook sets no seed itself); the caller then wraps what it measures and calls ``run_ppo()``."""
+    import importlib.util
+
+    import numpy as np
+    import torch
+
+    spec = importlib.util.spec_from_file_location("seed_ppo", SEED_SCRIPT)
+    assert spec and spec.loader, SEED_SCRIPT
+    notebook = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(notebook)
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    return notebook
 
 
 def quiet_single_thread() -> None:

@@ -45,8 +45,10 @@ if __package__ in (None, ""):  # run as a file (python bench/learning_curve.py):
 
 from bench import common
 from bench.common import (
+    STEPS_PER_UPDATE,
     emit_result,
     finish_worker,
+    load_seed_notebook,
     log,
     machine_info,
     parse_int_list,
@@ -55,8 +57,6 @@ from bench.common import (
     start_worker,
 )
 
-SEED_SCRIPT = Path(os.environ.get("PPO_SEED_SCRIPT", "/work/shared/seed/seed_ppo.py"))
-STEPS_PER_UPDATE = 4096  # the notebook's steps_per_rollout, = seed preset's num_envs * num_steps
 EVERY = 10  # the notebook prints its average every 10 updates
 UPDATE_LINE = re.compile(r"Update (\d+)/\d+, Average Reward: (\S+), Episodes: (\d+)")
 
@@ -101,17 +101,7 @@ class _UpdateLines(io.TextIOBase):
 
 def run_notebook(updates: int, seed: int) -> dict[str, Any]:
     """Run the notebook's run_ppo() unchanged for ``updates`` updates; return its printed curve."""
-    import importlib.util
-
-    import numpy as np
-    import torch
-
-    spec = importlib.util.spec_from_file_location("seed_ppo", SEED_SCRIPT)
-    assert spec and spec.loader, SEED_SCRIPT
-    notebook = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(notebook)
-    torch.manual_seed(seed)
-    np.random.seed(seed)
+    notebook = load_seed_notebook(seed)
 
     original_update = notebook.PPOAgent.update
     calls = {"n": 0}

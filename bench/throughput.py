@@ -28,13 +28,14 @@ import pstats
 import sys
 import tempfile
 import time
-from pathlib import Path
 from typing import Any
 
 from bench import common
 from bench.common import (
+    STEPS_PER_UPDATE,
     emit_result,
     finish_worker,
+    load_seed_notebook,
     log,
     machine_info,
     median,
@@ -42,9 +43,6 @@ from bench.common import (
     save_results,
     start_worker,
 )
-
-SEED_SCRIPT = Path(os.environ.get("PPO_SEED_SCRIPT", "/work/shared/seed/seed_ppo.py"))
-STEPS_PER_UPDATE = 4096  # the notebook's steps_per_rollout, = seed preset's num_envs * num_steps
 
 
 def warm_up_imports() -> None:
@@ -66,17 +64,7 @@ class _BudgetSpent(Exception):
 
 def run_notebook(updates: int, seed: int) -> dict[str, Any]:
     """Run the notebook's run_ppo() unchanged for ``updates`` updates; time each rollout and update."""
-    import importlib.util
-
-    import numpy as np
-    import torch
-
-    spec = importlib.util.spec_from_file_location("seed_ppo", SEED_SCRIPT)
-    assert spec and spec.loader, SEED_SCRIPT
-    notebook = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(notebook)
-    torch.manual_seed(seed)
-    np.random.seed(seed)
+    notebook = load_seed_notebook(seed)
 
     original_update = notebook.PPOAgent.update
     marks: dict[str, Any] = {"rollout_s": [], "update_s": [], "last": None}
