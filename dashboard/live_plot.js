@@ -58,6 +58,47 @@ function plotOf(parentElement, height) {
   return state;
 }
 
+// The Replay page: a vertical cursor at the video's playback position (the chart's x axis is video
+// seconds). Redrawn with Plotly.relayout at most ~12 times a second while playing, and on every seek.
+const CURSOR_MS = 80;
+
+function followVideo(state, selector) {
+  if (state.follow) return;
+  state.follow = { selector, video: null, last: -1, timer: null, own: [] };
+  const attach = () => {
+    if (!state.div.isConnected) return; // the chart went away
+    const video = document.querySelector(`${selector} video`);
+    if (!video) {
+      state.follow.timer = setTimeout(attach, 300); // the video element mounts on its own schedule
+      return;
+    }
+    state.follow.video = video;
+    const tick = () => moveCursor(state);
+    for (const event of ["timeupdate", "seeked", "seeking", "play", "pause"]) video.addEventListener(event, tick);
+    const loop = () => {
+      if (!state.div.isConnected || state.follow.video !== video) return;
+      if (!video.paused) moveCursor(state);
+      state.follow.timer = setTimeout(() => requestAnimationFrame(loop), CURSOR_MS);
+    };
+    loop();
+  };
+  attach();
+}
+
+function moveCursor(state) {
+  const { video } = state.follow;
+  if (!video || !state.drawn || !window.Plotly) return;
+  const t = video.currentTime;
+  if (Math.abs(t - state.follow.last) < 1e-3) return;
+  state.follow.last = t;
+  const cursor = { type: "line", xref: "x", yref: "paper", x0: t, x1: t, y0: 0, y1: 1,
+                   line: { color: "#E45756", width: 1.5 } };
+  // The whole list each time (the chart's own shapes, then the cursor): replacing one indexed shape
+  // left a trail of cursors behind in this plotly.js.
+  window.Plotly.relayout(state.div, { shapes: [...state.follow.own, cursor] });
+  state.div.dataset.cursor = t.toFixed(3); // for people and tests reading the page
+}
+
 function mark(state) {
   // For people and tests reading the page: "pending" while the newest data is not drawn yet.
   state.div.dataset.livePlot = state.wanted === state.drawn ? "drawn" : "pending";
@@ -74,6 +115,14 @@ async function draw(state) {
     await Plotly.react(state.div, spec.figure.data, spec.figure.layout, spec.config);
     state.drawn = wanted;
     state.width = state.div.clientWidth;
+    if (spec.follow_video) {
+      followVideo(state, spec.follow_video);
+      // Copied now, right after Plotly.react: plotly.js keeps the layout object it was given and relayout
+      // changes it, so the spec's own shape list would not stay the chart's own.
+      state.follow.own = JSON.parse(JSON.stringify(spec.figure.layout.shapes || []));
+      state.follow.last = -1;
+      moveCursor(state); // Plotly.react dropped the cursor
+    }
   } catch (error) {
     console.error("live plot:", error);
     return;

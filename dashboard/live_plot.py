@@ -48,10 +48,14 @@ def _typed_array(value: Any) -> dict[str, str]:
     return {"dtype": "f8", "bdata": base64.b64encode(data.tobytes()).decode("ascii")}
 
 
-def encode(figure: dict[str, Any]) -> str:
-    """The component's data: the figure (from ``charts.*_spec``), the plot config, plotly.js's address."""
-    return json.dumps({"figure": figure, "config": CONFIG, "plotly_url": plotly_url()}, default=_typed_array,
-                      separators=(",", ":"), allow_nan=False)
+def encode(figure: dict[str, Any], *, follow_video: str | None = None) -> str:
+    """The component's data: the figure (from ``charts.*_spec``), the plot config, plotly.js's address.
+
+    ``follow_video``: a CSS selector of the element holding a ``<video>`` whose x axis this chart shares
+    in seconds (the Replay page); a vertical cursor then follows the video's playback position.
+    """
+    return json.dumps({"figure": figure, "config": CONFIG, "plotly_url": plotly_url(), "follow_video": follow_video},
+                      default=_typed_array, separators=(",", ":"), allow_nan=False)
 
 
 def live_plot(encoded: str, *, key: str) -> None:

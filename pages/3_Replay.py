@@ -9,7 +9,7 @@ import numpy as np
 import plotly.graph_objects as go
 import streamlit as st
 
-from dashboard import charts, replaying, state, theme
+from dashboard import charts, live_plot, replaying, state, theme
 from dashboard.catalog import CheckpointOption, all_checkpoints, run_checkpoints, uploaded_checkpoints
 from dashboard.widgets import empty_state, page_header, page_setup, run_picker
 from ppo_core.config import ConfigError
@@ -133,7 +133,11 @@ def _show_replay(result: replaying.ReplayResult, option: CheckpointOption, slot:
         figure = charts.replay_figure(result.episodes, fps=result.fps, gap_frames=result.gap_frames,
                                       action_labels=result.action_labels, colour=theme.run_colour(0),
                                       revision=f"replay-{slot}")
-        st.plotly_chart(figure, key=f"replay_plot_{slot}", config={"displaylogo": False})
+        # A live_plot (not st.plotly_chart) so that a cursor follows the video's playback (the x axis is
+        # video seconds).
+        video_key = "replay_video" if slot == 0 else "replay_video_b"
+        live_plot.live_plot(live_plot.encode(figure.to_plotly_json(), follow_video=f".st-key-{video_key}"),
+                            key=f"replay_plot_{slot}")
 
 
 def _show_evaluation(result: Any, narrow: bool) -> None:

@@ -172,6 +172,21 @@ def test_replay_renders_a_playing_video(page: Page, server: StreamlitServer, flo
     assert state["error"] is None, f"the video element reports an error: {state['error']}"
     assert state["t"] > start, f"video did not advance: currentTime {start} -> {state['t']} (duration {duration})"
     assert (state["w"], state["h"]) == (600, 400), f"video is {state['w']}x{state['h']}, expected 600x400"
+
+    # The charts follow the video: a cursor at its playback position (their x axis is video seconds) ...
+    cursor = page.wait_for_function("""() => { const el = document.querySelector('[data-cursor]');
+        const t = el ? parseFloat(el.dataset.cursor) : 0; return t > 0 ? t : null; }""", timeout=15_000).json_value()
+    now = page.evaluate("() => document.querySelector('.st-key-replay_video video').currentTime")
+    assert 0 < cursor <= now + 0.01, f"chart cursor at {cursor} s, video at {now} s"
+    # ... and jumps with a seek, drawn as the plot's last shape
+    target = duration / 2
+    page.evaluate(f"() => {{ const v = document.querySelector('.st-key-replay_video video'); v.pause(); "
+                  f"v.currentTime = {target}; }}")
+    page.wait_for_function(f"() => Math.abs(parseFloat(document.querySelector('[data-cursor]').dataset.cursor) "
+                           f"- {target}) < 0.05", timeout=15_000)
+    drawn = page.evaluate("""() => document.querySelector('[data-cursor]')._fullLayout.shapes
+        .filter(s => s.line.color === '#E45756').map(s => s.x0)""")
+    assert len(drawn) == 1 and abs(drawn[0] - target) < 0.05, f"cursor shapes at {drawn} s after seeking to {target} s"
     screenshot(page, "replay")
 
 
