@@ -64,7 +64,7 @@ const CURSOR_MS = 80;
 
 function followVideo(state, selector) {
   if (state.follow) return;
-  state.follow = { selector, video: null, last: -1, timer: null, own: [] };
+  state.follow = { selector, video: null, last: -1, timer: null, own: state.drawn.spec.ownShapes };
   const attach = () => {
     if (!state.div.isConnected) return; // the chart went away
     const video = document.querySelector(`${selector} video`);
@@ -117,9 +117,7 @@ async function draw(state) {
     state.width = state.div.clientWidth;
     if (spec.follow_video) {
       followVideo(state, spec.follow_video);
-      // Copied now, right after Plotly.react: plotly.js keeps the layout object it was given and relayout
-      // changes it, so the spec's own shape list would not stay the chart's own.
-      state.follow.own = JSON.parse(JSON.stringify(spec.figure.layout.shapes || []));
+      state.follow.own = spec.ownShapes;
       state.follow.last = -1;
       moveCursor(state); // Plotly.react dropped the cursor
     }
@@ -136,7 +134,12 @@ async function draw(state) {
 export default function ({ data, parentElement }) {
   const spec = JSON.parse(data);
   const state = plotOf(parentElement, spec.figure.layout.height);
-  if (!state.wanted || state.wanted.data !== data) state.wanted = { data, spec };
+  if (!state.wanted || state.wanted.data !== data) {
+    // The chart's own shapes, copied before plotly.js sees the layout: it keeps the object it is given and
+    // relayout (the Replay cursor) changes it.
+    spec.ownShapes = JSON.parse(JSON.stringify(spec.figure.layout.shapes || []));
+    state.wanted = { data, spec };
+  }
   mark(state);
   draw(state);
   return () => {
