@@ -62,8 +62,8 @@ class Lockstep:
 class RolloutShard:
     """Envs [first, first + count) of a run: their vector env, current observations and rollout stepping.
 
-    ``obs_normalizer``/``return_scaler`` see the observations and rewards of this shard only, so they are
-    allowed only on a shard over all envs (config.validate refuses them with workers=2).
+    ``obs_normalizer``/``return_scaler`` must see every env's data each step: on a shard over all envs
+    that is its own; on one of two shards ``lockstep`` must be set (each shard then keeps its own equal copy).
     """
 
     def __init__(self, config: PPOConfig, spec: SpaceSpec, buffer: RolloutBuffer, actor: nn.Module,
@@ -89,16 +89,11 @@ class RolloutShard:
         """Create and reset this shard's envs; env i of the run is reset with seed reset_seed + i."""
         self._envs = make_vec_env(self.config, reset_seed, num_envs=self.count)
         obs, _ = self._envs.reset(seed=reset_seed + self.first)
+        every_env_obs = None
         if self.lockstep is not None and self.obs_normalizer is not None:
-            # the first observations count for the statistics too: meet with the other shard's (in slot 1,
-            # the parity of "step -1")
-            slot = self.lockstep.raw_obs[1].numpy()
-            slot[self.columns] = obs
-            self.lockstep.meeting.agree_to_stop(False)
-            self.obs_normalizer.update(slot.astype(obs.dtype))
-            self._obs.numpy()[self.columns] = self.obs_normalizer.normalize(obs)
-        else:
-            self.set_obs(obs)
+            # the first observations count for the statistics too (slot 1: the parity of "step -1")
+            every_env_obs, _ = self._meet(1, obs, stop=False)
+        self.set_obs(obs, every_env_obs)
 
     def close(self) -> None:
         if self._envs is not None:
@@ -114,58 +109,54 @@ class RolloutShard:
         assert envs is not None, "call open() first"
         with torch.inference_mode():  # once for the rollout, not per step (entering it costs a few us)
             for t in range(cfg.num_steps):
-                if self.lockstep is None:
-                    if stop_requested():
-                        return False
-                    self._step(t, envs, cols)
-                elif not self._step_in_lockstep(t, envs, cols, stop_requested, self.lockstep):
+                if self.lockstep is None and stop_requested():
+                    return False
+                if not self._step(t, envs, cols, stop_requested):
                     return False
         buf.next_obs[cols] = self._obs[cols]
         return True
 
-    def _step(self, t: int, envs: Any, cols: slice) -> None:
-        cfg, buf = self.config, self.buffer
+    def _step(self, t: int, envs: Any, cols: slice, stop_requested: Callable[[], bool]) -> bool:
+        """One vector step of this shard's envs. In lockstep it also publishes their observations, meets the
+        other shard and moves the statistics with every env's data; it returns False if either side asked to
+        stop (polled at the meeting, so both shards end the rollout at the same step)."""
+        cfg, buf, lockstep = self.config, self.buffer, self.lockstep
         actions = self.actor.actions_from_noise(self._obs, buf.noise[t])[cols]
         buf.store_step(t, self._obs[cols], actions, cols)
         next_obs, rewards, terminated, truncated, info = envs.step(to_env_actions(actions.numpy(), self.spec))
         dones = terminated | truncated
-        train_rewards = self.return_scaler.scale(rewards, dones) if self.return_scaler else None
-        buf.store_outcome(t, rewards, dones, train_rewards, cols)
-        if cfg.bootstrap_truncation:
-            self._bootstrap_truncations(t, truncated & ~terminated, info)
-        self.step_clock[t] = time.perf_counter()
-        self.set_obs(next_obs)
-
-    def _step_in_lockstep(self, t: int, envs: Any, cols: slice, stop_requested: Callable[[], bool],
-                          lockstep: Lockstep) -> bool:
-        """_step with the statistics updated from both shards' envs; False if either side asked to stop
-        (polled at the step's meeting, so both shards end the rollout at the same step)."""
-        cfg, buf = self.config, self.buffer
-        actions = self.actor.actions_from_noise(self._obs, buf.noise[t])[cols]
-        buf.store_step(t, self._obs[cols], actions, cols)
-        next_obs, rewards, terminated, truncated, info = envs.step(to_env_actions(actions.numpy(), self.spec))
-        dones = terminated | truncated
-        buf.store_outcome(t, rewards, dones, None, cols)
-        slot = lockstep.raw_obs[t % 2].numpy()
-        slot[cols] = next_obs
-        stop = lockstep.meeting.agree_to_stop(stop_requested())  # both shards' step t is now published
-        if self.return_scaler is not None:
-            # every env's reward and done of step t, as a shard over all envs would pass them
-            all_train = self.return_scaler.scale(buf.raw_rewards[t].numpy(), buf.dones[t].numpy() > 0.5)
-            buf.rewards.numpy()[t, cols] = all_train[cols]
-        if cfg.bootstrap_truncation:
-            self._bootstrap_truncations(t, truncated & ~terminated, info)
-        self.step_clock[t] = time.perf_counter()
-        if self.obs_normalizer is not None:
-            self.obs_normalizer.update(slot.astype(next_obs.dtype))  # the env's own dtype, as one shard sees it
-            self._obs.numpy()[cols] = self.obs_normalizer.normalize(next_obs)
+        every_env_obs, stop = None, False
+        if lockstep is None:
+            train_rewards = self.return_scaler.scale(rewards, dones) if self.return_scaler else None
+            buf.store_outcome(t, rewards, dones, train_rewards, cols)
         else:
-            self._obs.numpy()[cols] = next_obs
+            buf.store_outcome(t, rewards, dones, None, cols)
+            every_env_obs, stop = self._meet(t % 2, next_obs, stop_requested())  # both shards' step t is in
+            if self.return_scaler is not None:
+                # every env's reward and done of step t, as a shard over all envs would pass them
+                all_train = self.return_scaler.scale(buf.raw_rewards[t].numpy(), buf.dones[t].numpy() > 0.5)
+                buf.rewards.numpy()[t, cols] = all_train[cols]
+        if cfg.bootstrap_truncation:
+            self._bootstrap_truncations(t, truncated & ~terminated, info)
+        self.step_clock[t] = time.perf_counter()
+        self.set_obs(next_obs, every_env_obs)
         return not stop
 
-    def set_obs(self, raw_obs: np.ndarray) -> None:
+    def _meet(self, parity: int, obs: np.ndarray, stop: bool) -> tuple[np.ndarray, bool]:
+        """Publish this shard's observations in the slot of ``parity``, meet the other shard; return every
+        env's observations (float64) and whether either side asked to stop."""
+        assert self.lockstep is not None
+        slot = self.lockstep.raw_obs[parity].numpy()
+        slot[self.columns] = obs
+        return slot, self.lockstep.meeting.agree_to_stop(stop)
+
+    def set_obs(self, raw_obs: np.ndarray, every_env_obs: np.ndarray | None = None) -> None:
+        """This shard's new observations, normalised, into the forward passes' input. The statistics move
+        (only here, during rollouts) with every env's observations: ``every_env_obs`` in lockstep, else this
+        shard's own, which are then all of them."""
         if self.obs_normalizer is not None:
-            self.obs_normalizer.update(raw_obs)  # statistics move only here, during rollouts
+            # in the env's own dtype, as a shard over all envs sees them
+            self.obs_normalizer.update(raw_obs if every_env_obs is None else every_env_obs.astype(raw_obs.dtype))
             raw_obs = self.obs_normalizer.normalize(raw_obs)
         self._obs.numpy()[self.columns] = raw_obs  # a copy: the vector env reuses its array
 
