@@ -99,7 +99,6 @@ class CriticResult:
 
     value_loss: float
     problem: str | None
-    epochs_done: int
 
 
 def _shared(shape: tuple[int, ...], dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -119,24 +118,21 @@ class SecondWorker:
         ctx = mp.get_context("spawn")  # never fork a process that holds torch and Box2D state
         buffer.share_memory_()
         optimizer.share_memory_()
-        self._actor_size = actor_size
         self._stop_flag = _shared((1,), torch.int32)
         self._orders = _shared((config.update_epochs, config.batch_size), torch.int64)
         slots, rounds = _shared((2, 2), torch.float64), _shared((2,), torch.int64)
         self.partner = SharedPartner(0, slots, rounds)
-        # Running statistics that move every step (norm_obs, scale_returns) put the two shards in lockstep.
+        # Running statistics that move every step (norm_obs, scale_returns) put the two shards in lockstep;
+        # the second process starts from a pickled copy of them, kept equal by equal updates (rollout.py).
         self.lockstep: Lockstep | None = None
-        statistics: dict[str, Any] = {"obs_rms": None, "return_rms": None}
         if obs_normalizer is not None or return_scaler is not None:
             self.lockstep = Lockstep(self.partner, _shared((2, config.num_envs, spec.obs_dim), torch.float64))
-            statistics = {"obs_rms": obs_normalizer.state_dict() if obs_normalizer is not None else None,
-                          "return_rms": return_scaler.state_dict() if return_scaler is not None else None}
         self._conn, child_conn = ctx.Pipe()
         self._process = ctx.Process(
             target=_second_main, name="ppo-lab-second-worker", daemon=True,
             args=(child_conn, config.to_dict(), spec.to_dict(), buffer.tensors(), optimizer.tensors(), actor_size,
                   first, config.num_envs - first, reset_seed, self._stop_flag, self._orders, slots, rounds,
-                  statistics, self.lockstep.raw_obs if self.lockstep is not None else None))
+                  obs_normalizer, return_scaler, self.lockstep.raw_obs if self.lockstep is not None else None))
         self._process.start()
         child_conn.close()
         self._busy: str | None = "start"
@@ -228,7 +224,8 @@ def _second_main(conn: Connection, config: dict[str, Any], spec: dict[str, Any],
                  buffer_tensors: dict[str, torch.Tensor], adam_tensors: dict[str, torch.Tensor], actor_size: int,
                  first: int, count: int, reset_seed: int,
                  stop_flag: torch.Tensor, orders: torch.Tensor, slots: torch.Tensor, rounds: torch.Tensor,
-                 statistics: dict[str, Any], raw_obs: torch.Tensor | None) -> None:
+                 obs_normalizer: ObsNormalizer | None, return_scaler: ReturnScaler | None,
+                 raw_obs: torch.Tensor | None) -> None:
     """The second process: attach to the shared buffer and weights, then serve commands until closed."""
     torch.set_num_threads(1)
     shard = None
@@ -238,15 +235,8 @@ def _second_main(conn: Connection, config: dict[str, Any], spec: dict[str, Any],
         bind_to_flat([actor, critic], adam_tensors["flat"], adam_tensors["grad"], copy_values=False)
         buffer = RolloutBuffer.from_tensors(buffer_tensors)
         partner = SharedPartner(1, slots, rounds)
-        normalizer = scaler = None
-        if statistics["obs_rms"] is not None:  # this process's copy, kept equal by equal updates (rollout.py)
-            normalizer = ObsNormalizer(space.obs_dim, cfg.obs_clip)
-            normalizer.load_state_dict(statistics["obs_rms"])
-        if statistics["return_rms"] is not None:
-            scaler = ReturnScaler(cfg.num_envs, cfg.gamma, cfg.reward_clip)
-            scaler.load_state_dict(statistics["return_rms"])
-        shard = RolloutShard(cfg, space, buffer, actor, critic, first, count, obs_normalizer=normalizer,
-                             return_scaler=scaler)
+        shard = RolloutShard(cfg, space, buffer, actor, critic, first, count, obs_normalizer=obs_normalizer,
+                             return_scaler=return_scaler)
         if raw_obs is not None:
             shard.lockstep = Lockstep(partner, raw_obs)
         shard.open(reset_seed)
@@ -268,7 +258,7 @@ def _second_main(conn: Connection, config: dict[str, Any], spec: dict[str, Any],
                     settings, lr, eps, steps = args
                     part = FlatAdam.attach(adam_tensors, lr, eps, steps).part(actor_size, total)
                     stats = update_part(None, critic, part, _critic_batch(buffer), settings, orders, partner)
-                    result = CriticResult(stats.value_loss, stats.problem, stats.epochs_done)
+                    result = CriticResult(stats.value_loss, stats.problem)
                 conn.send(("ok", result))
             except Exception as exc:
                 conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=3)}"))
