@@ -131,14 +131,9 @@ class GaussianActor(nn.Module):
         """The mean action, in [-1, 1]."""
         return torch.tanh(self.net(obs))
 
-    def sample_actions(self, obs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-        """Raw sampled actions, not clipped: their log-prob is what the update compares against."""
-        mean = self(obs)
-        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
-        return mean + noise * torch.exp(self.log_std)
-
     def actions_from_noise(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        """sample_actions with the standard normal noise drawn beforehand (see rollout.draw_noise for why)."""
+        """Raw sampled actions, mean + noise * std, not clipped (their log-prob is what the update compares
+        against), from standard normal noise drawn beforehand (rollout.draw_noise says why)."""
         return torch.tanh(self.net(obs)).addcmul_(noise, torch.exp(self.log_std))
 
     def sample(self, obs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
@@ -192,9 +187,6 @@ class CategoricalActor(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The logits."""
         return self.net(obs)
-
-    def sample_actions(self, obs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-        return torch.multinomial(torch.softmax(self(obs), dim=-1), 1, generator=generator).squeeze(-1)
 
     def actions_from_noise(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """A categorical sample by the Gumbel-max trick: argmax(logits + Gumbel noise drawn beforehand)."""

@@ -227,10 +227,9 @@ def _run_epochs(actor: nn.Module | None, critic: nn.Module | None, optimizer: Fl
     advantages = batch.advantages
     if settings.norm_adv and actor is not None:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-    tensors = ((batch.obs, batch.actions, batch.log_probs, advantages) if actor is not None else ()) + (
-        (batch.returns, batch.values) if critic is not None else ())
-    if actor is None:
-        tensors = (batch.obs,) + tensors
+    # minibatch columns: obs, then what the actor's gradient reads, then what the critic's reads
+    tensors = ((batch.obs,) + ((batch.actions, batch.log_probs, advantages) if actor is not None else ())
+               + ((batch.returns, batch.values) if critic is not None else ()))
     owned = [actor is not None, critic is not None, actor is not None, actor is not None, actor is not None]
     zero = torch.zeros(())
     combine = partner.combined_grad_norm if partner is not None else None
@@ -246,7 +245,7 @@ def _run_epochs(actor: nn.Module | None, critic: nn.Module | None, optimizer: Fl
         for i, mb in enumerate(minibatches):
             pg_loss = entropy = v_loss = zero
             if actor is not None:
-                pg_loss, entropy, log_ratio = actor_grads(actor, *mb[:4], settings)
+                pg_loss, entropy, log_ratio = actor_grads(actor, mb[0], *mb[1:4], settings)
                 log_ratios[i * mb_size:(i + 1) * mb_size] = log_ratio
             if critic is not None:
                 v_loss = critic_grads(critic, mb[0], *mb[-2:], settings)
