@@ -115,6 +115,13 @@ def finish_worker(proc: subprocess.Popen[str], what: str) -> dict[str, Any]:
     return json.loads(lines[-1])
 
 
+def dispatch(args: Any, argv: Sequence[str] | None, module: str, worker_main: Any, orchestrate: Any) -> None:
+    """The end of every bench script's main(): record the command line (for the results file), then run
+    as a measuring worker (``--worker``, started by the orchestrator) or as the orchestrator."""
+    args.command_line = f"python -m {module} " + " ".join(sys.argv[1:] if argv is None else argv)
+    (worker_main if args.worker else orchestrate)(args)
+
+
 def emit_result(result: dict[str, Any]) -> None:
     """A worker's last act: its result as one JSON line on stdout (everything else goes to stderr)."""
     sys.stdout.write(json.dumps(result) + "\n")

@@ -46,6 +46,7 @@ if __package__ in (None, ""):  # run as a file (python bench/learning_curve.py):
 from bench import common
 from bench.common import (
     STEPS_PER_UPDATE,
+    dispatch,
     emit_result,
     finish_worker,
     load_seed_notebook,
@@ -276,11 +277,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--seeds must look like 0,1,2 or 0-4, got {args.seeds!r}")
     if not args.seeds:
         parser.error("--seeds is empty")
-    args.command_line = "python -m bench.learning_curve " + " ".join(sys.argv[1:] if argv is None else argv)
-    if args.worker:
-        worker_main(args)
-    else:
-        orchestrate(args)
+    dispatch(args, argv, "bench.learning_curve", worker_main, orchestrate)
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ from typing import Any
 from bench import common
 from bench.common import (
     STEPS_PER_UPDATE,
+    dispatch,
     emit_result,
     finish_worker,
     load_seed_notebook,
@@ -229,15 +230,13 @@ def main(argv: list[str] | None = None) -> None:
     if args.updates < 2 or args.repeats < 1:
         parser.error("--updates must be an integer >= 2 (the first is excluded) and --repeats >= 1")
     try:
-        args.workers = sorted({int(w) for w in args.workers.split(",")})
-        assert all(w in (1, 2) for w in args.workers)
-    except (ValueError, AssertionError):
+        workers = sorted({int(w) for w in args.workers.split(",")})
+    except ValueError:
+        workers = []
+    if not workers or not set(workers) <= {1, 2}:
         parser.error(f"--workers must be a comma-separated list of 1 and/or 2, got {args.workers!r}")
-    args.command_line = "python -m bench.throughput " + " ".join(sys.argv[1:] if argv is None else argv)
-    if args.worker:
-        worker_main(args)
-    else:
-        orchestrate(args)
+    args.workers = workers
+    dispatch(args, argv, "bench.throughput", worker_main, orchestrate)
 
 
 if __name__ == "__main__":

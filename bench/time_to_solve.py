@@ -32,6 +32,7 @@ import numpy as np
 
 from bench import common
 from bench.common import (
+    dispatch,
     emit_result,
     finish_worker,
     log,
@@ -296,7 +297,6 @@ def markdown(payload: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import sys
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--impl", default="sb3,fast", help="comma list: sb3 and/or preset names (fast, seed)")
@@ -310,11 +310,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--keep-runs", metavar="DIR", help="keep our runs' checkpoints under DIR (to re-check)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    args.command_line = "python -m bench.time_to_solve " + " ".join(sys.argv[1:] if argv is None else argv)
-    if args.worker:
-        worker_main(args)
-    else:
-        orchestrate(args)
+    dispatch(args, argv, "bench.time_to_solve", worker_main, orchestrate)
 
 
 if __name__ == "__main__":
