@@ -9,7 +9,6 @@ import json
 import math
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +29,7 @@ from ppo_core.sweep import (
     sweep_table,
     time_to_solve,
 )
+from tests.waiting import wait_until
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 TINY = {"env_id": "Pendulum-v1", "num_envs": 2, "num_steps": 64, "num_minibatches": 2, "update_epochs": 2,
@@ -184,9 +184,7 @@ def test_stopping_a_sweep_stops_its_queued_and_running_runs(tmp_path: Path) -> N
         sweep_id = launch_sweep(manager, spec)
         runs = SweepStore(tmp_path).runs(sweep_id)
         first = runs[0]["id"]
-        deadline = time.monotonic() + 60
-        while not manager.store.metrics(first) and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: manager.store.metrics(first), "the first run's first update", timeout=60)
         # max_concurrent=1: the first trains, the others wait in the queue
         assert [r["status"] for r in SweepStore(tmp_path).runs(sweep_id)][1:] == ["queued", "queued"]
         assert sorted(stop_sweep(manager, sweep_id)) == sorted(r["id"] for r in runs)
@@ -290,10 +288,8 @@ def test_sweeps_page_validates_launches_a_runner_shows_results_and_forks_the_bes
     assert (lab_home / "sweeps" / "ui.json").is_file()
 
     store = RunStore(lab_home)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (
-            len(store.list_runs()) == 2 and all(r["status"] == "completed" for r in store.list_runs())):
-        time.sleep(0.2)
+    wait_until(lambda: len(store.list_runs()) == 2 and all(r["status"] == "completed" for r in store.list_runs()),
+               "both sweep runs to complete", timeout=120)
     assert [r["status"] for r in store.list_runs()] == ["completed", "completed"]
     at.run()
     assert not at.exception
@@ -344,10 +340,7 @@ def test_ctrl_c_in_a_sweep_runner_interrupts_its_runs_and_stops_the_queued_ones(
     runner = subprocess.Popen([sys.executable, "-m", "ppo_core.sweep", str(path)], cwd=REPO_ROOT, env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and not (home / "long-t000" / "latest.pt").is_file():
-            time.sleep(0.1)
-        assert (home / "long-t000" / "latest.pt").is_file(), "the first run never checkpointed"
+        wait_until(lambda: (home / "long-t000" / "latest.pt").is_file(), "the first run's first checkpoint")
         runner.send_signal(signal.SIGINT)
         out, err = runner.communicate(timeout=60)
     finally:
