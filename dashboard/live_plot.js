@@ -62,27 +62,28 @@ function plotOf(parentElement, height) {
 // seconds). Redrawn with Plotly.relayout at most ~12 times a second while playing, and on every seek.
 const CURSOR_MS = 80;
 
+const VIDEO_EVENTS = ["timeupdate", "seeked", "seeking", "play", "pause"];
+
 function followVideo(state, selector) {
   if (state.follow) return;
-  state.follow = { selector, video: null, last: -1, timer: null, own: state.drawn.spec.ownShapes };
-  const attach = () => {
+  state.follow = { selector, video: null, last: -1, own: state.drawn.spec.ownShapes };
+  const tick = () => moveCursor(state);
+  const loop = () => {
     if (!state.div.isConnected) return; // the chart went away
+    // Looked up every tick: the video element mounts on its own schedule, and a new replay replaces it.
     const video = document.querySelector(`${selector} video`);
-    if (!video) {
-      state.follow.timer = setTimeout(attach, 300); // the video element mounts on its own schedule
-      return;
+    if (video !== state.follow.video) {
+      for (const event of VIDEO_EVENTS) {
+        state.follow.video?.removeEventListener(event, tick);
+        video?.addEventListener(event, tick);
+      }
+      state.follow.video = video;
+      state.follow.last = -1;
     }
-    state.follow.video = video;
-    const tick = () => moveCursor(state);
-    for (const event of ["timeupdate", "seeked", "seeking", "play", "pause"]) video.addEventListener(event, tick);
-    const loop = () => {
-      if (!state.div.isConnected || state.follow.video !== video) return;
-      if (!video.paused) moveCursor(state);
-      state.follow.timer = setTimeout(() => requestAnimationFrame(loop), CURSOR_MS);
-    };
-    loop();
+    if (video && !video.paused) moveCursor(state);
+    setTimeout(() => requestAnimationFrame(loop), CURSOR_MS);
   };
-  attach();
+  loop();
 }
 
 function moveCursor(state) {

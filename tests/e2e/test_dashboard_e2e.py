@@ -189,6 +189,20 @@ def test_replay_renders_a_playing_video(page: Page, server: StreamlitServer, flo
     assert len(drawn) == 1 and abs(drawn[0] - target) < 0.05, f"cursor shapes at {drawn} s after seeking to {target} s"
     screenshot(page, "replay")
 
+    # Another replay (env seed 1) brings another video; the cursor follows that one
+    old_src = page.evaluate("() => document.querySelector('.st-key-replay_video video').src")
+    env_seed = page.get_by_label("env seed", exact=True)
+    env_seed.fill("1")
+    env_seed.press("Enter")
+    wait_until_script_done(page)
+    page.get_by_role("button", name="Render replay").click()
+    page.wait_for_function(f"""() => {{ const v = document.querySelector('.st-key-replay_video video');
+        return v && v.src && v.src !== {old_src!r} && v.readyState >= 1; }}""", timeout=120_000)
+    target = page.evaluate("""() => { const v = document.querySelector('.st-key-replay_video video');
+        v.currentTime = v.duration / 3; return v.currentTime; }""")
+    page.wait_for_function(f"() => Math.abs(parseFloat(document.querySelector('[data-cursor]').dataset.cursor) "
+                           f"- {target}) < 0.05", timeout=15_000)
+
 
 def _choose_checkpoint(page: Page) -> None:
     """Pick the newest checkpoint the run has: 'latest' (written on Stop) or else 'final'."""
