@@ -182,8 +182,7 @@ def test_replay_renders_a_playing_video(page: Page, server: StreamlitServer, flo
     target = duration / 2
     page.evaluate(f"() => {{ const v = document.querySelector('.st-key-replay_video video'); v.pause(); "
                   f"v.currentTime = {target}; }}")
-    page.wait_for_function(f"() => Math.abs(parseFloat(document.querySelector('[data-cursor]').dataset.cursor) "
-                           f"- {target}) < 0.05", timeout=15_000)
+    page.wait_for_function(CURSOR_AT, arg=target, timeout=15_000)
     drawn = page.evaluate("""() => document.querySelector('[data-cursor]')._fullLayout.shapes
         .filter(s => s.line.color === '#E45756').map(s => s.x0)""")
     assert len(drawn) == 1 and abs(drawn[0] - target) < 0.05, f"cursor shapes at {drawn} s after seeking to {target} s"
@@ -200,8 +199,12 @@ def test_replay_renders_a_playing_video(page: Page, server: StreamlitServer, flo
         return v && v.src && v.src !== {old_src!r} && v.readyState >= 1; }}""", timeout=120_000)
     target = page.evaluate("""() => { const v = document.querySelector('.st-key-replay_video video');
         v.currentTime = v.duration / 3; return v.currentTime; }""")
-    page.wait_for_function(f"() => Math.abs(parseFloat(document.querySelector('[data-cursor]').dataset.cursor) "
-                           f"- {target}) < 0.05", timeout=15_000)
+    page.wait_for_function(CURSOR_AT, arg=target, timeout=15_000)
+
+
+# The Replay chart's cursor is at `target` seconds (the chart may be remounting: no cursor yet is "not yet")
+CURSOR_AT = """target => { const el = document.querySelector('[data-cursor]');
+    return !!el && Math.abs(parseFloat(el.dataset.cursor) - target) < 0.05; }"""
 
 
 def _choose_checkpoint(page: Page) -> None:
