@@ -20,7 +20,7 @@ import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
 from dashboard.series import DIAGNOSTIC_COLUMNS, RunSeries, XAxis, axis_title
-from dashboard.theme import EVENT_COLOUR, PLOTLY_TEMPLATE, SOLVED_COLOUR, SOLVED_RETURN
+from dashboard.theme import EVENT_COLOUR, PLOTLY_TEMPLATE, SOLVED_COLOUR
 
 DASHES = ("solid", "dot", "dash", "longdash", "dashdot")
 MAX_POINTS = 3000  # per trace; min/max buckets keep the visual envelope at this size
@@ -176,9 +176,11 @@ def _line(x: np.ndarray, y: np.ndarray, **props: Any) -> dict[str, Any]:
 
 def reward_spec(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", window: int = 100,
                 groups: Sequence[ShownGroup] = (), events: Sequence[EventMark] = (),
-                show_raw: bool = True, solved: float | None = SOLVED_RETURN,
+                show_raw: bool = True, solved: float | None = None,
                 max_points: int = MAX_POINTS, height: int = 440) -> dict[str, Any]:
     """The notebook's plot, live: each episode's return (faint) and its trailing ``window`` mean (bold).
+
+    ``solved``: the env's threshold (``ppo_core.solved.solved_threshold``), drawn as a dashed line; None: none.
 
     A plain figure dict (numpy arrays for the data), not a ``go.Figure``: the Live page rebuilds it every
     second while a run trains, and plotly's validating objects took most of the server's time doing so.

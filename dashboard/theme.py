@@ -5,14 +5,11 @@ from __future__ import annotations
 import math
 from datetime import datetime
 
-from ppo_core.evaluation import SOLVED_THRESHOLD
-
 # One colour per run, in order; the same run keeps its colour across the reward chart and the diagnostics.
 RUN_COLOURS = ("#4C78A8", "#F58518", "#54A24B", "#E45756", "#72B7B2", "#B279A2", "#FF9DA6", "#9D755D",
                "#EECA3B", "#BAB0AC")
 SOLVED_COLOUR = "#2E9E5B"
 EVENT_COLOUR = "#8C8C8C"
-SOLVED_RETURN = SOLVED_THRESHOLD  # the one definition of "solved" lives beside evaluate()
 
 # Status -> (st.badge colour, material icon). Streamlit's badge palette, so badges match the theme.
 STATUS_STYLE: dict[str, tuple[str, str]] = {

@@ -24,6 +24,7 @@ from dashboard.widgets import (
     show_failure,
     status_badge,
 )
+from ppo_core.solved import solved_threshold
 
 REFRESH_SECONDS = 1
 # A run that is not training changes only when someone resumes it elsewhere (another tab, the CLI); its page
@@ -151,8 +152,9 @@ def _summary(current: dict[str, Any], series: RunSeries) -> None:
         last_mean = float(np.mean(series.episodes["ret"][-100:]))
     cards = st.columns(5)
     cards[0].metric("episodes", f"{series.num_episodes:,}", border=True)
+    threshold = solved_threshold(current["env_id"])
     cards[1].metric("last 100-ep mean", theme.fmt_return(last_mean), border=True,
-                    delta=None if last_mean is None else f"{last_mean - theme.SOLVED_RETURN:+.0f} vs solved")
+                    delta=None if last_mean is None or threshold is None else f"{last_mean - threshold:+.0f} vs solved")
     cards[2].metric("best 100-ep mean", theme.fmt_return(current["best_mean_return"]), border=True)
     cards[3].metric("steps / second", theme.fmt_sps(current["sps"]), border=True)
     cards[4].metric("training time", theme.fmt_duration(wall), border=True)
@@ -180,7 +182,7 @@ def live_panel() -> None:
         key = (_data_key(lines, bands, "episodes"), tuple(marks), opts["x_axis"], opts["window"], opts["show_raw"])
         figure = state.memo("reward", key, lambda: live_plot.encode(charts.reward_spec(
             lines, groups=bands, x_axis=opts["x_axis"], window=opts["window"], show_raw=opts["show_raw"],
-            events=marks)))
+            events=marks, solved=solved_threshold(current["env_id"]))))
         live_plot.live_plot(figure, key="reward_plot")
         if not series.num_episodes:
             st.caption("Waiting for the first finished episode…" if current["status"] in theme.ACTIVE_STATUSES

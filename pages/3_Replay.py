@@ -77,7 +77,7 @@ with buttons:
     render_clicked = st.button("Render replay", type="primary", icon=":material/play_circle:")
     eval_clicked = st.button(f"Evaluate on {EVAL_EPISODES} seeds", icon=":material/fact_check:",
                              help=f"Deterministic returns on env seeds {int(env_seed)}–{int(env_seed) + 99}; "
-                                  "solved means a mean of at least 200.")
+                                  "solved means a mean at the env's solved threshold or above.")
 
 
 def _progress_bar(label: str) -> Any:
@@ -147,17 +147,22 @@ def _show_evaluation(result: Any, narrow: bool) -> None:
         with left:
             st.metric(f"mean return over {result.episodes} seeds", f"{result.mean:.1f} ± {result.std:.1f}",
                       help=f"Deterministic episodes on env seeds {result.seed}–{result.seed + result.episodes - 1}")
-            if result.solved:
-                st.badge(f"solved (mean ≥ {theme.SOLVED_RETURN:g})", color="green", icon=":material/check_circle:")
+            threshold = result.threshold
+            if threshold is None:
+                st.caption(f"no solved threshold for {result.env_id} · worst {min(result.returns):.0f} · "
+                           f"best {max(result.returns):.0f}")
             else:
-                st.badge("not solved", color="red", icon=":material/cancel:")
-            st.caption(f"{result.mean - theme.SOLVED_RETURN:+.1f} vs {theme.SOLVED_RETURN:g} · "
-                       f"worst {min(result.returns):.0f} · "
-                       f"best {max(result.returns):.0f} · {sum(r >= theme.SOLVED_RETURN for r in result.returns)} "
-                       f"episodes ≥ {theme.SOLVED_RETURN:g}")
+                if result.solved:
+                    st.badge(f"solved (mean ≥ {threshold:g})", color="green", icon=":material/check_circle:")
+                else:
+                    st.badge("not solved", color="red", icon=":material/cancel:")
+                st.caption(f"{result.mean - threshold:+.1f} vs {threshold:g} · worst {min(result.returns):.0f} · "
+                           f"best {max(result.returns):.0f} · {sum(r >= threshold for r in result.returns)} "
+                           f"episodes ≥ {threshold:g}")
         with right:
             fig = go.Figure(go.Histogram(x=np.asarray(result.returns), nbinsx=30, marker_color=theme.RUN_COLOURS[0]))
-            fig.add_vline(x=theme.SOLVED_RETURN, line={"color": theme.SOLVED_COLOUR, "dash": "dash"})
+            if threshold is not None:
+                fig.add_vline(x=threshold, line={"color": theme.SOLVED_COLOUR, "dash": "dash"})
             fig.update_layout(height=180, margin={"l": 10, "r": 10, "t": 10, "b": 10}, xaxis_title="episode return",
                               yaxis_title="episodes", bargap=0.05)
             st.plotly_chart(fig, config={"displaylogo": False})

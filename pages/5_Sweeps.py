@@ -14,6 +14,7 @@ from dashboard import charts, state, sweeps, theme
 from dashboard.widgets import PAGES, empty_state, page_header, page_setup
 from ppo_core.config import ConfigError
 from ppo_core.runs import RunError
+from ppo_core.solved import solved_threshold
 from ppo_core.store import StoreError
 from ppo_core.sweep import EXECUTOR_NAMES, SweepStore, stop_sweep, sweep_table
 
@@ -80,7 +81,8 @@ def _best_curves(rows: list[dict[str, Any]], count: int) -> None:
         return
     shown = [charts.ShownRun(state.refresh_series(r["run_id"]), f"#{r['run_id']} {r['name']}",
                              theme.run_colour(i)) for i, r in enumerate(best)]
-    fig = charts.reward_figure(shown, window=CURVE_WINDOW, show_raw=False)
+    fig = charts.reward_figure(shown, window=CURVE_WINDOW, show_raw=False,
+                               solved=solved_threshold(state.store().get_run(best[0]["run_id"])["env_id"]))
     with st.container(key="sweep_curves"):
         st.plotly_chart(fig, width="stretch", key="sweep_curves_chart")
 
@@ -130,7 +132,7 @@ def _results(sweep: dict[str, Any]) -> None:
     cols[2].metric("completed", done)
     solved = [r["time_to_solve_s"] for r in rows if r["time_to_solve_s"] is not None]
     cols[3].metric("fastest solve", f"{min(solved):.0f} s" if solved else "—",
-                   help="Training wall time until the 100-episode mean first reached 200.")
+                   help="Training wall time until the 100-episode mean first reached the env's solved threshold.")
     if not rows:
         st.caption("This sweep's runs were deleted.")
         return
@@ -140,7 +142,7 @@ def _results(sweep: dict[str, Any]) -> None:
             "run_id": st.column_config.NumberColumn("run", format="%d"),
             "best_mean_return": st.column_config.NumberColumn("best mean (100 ep.)", format="%.1f"),
             "time_to_solve_s": st.column_config.NumberColumn("time to solve (s)", format="%.0f",
-                                                             help="wall time until the 100-episode mean >= 200"),
+                                                             help="until the 100-ep mean reached solved"),
         })
     left, right = st.columns(2, gap="medium")
     with left:

@@ -15,9 +15,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from ppo_core.config import ConfigError
-
-#: Mean return at which LunarLander counts as solved (Gymnasium's documented threshold).
-SOLVED_THRESHOLD = 200.0
+from ppo_core.solved import solved_threshold
 
 #: Episodes stepped side by side. Batching the policy's forward pass is where the speed comes from;
 #: beyond ~8 the per-env Python stepping dominates, so more buys little.
@@ -54,21 +52,27 @@ class EvalResult:
     lengths: list[int]
     mean: float
     std: float  # population std (ddof=0) of the returns, as Gymnasium/SB3 report it
-    solved: bool  # mean >= SOLVED_THRESHOLD
+    solved: bool | None  # mean >= threshold; None when the env has no solved threshold (ppo_core.solved)
     seed: int = 0
     deterministic: bool = True
+    threshold: float | None = None  # ppo_core.solved.solved_threshold(env_id)
+    env_id: str | None = None
 
     @classmethod
     def from_episodes(cls, returns: list[float], lengths: list[int], seed: int = 0,
-                      deterministic: bool = True) -> EvalResult:
-        """Summarise finished episodes (also for callers that played them themselves, e.g. replays)."""
+                      deterministic: bool = True, env_id: str | None = None) -> EvalResult:
+        """Summarise finished episodes (also for callers that played them themselves, e.g. replays).
+
+        ``env_id`` decides the solved threshold (none known: ``solved`` is None)."""
         if not returns or len(returns) != len(lengths):
             raise ValueError(f"returns and lengths must be equally long and non-empty, got {len(returns)} "
                              f"and {len(lengths)}")
         values = [float(r) for r in returns]
         mean = float(np.mean(values))
+        threshold = solved_threshold(env_id) if env_id else None
         return cls(returns=values, lengths=[int(n) for n in lengths], mean=mean, std=float(np.std(values)),
-                   solved=bool(mean >= SOLVED_THRESHOLD), seed=seed, deterministic=deterministic)
+                   solved=None if threshold is None else bool(mean >= threshold), seed=seed,
+                   deterministic=deterministic, threshold=threshold, env_id=env_id)
 
     @property
     def episodes(self) -> int:
@@ -78,9 +82,11 @@ class EvalResult:
         """One line for people: ``mean ± std`` and whether that counts as solved."""
         last = self.seed + self.episodes - 1
         mode = "deterministic" if self.deterministic else "stochastic"
-        return (f"mean return {self.mean:.2f} ± {self.std:.2f} over {self.episodes} episodes "
-                f"(seeds {self.seed}-{last}, {mode}); solved (mean >= {SOLVED_THRESHOLD:g}): "
-                f"{'yes' if self.solved else 'no'}")
+        text = (f"mean return {self.mean:.2f} ± {self.std:.2f} over {self.episodes} episodes "
+                f"(seeds {self.seed}-{last}, {mode})")
+        if self.threshold is None:
+            return text + "; no solved threshold for this env"
+        return text + f"; solved (mean >= {self.threshold:g}): {'yes' if self.solved else 'no'}"
 
 
 def evaluate(
@@ -113,7 +119,7 @@ def evaluate(
         torch.manual_seed(seed)
         returns, lengths = _run_episodes(policy, env_id, episodes, seed, deterministic,
                                          min(num_envs, episodes), progress)
-    return EvalResult.from_episodes(returns, lengths, seed=seed, deterministic=deterministic)
+    return EvalResult.from_episodes(returns, lengths, seed=seed, deterministic=deterministic, env_id=env_id)
 
 
 def _run_episodes(

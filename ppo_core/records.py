@@ -62,6 +62,36 @@ class CheckpointRecord:
 
 
 @dataclass(frozen=True)
+class EvaluationRecord:
+    """One evaluation of a policy on fixed env seeds: episode ``i`` ran on env seed ``seed + i``.
+
+    Kept as a row of the store's ``evaluations`` table, so a score is computed once and then read by every
+    page (Replay, Checkpoints, Home, Compare) and the CLI instead of being recomputed and forgotten.
+    """
+
+    env_id: str
+    global_step: int  # training step of the evaluated weights
+    seed: int
+    deterministic: bool
+    returns: list[float]
+    lengths: list[int]
+    mean: float
+    std: float  # population std (ddof=0), as EvalResult
+    seconds: float  # wall-clock seconds the evaluation took (kept apart from training time)
+    source: str  # "training" (periodic, during a run), "cli", "dashboard"
+    code_version: str  # ppo_core.version.code_version() of the process that evaluated
+    checkpoint: str | None = None  # the evaluated file (None: the live policy during training)
+    checkpoint_kind: str | None = None  # latest / best / final / history / uploaded, or None
+
+    @property
+    def episodes(self) -> int:
+        return len(self.returns)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
 class TrainResult:
     """How a call to ``train`` ended."""
 
@@ -81,6 +111,7 @@ class Sink(Protocol):
     def on_update(self, record: UpdateRecord) -> None: ...
     def on_checkpoint(self, record: CheckpointRecord) -> None: ...
     def on_event(self, kind: str, message: str, global_step: int, data: dict[str, Any]) -> None: ...
+    def on_evaluation(self, record: EvaluationRecord) -> None: ...
     def on_end(self, result: TrainResult) -> None: ...
 
 
@@ -100,6 +131,9 @@ class BaseSink:
         pass
 
     def on_event(self, kind: str, message: str, global_step: int, data: dict[str, Any]) -> None:
+        pass
+
+    def on_evaluation(self, record: EvaluationRecord) -> None:
         pass
 
     def on_end(self, result: TrainResult) -> None:

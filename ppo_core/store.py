@@ -33,7 +33,7 @@ from typing import Any
 
 from ppo_core.config import PPOConfig
 from ppo_core.paths import check_run_name, run_dir
-from ppo_core.records import CheckpointRecord, EpisodeRecord, TrainResult, UpdateRecord
+from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, TrainResult, UpdateRecord
 
 DB_FILENAME = "ppo_lab.sqlite3"
 SCHEMA_VERSION = 1
@@ -115,6 +115,14 @@ CREATE TABLE IF NOT EXISTS live_changes (
     requested REAL NOT NULL, taken REAL
 );
 CREATE INDEX IF NOT EXISTS live_changes_run ON live_changes (run_id, taken);
+CREATE TABLE IF NOT EXISTS evaluations (
+    id INTEGER PRIMARY KEY AUTOINCREMENT, run_id INTEGER, checkpoint TEXT, checkpoint_sha256 TEXT,
+    checkpoint_kind TEXT, global_step INTEGER NOT NULL, env_id TEXT NOT NULL, seed INTEGER NOT NULL,
+    episodes INTEGER NOT NULL, deterministic INTEGER NOT NULL, returns TEXT NOT NULL, lengths TEXT NOT NULL,
+    mean REAL, std REAL, seconds REAL, source TEXT NOT NULL, code_version TEXT, created REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS evaluations_run ON evaluations (run_id, id);
+CREATE INDEX IF NOT EXISTS evaluations_sha ON evaluations (checkpoint_sha256, id);
 """
 
 
@@ -370,7 +378,7 @@ class RunStore:
             raise StoreError(f"run {run['name']!r} is {run['status']}; stop it before deleting it")
         folder = run_dir(self.home, run["name"])  # validated: never outside the home
         with self._write() as conn:
-            for table in ("episodes", "metrics", "events", "checkpoints", "live_changes"):
+            for table in ("episodes", "metrics", "events", "checkpoints", "live_changes", "evaluations"):
                 conn.execute(f"DELETE FROM {table} WHERE run_id = ?", (run_id,))
             conn.execute("DELETE FROM runs WHERE id = ?", (run_id,))
         if folder.is_dir():
@@ -441,6 +449,9 @@ class RunStore:
         with self._write() as conn:
             conn.execute("DELETE FROM episodes WHERE run_id = ? AND global_step > ?", (run_id, global_step))
             conn.execute("DELETE FROM metrics WHERE run_id = ? AND global_step > ?", (run_id, global_step))
+            # The periodic evaluations of the replayed steps are part of the curve (checkpoint ones stay).
+            conn.execute("DELETE FROM evaluations WHERE run_id = ? AND source = 'training' AND global_step > ?",
+                         (run_id, global_step))
             conn.execute("UPDATE runs SET best_mean_return = (SELECT MAX(mean_return_100) FROM metrics "
                          "WHERE run_id = ?) WHERE id = ?", (run_id, run_id))
 
@@ -478,6 +489,61 @@ class RunStore:
                data: dict[str, Any]) -> None:
         conn.execute("INSERT INTO events (run_id, kind, message, global_step, data, created) VALUES (?, ?, ?, ?, ?, ?)",
                      (run_id, kind, message, global_step, _dumps(data), time.time()))
+
+    # ------------------------------------------------------------------ evaluations
+    def record_evaluation(self, record: EvaluationRecord, run_id: int | None = None,
+                          checkpoint_sha256: str | None = None) -> int:
+        """Keep one evaluation (see :class:`EvaluationRecord`); returns its id. ``checkpoint_sha256`` is the
+        evaluated file's content hash (``ppo_core.kept_evaluations.file_sha256``): what a later reader
+        matches, so an overwritten latest.pt is never shown with its old score."""
+        with self._write() as conn:
+            cur = conn.execute(
+                "INSERT INTO evaluations (run_id, checkpoint, checkpoint_sha256, checkpoint_kind, global_step, "
+                "env_id, seed, episodes, deterministic, returns, lengths, mean, std, seconds, source, "
+                "code_version, created) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (run_id, self._relative(record.checkpoint), checkpoint_sha256, record.checkpoint_kind,
+                 int(record.global_step), record.env_id, int(record.seed), record.episodes,
+                 int(bool(record.deterministic)), _dumps([_finite_or_none(r) for r in record.returns]),
+                 _dumps([int(n) for n in record.lengths]), _finite_or_none(record.mean),
+                 _finite_or_none(record.std), _finite_or_none(record.seconds), record.source,
+                 record.code_version, time.time()))
+            return int(cur.lastrowid)
+
+    def evaluations(self, run_id: int | None = None, *, checkpoint_sha256: str | None = None,
+                    source: str | None = None, episodes: int | None = None, seed: int | None = None,
+                    deterministic: bool | None = None) -> list[dict[str, Any]]:
+        """Kept evaluations, oldest first, filtered by any of the arguments given. Each row: id, run_id,
+        checkpoint (absolute path or None), checkpoint_sha256, checkpoint_kind, global_step, env_id, seed,
+        episodes, deterministic (bool), returns / lengths (lists), mean, std, seconds, source, code_version,
+        created."""
+        clauses, params = [], []
+        for column, value in (("run_id", run_id), ("checkpoint_sha256", checkpoint_sha256), ("source", source),
+                              ("episodes", episodes), ("seed", seed)):
+            if value is not None:
+                clauses.append(f"{column} = ?")
+                params.append(value)
+        if deterministic is not None:
+            clauses.append("deterministic = ?")
+            params.append(int(bool(deterministic)))
+        where = f" WHERE {' AND '.join(clauses)}" if clauses else ""
+        rows = self._conn().execute(f"SELECT * FROM evaluations{where} ORDER BY id", params)
+        return [self._evaluation_row(row) for row in rows]
+
+    def latest_evaluation(self, checkpoint_sha256: str, *, episodes: int | None = None, seed: int | None = None,
+                          deterministic: bool | None = True) -> dict[str, Any] | None:
+        """The newest kept evaluation of the file with this content hash (any copy of it), or None."""
+        rows = self.evaluations(checkpoint_sha256=checkpoint_sha256, episodes=episodes, seed=seed,
+                                deterministic=deterministic)
+        return rows[-1] if rows else None
+
+    def _evaluation_row(self, row: sqlite3.Row) -> dict[str, Any]:
+        item = dict(row)
+        item["deterministic"] = bool(item["deterministic"])
+        item["returns"] = json.loads(item["returns"])
+        item["lengths"] = json.loads(item["lengths"])
+        if item["checkpoint"] is not None:
+            item["checkpoint"] = str(self._absolute(item["checkpoint"]))
+        return item
 
     # ------------------------------------------------------------------ reads
     def list_runs(self, status: Sequence[str] | None = None) -> list[dict[str, Any]]:
@@ -625,6 +691,14 @@ class StoreSink:
 
     def on_event(self, kind: str, message: str, global_step: int, data: dict[str, Any]) -> None:
         self.store.record_event(self.run_id, kind, message, global_step, data)
+
+    def on_evaluation(self, record: EvaluationRecord) -> None:
+        sha = None
+        if record.checkpoint is not None:
+            from ppo_core.kept_evaluations import file_sha256
+
+            sha = file_sha256(record.checkpoint)
+        self.store.record_evaluation(record, self.run_id, sha)
 
     def on_end(self, result: TrainResult) -> None:
         self._flush(None)

@@ -47,8 +47,8 @@ from typing import Any, NoReturn, get_type_hints
 import yaml
 
 from ppo_core.config import ConfigError, PPOConfig, coerce, field_spec, read_config_file
-from ppo_core.evaluation import SOLVED_THRESHOLD
 from ppo_core.paths import check_run_name, lab_home
+from ppo_core.solved import solved_threshold
 
 EXECUTOR_NAMES = ("process", "thread", "ray")
 SWEEP_KEYS = ("name", "preset", "config", "budget", "grid", "random", "trials", "seeds", "executor",
@@ -395,7 +395,7 @@ class SweepStore:
         """The sweep's runs that still exist: trial, seed, params (dict) + the run's summary columns."""
         rows = self._conn().execute(
             "SELECT sr.trial, sr.seed, sr.params, r.id, r.name, r.status, r.global_step, r.total_timesteps, "
-            "r.best_mean_return, r.last_mean_return, r.message, r.executor, r.group_id "
+            "r.best_mean_return, r.last_mean_return, r.message, r.executor, r.group_id, r.env_id "
             "FROM sweep_runs sr JOIN runs r ON r.id = sr.run_id WHERE sr.sweep_id = ? ORDER BY sr.trial, sr.seed",
             (int(sweep_id),))
         return [{**dict(row), "params": json.loads(row["params"])} for row in rows]
@@ -433,10 +433,13 @@ def _run_names(spec: SweepSpec, trial: Trial) -> list[str]:
     return [base] if len(spec.seeds) == 1 else [f"{base}-seed{seed}" for seed in spec.seeds]
 
 
-def time_to_solve(episodes: Sequence[Mapping[str, Any]], threshold: float = SOLVED_THRESHOLD,
+def time_to_solve(episodes: Sequence[Mapping[str, Any]], threshold: float | None,
                   window: int = SOLVED_WINDOW) -> float | None:
     """Training wall time (s) of the first episode at which the mean of the last ``window`` returns reaches
-    ``threshold``; None if it never does. A mean over fewer than ``window`` episodes does not count."""
+    ``threshold``; None if it never does or there is no threshold (ppo_core.solved). A mean over fewer
+    than ``window`` episodes does not count."""
+    if threshold is None:
+        return None
     returns = [float("nan") if e["ret"] is None else float(e["ret"]) for e in episodes]
     total = 0.0
     for i, ret in enumerate(returns):
@@ -448,9 +451,10 @@ def time_to_solve(episodes: Sequence[Mapping[str, Any]], threshold: float = SOLV
     return None
 
 
-def sweep_table(home: Path | str, sweep_id: int, threshold: float = SOLVED_THRESHOLD) -> list[dict[str, Any]]:
+def sweep_table(home: Path | str, sweep_id: int) -> list[dict[str, Any]]:
     """One row per run of the sweep: run id/name, trial, seed, each swept value, status, steps, best mean of
-    100 episodes and time to solve. Best runs first (by best mean, unknown last)."""
+    100 episodes and time to solve (to the run's env's solved threshold). Best runs first (by best mean,
+    unknown last)."""
     from ppo_core.store import RunStore
 
     store, sweeps = RunStore(home), SweepStore(home)
@@ -462,7 +466,8 @@ def sweep_table(home: Path | str, sweep_id: int, threshold: float = SOLVED_THRES
             row.update({p: run["params"].get(p) for p in params})
             row.update({"status": run["status"], "global_step": run["global_step"],
                         "best_mean_return": run["best_mean_return"],
-                        "time_to_solve_s": time_to_solve(store.episodes(run["id"]), threshold)})
+                        "time_to_solve_s": time_to_solve(store.episodes(run["id"]),
+                                                         solved_threshold(run["env_id"]))})
             rows.append(row)
     finally:
         store.close()

@@ -8,6 +8,7 @@ import pytest
 from dashboard import charts, forms, theme
 from dashboard.series import RunSeries
 from ppo_core.config import ConfigError, PPOConfig, field_specs
+from ppo_core.solved import solved_threshold
 
 # ---------------------------------------------------------------------- downsampling
 
@@ -119,12 +120,23 @@ def test_reward_figure_has_raw_mean_and_solved_line_and_keeps_zoom():
     s = RunSeries(run_id=1)
     s.add_episodes(_episode_rows(0, 20_000, steps_per_episode=50))
     fig = charts.reward_figure([charts.ShownRun(s, "run 1", theme.run_colour(0))], window=100,
-                               events=[charts.EventMark(x=5000.0, text="learning_rate 1e-4 → 3e-4")])
+                               events=[charts.EventMark(x=5000.0, text="learning_rate 1e-4 → 3e-4")],
+                               solved=solved_threshold("LunarLanderContinuous-v3"))
     assert fig.layout.uirevision == "reward-steps"
     assert len(fig.data) == 2
     assert all(len(trace.x) <= charts.MAX_POINTS for trace in fig.data)
     assert any(shape.y0 == 200 for shape in fig.layout.shapes)
     assert any(shape.x0 == 5000.0 for shape in fig.layout.shapes)
+
+
+def test_the_solved_line_is_the_envs_own_threshold_or_none():
+    s = RunSeries(run_id=1)
+    s.add_episodes(_episode_rows(0, 2_000, steps_per_episode=50))
+    shown = [charts.ShownRun(s, "run 1", theme.run_colour(0))]
+    cartpole = charts.reward_figure(shown, solved=solved_threshold("CartPole-v1"))
+    assert [shape.y0 for shape in cartpole.layout.shapes if shape.xref == "x domain"] == [475]
+    untitled = charts.reward_figure(shown, solved=None)
+    assert not [shape for shape in untitled.layout.shapes if shape.xref == "x domain"]
 
 
 def test_reward_figure_draws_group_band():

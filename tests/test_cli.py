@@ -164,7 +164,7 @@ def test_ctrl_c_stops_cleanly_saving_and_printing_a_checkpoint(home: Path) -> No
 
 # ---------------------------------------------------------------------------------------------- eval
 EVAL_LINE = re.compile(r"^mean return (-?\d+\.\d\d) ± (\d+\.\d\d) over 3 episodes \(seeds 0-2, deterministic\); "
-                       r"solved \(mean >= 200\): (yes|no)$")
+                       r"solved \(mean >= -?\d+\): (yes|no)$")
 
 
 def test_eval_prints_mean_plus_minus_std_over_fixed_seeds(home: Path, tiny_run) -> None:

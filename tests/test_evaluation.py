@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from ppo_core.config import ConfigError
-from ppo_core.evaluation import POLICY_BATCH_ROWS, SOLVED_THRESHOLD, EvalResult, evaluate
+from ppo_core.evaluation import POLICY_BATCH_ROWS, EvalResult, evaluate
 
 
 class TorchMLPPolicy:
@@ -133,16 +133,23 @@ def test_summary_numbers_match_the_per_episode_returns() -> None:
 def test_solved_is_mean_at_least_the_threshold_on_real_episodes() -> None:
     good = evaluate(CartPoleBalancer(), episodes=4, seed=0)
     bad = evaluate(AlwaysLeft(), episodes=4, seed=0)
-    assert SOLVED_THRESHOLD == 200.0
-    assert good.mean >= 200 and good.solved
+    assert good.threshold == 475.0  # CartPole-v1's own reward_threshold, not LunarLander's 200
+    assert good.mean >= 475 and good.solved
     assert bad.mean < 50 and not bad.solved
 
 
 @pytest.mark.parametrize(("returns", "solved"), [([200.0, 200.0], True), ([199.0, 201.0], True),
                                                   ([199.99, 200.0], False), ([400.0, -1.0], False)])
 def test_solved_threshold_boundary(returns: list[float], solved: bool) -> None:
-    result = EvalResult.from_episodes(returns, [1] * len(returns))
+    result = EvalResult.from_episodes(returns, [1] * len(returns), env_id="LunarLanderContinuous-v3")
     assert result.solved is solved
+
+
+def test_an_env_without_a_threshold_is_neither_solved_nor_unsolved() -> None:
+    result = EvalResult.from_episodes([1.0, 2.0], [1, 1], env_id="MountainCarContinuous-v0")
+    assert result.threshold == 90.0
+    assert EvalResult.from_episodes([1.0], [1]).solved is None  # no env: no threshold
+    assert "no solved threshold" in EvalResult.from_episodes([1.0], [1]).summary()
 
 
 def test_progress_is_reported_once_per_episode_in_order() -> None:
@@ -166,7 +173,7 @@ def test_stochastic_evaluation_is_reproducible_and_leaves_the_callers_rng_alone(
 
 
 def test_summary_line_shows_mean_plus_minus_std_and_solved() -> None:
-    result = EvalResult.from_episodes([210.0, 230.0], [300, 320], seed=5)
+    result = EvalResult.from_episodes([210.0, 230.0], [300, 320], seed=5, env_id="LunarLanderContinuous-v3")
     assert result.summary() == ("mean return 220.00 ± 10.00 over 2 episodes (seeds 5-6, deterministic); "
                                 "solved (mean >= 200): yes")
 

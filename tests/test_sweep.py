@@ -135,11 +135,11 @@ def test_time_to_solve_is_the_first_full_100_episode_mean_at_200() -> None:
     def episodes(returns: list[float]) -> list[dict[str, Any]]:
         return [{"ret": r, "wall_time": float(i)} for i, r in enumerate(returns)]
 
-    assert time_to_solve(episodes([300.0] * 99)) is None  # a mean over fewer than 100 episodes does not count
-    assert time_to_solve(episodes([300.0] * 100)) == 99.0
+    assert time_to_solve(episodes([300.0] * 99), 200.0) is None  # a mean over fewer than 100 episodes does not count
+    assert time_to_solve(episodes([300.0] * 100), 200.0) == 99.0
     # 100 bad, then good ones: the window mean crosses 200 once 2/3 of it are 300s (-> 67 good episodes)
-    assert time_to_solve(episodes([0.0] * 100 + [300.0] * 100)) == 100.0 + 66
-    assert time_to_solve(episodes([199.0] * 500)) is None
+    assert time_to_solve(episodes([0.0] * 100 + [300.0] * 100), 200.0) == 100.0 + 66
+    assert time_to_solve(episodes([199.0] * 500), 200.0) is None
     assert time_to_solve(episodes([10.0] * 100), threshold=10.0, window=100) == 99.0
 
 

@@ -29,7 +29,7 @@ from types import ModuleType
 from typing import Any
 
 from ppo_core.atomic import atomic_write
-from ppo_core.records import CheckpointRecord, EpisodeRecord, TrainResult, UpdateRecord
+from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, TrainResult, UpdateRecord
 
 RAY_MISSING = "the 'ray' executor needs Ray, which is not installed: pip install -r requirements-ray.txt"
 POLL_EVERY_S = 0.2  # the same stop latency as a local run's watcher
@@ -215,6 +215,9 @@ class _QueueSink:
 
     def on_event(self, kind: str, message: str, global_step: int, data: dict[str, Any]) -> None:
         self.actor._send(("event", kind, message, global_step, data))
+
+    def on_evaluation(self, record: EvaluationRecord) -> None:
+        self.actor._send(("evaluation", record))
 
     def on_end(self, result: TrainResult) -> None:
         pass  # the ending is sent by RunActor._train after run() returns, after every other item
@@ -414,6 +417,8 @@ class RayRunHandle:
         elif kind == "event":
             _, event_kind, message, global_step, data = item
             sink.on_event(event_kind, message, global_step, data)
+        elif kind == "evaluation":
+            sink.on_evaluation(item[1])
         elif kind == "end":
             _, status, message, global_step, best = item
             sink.on_end(TrainResult(status, message, global_step, best, None, folder))  # flushes buffered episodes

@@ -1,0 +1,39 @@
+"""When an environment counts as solved: one definition for the evaluation, the charts, badges and sweeps.
+
+The env spec's ``reward_threshold`` where Gymnasium declares one (LunarLander 200, CartPole-v1 475); else the
+``target_return`` of a preset made for that env (Pendulum: the pendulum preset's -200); else none, and then
+no solved line and no solved badge are drawn. (Until issue 10 every env was "solved" at 200.)
+"""
+
+from __future__ import annotations
+
+import functools
+
+
+@functools.lru_cache(maxsize=64)
+def solved_threshold(env_id: str) -> float | None:
+    """The mean return at which ``env_id`` counts as solved, or None if nothing defines one."""
+    from ppo_core.envs import resolve_env_id  # late: envs imports gymnasium, slow for --help
+    from ppo_core.presets import PRESETS
+
+    canonical = resolve_env_id(env_id)[0]
+    try:
+        import gymnasium as gym
+
+        threshold = gym.spec(canonical).reward_threshold
+    except Exception:  # an id Gymnasium does not know (a typo is reported by check_env_supported, not here)
+        threshold = None
+    if threshold is not None:
+        return float(threshold)
+    for preset in PRESETS.values():
+        if resolve_env_id(preset.env_id)[0] == canonical and preset.target_return is not None:
+            return float(preset.target_return)
+    return None
+
+
+def is_solved(mean: float | None, env_id: str) -> bool | None:
+    """Whether ``mean`` reaches the env's threshold; None when there is no threshold (or no mean)."""
+    threshold = solved_threshold(env_id)
+    if threshold is None or mean is None:
+        return None
+    return bool(mean >= threshold)
