@@ -145,10 +145,23 @@ class ShownGroup:
 
 @dataclass(frozen=True)
 class EventMark:
-    """A vertical marker, e.g. where hyperparameters were changed live."""
+    """A vertical marker, e.g. where hyperparameters were changed live (grey) or a health check fired."""
 
     x: float
     text: str
+    colour: str = EVENT_COLOUR
+
+
+@dataclass(frozen=True)
+class EvalCurve:
+    """A run's periodic deterministic evaluations: mean ± std of the episodes at each evaluated point."""
+
+    label: str
+    colour: str
+    x: np.ndarray  # on the chart's x axis (RunSeries.steps_to_x of the evaluated steps)
+    mean: np.ndarray
+    std: np.ndarray
+    episodes: int  # episodes per evaluation (the legend says it)
 
 
 def _rgba(hex_colour: str, alpha: float) -> str:
@@ -176,11 +189,13 @@ def _line(x: np.ndarray, y: np.ndarray, **props: Any) -> dict[str, Any]:
 
 def reward_spec(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", window: int = 100,
                 groups: Sequence[ShownGroup] = (), events: Sequence[EventMark] = (),
-                show_raw: bool = True, solved: float | None = None,
+                evaluations: Sequence[EvalCurve] = (), show_raw: bool = True, solved: float | None = None,
                 max_points: int = MAX_POINTS, height: int = 440) -> dict[str, Any]:
     """The notebook's plot, live: each episode's return (faint) and its trailing ``window`` mean (bold).
 
     ``solved``: the env's threshold (``ppo_core.solved.solved_threshold``), drawn as a dashed line; None: none.
+    ``evaluations``: periodic deterministic evaluations, a second line (markers with ± std bars) beside the
+    training curve: the training mean is of sampled actions and a moving target, this is the policy's score.
 
     A plain figure dict (numpy arrays for the data), not a ``go.Figure``: the Live page rebuilds it every
     second while a run trains, and plotly's validating objects took most of the server's time doing so.
@@ -210,6 +225,15 @@ def reward_spec(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", window: in
                           name=f"{group.label} ± std"))
         data.append(_line(grid, mean, legendgroup=group.label, name=f"{group.label} mean ± std ({len(curves)} seeds)",
                           line={"color": group.colour, "width": 2.4}))
+    for curve in evaluations:
+        if not len(curve.x):
+            continue
+        data.append(_line(curve.x, curve.mean, mode="lines+markers", name=f"{curve.label} evaluation "
+                          f"({curve.episodes} episodes, deterministic)",
+                          error_y={"type": "data", "array": np.asarray(curve.std, dtype=float), "visible": True,
+                                   "color": _rgba(curve.colour, 0.5), "thickness": 1},
+                          marker={"symbol": "diamond", "size": 7, "color": curve.colour},
+                          line={"color": curve.colour, "width": 1.6, "dash": "dash"}))
     shapes: list[dict[str, Any]] = []
     annotations: list[dict[str, Any]] = []
     if solved is not None:
@@ -220,10 +244,10 @@ def reward_spec(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", window: in
                             "font": {"color": SOLVED_COLOUR}})
     for mark in events:
         shapes.append({"type": "line", "xref": "x", "x0": mark.x, "x1": mark.x, "yref": "y domain", "y0": 0, "y1": 1,
-                       "line": {"color": EVENT_COLOUR, "dash": "dot", "width": 1}})
+                       "line": {"color": mark.colour, "dash": "dot", "width": 1}})
         annotations.append({"x": mark.x, "y": 1, "yref": "paper", "text": mark.text, "showarrow": False,
                             "textangle": -90, "xanchor": "right", "yanchor": "top",
-                            "font": {"size": 10, "color": EVENT_COLOUR}})
+                            "font": {"size": 10, "color": mark.colour}})
     layout = _layout(f"reward-{x_axis}", height)
     layout.update(shapes=shapes, annotations=annotations, xaxis={"title": {"text": axis_title(x_axis)}},
                   yaxis={"title": {"text": "episode return"}})

@@ -35,7 +35,8 @@ IDLE_REFRESH_SECONDS = 5
 # (bench/dashboard_sps.py), but only while they are in view (the chart component skips charts out of view);
 # the issue asks for charts that update at least once a second, so they do.
 DIAGNOSTICS_EVERY_SECONDS = 1
-MARKED_EVENTS = ("hparam_change", "resumed", "forked")
+MARKED_EVENTS = ("hparam_change", "resumed", "forked", "health")
+HEALTH_COLOUR = "#D9480F"  # a health check's marker: warm, apart from the grey of ordinary events
 
 page_setup("Live")
 page_header("Live", "Episode returns with their moving average, PPO diagnostics and the run's controls; "
@@ -110,17 +111,49 @@ def _shown(rows: list[dict[str, Any]], as_bands: bool) -> tuple[list[charts.Show
     return lines, bands
 
 
-def _event_marks(series: RunSeries, x_axis: XAxis) -> list[charts.EventMark]:
-    events = [e for e in state.store().events(run_id, kinds=MARKED_EVENTS) if e["global_step"] is not None]
+def _event_marks(series: RunSeries, events: list[dict[str, Any]], x_axis: XAxis) -> list[charts.EventMark]:
+    events = [e for e in events if e["global_step"] is not None]
     if not events:
         return []
     xs = series.steps_to_x([e["global_step"] for e in events], x_axis)
     marks = []
     for x, event in zip(xs, events, strict=True):
+        if event["kind"] == "health":
+            marks.append(charts.EventMark(float(x), f"⚠ {event['data'].get('signal', 'health')}", HEALTH_COLOUR))
+            continue
         changes = event["data"].get("changes") or {}
         text = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in changes.items())
         marks.append(charts.EventMark(float(x), text or event["message"]))
     return marks
+
+
+def _health_banner(events: list[dict[str, Any]]) -> None:
+    """Every health check that fired, newest last: one line each with its signal, value and update."""
+    fired = [e for e in events if e["kind"] == "health"]
+    if not fired:
+        return
+    fatal = any(e["data"].get("fatal") for e in fired)
+    lines = "\n".join(f"- update {e['data'].get('update', '?')}: {e['message']}" for e in fired[-5:])
+    more = f"\n- … and {len(fired) - 5} earlier" if len(fired) > 5 else ""
+    head = ("**Training health: the policy collapsed.**" if fatal
+            else "**Training health: this run shows signs of trouble.**")
+    with st.container(key="health_banner"):
+        st.warning(f"{head}\n{lines}{more}", icon=":material/monitor_heart:")
+
+
+def _eval_curves(lines: list[charts.ShownRun], x_axis: XAxis) -> list[charts.EvalCurve]:
+    """The periodic deterministic evaluations (``eval_every``) of each run drawn as its own line."""
+    curves = []
+    for shown in lines:
+        kept = state.store().evaluations(shown.series.run_id, source="training")
+        if not kept:
+            continue
+        steps = [row["global_step"] for row in kept]
+        curves.append(charts.EvalCurve(shown.label, shown.colour, shown.series.steps_to_x(steps, x_axis),
+                                       np.array([np.nan if r["mean"] is None else r["mean"] for r in kept]),
+                                       np.array([np.nan if r["std"] is None else r["std"] for r in kept]),
+                                       int(kept[-1]["episodes"])))
+    return curves
 
 
 def _data_key(lines: list[charts.ShownRun], bands: list[charts.ShownGroup], table: str) -> tuple[Any, ...]:
@@ -150,14 +183,25 @@ def _summary(current: dict[str, Any], series: RunSeries) -> None:
     last_mean = current["last_mean_return"]
     if last_mean is None and series.num_episodes:
         last_mean = float(np.mean(series.episodes["ret"][-100:]))
-    cards = st.columns(5)
+    kept = state.store().evaluations(run_id, source="training")
+    cards = st.columns(6)
     cards[0].metric("episodes", f"{series.num_episodes:,}", border=True)
     threshold = solved_threshold(current["env_id"])
     cards[1].metric("last 100-ep mean", theme.fmt_return(last_mean), border=True,
                     delta=None if last_mean is None or threshold is None else f"{last_mean - threshold:+.0f} vs solved")
     cards[2].metric("best 100-ep mean", theme.fmt_return(current["best_mean_return"]), border=True)
     cards[3].metric("steps / second", theme.fmt_sps(current["sps"]), border=True)
-    cards[4].metric("training time", theme.fmt_duration(wall), border=True)
+    cards[4].metric("training time", theme.fmt_duration(wall), border=True,
+                    help="Wall time of training; periodic evaluations are not counted (their time is beside).")
+    if kept:
+        last = kept[-1]
+        cards[5].metric("last evaluation", f"{theme.fmt_return(last['mean'])} ± {last['std'] or 0:.0f}", border=True,
+                        help=f"Deterministic, {last['episodes']} episodes on fixed env seeds from {last['seed']}, at "
+                             f"step {last['global_step']:,}; {sum(r['seconds'] or 0 for r in kept):.1f} s spent "
+                             f"evaluating so far (not in the training time).")
+    else:
+        cards[5].metric("last evaluation", "—", border=True,
+                        help="Set eval_every (env steps) to evaluate the deterministic policy while it trains.")
 
 
 def live_panel() -> None:
@@ -172,17 +216,21 @@ def live_panel() -> None:
     series = state.refresh_series(run_id, version=_version(run_id, current["attempt"]))
     _summary(current, series)
     show_failure(current)
+    events = db.events(run_id, kinds=MARKED_EVENTS)
+    _health_banner(events)
 
     others = [r for r in db.list_runs() if r["id"] != run_id]
     opts = _chart_options(current, others)
     rows = [current] + [db.get_run(i) for i in opts["compare"] if state.find_run(others, i)]
     lines, bands = _shown(rows, opts["as_bands"])
     with st.container(key="reward_chart"):
-        marks = _event_marks(series, opts["x_axis"])
-        key = (_data_key(lines, bands, "episodes"), tuple(marks), opts["x_axis"], opts["window"], opts["show_raw"])
+        marks = _event_marks(series, events, opts["x_axis"])
+        evals = _eval_curves(lines, opts["x_axis"])
+        key = (_data_key(lines, bands, "episodes"), tuple(marks), tuple((c.label, len(c.x)) for c in evals),
+               opts["x_axis"], opts["window"], opts["show_raw"])
         figure = state.memo("reward", key, lambda: live_plot.encode(charts.reward_spec(
             lines, groups=bands, x_axis=opts["x_axis"], window=opts["window"], show_raw=opts["show_raw"],
-            events=marks, solved=solved_threshold(current["env_id"]))))
+            events=marks, evaluations=evals, solved=solved_threshold(current["env_id"]))))
         live_plot.live_plot(figure, key="reward_plot")
         if not series.num_episodes:
             st.caption("Waiting for the first finished episode…" if current["status"] in theme.ACTIVE_STATUSES

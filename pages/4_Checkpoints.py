@@ -12,6 +12,8 @@ from dashboard import state, theme
 from dashboard.catalog import run_checkpoints
 from dashboard.uploads import MAX_UPLOAD_BYTES, UploadError, delete_upload, list_uploads, save_upload
 from dashboard.widgets import PAGES, empty_state, page_header, page_setup, status_badge
+from ppo_core.checkpoint import CheckpointError
+from ppo_core.kept_evaluations import STANDARD_EPISODES, STANDARD_SEED, evaluate_and_keep, kept_evaluation
 
 page_setup("Checkpoints")
 page_header("Checkpoints", "Self-contained .pt files (weights, normalisers, config): download them, "
@@ -63,6 +65,27 @@ def _delete_run(run: dict[str, Any]) -> None:
                 st.rerun()
 
 
+def _evaluation_cell(option: Any, key: str) -> None:
+    """The checkpoint's kept score on the standard 100 seeds (never recomputed here), or a button to make it."""
+    kept = kept_evaluation(db, option.path)
+    if kept is not None:
+        st.markdown(f"**{theme.fmt_return(kept['mean'])}** ± {kept['std'] or 0:.1f}",
+                    help=f"Deterministic, {kept['episodes']} episodes on env seeds {kept['seed']}–"
+                         f"{kept['seed'] + kept['episodes'] - 1}; evaluated {theme.fmt_time(kept['created'])} "
+                         f"({kept['source']}, code {kept['code_version']}).")
+        return
+    if st.button(f"Evaluate ({STANDARD_EPISODES} seeds)", key=f"evaluate_{key}", icon=":material/fact_check:",
+                 help="Deterministic returns on env seeds 0–99, kept: every page shows them from then on."):
+        bar = st.progress(0.0, text="evaluating…")
+        try:
+            evaluate_and_keep(db, option.path, episodes=STANDARD_EPISODES, seed=STANDARD_SEED, source="dashboard",
+                              progress=lambda done, total: bar.progress(done / total, text=f"episode {done}/{total}"))
+        except (CheckpointError, ValueError, OSError) as exc:
+            st.error(f"Evaluation failed: {exc}", icon=":material/error:")
+        else:
+            st.rerun()
+
+
 def _run_block(run: dict[str, Any]) -> None:
     with st.container(border=True):
         head = st.container(horizontal=True, vertical_alignment="center", gap="medium")
@@ -74,14 +97,21 @@ def _run_block(run: dict[str, Any]) -> None:
         checkpoints = run_checkpoints(db, run["id"], run["name"])
         if not checkpoints:
             st.caption("No checkpoint yet: latest.pt is written every few updates and when the run stops.")
+        if checkpoints:
+            labels = st.columns([1, 2, 2, 3, 1, 2, 3])
+            for cell, text in zip(labels, ("kind", "step", "training", f"evaluation ({STANDARD_EPISODES} seeds)",
+                                           "size", "written", ""), strict=True):
+                cell.caption(text)
         for option in checkpoints:
-            cells = st.columns([1, 2, 2, 1, 2, 3], vertical_alignment="center")
+            cells = st.columns([1, 2, 2, 3, 1, 2, 3], vertical_alignment="center")
             cells[0].markdown(f"**{option.kind}**")
             cells[1].markdown(f"step {option.global_step:,}")
             cells[2].markdown(f"100-ep mean {theme.fmt_return(option.mean_return_100)}")
-            cells[3].caption(theme.fmt_bytes(_size(option.path)))
-            cells[4].caption(_modified(option.path))
-            with cells[5]:
+            with cells[3]:
+                _evaluation_cell(option, f"{run['id']}_{option.kind}")
+            cells[4].caption(theme.fmt_bytes(_size(option.path)))
+            cells[5].caption(_modified(option.path))
+            with cells[6]:
                 st.download_button("Download checkpoint", _read(option.path),
                                    file_name=f"{run['name']}_{option.kind}.pt", mime="application/octet-stream",
                                    key=f"download_{run['id']}_{option.kind}", icon=":material/download:",

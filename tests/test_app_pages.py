@@ -6,6 +6,7 @@ so each page is tested on the rows it really reads. Only the Train test starts a
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import pytest
 from streamlit.testing.v1 import AppTest
 
 from ppo_core.config import PPOConfig
-from ppo_core.records import CheckpointRecord, EpisodeRecord, UpdateRecord
+from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, UpdateRecord
 from ppo_core.store import RunStore
 
 APP = str(Path(__file__).resolve().parents[1] / "app.py")
@@ -197,6 +198,32 @@ def test_live_draws_reward_and_diagnostics_of_a_stored_run(home: Path) -> None:
     assert "Stop" not in [b.label for b in at.button]
 
 
+def _figure(at: AppTest, key: str) -> dict:
+    """The plotly figure a live_plot component was handed (its JSON data, as the browser gets it)."""
+    return json.loads(json.loads(at.get_by_key(key).proto.json))["figure"]
+
+
+def test_live_marks_health_checks_and_draws_the_periodic_evaluations(home: Path) -> None:
+    run_id = seed_run(home, "lander-health", status="diverged",
+                      message="diverged at update 9: health check approx_kl: approx KL 1.1e+08 > 1")
+    store = RunStore(home)
+    store.record_event(run_id, "health", "approx_kl: approx KL 1.1e+08 > 1 for 3 updates in a row", 9 * 256,
+                       {"signal": "approx_kl", "value": 1.1e8, "update": 9, "threshold": 1.0, "fatal": True})
+    for k, step in enumerate((1024, 2048, 3072)):
+        store.record_evaluation(EvaluationRecord(
+            env_id="LunarLanderContinuous-v3", global_step=step, seed=1000, deterministic=True,
+            returns=[-100.0 + 10 * k, -120.0 + 10 * k], lengths=[90, 95], mean=-110.0 + 10 * k, std=10.0,
+            seconds=0.5, source="training", code_version="test"), run_id)
+    at = open_app("pages/2_Live.py", run=run_id)
+    banner = [w.value for w in at.warning if "Training health" in str(w.value)]
+    assert banner and "collapsed" in banner[0] and "update 9" in banner[0] and "approx KL 1.1e+08" in banner[0]
+    figure = _figure(at, "reward_plot")
+    evaluation = [t for t in figure["data"] if "evaluation" in t.get("name", "")]
+    assert len(evaluation) == 1 and "2 episodes, deterministic" in evaluation[0]["name"]
+    assert any(a["text"] == "⚠ approx_kl" for a in figure["layout"]["annotations"])
+    assert any(m.label == "last evaluation" and m.value.startswith("-90") for m in at.metric)
+
+
 def test_live_shows_why_a_run_failed(home: Path) -> None:
     run_id = seed_run(home, "lander-crash", status="failed", message="RuntimeError: mat1 and mat2 shapes",
                       traceback="Traceback (most recent call last):\n  File 'trainer.py'\nRuntimeError: boom")
@@ -309,6 +336,34 @@ def test_upload_keeps_a_good_checkpoint_and_replay_renders_and_evaluates_it(home
     assert " ± " in cards["mean return over 100 seeds"]
     # 64 steps of training do not balance a pole for 200 steps
     assert "not solved" in texts(at) and "solved (mean ≥ 200)" not in texts(at)
+
+
+def test_checkpoints_evaluates_once_and_shows_the_kept_score_after_a_restart(home: Path,
+                                                                            real_checkpoint: Path) -> None:
+    store = RunStore(home)
+    run_id = store.create_run(PPOConfig(env_id="CartPole-v1"), "pole", status="running")
+    kept = home / "pole" / "final.pt"
+    kept.parent.mkdir(parents=True)
+    kept.write_bytes(real_checkpoint.read_bytes())
+    store.record_checkpoint(run_id, CheckpointRecord("final", kept, 64, None))
+    store.set_status(run_id, "completed")
+
+    at = open_app("pages/4_Checkpoints.py")
+    next(b for b in at.button if b.label == "Evaluate (100 seeds)").click().run()
+    assert not at.exception and not at.error, [e.value for e in at.error]
+    rows = store.evaluations(run_id)
+    assert len(rows) == 1 and rows[0]["episodes"] == 100 and rows[0]["checkpoint_kind"] == "final"
+    assert rows[0]["source"] == "dashboard" and rows[0]["seed"] == 0 and len(rows[0]["returns"]) == 100
+
+    # A new script run in a fresh AppTest is what a restarted server serves: the score is read, not recomputed.
+    again = open_app("pages/4_Checkpoints.py")
+    assert "Evaluate (100 seeds)" not in [b.label for b in again.button]
+    assert f"**{rows[0]['mean']:.1f}**" in texts(again)
+    assert len(store.evaluations(run_id)) == 1
+
+    # Overwritten by other weights (as latest.pt is while a run trains): the old score is not shown for them.
+    kept.write_bytes(real_checkpoint.read_bytes() + b"\0")
+    assert "Evaluate (100 seeds)" in [b.label for b in open_app("pages/4_Checkpoints.py").button]
 
 
 def test_upload_of_a_bad_file_shows_why_on_the_page(home: Path) -> None:

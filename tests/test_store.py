@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 
 from ppo_core.config import PPOConfig
-from ppo_core.records import CheckpointRecord, EpisodeRecord, UpdateRecord
+from ppo_core.kept_evaluations import kept_evaluation
+from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, UpdateRecord
 from ppo_core.store import (
     DB_FILENAME,
     METRIC_FIELDS,
@@ -245,3 +246,45 @@ def test_an_older_database_gains_the_newer_columns(tmp_path: Path) -> None:
     store = RunStore(tmp_path)
     assert store.find_run("old-run")["owner_manager"] is None
     assert store.get_run(store.create_run(CONFIG, "new-run", owner_manager="m1"))["owner_manager"] == "m1"
+
+
+# ---------------------------------------------------------------------- kept evaluations
+def evaluation(step: int, source: str, checkpoint: Path | None = None, mean: float = 10.0) -> EvaluationRecord:
+    return EvaluationRecord(env_id="Pendulum-v1", global_step=step, seed=0, deterministic=True,
+                            returns=[mean - 1, mean + 1, math.nan], lengths=[200, 200, 200], mean=mean, std=1.0,
+                            seconds=0.25, source=source, code_version="0.1.0+gtest",
+                            checkpoint=None if checkpoint is None else str(checkpoint), checkpoint_kind="latest")
+
+
+def test_evaluations_are_kept_per_file_content_and_read_back(store: RunStore, tmp_path: Path) -> None:
+    run_id = store.create_run(CONFIG, "evaluated")
+    path = store.home / "evaluated" / "latest.pt"
+    path.parent.mkdir()
+    path.write_bytes(b"weights v1")
+    sink = StoreSink(store, run_id)
+    sink.on_evaluation(evaluation(512, "dashboard", path, mean=-300.0))
+    row = kept_evaluation(store, path, episodes=3)
+    assert row is not None and row["mean"] == -300.0 and row["run_id"] == run_id
+    assert row["returns"] == [-301.0, -299.0, None] and row["lengths"] == [200, 200, 200]  # NaN kept as NULL
+    assert row["checkpoint"] == str(path) and row["deterministic"] is True and row["code_version"] == "0.1.0+gtest"
+    assert kept_evaluation(store, path, episodes=100) is None  # another protocol is another evaluation
+    # A copy elsewhere (a fork's, an upload) is the same policy; overwritten weights are not.
+    copy = tmp_path / "copy.pt"
+    copy.write_bytes(path.read_bytes())
+    assert kept_evaluation(store, copy, episodes=3)["id"] == row["id"]
+    path.write_bytes(b"weights v2")
+    assert kept_evaluation(store, path, episodes=3) is None
+    assert kept_evaluation(store, tmp_path / "missing.pt") is None
+
+
+def test_a_resume_forgets_periodic_evaluations_after_its_checkpoint_only(store: RunStore) -> None:
+    run_id = store.create_run(CONFIG, "resumed-evals")
+    for step in (256, 512, 768):
+        store.record_evaluation(evaluation(step, "training"), run_id)
+    store.record_evaluation(evaluation(768, "cli"), run_id, "f" * 64)
+    StoreSink(store, run_id).on_start(CONFIG.to_dict(), store.home, 512)
+    assert [(r["global_step"], r["source"]) for r in store.evaluations(run_id)] == [
+        (256, "training"), (512, "training"), (768, "cli")]
+    store.set_status(run_id, "stopped")
+    store.delete_run(run_id)
+    assert store.evaluations(run_id) == []
