@@ -8,7 +8,7 @@ ends in one CheckpointError with a one-line message saying what is wrong with wh
 from __future__ import annotations
 
 import pickle
-import re
+import pickletools
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -50,11 +50,12 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
         raise CheckpointError(f"{path} is truncated or corrupt (not a torch zip archive)")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
-        what = f"it contains a {found.group(1)}" if found else _first_line(exc)
-        raise CheckpointError(f"{path} holds objects other than plain data and tensors; refusing to unpickle "
-                              f"it ({what})") from None
+    except pickle.UnpicklingError:
+        # torch's own message advises re-running with weights_only=False, which is exactly what must never be
+        # done with such a file (issue 14); name the offending global from the pickle itself instead.
+        code = ", ".join(foreign_globals(path)[:3]) or "objects other than plain data and tensors"
+        raise CheckpointError(f"{path} is not a PPO Lab checkpoint: it contains code ({code}), which is never "
+                              "run") from None
     except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError, KeyError, IndexError) as exc:
         raise CheckpointError(f"{path} is truncated or corrupt ({_first_line(exc)})") from None
     return check_payload(data, path)
@@ -72,6 +73,48 @@ def check_payload(data: Any, path: Path | str = "<checkpoint>") -> dict[str, Any
     if missing:
         raise CheckpointError(f"{path} is an incomplete PPO Lab checkpoint: missing {', '.join(missing)}")
     return data
+
+
+#: Modules whose globals a plain checkpoint pickles (tensor rebuilding, OrderedDict, numpy's bit-generator
+#: state as plain ints) and torch's weights_only unpickler accepts; anything else in a pickle is code.
+_DATA_MODULES = ("torch", "collections", "_codecs", "builtins")
+
+
+def foreign_globals(path: Path | str) -> list[str]:
+    """The globals (``module.name``) a torch zip archive's pickles reference outside plain data, in order.
+
+    Read with pickletools, without unpickling anything: ``GLOBAL`` / ``INST`` name theirs inline and
+    ``STACK_GLOBAL`` takes the two strings pushed (or fetched from the memo) just before it.
+    """
+    found: list[str] = []
+    try:
+        with zipfile.ZipFile(path) as archive:
+            pickles = [archive.read(n) for n in archive.namelist() if n.endswith(".pkl")]
+    except (OSError, zipfile.BadZipFile):
+        return found
+    for data in pickles:
+        recent: list[Any] = []
+        memo: dict[int, Any] = {}
+        try:
+            for opcode, arg, _ in pickletools.genops(data):
+                name = opcode.name
+                if name in ("GLOBAL", "INST"):
+                    found.append(str(arg).replace(" ", "."))
+                elif name == "STACK_GLOBAL" and len(recent) >= 2:
+                    found.append(f"{recent[-2]}.{recent[-1]}")
+                elif name in ("SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE", "SHORT_BINSTRING",
+                              "BINSTRING", "STRING"):
+                    recent.append(arg)
+                elif name == "MEMOIZE" and recent:
+                    memo[len(memo)] = recent[-1]
+                elif name in ("PUT", "BINPUT", "LONG_BINPUT") and recent:
+                    memo[int(arg)] = recent[-1]
+                elif name in ("GET", "BINGET", "LONG_BINGET"):
+                    recent.append(memo.get(int(arg)))
+        except (ValueError, EOFError):  # a damaged pickle: report what was read before the damage
+            pass
+    unique = list(dict.fromkeys(found))
+    return [g for g in unique if str(g).split(".", 1)[0] not in _DATA_MODULES]
 
 
 def _first_line(exc: BaseException) -> str:

@@ -7,6 +7,7 @@ import pickle
 import shutil
 from collections import OrderedDict
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -124,12 +125,39 @@ def test_bad_files_raise_checkpoint_error_with_a_clear_message(kind: str, traine
         torch.save({"format": "ppo-lab-checkpoint", "format_version": 1}, path)
     expected = {"missing": "no checkpoint at", "empty": "is empty", "truncated": "truncated or corrupt",
                 "random": "truncated or corrupt", "state_dict": "plain state_dict",
-                "pickle": "objects other than plain data", "old_format": "incomplete PPO Lab checkpoint"}[kind]
+                "pickle": r"is not a PPO Lab checkpoint: it contains code \(gymnasium\.spaces\.box\.Box",
+                "old_format": "incomplete PPO Lab checkpoint"}[kind]
     with pytest.raises(CheckpointError, match=expected) as info:
         load_checkpoint(path)
     assert "\n" not in str(info.value) and str(path) in str(info.value)
     with pytest.raises(CheckpointError):
         load_policy(path)
+
+
+class RunsAShellCommand:
+    """What a hostile upload pickles: unpickling it would call os.system."""
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (os.system, ("echo this must never run > pwned.txt",))
+
+
+@pytest.mark.parametrize("shape", ["bare", "inside_a_checkpoint"])
+def test_a_pickle_that_would_run_code_is_refused_naming_the_code(shape: str, trained: Path, tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "evil.pt"
+    if shape == "bare":
+        torch.save(RunsAShellCommand(), path)
+    else:  # hidden inside an otherwise genuine checkpoint dict
+        payload = torch.load(trained, weights_only=True)
+        payload["actor"]["extra"] = RunsAShellCommand()
+        torch.save(payload, path)
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint(path)
+    message = str(info.value)
+    assert message == f"{path} is not a PPO Lab checkpoint: it contains code ({os.system.__module__}.system), " \
+                      "which is never run"
+    assert "weights_only" not in message and not (tmp_path / "pwned.txt").exists()
 
 
 def test_policy_loads_without_the_run_folder_and_acts_like_the_trainer(trained: Path, tmp_path: Path) -> None:
