@@ -58,13 +58,48 @@ def store() -> RunStore:
 
     Going through the manager (rather than opening the database alone) means the first page view of a
     fresh server also runs its recovery: runs a dead server left "running" show as interrupted at once.
+    A damaged database file stops the page with one sentence and a Recover button (never a traceback).
     """
-    return manager().store
+    from ppo_core.store import StoreDamagedError
+
+    db = manager().store
+    try:
+        db.ping()
+    except StoreDamagedError as exc:
+        damaged_store_stop(exc)
+    recovery_notice()
+    return db
+
+
+def damaged_store_stop(exc: Exception) -> None:
+    """The one sentence for a damaged store, the Recover button, and the end of this page's run."""
+    from ppo_core.store_backup import recover_store
+
+    st.error(str(exc)[0].upper() + str(exc)[1:] + ".", icon=":material/database:")
+    if st.button("Recover the store", type="primary", icon=":material/healing:", key="recover_store"):
+        with st.spinner("Moving the damaged file aside and restoring the newest backup…"):
+            report = recover_store(home())
+        st.session_state["_store_recovered"] = report.lines()
+        st.rerun()
+    st.stop()
+
+
+def recovery_notice() -> None:
+    """After a recovery: what it did, once (shown by the page that follows the Recover button)."""
+    lines = st.session_state.pop("_store_recovered", None)
+    if lines:
+        st.success("Store recovered:\n" + "\n".join(f"- {line}" for line in lines), icon=":material/healing:")
 
 
 def manager() -> RunManager:
     """The process-wide run manager (created on first use, then shared by every session)."""
-    return _manager(str(home()))
+    from ppo_core.store import StoreDamagedError
+
+    try:
+        return _manager(str(home()))
+    except StoreDamagedError as exc:  # opening the store found it damaged (not cached: the next view retries)
+        damaged_store_stop(exc)
+        raise  # unreachable: st.stop() raises
 
 
 # ---------------------------------------------------------------------- the selected run

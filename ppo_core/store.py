@@ -134,6 +134,61 @@ class StoreError(ValueError):
     """A request the store cannot satisfy (unknown run, duplicate name, ...); the message says why."""
 
 
+class StoreDamagedError(StoreError):
+    """The database file is not a readable SQLite database (overwritten, truncated, malformed)."""
+
+    def __init__(self, path: Path, reason: str) -> None:
+        self.path = path
+        self.reason = reason
+        super().__init__(f"the run store {path} is damaged ({reason}): run `python -m ppo_core store recover` "
+                         "(or press Recover in the dashboard) to move it aside, restore its newest backup and "
+                         "rebuild the missing runs from their folders")
+
+
+#: What SQLite says of a file that is not (or no longer) a database; "database is locked" and the like are
+#: sqlite3.OperationalError, a subclass, and mean a busy file, not a damaged one.
+_DAMAGE_WORDS = ("not a database", "malformed", "disk image", "file is encrypted", "corrupt")
+
+
+def _is_damage(exc: BaseException) -> bool:
+    return (isinstance(exc, sqlite3.DatabaseError) and not isinstance(exc, sqlite3.OperationalError)
+            and any(word in str(exc).lower() for word in _DAMAGE_WORDS))
+
+
+class _GuardedConnection(sqlite3.Connection):
+    """A connection whose statements turn SQLite's "file is not a database" into a StoreDamagedError.
+
+    SQLite reads the file's header when a statement is prepared, so a damaged file fails here, at the first
+    query of a page or a CLI command, and the caller gets one sentence naming the file and what to do.
+    """
+
+    store_path: Path
+
+    def execute(self, sql: str, parameters: Any = (), /) -> sqlite3.Cursor:  # type: ignore[override]
+        try:
+            return super().execute(sql, parameters)
+        except sqlite3.DatabaseError as exc:
+            if _is_damage(exc):
+                raise StoreDamagedError(self.store_path, str(exc)) from None
+            raise
+
+    def executemany(self, sql: str, parameters: Any, /) -> sqlite3.Cursor:  # type: ignore[override]
+        try:
+            return super().executemany(sql, parameters)
+        except sqlite3.DatabaseError as exc:
+            if _is_damage(exc):
+                raise StoreDamagedError(self.store_path, str(exc)) from None
+            raise
+
+    def executescript(self, script: str, /) -> sqlite3.Cursor:  # type: ignore[override]
+        try:
+            return super().executescript(script)
+        except sqlite3.DatabaseError as exc:
+            if _is_damage(exc):
+                raise StoreDamagedError(self.store_path, str(exc)) from None
+            raise
+
+
 def _finite_or_none(value: float | None) -> float | None:
     # SQLite stores NaN as NULL anyway; doing it here keeps JSON / CSV output consistent with the rows.
     if value is None:
@@ -195,6 +250,49 @@ def process_alive(pid: int | None, identity: str | None) -> bool:
     return current is None or current == identity
 
 
+def _inode(path: Path) -> int | None:
+    try:
+        return path.stat().st_ino
+    except OSError:
+        return None
+
+
+_checked: set[tuple[str, int, int, int]] = set()
+_checked_lock = threading.Lock()
+
+
+def check_integrity(path: Path) -> None:
+    """Raise StoreDamagedError unless ``path`` is missing (a new store) or a sound SQLite database.
+
+    Done once per process and file version (inode, size, mtime): SQLite's ``quick_check`` reads every page, so a
+    damaged file is found when a store is opened rather than half-way through a write.
+    """
+    try:
+        stat = path.stat()
+    except FileNotFoundError:
+        return
+    key = (str(path), stat.st_ino, stat.st_size, stat.st_mtime_ns)
+    with _checked_lock:
+        if key in _checked:
+            return
+    # Only through SQLite: opening and closing the file with plain open() would drop the POSIX locks this
+    # process's connections hold on it (a documented way to corrupt a SQLite file under concurrent writers).
+    try:
+        conn = sqlite3.connect(path, timeout=BUSY_TIMEOUT_S)
+        try:
+            problems = [row[0] for row in conn.execute("PRAGMA quick_check(3)")]
+        finally:
+            conn.close()
+    except sqlite3.DatabaseError as exc:
+        if _is_damage(exc):
+            raise StoreDamagedError(path, str(exc)) from None
+        raise
+    if problems != ["ok"]:
+        raise StoreDamagedError(path, "; ".join(problems))
+    with _checked_lock:
+        _checked.add(key)
+
+
 class RunStore:
     """All reads and writes of the run database at ``home / ppo_lab.sqlite3``.
 
@@ -212,14 +310,25 @@ class RunStore:
     # ------------------------------------------------------------------ connections
     def _conn(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
+        inode = _inode(self.path)
+        if conn is not None and inode != self._local.inode:
+            # The file was replaced (a store recovery moved a damaged one aside): reopen on the new file.
+            conn.close()
+            conn = None
         if conn is None or self._local.pid != os.getpid():
             # isolation_level=None: we issue BEGIN/COMMIT ourselves, so every write is one explicit transaction.
-            conn = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None)
+            conn = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None,
+                                   factory=_GuardedConnection)
+            conn.store_path = self.path
             conn.row_factory = sqlite3.Row
             conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
             conn.execute("PRAGMA synchronous = NORMAL")  # WAL + NORMAL: durable at checkpoints, fast commits
-            self._local.conn, self._local.pid = conn, os.getpid()
+            self._local.conn, self._local.pid, self._local.inode = conn, os.getpid(), _inode(self.path)
         return conn
+
+    def ping(self) -> None:
+        """One tiny read: raises StoreDamagedError if the file stopped being a database since it was opened."""
+        self._conn().execute("SELECT COUNT(*) FROM meta").fetchone()
 
     def connection(self) -> sqlite3.Connection:
         """This thread's connection, for modules that keep their own tables in the same file (sweeps)."""
@@ -245,6 +354,7 @@ class RunStore:
         conn.execute("COMMIT")
 
     def _init_schema(self) -> None:
+        check_integrity(self.path)
         conn = self._conn()
         if conn.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
             conn.execute("PRAGMA journal_mode = WAL")

@@ -260,6 +260,28 @@ def test_live_fork_explains_a_change_the_checkpoint_cannot_take(home: Path) -> N
     assert any(e.value.startswith("gamma=2.0 is not allowed") for e in at.error)
 
 
+# ---------------------------------------------------------------------- a damaged store
+@pytest.mark.parametrize("page", [None, "pages/2_Live.py", "pages/4_Checkpoints.py"])
+def test_a_damaged_store_is_one_sentence_and_a_recover_button_on_every_page(home: Path, page: str | None) -> None:
+    from ppo_core.store import DB_FILENAME
+    from ppo_core.store_backup import backup_store
+    from tests.test_store_recovery import damage
+
+    run_id = seed_run(home, "kept-run")
+    backup_store(RunStore(home))
+    damage(home / DB_FILENAME)
+    at = open_app(page)
+    errors = [e.value for e in at.error]
+    assert len(errors) == 1 and "ppo_lab.sqlite3 is damaged" in errors[0] and "store recover" in errors[0]
+    for key in ("runs_table", "reward_plot"):
+        with pytest.raises(KeyError):
+            at.get_by_key(key)  # no data is shown from a damaged file
+    next(b for b in at.button if b.label == "Recover the store").click().run()
+    assert not at.exception and not at.error, [e.value for e in at.error]
+    assert any("Store recovered" in s.value and "moved the damaged file aside" in s.value for s in at.success)
+    assert RunStore(home).get_run(run_id)["name"] == "kept-run"
+
+
 # ---------------------------------------------------------------------- Checkpoints
 def test_checkpoints_lists_each_file_with_a_download(home: Path) -> None:
     run_id = seed_run(home, "lander-ckpt", checkpoint=True)

@@ -15,6 +15,7 @@ from typing import Any
 
 from ppo_core.records import Control
 from ppo_core.store import RunStore
+from ppo_core.store_backup import backup_if_due
 
 #: Values of runs.stop_requested. A user's stop ends the run as "stopped"; a shutting-down server's as
 #: "interrupted" (the user did not ask for it, and should resume it later).
@@ -103,6 +104,8 @@ class RunWatcher:
                 if now - last_beat >= self.heartbeat_every:
                     self.store.heartbeat(self.run_id)
                     last_beat = now
+                    if self.parent_pid is None:  # a CLI run: no dashboard's manager may be there to back up
+                        backup_if_due(self.store)
             except Exception:  # noqa: BLE001 - a locked/busy database must not kill the watcher; retry next tick
                 continue
         self.store.close()

@@ -343,10 +343,13 @@ class RunManager:
 
     def _janitor_loop(self, every: float) -> None:
         # Catches CLI runs that died without a word, and queued runs left by another server.
+        from ppo_core.store_backup import backup_if_due
+
         while not self._closed.wait(every):
             try:
                 self.poll()
-            except Exception:  # noqa: BLE001 - a busy database now and then must not end the janitor
+                backup_if_due(self.store)  # every BACKUP_EVERY_S, a few kept (store_backup.py says why)
+            except Exception:  # noqa: BLE001 - a busy (or damaged) database must not end the janitor
                 continue
 
     # ------------------------------------------------------------------ names
