@@ -33,6 +33,7 @@ from typing import Any
 
 from ppo_core.config import PPOConfig
 from ppo_core.paths import check_run_name, run_dir
+from ppo_core.processes import process_alive, process_identity  # noqa: F401 - re-exported
 from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, TrainResult, UpdateRecord
 
 DB_FILENAME = "ppo_lab.sqlite3"
@@ -207,47 +208,6 @@ def _json_default(value: Any) -> Any:
 
 def _dumps(data: Any) -> str:
     return json.dumps(data, default=_json_default, allow_nan=True)
-
-
-def _boot_id() -> str:
-    try:
-        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
-    except OSError:
-        return socket.gethostname()
-
-
-_BOOT_ID = _boot_id()
-
-
-def process_identity(pid: int) -> str | None:
-    """A string that changes when ``pid`` is reused by another process (boot id + start time), if knowable.
-
-    A bare pid is not enough to tell "still running" from "dead and its number reused", which matters
-    after a container restart where the new server often gets the old server's pid.
-    """
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    # Field 22 (starttime) counts from the end of the "(comm)" field, which may itself contain spaces.
-    after_comm = stat.rsplit(")", 1)[1].split()
-    return f"{_BOOT_ID}:{after_comm[19]}"
-
-
-def process_alive(pid: int | None, identity: str | None) -> bool:
-    """Whether the process recorded as (``pid``, ``identity``) on this host still runs."""
-    if not pid:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        pass  # exists, owned by someone else
-    if identity is None:
-        return True
-    current = process_identity(pid)
-    return current is None or current == identity
 
 
 def _inode(path: Path) -> int | None:

@@ -415,7 +415,7 @@ def test_recovery_tells_abandoned_rows_from_live_ones(managers: list, tmp_path: 
     now = time.time()
     cases = {
         "live-elsewhere": dict(pid=parent, pid_start=process_identity(parent), host=socket.gethostname()),
-        "pid-reused": dict(pid=parent, pid_start="another-boot:1", host=socket.gethostname()),
+        "pid-reused": dict(pid=parent, pid_start="psutil:1700000000:1.000", host=socket.gethostname()),
         "dead-pid": dict(pid=dead_pid(), pid_start=None, host=socket.gethostname()),
         "old-me": dict(pid=os.getpid(), pid_start=process_identity(os.getpid()), host=socket.gethostname()),
         "remote-fresh": dict(pid=1, pid_start=None, host="another-machine"),

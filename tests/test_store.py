@@ -232,7 +232,9 @@ def test_process_liveness_sees_pid_reuse() -> None:
 
     me = os.getpid()
     assert process_alive(me, process_identity(me))
-    assert not process_alive(me, "some-other-boot:12345")  # same pid, different process
+    assert process_identity(me).startswith("psutil:")
+    assert not process_alive(me, "psutil:1700000000:12345.000")  # same pid, different process
+    assert process_alive(me, "an-old-boot-id:12345")  # an older PPO Lab's format: only the pid can be checked
     finished = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                               text=True, check=True)
     assert not process_alive(int(finished.stdout), None)

@@ -27,10 +27,9 @@ from ppo_core.config import LIVE_FIELDS, ConfigError, PPOConfig
 from ppo_core.paths import check_run_name, lab_home, run_dir
 from ppo_core.runs.control import STOP_SHUTDOWN, STOP_USER, held_here, hold_run, release_run
 from ppo_core.runs.executors import Executor, RunHandle, make_executor
+from ppo_core.runs.liveness import mark_abandoned_runs
 from ppo_core.store import ACTIVE_STATUSES, CHECKPOINT_KINDS, RunStore, process_alive, process_identity
 
-#: A running run whose process cannot be checked (another host, no /proc) is abandoned after this silence.
-STALE_AFTER_S = 120.0
 JANITOR_EVERY_S = 5.0
 RESUMABLE_STATUSES = ("stopped", "interrupted")
 #: A fork starts from a checkpoint's weights and normalisers, so whatever shapes them must stay as it was.
@@ -253,18 +252,13 @@ class RunManager:
         """Mark runs abandoned by dead processes "interrupted"; adopt queued runs whose server died.
 
         A running run is left alone while its process is alive on this host and its heartbeat is fresh, so a
-        CLI run training in another terminal is never touched. Returns the ids marked interrupted.
+        CLI run training in another terminal is never touched (``liveness.py``). Returns the ids marked.
         """
-        marked = []
-        now = time.time()
+        marked = mark_abandoned_runs(self.store)
         for run in self.store.lifecycle_rows():
-            if held_here(self.home, run["id"]):
+            if held_here(self.home, run["id"]) or run["status"] != "queued":
                 continue
-            if run["status"] == "running":
-                reason = self._abandoned_because(run, now)
-                if reason and self.store.set_status(run["id"], "interrupted", reason, expect=("running",)):
-                    marked.append(run["id"])
-            elif run["host"] == self._host and run["owner_manager"] != self.token and self._orphaned_queue(run):
+            if run["host"] == self._host and run["owner_manager"] != self.token and self._orphaned_queue(run):
                 self.store.update_run(run["id"], owner_pid=self._pid, owner_start=self._identity,
                                       owner_manager=self.token)
         return marked
@@ -274,20 +268,6 @@ class RunManager:
         if run["owner_pid"] == self._pid:
             return run["owner_manager"] not in {m.token for m in list(_open_managers)}
         return not process_alive(run["owner_pid"], run["owner_start"])
-
-    def _abandoned_because(self, run: dict[str, Any], now: float) -> str | None:
-        if run["host"] == self._host:
-            if run["pid"] == self._pid:
-                return f"the server process that ran it (pid {run['pid']}) restarted"
-            if not process_alive(run["pid"], run["pid_start"]):
-                return f"the process running it (pid {run['pid']}) is gone; resume to continue from latest.pt"
-            if run["pid_start"] is not None:
-                return None  # the very process that started it still runs (a suspended laptop, a busy CLI run)
-        # Another machine's process, or one we cannot identify: only its heartbeat can tell.
-        heartbeat = run["heartbeat"]
-        if heartbeat is None or now - heartbeat > STALE_AFTER_S:
-            return f"no heartbeat from its process (pid {run['pid']}) for over {STALE_AFTER_S:.0f} s"
-        return None
 
     # ------------------------------------------------------------------ scheduling
     def _schedule(self) -> None:

@@ -1,0 +1,44 @@
+"""Process identity: is the process recorded for a run still the one that started it?
+
+A bare pid is not enough to tell "still running" from "dead and its number reused", which matters after a
+container restart, where a new server often gets the old server's pid. The identity is the boot plus the
+process's creation time, read through psutil (the well-kept, portable way: Linux, macOS, Windows), so it
+changes whenever the pid is reused.
+"""
+
+from __future__ import annotations
+
+import psutil
+
+_PREFIX = "psutil"
+
+
+def process_identity(pid: int) -> str | None:
+    """``psutil:<boot time>:<creation time>`` of ``pid``, or None if there is no such process."""
+    try:
+        created = psutil.Process(pid).create_time()
+    except (psutil.NoSuchProcess, psutil.ZombieProcess, psutil.AccessDenied, ValueError):
+        return None
+    return f"{_PREFIX}:{psutil.boot_time():.0f}:{created:.3f}"
+
+
+def process_alive(pid: int | None, identity: str | None) -> bool:
+    """Whether the process recorded as (``pid``, ``identity``) on this host still runs.
+
+    ``identity`` None (or written by an older PPO Lab in another format): only the pid can be checked.
+    A zombie (exited, not yet reaped) counts as gone.
+    """
+    if not pid:
+        return False
+    try:
+        process = psutil.Process(pid)
+        if process.status() == psutil.STATUS_ZOMBIE:
+            return False
+    except (psutil.NoSuchProcess, ValueError):
+        return False
+    except psutil.AccessDenied:
+        return True  # exists, owned by someone else
+    if identity is None or not identity.startswith(f"{_PREFIX}:"):
+        return True
+    current = process_identity(pid)
+    return current is None or current == identity
