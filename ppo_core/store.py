@@ -31,6 +31,7 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
+from ppo_core.atomic import NoSpaceError, is_no_space
 from ppo_core.config import PPOConfig
 from ppo_core.paths import check_run_name, run_dir
 from ppo_core.processes import process_alive, process_identity  # noqa: F401 - re-exported
@@ -169,25 +170,29 @@ class _GuardedConnection(sqlite3.Connection):
         try:
             return super().execute(sql, parameters)
         except sqlite3.DatabaseError as exc:
-            if _is_damage(exc):
-                raise StoreDamagedError(self.store_path, str(exc)) from None
+            self._translate(exc)
             raise
 
     def executemany(self, sql: str, parameters: Any, /) -> sqlite3.Cursor:  # type: ignore[override]
         try:
             return super().executemany(sql, parameters)
         except sqlite3.DatabaseError as exc:
-            if _is_damage(exc):
-                raise StoreDamagedError(self.store_path, str(exc)) from None
+            self._translate(exc)
             raise
 
     def executescript(self, script: str, /) -> sqlite3.Cursor:  # type: ignore[override]
         try:
             return super().executescript(script)
         except sqlite3.DatabaseError as exc:
-            if _is_damage(exc):
-                raise StoreDamagedError(self.store_path, str(exc)) from None
+            self._translate(exc)
             raise
+
+    def _translate(self, exc: sqlite3.DatabaseError) -> None:
+        """Raise the one-sentence error for a damaged file or a full disk (SQLITE_FULL); else return."""
+        if _is_damage(exc):
+            raise StoreDamagedError(self.store_path, str(exc)) from None
+        if is_no_space(exc):
+            raise NoSpaceError(self.store_path) from None
 
 
 def _finite_or_none(value: float | None) -> float | None:
@@ -309,7 +314,10 @@ class RunStore:
         try:
             yield conn
         except BaseException:
-            conn.execute("ROLLBACK")
+            try:
+                conn.execute("ROLLBACK")
+            except sqlite3.OperationalError:
+                pass  # SQLite already rolled back (a full disk does that): the original error is what matters
             raise
         conn.execute("COMMIT")
 

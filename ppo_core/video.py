@@ -12,6 +12,7 @@ silently rescale LunarLander's 600x400 to 608x400, so we pick the largest block 
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -19,6 +20,7 @@ from pathlib import Path
 import imageio_ffmpeg
 import numpy as np
 
+from ppo_core.atomic import NoSpaceError, is_no_space
 from ppo_core.config import ConfigError
 
 #: LunarLander's ``metadata["render_fps"]``: one video frame per env step plays the episode in real time.
@@ -66,7 +68,13 @@ def encode_mp4(
     os.close(handle)
     temp_path = Path(temp_name)
     try:
-        count = _write_stream(iter(frames), temp_path, fps, total_frames, progress)
+        try:
+            count = _write_stream(iter(frames), temp_path, fps, total_frames, progress)
+        except OSError as exc:
+            # ffmpeg's own "No space left on device" goes to its stderr; Python only sees a broken pipe.
+            if is_no_space(exc) or _nearly_full(temp_path.parent):
+                raise NoSpaceError(final_path or temp_path, then="try again") from None
+            raise
         data = temp_path.read_bytes() if temp_path.exists() else b""
         if not data:
             # write_frames does not check ffmpeg's exit status; an empty file is how a failure shows.
@@ -78,6 +86,14 @@ def encode_mp4(
         return data
     finally:
         temp_path.unlink(missing_ok=True)
+
+
+def _nearly_full(folder: Path, margin: int = 1 << 20) -> bool:
+    """Whether ``folder``'s filesystem has less than ``margin`` bytes free (what a failed encode points to)."""
+    try:
+        return shutil.disk_usage(folder).free < margin
+    except OSError:
+        return False
 
 
 def _write_stream(

@@ -19,6 +19,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from ppo_core.atomic import NoSpaceError, is_no_space, no_space_in
 from ppo_core.config import PPOConfig
 from ppo_core.paths import run_dir
 from ppo_core.records import Control, Sink, TrainResult
@@ -85,9 +86,13 @@ def _execute(store: RunStore, run: dict[str, Any], control: Control | None, extr
             sink.flush()  # keep the episodes that finished before the failure
         except Exception:  # noqa: BLE001 - recording the failure matters more than those rows
             pass
-        status = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
-        message = "aborted by Ctrl-C" if isinstance(exc, KeyboardInterrupt) else f"{type(exc).__name__}: {exc}"
-        store.set_status(run_id, status, message, traceback=traceback.format_exc(), heartbeat=time.time())
+        status, message, trace = _ending_of(exc, home)
+        try:
+            store.set_status(run_id, status, message, traceback=trace, heartbeat=time.time())
+        except Exception:  # noqa: BLE001 - e.g. the store's own disk is full: liveness marks it interrupted later
+            pass
+        if is_no_space(exc) and not isinstance(exc, NoSpaceError):
+            raise NoSpaceError(_full_path(exc, home)) from None
         raise
     finally:
         if restore_signals is not None:
@@ -100,6 +105,28 @@ def _execute(store: RunStore, run: dict[str, Any], control: Control | None, extr
     # only counts means above best_min_return, and a fork's includes its parent's).
     store.set_status(run_id, status, message or None, global_step=result.global_step, heartbeat=time.time())
     return dataclasses.replace(result, status=status, message=message)
+
+
+def _ending_of(exc: BaseException, home: Path) -> tuple[str, str, str | None]:
+    """(status, message, traceback) of a run that raised.
+
+    A full disk is not the run's fault and its last checkpoint is intact (writes are atomic): it ends
+    "interrupted", resumable, with one sentence and no traceback (issue 14). Ctrl-C also ends "interrupted".
+    """
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted", "aborted by Ctrl-C", traceback.format_exc()
+    if is_no_space(exc):
+        return "interrupted", str(no_space_in(exc) or NoSpaceError(_full_path(exc, home))), None
+    return "failed", f"{type(exc).__name__}: {exc}", traceback.format_exc()
+
+
+def _full_path(exc: BaseException, home: Path) -> Path:
+    """The file a no-space error was about, when it says; else the lab home."""
+    while exc is not None:
+        if isinstance(exc, OSError) and exc.filename:
+            return Path(exc.filename)
+        exc = exc.__cause__ or exc.__context__
+    return home
 
 
 def _mark_running(store: RunStore, run: dict[str, Any]) -> None:
