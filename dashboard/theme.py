@@ -19,6 +19,7 @@ STATUS_STYLE: dict[str, tuple[str, str]] = {
     "stopped": ("orange", ":material/stop_circle:"),
     "failed": ("red", ":material/error:"),
     "diverged": ("violet", ":material/warning:"),
+    "pruned": ("gray", ":material/content_cut:"),
     "interrupted": ("orange", ":material/pause_circle:"),
 }
 # CSS colours for the same statuses, for the runs table's coloured labels (dataframe cells take CSS colours).
@@ -29,6 +30,7 @@ STATUS_CSS: dict[str, str] = {
     "stopped": "#F08C00",
     "failed": "#E0393E",
     "diverged": "#8E44AD",
+    "pruned": "#6C757D",
     "interrupted": "#F08C00",
 }
 ACTIVE_STATUSES = ("queued", "running")

@@ -11,7 +11,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
-RunStatus = Literal["queued", "running", "completed", "stopped", "failed", "diverged", "interrupted"]
+#: "pruned": stopped by a search (Optuna's pruner, PBT) because its results said it would not win; it has a
+#: checkpoint and is never a failure.
+RunStatus = Literal["queued", "running", "completed", "stopped", "failed", "diverged", "interrupted", "pruned"]
 CheckpointKind = Literal["latest", "best", "final"]
 
 

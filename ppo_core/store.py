@@ -42,7 +42,7 @@ SCHEMA_VERSION = 1
 BUSY_TIMEOUT_S = 30.0
 #: Statuses in which a process is (or is about to be) working on the run.
 ACTIVE_STATUSES = ("queued", "running")
-FINISHED_STATUSES = ("completed", "stopped", "failed", "diverged", "interrupted")
+FINISHED_STATUSES = ("completed", "stopped", "failed", "diverged", "interrupted", "pruned")
 SOURCES = ("dashboard", "cli")
 CHECKPOINT_KINDS = ("latest", "best", "final")
 
