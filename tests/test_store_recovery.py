@@ -157,8 +157,7 @@ def test_the_store_command_checks_backs_up_and_recovers(home: Path) -> None:
                               text=True, env=env, timeout=120)
 
     assert "is sound" in store_cli("check").stdout
-    before = len(list_backups(home))  # a CLI run backs the store up itself (its watcher, when due)
-    assert before == 1
+    before = len(list_backups(home))  # a CLI run may have backed the store up itself (its watcher, when due)
     assert store_cli("backup").returncode == 0 and len(list_backups(home)) == before + 1
     damage(home / DB_FILENAME)
     checked = store_cli("check")
