@@ -8,7 +8,7 @@ from typing import Any
 import pandas as pd
 import streamlit as st
 
-from dashboard import state, theme
+from dashboard import compare, state, theme
 from dashboard.widgets import PAGES, page_header, run_label
 from ppo_core.config import ConfigError
 from ppo_core.presets import get_preset
@@ -98,27 +98,33 @@ def _runs_table() -> None:
                 label, colour, icon = theme.status_badge(status)
                 st.badge(f"{count} {label}", color=colour, icon=icon)  # type: ignore[arg-type]
         st.dataframe(runs_frame(runs), column_config=_column_config(), hide_index=True, width="stretch",
-                     key="runs_dataframe", on_select="rerun", selection_mode="single-row",
+                     key="runs_dataframe", on_select="rerun", selection_mode="multi-row",
                      height=min(38 + 35 * len(runs), 560))
         selection = st.session_state.get("runs_dataframe")
         rows = list(getattr(getattr(selection, "selection", None), "rows", []) or [])
-        chosen = runs[rows[0]] if rows and rows[0] < len(runs) else runs[0]
-        _run_actions(chosen)
+        selected = [runs[i] for i in rows if i < len(runs)]
+        _run_actions(selected[0] if selected else runs[0], selected, runs)
 
 
-def _run_actions(run: dict[str, Any]) -> None:
-    """Shortcuts for one run (the selected row, else the newest)."""
+def _run_actions(run: dict[str, Any], selected: list[dict[str, Any]], runs: list[dict[str, Any]]) -> None:
+    """Shortcuts for one run (the first selected row, else the newest), and Compare for two or more."""
     with st.container(horizontal=True, gap="medium", vertical_alignment="center"):
         st.caption(f"{run_label(run)} ({run['status']}):")
         params = {"run": str(run["id"])}
         st.page_link(PAGES["live"], label="Live view", icon=":material/monitoring:", query_params=params)
         st.page_link(PAGES["replay"], label="Replay", icon=":material/movie:", query_params=params)
         st.page_link(PAGES["checkpoints"], label="Checkpoints", icon=":material/inventory_2:", query_params=params)
+        if len(selected) >= 2:
+            # A seed group selected whole is compared as a group (with statistics over its seeds).
+            st.page_link(PAGES["compare"], label=f"Compare selected ({len(selected)})",
+                         icon=":material/compare_arrows:", query_params=compare.link_params(selected, runs))
+        elif len(runs) >= 2:
+            st.caption("Select two or more rows to compare them.")
 
 
 def render() -> None:
     has_runs = bool(state.store().list_runs())
-    hint = "Select a row for its shortcuts; runs" if has_runs else "Runs and their checkpoints"
+    hint = "Select a row for its shortcuts, several to compare them; runs" if has_runs else "Runs and their checkpoints"
     page_header("PPO Lab", f"Every run in this lab, live. {hint} live in `{state.home()}`.")
     _quickstart_panel(has_runs)
     _runs_table()

@@ -19,6 +19,7 @@ PAGES = {
     "replay": "pages/3_Replay.py",
     "checkpoints": "pages/4_Checkpoints.py",
     "sweeps": "pages/5_Sweeps.py",
+    "compare": "pages/6_Compare.py",
 }
 # (page key, title, icon) in navigation order. Streamlit's own sidebar list is switched off in config.toml
 # (it would call the entry point "app"); this one gives every page a proper title and icon.
@@ -29,7 +30,10 @@ NAVIGATION = (
     ("replay", "Replay", ":material/movie:"),
     ("checkpoints", "Checkpoints", ":material/inventory_2:"),
     ("sweeps", "Sweeps", ":material/tune:"),
+    ("compare", "Compare", ":material/compare_arrows:"),
 )
+# The Compare page keeps its last query parameters here, so the sidebar link returns to that comparison.
+COMPARE_PARAMS_KEY = "_compare_params"
 # Groups open on arrival: what people tune first. The rest stay folded so the page is not a wall of inputs.
 OPEN_GROUPS = ("rollout", "optimisation", "loss")
 
@@ -46,6 +50,8 @@ def page_setup(title: str) -> None:
             # The selected run follows the user between the pages that show one run.
             run = st.query_params.get("run")
             params = {"run": run} if run and key in ("live", "replay", "checkpoints") else None
+            if key == "compare":  # back to the runs last compared in this session
+                params = st.session_state.get(COMPARE_PARAMS_KEY) or None
             st.page_link(PAGES[key], label=label, icon=page_icon, query_params=params)
         st.divider()
         st.caption("Train, watch and replay PPO agents on Gymnasium environments.")
