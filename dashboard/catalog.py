@@ -1,4 +1,5 @@
-"""Every checkpoint the dashboard can offer: each run's latest / best / final, plus uploaded files."""
+"""Every checkpoint the dashboard can offer: each run's latest / best / final (and, on Replay, its kept history
+files), plus uploaded files."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ from typing import Any
 
 from dashboard.theme import fmt_return, fmt_steps
 from dashboard.uploads import list_uploads
+from ppo_core.history import list_history
+from ppo_core.paths import run_dir
 
 KIND_ORDER = ("best", "final", "latest")  # what people replay first: the best, then the end result
 
@@ -17,7 +20,7 @@ class CheckpointOption:
     """One checkpoint file as a choice in a selectbox."""
 
     path: str
-    kind: str  # latest / best / final / uploaded
+    kind: str  # latest / best / final / history / uploaded
     run_id: int | None
     run_name: str | None
     global_step: int
@@ -37,6 +40,16 @@ def run_checkpoints(store: Any, run_id: int, run_name: str | None = None) -> lis
     rows.sort(key=lambda c: KIND_ORDER.index(c["kind"]) if c["kind"] in KIND_ORDER else len(KIND_ORDER))
     return [CheckpointOption(c["path"], c["kind"], run_id, run_name, int(c["global_step"] or 0),
                              c["mean_return_100"]) for c in rows]
+
+
+def history_checkpoints(home: Path, run_id: int, run_name: str) -> list[CheckpointOption]:
+    """A run's kept history files (``<run>/history/step_<N>.pt``), oldest first; [] if it kept none."""
+    try:
+        folder = run_dir(home, run_name)
+    except ValueError:  # a name that is not a folder name cannot have a history folder
+        return []
+    return [CheckpointOption(str(e.path), "history", run_id, run_name, e.global_step, None)
+            for e in list_history(folder)]
 
 
 def uploaded_checkpoints(home: Path) -> list[CheckpointOption]:

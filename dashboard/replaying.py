@@ -1,8 +1,11 @@
-"""Render a checkpoint's episodes as one MP4 (plus per-step arrays) and evaluate it, with server-wide caches.
+"""Render a checkpoint's episodes as one MP4 (plus per-step arrays), a run's learning video, and evaluate a
+checkpoint with the result kept in the store.
 
 Rendering a LunarLander episode and encoding it takes seconds; a page rerun (any widget touched) must not
-repeat it. Results are cached per (checkpoint path, mtime, seeds, mode): a checkpoint that was overwritten
-(latest.pt during training) has a new mtime, so it is rendered again rather than served stale.
+repeat it. Videos are cached per (checkpoint path, mtime, seeds, mode), learning videos per (run folder,
+every played file's name and mtime, seed): a checkpoint that was overwritten (latest.pt during training) has
+a new mtime, so it is rendered again rather than served stale. Evaluations are not cached here but kept in
+the store (``ppo_core.kept_evaluations``, matched by the file's SHA-256), so they survive a server restart.
 No Streamlit here; the page passes progress callbacks.
 """
 
@@ -20,7 +23,7 @@ from dashboard.charts import ReplayEpisode
 ProgressFn = Callable[[float, str], None]
 GAP_SECONDS = 0.5  # the pause between joined episodes (the previous episode's dimmed last frame)
 MAX_CACHED_REPLAYS = 12  # ~1 MB of video each
-MAX_CACHED_EVALS = 64
+MAX_CACHED_LEARNING_VIDEOS = 4  # a few MB each (one episode per kept checkpoint)
 
 
 @dataclass(frozen=True)
@@ -66,7 +69,7 @@ class LruCache:
 
 
 _replays = LruCache(MAX_CACHED_REPLAYS)
-_evals = LruCache(MAX_CACHED_EVALS)
+_learning_videos = LruCache(MAX_CACHED_LEARNING_VIDEOS)
 
 
 def file_key(path: str | Path) -> tuple[str, float]:
@@ -128,24 +131,64 @@ def render_replay(path: str | Path, seeds: Sequence[int], deterministic: bool = 
     return result
 
 
-def cached_evaluation(path: str | Path, episodes: int, seed: int) -> Any:
-    try:
-        return _evals.get((*file_key(path), episodes, seed))
-    except OSError:
-        return None
+def kept_evaluation(store: Any, path: str | Path, episodes: int = 100, seed: int = 0) -> dict[str, Any] | None:
+    """The newest kept evaluation row of this checkpoint's current content on seeds seed..seed+episodes-1
+    (deterministic), or None: never evaluated, or the file changed since (latest.pt while training)."""
+    from ppo_core.kept_evaluations import kept_evaluation as kept
+
+    return kept(store, path, episodes=episodes, seed=seed)
 
 
-def evaluate_checkpoint(path: str | Path, episodes: int = 100, seed: int = 0,
-                        progress: Callable[[int, int], None] | None = None) -> Any:
-    """``ppo_core.evaluation.evaluate`` of the checkpoint on fixed seeds seed..seed+episodes-1 (cached)."""
-    key = (*file_key(path), episodes, seed)
-    hit = _evals.get(key)
+def evaluate_and_keep(store: Any, path: str | Path, episodes: int = 100, seed: int = 0, *,
+                      run_id: int | None = None, kind: str | None = None,
+                      progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Evaluate the checkpoint on seeds seed..seed+episodes-1 (deterministic) and keep the result in the store;
+    returns the stored row. Without ``run_id`` / ``kind`` the store looks up which run's file it is."""
+    _quiet_torch()
+    from ppo_core.kept_evaluations import evaluate_and_keep as keep
+
+    return keep(store, path, episodes=episodes, seed=seed, source="dashboard", progress=progress, run_id=run_id,
+                checkpoint_kind=kind)
+
+
+# ---------------------------------------------------------------------- learning videos
+def learning_points(run_dir: str | Path) -> list[Any]:
+    """The checkpoints a run's learning video plays (its kept history, then final.pt when newer)."""
+    from ppo_core.learning_video import learning_checkpoints
+
+    return learning_checkpoints(run_dir)
+
+
+def learning_key(run_dir: str | Path, points: Sequence[Any], seed: int) -> tuple[Any, ...]:
+    """Identity of one learning video: the run folder, each played file's name and mtime, and the seed."""
+    files = []
+    for point in points:
+        try:
+            files.append((point.path.name, point.path.stat().st_mtime))
+        except OSError:  # thinned away since it was listed: a different video
+            files.append((point.path.name, None))
+    return str(Path(run_dir).resolve()), tuple(files), int(seed)
+
+
+def cached_learning_video(run_dir: str | Path, points: Sequence[Any], seed: int) -> Any:
+    """The learning video of exactly these files on this seed, if it was rendered before."""
+    return _learning_videos.get(learning_key(run_dir, points, seed))
+
+
+def render_learning_video(run_dir: str | Path, points: Sequence[Any], seed: int,
+                          progress: ProgressFn | None = None) -> Any:
+    """``ppo_core.learning_video.render_learning_video`` of ``points`` on env seed ``seed`` (cached).
+
+    Returns a LearningVideo. Raises CheckpointError (a ValueError) for an unreadable file and ConfigError for
+    a bad seed.
+    """
+    key = learning_key(run_dir, points, seed)
+    hit = _learning_videos.get(key)
     if hit is not None:
         return hit
     _quiet_torch()
-    from ppo_core.evaluation import evaluate
-    from ppo_core.policy import load_policy
+    from ppo_core.learning_video import render_learning_video as render
 
-    result = evaluate(load_policy(path), episodes=episodes, seed=seed, deterministic=True, progress=progress)
-    _evals.put(key, result)
-    return result
+    video = render(list(points), int(seed), progress=progress)
+    _learning_videos.put(key, video)
+    return video

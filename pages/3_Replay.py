@@ -1,5 +1,6 @@
 """Replay: watch a checkpoint fly, with its actions, value estimates and rewards in step with the video;
-compare two checkpoints on the same seeds; evaluate one on 100 fixed seeds."""
+compare two checkpoints on the same seeds; evaluate one on 100 fixed seeds (the result is kept in the store
+and shown again on every later visit); watch a run learn (one env seed played by each kept checkpoint)."""
 
 from __future__ import annotations
 
@@ -10,16 +11,26 @@ import plotly.graph_objects as go
 import streamlit as st
 
 from dashboard import charts, live_plot, replaying, state, theme
-from dashboard.catalog import CheckpointOption, all_checkpoints, run_checkpoints, uploaded_checkpoints
+from dashboard.catalog import (
+    CheckpointOption,
+    all_checkpoints,
+    history_checkpoints,
+    run_checkpoints,
+    uploaded_checkpoints,
+)
 from dashboard.widgets import empty_state, page_header, page_setup, run_picker
+from ppo_core.checkpoint import CheckpointError
 from ppo_core.config import ConfigError
+from ppo_core.kept_evaluations import as_result
+from ppo_core.paths import run_dir
+from ppo_core.version import code_version
 
 EVAL_EPISODES = 100
 MAX_REPLAY_EPISODES = 10
 
 page_setup("Replay")
 page_header("Replay", "Render a checkpoint's episodes as video next to what the agent did and expected; "
-            "compare two checkpoints on the same seeds, or score one on 100 fixed seeds.")
+            "compare two checkpoints on the same seeds, score one on 100 fixed seeds, or watch a run learn.")
 
 db = state.store()
 runs = db.list_runs()
@@ -31,7 +42,8 @@ with pick[0]:
     run = run_picker(runs, state.selected_run_id(), key="replay_run", on_pick=state.select_run) if runs else None
     if run is not None:
         state.select_run(run["id"])
-options: list[CheckpointOption] = (run_checkpoints(db, run["id"], run["name"]) if run else []) + uploads
+history = history_checkpoints(state.home(), run["id"], run["name"]) if run else []
+options: list[CheckpointOption] = (run_checkpoints(db, run["id"], run["name"]) if run else []) + history + uploads
 if not options:
     if run is None:
         empty_state("No checkpoints yet: train a run (checkpoints are written as it trains) or upload a "
@@ -62,7 +74,7 @@ with pick[4]:
 
 second: CheckpointOption | None = None
 if compare:
-    everything = {o.path: o for o in all_checkpoints(db, runs, state.home())}
+    everything = {o.path: o for o in all_checkpoints(db, runs, state.home()) + history}
     others = [p for p in everything if p != chosen_path] or list(everything)
     second_path = st.selectbox("second checkpoint", others, format_func=lambda p: everything[p].label(with_run=True),
                                key="replay_second")
@@ -96,14 +108,16 @@ def _render(option: CheckpointOption, slot: int) -> replaying.ReplayResult | Non
         bar.empty()
 
 
-def _evaluate(option: CheckpointOption) -> Any:
+def _evaluate(option: CheckpointOption) -> dict[str, Any] | None:
+    """Evaluate on the fixed seeds and keep the result in the store (the row comes back)."""
     bar = st.progress(0.0, text=f"Evaluating {option.label()} on {EVAL_EPISODES} seeds")
 
     def report(done: int, total: int) -> None:
         bar.progress(min(1.0, done / max(1, total)), text=f"Evaluating {option.label()}: {done}/{total} episodes")
 
     try:
-        return replaying.evaluate_checkpoint(option.path, EVAL_EPISODES, int(env_seed), progress=report)
+        return replaying.evaluate_and_keep(db, option.path, EVAL_EPISODES, int(env_seed), run_id=option.run_id,
+                                           kind=option.kind, progress=report)
     except (ConfigError, ValueError, OSError) as exc:
         st.error(f"Could not evaluate {option.label()}: {exc}", icon=":material/error:")
         return None
@@ -140,8 +154,18 @@ def _show_replay(result: replaying.ReplayResult, option: CheckpointOption, slot:
                             key=f"replay_plot_{slot}")
 
 
-def _show_evaluation(result: Any, narrow: bool) -> None:
-    """Mean ± std over the fixed seeds, solved or not, and the spread of returns (stacked in a narrow column)."""
+def _kept(option: CheckpointOption) -> dict[str, Any] | None:
+    """The kept evaluation of this file's current content on the page's seeds, if any (a bad file: none)."""
+    try:
+        return replaying.kept_evaluation(db, option.path, EVAL_EPISODES, int(env_seed))
+    except (CheckpointError, OSError):
+        return None
+
+
+def _show_evaluation(row: dict[str, Any], slot: int, narrow: bool) -> None:
+    """Mean ± std over the fixed seeds, solved or not, and the spread of returns (stacked in a narrow column),
+    with when the kept evaluation was made and by which code."""
+    result = as_result(row)
     with st.container(border=True):
         left, right = (st.container(), st.container()) if narrow else st.columns([2, 3], vertical_alignment="center")
         with left:
@@ -165,7 +189,12 @@ def _show_evaluation(result: Any, narrow: bool) -> None:
                 fig.add_vline(x=threshold, line={"color": theme.SOLVED_COLOUR, "dash": "dash"})
             fig.update_layout(height=180, margin={"l": 10, "r": 10, "t": 10, "b": 10}, xaxis_title="episode return",
                               yaxis_title="episodes", bargap=0.05)
-            st.plotly_chart(fig, config={"displaylogo": False})
+            # keyed: two checkpoints with the same returns draw the same figure (Streamlit's auto id clashes)
+            st.plotly_chart(fig, config={"displaylogo": False}, key=f"replay_eval_hist_{slot}")
+        version = row.get("code_version") or "unknown code"
+        older = "" if version == code_version() else f" (this server runs {code_version()})"
+        st.caption(f":material/history: kept evaluation, made {theme.fmt_time(row['created'])} by "
+                   f"{row.get('source') or '?'} with {version}{older} in {theme.fmt_duration(row.get('seconds'))}")
 
 
 columns = st.columns(len(chosen), gap="large") if len(chosen) > 1 else [st.container()]
@@ -173,10 +202,12 @@ for slot, (column, option) in enumerate(zip(columns, chosen, strict=True)):
     with column:
         if len(chosen) > 1:
             st.markdown(f"**{'AB'[slot]}** · {option.label(with_run=option.kind != 'uploaded')}")
-        evaluation = _evaluate(option) if eval_clicked else replaying.cached_evaluation(option.path, EVAL_EPISODES,
-                                                                                      int(env_seed))
+        evaluation = _evaluate(option) if eval_clicked else _kept(option)
         if evaluation is not None:
-            _show_evaluation(evaluation, narrow=len(chosen) > 1)
+            _show_evaluation(evaluation, slot, narrow=len(chosen) > 1)
+        elif not eval_clicked:
+            st.caption(f"Not evaluated on seeds {int(env_seed)}–{int(env_seed) + EVAL_EPISODES - 1} yet: "
+                       f"**Evaluate on {EVAL_EPISODES} seeds** keeps the result for every later visit.")
         result = (_render(option, slot) if render_clicked
                   else replaying.cached_replay(option.path, seeds, deterministic))
         if result is not None:
@@ -184,3 +215,67 @@ for slot, (column, option) in enumerate(zip(columns, chosen, strict=True)):
         elif not render_clicked and slot == 0:
             st.info(f"Press **Render replay** to play {len(seeds)} episode{'s' if len(seeds) > 1 else ''} "
                     f"(seeds {seeds[0]}–{seeds[-1]}) as one video at 50 fps.", icon=":material/movie:")
+
+
+# ---------------------------------------------------------------------- watch it learn
+def _watch_it_learn(run: dict[str, Any]) -> None:
+    """One env seed played by each kept checkpoint of the run, in order, as one captioned video."""
+    st.subheader("Watch it learn", anchor="watch-it-learn")
+    with st.container(key="learning_video"):
+        folder = run_dir(state.home(), run["name"])
+        points = replaying.learning_points(folder)
+        kept = [p for p in points if p.kind == "history"]
+        if not kept:
+            st.info("This run kept no checkpoint history: set **checkpoint_history_every** (env steps between kept "
+                    "copies of the policy, at most checkpoint_history_max files) when you train a run, and this "
+                    "section plays one env seed with each kept checkpoint in order, captioned with its step and "
+                    "return.", icon=":material/history:")
+            return
+        final = [p for p in points if p.kind == "final"]
+        steps = ", ".join(theme.fmt_steps(p.global_step) for p in kept)
+        st.caption(f"{len(kept)} checkpoint{'s' if len(kept) != 1 else ''} kept, at steps {steps}"
+                   + (f"; then final.pt at step {theme.fmt_steps(final[0].global_step)}" if final else "")
+                   + ". Each plays the same env seed; every segment is captioned with its step and return.")
+        row = st.columns([1, 2, 3], vertical_alignment="bottom")
+        with row[0]:
+            seed = st.number_input("env seed (learning video)", min_value=0, max_value=2**31 - 1, value=0, step=1,
+                                   key="learning_seed",
+                                   help="Every checkpoint plays an episode on this env seed: the same start.")
+        with row[1]:
+            clicked = st.button("Render learning video", icon=":material/movie:", key="learning_render")
+        video = None
+        if clicked:
+            bar, report = _progress_bar(f"Rendering {len(points)} checkpoints")
+            try:
+                video = replaying.render_learning_video(folder, points, int(seed), progress=report)
+            except (ConfigError, ValueError, OSError, RuntimeError) as exc:
+                st.error(f"Could not render the learning video: {exc}", icon=":material/error:")
+            finally:
+                bar.empty()
+        else:
+            video = replaying.cached_learning_video(folder, points, int(seed))
+        if video is None:
+            if not clicked:
+                st.caption(f"Press **Render learning video** to play env seed {int(seed)} with all {len(points)} "
+                           "checkpoints (a few seconds per checkpoint).")
+            return
+        left, right = st.columns([3, 2], gap="large")
+        with left:
+            st.video(video.data, format="video/mp4")
+            st.download_button("Download learning video", video.data, mime="video/mp4", icon=":material/download:",
+                               file_name=f"{run['name']}_learning_seed{video.seed}.mp4", key="learning_mp4",
+                               on_click="ignore")
+        with right:
+            st.dataframe(
+                [{"step": s.global_step, "checkpoint": s.kind, "return": s.total_return, "steps": s.length,
+                  "ended": "done" if s.terminated else "time limit"} for s in video.segments],
+                hide_index=True, column_config={
+                    "step": st.column_config.NumberColumn(format="localized"),
+                    "return": st.column_config.NumberColumn(format="%.1f", help=f"Return on env seed {video.seed}"),
+                    "steps": st.column_config.NumberColumn(help="Episode length in env steps"),
+                    "ended": st.column_config.TextColumn(help="done: landed, crashed or fell; time limit: "
+                                                              "still going when the env's step limit hit")})
+
+
+if run is not None:
+    _watch_it_learn(run)

@@ -111,7 +111,7 @@ def play_episodes(
     _check_max_steps(max_steps)
     traces: list[EpisodeTrace] = []
     frames: list[list[np.ndarray]] = [[] for _ in seeds]
-    for index, frame in _play_stream(policy, seeds, deterministic, render, max_steps, progress, traces):
+    for index, frame in play_stream(policy, seeds, deterministic, render, max_steps, progress, traces):
         if frame is not None:
             frames[index].append(frame)
     for trace, episode_frames in zip(traces, frames, strict=True):
@@ -146,7 +146,7 @@ def play_and_encode(
         current, last = -1, None
         # The bar stops short of 1 until ffmpeg has written the last frames too.
         playing = _sub_progress(progress, 0.0, 0.97)
-        for index, frame in _play_stream(policy, seeds, deterministic, True, max_steps, playing, traces, fps_box):
+        for index, frame in play_stream(policy, seeds, deterministic, True, max_steps, playing, traces, fps_box):
             if index != current and last is not None:
                 yield from _pause(last, round(gap_seconds * fps_box[0]))
             current, last = index, frame
@@ -166,7 +166,7 @@ def play_and_encode(
     return traces, video
 
 
-def _play_stream(
+def play_stream(
     policy: ReplayPolicy,
     seeds: list[int],
     deterministic: bool,

@@ -295,3 +295,47 @@ def test_a_1000_step_episode_renders_and_encodes(policy, tmp_path: Path, record_
     meta = iio.immeta(video.path, plugin="FFMPEG")
     assert meta["codec"] == "h264" and meta["size"] == (600, 400) and meta["fps"] == 50
     assert count_frames(video.path) == 1000
+
+
+# ---------------------------------------------------------------------- the dashboard's replaying helpers
+def test_dashboard_evaluation_is_kept_in_the_store_and_read_back(checkpoints, tmp_path: Path) -> None:
+    from dashboard import replaying
+    from ppo_core.store import RunStore
+
+    store = RunStore(tmp_path / "lab")
+    assert replaying.kept_evaluation(store, checkpoints[0], episodes=5, seed=2) is None
+    row = replaying.evaluate_and_keep(store, checkpoints[0], episodes=5, seed=2, kind="uploaded")
+    assert row["source"] == "dashboard" and row["checkpoint_kind"] == "uploaded" and row["run_id"] is None
+    assert row["returns"] == evaluate(load_policy(checkpoints[0]), episodes=5, seed=2).returns
+    assert replaying.kept_evaluation(store, checkpoints[0], episodes=5, seed=2) == row
+    # Matched by content: a copy of the file is the same policy; other seeds or episodes are not this row.
+    copy = tmp_path / "copy.pt"
+    copy.write_bytes(checkpoints[0].read_bytes())
+    assert replaying.kept_evaluation(store, copy, episodes=5, seed=2) == row
+    assert replaying.kept_evaluation(store, checkpoints[0], episodes=5, seed=3) is None
+    assert replaying.kept_evaluation(store, checkpoints[1], episodes=5, seed=2) is None
+    assert len(store.evaluations()) == 1
+
+
+def test_dashboard_learning_video_is_cached_per_files_and_seed(checkpoints, tmp_path: Path) -> None:
+    import os
+
+    from dashboard import replaying
+    from ppo_core.history import history_path
+
+    run = tmp_path / "run"
+    for step, source in zip((1000, 2000), checkpoints, strict=True):
+        history_path(run, step).parent.mkdir(parents=True, exist_ok=True)
+        history_path(run, step).write_bytes(source.read_bytes())
+    points = replaying.learning_points(run)
+    assert [p.global_step for p in points] == [1000, 2000]
+    assert replaying.cached_learning_video(run, points, 0) is None
+    video = replaying.render_learning_video(run, points, 0)
+    assert [s.global_step for s in video.segments] == [1000, 2000]
+    assert replaying.cached_learning_video(run, points, 0) is video
+    assert replaying.render_learning_video(run, points, 0) is video  # not rendered again
+    assert replaying.cached_learning_video(run, points, 1) is None
+    # A history file rewritten (a resumed run keeps the same step names) is a different video.
+    stat = points[0].path.stat()
+    os.utime(points[0].path, (stat.st_atime, stat.st_mtime + 5))
+    assert replaying.cached_learning_video(run, points, 0) is None

@@ -1,0 +1,180 @@
+"""The Replay page's kept evaluations and its "Watch it learn" section, driven by Streamlit's AppTest.
+
+A real tiny CartPole run (trained by the Trainer, five history checkpoints plus final.pt) is copied into a
+temporary lab home and recorded in the real store, as a finished run leaves it. A new AppTest is a new
+browser session: what it shows without a click comes from the store (evaluations) or the server's cache
+(videos), not from the session that made it.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from streamlit.testing.v1 import AppTest
+
+from ppo_core.checkpoint import load_checkpoint
+from ppo_core.config import PPOConfig
+from ppo_core.history import list_history
+from ppo_core.kept_evaluations import file_sha256
+from ppo_core.records import CheckpointRecord
+from ppo_core.store import RunStore
+from ppo_core.version import code_version
+from tests.test_learning_video import train_with_history  # the same run-with-history recipe
+
+APP = str(Path(__file__).resolve().parents[1] / "app.py")
+PAGE = "pages/3_Replay.py"
+TIMEOUT = 120  # seconds per script run: 100 evaluation episodes or a video on a busy 2-core box
+CONFIG = PPOConfig(env_id="CartPole-v1", num_envs=2, num_steps=16, num_minibatches=2, update_epochs=1,
+                   hidden_size=8, total_timesteps=32 * 6)
+HISTORY = 5
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run folder with five history checkpoints and a newer final.pt (copied into each test's home)."""
+    folder = tmp_path_factory.mktemp("template") / "run"
+    train_with_history(folder, CONFIG, HISTORY)
+    return folder
+
+
+@pytest.fixture()
+def home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    monkeypatch.setenv("PPO_LAB_HOME", str(tmp_path))
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    yield tmp_path
+    from ppo_core.runs.manager import _managers
+
+    manager = _managers.get(tmp_path.resolve())
+    if manager is not None:
+        manager.shutdown(timeout=20)
+
+
+def add_run(home: Path, trained: Path, name: str = "cartpole-history", history: bool = True) -> int:
+    """The trained run as a finished run of this lab home: its folder, its store row and its final.pt row."""
+    store = RunStore(home)
+    run_id = store.create_run(CONFIG, name, status="running")
+    folder = home / name
+    shutil.copytree(trained, folder)
+    if not history:
+        shutil.rmtree(folder / "history")
+    final = folder / "final.pt"
+    store.record_checkpoint(run_id, CheckpointRecord("final", final, int(load_checkpoint(final)["global_step"]),
+                                                     None))
+    store.set_status(run_id, "completed", "trained")
+    return run_id
+
+
+def open_replay(run_id: int) -> AppTest:
+    at = AppTest.from_file(APP, default_timeout=TIMEOUT).run()
+    at.query_params["run"] = str(run_id)
+    at.switch_page(PAGE).run()
+    assert not at.exception, [e.value for e in at.exception]
+    return at
+
+
+def click(at: AppTest, label: str) -> AppTest:
+    next(b for b in at.button if b.label == label).click().run()
+    assert not at.exception and not at.error, [e.value for e in at.exception] + [e.value for e in at.error]
+    return at
+
+
+def texts(at: AppTest) -> str:
+    parts = [m.value for m in at.markdown] + [c.value for c in at.caption] + [i.value for i in at.info]
+    return "\n".join(str(p) for p in parts)
+
+
+def evaluation_cards(at: AppTest) -> list[str]:
+    return [m.value for m in at.metric if m.label == "mean return over 100 seeds"]
+
+
+# ---------------------------------------------------------------------- kept evaluations
+def test_evaluation_is_kept_and_shown_again_without_recomputing(home: Path, trained: Path) -> None:
+    run_id = add_run(home, trained)
+    store = RunStore(home)
+    at = open_replay(run_id)
+    assert at.selectbox(key=f"replay_ckpt_{run_id}").value.endswith("final.pt")
+    assert "Not evaluated on seeds 0–99 yet" in texts(at) and not evaluation_cards(at)
+
+    click(at, "Evaluate on 100 seeds")
+    rows = store.evaluations()
+    assert len(rows) == 1
+    row = rows[0]
+    final = home / "cartpole-history" / "final.pt"
+    assert row["run_id"] == run_id and row["checkpoint_kind"] == "final" and row["source"] == "dashboard"
+    assert row["episodes"] == 100 and row["seed"] == 0 and row["deterministic"]
+    assert row["checkpoint_sha256"] == file_sha256(final) and row["code_version"] == code_version()
+    shown = evaluation_cards(at)
+    assert shown == [f"{row['mean']:.1f} ± {row['std']:.1f}"]
+
+    # A new session (as after a server restart: nothing of the first session survives) reads the row back.
+    again = open_replay(run_id)
+    assert evaluation_cards(again) == shown
+    assert len(store.evaluations()) == 1, "the page evaluated again instead of showing the kept result"
+    provenance = texts(again)
+    assert "kept evaluation, made" in provenance and code_version() in provenance and "by dashboard" in provenance
+
+    # Other seeds are another evaluation; a changed file is another policy: neither shows the kept score.
+    again.number_input(key="replay_seed").set_value(5).run()
+    assert not evaluation_cards(again) and "Not evaluated on seeds 5–104 yet" in texts(again)
+    shutil.copyfile(list_history(home / "cartpole-history")[0].path, final)
+    assert not evaluation_cards(open_replay(run_id))
+
+
+def test_compare_mode_shows_both_kept_evaluations(home: Path, trained: Path) -> None:
+    run_id = add_run(home, trained)
+    store = RunStore(home)
+    first_history = str(list_history(home / "cartpole-history")[0].path)
+
+    def compare(at: AppTest) -> AppTest:
+        at.toggle(key="replay_compare").set_value(True).run()
+        at.selectbox(key="replay_second").set_value(first_history).run()
+        assert not at.exception, [e.value for e in at.exception]
+        return at
+
+    at = compare(open_replay(run_id))
+    click(at, "Evaluate on 100 seeds")
+    rows = store.evaluations()
+    assert sorted(r["checkpoint_kind"] for r in rows) == ["final", "history"]
+    assert len(evaluation_cards(at)) == 2
+
+    again = compare(open_replay(run_id))
+    assert sorted(evaluation_cards(again)) == sorted(evaluation_cards(at))
+    assert len(store.evaluations()) == 2
+
+
+# ---------------------------------------------------------------------- watch it learn
+def test_watch_it_learn_renders_a_downloadable_video_of_every_kept_checkpoint(home: Path, trained: Path) -> None:
+    run_id = add_run(home, trained)
+    at = open_replay(run_id)
+    section = at.get_by_key("learning_video")
+    assert section is not None
+    steps = [e.global_step for e in list_history(home / "cartpole-history")]
+    assert f"{HISTORY} checkpoints kept, at steps {', '.join(str(s) for s in steps)}" in texts(at)
+    assert "then final.pt at step 192" in texts(at)
+    assert not at.get("video")  # nothing rendered before the click
+
+    at.number_input(key="learning_seed").set_value(4).run()
+    click(at, "Render learning video")
+    assert len(at.get("video")) == 1
+    downloads = [b for b in at.get("download_button") if b.proto.label == "Download learning video"]
+    assert len(downloads) == 1
+    table = at.dataframe[-1].value
+    assert list(table["step"]) == steps + [192]
+    assert list(table["checkpoint"]) == ["history"] * HISTORY + ["final"]
+
+    # Another session on the same seed gets the server's cached video without rendering again.
+    again = open_replay(run_id)
+    again.number_input(key="learning_seed").set_value(4).run()
+    assert len(again.get("video")) == 1
+    assert not [b for b in again.button if b.label == "Render learning video" and b.value]
+
+
+def test_a_run_without_history_explains_how_to_keep_one(home: Path, trained: Path) -> None:
+    run_id = add_run(home, trained, history=False)
+    at = open_replay(run_id)
+    assert at.get_by_key("learning_video") is not None
+    assert "kept no checkpoint history" in texts(at) and "checkpoint_history_every" in texts(at)
+    assert not [b for b in at.button if b.label == "Render learning video"]
