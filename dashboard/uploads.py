@@ -3,6 +3,10 @@
 An upload is written to a temporary file first and only kept if ``load_policy`` accepts it (which loads with
 ``torch.load(weights_only=True)``: no pickled code runs). Kept files live in ``<lab home>/_uploads``; a run
 name can never start with "_", so that folder can never collide with a run's.
+
+An agent bundle (``.zip``, ``ppo_core.bundle``) is unpacked by ``read_bundle`` into a hidden staging folder
+inside the uploads folder (checked member by member); its checkpoint is kept like a ``.pt`` upload and its
+evaluation is kept in the store, so Replay and Checkpoints show the score it came with.
 """
 
 from __future__ import annotations
@@ -10,12 +14,16 @@ from __future__ import annotations
 import functools
 import os
 import re
+import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 UPLOAD_DIR = "_uploads"
 MAX_UPLOAD_BYTES = 50 * 1024 * 1024  # same as server.maxUploadSize; a LunarLander checkpoint is ~100 KB
+#: What the Checkpoints page's file_uploader accepts: a checkpoint, or an agent bundle (ppo_core.bundle).
+UPLOAD_TYPES = ("pt", "zip")
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 
@@ -40,20 +48,30 @@ def uploads_dir(home: Path) -> Path:
 def safe_filename(name: str) -> str:
     """A harmless file name ending in .pt from whatever the browser sent (no folders, no hidden files)."""
     stem = Path(str(name)).name
+    stem = stem[:-4] if is_bundle_name(stem) else stem
     stem = stem[:-3] if stem.lower().endswith(".pt") else stem
     stem = _UNSAFE.sub("-", stem).strip(".-_")[:60] or "checkpoint"
     return f"{stem}.pt"
 
 
-def save_upload(home: Path, filename: str, data: bytes, max_bytes: int = MAX_UPLOAD_BYTES) -> UploadedCheckpoint:
-    """Check ``data`` is a readable PPO Lab checkpoint and keep it; UploadError otherwise.
+def is_bundle_name(filename: str) -> bool:
+    """True for an agent bundle's file name (``.zip``); anything else is treated as a checkpoint."""
+    return str(filename).lower().endswith(".zip")
+
+
+def save_upload(home: Path, filename: str, data: bytes, max_bytes: int = MAX_UPLOAD_BYTES, *,
+                store: Any = None) -> UploadedCheckpoint:
+    """Check ``data`` is a readable PPO Lab checkpoint (or agent bundle) and keep it; UploadError otherwise.
 
     An existing upload of the same name gets a numbered sibling rather than being overwritten silently.
+    A ``.zip`` is an agent bundle: see :func:`save_bundle_upload` (``store``: where its evaluation is kept).
     """
     if not data:
         raise UploadError(f"{filename!r} is empty (0 bytes): not a checkpoint")
     if len(data) > max_bytes:
         raise UploadError(f"{filename!r} is {len(data) / 1e6:.1f} MB; uploads are limited to {max_bytes / 1e6:.0f} MB")
+    if is_bundle_name(filename):
+        return save_bundle_upload(home, filename, data, store=store)
     folder = uploads_dir(home)
     folder.mkdir(parents=True, exist_ok=True)
     fd, temp_name = tempfile.mkstemp(prefix=".upload-", suffix=".pt", dir=folder)
@@ -61,14 +79,51 @@ def save_upload(home: Path, filename: str, data: bytes, max_bytes: int = MAX_UPL
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
         _check_loadable(Path(temp_name), filename)
-        stem = safe_filename(filename)[:-3]
-        target, counter = folder / f"{stem}.pt", 2
-        while target.exists():
-            target, counter = folder / f"{stem}-{counter}.pt", counter + 1
+        target = _free_name(folder, filename)
         os.replace(temp_name, target)
     finally:
         Path(temp_name).unlink(missing_ok=True)
     return describe(target)
+
+
+def save_bundle_upload(home: Path, filename: str, data: bytes, *, store: Any = None) -> UploadedCheckpoint:
+    """Keep an agent bundle's checkpoint as an upload and its evaluation in the store; UploadError if refused.
+
+    ``ppo_core.bundle.read_bundle`` checks every member (names, sizes, the checkpoint with weights_only, the
+    evaluation against the checkpoint's SHA-256) inside a hidden staging folder of the uploads folder, which
+    is removed afterwards: only ``<stem>.pt`` is kept (the video and ONNX file can be made again from it).
+    ``store`` defaults to the lab home's RunStore.
+    """
+    from ppo_core.bundle import BundleError, keep_evaluation_document, read_bundle
+
+    folder = uploads_dir(home)
+    folder.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".bundle-", dir=folder))
+    try:
+        try:
+            info = read_bundle(bytes(data), staging)
+        except BundleError as exc:
+            raise UploadError(f"{filename!r} is refused: {exc}") from None
+        target = _free_name(folder, filename)
+        os.replace(info.checkpoint, target)
+        if info.evaluation is not None:
+            if store is None:
+                from ppo_core.store import RunStore
+
+                store = RunStore(home)
+            keep_evaluation_document(store, target, info.evaluation, checkpoint_kind="uploaded")
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return describe(target)
+
+
+def _free_name(folder: Path, filename: str) -> Path:
+    """``<safe stem>.pt`` in ``folder``, numbered (``-2``, ``-3`` ...) if taken."""
+    stem = safe_filename(filename)[:-3]
+    target, counter = folder / f"{stem}.pt", 2
+    while target.exists():
+        target, counter = folder / f"{stem}-{counter}.pt", counter + 1
+    return target
 
 
 def _check_loadable(path: Path, shown_name: str) -> None:
