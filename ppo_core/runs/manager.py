@@ -175,6 +175,22 @@ class RunManager:
             raise RunError(f"run {run['name']!r} is {run['status']}; only a queued or running run can be stopped")
         self.store.request_stop(run_id, STOP_USER)
 
+    def prune(self, run_id: int, reason: str, timeout: float = 120.0) -> dict[str, Any]:
+        """Stop a run because a search decided it will not win, and mark it "pruned" with ``reason``.
+
+        It stops as a user's stop does (latest.pt and final.pt written, on any executor); once it has, the
+        status becomes "pruned" (conditional on "stopped", so a run that ended otherwise keeps its ending).
+        Blocks until the run has ended (at most ``timeout`` s); returns the run's row.
+        """
+        run = self.store.get_run(run_id)
+        if run["status"] in ACTIVE_STATUSES:
+            self.stop(run_id)
+            run = self.wait(run_id, timeout)
+        if run["status"] == "stopped":
+            self.store.set_status(run_id, "pruned", reason, expect=("stopped",))
+            self.store.record_event(run_id, "pruned", reason, run["global_step"], {"reason": reason})
+        return self.store.get_run(run_id)
+
     def set_live(self, run_id: int, changes: dict[str, Any]) -> dict[str, Any]:
         """Change live hyperparameters (``LIVE_FIELDS``) of a running (or queued) run; returns the values as
         applied. The trainer takes them at its next update and records an "hparam_change" event."""
