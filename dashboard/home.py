@@ -11,15 +11,37 @@ import streamlit as st
 from dashboard import compare, state, theme
 from dashboard.widgets import PAGES, page_header, run_label
 from ppo_core.config import ConfigError
+from ppo_core.kept_evaluations import kept_evaluation
 from ppo_core.presets import get_preset
 
 REFRESH_SECONDS = 2  # the table is a summary; every 2 s is live enough and cheap
 QUICKSTART_PRESETS = ("seed", "fast")
 
 
-def runs_frame(runs: list[dict[str, Any]]) -> pd.DataFrame:
+#: Whose kept evaluation a run's row shows: the end result first, then the best, then the newest.
+EVALUATED_KINDS = ("final", "best", "latest")
+
+
+def kept_scores(db: Any, runs: list[dict[str, Any]]) -> dict[int, float | None]:
+    """Each run's kept evaluation mean (100 seeds) of its final, else best, else latest checkpoint (never
+    computed here: Checkpoints, Replay, Compare and the CLI's eval keep them)."""
+    scores: dict[int, float | None] = {}
+    for run in runs:
+        files = {c["kind"]: c["path"] for c in db.checkpoints(run["id"]) if c["exists"]}
+        scores[run["id"]] = None
+        for kind in EVALUATED_KINDS:
+            if kind in files:
+                kept = kept_evaluation(db, files[kind])
+                if kept is not None:
+                    scores[run["id"]] = kept["mean"]
+                    break
+    return scores
+
+
+def runs_frame(runs: list[dict[str, Any]], scores: dict[int, float | None] | None = None) -> pd.DataFrame:
     """The runs table's rows: what TensorBoard / W&B users look for first."""
     rows = []
+    scores = scores or {}
     for run in runs:
         rows.append({
             "id": run["id"],
@@ -29,6 +51,7 @@ def runs_frame(runs: list[dict[str, Any]]) -> pd.DataFrame:
             "steps": run["global_step"] or 0,
             "progress": 100.0 * min(1.0, (run["global_step"] or 0) / max(1, run["total_timesteps"] or 1)),
             "best 100-ep mean": run["best_mean_return"],
+            "evaluation": scores.get(run["id"]),
             "SPS": run["sps"],
             "started": pd.to_datetime(run["started"] or run["created"], unit="s", utc=True).tz_convert(None)
             if (run["started"] or run["created"]) else None,
@@ -50,7 +73,12 @@ def _column_config() -> dict[str, Any]:
                                                     width=80, help="Steps done of total_timesteps"),
         "best 100-ep mean": st.column_config.NumberColumn("best mean", format="%.1f", width=80,
                                                           help="Best mean return over 100 consecutive episodes"),
-        "SPS": st.column_config.NumberColumn("SPS", format="%.0f", width=55, help="Environment steps per second"),
+        "evaluation": st.column_config.NumberColumn("eval (100 seeds)", format="%.1f", width=80,
+                                                    help="Kept deterministic evaluation of the final (else best, "
+                                                         "else latest) checkpoint on env seeds 0-99; empty "
+                                                         "until one is made (Checkpoints, Replay, Compare, CLI)"),
+        "SPS": st.column_config.NumberColumn("SPS", format="%.0f", width=55,
+                                             help="Environment steps per second of training wall time"),
         "started": st.column_config.DatetimeColumn("started (UTC)", format="MM-DD HH:mm", width=90),
         "live view": st.column_config.LinkColumn("live", display_text="open ↗", width=55),
     }
@@ -97,7 +125,8 @@ def _runs_table() -> None:
             for status, count in counts.most_common():
                 label, colour, icon = theme.status_badge(status)
                 st.badge(f"{count} {label}", color=colour, icon=icon)  # type: ignore[arg-type]
-        st.dataframe(runs_frame(runs), column_config=_column_config(), hide_index=True, width="stretch",
+        frame = runs_frame(runs, kept_scores(state.store(), runs))
+        st.dataframe(frame, column_config=_column_config(), hide_index=True, width="stretch",
                      key="runs_dataframe", on_select="rerun", selection_mode="multi-row",
                      height=min(38 + 35 * len(runs), 560))
         selection = st.session_state.get("runs_dataframe")

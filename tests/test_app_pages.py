@@ -10,6 +10,7 @@ import json
 from collections.abc import Iterator
 from pathlib import Path
 
+import pandas as pd
 import pytest
 from streamlit.testing.v1 import AppTest
 
@@ -261,7 +262,8 @@ def test_live_fork_explains_a_change_the_checkpoint_cannot_take(home: Path) -> N
 
 
 # ---------------------------------------------------------------------- a damaged store
-@pytest.mark.parametrize("page", [None, "pages/2_Live.py", "pages/4_Checkpoints.py"])
+@pytest.mark.parametrize("page", [None, "pages/1_Train.py", "pages/2_Live.py", "pages/4_Checkpoints.py",
+                                  "pages/3_Replay.py", "pages/5_Sweeps.py", "pages/6_Compare.py"])
 def test_a_damaged_store_is_one_sentence_and_a_recover_button_on_every_page(home: Path, page: str | None) -> None:
     from ppo_core.store import DB_FILENAME
     from ppo_core.store_backup import backup_store
@@ -280,6 +282,23 @@ def test_a_damaged_store_is_one_sentence_and_a_recover_button_on_every_page(home
     assert not at.exception and not at.error, [e.value for e in at.error]
     assert any("Store recovered" in s.value and "moved the damaged file aside" in s.value for s in at.success)
     assert RunStore(home).get_run(run_id)["name"] == "kept-run"
+
+
+def test_home_shows_each_runs_kept_evaluation_without_computing_one(home: Path, real_checkpoint: Path) -> None:
+    from ppo_core.kept_evaluations import evaluate_and_keep
+
+    store = RunStore(home)
+    scored = seed_run(home, "scored")
+    seed_run(home, "unscored")
+    final = home / "scored" / "final.pt"
+    final.parent.mkdir(exist_ok=True)
+    final.write_bytes(real_checkpoint.read_bytes())
+    store.record_checkpoint(scored, CheckpointRecord("final", final, 64, None))
+    kept = evaluate_and_keep(store, final, episodes=100, seed=0)
+    frame = open_app().dataframe[0].value
+    by_name = dict(zip(frame["name"], frame["evaluation"], strict=True))
+    assert by_name["scored"] == pytest.approx(kept["mean"]) and pd.isna(by_name["unscored"])
+    assert len(store.evaluations()) == 1
 
 
 # ---------------------------------------------------------------------- Checkpoints
