@@ -10,7 +10,15 @@ import streamlit as st
 
 from dashboard import state, theme
 from dashboard.catalog import run_checkpoints
-from dashboard.uploads import MAX_UPLOAD_BYTES, UploadError, delete_upload, list_uploads, save_upload
+from dashboard.uploads import (
+    MAX_UPLOAD_BYTES,
+    UPLOAD_TYPES,
+    UploadError,
+    delete_upload,
+    is_bundle_name,
+    list_uploads,
+    save_upload,
+)
 from dashboard.widgets import PAGES, empty_state, page_header, page_setup, status_badge
 from ppo_core.checkpoint import CheckpointError
 from ppo_core.kept_evaluations import STANDARD_EPISODES, STANDARD_SEED, evaluate_and_keep, kept_evaluation
@@ -86,6 +94,54 @@ def _evaluation_cell(option: Any, key: str) -> None:
             st.rerun()
 
 
+def _onnx_bytes(path: str) -> bytes:
+    """The checkpoint's deterministic policy as ONNX (made on the download click, in a temp folder)."""
+    import tempfile
+
+    from ppo_core.onnx_export import export_onnx
+
+    with tempfile.TemporaryDirectory(prefix="ppo-lab-onnx-") as folder:
+        out = Path(folder) / "policy.onnx"
+        export_onnx(path, out)
+        return out.read_bytes()
+
+
+def _exports(path: str, stem: str, key: str) -> None:
+    """ONNX and agent-bundle downloads of one checkpoint. The bundle needs a kept evaluation and a replay, so
+    it is prepared on a click (with progress) and then offered; the ONNX file is quick and made on download."""
+    with st.container(horizontal=True, gap="small"):
+        st.download_button("Export ONNX", lambda: _onnx_bytes(path), file_name=f"{stem}.onnx",
+                           mime="application/octet-stream", key=f"onnx_{key}", icon=":material/share:",
+                           on_click="ignore", help="The deterministic policy (observation normalisation and "
+                           "action scaling included) as one ONNX graph: input 'obs', outputs 'action', 'value'.")
+        bundles: dict[str, bytes] = st.session_state.setdefault("_agent_bundles", {})
+        if key in bundles:
+            st.download_button("Download agent", bundles[key], file_name=f"{stem}_agent.zip", mime="application/zip",
+                               key=f"agent_{key}", icon=":material/folder_zip:", on_click="ignore",
+                               help="checkpoint, config, kept evaluation, replay video, ONNX and a model card")
+        elif st.button("Prepare agent", key=f"prepare_{key}", icon=":material/folder_zip:",
+                       help="Bundle the checkpoint with its config, kept evaluation (made if missing), a replay "
+                            "video, the ONNX policy and a model card, to hand to a colleague."):
+            _prepare_bundle(path, key, bundles)
+
+
+def _prepare_bundle(path: str, key: str, bundles: dict[str, bytes]) -> None:
+    import tempfile
+
+    from ppo_core.bundle import BundleError, make_bundle
+
+    bar = st.progress(0.0, text="bundling…")
+    try:
+        with tempfile.TemporaryDirectory(prefix="ppo-lab-bundle-") as folder:
+            out = make_bundle(db, path, Path(folder) / "agent.zip", source="dashboard",
+                              progress=lambda fraction, message: bar.progress(min(1.0, fraction), text=message))
+            bundles[key] = out.read_bytes()
+    except (BundleError, CheckpointError, ValueError, OSError) as exc:
+        st.error(f"Bundling failed: {exc}", icon=":material/error:")
+    else:
+        st.rerun()
+
+
 def _run_block(run: dict[str, Any]) -> None:
     with st.container(border=True):
         head = st.container(horizontal=True, vertical_alignment="center", gap="medium")
@@ -116,6 +172,7 @@ def _run_block(run: dict[str, Any]) -> None:
                                    file_name=f"{run['name']}_{option.kind}.pt", mime="application/octet-stream",
                                    key=f"download_{run['id']}_{option.kind}", icon=":material/download:",
                                    on_click="ignore")
+            _exports(option.path, f"{run['name']}_{option.kind}", f"{run['id']}_{option.kind}")
         actions = st.container(horizontal=True, gap="small", vertical_alignment="center")
         with actions:
             st.download_button("Download metrics CSV", lambda rid=run["id"]: db.metrics_csv(rid),
@@ -130,19 +187,21 @@ def _run_block(run: dict[str, Any]) -> None:
 def _uploads() -> None:
     st.subheader("Uploaded checkpoints", anchor=False)
     with st.container(border=True):
-        upload = st.file_uploader("Upload a checkpoint (.pt)", type=["pt"], key="checkpoint_upload",
-                                  max_upload_size=MAX_UPLOAD_BYTES // (1024 * 1024),
-                                  help="A PPO Lab checkpoint file. It is loaded safely (plain tensors only) "
-                                       "before it is kept.")
+        upload = st.file_uploader("Upload a checkpoint (.pt) or an agent bundle (.zip)", type=list(UPLOAD_TYPES),
+                                  key="checkpoint_upload", max_upload_size=MAX_UPLOAD_BYTES // (1024 * 1024),
+                                  help="A PPO Lab checkpoint file, or an agent bundle made by 'Prepare agent' / "
+                                       "`python -m ppo_core bundle`. It is checked member by member and loaded "
+                                       "safely (plain tensors only, nothing in it is ever run) before it is kept.")
         if upload is not None and st.session_state.get("_last_upload") != upload.file_id:
             st.session_state["_last_upload"] = upload.file_id
             try:
-                kept = save_upload(home, upload.name, upload.getvalue())
+                kept = save_upload(home, upload.name, upload.getvalue(), store=db)
             except (UploadError, ValueError, OSError) as exc:
                 st.error(f"Upload refused: {exc}", icon=":material/block:")
             else:
-                st.success(f"Kept **{kept.name}** ({kept.env_id}, step {kept.global_step:,}); pick it on the "
-                           "Replay page as “uploaded”.", icon=":material/check_circle:")
+                scored = " with its kept evaluation" if is_bundle_name(upload.name) else ""
+                st.success(f"Kept **{kept.name}** ({kept.env_id}, step {kept.global_step:,}){scored}; pick it on "
+                           "the Replay page as “uploaded”.", icon=":material/check_circle:")
         kept_files = list_uploads(home)
         if not kept_files:
             st.caption("Nothing uploaded yet.")
@@ -159,6 +218,7 @@ def _uploads() -> None:
                 if st.button("Remove", key=f"remove_upload_{item.name}", icon=":material/delete:"):
                     delete_upload(home, item.name)
                     st.rerun()
+            _exports(str(item.path), Path(item.name).stem, f"upload_{item.name}")
 
 
 if selected is not None:

@@ -407,6 +407,42 @@ def test_checkpoints_evaluates_once_and_shows_the_kept_score_after_a_restart(hom
     assert "Evaluate (100 seeds)" in [b.label for b in open_app("pages/4_Checkpoints.py").button]
 
 
+def test_an_agent_bundle_round_trips_through_two_lab_homes_and_replays(home: Path, real_checkpoint: Path,
+                                                                       tmp_path: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    store = RunStore(home)
+    run_id = store.create_run(PPOConfig(env_id="CartPole-v1"), "pole", status="running")
+    final = home / "pole" / "final.pt"
+    final.parent.mkdir(parents=True)
+    final.write_bytes(real_checkpoint.read_bytes())
+    store.record_checkpoint(run_id, CheckpointRecord("final", final, 64, None))
+    store.set_status(run_id, "completed")
+    at = open_app("pages/4_Checkpoints.py")
+    assert any(b.proto.label == "Export ONNX" for b in at.get("download_button"))
+    next(b for b in at.button if b.label == "Prepare agent").click().run()
+    assert not at.exception and not at.error, [e.value for e in at.error]
+    assert any(b.proto.label == "Download agent" for b in at.get("download_button"))
+    bundle = at.session_state["_agent_bundles"][f"{run_id}_final"]
+    original = store.evaluations(run_id)[-1]  # bundling kept an evaluation first
+
+    other = tmp_path / "colleague"
+    monkeypatch.setenv("PPO_LAB_HOME", str(other))
+    at = open_app("pages/4_Checkpoints.py")
+    at.file_uploader(key="checkpoint_upload").set_value(("pole agent.zip", bundle, "application/zip")).run()
+    assert not at.exception and not at.error, [e.value for e in at.error]
+    assert any("with its kept evaluation" in s.value for s in at.success)
+    kept = RunStore(other).evaluations()
+    assert len(kept) == 1 and kept[0]["returns"] == original["returns"] and kept[0]["checkpoint_kind"] == "uploaded"
+    at = open_app("pages/3_Replay.py")
+    assert at.selectbox(key="replay_ckpt_uploads").value.endswith(".pt")
+    assert any(m.label == "mean return over 100 seeds" for m in at.metric)  # the bundle's score, not recomputed
+    next(b for b in at.button if b.label == "Render replay").click().run()
+    assert not at.exception and len(at.get("video")) == 1
+    from ppo_core.runs.manager import _managers
+
+    _managers[other.resolve()].shutdown(timeout=20)  # the colleague's server's manager (the fixture ends home's)
+
+
 def test_upload_of_a_bad_file_shows_why_on_the_page(home: Path) -> None:
     at = open_app("pages/4_Checkpoints.py")
     at.file_uploader(key="checkpoint_upload").set_value(("notes.pt", b"just some text", "text/plain")).run()
