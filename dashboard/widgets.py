@@ -8,7 +8,7 @@ from typing import Any
 
 import streamlit as st
 
-from dashboard import state, theme
+from dashboard import auth, state, theme
 from dashboard.forms import GROUP_BLURBS, GROUP_TITLES, WidgetPlan
 from ppo_core.config import PPOConfig
 
@@ -44,6 +44,7 @@ def page_setup(title: str) -> None:
     icon = next(i for _, t, i in NAVIGATION if t == title)
     st.set_page_config(page_title=f"{title} · PPO Lab", page_icon=icon, layout="wide",
                        initial_sidebar_state="expanded")
+    auth.require_login()  # with a password set, nothing below runs until this session has logged in
     with st.sidebar:
         st.markdown("### :material/rocket_launch: PPO Lab")
         for key, label, page_icon in NAVIGATION:

@@ -449,3 +449,46 @@ def test_upload_of_a_bad_file_shows_why_on_the_page(home: Path) -> None:
     assert not at.exception
     assert any(e.value.startswith("Upload refused: ") and "notes.pt" in e.value for e in at.error)
     assert not (home / "_uploads").exists() or not list((home / "_uploads").glob("*.pt"))
+
+
+# ---------------------------------------------------------------------- the optional login
+@pytest.mark.parametrize("page", [None, "pages/1_Train.py", "pages/2_Live.py", "pages/3_Replay.py",
+                                  "pages/4_Checkpoints.py", "pages/5_Sweeps.py", "pages/6_Compare.py"])
+def test_with_a_password_no_page_shows_anything_before_the_login(home: Path, page: str | None,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    run_id = seed_run(home, "secret-run", checkpoint=True)
+    monkeypatch.setenv("PPO_LAB_PASSWORD", "correct horse")
+    monkeypatch.setattr("dashboard.auth.WRONG_PASSWORD_DELAY_S", 0.0)
+    at = open_app(page, run=run_id if page else None)
+    assert "secret-run" not in texts(at) and not at.dataframe and not at.get("file_uploader")
+    assert [b.label for b in at.button] == ["Log in"] and len(at.text_input) == 1  # the login form only
+    at.text_input(key="login_password").set_value("wrong")
+    at.button[0].click().run()
+    assert any("Wrong password" in e.value for e in at.error)
+    assert "secret-run" not in texts(at)
+
+
+def test_the_right_password_opens_the_pages_and_logout_closes_them(home: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    seed_run(home, "secret-run")
+    monkeypatch.setenv("PPO_LAB_PASSWORD", "correct horse")
+    at = open_app()
+    at.text_input(key="login_password").set_value("correct horse")
+    at.button[0].click().run()
+    assert not at.exception
+    assert list(at.dataframe[0].value["name"]) == ["secret-run"]
+    next(b for b in at.button if b.label == "Log out").click().run()
+    assert not at.dataframe and len(at.text_input) == 1
+
+
+def test_without_a_password_a_server_open_to_the_network_warns_on_every_page(home: Path) -> None:
+    at = AppTest.from_file(APP, default_timeout=TIMEOUT)
+    from streamlit import config
+
+    previous = config.get_option("server.address")
+    config.set_option("server.address", "0.0.0.0")
+    try:
+        at.run()
+    finally:
+        config.set_option("server.address", previous)
+    assert any("open to the network" in w.value and "PPO_LAB_PASSWORD" in w.value for w in at.warning)
