@@ -64,10 +64,16 @@ def controls(run: dict[str, Any]) -> None:
                 if _act("Stop", state.manager().stop, run_id)[0]:
                     st.toast(f"Stopping {run['name']}…", icon=":material/stop_circle:")
         if status in RESUMABLE:
+            here = state.manager().executor.name
+            elsewhere = run.get("executor") not in (None, here, "inline")
+            where = (f" It was launched on {run['executor']}; it continues on this dashboard's {here} executor."
+                     if elsewhere else "")
             if st.button("Resume", icon=":material/play_arrow:", key="live_resume", type="primary",
-                         help="Continues from latest.pt with the same id and curve."):
+                         help=f"Continues from latest.pt with the same id and curve.{where}"):
                 if _act("Resume", state.manager().resume, run_id)[0]:
                     st.rerun()
+            if elsewhere:  # say where it will continue before it does (issue 14)
+                st.caption(f"launched on {run['executor']}; resumes on {here}")
         with st.popover("Live changes", icon=":material/tune:", disabled=not active,
                         help="learning_rate, ent_coef, clip_coef and target_kl of a running run"):
             _live_changes(run_id, config)

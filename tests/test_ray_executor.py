@@ -31,6 +31,7 @@ from ppo_core.runs.ray_executor import (  # noqa: E402
     RunActor,
     default_runtime_env,
     ensure_ray,
+    sweep_stale_folders,
 )
 from ppo_core.store import RunStore  # noqa: E402
 from ppo_core.sweep import SweepStore, launch_sweep, parse_sweep, sweep_table  # noqa: E402
@@ -138,10 +139,14 @@ def test_a_killed_worker_marks_the_run_interrupted_and_resumable(manager: RunMan
     store = manager.store
     wait_until(lambda: any(c["kind"] == "latest" for c in store.checkpoints(run_id)), "a latest checkpoint")
     pid = running_on_ray(store, run_id)["pid"]
+    folder = Path(manager._handles[run_id].actor_info["folder"])
+    assert folder.is_dir() and (folder / "owner.json").is_file()
     os.kill(pid, signal.SIGKILL)  # the Ray worker process dies without a word, as on a lost node
     lost = manager.wait(run_id, timeout=HANG_GUARD_S)
     assert lost["status"] == "interrupted", lost["message"]
     assert "Ray worker was lost" in lost["message"] and "resume" in lost["message"]
+    # The killed actor could not remove its temp folder; the manager's sweep task on its node did.
+    wait_until(lambda: not folder.exists(), "the dead actor's temp folder to be swept")
     saved_step = load_checkpoint(manager.home / "doomed" / "latest.pt")["global_step"]
 
     manager.resume(run_id)
@@ -195,3 +200,23 @@ def test_the_actor_writes_nothing_outside_its_own_temp_folder(tmp_path: Path, mo
     assert list(home.iterdir()) == []  # nothing was written into the lab home
     actor.close()
     assert not folder.exists()
+
+
+def test_the_sweep_removes_only_folders_whose_actor_is_gone(tmp_path: Path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    from ppo_core.processes import process_identity
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                          check=True)
+    dead = tmp_path / "ppo-lab-ray-dead"
+    alive = tmp_path / "ppo-lab-ray-alive"
+    fresh = tmp_path / "ppo-lab-ray-being-created"
+    for folder in (dead, alive, fresh):
+        folder.mkdir()
+    (dead / "owner.json").write_text(json.dumps({"pid": int(gone.stdout), "pid_start": None}))
+    (alive / "owner.json").write_text(json.dumps({"pid": os.getpid(), "pid_start": process_identity(os.getpid())}))
+    assert sweep_stale_folders(tmp_path) == [str(dead)]
+    assert alive.is_dir() and fresh.is_dir()  # a live owner's, and one too young to judge without an owner file

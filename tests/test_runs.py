@@ -455,3 +455,14 @@ def test_two_managers_in_one_process_keep_their_own_queues(managers: list, tmp_p
     assert status(busy.store, running) == "interrupted" and status(busy.store, waiting) == "queued"
     idle.poll()
     assert idle.wait(waiting, timeout=HANG_GUARD_S)["status"] == "completed"
+
+
+def test_resuming_a_run_launched_elsewhere_says_where_it_continues(managers: list, tmp_path: Path) -> None:
+    store = RunStore(tmp_path)
+    run_id = store.create_run(TINY.replace(total_timesteps=2 * BATCH), "from-ray", executor="ray")
+    store.set_status(run_id, "interrupted", "its Ray worker was lost")
+    manager = make_manager(managers, tmp_path, executor="thread")
+    manager.resume(run_id)
+    queued = [e["message"] for e in store.events(run_id, kinds=("status",)) if "queued to" in e["message"]]
+    assert queued and "on the thread executor (it was launched on ray)" in queued[-1]
+    assert manager.wait(run_id, timeout=HANG_GUARD_S)["status"] == "completed"

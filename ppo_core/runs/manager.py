@@ -118,6 +118,9 @@ class RunManager:
         latest = run_dir(self.home, run["name"]) / "latest.pt"
         resume_from = latest if latest.is_file() else None
         message = "queued to resume" if resume_from else "queued to start over (no latest.pt to resume from)"
+        if run["executor"] not in (self.executor.name, "inline"):
+            # Said plainly: a Ray run resumed from a local dashboard continues on local processes.
+            message += f" on the {self.executor.name} executor (it was launched on {run['executor']})"
         if not self.store.set_status(run_id, "queued", message, expect=RESUMABLE_STATUSES, queued=time.time(),
                                      owner_pid=self._pid, owner_start=self._identity, owner_manager=self.token,
                                      host=self._host,

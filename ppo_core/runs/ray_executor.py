@@ -119,6 +119,40 @@ def shutdown_ray() -> None:
 
 
 # ---------------------------------------------------------------------- the remote side
+RAY_FOLDER_PREFIX = "ppo-lab-ray-"
+OWNER_FILE = "owner.json"  # pid + process identity of the actor that owns a folder
+UNOWNED_GRACE_S = 3600.0  # a folder without an owner file (being created, or older code) is left this long
+
+
+def sweep_stale_folders(parent: str | Path | None = None) -> list[str]:
+    """Remove this node's ``ppo-lab-ray-*`` folders whose actor process is gone; return what was removed.
+
+    A killed actor (SIGKILL, a lost node coming back, ``ray.kill``) never runs its own clean-up, so the next
+    actor on the node, and the manager when it finds an actor dead (a task sent to that node), sweep for it.
+    Only folders whose recorded owner is verifiably gone are removed; a live actor's never.
+    """
+    import json
+
+    from ppo_core.processes import process_alive
+
+    removed = []
+    for folder in Path(parent or tempfile.gettempdir()).glob(f"{RAY_FOLDER_PREFIX}*"):
+        try:
+            owner = json.loads((folder / OWNER_FILE).read_text())
+        except (OSError, ValueError):
+            try:
+                if time.time() - folder.stat().st_mtime < UNOWNED_GRACE_S:
+                    continue
+            except OSError:
+                continue
+            owner = {}
+        if owner and process_alive(owner.get("pid"), owner.get("pid_start")):
+            continue
+        shutil.rmtree(folder, ignore_errors=True)
+        removed.append(str(folder))
+    return removed
+
+
 class RunActor:
     """Trains one run inside a Ray worker; everything it reports waits in a queue for the manager's polls.
 
@@ -135,15 +169,30 @@ class RunActor:
         self._outbox: list[tuple[Any, ...]] = []
         self._stop = threading.Event()
         self._changes: dict[str, Any] = {}
-        self._folder = Path(tempfile.mkdtemp(prefix="ppo-lab-ray-"))
+        sweep_stale_folders()  # leftovers of actors killed on this node earlier
+        self._folder = Path(tempfile.mkdtemp(prefix=RAY_FOLDER_PREFIX))
+        self._write_owner()
         self._thread: threading.Thread | None = None
+
+    def _write_owner(self) -> None:
+        import json
+
+        from ppo_core.processes import process_identity
+
+        (self._folder / OWNER_FILE).write_text(json.dumps({"pid": os.getpid(),
+                                                             "pid_start": process_identity(os.getpid())}))
 
     def describe(self) -> dict[str, Any]:
         """Where this actor runs: pid (+ start identity, computed here, on its own host) and host name."""
         from ppo_core.store import process_identity
 
         pid = os.getpid()
-        return {"pid": pid, "pid_start": process_identity(pid), "host": socket.gethostname()}
+        try:
+            node_id = require_ray().get_runtime_context().get_node_id()
+        except Exception:  # noqa: BLE001 - driven outside Ray (tests): no node to sweep later
+            node_id = None
+        return {"pid": pid, "pid_start": process_identity(pid), "host": socket.gethostname(),
+                "node_id": node_id, "folder": str(self._folder)}
 
     def start(self, config: dict[str, Any], run_name: str, resume_bytes: bytes | None) -> dict[str, Any]:
         """Begin training ``config`` (from ``resume_bytes``, a checkpoint file's content, if given)."""
@@ -467,13 +516,32 @@ class RayRunHandle:
         if actor is None:
             return
         ray = require_ray()
+        closed = False
         try:
             ray.get(actor.close.remote(), timeout=5)
-        except Exception:  # noqa: BLE001 - a dead actor has nothing left to clean
+            closed = True
+        except Exception:  # noqa: BLE001 - a dead actor cannot clean its folder: its node is swept below
             pass
         try:
             ray.kill(actor, no_restart=True)  # frees its CPU on the cluster now rather than at garbage collection
         except Exception:  # noqa: BLE001
+            pass
+        if not closed and self.actor_info is not None:
+            self._sweep_node(self.actor_info.get("node_id"))
+
+    @staticmethod
+    def _sweep_node(node_id: str | None) -> None:
+        """Send :func:`sweep_stale_folders` to the dead actor's node (fire and forget; soft affinity: a node
+        that is gone for good has nothing left to clean, and elsewhere the sweep removes only dead owners')."""
+        if not node_id:
+            return
+        ray = require_ray()
+        try:
+            from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+            task = ray.remote(num_cpus=0, max_retries=0)(sweep_stale_folders)
+            task.options(scheduling_strategy=NodeAffinitySchedulingStrategy(node_id, soft=True)).remote()
+        except Exception:  # noqa: BLE001 - clean-up is best effort; the next actor on that node sweeps too
             pass
 
 
@@ -487,4 +555,4 @@ def make_ray_executor(address: str | None = None, **options: Any) -> RayExecutor
 
 
 __all__ = ["RAY_MISSING", "RayExecutor", "RayRunHandle", "RunActor", "default_runtime_env", "ensure_ray",
-           "make_ray_executor", "require_ray", "shutdown_ray", "write_atomically"]
+           "make_ray_executor", "require_ray", "shutdown_ray", "sweep_stale_folders", "write_atomically"]
