@@ -16,7 +16,8 @@ from typing import Any, Literal
 from ppo_core.config import ConfigError, FieldSpec, PPOConfig, field_specs
 
 # The order PPO people think in: what is collected, how it is optimised, the loss, the model, then plumbing.
-FORM_GROUPS = ("rollout", "optimisation", "loss", "network", "normalisation", "environment", "run")
+FORM_GROUPS = ("rollout", "optimisation", "loss", "network", "normalisation", "environment", "run",
+               "evaluation", "health")
 GROUP_TITLES = {
     "rollout": "Rollout",
     "optimisation": "Optimisation",
@@ -25,6 +26,8 @@ GROUP_TITLES = {
     "normalisation": "Normalisation",
     "environment": "Environment",
     "run": "Run",
+    "evaluation": "Evaluation",
+    "health": "Health checks",
 }
 GROUP_BLURBS = {
     "rollout": "How much experience each update collects and how returns are discounted.",
@@ -33,14 +36,16 @@ GROUP_BLURBS = {
     "network": "Actor and critic MLPs and the Gaussian policy's initial spread.",
     "normalisation": "Observation and reward scaling.",
     "environment": "Vectorisation and how time-limit truncations are treated.",
-    "run": "Seed, early stopping and checkpointing.",
+    "run": "Seed, early stopping, checkpointing and the checkpoint history.",
+    "evaluation": "Periodic deterministic evaluation on fixed seeds while training.",
+    "health": "The watchdog that flags (and stops) a collapsing run: KL blow-up, action collapse, critic, returns.",
 }
 # Chosen at the top of the page (environment selector), not inside the grouped form.
 CHOSEN_ABOVE = ("env_id",)
 
 # What an optional field starts at when the user switches its "none" off (only used when the preset has None).
 SUGGESTED_WHEN_ENABLED = {"target_kl": 0.02, "max_grad_norm": 0.5, "target_return": 200.0,
-                          "best_min_return": 200.0}
+                          "best_min_return": 200.0, "eval_every": 50_000}
 
 WidgetKind = Literal["checkbox", "selectbox", "int", "float", "text"]
 

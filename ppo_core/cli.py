@@ -19,7 +19,7 @@ from types import FrameType
 from typing import Any, NoReturn
 
 from ppo_core.config import ConfigError, FieldSpec, PPOConfig, field_specs, read_config_file
-from ppo_core.records import BaseSink, CheckpointRecord, EpisodeRecord, TrainResult, UpdateRecord
+from ppo_core.records import BaseSink, CheckpointRecord, EpisodeRecord, EvaluationRecord, TrainResult, UpdateRecord
 
 EXIT_OK = 0
 EXIT_RUN_FAILED = 1  # the run itself ended badly (diverged / failed)
@@ -76,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     evaluate = commands.add_parser(
         "eval", help="deterministic mean ± std return of a checkpoint over fixed seeds",
-        description="Evaluate a checkpoint: episode i runs on env seed SEED+i.")
+        description="Evaluate a checkpoint: episode i runs on env seed SEED+i. The result is kept in the lab's "
+                    "store, where the dashboard shows it without recomputing.")
     evaluate.add_argument("checkpoint", metavar="CHECKPOINT",
                           help="a .pt file, a run folder, or a run name under the lab home")
     evaluate.add_argument("--episodes", type=int, default=100, help="episodes to run (default 100)")
@@ -150,6 +151,7 @@ class ProgressSink(BaseSink):
         self.enabled = enabled
         self.bar: Any = None
         self.last_mean: float | None = None
+        self.last_eval: float | None = None
 
     def on_start(self, config: dict[str, Any], run_dir: Path, resumed_from_step: int) -> None:
         if not self.enabled:
@@ -171,7 +173,12 @@ class ProgressSink(BaseSink):
         postfix = {"sps": f"{record.sps:.0f}"}
         if self.last_mean is not None:
             postfix["mean_return_100"] = f"{self.last_mean:.1f}"
+        if self.last_eval is not None:
+            postfix["eval_mean"] = f"{self.last_eval:.1f}"
         self.bar.set_postfix(postfix, refresh=False)
+
+    def on_evaluation(self, record: EvaluationRecord) -> None:
+        self.last_eval = record.mean
 
     def on_checkpoint(self, record: CheckpointRecord) -> None:
         pass
@@ -183,6 +190,22 @@ class ProgressSink(BaseSink):
         if self.bar is not None:
             self.bar.close()
             self.bar = None
+
+
+class HealthReport(BaseSink):
+    """Health signals as they happen (a stderr line above the bar) and again next to the run's status line."""
+
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+
+    def on_event(self, kind: str, message: str, global_step: int, data: dict[str, Any]) -> None:
+        if kind != "health":
+            return
+        line = f"health: {message} (step {global_step})"
+        self.lines.append(line)
+        from tqdm import tqdm
+
+        tqdm.write(line, file=sys.stderr)  # clears and redraws the progress bar around the line
 
 
 class SignalStopControl:
@@ -267,14 +290,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)  # one core per run: the dashboard and other runs share the machine
     home, run_id = create_cli_run(cfg, args.name)
     progress = ProgressSink(cfg.total_timesteps, enabled=not args.no_progress)
+    health = HealthReport()
     with SignalStopControl() as control:
         try:
-            result = execute_cli_run(home, run_id, control, [progress])
+            result = execute_cli_run(home, run_id, control, [progress, health])
         except KeyboardInterrupt:  # the second Ctrl-C; execute_run has recorded the run as interrupted
             print("aborted without a final checkpoint", file=sys.stderr)
             return EXIT_ABORTED
         finally:
             progress.close()  # a crash's traceback must not be interleaved with a half-drawn bar
+    for line in health.lines:  # the last lines say what the watchdog saw; the status line names a fatal one
+        print(line)
     print(f"run {result.run_dir.name}: {result.status} at step {result.global_step}"
           + (f" ({result.message})" if result.message else ""))
     if result.final_checkpoint is None:
@@ -306,7 +332,7 @@ def resolve_checkpoint(arg: str) -> Path:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from ppo_core.evaluation import MAX_EPISODES, evaluate
+    from ppo_core.evaluation import MAX_EPISODES
 
     if not 1 <= args.episodes <= MAX_EPISODES:
         raise BadInput(f"episodes={args.episodes} is not allowed: an integer in [1, {MAX_EPISODES}]")
@@ -318,7 +344,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     from ppo_core.policy import load_policy
 
-    try:
+    try:  # loaded here to turn a bad file into one line of bad input (evaluate_and_keep loads its own)
         policy = load_policy(path)
     except (ValueError, OSError, KeyError) as exc:  # CheckpointError is a ValueError
         raise BadInput(f"checkpoint={str(path)!r} is not allowed: {exc}") from None
@@ -327,14 +353,21 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from tqdm import tqdm
 
         bar = tqdm(total=args.episodes, unit="episode", file=sys.stderr, mininterval=0.5, desc="eval")
+    from ppo_core.kept_evaluations import as_result, evaluate_and_keep
+    from ppo_core.paths import lab_home
+    from ppo_core.store import RunStore
+
+    store = RunStore(lab_home())  # kept: the dashboard shows this score without recomputing it
     try:
-        result = evaluate(policy, episodes=args.episodes, seed=args.seed, deterministic=not args.stochastic,
-                          progress=(lambda done, total: bar.update(done - bar.n)) if bar else None)
+        row = evaluate_and_keep(store, path, episodes=args.episodes, seed=args.seed,
+                                deterministic=not args.stochastic, source="cli",
+                                progress=(lambda done, total: bar.update(done - bar.n)) if bar else None)
     finally:
         if bar is not None:
             bar.close()
+        store.close()
     print(f"{policy.env_id} {path}")
-    print(result.summary())
+    print(as_result(row).summary())
     return EXIT_OK
 
 

@@ -19,7 +19,8 @@ from typing import Any, Literal, get_args, get_type_hints
 
 import yaml
 
-GROUPS = ("environment", "rollout", "optimisation", "loss", "network", "normalisation", "run")
+GROUPS = ("environment", "rollout", "optimisation", "loss", "network", "normalisation", "run", "evaluation",
+          "health")
 
 #: Hyperparameters that a running run accepts changes to; applied at the next update.
 LIVE_FIELDS = ("learning_rate", "ent_coef", "clip_coef", "target_kl")
@@ -146,6 +147,59 @@ class PPOConfig:
                                              "(None: whenever it improves).", group="run", optional=True)
     checkpoint_every: int = hp(10, "Write latest.pt every this many updates.", group="run",
                                low=1, high=1_000_000)
+    checkpoint_history_every: int | None = hp(
+        50_000, "Keep a copy of the policy in history/step_<N>.pt after the update that crosses each multiple of "
+                "this many env steps, to watch the run learn (Replay). 0 or None: keep none. Bounded on disk by "
+                "checkpoint_history_max files (a checkpoint is 0.14-0.46 MB: 20 of the seed preset's are ~9 MB).",
+        group="run", low=0, optional=True)
+    checkpoint_history_max: int = hp(
+        20, "Most history checkpoints kept; beyond it the one whose neighbours lie closest is removed, so the "
+            "kept steps stay spread over the whole run (the first and the newest always stay).",
+        group="run", low=2, high=1000)
+    # evaluation
+    eval_every: int | None = hp(
+        None, "Evaluate the deterministic policy after the update that crosses each multiple of this many env "
+              "steps, and at the end: the score curve next to the training curve. Its time is kept out of "
+              "the run's training time. 0 or None: no periodic evaluation.", group="evaluation", low=0,
+        optional=True)
+    eval_episodes: int = hp(10, "Episodes of each periodic evaluation (env seeds eval_seed, eval_seed+1, ...).",
+                            group="evaluation", low=1, high=1000)
+    eval_seed: int = hp(1_000_000, "Env seed of the first episode of each periodic evaluation: the same fixed "
+                                   "seeds every time, far from the seeds training resets its envs with.",
+                        group="evaluation", low=0, high=2**31 - 1001)
+    # health
+    health_checks: bool = hp(
+        True, "Watch the update diagnostics for a collapsing run: each signal is reported as a 'health' event; "
+              "a clearly collapsed policy (KL blow-up, action std / entropy gone) ends the run 'diverged'.",
+        group="health")
+    health_max_kl: float = hp(
+        1.0, "Approx KL above this for health_kl_patience updates in a row is a blow-up (fatal). The presets' "
+             "healthy runs: single updates up to 20 (Pendulum), three in a row below 0.51; collapsed runs "
+             "sit at 1e3-1e11.", group="health", low=0.0, low_open=True)
+    health_kl_patience: int = hp(3, "Updates in a row with approx KL above health_max_kl that end the run.",
+                                 group="health", low=1, high=10_000)
+    health_min_action_std: float = hp(
+        1e-3, "A Gaussian policy whose mean action std falls below this has collapsed to a fixed action "
+              "(fatal; 0 turns the check off).", group="health", low=0.0, high=10.0)
+    health_min_entropy: float = hp(
+        1e-3, "A discrete policy whose mean entropy (nats) falls below this has collapsed to a fixed action "
+              "(fatal; 0 turns the check off).", group="health", low=0.0, high=10.0)
+    health_min_explained_variance: float = hp(
+        -1.0, "Explained variance below this for health_ev_patience updates in a row: the critic predicts "
+              "worse than a constant (a warning; early updates are often negative).", group="health",
+        low=-1e9, high=1.0)
+    health_ev_patience: int = hp(
+        50, "Updates in a row below health_min_explained_variance before it is reported (short rollouts without "
+            "an episode end, e.g. CartPole near its cap, dip below -1 for a dozen updates).", group="health",
+        low=1, high=100_000)
+    health_return_drop: float = hp(
+        1.0, "Report a return crash once the 100-episode mean falls below its best by more than this many "
+             "times the run's scale: the larger of (best - first full 100-episode mean) and the spread (std) "
+             "of the returns of that first window. 1: back below where it started (a warning).",
+        group="health", low=0.0, low_open=True, high=1000.0)
+    health_return_min_episodes: int = hp(
+        200, "Episodes a run must have finished before a return crash can be reported (at least 100: the "
+             "first full window).", group="health", low=100, high=1_000_000_000)
 
     # ------------------------------------------------------------------ derived sizes
     @property

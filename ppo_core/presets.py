@@ -100,6 +100,7 @@ PENDULUM = PPOConfig(
     reward_mode="scale_returns",
     bootstrap_truncation=True,
     target_return=-200,
+    checkpoint_history_every=10_000,  # 15 snapshots of a short run, to watch it learn
 )
 
 # A discrete-action demo that reaches the 500-step cap within a minute or two of CPU time.
@@ -123,6 +124,7 @@ CARTPOLE = PPOConfig(
     reward_mode="none",
     bootstrap_truncation=True,
     target_return=475,
+    checkpoint_history_every=5_000,  # 20 snapshots of a short run, to watch it learn
 )
 
 #: Every named preset. Treat as read-only; use :func:`get_preset` for a copy you may change.

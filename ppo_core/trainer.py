@@ -13,6 +13,13 @@ Speed notes (what each trick buys; measured on the `seed` preset, see the engine
   passive env checker (envs.py).
 - the update's own tricks are listed in ppo.py; the flat-parameter Adam in networks.py.
 
+After each update, in this order: the UpdateRecord is reported; the health watchdog judges it (health.py:
+signals become ``health`` events, a fatal one ends the run ``diverged`` keeping final.pt); a periodic
+evaluation runs when ``eval_every`` steps were crossed (reported with ``on_evaluation`` before any decision,
+its time kept out of ``wall_time`` and summed in ``eval_seconds``); latest/best and the checkpoint history
+(``checkpoint_history_every``) are written; then the stop rules are checked. ``sps`` is this update's steps
+over the wall time since the previous record (start-up reported once as ``extra["startup_seconds"]``).
+
 Randomness: network init uses torch's generator seeded with ``seed`` inside ``fork_rng`` (the caller's
 global RNG is left alone); action sampling, minibatch shuffling and env reset seeds each come from a
 generator the trainer owns and saves in checkpoints, so runs are repeatable and resumes continue them.
@@ -40,6 +47,10 @@ from ppo_core.buffer import RolloutBatch, RolloutBuffer
 from ppo_core.checkpoint import FORMAT, FORMAT_VERSION, CheckpointError, load_checkpoint, save_checkpoint
 from ppo_core.config import LIVE_FIELDS, ConfigError, PPOConfig
 from ppo_core.envs import check_env_supported, resolve_env_id
+from ppo_core.evaluation import EvalResult, evaluate
+from ppo_core.health import HealthMonitor, HealthSignal
+from ppo_core.history import history_path, prune_history
+from ppo_core.kept_evaluations import record_of
 from ppo_core.networks import build_networks, build_optimizer, num_parameters
 from ppo_core.normalization import ObsNormalizer, ReturnScaler
 from ppo_core.parallel import SecondWorker
@@ -52,6 +63,7 @@ from ppo_core.records import (
     CheckpointRecord,
     Control,
     EpisodeRecord,
+    EvaluationRecord,
     NullControl,
     RunStatus,
     Sink,
@@ -99,8 +111,16 @@ class Trainer:
         self.best_mean_return: float | None = None
         self.recent_returns: deque[float] = deque(maxlen=100)
         self.resumed_from_step = 0
-        self._wall_offset = 0.0  # wall time of earlier sessions of this run
+        self._wall_offset = 0.0  # wall time of earlier sessions of this run (evaluations excluded)
         self._session_start = time.perf_counter()
+        self._eval_offset = 0.0  # evaluation seconds of earlier sessions
+        self._session_eval_seconds = 0.0  # evaluation seconds of this session (kept out of wall_time)
+        self._startup_seconds: float | None = None  # open_envs of this session, reported on its first record
+        self._last_record_wall = 0.0  # wall_time() of the previous UpdateRecord: sps counts from there
+        self.health = HealthMonitor(self.config)
+        self.last_evaluation: EvalResult | None = None  # the newest periodic evaluation (for stop rules)
+        self.last_evaluation_step: int | None = None
+        self._latest_update: int | None = None  # the update latest.pt was written at in this session
         # Envs [0, own) are stepped here; with workers=2 the rest by a second process (parallel.py).
         own = cfg.num_envs if cfg.workers == 1 else cfg.num_envs // 2
         self._shard = RolloutShard(cfg, self.spec, self.buffer, self.actor, self.critic, 0, own,
@@ -116,13 +136,17 @@ class Trainer:
         """Train until total_timesteps, target_return, a stop request or divergence."""
         cfg = self.config
         self._session_start = time.perf_counter()
+        self._session_eval_seconds = 0.0
         self._emit("on_start", cfg.to_dict(), self.run_dir, self.resumed_from_step)
         if self.alias_note:
             warnings.warn(self.alias_note, stacklevel=2)
             self._event("note", self.alias_note)
         cfg.save(self.run_dir / "config.json")
         try:
+            opening = time.perf_counter()
             self.open_envs()
+            self._startup_seconds = time.perf_counter() - opening
+            self._last_record_wall = self.wall_time()  # start-up is reported apart, not in the first sps
             while self.update < cfg.num_updates:
                 started, steps_before = time.perf_counter(), self.global_step
                 batch = self.collect_rollout()
@@ -138,9 +162,19 @@ class Trainer:
                     return self._diverged(stats.problem)
                 seconds = time.perf_counter() - started
                 mean100 = self.mean_return_100()
-                self._emit("on_update", self._update_record(stats, learning_rate, self.global_step - steps_before,
-                                                            rollout_seconds, seconds))
+                record = self._update_record(stats, learning_rate, self.global_step - steps_before,
+                                             rollout_seconds, seconds)
+                self._emit("on_update", record)
+                fatal = self._check_health(record)
+                if fatal is not None:
+                    return self._health_diverged(fatal)
+                # Reports first, decisions after: an evaluation is emitted before anything that may use it
+                # (self.last_evaluation is there for a stop rule on the evaluated score).
+                if _crossed(steps_before, self.global_step, cfg.eval_every):
+                    self.evaluate_now()
                 self._checkpoint_after_update(mean100)
+                if _crossed(steps_before, self.global_step, cfg.checkpoint_history_every):
+                    self.save_history()
                 if cfg.target_return is not None and mean100 is not None and mean100 >= cfg.target_return:
                     return self._end("completed", f"reached target_return {cfg.target_return:g}: mean return "
                                                   f"of the last {len(self.recent_returns)} episodes is {mean100:.2f}")
@@ -223,14 +257,53 @@ class Trainer:
 
     def _update_record(self, stats: UpdateStats, learning_rate: float, steps: int, rollout_seconds: float,
                        seconds: float) -> UpdateRecord:
+        """The update's diagnostics. ``sps`` is honest throughput: this update's steps over the training wall
+        time since the previous record (sinks, checkpoint saves and polling included; evaluations and the
+        session's start-up excluded, the latter reported once as ``startup_seconds``)."""
+        wall = self.wall_time()
+        elapsed, self._last_record_wall = wall - self._last_record_wall, wall
+        extra = {"rollout_seconds": rollout_seconds, "update_seconds": seconds - rollout_seconds,
+                 "eval_seconds": self.eval_seconds}
+        if self._startup_seconds is not None:
+            extra["startup_seconds"], self._startup_seconds = self._startup_seconds, None
         return UpdateRecord(
-            update=self.update, global_step=self.global_step, wall_time=self.wall_time(),
+            update=self.update, global_step=self.global_step, wall_time=wall,
             policy_loss=stats.policy_loss, value_loss=stats.value_loss, entropy=stats.entropy,
             approx_kl=stats.approx_kl, clip_fraction=stats.clip_fraction,
             explained_variance=stats.explained_variance, learning_rate=learning_rate,
-            action_std=self.actor.action_std(), sps=steps / max(seconds, 1e-9),
-            mean_return_100=self.mean_return_100(), epochs_done=stats.epochs_done,
-            extra={"rollout_seconds": rollout_seconds, "update_seconds": seconds - rollout_seconds})
+            action_std=self.actor.action_std(), sps=steps / max(elapsed, 1e-9),
+            mean_return_100=self.mean_return_100(), epochs_done=stats.epochs_done, extra=extra)
+
+    # ------------------------------------------------------------------ health and evaluation
+    def _check_health(self, record: UpdateRecord) -> HealthSignal | None:
+        """Report each health signal that started at this update; return the first fatal one."""
+        started = self.health.observe(record, self.recent_returns, self.episodes)
+        for signal in started:
+            kind = "fatal" if signal.fatal else "warning"
+            self._event("health", f"{kind} at update {signal.update}: {signal.describe()}", signal.data())
+        return next((s for s in started if s.fatal), None)
+
+    def evaluate_now(self) -> EvaluationRecord:
+        """Evaluate the current deterministic policy on the fixed eval seeds and report it (``on_evaluation``).
+
+        Its wall time is kept out of :meth:`wall_time` (and so out of sps and time-to-solve) and summed in
+        :attr:`eval_seconds`; the result stays in :attr:`last_evaluation` for the loop's decisions.
+        """
+        cfg = self.config
+        started = time.perf_counter()
+        result = evaluate(self.policy(), episodes=cfg.eval_episodes, seed=cfg.eval_seed, env_id=self.env_id)
+        seconds = time.perf_counter() - started
+        self._session_eval_seconds += seconds
+        record = record_of(result, env_id=self.env_id, global_step=self.global_step, seconds=seconds,
+                           source="training")
+        self.last_evaluation, self.last_evaluation_step = result, self.global_step
+        self._emit("on_evaluation", record)
+        return record
+
+    @property
+    def eval_seconds(self) -> float:
+        """Seconds spent in periodic evaluations over all sessions of this run (not in wall_time)."""
+        return self._eval_offset + self._session_eval_seconds
 
     # ------------------------------------------------------------------ rollout helpers
     def _record_episodes(self) -> None:
@@ -238,7 +311,7 @@ class Trainer:
         records do not depend on which process stepped which env), stamped with the step's wall time."""
         num_envs, start_step = self.config.num_envs, self.global_step
         rewards, dones = self.buffer.raw_rewards.numpy(), self.buffer.dones.numpy() > 0.5
-        offset = self._wall_offset - self._session_start
+        offset = self._wall_offset - self._session_start - self._session_eval_seconds
         for t in range(self.config.num_steps):
             self._ep_returns += rewards[t]
             self._ep_lengths += 1
@@ -287,8 +360,8 @@ class Trainer:
 
     # ------------------------------------------------------------------ statistics
     def wall_time(self) -> float:
-        """Seconds of training over all sessions of this run."""
-        return self._wall_offset + (time.perf_counter() - self._session_start)
+        """Seconds of training over all sessions of this run (periodic evaluations excluded)."""
+        return self._wall_offset + (time.perf_counter() - self._session_start) - self._session_eval_seconds
 
     def mean_return_100(self) -> float | None:
         """The notebook's rule: the mean of the last min(100, n) episode returns (None before the first)."""
@@ -314,6 +387,7 @@ class Trainer:
             "global_step": self.global_step, "update": self.update, "episodes": self.episodes,
             "wall_time": self.wall_time(), "best_mean_return": self.best_mean_return,
             "mean_return_100": self.mean_return_100(), "recent_returns": list(self.recent_returns),
+            "eval_seconds": self.eval_seconds, "health": self.health.state_dict(),
             "rng": {"torch": torch.get_rng_state(), "action_generator": self.action_generator.get_state(),
                     "shuffle_generator": self.shuffle_generator.get_state(),
                     "numpy": _plain(self.np_rng.bit_generator.state), "python": random.getstate()},
@@ -322,7 +396,19 @@ class Trainer:
     def save(self, kind: CheckpointKind) -> Path:
         """Write run_dir/<kind>.pt and tell the sinks."""
         path = save_checkpoint(self.run_dir / f"{kind}.pt", self.checkpoint_payload())
+        if kind == "latest":
+            self._latest_update = self.update
         self._emit("on_checkpoint", CheckpointRecord(kind, path, self.global_step, self.mean_return_100()))
+        return path
+
+    def save_history(self) -> Path:
+        """Keep a copy of the policy in history/step_<N>.pt and thin the history to checkpoint_history_max.
+
+        Not reported through ``on_checkpoint`` (the store keeps one row per run and kind): readers list the
+        files with ``ppo_core.history.list_history``.
+        """
+        path = save_checkpoint(history_path(self.run_dir, self.global_step), self.checkpoint_payload())
+        prune_history(self.run_dir, self.config.checkpoint_history_max)
         return path
 
     def _checkpoint_after_update(self, mean100: float | None) -> None:
@@ -364,12 +450,16 @@ class Trainer:
         self.update = int(payload["update"])
         self.episodes = int(payload["episodes"])
         self._wall_offset = float(payload["wall_time"])
+        self._eval_offset = float(payload.get("eval_seconds") or 0.0)  # absent before periodic evaluation
+        self.health.load_state_dict(payload.get("health"))
         self.best_mean_return = payload["best_mean_return"]
         self.recent_returns.extend(float(r) for r in payload["recent_returns"])
         self.resumed_from_step = self.global_step
 
     # ------------------------------------------------------------------ endings and reporting
     def _end(self, status: RunStatus, message: str) -> TrainResult:
+        if status == "completed" and self.config.eval_every and self.last_evaluation_step != self.global_step:
+            self.evaluate_now()  # the end of the score curve (a stop request is obeyed at once instead)
         self.save("latest")
         final = self.save("final")
         return self._result(status, message, final)
@@ -382,6 +472,20 @@ class Trainer:
         self._event("diverged", message)
         latest = self.run_dir / "latest.pt"
         return self._result("diverged", message, latest if latest.exists() else None)
+
+    def _health_diverged(self, signal: HealthSignal) -> TrainResult:
+        """A collapsed policy ends the run diverged. Its weights are finite, so final.pt keeps them (to replay
+        what it does: the CLI prints it); latest.pt stays the last periodic checkpoint and best.pt the best
+        mean, the ones to fork from."""
+        final = self.save("final")
+        kept = ("no latest.pt yet" if not (self.run_dir / "latest.pt").exists()
+                else f"latest.pt is from update {self._latest_update}" if self._latest_update is not None
+                else "latest.pt is from an earlier session")
+        message = (f"diverged at update {signal.update} (step {signal.global_step}): {signal.describe()}; final.pt "
+                   f"holds the collapsed policy, {kept}. Try a lower learning_rate (now "
+                   f"{self.base_learning_rate:g}), max_grad_norm, or norm_obs")
+        self._event("diverged", message, signal.data())
+        return self._result("diverged", message, final)
 
     def _result(self, status: RunStatus, message: str, final: Path | None) -> TrainResult:
         result = TrainResult(status, message, self.global_step, self.best_mean_return, final, self.run_dir)
@@ -400,6 +504,11 @@ def train(config: PPOConfig, run_dir: Path | str | None = None, *, sinks: Sequen
           control: Control | None = None, resume_from: Path | str | None = None) -> TrainResult:
     """Train ``config`` to the end (see Trainer); run_dir=None puts the run under the lab home."""
     return Trainer(config, run_dir, sinks=sinks, control=control, resume_from=resume_from).run()
+
+
+def _crossed(before: int, after: int, every: int | None) -> bool:
+    """Whether the steps (before, after] passed a multiple of ``every`` (None or 0: never)."""
+    return bool(every) and before // every < after // every
 
 
 def _auto_name(cfg: PPOConfig) -> str:

@@ -187,6 +187,35 @@ def test_eval_prints_mean_plus_minus_std_over_fixed_seeds(home: Path, tiny_run) 
     assert std == pytest.approx(expected.std, abs=0.006)
 
 
+def test_eval_is_kept_in_the_store_with_its_episodes_and_checkpoint(home: Path, tiny_run) -> None:
+    from ppo_core.evaluation import evaluate
+    from ppo_core.kept_evaluations import file_sha256
+    from ppo_core.policy import load_policy
+
+    path = last_line(tiny_run.stdout)
+    before = RunStore(home).evaluations(source="cli", seed=7)
+    proc = run_cli(home, "eval", path, "--episodes", "3", "--seed", "7", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    printed = re.match(r"^mean return (-?\d+\.\d\d) ± (\d+\.\d\d) over 3 episodes \(seeds 7-9, deterministic\)",
+                       last_line(proc.stdout))
+    assert printed, proc.stdout  # the printed lines are as they were
+    rows = RunStore(home).evaluations(source="cli", seed=7)
+    assert len(rows) == len(before) + 1
+    row = rows[-1]
+    import torch
+
+    torch.set_num_threads(1)
+    policy = load_policy(path)
+    expected = evaluate(policy, episodes=3, seed=7)
+    assert row["returns"] == pytest.approx(expected.returns, rel=1e-9) and row["lengths"] == expected.lengths
+    assert row["mean"] == pytest.approx(expected.mean, rel=1e-9) and f"{row['mean']:.2f}" == printed[1]
+    assert (row["seed"], row["episodes"], row["deterministic"]) == (7, 3, True)
+    assert row["checkpoint_sha256"] == file_sha256(path) and Path(row["checkpoint"]) == Path(path)
+    run = RunStore(home).find_run(RUN_NAME)
+    assert (row["run_id"], row["checkpoint_kind"], row["global_step"]) == (run["id"], "final", policy.global_step)
+    assert row["env_id"] == "Pendulum-v1" and row["seconds"] > 0
+
+
 def test_eval_accepts_a_run_name_under_the_lab_home(home: Path, tiny_run) -> None:
     proc = run_cli(home, "eval", RUN_NAME, "--episodes", "3", "--no-progress")
     assert proc.returncode == 0, proc.stderr

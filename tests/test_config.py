@@ -79,6 +79,12 @@ def test_defaults_are_valid_and_validate_returns_self() -> None:
         ({"env_id": ""}, "env_id='' is not allowed: non-empty text"),
         ({"env_id": 5}, "env_id=5 is not allowed: non-empty text"),
         ({"target_return": "high"}, "target_return='high' is not allowed: any number or none"),
+        ({"eval_every": -1}, "eval_every=-1 is not allowed: an integer in [0, inf) or none"),
+        ({"eval_episodes": 0}, "eval_episodes=0 is not allowed: an integer in [1, 1000]"),
+        ({"checkpoint_history_max": 1}, "checkpoint_history_max=1 is not allowed: an integer in [2, 1000]"),
+        ({"health_max_kl": 0.0}, "health_max_kl=0.0 is not allowed: a number in (0, inf)"),
+        ({"health_kl_patience": 0}, "health_kl_patience=0 is not allowed: an integer in [1, 10000]"),
+        ({"health_checks": "maybe"}, "health_checks='maybe' is not allowed: true or false"),
     ],
 )
 def test_invalid_values_raise_one_config_error_naming_field_value_and_range(
@@ -105,6 +111,18 @@ def test_optional_fields_accept_none_and_boundaries_follow_open_and_closed_ends(
     PPOConfig(max_grad_norm=None, target_kl=None, target_return=None, best_min_return=None).validate(False)
     PPOConfig(gamma=1.0, gae_lambda=0.0, ent_coef=0.0, vf_coef=0.0).validate(check_env=False)
     PPOConfig(num_envs=np.int64(8), learning_rate=np.float32(1e-3)).validate(check_env=False)
+
+
+def test_evaluation_history_and_health_fields_default_to_their_documented_switches() -> None:
+    cfg = PPOConfig()
+    assert (cfg.eval_every, cfg.checkpoint_history_every, cfg.health_checks) == (None, 50_000, True)
+    # 0 and None both mean off for the step intervals; the watchdog has one switch for all its checks.
+    PPOConfig(eval_every=0, checkpoint_history_every=0, health_checks=False).validate(check_env=False)
+    PPOConfig(eval_every=None, checkpoint_history_every=None).validate(check_env=False)
+    groups = {s.name: s.group for s in field_specs()}
+    assert {groups[n] for n in ("eval_every", "eval_episodes", "eval_seed")} == {"evaluation"}
+    assert {g for n, g in groups.items() if n.startswith("health_")} == {"health"}
+    assert groups["checkpoint_history_every"] == groups["checkpoint_history_max"] == "run"
 
 
 def _bound_base() -> PPOConfig:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -272,3 +273,30 @@ def test_rollout_log_probs_and_values_match_per_step_evaluation(tmp_path: Path) 
             assert torch.allclose(buf.log_probs[t], log_probs, atol=1e-5)
             assert torch.allclose(buf.values[t], trainer.critic(buf.obs[t]), atol=1e-5)
     assert torch.equal(batch.log_probs, buf.log_probs.reshape(-1)) and batch.size == 64
+
+
+class SlowSink(Recorder):
+    """Takes its time over every update record, as a busy store or dashboard can."""
+
+    PAUSE = 0.05
+
+    def on_update(self, record: UpdateRecord) -> None:
+        super().on_update(record)
+        time.sleep(self.PAUSE)
+
+
+def test_sps_is_steps_per_wall_clock_second_between_records(tmp_path: Path) -> None:
+    rec = SlowSink()
+    train(PPOConfig(**{**TINY, "total_timesteps": 64 * 4}), tmp_path, sinks=[rec])
+    updates = rec.updates
+    for previous, current in zip(updates, updates[1:], strict=False):
+        steps = current.global_step - previous.global_step
+        elapsed = current.wall_time - previous.wall_time
+        assert current.sps == pytest.approx(steps / elapsed, rel=1e-9)
+        # What the sink took counts against throughput; rollout + update alone would read higher.
+        busy = current.extra["rollout_seconds"] + current.extra["update_seconds"]
+        assert steps / current.sps >= busy + SlowSink.PAUSE - 1e-9
+    # Start-up (envs, a second process) is reported once per session, not charged to the first update.
+    assert updates[0].extra["startup_seconds"] > 0
+    assert not any("startup_seconds" in u.extra for u in updates[1:])
+    assert all(u.extra["eval_seconds"] == 0.0 for u in updates)
