@@ -1,4 +1,4 @@
-"""``python -m ppo_core train|eval|list``: headless training and evaluation.
+"""``python -m ppo_core train|eval|list|sweep|export|bundle|store``: headless training and evaluation.
 
 Every hyperparameter flag is generated from :func:`ppo_core.config.field_specs`, so the CLI accepts exactly
 what the dashboard's form does, with the same ranges and messages. Runs land in the same store as the
@@ -50,7 +50,8 @@ def flag_name(spec: FieldSpec) -> str:
 def build_parser() -> argparse.ArgumentParser:
     """The full command line; hyperparameter flags come from the config's field declarations."""
     parser = _OneLineParser(prog="python -m ppo_core", description="PPO Lab: train and evaluate PPO agents.")
-    commands = parser.add_subparsers(dest="command", metavar="{train,eval,list,sweep}", parser_class=_OneLineParser)
+    commands = parser.add_subparsers(dest="command", metavar="{train,eval,list,sweep,export,bundle,store}",
+                                     parser_class=_OneLineParser)
 
     train = commands.add_parser(
         "train", help="train a PPO agent headless; prints the final checkpoint's path as its last line",
@@ -86,9 +87,14 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     commands.add_parser("list", help="list the runs in the lab home")
-    # Listed for --help only: main() hands `sweep ...` to ppo_core.sweep, which owns its own flags.
-    commands.add_parser("sweep", help="run a grid or random hyperparameter sweep from a YAML/JSON file",
+    # Listed for --help only: main() hands `sweep ...` / `store ...` to the modules that own their flags.
+    commands.add_parser("sweep", help="run a hyperparameter search (grid, random, optuna, pbt) from a YAML/JSON file",
                         add_help=False)
+    commands.add_parser("store", help="check, back up or recover the lab's run store (store check|backup|recover)",
+                        add_help=False)
+    from ppo_core import cli_exports
+
+    cli_exports.add_parsers(commands)
     return parser
 
 
@@ -355,9 +361,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         bar = tqdm(total=args.episodes, unit="episode", file=sys.stderr, mininterval=0.5, desc="eval")
     from ppo_core.kept_evaluations import as_result, evaluate_and_keep
     from ppo_core.paths import lab_home
+    from ppo_core.runs.liveness import mark_abandoned_runs
     from ppo_core.store import RunStore
 
     store = RunStore(lab_home())  # kept: the dashboard shows this score without recomputing it
+    mark_abandoned_runs(store)
     try:
         row = evaluate_and_keep(store, path, episodes=args.episodes, seed=args.seed,
                                 deterministic=not args.stochastic, source="cli",
@@ -375,11 +383,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_list(args: argparse.Namespace) -> int:
     """One line per run in the store, newest first (CLI and dashboard runs alike)."""
     from ppo_core.paths import lab_home
+    from ppo_core.runs.liveness import mark_abandoned_runs
     from ppo_core.store import RunStore
 
     home = lab_home()
     store = RunStore(home)
     try:
+        mark_abandoned_runs(store)  # a run whose process was killed is interrupted, not "running" forever
         runs = store.list_runs()
     finally:
         store.close()
@@ -399,6 +409,22 @@ def run_line(run: dict[str, Any]) -> str:
     return "  ".join(p for p in parts if p)
 
 
+# ---------------------------------------------------------------------------------------------- export, bundle
+def _exports(args: argparse.Namespace) -> int:
+    """``export`` / ``bundle`` (ppo_core.cli_exports): a bad checkpoint, path or option is one line of bad input."""
+    from ppo_core import cli_exports
+
+    from ppo_core.checkpoint import load_checkpoint
+
+    checkpoint = resolve_checkpoint(args.checkpoint)
+    command = cli_exports.cmd_export if args.command == "export" else cli_exports.cmd_bundle
+    try:
+        load_checkpoint(checkpoint)  # a bad file is refused before any progress bar is drawn
+        return command(args, checkpoint)
+    except ValueError as exc:  # CheckpointError, ExportError, BundleError: one sentence each
+        raise BadInput(str(exc)) from None
+
+
 # ---------------------------------------------------------------------------------------------- main
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m ppo_core``; returns the process exit code."""
@@ -407,17 +433,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         from ppo_core.sweep import sweep_main
 
         return sweep_main(argv[1:])
+    if argv[:1] == ["store"]:
+        from ppo_core.store_backup import store_main
+
+        return store_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"train": cmd_train, "eval": cmd_eval, "list": cmd_list}
+    handlers = {"train": cmd_train, "eval": cmd_eval, "list": cmd_list, "export": _exports, "bundle": _exports}
     if args.command not in handlers:
-        parser.error("choose a command: train, eval, list or sweep")
+        parser.error("choose a command: train, eval, list, sweep, export, bundle or store")
+    from ppo_core.atomic import NoSpaceError
+    from ppo_core.store import StoreDamagedError
+
     try:
         return handlers[args.command](args)
-    except (BadInput, ConfigError) as exc:
+    except (BadInput, ConfigError, StoreDamagedError) as exc:
         message = " ".join(str(exc).split())  # one line, whatever the message held
         print(f"error: {message}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except NoSpaceError as exc:  # the run (if any) is recorded interrupted and resumes from its last checkpoint
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_RUN_FAILED
     except KeyboardInterrupt:  # Ctrl-C before training started (imports, setup) or during eval: nothing to save
         print("\naborted", file=sys.stderr)
         return EXIT_ABORTED

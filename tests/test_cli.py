@@ -269,3 +269,55 @@ def test_eval_stochastic_says_so(home: Path, tiny_run) -> None:
     assert proc.returncode == 0, proc.stderr
     assert re.match(r"^mean return -?\d+\.\d\d ± \d+\.\d\d over 2 episodes \(seeds 10-11, stochastic\); ",
                     last_line(proc.stdout))
+
+
+# ---------------------------------------------------------------------------------------------- export, bundle
+def test_export_writes_an_onnx_policy_that_onnxruntime_runs(home: Path, tiny_run, tmp_path: Path) -> None:
+    import numpy as np
+    import onnxruntime as ort
+
+    from ppo_core.policy import load_policy
+
+    out = tmp_path / "policy.onnx"
+    proc = run_cli(home, "export", RUN_NAME, "--format", "onnx", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert last_line(proc.stdout) == str(out.resolve()) and "opset 18" in proc.stdout
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    obs = np.random.default_rng(0).normal(size=(32, 3)).astype(np.float32)
+    action, _ = session.run(None, {"obs": obs})
+    policy = load_policy(home / RUN_NAME / "final.pt")
+    assert np.abs(action - policy(obs)).max() <= 1e-5
+
+
+def test_bundle_writes_an_agent_zip_and_bad_input_is_one_line(home: Path, tiny_run, tmp_path: Path) -> None:
+    import zipfile
+
+    out = tmp_path / "agent.zip"
+    proc = run_cli(home, "bundle", RUN_NAME, "--out", str(out), "--episodes", "5", "--video-max-steps", "50",
+                   "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert last_line(proc.stdout) == str(out.resolve())
+    assert set(zipfile.ZipFile(out).namelist()) == {"README.md", "checkpoint.pt", "config.yaml", "evaluation.json",
+                                                    "policy.onnx", "replay.mp4"}
+    bad = run_cli(home, "export", "no-such-run", "--out", str(tmp_path / "x.onnx"))
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "no-such-run" in bad.stderr
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    junk = run_cli(home, "bundle", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "y.zip"))
+    assert junk.returncode == 2 and len(junk.stderr.strip().splitlines()) == 1 and "junk.pt" in junk.stderr
+
+
+def test_a_damaged_store_is_one_line_and_exit_2_for_list_and_train(tmp_path: Path) -> None:
+    from ppo_core.store import DB_FILENAME, RunStore
+    from tests.test_store_recovery import damage
+
+    home = tmp_path / "damaged"
+    RunStore(home).close()
+    damage(home / DB_FILENAME)
+    for args in (("list",), ("train", "--preset", "cartpole", "--total-timesteps", "64")):
+        proc = run_cli(home, *args)
+        assert proc.returncode == 2, proc.stderr
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and "is damaged" in lines[0] and "store recover" in lines[0], proc.stderr
+    recovered = run_cli(home, "store", "recover")
+    assert recovered.returncode == 0 and "moved the damaged file aside" in recovered.stdout
+    assert run_cli(home, "list").returncode == 0
