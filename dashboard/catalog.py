@@ -20,7 +20,7 @@ class CheckpointOption:
     """One checkpoint file as a choice in a selectbox."""
 
     path: str
-    kind: str  # latest / best / final / history / uploaded
+    kind: str  # latest / best / final / history / uploaded / demo
     run_id: int | None
     run_name: str | None
     global_step: int
@@ -30,6 +30,10 @@ class CheckpointOption:
         score = f" · 100-ep mean {fmt_return(self.mean_return_100)}" if self.mean_return_100 is not None else ""
         if self.kind == "uploaded":
             return f"uploaded · {Path(self.path).name} · step {fmt_steps(self.global_step)}"
+        if self.kind == "demo":
+            from ppo_core.demo import DEMO_LABEL
+
+            return f"{DEMO_LABEL} · step {fmt_steps(self.global_step)}"
         where = f"#{self.run_id} {self.run_name} · " if with_run else ""
         return f"{where}{self.kind} · step {fmt_steps(self.global_step)}{score}"
 
@@ -56,9 +60,20 @@ def uploaded_checkpoints(home: Path) -> list[CheckpointOption]:
     return [CheckpointOption(str(u.path), "uploaded", None, None, u.global_step, None) for u in list_uploads(home)]
 
 
+def demo_checkpoints() -> list[CheckpointOption]:
+    """The shipped demo agent (read-only; never one of the user's runs), or [] if the install lost it."""
+    from ppo_core.demo import DEMO_KIND, demo_available, demo_checkpoint_path, demo_evaluation
+
+    if not demo_available():
+        return []
+    evaluation = demo_evaluation()
+    return [CheckpointOption(str(demo_checkpoint_path()), DEMO_KIND, None, None, int(evaluation["global_step"]),
+                             None)]
+
+
 def all_checkpoints(store: Any, runs: list[dict[str, Any]], home: Path) -> list[CheckpointOption]:
-    """Every run's checkpoints (newest run first) and then the uploads."""
+    """Every run's checkpoints (newest run first), then the uploads, then the demo agent."""
     out: list[CheckpointOption] = []
     for run in runs:
         out.extend(run_checkpoints(store, run["id"], run["name"]))
-    return out + uploaded_checkpoints(home)
+    return out + uploaded_checkpoints(home) + demo_checkpoints()

@@ -11,6 +11,7 @@ import streamlit as st
 from dashboard import compare, state, theme
 from dashboard.widgets import PAGES, page_header, run_label
 from ppo_core.config import ConfigError
+from ppo_core.demo import demo_available
 from ppo_core.kept_evaluations import kept_evaluation
 from ppo_core.presets import get_preset
 
@@ -108,6 +109,11 @@ def _quickstart_panel(has_runs: bool) -> None:
             if st.button("… or with the fast preset", icon=":material/bolt:", key="quickstart_fast"):
                 quickstart("fast")
             st.page_link(PAGES["train"], label="Choose every hyperparameter yourself", icon=":material/tune:")
+            if demo_available():
+                st.page_link(PAGES["replay"], label="… or watch a trained lander now", icon=":material/flight_land:",
+                             query_params={"demo": "1"},
+                             help="A LunarLanderContinuous agent trained by this project's fast preset, shipped "
+                                  "with PPO Lab: replay it before any run of yours has trained.")
 
 
 @st.fragment(run_every=REFRESH_SECONDS)

@@ -9,9 +9,13 @@ cached the same way so every page reads the same database. Both are keyed by the
 from __future__ import annotations
 
 import importlib.machinery
+import math
 import sys
+import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -68,7 +72,22 @@ def store() -> RunStore:
     except StoreDamagedError as exc:
         damaged_store_stop(exc)
     recovery_notice()
+    _keep_demo_score(db)
     return db
+
+
+_demo_kept: set[str] = set()
+
+
+def _keep_demo_score(db: RunStore) -> None:
+    """The demo agent's recorded evaluation, kept once per store, so its score shows without evaluating."""
+    if str(db.path) in _demo_kept:
+        return
+    _demo_kept.add(str(db.path))
+    from ppo_core.demo import demo_available, keep_demo_evaluation
+
+    if demo_available():
+        keep_demo_evaluation(db)
 
 
 def damaged_store_stop(exc: Exception) -> None:
@@ -125,51 +144,90 @@ def find_run(runs: list[dict[str, Any]], run_id: int | None) -> dict[str, Any] |
 
 
 # ---------------------------------------------------------------------- live curves, fetched incrementally
-def run_series(run_id: int) -> RunSeries:
-    """This session's growing copy of a run's curves (survives the Live page's reruns)."""
-    cache: dict[int, RunSeries] = st.session_state.setdefault("_ppo_lab_series", {})
-    if run_id not in cache:
-        cache[run_id] = RunSeries(run_id)
-    return cache[run_id]
+#: A run's curves are fetched once for the whole server, not once per browser tab: every tab on the same run
+#: (and version) shares one growing RunSeries, refreshed at most every SHARED_REFRESH_S (issue 14: six tabs
+#: on one Live page must cost the server about what one does).
+SHARED_REFRESH_S = 0.5
+MAX_SHARED_SERIES = 64
+
+
+@dataclass
+class _SharedSeries:
+    series: RunSeries
+    fetched_at: float = -math.inf
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+_shared: OrderedDict[tuple[str, int, str], _SharedSeries] = OrderedDict()
+_shared_lock = threading.Lock()
 
 
 def refresh_series(run_id: int, *, version: Any = None) -> RunSeries:
-    """Fetch the rows added since the last call and append them; cheap when nothing is new.
+    """The run's curves with the rows added since the last fetch (by any tab), appended; cheap when nothing is new.
 
-    ``version`` identifies the run's history (e.g. its attempt counter): when it changes (a resume cut the
-    curves back to its checkpoint) the cached copy is dropped and refetched from scratch.
+    ``version`` identifies the run's history (e.g. its attempt counter): a new version (a resume cut the
+    curves back to its checkpoint) starts from scratch. The returned series is shared: read it, never change it.
     """
-    cache: dict[int, RunSeries] = st.session_state.setdefault("_ppo_lab_series", {})
-    versions: dict[int, Any] = st.session_state.setdefault("_ppo_lab_series_version", {})
-    if versions.get(run_id, version) != version:
-        cache.pop(run_id, None)
-    versions[run_id] = version
-    series = run_series(run_id)
-    db = store()
-    series.add_episodes(db.episodes(run_id, since_step=series.episode_cursor))
-    series.add_metrics(db.metrics(run_id, since_step=series.metric_cursor))
-    return series
+    key = (str(home()), int(run_id), repr(version))
+    with _shared_lock:
+        entry = _shared.get(key)
+        if entry is None:  # (an older version of the run ages out of the LRU; pages may ask for different ones)
+            entry = _shared[key] = _SharedSeries(RunSeries(int(run_id)))
+            while len(_shared) > MAX_SHARED_SERIES:
+                _shared.popitem(last=False)
+        _shared.move_to_end(key)
+    with entry.lock:
+        now = time.monotonic()
+        if now - entry.fetched_at >= SHARED_REFRESH_S:
+            db = store()
+            series = entry.series
+            series.add_episodes(db.episodes(run_id, since_step=series.episode_cursor))
+            series.add_metrics(db.metrics(run_id, since_step=series.metric_cursor))
+            entry.fetched_at = now
+        return entry.series
 
 
 def forget_series(run_id: int) -> None:
-    st.session_state.setdefault("_ppo_lab_series", {}).pop(run_id, None)
+    """Drop every cached copy of a run's curves (it was deleted)."""
+    with _shared_lock:
+        for key in [k for k in _shared if k[0] == str(home()) and k[1] == int(run_id)]:
+            del _shared[key]
+
+
+_shared_memo: OrderedDict[tuple[str, Any], Any] = OrderedDict()
+MAX_SHARED_MEMO = 32
 
 
 def memo(name: str, key: Any, build: Callable[[], Any], min_interval: float = 0.0) -> Any:
-    """``build()`` once per distinct ``key`` for this session (the last result only).
+    """``build()`` once per distinct ``key`` (the value is shared by every session of this server).
 
     The Live page reruns every second, but new metrics arrive once per PPO update: rebuilding a
     nine-panel plotly figure (~0.1-0.4 s of CPU) when nothing changed would steal CPU from training.
     Handing Streamlit the very same figure also spares the browser: an unchanged chart is not redrawn.
-    With ``min_interval``, a changed key is rebuilt only once that many seconds have passed since the last
-    build (the caller passes 0 once nothing changes any more, so the final state is always drawn).
+    ``key`` must say everything the value depends on (runs, row counts, options): six tabs showing the same
+    run the same way then cost one build, not six. With ``min_interval``, a changed key is rebuilt only once
+    that many seconds have passed since this session's last build (the caller passes 0 once nothing
+    changes any more, so the final state is always drawn).
     """
     slot: dict[str, tuple[Any, Any, float]] = st.session_state.setdefault("_ppo_lab_memo", {})
     now = time.monotonic()
     if name in slot:
         old_key, value, built_at = slot[name]
-        if old_key == key or now - built_at < min_interval:
+        if old_key == key:
             return value
+    with _shared_lock:
+        shared = _shared_memo.get((name, key))
+        if shared is not None:
+            _shared_memo.move_to_end((name, key))
+    if shared is not None:
+        slot[name] = (key, shared, now)
+        return shared
+    if name in slot and now - slot[name][2] < min_interval:
+        return slot[name][1]
     value = build()
     slot[name] = (key, value, now)
+    with _shared_lock:
+        _shared_memo[(name, key)] = value
+        while len(_shared_memo) > MAX_SHARED_MEMO:
+            _shared_memo.popitem(last=False)
     return value

@@ -14,6 +14,7 @@ from dashboard import charts, live_plot, replaying, state, theme
 from dashboard.catalog import (
     CheckpointOption,
     all_checkpoints,
+    demo_checkpoints,
     history_checkpoints,
     run_checkpoints,
     uploaded_checkpoints,
@@ -43,22 +44,28 @@ with pick[0]:
     if run is not None:
         state.select_run(run["id"])
 history = history_checkpoints(state.home(), run["id"], run["name"]) if run else []
-options: list[CheckpointOption] = (run_checkpoints(db, run["id"], run["name"]) if run else []) + history + uploads
+demo = demo_checkpoints()  # the shipped, already trained lander: something to watch on a first visit
+options: list[CheckpointOption] = ((run_checkpoints(db, run["id"], run["name"]) if run else []) + history + uploads
+                                   + demo)
+wants_demo = st.query_params.get("demo") == "1" and bool(demo)
+own = len(options) - len(uploads) - len(demo)
+if run is not None and not own:
+    empty_state(f"Run #{run['id']} has no checkpoint yet: latest.pt is written every few updates and when "
+                "the run stops." + (" Meanwhile, replay the demo agent or an upload below." if options else ""),
+                link_to="live", link_label="Back to its live view", link_icon=":material/monitoring:")
 if not options:
     if run is None:
         empty_state("No checkpoints yet: train a run (checkpoints are written as it trains) or upload a "
                     "checkpoint on the Checkpoints page.", link_to="train", link_label="Train a run",
                     link_icon=":material/model_training:")
-    else:
-        empty_state(f"Run #{run['id']} has no checkpoint yet: latest.pt is written every few updates and when "
-                    "the run stops.", link_to="live", link_label="Back to its live view",
-                    link_icon=":material/monitoring:")
     st.stop()
 
 by_path = {o.path: o for o in options}
 with pick[1]:
-    chosen_path = st.selectbox("checkpoint", list(by_path), format_func=lambda p: by_path[p].label(),
-                               key=f"replay_ckpt_{run['id'] if run else 'uploads'}")
+    paths = list(by_path)
+    chosen_path = st.selectbox("checkpoint", paths, format_func=lambda p: by_path[p].label(),
+                               index=paths.index(demo[0].path) if wants_demo else 0,
+                               key=f"replay_ckpt_{run['id'] if run else 'uploads'}{'_demo' if wants_demo else ''}")
 with pick[2]:
     env_seed = st.number_input("env seed", min_value=0, max_value=2**31 - 1, value=0, step=1, key="replay_seed",
                                help="Episode i is played on env seed (env seed + i): the same start states for "

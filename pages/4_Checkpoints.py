@@ -9,7 +9,7 @@ from typing import Any
 import streamlit as st
 
 from dashboard import state, theme
-from dashboard.catalog import run_checkpoints
+from dashboard.catalog import demo_checkpoints, run_checkpoints
 from dashboard.uploads import (
     MAX_UPLOAD_BYTES,
     UPLOAD_TYPES,
@@ -184,6 +184,36 @@ def _run_block(run: dict[str, Any]) -> None:
             _delete_run(run)
 
 
+def _demo() -> None:
+    """The shipped demo agent: read-only (no delete), never mixed with the user's runs or uploads."""
+    from ppo_core.demo import DEMO_LABEL, demo_card_path
+
+    demos = demo_checkpoints()
+    if not demos:
+        return
+    option = demos[0]
+    st.subheader("Demo agent", anchor=False)
+    with st.container(border=True, key="demo_agent"):
+        head = st.container(horizontal=True, vertical_alignment="center", gap="medium")
+        with head:
+            st.markdown(f"**{DEMO_LABEL}**")
+            st.badge("read-only", color="gray", icon=":material/lock:")
+            st.caption(f"step {option.global_step:,} · shipped with PPO Lab")
+        cells = st.columns([4, 3, 3], vertical_alignment="center")
+        with cells[0]:
+            _evaluation_cell(option, "demo")
+        with cells[1]:
+            st.download_button("Download checkpoint", _read(option.path), file_name="demo_lunar_lander_fast.pt",
+                               mime="application/octet-stream", key="download_demo", icon=":material/download:",
+                               on_click="ignore")
+        with cells[2]:
+            st.page_link(PAGES["replay"], label="Watch it land", icon=":material/flight_land:",
+                         query_params={"demo": "1"})
+        _exports(option.path, "demo_lunar_lander_fast", "demo")
+        with st.expander("Model card"):
+            st.markdown(demo_card_path().read_text(encoding="utf-8"))
+
+
 def _uploads() -> None:
     st.subheader("Uploaded checkpoints", anchor=False)
     with st.container(border=True):
@@ -233,3 +263,4 @@ else:
     empty_state("No runs yet, so no checkpoints. Train one, or upload a checkpoint below.", link_to="train",
                 link_label="Train a run", link_icon=":material/model_training:")
 _uploads()
+_demo()

@@ -298,7 +298,7 @@ def test_home_shows_each_runs_kept_evaluation_without_computing_one(home: Path, 
     frame = open_app().dataframe[0].value
     by_name = dict(zip(frame["name"], frame["evaluation"], strict=True))
     assert by_name["scored"] == pytest.approx(kept["mean"]) and pd.isna(by_name["unscored"])
-    assert len(store.evaluations()) == 1
+    assert len(users_evaluations(store)) == 1
 
 
 # ---------------------------------------------------------------------- Checkpoints
@@ -307,7 +307,7 @@ def test_checkpoints_lists_each_file_with_a_download(home: Path) -> None:
     seed_run(home, "lander-none")
     at = open_app("pages/4_Checkpoints.py")
     downloads = [b for b in at.get("download_button") if b.proto.label == "Download checkpoint"]
-    assert len(downloads) == 1
+    assert [b.key for b in downloads] == ["download_1_latest", "download_demo"]  # the run's, and the demo's
     shown = texts(at)
     assert "#1 · lander-ckpt" in shown and "step 3,072" in shown
     assert "No checkpoint yet" in shown  # the second run has none
@@ -431,7 +431,7 @@ def test_an_agent_bundle_round_trips_through_two_lab_homes_and_replays(home: Pat
     at.file_uploader(key="checkpoint_upload").set_value(("pole agent.zip", bundle, "application/zip")).run()
     assert not at.exception and not at.error, [e.value for e in at.error]
     assert any("with its kept evaluation" in s.value for s in at.success)
-    kept = RunStore(other).evaluations()
+    kept = users_evaluations(RunStore(other))
     assert len(kept) == 1 and kept[0]["returns"] == original["returns"] and kept[0]["checkpoint_kind"] == "uploaded"
     at = open_app("pages/3_Replay.py")
     assert at.selectbox(key="replay_ckpt_uploads").value.endswith(".pt")
@@ -492,3 +492,8 @@ def test_without_a_password_a_server_open_to_the_network_warns_on_every_page(hom
     finally:
         config.set_option("server.address", previous)
     assert any("open to the network" in w.value and "PPO_LAB_PASSWORD" in w.value for w in at.warning)
+
+
+def users_evaluations(store: RunStore) -> list[dict]:
+    """The kept evaluations of the user's checkpoints (every store also keeps the shipped demo agent's)."""
+    return [row for row in store.evaluations() if row["checkpoint_kind"] != "demo"]

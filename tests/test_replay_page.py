@@ -99,7 +99,7 @@ def test_evaluation_is_kept_and_shown_again_without_recomputing(home: Path, trai
     assert "Not evaluated on seeds 0–99 yet" in texts(at) and not evaluation_cards(at)
 
     click(at, "Evaluate on 100 seeds")
-    rows = store.evaluations()
+    rows = users_evaluations(store)
     assert len(rows) == 1
     row = rows[0]
     final = home / "cartpole-history" / "final.pt"
@@ -112,7 +112,7 @@ def test_evaluation_is_kept_and_shown_again_without_recomputing(home: Path, trai
     # A new session (as after a server restart: nothing of the first session survives) reads the row back.
     again = open_replay(run_id)
     assert evaluation_cards(again) == shown
-    assert len(store.evaluations()) == 1, "the page evaluated again instead of showing the kept result"
+    assert len(users_evaluations(store)) == 1, "the page evaluated again instead of showing the kept result"
     provenance = texts(again)
     assert "kept evaluation, made" in provenance and code_version() in provenance and "by dashboard" in provenance
 
@@ -136,13 +136,13 @@ def test_compare_mode_shows_both_kept_evaluations(home: Path, trained: Path) -> 
 
     at = compare(open_replay(run_id))
     click(at, "Evaluate on 100 seeds")
-    rows = store.evaluations()
+    rows = users_evaluations(store)
     assert sorted(r["checkpoint_kind"] for r in rows) == ["final", "history"]
     assert len(evaluation_cards(at)) == 2
 
     again = compare(open_replay(run_id))
     assert sorted(evaluation_cards(again)) == sorted(evaluation_cards(at))
-    assert len(store.evaluations()) == 2
+    assert len(users_evaluations(store)) == 2
 
 
 # ---------------------------------------------------------------------- watch it learn
@@ -178,3 +178,8 @@ def test_a_run_without_history_explains_how_to_keep_one(home: Path, trained: Pat
     assert at.get_by_key("learning_video") is not None
     assert "kept no checkpoint history" in texts(at) and "checkpoint_history_every" in texts(at)
     assert not [b for b in at.button if b.label == "Render learning video"]
+
+
+def users_evaluations(store: RunStore) -> list[dict]:
+    """The kept evaluations of the user's checkpoints (every store also keeps the shipped demo agent's)."""
+    return [row for row in store.evaluations() if row["checkpoint_kind"] != "demo"]
