@@ -66,25 +66,29 @@ class RunSeries:
 
     def add_episodes(self, rows: Sequence[Any]) -> int:
         """Append rows newer than the last seen episode index; return how many were new."""
-        return self._append(self.episodes, EPISODE_COLUMNS, rows, order_by="episode")
+        self.episodes, added = self._appended(self.episodes, EPISODE_COLUMNS, rows, order_by="episode")
+        return added
 
     def add_metrics(self, rows: Sequence[Any]) -> int:
         """Append rows newer than the last seen update number; return how many were new."""
-        return self._append(self.metrics, METRIC_COLUMNS, rows, order_by="update")
+        self.metrics, added = self._appended(self.metrics, METRIC_COLUMNS, rows, order_by="update")
+        return added
 
     @staticmethod
-    def _append(table: dict[str, np.ndarray], columns: Iterable[str], rows: Sequence[Any], order_by: str) -> int:
+    def _appended(table: dict[str, np.ndarray], columns: Iterable[str], rows: Sequence[Any],
+                  order_by: str) -> tuple[dict[str, np.ndarray], int]:
+        """A new table with the new rows (the old one is left as it was): one series is shared by every
+        browser tab, so a tab drawing it while another appends must see whole rows, never some columns
+        longer than others."""
         if not rows:
-            return 0
+            return table, 0
         new = {c: _column(rows, c) for c in columns}
         keys = new[order_by]
         last = table[order_by][-1] if len(table[order_by]) else -np.inf
         keep = ~(keys <= last)  # NaN keys (a store without the column) are kept, never silently dropped
         if not keep.any():
-            return 0
-        for c in columns:
-            table[c] = np.concatenate([table[c], new[c][keep]])
-        return int(keep.sum())
+            return table, 0
+        return {c: np.concatenate([table[c], new[c][keep]]) for c in table}, int(keep.sum())
 
     # ------------------------------------------------------------------ views
     @property
