@@ -413,7 +413,6 @@ def run_line(run: dict[str, Any]) -> str:
 def _exports(args: argparse.Namespace) -> int:
     """``export`` / ``bundle`` (ppo_core.cli_exports): a bad checkpoint, path or option is one line of bad input."""
     from ppo_core import cli_exports
-
     from ppo_core.checkpoint import load_checkpoint
 
     checkpoint = resolve_checkpoint(args.checkpoint)
