@@ -17,6 +17,9 @@ from ppo_core.presets import get_preset
 
 REFRESH_SECONDS = 2  # the table is a summary; every 2 s is live enough and cheap
 QUICKSTART_PRESETS = ("seed", "fast")
+#: The fast quick-start stops once landed: a deterministic evaluation on 100 fixed unseen env seeds every
+#: 65,536 steps (its time kept apart from training time), ending the run at the first mean >= 200.
+QUICKSTART_UNTIL_SOLVED = {"eval_every": 65_536, "eval_episodes": 100, "stop_when_solved": True}
 
 
 #: Whose kept evaluation a run's row shows: the end result first, then the best, then the newest.
@@ -85,10 +88,10 @@ def _column_config() -> dict[str, Any]:
     }
 
 
-def quickstart(preset: str) -> None:
-    """Launch a preset on LunarLanderContinuous and go straight to its live view."""
+def quickstart(preset: str, **changes: object) -> None:
+    """Launch a preset on LunarLanderContinuous (with ``changes``) and go straight to its live view."""
     try:
-        run_ids = state.manager().launch(get_preset(preset))
+        run_ids = state.manager().launch(get_preset(preset).replace(**changes))
     except (ConfigError, ValueError) as exc:
         st.error(f"Could not launch the {preset} preset: {exc}")
         return
@@ -101,13 +104,14 @@ def _quickstart_panel(has_runs: bool) -> None:
             st.subheader("Start here", anchor=False)
             st.markdown("No runs yet. One click trains PPO on **LunarLanderContinuous-v3** and opens its live "
                         "view: the **seed** preset is the notebook exactly (16 envs, 10M steps); **fast** is "
-                        "tuned to land in the least wall-clock time on a small CPU.")
+                        "tuned to land in the least wall-clock time on a small CPU and stops once it has landed "
+                        "(a deterministic evaluation on 100 fixed seeds reaching 200).")
         with st.container(horizontal=True, gap="medium", vertical_alignment="center"):
             if st.button("Train LunarLanderContinuous with the seed preset", type="primary",
                          icon=":material/rocket_launch:", key="quickstart_seed"):
                 quickstart("seed")
-            if st.button("… or with the fast preset", icon=":material/bolt:", key="quickstart_fast"):
-                quickstart("fast")
+            if st.button("… or with the fast preset, until landed", icon=":material/bolt:", key="quickstart_fast"):
+                quickstart("fast", **QUICKSTART_UNTIL_SOLVED)
             st.page_link(PAGES["train"], label="Choose every hyperparameter yourself", icon=":material/tune:")
             if demo_available():
                 st.page_link(PAGES["replay"], label="… or watch a trained lander now", icon=":material/flight_land:",

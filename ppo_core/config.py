@@ -167,6 +167,10 @@ class PPOConfig:
     eval_seed: int = hp(1_000_000, "Env seed of the first episode of each periodic evaluation: the same fixed "
                                    "seeds every time, far from the seeds training resets its envs with.",
                         group="evaluation", low=0, high=2**31 - 1001)
+    stop_when_solved: bool = hp(
+        False, "End the run 'completed' at the first periodic evaluation whose mean reaches the env's solved "
+               "threshold (its spec's reward_threshold, e.g. 200 for LunarLander); that checkpoint is kept as "
+               "best.pt and final.pt. Needs eval_every.", group="evaluation")
     # health
     health_checks: bool = hp(
         True, "Watch the update diagnostics for a collapsing run: each signal is reported as a 'health' event; "
@@ -229,10 +233,19 @@ class PPOConfig:
                               "minibatches (divisors near it: "
                               f"{_near_divisors(self.batch_size, self.num_minibatches)})")
         self._check_workers()
+        if self.stop_when_solved and not self.eval_every:
+            raise ConfigError("stop_when_solved", True, "needs eval_every > 0: 'solved' is decided by the "
+                                                        "periodic deterministic evaluation")
         if check_env:
             from ppo_core.envs import check_env_supported  # late: importing gymnasium is slow
 
             check_env_supported(self.env_id)
+            if self.stop_when_solved:
+                from ppo_core.solved import solved_threshold
+
+                if solved_threshold(self.env_id) is None:
+                    raise ConfigError("stop_when_solved", True, f"{self.env_id} has no solved threshold (no "
+                                      "reward_threshold in its spec, no preset target): use target_return")
         return self
 
     def _check_workers(self) -> None:

@@ -172,6 +172,8 @@ class Trainer:
                 # (self.last_evaluation is there for a stop rule on the evaluated score).
                 if _crossed(steps_before, self.global_step, cfg.eval_every):
                     self.evaluate_now()
+                    if cfg.stop_when_solved and self.last_evaluation is not None and self.last_evaluation.solved:
+                        return self._solved(self.last_evaluation)
                 self._checkpoint_after_update(mean100)
                 if _crossed(steps_before, self.global_step, cfg.checkpoint_history_every):
                     self.save_history()
@@ -463,6 +465,14 @@ class Trainer:
         self.save("latest")
         final = self.save("final")
         return self._result(status, message, final)
+
+    def _solved(self, result: EvalResult) -> TrainResult:
+        """``stop_when_solved``: the evaluated weights become best.pt and final.pt, and the run is done."""
+        self.save("best")
+        return self._end("completed", f"solved at step {self.global_step}: mean {result.mean:.1f} ± "
+                                      f"{result.std:.1f} over {result.episodes} episodes (env seeds {result.seed}-"
+                                      f"{result.seed + result.episodes - 1}, deterministic; threshold "
+                                      f"{result.threshold:g})")
 
     def _diverged(self, problem: str) -> TrainResult:
         # The weights in memory are NaN now: no checkpoint is written, the last good latest.pt stays.

@@ -92,6 +92,18 @@ def test_home_empty_state_offers_the_one_click_start(home: Path) -> None:
     assert not at.dataframe
 
 
+def test_the_fast_quick_start_stops_once_landed(home: Path) -> None:
+    at = open_app()
+    next(b for b in at.button if b.label == "… or with the fast preset, until landed").click().run()
+    [run] = RunStore(home).list_runs()
+    config = RunStore(home).get_run(run["id"])["config"]
+    assert config["stop_when_solved"] is True and config["eval_every"] == 65_536 and config["eval_episodes"] == 100
+    assert config["env_id"] == "LunarLanderContinuous-v3" and config["learning_rate"] == 3e-4  # the fast preset
+    from ppo_core.runs.manager import _managers
+
+    _managers[home.resolve()].stop(run["id"])
+
+
 def test_home_lists_runs_with_status(home: Path) -> None:
     seed_run(home, "lander-a", status="completed")
     seed_run(home, "lander-b", status="failed", message="boom")

@@ -1,0 +1,68 @@
+"""stop_when_solved: the run ends at the first periodic evaluation at the env's solved threshold, with that
+checkpoint kept as best and final. Real training: CartPole for speed, one LunarLander run (slow)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+
+from ppo_core.checkpoint import load_checkpoint
+from ppo_core.config import ConfigError, PPOConfig
+from ppo_core.evaluation import evaluate
+from ppo_core.policy import load_policy
+from ppo_core.presets import get_preset
+from ppo_core.records import BaseSink, EvaluationRecord
+from ppo_core.trainer import train
+
+
+class Evaluations(BaseSink):
+    def __init__(self) -> None:
+        self.records: list[EvaluationRecord] = []
+
+    def on_evaluation(self, record: EvaluationRecord) -> None:
+        self.records.append(record)
+
+
+def assert_stopped_at_the_first_solved_evaluation(result, sink: Evaluations, threshold: float, folder: Path,
+                                                  total: int) -> None:
+    assert result.status == "completed", result.message
+    solved = [r for r in sink.records if r.mean >= threshold]
+    assert solved and solved[0] is sink.records[-1]  # the first evaluation at the threshold was the last one
+    last = sink.records[-1]
+    assert result.global_step == last.global_step < total
+    assert result.message.startswith(f"solved at step {last.global_step}: mean {last.mean:.1f} ± {last.std:.1f} "
+                                     f"over {last.episodes} episodes")
+    best, final = load_checkpoint(folder / "best.pt"), load_checkpoint(folder / "final.pt")
+    assert best["global_step"] == final["global_step"] == last.global_step
+    again = evaluate(load_policy(folder / "final.pt"), episodes=last.episodes, seed=last.seed)
+    assert again.returns == last.returns  # final.pt holds exactly the evaluated weights
+
+
+def test_cartpole_stops_at_its_first_solved_evaluation(tmp_path: Path) -> None:
+    config = get_preset("cartpole").replace(eval_every=8192, eval_episodes=5, stop_when_solved=True,
+                                            total_timesteps=200_000)
+    sink = Evaluations()
+    result = train(config, tmp_path, sinks=[sink])
+    assert_stopped_at_the_first_solved_evaluation(result, sink, 475.0, tmp_path, 200_000)
+
+
+@pytest.mark.slow
+def test_lunar_lander_fast_stops_when_landed(tmp_path: Path) -> None:
+    config = get_preset("fast").replace(eval_every=65_536, eval_episodes=20, stop_when_solved=True)
+    sink = Evaluations()
+    result = train(config, tmp_path, sinks=[sink])
+    assert_stopped_at_the_first_solved_evaluation(result, sink, 200.0, tmp_path, config.total_timesteps)
+
+
+def test_stop_when_solved_is_refused_without_evaluations_or_a_threshold() -> None:
+    with pytest.raises(ConfigError, match=r"^stop_when_solved=True is not allowed: needs eval_every > 0"):
+        PPOConfig(stop_when_solved=True).validate(check_env=False)
+    gym.register("PPOLabNoThreshold-v0", entry_point="gymnasium.envs.classic_control:CartPoleEnv",
+                 max_episode_steps=50)
+    try:
+        with pytest.raises(ConfigError, match="PPOLabNoThreshold-v0 has no solved threshold"):
+            PPOConfig(env_id="PPOLabNoThreshold-v0", eval_every=1000, stop_when_solved=True).validate()
+    finally:
+        gym.registry.pop("PPOLabNoThreshold-v0")
