@@ -156,6 +156,8 @@ class PPOConfig:
         20, "Most history checkpoints kept; beyond it the one whose neighbours lie closest is removed, so the "
             "kept steps stay spread over the whole run (the first and the newest always stay).",
         group="run", low=2, high=1000)
+    tensorboard: bool = hp(True, "Also write TensorBoard event files into the run's folder (tb/), so "
+                                 "`tensorboard --logdir <lab home>` shows every run.", group="run")
     # evaluation
     eval_every: int | None = hp(
         None, "Evaluate the deterministic policy after the update that crosses each multiple of this many env "
