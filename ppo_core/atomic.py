@@ -83,3 +83,16 @@ def atomic_write(path: Path | str) -> Iterator[BinaryIO]:
         if not isinstance(exc, NoSpaceError) and is_no_space(exc):
             raise NoSpaceError(path) from None
         raise
+
+
+def writable_problem(path: Path | str) -> str | None:
+    """Why nothing could be written beside ``path`` (its folder is created; a scratch file is made and
+    removed), or None when it can: lets a long job (an export, a bundle) fail at once with the path's name."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path.parent):
+            pass
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None

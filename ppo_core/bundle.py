@@ -301,13 +301,12 @@ def _config_yaml(config: Mapping[str, Any]) -> str:
 
 
 def _check_writable(out: Path) -> None:
-    """Create the folder and a scratch file beside ``out`` now, so a bad path fails before minutes of work."""
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=out.parent):
-            pass
-    except OSError as exc:
-        raise BundleError(f"cannot write the bundle {out}: {exc.strerror or exc}") from None
+    """A bad path fails now, before minutes of work."""
+    from ppo_core.atomic import writable_problem
+
+    problem = writable_problem(out)
+    if problem is not None:
+        raise BundleError(f"cannot write the bundle {out}: {problem}")
 
 
 # ============================================================================ reading

@@ -196,15 +196,12 @@ def _policy_graph(policy: Any, include_value: bool) -> Any:
 
 
 def _check_writable(out: Path) -> None:
-    """Create the folder and a scratch file beside ``out``: an unwritable path fails with its name."""
-    import tempfile
+    """An unwritable path fails with its name, before the export's seconds of work."""
+    from ppo_core.atomic import writable_problem
 
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=out.parent):
-            pass
-    except OSError as exc:
-        raise ExportError(f"cannot write the ONNX file {out}: {exc.strerror or exc}") from None
+    problem = writable_problem(out)
+    if problem is not None:
+        raise ExportError(f"cannot write the ONNX file {out}: {problem}")
 
 
 def _import_onnx() -> Any:

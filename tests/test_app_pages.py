@@ -7,7 +7,6 @@ so each page is tested on the rows it really reads. Only the Train test starts a
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import pandas as pd
@@ -20,18 +19,6 @@ from ppo_core.store import RunStore
 
 APP = str(Path(__file__).resolve().parents[1] / "app.py")
 TIMEOUT = 60  # seconds per script run: the first import of torch/gymnasium on a busy 2-core box is slow
-
-
-@pytest.fixture()
-def home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
-    monkeypatch.setenv("PPO_LAB_HOME", str(tmp_path))
-    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
-    yield tmp_path
-    from ppo_core.runs.manager import _managers
-
-    manager = _managers.get(tmp_path.resolve())
-    if manager is not None:
-        manager.shutdown(timeout=20)
 
 
 def _update(update: int, step: int, lr: float = 1e-3) -> UpdateRecord:

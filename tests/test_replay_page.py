@@ -9,7 +9,6 @@ browser session: what it shows without a click comes from the store (evaluations
 from __future__ import annotations
 
 import shutil
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -38,18 +37,6 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     folder = tmp_path_factory.mktemp("template") / "run"
     train_with_history(folder, CONFIG, HISTORY)
     return folder
-
-
-@pytest.fixture()
-def home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
-    monkeypatch.setenv("PPO_LAB_HOME", str(tmp_path))
-    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
-    yield tmp_path
-    from ppo_core.runs.manager import _managers
-
-    manager = _managers.get(tmp_path.resolve())
-    if manager is not None:
-        manager.shutdown(timeout=20)
 
 
 def add_run(home: Path, trained: Path, name: str = "cartpole-history", history: bool = True) -> int:
