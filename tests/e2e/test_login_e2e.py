@@ -94,7 +94,8 @@ def test_the_password_opens_the_pages_and_a_wrong_one_does_not(server: Streamlit
         screenshot(page, "login_checkpoints")
         # The session stays logged in while the user moves between pages...
         page.get_by_role("link", name="Live").first.click()
-        page.get_by_text("secret-run").first.wait_for(timeout=60_000)
+        page.locator(".st-key-reward_chart").wait_for(timeout=60_000)  # the run's chart, no second login
+        assert page.locator('input[type="password"]').count() == 0
         # ... until they log out.
         page.get_by_role("button", name="Log out").click()
         page.locator('input[type="password"]').wait_for(timeout=30_000)

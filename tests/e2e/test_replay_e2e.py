@@ -76,9 +76,10 @@ def _run_id(home: Path) -> int:
 
 
 def _evaluations(home: Path) -> list[dict]:
+    """The kept evaluations of the run's checkpoints (every store also keeps the shipped demo agent's)."""
     store = RunStore(home)
     try:
-        return store.evaluations()
+        return [row for row in store.evaluations() if row["checkpoint_kind"] != "demo"]
     finally:
         store.close()
 
