@@ -46,7 +46,7 @@ class UpdateRecord:
     explained_variance: float
     learning_rate: float
     action_std: float  # mean std of the Gaussian policy (nan for a Discrete policy)
-    sps: float  # env steps per second over this rollout + update
+    sps: float  # env steps per wall-clock second since the previous record (evaluations, start-up excluded)
     mean_return_100: float | None  # mean of the last 100 episode returns (None before the first)
     epochs_done: int = 0  # < update_epochs when the target-KL early stop fired
     extra: dict[str, float] = field(default_factory=dict)
