@@ -5,8 +5,12 @@ see this machine's disk. So the actor trains into a private temporary folder and
 trainer reports (episodes, metrics, events, checkpoint *bytes*, the ending); a bridge thread on the
 manager's side polls it every 0.2 s, writes those records into the same SQLite store as local runs (through
 :class:`~ppo_core.store.StoreSink`), writes the checkpoint bytes atomically into ``<home>/<run>/``, and hands
-the actor the run's stop flag and pending live changes on each poll. Resume and fork ship the starting
-checkpoint's bytes to the actor. If the actor, its worker process or its node is lost, the poll raises and
+the actor the run's stop flag and pending live changes on each poll. The bridge also writes the run's
+TensorBoard event files into ``<home>/<run>/tb/`` (a :class:`~ppo_core.tensorboard_sink.TensorBoardSink` beside
+the StoreSink), and the actor ships each new checkpoint-history file (``history/step_<N>.pt``, which the
+trainer writes without telling its sinks) with its poll answer, until the bridge has written it into
+``<home>/<run>/history/`` (thinned there with ``prune_history``, as a local run's). Resume and fork ship the
+starting checkpoint's bytes to the actor. If the actor, its worker process or its node is lost, the poll raises and
 the run is marked ``interrupted`` (resumable from its last shipped ``latest.pt``), like a SIGKILLed worker.
 
 Ray stays optional: this module imports ``ray`` only inside functions, and nothing else in ``ppo_core``
@@ -23,12 +27,13 @@ import tempfile
 import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import ModuleType
 from typing import Any
 
 from ppo_core.atomic import atomic_write
+from ppo_core.history import history_path, list_history, prune_history
 from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, TrainResult, UpdateRecord
 
 RAY_MISSING = "the 'ray' executor needs Ray, which is not installed: pip install -r requirements-ray.txt"
@@ -36,6 +41,7 @@ POLL_EVERY_S = 0.2  # the same stop latency as a local run's watcher
 HEARTBEAT_EVERY_S = 2.0
 POLL_TIMEOUT_S = 30.0  # one poll answer; a busy node may be slow, so a timeout alone is not a loss
 LOST_AFTER_S = 120.0  # no answer for this long: the worker is gone for all we can tell (matches STALE_AFTER_S)
+ENDINGS = ("end", "error")  # the last item a run reports
 KILLED_MESSAGE = ("its Ray actor was killed before it could save a checkpoint; resume to continue from the last "
                   "latest.pt")
 
@@ -173,6 +179,7 @@ class RunActor:
         self._folder = Path(tempfile.mkdtemp(prefix=RAY_FOLDER_PREFIX))
         self._write_owner()
         self._thread: threading.Thread | None = None
+        self._run_dir: Path | None = None
 
     def _write_owner(self) -> None:
         import json
@@ -200,19 +207,42 @@ class RunActor:
         if resume_bytes is not None:
             resume_from = self._folder / "resume_from.pt"
             resume_from.write_bytes(resume_bytes)
+        self._run_dir = self._folder / run_name
         self._thread = threading.Thread(target=self._train, args=(config, run_name, resume_from),
                                         name="ppo-lab-ray-train", daemon=True)
         self._thread.start()
         return self.describe()
 
-    def poll(self, stop: bool, changes: dict[str, Any]) -> list[tuple[Any, ...]]:
-        """Take the manager's stop request and live changes; return what was reported since the last poll."""
+    def poll(self, stop: bool, changes: dict[str, Any], written: Sequence[str] = ()) -> list[tuple[Any, ...]]:
+        """Take the manager's stop request and live changes; return what was reported since the last poll, then
+        a ``("history", file name, global_step, bytes)`` item per history file not yet written by the manager,
+        then the ending if there is one (so the history saved before it arrives first).
+
+        ``written``: the history files the manager has written into the lab home since its last answered
+        poll; they are removed here (the node's disk stays free, and the trainer's own thinning of this folder
+        only ever sees files the manager has not got yet). A lost answer ships the others again.
+        """
         with self._lock:
             if stop:
                 self._stop.set()
             self._changes.update(changes)
             out, self._outbox = self._outbox, []
-        return out
+        history = self._history_items(written)
+        return [i for i in out if i[0] not in ENDINGS] + history + [i for i in out if i[0] in ENDINGS]
+
+    def _history_items(self, written: Sequence[str]) -> list[tuple[Any, ...]]:
+        if self._run_dir is None:
+            return []
+        for name in written:
+            if Path(name).name == name:  # a bare file name of this run's history folder, nothing else
+                (self._run_dir / "history" / name).unlink(missing_ok=True)
+        items = []
+        for entry in list_history(self._run_dir):  # only complete files: checkpoints are written atomically
+            try:
+                items.append(("history", entry.path.name, entry.global_step, entry.path.read_bytes()))
+            except FileNotFoundError:  # thinned by the trainer meanwhile
+                continue
+        return items
 
     def close(self) -> None:
         shutil.rmtree(self._folder, ignore_errors=True)
@@ -290,6 +320,38 @@ def write_atomically(path: Path, data: bytes) -> None:
         handle.write(data)
 
 
+class _Sinks:
+    """The bridge's sinks as one: the store's and TensorBoard's get every report, in that order."""
+
+    def __init__(self, *sinks: Any) -> None:
+        self.sinks = sinks
+
+    def _each(self, method: str, *args: Any) -> None:
+        for sink in self.sinks:
+            getattr(sink, method)(*args)
+
+    def on_start(self, config: dict[str, Any], run_dir: Path, resumed_from_step: int) -> None:
+        self._each("on_start", config, run_dir, resumed_from_step)
+
+    def on_episodes(self, episodes: list[EpisodeRecord]) -> None:
+        self._each("on_episodes", episodes)
+
+    def on_update(self, record: UpdateRecord) -> None:
+        self._each("on_update", record)
+
+    def on_checkpoint(self, record: CheckpointRecord) -> None:
+        self._each("on_checkpoint", record)
+
+    def on_event(self, kind: str, message: str, global_step: int, data: dict[str, Any]) -> None:
+        self._each("on_event", kind, message, global_step, data)
+
+    def on_evaluation(self, record: EvaluationRecord) -> None:
+        self._each("on_evaluation", record)
+
+    def on_end(self, result: TrainResult) -> None:
+        self._each("on_end", result)
+
+
 class RayExecutor:
     """Runs as Ray actors on the cluster at ``address`` (None: a local Ray instance on this machine).
 
@@ -340,6 +402,7 @@ class RayRunHandle:
         self._problem: tuple[str, str] | None = None
         self._killed = False
         self._interrupt_reason: str | None = None
+        self._history_max = 20  # the run's checkpoint_history_max, read when the bridge starts
         self._thread = threading.Thread(target=self._bridge, name=f"ppo-lab-ray-{run_id}", daemon=True)
         self._thread.start()
 
@@ -389,9 +452,11 @@ class RayRunHandle:
             store.close()
 
     def _relay(self, store: Any) -> None:
+        from ppo_core.config import PPOConfig
         from ppo_core.paths import run_dir
         from ppo_core.runs.control import STOP_NONE, STOP_SHUTDOWN
         from ppo_core.store import StoreSink
+        from ppo_core.tensorboard_sink import TensorBoardSink
 
         ray = require_ray()
         run = store.get_run(self.run_id)
@@ -419,31 +484,51 @@ class RayRunHandle:
         store.update_run(self.run_id, pid=info["pid"], pid_start=info["pid_start"], host=info["host"],
                          heartbeat=time.time())
 
-        sink = StoreSink(store, self.run_id)
+        tensorboard = TensorBoardSink()  # <home>/<run>/tb/, written here: the lab home is on this side
+        sink = _Sinks(StoreSink(store, self.run_id), tensorboard)
+        self._history_max = PPOConfig.from_dict(run["config"], validate=False).checkpoint_history_max
+        written: list[str] = []  # history files written since the last answered poll (the actor drops them)
         last_answer = last_beat = time.monotonic()
-        while True:
-            flag = store.stop_flag_value(self.run_id)
-            if flag == STOP_SHUTDOWN and self._interrupt_reason is None:
-                self._interrupt_reason = f"the run manager that started it (pid {os.getpid()}) shut down"
-            changes = store.take_live_changes(self.run_id)
-            try:
-                items = ray.get(self.actor.poll.remote(flag != STOP_NONE, changes),
-                                timeout=POLL_TIMEOUT_S)
-            except (ray.exceptions.GetTimeoutError, ray.exceptions.ActorUnavailableError):
-                if changes:
-                    store.add_live_change(self.run_id, changes)  # not delivered: offer them again next poll
-                if time.monotonic() - last_answer > self.executor.lost_after:
-                    raise _WorkerLost(f"its Ray worker did not answer for {self.executor.lost_after:.0f} s") from None
-                time.sleep(self.executor.poll_every)  # "unavailable" can come back at once: do not spin
-                continue
-            last_answer = time.monotonic()
-            for item in items:
-                if self._apply(store, sink, folder, item):
-                    return
-            if last_answer - last_beat >= HEARTBEAT_EVERY_S:
-                store.heartbeat(self.run_id)
-                last_beat = last_answer
-            time.sleep(self.executor.poll_every)
+        try:
+            while True:
+                flag = store.stop_flag_value(self.run_id)
+                if flag == STOP_SHUTDOWN and self._interrupt_reason is None:
+                    self._interrupt_reason = f"the run manager that started it (pid {os.getpid()}) shut down"
+                changes = store.take_live_changes(self.run_id)
+                try:
+                    items = ray.get(self.actor.poll.remote(flag != STOP_NONE, changes, written),
+                                    timeout=POLL_TIMEOUT_S)
+                except (ray.exceptions.GetTimeoutError, ray.exceptions.ActorUnavailableError):
+                    if changes:
+                        store.add_live_change(self.run_id, changes)  # not delivered: offer them again next poll
+                    if time.monotonic() - last_answer > self.executor.lost_after:
+                        raise _WorkerLost(f"its Ray worker did not answer for {self.executor.lost_after:.0f} s") \
+                            from None
+                    time.sleep(self.executor.poll_every)  # "unavailable" can come back at once: do not spin
+                    continue
+                last_answer = time.monotonic()
+                written = []
+                for item in items:
+                    if item[0] == "history":
+                        written.append(self._write_history(folder, item))
+                    elif self._apply(store, sink, folder, item):
+                        return
+                if last_answer - last_beat >= HEARTBEAT_EVERY_S:
+                    store.heartbeat(self.run_id)
+                    last_beat = last_answer
+                time.sleep(self.executor.poll_every)
+        finally:
+            tensorboard.close()  # on_end closed it, unless the actor was lost: keep the events until then
+
+    def _write_history(self, folder: Path, item: tuple[Any, ...]) -> str:
+        """Write one shipped history checkpoint into ``<home>/<run>/history/`` and thin the folder as the
+        trainer does locally (one file at a time, oldest first, so the same files stay); returns its name."""
+        _, name, global_step, data = item
+        path = history_path(folder, int(global_step))  # built from the step: the actor's name is not trusted
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_atomically(path, data)
+        prune_history(folder, self._history_max)
+        return str(name)
 
     def _apply(self, store: Any, sink: Any, folder: Path, item: tuple[Any, ...]) -> bool:
         """Write one reported item; True once the run has ended (its ending recorded)."""

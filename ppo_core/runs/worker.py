@@ -25,6 +25,7 @@ from ppo_core.paths import run_dir
 from ppo_core.records import Control, Sink, TrainResult
 from ppo_core.runs.control import RunWatcher, StoreControl, hold_run, release_run
 from ppo_core.store import RunStore, StoreError, StoreSink, process_identity
+from ppo_core.tensorboard_sink import TensorBoardSink
 
 #: Statuses execute_run accepts: a fresh CLI run is "queued"; a manager has already claimed it as "running".
 EXECUTABLE_STATUSES = ("queued", "running")
@@ -41,7 +42,8 @@ def execute_run(
 ) -> TrainResult:
     """Train stored run ``run_id`` here and now; return how it ended.
 
-    Marks the run running (pid, host, heartbeat), trains it with a :class:`StoreSink` (plus ``extra_sinks``)
+    Marks the run running (pid, host, heartbeat), trains it with a :class:`StoreSink` and a
+    :class:`~ppo_core.tensorboard_sink.TensorBoardSink` (plus ``extra_sinks``)
     and a :class:`StoreControl` (combined with ``control``), then records the ending: completed / stopped /
     diverged from the trainer, interrupted when a signal or the loss of the parent server stopped it, failed
     with the traceback when it raised (the exception is re-raised after it is recorded).
@@ -73,11 +75,12 @@ def _execute(store: RunStore, run: dict[str, Any], control: Control | None, extr
     watcher = RunWatcher(store, run_id, parent_pid=parent_pid).start()
     restore_signals = _install_signal_handlers(watcher) if handle_signals else None
     sink = StoreSink(store, run_id)
+    tensorboard = TensorBoardSink()  # <run>/tb/ unless the config's `tensorboard` is off
     try:
         from ppo_core.trainer import Trainer  # late: torch + gymnasium take seconds to import
 
         config = PPOConfig.from_dict(run["config"])  # validates again: the row may come from anywhere
-        trainer = Trainer(config, run_dir(home, run["name"]), sinks=[sink, *extra_sinks],
+        trainer = Trainer(config, run_dir(home, run["name"]), sinks=[sink, tensorboard, *extra_sinks],
                           control=StoreControl(store, run_id, watcher, control),
                           resume_from=store.resolve_path(run["resume_from"]))
         result = trainer.run()
@@ -95,6 +98,7 @@ def _execute(store: RunStore, run: dict[str, Any], control: Control | None, extr
             raise NoSpaceError(_full_path(exc, home)) from None
         raise
     finally:
+        tensorboard.close()  # on_end closed it already, unless training raised: keep the events until then
         if restore_signals is not None:
             restore_signals()
         watcher.close()
