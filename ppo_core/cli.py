@@ -47,9 +47,9 @@ def flag_name(spec: FieldSpec) -> str:
     return "--" + spec.name.replace("_", "-")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(prog: str = "python -m ppo_core") -> argparse.ArgumentParser:
     """The full command line; hyperparameter flags come from the config's field declarations."""
-    parser = _OneLineParser(prog="python -m ppo_core", description="PPO Lab: train and evaluate PPO agents.")
+    parser = _OneLineParser(prog=prog, description="PPO Lab: train and evaluate PPO agents.")
     commands = parser.add_subparsers(dest="command", metavar="{train,eval,list,sweep,export,bundle,store}",
                                      parser_class=_OneLineParser)
 
@@ -425,8 +425,8 @@ def _exports(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- main
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``python -m ppo_core``; returns the process exit code."""
+def main(argv: Sequence[str] | None = None, prog: str = "python -m ppo_core") -> int:
+    """Entry point of ``python -m ppo_core`` (and of ``ppo-lab``, whose name is ``prog``); returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["sweep"]:
         from ppo_core.sweep import sweep_main
@@ -436,7 +436,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from ppo_core.store_backup import store_main
 
         return store_main(argv[1:])
-    parser = build_parser()
+    parser = build_parser(prog)
     args = parser.parse_args(argv)
     handlers = {"train": cmd_train, "eval": cmd_eval, "list": cmd_list, "export": _exports, "bundle": _exports}
     if args.command not in handlers:

@@ -81,7 +81,7 @@ def build_help_parser() -> argparse.ArgumentParser:
     """The CLI's parser renamed ``ppo-lab`` with ``dashboard`` added: the top-level ``--help``."""
     from ppo_core.cli import build_parser
 
-    parser = build_parser()
+    parser = build_parser(PROG)
     parser.prog = PROG
     parser.description = "PPO Lab: train, evaluate, export and watch PPO agents."
     commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
@@ -105,7 +105,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     from ppo_core.cli import main as cli_main
 
-    return cli_main(argv)
+    return cli_main(argv, prog=PROG)
 
 
 if __name__ == "__main__":
