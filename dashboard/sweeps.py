@@ -1,4 +1,8 @@
-"""The Sweeps page's helpers: read a sweep from the form, start its runner process, draw its results.
+"""The Sweeps page's helpers: read a sweep from the form, start (or resume) its runner, draw its results.
+
+Figures for every method: the parallel coordinates of a grid/random sweep; an Optuna study's optimisation
+history, intermediate values (pruned trials dimmed) and parameter importances; a PBT population's curves and
+its lineage tree. All are built from plain rows (``ppo_core.search``), with no Streamlit here.
 
 Why a runner process (``python -m ppo_core.sweep FILE``) instead of queueing on the dashboard's manager: a
 sweep chooses its own executor (e.g. Ray, whose driver session then lives outside the Streamlit server) and
@@ -24,6 +28,7 @@ import pandas as pd
 import plotly.graph_objects as go
 import yaml
 
+from dashboard.theme import PLOTLY_TEMPLATE, run_colour
 from ppo_core.config import ConfigError
 from ppo_core.sweep import SweepSpec, SweepStore, parse_sweep
 
@@ -38,6 +43,38 @@ grid:
   ent_coef: [0.0, 0.01]
 seeds: [0]
 """
+EXAMPLE_OPTUNA = """\
+name: lunar-optuna
+method: optuna
+preset: fast
+budget: 300000
+trials: 24
+sampler: tpe            # tpe | random | cmaes
+pruner: median          # median | halving | none
+objective: eval         # train_mean | eval (deterministic, seeds 0..eval_episodes-1)
+eval_episodes: 10
+space:
+  learning_rate: {low: 0.00005, high: 0.003, log: true}
+  gamma: {low: 0.98, high: 0.9995}
+  ent_coef: {low: 0.0, high: 0.01}
+"""
+EXAMPLE_PBT = """\
+name: lunar-pbt
+method: pbt
+preset: fast
+budget: 1000000
+population: 4
+interval: 50000         # env steps between rankings
+fraction: 0.25          # the bottom quarter copies the top quarter
+factors: [0.8, 1.25]
+resample_probability: 0.25
+init: sample            # sample | config
+space:                  # live fields only: learning_rate, ent_coef, clip_coef, target_kl
+  learning_rate: {low: 0.00003, high: 0.003, log: true}
+  clip_coef: {low: 0.1, high: 0.3}
+"""
+EXAMPLES = {"grid / random": EXAMPLE_SWEEP, "optuna": EXAMPLE_OPTUNA, "pbt": EXAMPLE_PBT}
+PRUNED_COLOUR = "#A3A8B4"
 
 
 def ray_installed() -> bool:
@@ -45,25 +82,30 @@ def ray_installed() -> bool:
     return importlib.util.find_spec("ray") is not None
 
 
-def spec_from_text(text: str, *, executor: str, max_concurrent: int, ray_address: str | None) -> SweepSpec:
-    """The form's YAML (or JSON, a subset of YAML) plus its executor settings, validated; ConfigError otherwise."""
+def spec_from_text(text: str, *, executor: str, max_concurrent: int | None, ray_address: str | None) -> SweepSpec:
+    """The form's YAML (or JSON, a subset of YAML) plus its executor settings, validated; ConfigError otherwise.
+    ``max_concurrent`` None keeps the file's (default 2; PBT: the population)."""
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError("sweep", "<form>", f"valid YAML ({' '.join(str(exc).split())})") from None
     if not isinstance(data, dict):
-        raise ConfigError("sweep", data, "a mapping with grid or random, seeds, ... (see the example)")
-    data = {**data, "executor": executor, "max_concurrent": max_concurrent, "ray_address": ray_address or None}
+        raise ConfigError("sweep", data, "a mapping with grid, random or space, seeds, ... (see the examples)")
+    data = {**data, "executor": executor, "ray_address": ray_address or None}
+    if max_concurrent is not None:
+        data["max_concurrent"] = max_concurrent
     return parse_sweep(data)
 
 
-def start_runner(home: Path, spec: SweepSpec) -> int:
-    """Write the sweep file under ``home/sweeps/`` and start its runner; return the sweep id once recorded.
+def start_runner(home: Path, spec: SweepSpec, *, resume: bool = False) -> int:
+    """Write the sweep file under ``home/sweeps/`` and start its runner; return the sweep id once recorded
+    (with ``resume``: once the new runner has taken the recorded sweep over).
 
     Raises ConfigError when the name is taken, RuntimeError with the runner's last words if it exits early.
     """
     sweeps = SweepStore(home)
-    if sweeps.find(spec.name) is not None:
+    before = sweeps.find(spec.name)
+    if before is not None and not resume:
         raise ConfigError("name", spec.name, "a sweep name not used before (choose another)")
     folder = home / "sweeps"
     folder.mkdir(parents=True, exist_ok=True)
@@ -73,13 +115,14 @@ def start_runner(home: Path, spec: SweepSpec) -> int:
     root = str(Path(__file__).resolve().parents[1])
     env = dict(os.environ, PPO_LAB_HOME=str(home),
                PYTHONPATH=os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p))
+    command = [sys.executable, "-m", "ppo_core.sweep", str(path), *(["--resume"] if resume else [])]
     with open(log_path, "ab") as log:
-        process = subprocess.Popen([sys.executable, "-m", "ppo_core.sweep", str(path)], cwd=root, env=env,
-                                   stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        process = subprocess.Popen(command, cwd=root, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                   stdin=subprocess.DEVNULL)
     deadline = time.monotonic() + RUNNER_START_TIMEOUT_S
     while time.monotonic() < deadline:
         found = sweeps.find(spec.name)
-        if found is not None:
+        if found is not None and (not resume or found["runner_pid"] == process.pid):
             return int(found["id"])
         if process.poll() is not None:
             lines = log_path.read_text(errors="replace").strip().splitlines()
@@ -90,9 +133,30 @@ def start_runner(home: Path, spec: SweepSpec) -> int:
 
 
 def trials_frame(spec: SweepSpec) -> pd.DataFrame:
-    """What a sweep will queue: one row per trial, its swept values and its seeds."""
+    """What a sweep will queue: one row per grid/random trial (values, seeds); for Optuna and PBT the space."""
+    if spec.optuna is not None or spec.pbt is not None:
+        space = (spec.optuna or spec.pbt).space
+        rows = [{"hyperparameter": p.name, "search": "choices" if p.choices is not None else ("log range" if p.log
+                 else "range"), "values": str(list(p.choices)) if p.choices is not None else f"{p.low:g} .. {p.high:g}"}
+                for p in space.values()]
+        return pd.DataFrame(rows)
     rows = [{"trial": t.index, **t.params, "seeds": ", ".join(map(str, spec.seeds))} for t in spec.trials]
     return pd.DataFrame(rows)
+
+
+def spec_caption(spec: SweepSpec) -> str:
+    """One sentence: what the form's sweep will start."""
+    where = f"{spec.max_concurrent} at a time ({spec.executor} executor)"
+    steps = f"{spec.base.total_timesteps:,} steps on {spec.base.env_id}"
+    if spec.optuna is not None:
+        o = spec.optuna
+        return (f"Optuna study: **{o.trials} trials** of {steps}, {o.sampler} sampler, {o.pruner} pruner, objective "
+                f"{o.objective}, {where}.")
+    if spec.pbt is not None:
+        p = spec.pbt
+        return (f"PBT: a population of **{p.population}** training {steps} each, ranked every {p.interval:,} steps "
+                f"(bottom {p.fraction:.0%} copies the top), {where}.")
+    return f"{len(spec.trials)} trials × {len(spec.seeds)} seeds = **{spec.num_runs} runs** of {steps}, {where}."
 
 
 def results_frame(rows: list[dict[str, Any]]) -> pd.DataFrame:
@@ -129,5 +193,139 @@ def parallel_coordinates(rows: list[dict[str, Any]], params: list[str]) -> go.Fi
     return fig
 
 
-__all__ = ["EXAMPLE_SWEEP", "SWEEP_PARAM", "parallel_coordinates", "ray_installed", "results_frame",
-           "spec_from_text", "start_runner", "trials_frame"]
+# ---------------------------------------------------------------------- an Optuna study
+def _layout(height: int, x_title: str, y_title: str, revision: str) -> dict[str, Any]:
+    return {"template": PLOTLY_TEMPLATE, "height": height, "uirevision": revision,
+            "margin": {"l": 10, "r": 10, "t": 40, "b": 10}, "xaxis": {"title": {"text": x_title}},
+            "yaxis": {"title": {"text": y_title}},
+            "legend": {"orientation": "h", "yanchor": "bottom", "y": 1.02, "xanchor": "left", "x": 0}}
+
+
+def optimization_history(trials: list[dict[str, Any]], direction: str = "maximize") -> go.Figure:
+    """Each finished trial's objective by trial number, the best so far as a step line; pruned trials (at their
+    last intermediate value) dimmed."""
+    fig = go.Figure()
+    done = [t for t in trials if t["state"] == "complete" and t["value"] is not None]
+    pruned = [t for t in trials if t["state"] == "pruned" and t["value"] is not None]
+    if done:
+        fig.add_trace(go.Scatter(x=[t["number"] for t in done], y=[t["value"] for t in done], mode="markers",
+                                 name="completed trial", marker={"color": run_colour(0), "size": 9},
+                                 text=[_params_text(t["params"]) for t in done], hovertemplate="trial %{x}: "
+                                 "%{y:.1f}<br>%{text}<extra></extra>"))
+        pick = max if direction == "maximize" else min
+        best, xs, ys = None, [], []
+        for t in sorted(done, key=lambda t: t["number"]):
+            best = t["value"] if best is None else pick(best, t["value"])
+            xs.append(t["number"])
+            ys.append(best)
+        fig.add_trace(go.Scatter(x=xs, y=ys, mode="lines", line={"shape": "hv", "color": run_colour(1), "width": 2},
+                                 name="best so far"))
+    if pruned:
+        fig.add_trace(go.Scatter(x=[t["number"] for t in pruned], y=[t["value"] for t in pruned], mode="markers",
+                                 name="pruned (last value)", marker={"color": PRUNED_COLOUR, "size": 8,
+                                                                     "symbol": "x"},
+                                 text=[_params_text(t["params"]) for t in pruned],
+                                 hovertemplate="trial %{x} (pruned): %{y:.1f}<br>%{text}<extra></extra>"))
+    fig.update_layout(**_layout(340, "trial", "objective", "history"))
+    return fig
+
+
+def intermediate_values(trials: list[dict[str, Any]]) -> go.Figure:
+    """Every trial's reported values by env step: running and completed trials in colour, pruned ones dimmed."""
+    fig = go.Figure()
+    for t in trials:
+        if not t["intermediate"]:
+            continue
+        pruned = t["state"] == "pruned"
+        dim = pruned or t["superseded"]
+        colour = PRUNED_COLOUR if dim else run_colour(t["number"])
+        fig.add_trace(go.Scatter(
+            x=list(t["intermediate"]), y=list(t["intermediate"].values()), mode="lines+markers",
+            name=f"trial {t['number']}" + (" (pruned)" if pruned else ""), opacity=0.75 if dim else 1.0,
+            line={"color": colour, "width": 1.2 if dim else 2, "dash": "dot" if dim else "solid"},
+            marker={"size": 4 if dim else 6, "color": colour},
+            hovertemplate=f"trial {t['number']} ({t['state']}): " + "%{y:.1f} at step %{x:,}<extra></extra>"))
+    fig.update_layout(**_layout(340, "env steps", "100-episode training mean", "intermediate"))
+    return fig
+
+
+def importances_figure(importances: dict[str, float]) -> go.Figure:
+    """Optuna's parameter importances (normalised to 1) as horizontal bars, the largest on top."""
+    items = sorted(importances.items(), key=lambda kv: kv[1])
+    fig = go.Figure(go.Bar(x=[v for _, v in items], y=[k for k, _ in items], orientation="h",
+                           marker={"color": run_colour(0)}, hovertemplate="%{y}: %{x:.2f}<extra></extra>"))
+    fig.update_layout(**_layout(max(180, 60 + 36 * len(items)), "importance (PED-ANOVA)", "", "importances"))
+    return fig
+
+
+def study_frame(trials: list[dict[str, Any]], params: list[str], runs: dict[int, dict[str, Any]]) -> pd.DataFrame:
+    """One row per trial: number, state, objective, values, its run and the run's status."""
+    rows = []
+    for t in trials:
+        run = runs.get(t["run_id"]) if t["run_id"] is not None else None
+        state = "closed (re-queued)" if t["superseded"] else t["state"]
+        rows.append({"trial": t["number"], "state": state, "value": t["value"],
+                     **{p: t["params"].get(p) for p in params}, "run_id": t["run_id"],
+                     "run": run["name"] if run else None, "run status": run["status"] if run else None,
+                     "steps": run["global_step"] if run else None})
+    return pd.DataFrame(rows)
+
+
+def _params_text(params: dict[str, Any]) -> str:
+    return ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items())
+
+
+# ---------------------------------------------------------------------- a PBT population
+def population_figure(curves: list[dict[str, Any]], solved: float | None = None) -> go.Figure:
+    """Each member run's 100-episode training mean by env step, coloured by member slot: a copy continues
+    from the donor's step, so a slot's line jumps where it copied."""
+    fig = go.Figure()
+    seen: set[int] = set()
+    for c in curves:
+        if not c["x"]:
+            continue
+        member = c["member"]
+        fig.add_trace(go.Scatter(x=c["x"], y=c["y"], mode="lines", name=f"member {member}",
+                                 legendgroup=f"m{member}", showlegend=member not in seen,
+                                 line={"color": run_colour(member), "width": 2,
+                                       "dash": "solid" if c["status"] in ("running", "completed") else "dot"},
+                                 hovertemplate=f"{c['name']}: " + "%{y:.1f} at step %{x:,}<extra></extra>"))
+        seen.add(member)
+    if solved is not None:
+        fig.add_hline(y=solved, line={"color": "#2E9E5B", "dash": "dash", "width": 1.5},
+                      annotation_text=f"solved ({solved:g})", annotation_position="top left")
+    fig.update_layout(**_layout(380, "env steps", "100-episode training mean", "population"))
+    return fig
+
+
+def lineage_figure(lineage: list[dict[str, Any]]) -> go.Figure:
+    """The lineage as a tree: one bar per run on its member's row from the step it started at to the step it
+    reached; an arrow from the donor's row where a member copied it, labelled with the explored values."""
+    fig = go.Figure()
+    for row in lineage:
+        colour = run_colour(row["member"])
+        text = (f"{row['name']} ({row['status']})<br>{_params_text(row['values'])}"
+                + (f"<br>{row['explore']}" if row["explore"] else ""))
+        fig.add_trace(go.Scatter(x=[row["start_step"], max(row["end_step"], row["start_step"])],
+                                 y=[row["member"], row["member"]], mode="lines+markers", showlegend=False,
+                                 line={"color": colour, "width": 6}, marker={"size": 8, "color": colour},
+                                 text=[text, text], hovertemplate="%{text}<extra></extra>"))
+        if row["donor_member"] is not None:
+            fig.add_annotation(x=row["start_step"], y=row["member"], ax=row["start_step"], ay=row["donor_member"],
+                               xref="x", yref="y", axref="x", ayref="y", showarrow=True, arrowhead=3,
+                               arrowcolor=colour, arrowwidth=1.5,
+                               hovertext=row["exploit"] or "", text="")
+            fig.add_annotation(x=row["start_step"], y=row["member"], text=_params_text(row["values"]),
+                               showarrow=False, yshift=14, font={"size": 10, "color": colour}, xanchor="left")
+    members = sorted({row["member"] for row in lineage})
+    layout = _layout(max(220, 90 + 60 * len(members)), "env steps", "member", "lineage")
+    layout["yaxis"] = {"title": {"text": "member"}, "tickvals": members, "ticktext": [f"member {m}" for m in members],
+                       "range": [min(members, default=0) - 0.6, max(members, default=0) + 0.6]}
+    fig.update_layout(**layout)
+    return fig
+
+
+__all__ = ["EXAMPLES", "EXAMPLE_OPTUNA", "EXAMPLE_PBT", "EXAMPLE_SWEEP", "SWEEP_PARAM", "importances_figure",
+           "intermediate_values", "lineage_figure", "optimization_history", "parallel_coordinates",
+           "population_figure", "ray_installed", "results_frame", "spec_caption", "spec_from_text", "start_runner",
+           "study_frame", "trials_frame"]

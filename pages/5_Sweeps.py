@@ -1,7 +1,8 @@
-"""Sweeps: launch a grid or random search over hyperparameters x seeds, compare its runs, fork the best.
+"""Sweeps: launch a grid / random search, an Optuna study or a PBT population; watch it; resume it; use the best.
 
 A sweep runs in its own runner process (the CLI's ``sweep``), on the executor it names (process, thread or
-Ray); this page only records the request and reads the store, refreshing while runs are active.
+Ray); this page only writes the request, reads the store (and Optuna's storage), and refreshes while the
+sweep is active. A sweep whose runner died shows a "Resume sweep" button (``sweep FILE --resume``).
 """
 
 from __future__ import annotations
@@ -12,11 +13,11 @@ import streamlit as st
 
 from dashboard import charts, state, sweeps, theme
 from dashboard.widgets import PAGES, empty_state, page_header, page_setup
-from ppo_core.config import ConfigError
+from ppo_core.config import ConfigError, PPOConfig
 from ppo_core.runs import RunError
 from ppo_core.solved import solved_threshold
 from ppo_core.store import StoreError
-from ppo_core.sweep import EXECUTOR_NAMES, SweepStore, stop_sweep, sweep_table
+from ppo_core.sweep import EXECUTOR_NAMES, SweepStore, parse_sweep, runner_alive, stop_sweep, sweep_table
 
 REFRESH_SECONDS = 2
 CURVE_WINDOW = 100
@@ -32,12 +33,20 @@ def _selected_sweep_id(recorded: list[dict[str, Any]]) -> int | None:
     return wanted if wanted in ids else (ids[0] if ids else None)
 
 
+def _load_example() -> None:
+    st.session_state["sweep_text"] = sweeps.EXAMPLES[st.session_state["sweep_example"]]
+
+
 def _new_sweep_form() -> None:
     home = state.home()
     with st.expander("New sweep", icon=":material/add:", expanded=not SweepStore(home).list()):
-        text = st.text_area("sweep (YAML or JSON)", sweeps.EXAMPLE_SWEEP, height=230, key="sweep_text",
-                            help="Keys: name, preset, config, budget (steps per run), grid {param: [values]} or "
-                                 "random {param: {low, high, log} or [choices]} + trials, seeds, sample_seed.")
+        st.segmented_control("example", list(sweeps.EXAMPLES), key="sweep_example", on_change=_load_example,
+                             help="Fill the text with an example of each method (grid/random, Optuna, PBT).")
+        text = st.text_area("sweep (YAML or JSON)", sweeps.EXAMPLE_SWEEP, height=260, key="sweep_text",
+                            help="Keys: name, method (grid | random | optuna | pbt), preset, config, budget (steps per "
+                                 "run), grid {param: [values]} / random or space {param: {low, high, log} or "
+                                 "[choices]}, trials, seeds; optuna: sampler, pruner, objective, eval_episodes; "
+                                 "pbt: population, interval, fraction, factors, resample_probability, init.")
         cols = st.columns([2, 2, 3], vertical_alignment="bottom")
         ray_ok = sweeps.ray_installed()
         with cols[0]:
@@ -45,24 +54,25 @@ def _new_sweep_form() -> None:
                                     key="sweep_exec",
                                     help=None if ray_ok else "ray: install the extra (requirements-ray.txt)")
         with cols[1]:
-            max_concurrent = st.number_input("max_concurrent", 1, 256, 2, key="sweep_max_concurrent",
-                                             help="Runs of this sweep training at once (this form's executor and "
-                                                  "max_concurrent win over the same keys in the text).")
+            max_concurrent = st.number_input("max_concurrent", 1, 256, None, key="sweep_max_concurrent",
+                                             placeholder="from the text (default 2)",
+                                             help="Runs of this sweep training at once; empty: the text's "
+                                                  "max_concurrent (default 2; PBT: the population). The form's "
+                                                  "executor wins over the text's.")
         with cols[2]:
             address = st.text_input("ray address", "", key="sweep_ray_address", disabled=executor != "ray",
                                     placeholder="empty: a local Ray instance; e.g. ray://head:10001 or auto")
         try:
-            spec = sweeps.spec_from_text(text, executor=executor, max_concurrent=int(max_concurrent),
+            spec = sweeps.spec_from_text(text, executor=executor,
+                                         max_concurrent=None if max_concurrent is None else int(max_concurrent),
                                          ray_address=address.strip() or None)
         except ConfigError as exc:
             st.error(str(exc), icon=":material/error:")
             st.button("Launch sweep", disabled=True, key="sweep_launch_disabled")
             return
-        st.caption(f"{len(spec.trials)} trials × {len(spec.seeds)} seeds = **{spec.num_runs} runs** of "
-                   f"{theme.fmt_steps(spec.base.total_timesteps)} steps on {spec.base.env_id}, "
-                   f"{spec.max_concurrent} at a time ({spec.executor} executor).")
-        st.dataframe(sweeps.trials_frame(spec), hide_index=True, width="stretch",
-                     height=min(250, 40 + 35 * len(spec.trials)))
+        st.caption(sweeps.spec_caption(spec))
+        frame = sweeps.trials_frame(spec)
+        st.dataframe(frame, hide_index=True, width="stretch", height=min(250, 40 + 35 * len(frame)))
         if st.button("Launch sweep", type="primary", icon=":material/rocket_launch:", key="sweep_launch"):
             try:
                 with st.spinner("Starting the sweep runner…"):
@@ -71,7 +81,12 @@ def _new_sweep_form() -> None:
                 st.error(str(exc), icon=":material/error:")
                 return
             st.query_params[sweeps.SWEEP_PARAM] = str(sweep_id)
+            st.session_state["sweep_picker"] = sweep_id  # the picker is drawn below: it may still be set now
             st.rerun()
+
+
+def _picked_to_url() -> None:
+    st.query_params[sweeps.SWEEP_PARAM] = str(st.session_state["sweep_picker"])
 
 
 def _best_curves(rows: list[dict[str, Any]], count: int) -> None:
@@ -87,7 +102,7 @@ def _best_curves(rows: list[dict[str, Any]], count: int) -> None:
         st.plotly_chart(fig, width="stretch", key="sweep_curves_chart")
 
 
-def _fork_best(best: dict[str, Any] | None) -> None:
+def _fork_best(best: dict[str, Any] | None, what: str = "best mean") -> None:
     """Continue the winner: a fork of its chosen checkpoint, trained on to a new total_timesteps."""
     if best is None:
         st.caption("Fork the best: waits for a run with a finished episode.")
@@ -98,12 +113,12 @@ def _fork_best(best: dict[str, Any] | None) -> None:
         return
     cols = st.columns([3, 2, 2, 2], vertical_alignment="bottom")
     with cols[0]:
-        st.markdown(f"**Best:** #{best['run_id']} {best['name']} — best mean "
+        st.markdown(f"**Best:** #{best['run_id']} {best['name']} — {what} "
                     f"{theme.fmt_return(best['best_mean_return'])}")
     with cols[1]:
         kinds = list(checkpoints)
-        kind = st.selectbox("checkpoint", kinds, index=kinds.index("best") if "best" in kinds else 0,
-                            key="sweep_fork_kind")
+        default = "final" if "final" in kinds and what != "best mean" else ("best" if "best" in kinds else kinds[0])
+        kind = st.selectbox("checkpoint", kinds, index=kinds.index(default), key="sweep_fork_kind")
     start_step = int(checkpoints[kind]["global_step"] or 0)
     parent_total = int(state.store().get_run(best["run_id"])["total_timesteps"])
     with cols[2]:
@@ -122,9 +137,168 @@ def _fork_best(best: dict[str, Any] | None) -> None:
             st.switch_page(PAGES["live"], query_params={"run": str(new_id)})
 
 
+def _retrain_best(sweep: dict[str, Any], trial: dict[str, Any] | None) -> None:
+    """The best trial's values trained again from scratch on more seeds (a run group), to see if it holds."""
+    if trial is None or trial["run_id"] is None:
+        st.caption("Train the best again: waits for a completed trial.")
+        return
+    run = state.store().get_run(trial["run_id"])
+    cols = st.columns([3, 1, 2], vertical_alignment="bottom")
+    cols[0].markdown(f"**Best trial {trial['number']}:** {sweeps._params_text(trial['params'])} — objective "
+                     f"{theme.fmt_return(trial['value'])}")
+    count = cols[1].number_input("seeds", 1, 32, 3, key="sweep_retrain_seeds",
+                                 help="New seeds (after the study's) the best values are trained with from scratch.")
+    if cols[2].button("Train the best again with more seeds", icon=":material/replay:", key="sweep_retrain"):
+        config = PPOConfig.from_dict(run["config"], validate=False)
+        seeds = [config.seed + 1 + i for i in range(int(count))]
+        try:
+            ids = state.manager().launch(config, name=f"{sweep['name']}-best-t{trial['number']:03d}", seeds=seeds)
+        except (ConfigError, RunError, StoreError, ValueError) as exc:
+            st.error(str(exc), icon=":material/error:")
+            return
+        st.switch_page(PAGES["live"], query_params={"run": str(ids[0])})
+
+
+def _runner_line(sweep: dict[str, Any]) -> None:
+    """Is a runner driving this sweep? If it died before the end: a Resume button."""
+    alive = runner_alive(sweep)
+    if sweep.get("finished") is not None:
+        st.caption(f"Runner finished: **{sweep['outcome']}** ({theme.fmt_time(sweep['finished'])}).")
+        if sweep["outcome"] != "interrupted":
+            return
+    elif alive:
+        st.caption(f"Runner: pid {sweep['runner_pid']} on {sweep['runner_host']}.")
+        return
+    else:
+        st.warning("This sweep's runner is not running (the server or its process stopped before the end). "
+                   "Resume it to continue: unfinished runs resume from their latest checkpoint and Optuna's "
+                   "running trials are closed and re-queued.", icon=":material/pause_circle:")
+    if st.button("Resume sweep", icon=":material/play_arrow:", key="sweep_resume"):
+        try:
+            spec = parse_sweep(sweep["spec"], default_name=sweep["name"])
+            spec = spec.with_options(executor=sweep["executor"], max_concurrent=sweep["max_concurrent"])
+            with st.spinner("Starting the sweep runner…"):
+                sweeps.start_runner(state.home(), spec, resume=True)
+        except (ConfigError, RuntimeError) as exc:
+            st.error(str(exc), icon=":material/error:")
+            return
+        st.rerun()
+
+
+def _chart(key: str, figure: Any) -> None:
+    with st.container(key=key):
+        st.plotly_chart(figure, width="stretch", key=f"{key}_chart")
+
+
+def _study_results(sweep: dict[str, Any]) -> None:
+    from ppo_core.search.optuna_search import best_trial, param_importances, study_trials
+
+    home = state.home()
+    trials = study_trials(home, sweep["name"])
+    spec = sweep["spec"]
+    direction = spec.get("direction", "maximize")
+    runs = {r["id"]: r for r in SweepStore(home).runs(sweep["id"])}
+    counted = [t for t in trials if not t["superseded"]]
+    best = best_trial(trials, direction)
+    cols = st.columns(5)
+    cols[0].metric("trials", f"{sum(t['state'] in ('complete', 'pruned', 'fail') for t in counted)} / "
+                             f"{spec.get('trials')}")
+    cols[1].metric("completed", sum(t["state"] == "complete" for t in counted))
+    cols[2].metric("pruned", sum(t["state"] == "pruned" for t in counted))
+    cols[3].metric("running", sum(t["state"] == "running" for t in counted))
+    cols[4].metric("best objective", theme.fmt_return(best["value"]) if best else "—",
+                   help=f"objective {spec.get('objective', 'train_mean')} ({direction})")
+    left, right = st.columns(2, gap="medium")
+    with left:
+        st.markdown("**Optimisation history**")
+        _chart("sweep_history", sweeps.optimization_history(trials, direction))
+    with right:
+        st.markdown("**Intermediate values** (pruned trials dimmed)")
+        _chart("sweep_intermediate", sweeps.intermediate_values(trials))
+    left, right = st.columns(2, gap="medium")
+    with left:
+        st.markdown("**Parameter importances** (Optuna's, PED-ANOVA)")
+        importances = param_importances(home, sweep["name"])
+        if importances:
+            _chart("sweep_importances", sweeps.importances_figure(importances))
+        else:
+            st.caption("Needs at least two completed trials.")
+    with right:
+        st.markdown("**Hyperparameters → best mean return**")
+        with st.container(key="sweep_parcoords"):
+            st.plotly_chart(sweeps.parallel_coordinates(sweep_table(home, sweep["id"]), sweep["params"]),
+                            width="stretch", key="sweep_parcoords_chart")
+    with st.container(key="sweep_table"):
+        st.dataframe(sweeps.study_frame(trials, sweep["params"], runs), hide_index=True, width="stretch",
+                     column_config={"value": st.column_config.NumberColumn("objective", format="%.1f"),
+                                    "run_id": st.column_config.NumberColumn("run id", format="%d")})
+    _retrain_best(sweep, best)
+    if best is not None and best["run_id"] in runs:
+        run = runs[best["run_id"]]
+        _fork_best({"run_id": run["id"], "name": run["name"], "best_mean_return": best["value"]}, what="objective")
+
+
+def _pbt_results(sweep: dict[str, Any]) -> None:
+    from ppo_core.search.pbt import pbt_lineage
+
+    home = state.home()
+    lineage = pbt_lineage(home, sweep["id"])
+    if not lineage:
+        st.caption("The population is starting.")
+        return
+    store = state.store()
+    current = {}
+    for row in lineage:  # the newest run of each member slot
+        current[row["member"]] = row
+    scored = [r for r in current.values() if r["last_mean_return"] is not None]
+    leader = max(scored, key=lambda r: r["last_mean_return"], default=None)
+    cols = st.columns(4)
+    cols[0].metric("members", len(current))
+    cols[1].metric("copies (exploits)", sum(r["donor_member"] is not None for r in lineage))
+    cols[2].metric("training", sum(r["status"] in theme.ACTIVE_STATUSES for r in current.values()))
+    cols[3].metric("leader now", theme.fmt_return(leader["last_mean_return"]) if leader else "—",
+                   help="The highest recent 100-episode training mean among the current members.")
+    curves = []
+    for row in lineage:
+        metrics = store.metrics(row["run_id"])
+        points = [(m["global_step"], m["mean_return_100"]) for m in metrics if m["mean_return_100"] is not None]
+        curves.append({"member": row["member"], "name": row["name"], "status": row["status"],
+                       "x": [x for x, _ in points], "y": [y for _, y in points]})
+    st.markdown("**Population** (100-episode training mean of every member's runs)")
+    _chart("pbt_curves", sweeps.population_figure(curves, solved_threshold(store.get_run(lineage[0]["run_id"])
+                                                                           ["env_id"])))
+    st.markdown("**Lineage** (who copied whom, when, with which values)")
+    _chart("pbt_lineage", sweeps.lineage_figure(lineage))
+    exploits = [{"step": r["start_step"], "member": r["member"], "copied member": r["donor_member"],
+                 "new run": r["name"], "explored": r["explore"], "replaced": r["exploit"]}
+                for r in lineage if r["donor_member"] is not None]
+    with st.container(key="sweep_table"):
+        if exploits:
+            st.dataframe(exploits, hide_index=True, width="stretch")
+        else:
+            st.caption("No member has copied another yet.")
+    if leader is not None:
+        _fork_best({"run_id": leader["run_id"], "name": leader["name"],
+                    "best_mean_return": leader["last_mean_return"]}, what="recent mean")
+
+
 def _results(sweep: dict[str, Any]) -> None:
     rows = sweep_table(state.home(), sweep["id"])
     active = [r for r in rows if r["status"] in theme.ACTIVE_STATUSES]
+    _runner_line(sweep)
+    if sweep["method"] == "optuna":
+        _study_results(sweep)
+    elif sweep["method"] == "pbt":
+        _pbt_results(sweep)
+    else:
+        _grid_results(sweep, rows, active)
+    if (active or sweep.get("finished") is None) and st.button("Stop sweep", icon=":material/stop_circle:",
+                                                                key="sweep_stop"):
+        stopped = stop_sweep(state.manager(), sweep["id"])
+        st.toast(f"Stopping {len(stopped)} runs")
+
+
+def _grid_results(sweep: dict[str, Any], rows: list[dict[str, Any]], active: list[dict[str, Any]]) -> None:
     done = sum(r["status"] == "completed" for r in rows)
     cols = st.columns(4)
     cols[0].metric("runs", len(rows))
@@ -155,15 +329,13 @@ def _results(sweep: dict[str, Any]) -> None:
         _best_curves(rows, count)
     best = next((r for r in rows if r["best_mean_return"] is not None), None)
     _fork_best(best)
-    if active and st.button("Stop sweep", icon=":material/stop_circle:", key="sweep_stop"):
-        stopped = stop_sweep(state.manager(), sweep["id"])
-        st.toast(f"Stopping {len(stopped)} runs")
 
 
 def render() -> None:
     page_setup("Sweeps")
-    page_header("Sweeps", "A grid or random search over chosen hyperparameters × seeds, queued on an executor "
-                "with a concurrency limit; compare the runs, then fork the best.")
+    page_header("Sweeps", "Grid or random search, an Optuna study that prunes hopeless trials, or a PBT "
+                "population that copies its best members while it trains; each trial an ordinary run on an "
+                "executor with a concurrency limit. Compare, then fork or retrain the best.")
     _new_sweep_form()
     recorded = SweepStore(state.home()).list()
     if not recorded:
@@ -171,13 +343,17 @@ def render() -> None:
         return
     chosen_id = _selected_sweep_id(recorded)
     by_id = {s["id"]: s for s in recorded}
-    picked = st.selectbox("sweep", list(by_id), index=list(by_id).index(chosen_id), key="sweep_picker",
-                          format_func=lambda i: f"#{i} · {by_id[i]['name']} ({by_id[i]['executor']}, "
-                                                f"{by_id[i]['runs']} runs)")
+    if st.session_state.get("sweep_picker") != chosen_id:
+        st.session_state["sweep_picker"] = chosen_id  # the URL says which sweep (a link, a launch, the picker)
+    picked = st.selectbox("sweep", list(by_id), key="sweep_picker", on_change=_picked_to_url,
+                          format_func=lambda i: f"#{i} · {by_id[i]['name']} ({by_id[i]['method']}, "
+                                                f"{by_id[i]['executor']}, {by_id[i]['runs']} runs)")
     if st.query_params.get(sweeps.SWEEP_PARAM) != str(picked):
         st.query_params[sweeps.SWEEP_PARAM] = str(picked)
 
-    @st.fragment(run_every=REFRESH_SECONDS if by_id[picked]["active"] else None)
+    live = by_id[picked]["active"] or (by_id[picked].get("finished") is None and runner_alive(by_id[picked]))
+
+    @st.fragment(run_every=REFRESH_SECONDS if live else None)
     def live_results() -> None:
         _results(SweepStore(state.home()).get(picked))
 

@@ -92,7 +92,7 @@ def test_a_sweep_of_seeds_only_is_one_trial_of_the_base() -> None:
     (sweep(random={"num_envs": {"low": 1, "high": 1000}}, trials=2), "random.num_envs", "an integer in [1, 256]"),
     (sweep(random={"activation": {"low": 0, "high": 1}}, trials=2), "random.activation", "a list of choices"),
     (sweep(random={"learning_rate": [1e-3]}), "trials", "required"),
-    (sweep(grid={"learning_rate": [1e-3]}, trials=3), "trials", "only with random"),
+    (sweep(grid={"learning_rate": [1e-3]}, trials=3), "trials", "only with method random or optuna"),
     (sweep(grid={"learning_rate": [1e-3]}, random={"ent_coef": [0.0]}, trials=1), "random", "not together"),
     (sweep(seeds=[1, 1]), "seeds", "distinct"),
     (sweep(seeds=[-1]), "seeds", "integers in [0, 2147483647]"),
@@ -347,8 +347,38 @@ def test_ctrl_c_in_a_sweep_runner_interrupts_its_runs_and_stops_the_queued_ones(
         if runner.poll() is None:
             runner.kill()
     assert runner.returncode == 130, err
-    assert "interrupted: stopping the sweep's runs (resumable)" in err
+    assert "interrupted: stopped the sweep's runs (resumable: sweep FILE --resume)" in err
     runs = {r["name"]: r for r in RunStore(home).list_runs()}
     assert runs["long-t000"]["status"] == "interrupted"  # checkpointed and resumable
     assert [runs[n]["status"] for n in ("long-t001", "long-t002")] == ["stopped", "stopped"]
     assert runs["long-t001"]["message"] == "the sweep was interrupted before it started"
+
+
+def test_an_interrupted_grid_sweep_resumes_its_unfinished_runs(tmp_path: Path) -> None:
+    import threading
+
+    from ppo_core.sweep import run_search
+
+    spec = parse_sweep(sweep(budget=8192, grid={"learning_rate": [1e-3, 3e-4]}, max_concurrent=1))
+    manager = RunManager(tmp_path, max_concurrent=1, executor="thread")
+    interrupted = threading.Event()
+    result: list[Any] = []
+    runner = threading.Thread(target=lambda: result.append(run_search(manager, spec, interrupted=interrupted)))
+    runner.start()
+    wait_until(lambda: (tmp_path / "s-t000" / "latest.pt").is_file(), "the first run's first checkpoint")
+    interrupted.set()  # what Ctrl-C / SIGTERM does to the runner
+    runner.join(timeout=60)
+    sweep_id, outcome = result[0]
+    assert outcome == "interrupted" and manager.closed
+    store = RunStore(tmp_path)
+    assert [store.find_run(n)["status"] for n in ("s-t000", "s-t001")] == ["interrupted", "stopped"]
+
+    again = RunManager(tmp_path, max_concurrent=1, executor="thread")
+    try:
+        assert run_search(again, spec, resume=True) == (sweep_id, "completed")
+        first, second = store.find_run("s-t000"), store.find_run("s-t001")
+        assert first["status"] == second["status"] == "completed"
+        assert first["attempt"] == 2 and first["global_step"] == second["global_step"] == 8192  # continued
+        assert SweepStore(tmp_path).get(sweep_id)["outcome"] == "completed"
+    finally:
+        again.shutdown()

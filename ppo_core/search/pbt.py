@@ -1,0 +1,282 @@
+"""method pbt: population-based training on top of ordinary runs, forks and prunes.
+
+A population of N members trains side by side (each member a run). Every ``interval`` env steps of a
+member, the members are ranked by their recent 100-episode training mean; a member in the bottom
+``fraction`` exploits a member of the top fraction (once that donor's latest checkpoint has reached the
+same step, and unless either has less than an interval left): its run is stopped ("pruned", with the reason) and
+replaced by a fork of the donor's latest checkpoint (weights, optimiser, normalisers, step count: the new
+run's first update starts from the donor's checkpoint; lineage = the fork's parent_run_id), whose live
+hyperparameters are the donor's explored: each one multiplied by a factor drawn from ``factors`` (or moved
+to a neighbouring choice), or resampled from ``space`` with ``resample_probability``, then kept inside
+``space``. Every exploit and explore is an event on the new run (``pbt_exploit``, ``pbt_explore``) with the
+numbers, so Live marks them and the Sweeps page draws the lineage.
+
+Why our own small scheduler instead of a library's: Ray Tune's PBT drives Tune trials (its own trainables,
+checkpoints and resources), not runs of a RunManager; what PBT adds on top of runs is the ranking and the
+perturbation below, kept pure and tested on its own. The donor keeps training in its process; the copy
+starts a new one (the trainer has no "load these weights now" control).
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ppo_core.search.records import SweepStore
+from ppo_core.search.spec import PBTSettings, RandomParam, SweepSpec, describe_params
+
+EXPLOIT_EVENT = "pbt_exploit"
+EXPLORE_EVENT = "pbt_explore"
+POLL_SECONDS = 0.5
+_ACTIVE = ("queued", "running")
+
+Log = Callable[[str], None]
+
+
+# ---------------------------------------------------------------------- the scheduler (pure)
+class PBTScheduler:
+    """Who copies whom, and how the copied values are perturbed. Deterministic for a given ``rng``."""
+
+    def __init__(self, settings: PBTSettings, rng: random.Random) -> None:
+        self.settings = settings
+        self.rng = rng
+
+    def initial_values(self, slot: int, base_values: dict[str, Any]) -> dict[str, Any]:
+        """A first member's live values: drawn from the space (init sample), the base config's (init config), or
+        the file's for this member (the fields it does not name drawn from the space)."""
+        init = self.settings.init
+        if init == "config":
+            return {name: base_values[name] for name in self.settings.space}
+        given = init[slot] if isinstance(init, tuple) else {}
+        return {name: given[name] if name in given else param.sample(self.rng)
+                for name, param in self.settings.space.items()}
+
+    def quantiles(self, scores: dict[int, float]) -> tuple[list[int], list[int]]:
+        """(bottom, top) member slots by score: ceil(N * fraction) each, at most half of the members each."""
+        ranked = sorted(scores, key=lambda slot: (scores[slot], slot))
+        count = min(math.ceil(len(ranked) * self.settings.fraction), len(ranked) // 2)
+        if count == 0:
+            return [], []
+        return ranked[:count], ranked[-count:]
+
+    def choose_donor(self, top: list[int]) -> int:
+        return self.rng.choice(sorted(top))
+
+    def explore(self, values: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
+        """The perturbed copy of ``values`` and, per field, how: "x1.25", "resampled", "choice +1", "(clipped)"."""
+        out: dict[str, Any] = {}
+        how: dict[str, str] = {}
+        for name, param in self.settings.space.items():
+            value = values.get(name)
+            if value is None or self.rng.random() < self.settings.resample_probability:
+                out[name], how[name] = param.sample(self.rng), "resampled"
+            elif param.choices is not None:
+                out[name], how[name] = self._neighbour(param, value)
+            else:
+                factor = self.rng.choice(self.settings.factors)
+                raw = float(value) * factor
+                out[name] = param.clip(raw)
+                how[name] = f"x{factor:g}" + (" (clipped)" if out[name] != (round(raw) if param.is_int else raw)
+                                               else "")
+        return out, how
+
+    def _neighbour(self, param: RandomParam, value: Any) -> tuple[Any, str]:
+        assert param.choices is not None
+        choices = list(param.choices)
+        index = choices.index(value) if value in choices else 0
+        shift = self.rng.choice((-1, 1))
+        moved = min(max(index + shift, 0), len(choices) - 1)
+        return choices[moved], f"choice {'+' if shift > 0 else '-'}1"
+
+
+# ---------------------------------------------------------------------- the runner
+@dataclass
+class Member:
+    """A slot of the population and the run that currently fills it."""
+
+    slot: int
+    run_id: int
+    values: dict[str, Any]
+    next_decision: int  # the member's env step at which it is ranked next
+    generation: int = 0  # how many times this slot copied another member
+
+
+@dataclass
+class PBTRunner:
+    """Drives one population: starts it, ranks it every interval, replaces the losers by perturbed copies."""
+
+    manager: Any  # RunManager
+    spec: SweepSpec
+    sweep_id: int
+    log: Log = print
+    members: dict[int, Member] = field(default_factory=dict)
+    exploits: int = 0
+
+    def __post_init__(self) -> None:
+        assert self.spec.pbt is not None
+        self.settings: PBTSettings = self.spec.pbt
+        self.store = self.manager.store
+        self.sweeps = SweepStore(self.manager.home)
+        self.scheduler = PBTScheduler(self.settings, random.Random(self.settings.sample_seed))
+
+    @property
+    def budget(self) -> int:
+        return self.spec.base.total_timesteps
+
+    def start(self) -> None:
+        """Launch the first members ``<sweep>-m<slot>``."""
+        base_values = self.spec.base.to_dict()
+        for slot, seed in enumerate(self.spec.seeds):
+            values = self.scheduler.initial_values(slot, base_values)
+            config = self.spec.base.replace(**values, seed=seed)
+            run_id = self.manager.launch(config, name=f"{self.spec.name}-m{slot}")[0]
+            self.sweeps.add_run(self.sweep_id, run_id, slot, seed, values)
+            self.members[slot] = Member(slot, run_id, values, next_decision=self.settings.interval)
+            self.log(f"  member {slot}: {describe_params(values)} -> run {self.spec.name}-m{slot}")
+
+    def resume(self) -> list[int]:
+        """Take the population over from a dead or interrupted runner: the newest run of each slot, resumed
+        from its latest.pt if it was stopped or interrupted. Returns the resumed run ids."""
+        newest: dict[int, dict[str, Any]] = {}
+        counts: dict[int, int] = {}
+        all_runs = self.sweeps.runs(self.sweep_id)
+        for run in all_runs:
+            counts[run["trial"]] = counts.get(run["trial"], 0) + 1
+            if run["trial"] not in newest or run["id"] > newest[run["trial"]]["id"]:
+                newest[run["trial"]] = run
+        resumed = []
+        # Draws after a resume must not repeat the first runner's.
+        self.scheduler.rng = random.Random(self.settings.sample_seed + len(all_runs))
+        for slot, run in sorted(newest.items()):
+            generation = counts[slot] - 1
+            step = int(run["global_step"] or 0)
+            self.members[slot] = Member(slot, run["id"], dict(run["params"]), generation=generation,
+                                        next_decision=(step // self.settings.interval + 1) * self.settings.interval)
+            if run["status"] in ("stopped", "interrupted"):
+                self.manager.resume(run["id"])
+                resumed.append(run["id"])
+        return resumed
+
+    def run(self, interrupted: threading.Event) -> str:
+        """Poll until every member's run has ended ("completed", or "failed" if one failed), a stop was asked
+        ("stopped") or ``interrupted`` is set ("interrupted")."""
+        while not interrupted.is_set():
+            stopping = self.sweeps.stop_requested(self.sweep_id)
+            if not self.poll(decide=not stopping):
+                if stopping:
+                    return "stopped"
+                ended = [self.store.get_run(m.run_id)["status"] for m in self.members.values()]
+                return "failed" if any(s in ("failed", "diverged", "interrupted") for s in ended) else "completed"
+            interrupted.wait(POLL_SECONDS)
+        return "interrupted"
+
+    def poll(self, decide: bool = True) -> bool:
+        """One round: rank the members that reached their next interval, exploit/explore the losers.
+        False once no member's run is active."""
+        runs = {slot: self.store.get_run(m.run_id) for slot, m in self.members.items()}
+        scores = {slot: run["last_mean_return"] for slot, run in runs.items() if run["last_mean_return"] is not None}
+        for slot, member in sorted(self.members.items()):
+            run = runs[slot]
+            if not decide or run["status"] != "running" or run["global_step"] < member.next_decision:
+                continue
+            decision = member.next_decision  # however late this poll sees it, the ranking is for this step
+            while member.next_decision <= run["global_step"]:
+                member.next_decision += self.settings.interval
+            if slot not in scores:
+                continue
+            bottom, top = self.scheduler.quantiles(scores)
+            if slot not in bottom or decision + self.settings.interval >= self.budget:
+                continue  # not a loser, or in its last interval: a copy would not train a whole interval
+            donor = self.members[self.scheduler.choose_donor(top)]
+            donor_step = self._latest_step(donor.run_id)
+            if donor_step is None or donor_step < decision:
+                member.next_decision = decision  # the donor has not got this far yet: rank again at the next poll
+                continue
+            if max(donor_step, runs[donor.slot]["global_step"]) + self.settings.interval > self.budget:
+                continue  # the donor is in its last interval: a copy would not train a whole interval
+            if self._exploit(member, run, donor, scores):
+                runs[slot] = self.store.get_run(self.members[slot].run_id)
+        return any(self.store.get_run(m.run_id)["status"] in _ACTIVE for m in self.members.values())
+
+    def _latest_step(self, run_id: int) -> int | None:
+        return next((int(c["global_step"]) for c in self.store.checkpoints(run_id)
+                     if c["kind"] == "latest" and c["exists"]), None)
+
+    def _exploit(self, loser: Member, loser_run: dict[str, Any], donor: Member, scores: dict[int, float]) -> bool:
+        from ppo_core.checkpoint import load_checkpoint
+        from ppo_core.paths import run_dir
+        from ppo_core.runs.manager import FORKED_CHECKPOINT_NAME, RunError
+
+        donor_run = self.store.get_run(donor.run_id)
+        step, loser_mean, donor_mean = loser_run["global_step"], scores[loser.slot], scores[donor.slot]
+        reason = (f"replaced by PBT at step {step:,}: member {loser.slot}'s 100-episode mean {loser_mean:.1f} is in "
+                  f"the bottom {self.settings.fraction:.0%}; it continues from member {donor.slot}'s weights "
+                  f"(run {donor_run['name']}, mean {donor_mean:.1f})")
+        ended = self.manager.prune(loser.run_id, reason)
+        if ended["status"] != "pruned":
+            return False  # it completed (or failed) meanwhile
+        values, how = self.scheduler.explore(donor.values)
+        name = f"{self.spec.name}-m{loser.slot}-g{loser.generation + 1}"
+        changes = {**values, "total_timesteps": self.budget}
+        try:
+            new_id = self.manager.fork(donor.run_id, "latest", changes=changes, name=name)
+        except RunError:  # the name is taken by a leftover: the manager's own fork name
+            new_id = self.manager.fork(donor.run_id, "latest", changes=changes)
+        new_run = self.store.get_run(new_id)
+        copied = load_checkpoint(Path(run_dir(self.manager.home, new_run["name"])) / FORKED_CHECKPOINT_NAME)
+        donor_step = int(copied["global_step"])
+        self.store.record_event(new_id, EXPLOIT_EVENT,
+                                f"member {loser.slot} copied member {donor.slot} (run {donor_run['name']}, step "
+                                f"{donor_step:,}, mean {donor_mean:.1f}) in place of run {loser_run['name']} "
+                                f"(step {step:,}, mean {loser_mean:.1f})", donor_step,
+                                {"member": loser.slot, "donor_member": donor.slot, "donor_run_id": donor.run_id,
+                                 "donor_step": donor_step, "donor_mean": donor_mean,
+                                 "checkpoint_mean": copied.get("mean_return_100"), "replaced_run_id": loser.run_id,
+                                 "replaced_step": step, "replaced_mean": loser_mean,
+                                 "generation": loser.generation + 1})
+        self.store.record_event(new_id, EXPLORE_EVENT, "explored: " + ", ".join(
+            f"{k} {_fmt(donor.values.get(k))} -> {_fmt(v)} ({how[k]})" for k, v in values.items()), donor_step,
+            {"member": loser.slot, "changes": values, "previous": dict(donor.values), "how": how})
+        self.sweeps.add_run(self.sweep_id, new_id, loser.slot, int(new_run["config"]["seed"]), values)
+        self.members[loser.slot] = Member(loser.slot, new_id, values, generation=loser.generation + 1,
+                                          next_decision=donor_step + self.settings.interval)
+        self.exploits += 1
+        self.log(f"  step {step:,}: member {loser.slot} ({loser_mean:.1f}) copies member {donor.slot} "
+                 f"({donor_mean:.1f}) at step {donor_step:,}: {describe_params(values)} -> run {new_run['name']}")
+        return True
+
+
+def _fmt(value: Any) -> str:
+    return f"{value:.3g}" if isinstance(value, float) else str(value)
+
+
+# ---------------------------------------------------------------------- read side (the Sweeps page)
+def pbt_lineage(home: Path | str, sweep_id: int) -> list[dict[str, Any]]:
+    """Every run the population has had, oldest first: member slot, run, its parent (the donor), the step it
+    started from, the step it reached, its status, its values and the exploit/explore numbers."""
+    from ppo_core.store import RunStore
+
+    store, sweeps = RunStore(home), SweepStore(home)
+    try:
+        rows = []
+        for run in sorted(sweeps.runs(sweep_id), key=lambda r: r["id"]):
+            exploit = next(iter(store.events(run["id"], kinds=[EXPLOIT_EVENT])), None)
+            explore = next(iter(store.events(run["id"], kinds=[EXPLORE_EVENT])), None)
+            data = exploit["data"] if exploit else {}
+            rows.append({"member": run["trial"], "run_id": run["id"], "name": run["name"], "status": run["status"],
+                         "parent_run_id": data.get("donor_run_id"), "donor_member": data.get("donor_member"),
+                         "start_step": int(data.get("donor_step", 0)), "end_step": int(run["global_step"] or 0),
+                         "values": run["params"], "generation": int(data.get("generation", 0)),
+                         "last_mean_return": run["last_mean_return"], "best_mean_return": run["best_mean_return"],
+                         "exploit": exploit["message"] if exploit else None,
+                         "explore": explore["message"] if explore else None,
+                         "how": (explore["data"].get("how") if explore else None)})
+        return rows
+    finally:
+        store.close()
+        sweeps.close()

@@ -1,0 +1,122 @@
+"""The Sweeps page in a real browser: launch an Optuna study and a PBT population, watch their plots update live.
+
+Both are typed into the page's form and started with "Launch sweep" (a runner process per sweep, process
+executor, one worker process per run), as a user would. Tiny CartPole budgets keep it short: the study's
+3 trials of 12,288 steps, 2 at a time; the population's 2 members of 24,576 steps, ranked every 4,096, the
+learning_rate 1e-6 member copying the 3e-3 one. Screenshots: screenshots/sweeps-optuna.png, sweeps-pbt.png.
+The tests run in file order as one user's session.
+"""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+from playwright.sync_api import Page, expect
+
+from ppo_core.store import RunStore
+
+from .helpers import (
+    CHROMIUM,
+    StreamlitServer,
+    assert_no_exception,
+    chart_points,
+    open_page,
+    screenshot,
+    wait_for_chart_points,
+    wait_for_table_cells,
+    wait_until_script_done,
+)
+
+pytestmark = [
+    pytest.mark.e2e,
+    pytest.mark.timeout(300),
+    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} is not installed (apt-get install -y chromium)"),
+]
+
+OPTUNA_SWEEP = """\
+name: e2e-optuna
+method: optuna
+preset: cartpole
+config: {anneal_lr: false, checkpoint_history_every: null}
+budget: 12288
+trials: 3
+report_every: 2048
+sampler: random
+pruner: {type: median, startup_trials: 1, warmup_steps: 4096}
+space:
+  learning_rate: {low: 0.000001, high: 0.01, log: true}
+"""
+PBT_SWEEP = """\
+name: e2e-pbt
+method: pbt
+preset: cartpole
+config: {anneal_lr: false, checkpoint_every: 1, checkpoint_history_every: null}
+budget: 24576
+population: 2
+interval: 4096
+factors: [0.5]
+resample_probability: 0.0
+init: [{learning_rate: 0.003}, {learning_rate: 0.000001}]
+space:
+  learning_rate: {low: 0.000001, high: 0.01, log: true}
+"""
+LIVE_MS = 150_000  # a hang guard for real training on 2 shared cores, never a speed assertion
+
+
+def launch(page: Page, text: str) -> None:
+    """Open the form if it is folded away, type the sweep, launch it, wait for the page to show it."""
+    area = page.locator(".st-key-sweep_text textarea")
+    if not area.is_visible():
+        page.locator('[data-testid="stExpander"] summary').filter(has_text="New sweep").click()
+    area.fill(text)
+    area.press("Control+Enter")  # commits the text area
+    wait_until_script_done(page)
+    assert_no_exception(page, "the sweep form")
+    before = re.search(r"[?&]sweep=(\d+)", page.url)
+    page.get_by_role("button", name="Launch sweep").click()
+    # the page shows the new sweep once its runner has recorded it
+    page.wait_for_url(lambda url: (m := re.search(r"[?&]sweep=(\d+)", url)) is not None
+                      and (before is None or m.group(1) != before.group(1)), timeout=90_000)
+    wait_until_script_done(page, timeout_ms=90_000)
+
+
+def test_an_optuna_study_launched_from_the_page_updates_its_plots_live(page: Page, server: StreamlitServer,
+                                                                       run_store: RunStore) -> None:
+    open_page(page, server, "/Sweeps", ready=".st-key-sweep_text")
+    launch(page, OPTUNA_SWEEP)
+    expect(page.get_by_text("Optuna study").first).to_be_visible()
+    first = wait_for_chart_points(page, "sweep_intermediate", 0, LIVE_MS)  # the first reported values ...
+    later = wait_for_chart_points(page, "sweep_intermediate", first, LIVE_MS)  # ... and more, without a reload
+    assert later > first
+    wait_for_chart_points(page, "sweep_history", 0, LIVE_MS)  # a finished trial on the history
+    assert_no_exception(page, "the study's results")
+    trials = [r for r in run_store.list_runs() if r["name"].startswith("e2e-optuna-t")]
+    assert trials and all(r["env_id"] == "CartPole-v1" for r in trials)  # each trial an ordinary run
+    page.wait_for_function("() => !document.querySelector('.st-key-sweep_stop')", timeout=LIVE_MS, polling=1000)
+    wait_until_script_done(page)
+    expect(page.get_by_text("Runner finished:").first).to_be_visible(timeout=30_000)
+    statuses = {r["name"]: r["status"] for r in run_store.list_runs() if r["name"].startswith("e2e-optuna-t")}
+    assert len(statuses) == 3 and set(statuses.values()) <= {"completed", "pruned"}, statuses
+    if list(statuses.values()).count("completed") >= 2:  # Optuna's importances need two completed trials
+        wait_for_chart_points(page, "sweep_importances", 0, 30_000)
+    print("optuna charts:", {k: chart_points(page, k) for k in ("sweep_history", "sweep_intermediate",
+                                                                "sweep_importances", "sweep_parcoords")})
+    screenshot(page, "sweeps-optuna")
+
+
+def test_a_pbt_population_launched_from_the_page_shows_its_curves_and_lineage(page: Page, server: StreamlitServer,
+                                                                              run_store: RunStore) -> None:
+    open_page(page, server, "/Sweeps", ready=".st-key-sweep_picker")
+    launch(page, PBT_SWEEP)
+    expect(page.get_by_text("members").first).to_be_visible()
+    first = wait_for_chart_points(page, "pbt_curves", 0, LIVE_MS)
+    later = wait_for_chart_points(page, "pbt_curves", first, LIVE_MS)  # the curves grow as the members train
+    assert later > first
+    # 2 member bars of 2 points each, then a third bar once the 1e-6 member copied the 3e-3 one.
+    wait_for_chart_points(page, "pbt_lineage", 4, LIVE_MS)
+    assert_no_exception(page, "the population's results")
+    copy = run_store.find_run("e2e-pbt-m1-g1")
+    assert copy is not None and copy["parent_run_id"] == run_store.find_run("e2e-pbt-m0")["id"]
+    wait_for_table_cells(page, "sweep_table", ["e2e-pbt-m1-g1"])  # the exploit, in the table of copies
+    screenshot(page, "sweeps-pbt")
