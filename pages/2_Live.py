@@ -35,8 +35,9 @@ IDLE_REFRESH_SECONDS = 5
 # (bench/dashboard_sps.py), but only while they are in view (the chart component skips charts out of view);
 # the issue asks for charts that update at least once a second, so they do.
 DIAGNOSTICS_EVERY_SECONDS = 1
-MARKED_EVENTS = ("hparam_change", "resumed", "forked", "health")
+MARKED_EVENTS = ("hparam_change", "resumed", "forked", "health", "pbt_exploit", "pbt_explore", "pruned")
 HEALTH_COLOUR = "#D9480F"  # a health check's marker: warm, apart from the grey of ordinary events
+SEARCH_COLOUR = "#7048E8"  # a search's decision (PBT copy / perturbation, a pruned trial)
 
 page_setup("Live")
 page_header("Live", "Episode returns with their moving average, PPO diagnostics and the run's controls; "
@@ -121,6 +122,9 @@ def _event_marks(series: RunSeries, events: list[dict[str, Any]], x_axis: XAxis)
         if event["kind"] == "health":
             marks.append(charts.EventMark(float(x), f"⚠ {event['data'].get('signal', 'health')}", HEALTH_COLOUR))
             continue
+        if event["kind"] in ("pbt_exploit", "pbt_explore", "pruned"):  # a search's decision about this run
+            marks.append(charts.EventMark(float(x), event["kind"].replace("_", " "), SEARCH_COLOUR))
+            continue
         changes = event["data"].get("changes") or {}
         text = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in changes.items())
         marks.append(charts.EventMark(float(x), text or event["message"]))
@@ -170,8 +174,10 @@ def _summary(current: dict[str, Any], series: RunSeries) -> None:
         status_badge(current["status"])
         parent = (f" · forked from run #{current['parent_run_id']} ({current['parent_checkpoint']})"
                   if current["parent_run_id"] else "")
+        engines = state.store().events(run_id, kinds=("engine",))  # one per session; the newest ran last
+        engine = f" · {engines[-1]['data'].get('engine')} engine" if engines else ""
         st.caption(f"{current['env_id']} · started {theme.fmt_time(current['started'] or current['created'])}"
-                   f"{parent}")
+                   f"{parent}{engine}", help=engines[-1]["message"] if engines else None)
         params = {"run": str(run_id)}
         st.page_link(PAGES["replay"], label="Replay", icon=":material/movie:", query_params=params)
         st.page_link(PAGES["checkpoints"], label="Checkpoints", icon=":material/inventory_2:", query_params=params)

@@ -214,6 +214,8 @@ def test_live_marks_health_checks_and_draws_the_periodic_evaluations(home: Path)
             env_id="LunarLanderContinuous-v3", global_step=step, seed=1000, deterministic=True,
             returns=[-100.0 + 10 * k, -120.0 + 10 * k], lengths=[90, 95], mean=-110.0 + 10 * k, std=10.0,
             seconds=0.5, source="training", code_version="test"), run_id)
+    store.record_event(run_id, "pbt_exploit", "copied member 1's checkpoint at step 2048", 2048,
+                       {"donor_run": 7, "donor_step": 2048})
     at = open_app("pages/2_Live.py", run=run_id)
     banner = [w.value for w in at.warning if "Training health" in str(w.value)]
     assert banner and "collapsed" in banner[0] and "update 9" in banner[0] and "approx KL 1.1e+08" in banner[0]
@@ -221,6 +223,7 @@ def test_live_marks_health_checks_and_draws_the_periodic_evaluations(home: Path)
     evaluation = [t for t in figure["data"] if "evaluation" in t.get("name", "")]
     assert len(evaluation) == 1 and "2 episodes, deterministic" in evaluation[0]["name"]
     assert any(a["text"] == "⚠ approx_kl" for a in figure["layout"]["annotations"])
+    assert any(a["text"] == "pbt exploit" for a in figure["layout"]["annotations"])  # a PBT copy, marked
     assert any(m.label == "last evaluation" and m.value.startswith("-90") for m in at.metric)
 
 
