@@ -67,8 +67,12 @@ LIVE_MS = 150_000  # a hang guard for real training on 2 shared cores, never a s
 def launch(page: Page, text: str) -> None:
     """Open the form if it is folded away, type the sweep, launch it, wait for the page to show it."""
     area = page.locator(".st-key-sweep_text textarea")
-    if not area.is_visible():
-        page.locator('[data-testid="stExpander"] summary').filter(has_text="New sweep").click()
+    form = page.locator('[data-testid="stExpander"]').filter(has_text="New sweep").locator("details").first
+    # Whether it is folded is the <details> element's "open" attribute; visibility flickers while the page
+    # draws, and a click on an open expander folds it (the textarea then is inert).
+    if form.get_attribute("open") is None:
+        form.locator("summary").click()
+    expect(area).to_be_editable(timeout=30_000)
     area.fill(text)
     area.press("Control+Enter")  # commits the text area
     wait_until_script_done(page)
