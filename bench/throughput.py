@@ -1,6 +1,7 @@
 """Env steps per second of our `seed` preset against the notebook's own code, same hyperparameters.
 
     python -m bench.throughput --updates 30 --repeats 3
+    python -m bench.throughput --updates 30 --repeats 3 --engines fused,autograd --baseline /tmp/old-checkout
     python -m bench.throughput --profile --updates 5      # where the time of a rollout / an update goes
 
 Both sides train LunarLanderContinuous-v3 with the notebook's settings (16 envs x 256 steps, 10 epochs of
@@ -12,9 +13,14 @@ over their steps; what a long run trains at) and whole-run (all steps over the w
 included: env creation, and with workers=2 starting the second process, ~1-2 s). The verdict uses the
 steady-state rate; the whole-run one is printed next to it. CPU seconds include the second process's.
 
-The notebook runs unchanged: /work/shared/seed/seed_ppo.py is imported from its path and its run_ppo()
-called as is. The only intervention is a wrapper around ``PPOAgent.update`` that times each update and
-ends the run (by raising) once the step budget is spent, so its 10M-step loop never needs editing.
+``--engines fused,autograd`` adds ours with ``engine=autograd`` (workers=1: workers=2 needs fused); ``--baseline
+DIR`` adds the same runs of another checkout's ppo_core (e.g. ``git worktree add /tmp/old <commit>``), so a
+change is measured against the code before it in the same rounds.
+
+The notebook runs unchanged: seed_ppo.py (``bench.common.SEED_SCRIPT``, ../shared/seed/ beside the
+repository) is imported from its path and its run_ppo() called as is. The only intervention is a wrapper
+around ``PPOAgent.update`` that times each update and ends the run (by raising) once the step budget is
+spent, so its 10M-step loop never needs editing.
 """
 
 from __future__ import annotations
@@ -95,7 +101,7 @@ def run_notebook(updates: int, seed: int) -> dict[str, Any]:
             "update_s": marks["update_s"]}
 
 
-def run_ours(updates: int, seed: int, workers: int) -> dict[str, Any]:
+def run_ours(updates: int, seed: int, workers: int, engine: str | None = None) -> dict[str, Any]:
     """Train the `seed` preset through the public API (ppo_core.train) for the same step budget."""
     import resource
 
@@ -103,7 +109,8 @@ def run_ours(updates: int, seed: int, workers: int) -> dict[str, Any]:
     from ppo_core.presets import get_preset
     from ppo_core.records import BaseSink, UpdateRecord
 
-    cfg = get_preset("seed").replace(total_timesteps=updates * STEPS_PER_UPDATE, seed=seed, workers=workers)
+    cfg = get_preset("seed").replace(total_timesteps=updates * STEPS_PER_UPDATE, seed=seed, workers=workers,
+                                     **({"engine": engine} if engine else {}))
     records: list[UpdateRecord] = []
 
     class Collect(BaseSink):
@@ -127,7 +134,7 @@ def profile(kind: str, updates: int, seed: int) -> dict[str, Any]:
     """Run one side under cProfile and keep the functions that account for most of the time."""
     profiler = cProfile.Profile()
     profiler.enable()
-    result = run_notebook(updates, seed) if kind == "notebook" else run_ours(updates, seed, _workers_of(kind))
+    result = run_notebook(updates, seed) if kind == "notebook" else run_ours(updates, seed, *_ours_of(kind))
     profiler.disable()
     text = io.StringIO()
     stats = pstats.Stats(profiler, stream=text)
@@ -139,6 +146,8 @@ def profile(kind: str, updates: int, seed: int) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------- orchestration
 def worker_main(args: argparse.Namespace) -> None:
+    if args.kind.startswith("base-"):
+        sys.path.insert(0, args.baseline)  # the baseline checkout's ppo_core, ahead of this one's
     quiet_single_thread()
     common.LOG_TAG = f" [{args.kind}]"
     warm_up_imports()
@@ -147,17 +156,38 @@ def worker_main(args: argparse.Namespace) -> None:
     elif args.kind == "notebook":
         emit_result(run_notebook(args.updates, args.seed))
     else:
-        emit_result(run_ours(args.updates, args.seed, _workers_of(args.kind)))
+        emit_result(run_ours(args.updates, args.seed, *_ours_of(args.kind)))
 
 
 def _workers_of(kind: str) -> int:
-    return int(kind.removeprefix("ours-w"))
+    return _ours_of(kind)[0]
+
+
+def _ours_of(kind: str) -> tuple[int, str | None]:
+    """``ours-w2`` -> (2, None); ``ours-w1-autograd`` -> (1, "autograd"); ``base-w1`` -> (1, None)."""
+    workers, _, engine = kind.split("-w", 1)[1].partition("-")
+    return int(workers), engine or None
+
+
+def _label(kind: str, baseline: str | None) -> str:
+    if kind == "notebook":
+        return "notebook (seed_ppo.py, unchanged)"
+    workers, engine = _ours_of(kind)
+    who = f"baseline checkout ({baseline})" if kind.startswith("base-") else "ppo_core"
+    return f"{who}, `seed` preset, workers={workers}" + (f", engine={engine}" if engine else "")
 
 
 def orchestrate(args: argparse.Namespace) -> None:
     info = machine_info()
-    runs: dict[str, list[dict[str, Any]]] = {"notebook": [], **{f"ours-w{w}": [] for w in args.workers}}
+    kinds = ["notebook"]
+    for w in args.workers:  # each baseline run right after the same run of this checkout
+        kinds += [f"ours-w{w}"] + ([f"base-w{w}"] if args.baseline else [])
+        if w == 1 and "autograd" in args.engines:
+            kinds.append("ours-w1-autograd")
+    runs: dict[str, list[dict[str, Any]]] = {kind: [] for kind in kinds}
     worker_args = ["--updates", str(args.updates), "--seed", str(args.seed)]
+    if args.baseline:
+        worker_args += ["--baseline", args.baseline]
     if args.profile:
         for kind in runs:
             result = finish_worker(start_worker("bench.throughput", ["--kind", kind, "--profile", *worker_args]),
@@ -172,13 +202,14 @@ def orchestrate(args: argparse.Namespace) -> None:
         for kind in runs:
             result = finish_worker(start_worker("bench.throughput", ["--kind", kind, *worker_args]), kind)
             result["sps"] = result["steps"] / result["seconds"]
+            result["load_avg_1min"] = os.getloadavg()[0]
             result["cpu_sps"] = result["steps"] / result["cpu_seconds"]
             runs[kind].append(result)
             log(f"repeat {repeat + 1}/{args.repeats} {kind}: {result['steps']:,} steps in "
                 f"{result['seconds']:.2f}s = {result['sps']:,.0f} steps/s whole run, {result['steady_sps']:,.0f} "
                 f"steady ({result['cpu_sps']:,.0f} per CPU second)")
     payload = {"command": args.command_line, "machine": info, "updates": args.updates,
-               "repeats": args.repeats, "runs": runs}
+               "repeats": args.repeats, "baseline": args.baseline, "runs": runs}
     path = save_results("throughput", payload)
     print(markdown(payload))
     log(f"results: {path}")
@@ -190,8 +221,7 @@ def markdown(payload: dict[str, Any]) -> str:
             "median whole-run steps/s | median steps per CPU s |", "|---|---|---|---|---|---|"]
     steady, whole, cpu = {}, {}, {}
     for kind, group in runs.items():
-        label = ("notebook (seed_ppo.py, unchanged)" if kind == "notebook"
-                 else f"ppo_core, `seed` preset, workers={_workers_of(kind)}")
+        label = _label(kind, payload.get("baseline"))
         steady[kind] = median([r["steady_sps"] for r in group])
         whole[kind] = median([r["sps"] for r in group])
         cpu[kind] = median([r["cpu_sps"] for r in group])
@@ -214,6 +244,16 @@ def markdown(payload: dict[str, Any]) -> str:
             upd = median([e["update_seconds"] for r in runs[kind] for e in r["extra"]])
             parts.append(f"{kind} rollout {roll * 1000:.0f} ms + update {upd * 1000:.0f} ms")
     rows.append("Per update of 4096 steps (medians, first rollout excluded): " + "; ".join(parts) + ".")
+    for kind in runs:
+        twin = "ours-" + kind.removeprefix("base-")
+        if kind.startswith("base-") and twin in runs:  # this checkout against the baseline, round by round
+            each = ", ".join(f"{a['steady_sps'] / b['steady_sps']:.2f}" for a, b in zip(runs[twin], runs[kind],
+                                                                                       strict=False))
+            rows.append(f"{twin} / {kind} (this checkout / baseline): **{steady[twin] / steady[kind]:.2f}x** steady "
+                        f"(medians; per round {each}), {cpu[twin] / cpu[kind]:.2f}x per CPU second.")
+    loads = [r.get("load_avg_1min") for group in runs.values() for r in group if r.get("load_avg_1min") is not None]
+    if loads:
+        rows.append(f"1-minute load average during the runs: {min(loads):.1f}-{max(loads):.1f} (2 cores).")
     return "\n".join(rows)
 
 
@@ -224,6 +264,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--profile", action="store_true", help="cProfile one run of each instead")
     parser.add_argument("--workers", default="1,2", help="ppo_core workers settings to compare (default 1,2)")
+    parser.add_argument("--engines", default="fused", help="comma list: fused and/or autograd (autograd: workers=1)")
+    parser.add_argument("--baseline", help="a checkout of older code: its ppo_core runs beside (workers as above)")
     parser.add_argument("--kind", help=argparse.SUPPRESS)
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -236,6 +278,11 @@ def main(argv: list[str] | None = None) -> None:
     if not workers or not set(workers) <= {1, 2}:
         parser.error(f"--workers must be a comma-separated list of 1 and/or 2, got {args.workers!r}")
     args.workers = workers
+    args.engines = {e.strip() for e in args.engines.split(",") if e.strip()}
+    if not args.engines or not args.engines <= {"fused", "autograd"}:
+        parser.error(f"--engines must be a comma list of fused and/or autograd, got {args.engines!r}")
+    if args.baseline and not os.path.isdir(os.path.join(args.baseline, "ppo_core")):
+        parser.error(f"--baseline {args.baseline!r} has no ppo_core folder")
     dispatch(args, argv, "bench.throughput", worker_main, orchestrate)
 
 

@@ -33,7 +33,7 @@ GROUP_BLURBS = {
     "rollout": "How much experience each update collects and how returns are discounted.",
     "optimisation": "Adam, epochs and minibatches, gradient clipping and the target-KL early stop.",
     "loss": "The clipped surrogate, the value loss and the entropy bonus.",
-    "network": "Actor and critic MLPs and the Gaussian policy's initial spread.",
+    "network": "Actor and critic MLPs (widths, activation, LayerNorm) and the Gaussian policy's initial spread.",
     "normalisation": "Observation and reward scaling.",
     "environment": "Vectorisation and how time-limit truncations are treated.",
     "run": "Seed, early stopping, checkpointing and the checkpoint history.",
@@ -45,7 +45,8 @@ CHOSEN_ABOVE = ("env_id",)
 
 # What an optional field starts at when the user switches its "none" off (only used when the preset has None).
 SUGGESTED_WHEN_ENABLED = {"target_kl": 0.02, "max_grad_norm": 0.5, "target_return": 200.0,
-                          "best_min_return": 200.0, "eval_every": 50_000}
+                          "best_min_return": 200.0, "eval_every": 50_000, "actor_layers": "64,64",
+                          "critic_layers": "64,64"}
 
 WidgetKind = Literal["checkbox", "selectbox", "int", "float", "text"]
 

@@ -80,7 +80,7 @@ class RolloutBuffer:
         whole rollout in one batched pass each.
 
         The weights do not change during a rollout, so this gives what per-step evaluation would (up to
-        float rounding), for about a third of the rollout's inference cost: at each vector step only the
+        float rounding), for a fraction of the rollout's inference cost: at each vector step only the
         actor's forward and the sampling remain. With workers=2 the two processes take one network each.
         """
         num_steps, num_envs = self.log_probs.shape

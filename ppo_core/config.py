@@ -36,8 +36,15 @@ _TRUE_WORDS = ("true", "1", "yes", "on")
 _FALSE_WORDS = ("false", "0", "no", "off")
 
 RewardMode = Literal["standardize_rollout", "scale_returns", "none"]
-Activation = Literal["relu", "tanh"]
+#: torch.nn activations by name (networks.ACTIVATIONS maps each to its module).
+Activation = Literal["relu", "tanh", "elu", "gelu", "silu", "leaky_relu"]
+#: How an update computes its gradients (ppo_core.engines): "auto" is "fused" where it can run the network.
+Engine = Literal["auto", "autograd", "fused"]
 VectorMode = Literal["sync", "async"]
+#: Hidden-layer width lists ("64,64"): the limits of hidden_size / num_layers, per layer and in count.
+MAX_LAYER_WIDTH, MAX_LAYERS = 4096, 8
+#: Machines whose memory model keeps stores in order, which the workers=2 meeting points rely on (parallel.py).
+X86_MACHINES = ("x86_64", "amd64", "i386", "i686", "x86")
 
 
 class ConfigError(ValueError):
@@ -60,15 +67,17 @@ def hp(
     low_open: bool = False,
     high_open: bool = False,
     optional: bool = False,
+    layers: bool = False,
 ) -> Any:
     """Declare one hyperparameter: its default, help, group and allowed range.
 
     ``low_open``/``high_open`` make a bound exclusive (gamma lives in (0, 1]); ``optional`` lets the
-    value be ``None`` to switch the feature off (target_kl, max_grad_norm).
+    value be ``None`` to switch the feature off (target_kl, max_grad_norm). ``layers`` marks a text field
+    holding hidden-layer widths ("64,64"; lists are accepted and written that way).
     """
     assert group in GROUPS, group
     meta = {"help": help, "group": group, "low": low, "high": high,
-            "low_open": low_open, "high_open": high_open, "optional": optional}
+            "low_open": low_open, "high_open": high_open, "optional": optional, "layers": layers}
     return field(default=default, metadata=meta)
 
 
@@ -111,6 +120,11 @@ class PPOConfig:
     target_kl: float | None = hp(None, "Stop the epochs early once approx KL exceeds this (None: never).",
                                  group="optimisation", low=0.0, low_open=True, optional=True)
     adam_eps: float = hp(1e-8, "Adam epsilon.", group="optimisation", low=0.0, high=1.0, low_open=True)
+    engine: Engine = hp(
+        "auto", "How each minibatch's gradients are computed. 'fused': derived by hand from the built modules "
+                "(faster; networks of Linear layers with relu, tanh, elu, gelu, silu or leaky_relu, no "
+                "layer_norm). 'autograd': the modules' own forward and loss.backward() (any network; the "
+                "reference). 'auto': fused where it can run the network, else autograd.", group="optimisation")
     # loss
     clip_coef: float = hp(0.2, "PPO clip epsilon of the probability ratio.", group="loss",
                           low=0.0, high=10.0, low_open=True)
@@ -120,10 +134,18 @@ class PPOConfig:
     ent_coef: float = hp(0.001, "Weight of the entropy bonus.", group="loss", low=0.0, high=10.0)
     norm_adv: bool = hp(True, "Standardize advantages over the rollout batch.", group="loss")
     # network
-    hidden_size: int = hp(128, "Units in each hidden layer of actor and critic.", group="network",
-                          low=1, high=4096)
-    num_layers: int = hp(2, "Hidden layers in actor and critic.", group="network", low=1, high=8)
-    activation: Activation = hp("relu", "Hidden-layer activation.", group="network")
+    hidden_size: int = hp(128, "Units in each hidden layer of actor and critic (unless actor_layers / "
+                               "critic_layers list the widths).", group="network", low=1, high=MAX_LAYER_WIDTH)
+    num_layers: int = hp(2, "Hidden layers in actor and critic (unless actor_layers / critic_layers list the "
+                            "widths).", group="network", low=1, high=MAX_LAYERS)
+    actor_layers: str | None = hp(None, "The actor's hidden-layer widths, e.g. 64,64 (none: num_layers layers of "
+                                        "hidden_size).", group="network", optional=True, layers=True)
+    critic_layers: str | None = hp(None, "The critic's hidden-layer widths, e.g. 256,256 (none: num_layers layers "
+                                         "of hidden_size).", group="network", optional=True, layers=True)
+    activation: Activation = hp("relu", "Hidden-layer activation (torch.nn's ReLU, Tanh, ELU, GELU, SiLU, "
+                                        "LeakyReLU).", group="network")
+    layer_norm: bool = hp(False, "LayerNorm after each hidden layer's Linear, before the activation (runs on the "
+                                 "autograd engine).", group="network")
     log_std_init: float = hp(-0.5, "Initial state-independent log std of the Gaussian policy.",
                              group="network", low=-20.0, high=2.0)
     ortho_init: bool = hp(False, "Orthogonal initialisation (gain sqrt 2, 0.01 policy head, 1 value head).",
@@ -207,7 +229,24 @@ class PPOConfig:
         200, "Episodes a run must have finished before a return crash can be reported (at least 100: the "
              "first full window).", group="health", low=100, high=1_000_000_000)
 
+    def __post_init__(self) -> None:
+        # PPOConfig(actor_layers=[64, 64]) is natural in Python; keep the one text form ("64,64").
+        for name in ("actor_layers", "critic_layers"):
+            value = getattr(self, name)
+            if isinstance(value, (list, tuple)) and all(_is_width(w) for w in value):
+                object.__setattr__(self, name, format_layers(value))
+
     # ------------------------------------------------------------------ derived sizes
+    @property
+    def actor_hidden(self) -> tuple[int, ...]:
+        """The actor's hidden-layer widths: actor_layers, or num_layers x hidden_size."""
+        return parse_layers("actor_layers", self.actor_layers) or (self.hidden_size,) * self.num_layers
+
+    @property
+    def critic_hidden(self) -> tuple[int, ...]:
+        """The critic's hidden-layer widths: critic_layers, or num_layers x hidden_size."""
+        return parse_layers("critic_layers", self.critic_layers) or (self.hidden_size,) * self.num_layers
+
     @property
     def batch_size(self) -> int:
         """Transitions collected per rollout."""
@@ -234,33 +273,55 @@ class PPOConfig:
                               f"must divide the batch num_envs*num_steps = {self.batch_size} into whole "
                               "minibatches (divisors near it: "
                               f"{_near_divisors(self.batch_size, self.num_minibatches)})")
+        self._check_engine()
         self._check_workers()
         if self.stop_when_solved and not self.eval_every:
             raise ConfigError("stop_when_solved", True, "needs eval_every > 0: 'solved' is decided by the "
                                                         "periodic deterministic evaluation")
         if check_env:
-            from ppo_core.envs import check_env_supported  # late: importing gymnasium is slow
+            # Transitional: the env check lives with the envs (envs.check_config). Callers outside config.py
+            # and envs.py still reach it through validate(); once they call envs.check_config themselves,
+            # check_env and this import go, and with them the last config -> envs import.
+            from ppo_core.envs import check_config_env
 
-            check_env_supported(self.env_id)
-            if self.stop_when_solved:
-                from ppo_core.solved import solved_threshold
-
-                if solved_threshold(self.env_id) is None:
-                    raise ConfigError("stop_when_solved", True, f"{self.env_id} has no solved threshold (no "
-                                      "reward_threshold in its spec, no preset target): use target_return")
+            check_config_env(self)
         return self
+
+    def _check_engine(self) -> None:
+        """engine='fused' only where the fused engine can run the network (it inspects the built modules)."""
+        if self.engine != "fused":
+            return
+        from ppo_core.engines import fused_problem_for  # late: torch; the engines never import config
+
+        problem = fused_problem_for(self.actor_hidden, self.critic_hidden, self.activation, self.layer_norm)
+        if problem is not None:
+            raise ConfigError("engine", self.engine, f"the fused engine cannot run this network: {problem}; "
+                                                     "use engine='autograd' or 'auto'")
 
     def _check_workers(self) -> None:
         """workers=2 splits the envs between two processes (parallel.py); refuse what it cannot split."""
         if self.workers == 1:
             return
+        machine = machine_problem()
         problems = [
             (self.num_envs < 2, "needs num_envs >= 2 (the envs are split between the two processes)"),
             (self.vector_mode != "sync", "needs vector_mode='sync' (each process steps its envs itself)"),
+            (machine is not None, machine or ""),
         ]
         for broken, rule in problems:
             if broken:
                 raise ConfigError("workers", self.workers, rule)
+        if self.engine != "fused":
+            from ppo_core.engines import fused_problem_for
+
+            problem = fused_problem_for(self.actor_hidden, self.critic_hidden, self.activation, self.layer_norm)
+            if self.engine == "autograd" or problem is not None:
+                why = ("engine='autograd'" if self.engine == "autograd"
+                       else f"engine='auto' runs autograd here: {problem}")
+                raise ConfigError("workers", self.workers,
+                                  f"needs the fused engine ({why}): the second process takes the critic's "
+                                  "hand-derived gradient steps, and the autograd reference clips the gradient "
+                                  "over both networks in one process")
 
     # ------------------------------------------------------------------ (de)serialisation
     def to_dict(self) -> dict[str, Any]:
@@ -295,6 +356,17 @@ class PPOConfig:
     def load(cls, path: str | Path) -> PPOConfig:
         """Load a JSON or YAML file (by extension); its keys override the defaults."""
         return cls.from_dict(read_config_file(path))
+
+
+def machine_problem() -> str | None:
+    """Why workers=2 cannot run on this machine (parallel.SharedPartner relies on x86's in-order stores), or None."""
+    import platform
+
+    machine = platform.machine()
+    if machine.lower() in X86_MACHINES:
+        return None
+    return (f"needs an x86 machine: the two processes meet through shared counters that rely on x86's in-order "
+            f"stores, and this one is {machine or 'unknown'}")
 
 
 def read_config_file(path: str | Path) -> dict[str, Any]:
@@ -344,11 +416,14 @@ class FieldSpec:
     optional: bool
     choices: tuple[str, ...] | None
     live: bool
+    layers: bool = False  # hidden-layer widths as text, "64,64"
 
     def range_text(self) -> str:
         """Human-readable allowed values, e.g. '(0, 1]' or one of 'relu', 'tanh'."""
         if self.choices:
             return "one of " + ", ".join(repr(c) for c in self.choices)
+        if self.layers:
+            return LAYERS_TEXT + (" or none" if self.optional else "")
         if self.kind is bool:
             return "true or false"
         if self.low is None and self.high is None:
@@ -382,7 +457,7 @@ def _spec(f: dataclasses.Field, hint: Any) -> FieldSpec:
     kind, choices = _base_kind(hint)
     m = f.metadata
     return FieldSpec(f.name, kind, f.default, m["help"], m["group"], m["low"], m["high"], m["low_open"],
-                     m["high_open"], m["optional"], choices, f.name in LIVE_FIELDS)
+                     m["high_open"], m["optional"], choices, f.name in LIVE_FIELDS, m["layers"])
 
 
 def _base_kind(hint: Any) -> tuple[type, tuple[str, ...] | None]:
@@ -406,6 +481,8 @@ def coerce(name: str, hint: Any, value: Any) -> Any:
         if spec.optional:
             return None
         raise ConfigError(name, value, f"a value is required ({spec.range_text()})")
+    if spec.layers:
+        return format_layers(parse_layers(name, value))
     try:
         if spec.kind is bool:
             if isinstance(value, bool):
@@ -444,6 +521,11 @@ def _check_field(f: dataclasses.Field, hint: Any, value: Any) -> None:
         if value not in spec.choices:
             raise ConfigError(f.name, value, spec.range_text())
         return
+    if spec.layers:
+        if not isinstance(value, str):
+            raise ConfigError(f.name, value, spec.range_text())
+        parse_layers(f.name, value)
+        return
     if spec.kind is bool:
         if not isinstance(value, bool):
             raise ConfigError(f.name, value, spec.range_text())
@@ -460,6 +542,46 @@ def _check_field(f: dataclasses.Field, hint: Any, value: Any) -> None:
             raise ConfigError(f.name, value, spec.range_text())
     elif not isinstance(value, str) or not value.strip():
         raise ConfigError(f.name, value, "non-empty text")
+
+
+LAYERS_TEXT = (f"hidden-layer widths separated by commas, e.g. 64,64 (1 to {MAX_LAYERS} layers of 1 to "
+               f"{MAX_LAYER_WIDTH} units)")
+
+
+def parse_layers(name: str, value: Any) -> tuple[int, ...]:
+    """Hidden-layer widths from "64,64" (spaces allowed), a list/tuple of ints or one int; () for None.
+
+    Raises ConfigError naming ``name`` for anything else (an empty item, a non-integer, out of range)."""
+    if value is None:
+        return ()
+    if isinstance(value, str):
+        items: list[Any] = [item.strip() for item in value.strip().strip("()[]").split(",")]
+    elif isinstance(value, (list, tuple)):
+        items = list(value)
+    else:
+        items = [value]
+    widths = []
+    for item in items:
+        try:
+            width = float(item) if isinstance(item, str) else item
+            ok = _is_width(width) or (isinstance(width, float) and width.is_integer() and _is_width(int(width)))
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ConfigError(name, value, LAYERS_TEXT)
+        widths.append(int(width))
+    if not 1 <= len(widths) <= MAX_LAYERS:
+        raise ConfigError(name, value, LAYERS_TEXT)
+    return tuple(widths)
+
+
+def format_layers(widths: Any) -> str:
+    """The one text form of a width list: "64,64"."""
+    return ",".join(str(int(w)) for w in widths)
+
+
+def _is_width(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool) and 1 <= value <= MAX_LAYER_WIDTH
 
 
 def _near_divisors(n: int, around: int) -> str:

@@ -76,6 +76,25 @@ def check_env_supported(env_id: str) -> SpaceSpec:
     return _space_spec(resolve_env_id(env_id)[0], env_id)
 
 
+def check_config(cfg: PPOConfig) -> SpaceSpec:
+    """Validate ``cfg`` completely: its values (``cfg.validate``) and what needs the env: that it exists with
+    spaces we can train on, and a solved threshold when ``stop_when_solved``. Returns the env's spaces."""
+    cfg.validate(check_env=False)
+    return check_config_env(cfg)
+
+
+def check_config_env(cfg: PPOConfig) -> SpaceSpec:
+    """The env half of :func:`check_config` (its values already checked)."""
+    spec = check_env_supported(cfg.env_id)
+    if cfg.stop_when_solved:
+        from ppo_core.solved import solved_threshold
+
+        if solved_threshold(cfg.env_id) is None:
+            raise ConfigError("stop_when_solved", True, f"{cfg.env_id} has no solved threshold (no "
+                              "reward_threshold in its spec, no preset target): use target_return")
+    return spec
+
+
 @functools.lru_cache(maxsize=64)
 def _space_spec(canonical: str, given: str) -> SpaceSpec:
     # Cached: making an env to look at its spaces costs milliseconds, and validation runs often.
@@ -135,8 +154,8 @@ class SameStepVectorEnv:
     """Gymnasium's ``SyncVectorEnv(autoreset_mode=SAME_STEP)`` for what the trainer uses of it, leaner.
 
     Why: SyncVectorEnv's step is written for every autoreset mode and space (per-env mode checks,
-    ``iterate`` over the action space, ``_add_info`` merging per env, ``concatenate``), about 48 us per
-    vector step of 8 LunarLanders here, ~12 ms of a `seed` rollout per process. This loop does the same for
+    ``iterate`` over the action space, ``_add_info`` merging per env, ``concatenate``), a visible share of a
+    rollout with envs this cheap (BENCHMARKS.md section 1). This loop does the same for
     flat Box observations: step each env (its wrappers from gym.make, TimeLimit included, untouched); where
     one ended, keep its last observation in ``info["final_obs"]`` (mask ``info["_final_obs"]``) and reset
     it at once. tests/test_envs.py checks it against SyncVectorEnv step by step (observations, rewards,

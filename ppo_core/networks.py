@@ -1,26 +1,35 @@
-"""Actor and critic networks, and the closed-form distribution maths the PPO loss needs.
+"""Actor and critic as ordinary torch modules built from the config, the closed-form distribution maths, and
+the flat-vector Adam both engines step.
 
-The log-probabilities and entropies are written out by hand instead of building torch.distributions
-objects: those validate their arguments and allocate on every call, which is a large share of the cost of
-a minibatch step with networks this small. tests/test_networks.py checks them against torch.distributions.
+The networks are plain ``nn.Sequential`` MLPs (Linear, [LayerNorm], activation, ..., Linear): their own
+forward is what rollouts, evaluation, replays and ONNX export run, and what the autograd engine
+differentiates. How an update gets its gradients is the engines' business (``ppo_core.engines``); the
+fused engine reads these modules to decide whether it can derive their backward by hand.
+
+The log-probabilities and entropies are written out instead of building torch.distributions objects: those
+validate their arguments and allocate on every call, a large share of a minibatch step with networks this
+small. tests/test_networks.py checks them against torch.distributions.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
-from torch.nn import functional as F
+from torch.optim.adam import adam as functional_adam
 
-from ppo_core.config import PPOConfig
-from ppo_core.envs import SpaceSpec
+if TYPE_CHECKING:  # types only: this module must not import config or envs (they sit below the engines)
+    from ppo_core.config import PPOConfig
+    from ppo_core.envs import SpaceSpec
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
-#: backward(g_log_probs [B], g_entropy) of a manual actor pass: writes the actor's .grad tensors.
-Backward = Callable[[torch.Tensor, float], None]
-_ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh}
+#: The hidden-layer activations a config can name, as torch.nn modules (config.Activation lists the same names).
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "gelu": nn.GELU, "silu": nn.SiLU, "leaky_relu": nn.LeakyReLU,
+}
 
 
 # ---------------------------------------------------------------------- closed-form distributions
@@ -48,64 +57,20 @@ def categorical_entropy(logits: torch.Tensor) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------- networks
-class MLP(nn.Sequential):
-    """Linear/activation layers with a lean forward.
-
-    Still an nn.Sequential (state_dict keys ``net.0.weight``..., iteration, printing), but forward calls
-    F.linear on the layers' parameters directly: that skips the hooks machinery of one Module.__call__ per
-    layer, a measurable share of a minibatch step and of every rollout step with layers this small.
-    Same arithmetic as calling the layers (nn.Linear.forward is F.linear).
-    """
-
-    def __init__(self, layers: list[nn.Module], activation: str) -> None:
-        super().__init__(*layers)
-        self._activation = torch.relu if activation == "relu" else torch.tanh
-        self._linears = [m for m in layers if isinstance(m, nn.Linear)]
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        *hidden, last = self._linears
-        for layer in hidden:
-            x = self._activation(F.linear(x, layer.weight, layer.bias))
-        return F.linear(x, last.weight, last.bias)
-
-    # Hand-written backward (see ppo.minibatch_grads for why): forward_keep + backward_into compute the
-    # same gradients autograd would (tests/test_ppo_loss.py compares them) with a third fewer ops.
-    def forward_keep(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """Like forward (call it under no_grad), also returning each linear layer's input for backward_into."""
-        inputs = []
-        *hidden, last = self._linears
-        for layer in hidden:
-            inputs.append(x)
-            x = self._activation(torch.addmm(layer.bias, x, layer.weight.t()))
-        inputs.append(x)
-        return torch.addmm(last.bias, x, last.weight.t()), inputs
-
-    def backward_into(self, inputs: list[torch.Tensor], grad_out: torch.Tensor) -> None:
-        """Write dL/dW and dL/db of every layer into its .grad (overwriting), given dL/d(output).
-
-        The .grad tensors must exist (FlatAdam creates them as views of its flat gradient).
-        """
-        g = grad_out
-        for i in range(len(self._linears) - 1, -1, -1):
-            layer = self._linears[i]
-            torch.mm(g.t(), inputs[i], out=layer.weight.grad)
-            torch.sum(g, 0, out=layer.bias.grad)
-            if i:
-                h = inputs[i]  # this layer's input = the previous layer's activation output
-                # aten's own activation backwards: one fused op each (a bool-mask multiply costs three)
-                g = (torch.ops.aten.threshold_backward(g @ layer.weight, h, 0.0) if self._activation is torch.relu
-                     else torch.ops.aten.tanh_backward(g @ layer.weight, h))
-
-
-def mlp(in_dim: int, out_dim: int, hidden_size: int, num_layers: int, activation: str) -> MLP:
-    """num_layers hidden layers of hidden_size units, then a linear output layer."""
+def mlp(in_dim: int, out_dim: int, hidden: Sequence[int], activation: str, layer_norm: bool = False
+        ) -> nn.Sequential:
+    """Hidden layers of the given widths (Linear, then LayerNorm if asked, then the activation), then a linear
+    output layer. Layers are created in order, so the initial weights follow torch's generator in order."""
     layers: list[nn.Module] = []
     width = in_dim
-    for _ in range(num_layers):
-        layers += [nn.Linear(width, hidden_size), _ACTIVATIONS[activation]()]
-        width = hidden_size
+    for size in hidden:
+        layers.append(nn.Linear(width, size))
+        if layer_norm:
+            layers.append(nn.LayerNorm(size))
+        layers.append(ACTIVATIONS[activation]())
+        width = size
     layers.append(nn.Linear(width, out_dim))
-    return MLP(layers, activation)
+    return nn.Sequential(*layers)
 
 
 def orthogonal_init(net: nn.Sequential, head_gain: float) -> None:
@@ -121,10 +86,10 @@ class GaussianActor(nn.Module):
 
     discrete = False
 
-    def __init__(self, obs_dim: int, action_dim: int, hidden_size: int, num_layers: int, activation: str,
-                 log_std_init: float) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, hidden: Sequence[int], activation: str,
+                 log_std_init: float, layer_norm: bool = False) -> None:
         super().__init__()
-        self.net = mlp(obs_dim, action_dim, hidden_size, num_layers, activation)
+        self.net = mlp(obs_dim, action_dim, hidden, activation, layer_norm)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(log_std_init)))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -153,36 +118,16 @@ class GaussianActor(nn.Module):
     def action_std(self) -> float:
         return float(torch.exp(self.log_std.detach()).mean())
 
-    def log_prob_entropy_manual(self, obs: torch.Tensor, actions: torch.Tensor
-                                ) -> tuple[torch.Tensor, torch.Tensor, Backward]:
-        """log_prob_entropy without autograd, plus backward(g_log_probs, g_entropy) writing the .grads."""
-        z, inputs = self.net.forward_keep(obs)
-        mean = torch.tanh(z)
-        inv_std = torch.exp(-self.log_std)
-        scaled = (actions - mean) * inv_std
-        sq = scaled.square()
-        log_probs = -0.5 * sq.sum(-1) - self.log_std.sum() - _HALF_LOG_2PI * mean.shape[-1]
-
-        def backward(g_log_probs: torch.Tensor, g_entropy: float) -> None:
-            g = g_log_probs.unsqueeze(-1)
-            # d lp/d log_std = scaled^2 - 1 and d entropy/d log_std = 1; d lp/d mean = scaled / std
-            torch.sum(g * (sq - 1.0), 0, out=self.log_std.grad)
-            self.log_std.grad.add_(g_entropy)
-            # through tanh: aten's fused tanh_backward, g * (1 - mean^2) in one op instead of three
-            self.net.backward_into(inputs, torch.ops.aten.tanh_backward((g * scaled).mul_(inv_std), mean))
-
-        return log_probs, gaussian_entropy(self.log_std), backward
-
 
 class CategoricalActor(nn.Module):
     """Categorical policy over a Discrete action space: the MLP outputs the logits."""
 
     discrete = True
 
-    def __init__(self, obs_dim: int, num_actions: int, hidden_size: int, num_layers: int,
-                 activation: str) -> None:
+    def __init__(self, obs_dim: int, num_actions: int, hidden: Sequence[int], activation: str,
+                 layer_norm: bool = False) -> None:
         super().__init__()
-        self.net = mlp(obs_dim, num_actions, hidden_size, num_layers, activation)
+        self.net = mlp(obs_dim, num_actions, hidden, activation, layer_norm)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The logits."""
@@ -207,24 +152,6 @@ class CategoricalActor(nn.Module):
     def action_std(self) -> float:
         return math.nan
 
-    def log_prob_entropy_manual(self, obs: torch.Tensor, actions: torch.Tensor
-                                ) -> tuple[torch.Tensor, torch.Tensor, Backward]:
-        """log_prob_entropy without autograd, plus backward(g_log_probs, g_entropy) writing the .grads."""
-        logits, inputs = self.net.forward_keep(obs)
-        log_p = torch.log_softmax(logits, dim=-1)
-        p = log_p.exp()
-        index = actions.long().unsqueeze(-1)
-        row_entropy = -(p * log_p).sum(-1)
-
-        def backward(g_log_probs: torch.Tensor, g_entropy: float) -> None:
-            g = g_log_probs.unsqueeze(-1)
-            # d log p[a]/d logits = onehot(a) - p;  d H/d logits = -p (log p + H), H averaged over the batch
-            g_logits = (p * (log_p + row_entropy.unsqueeze(-1))).mul_(-g_entropy / len(logits)).sub_(p * g)
-            g_logits.scatter_add_(-1, index, g)
-            self.net.backward_into(inputs, g_logits)
-
-        return log_p.gather(-1, index).squeeze(-1), row_entropy.mean(), backward
-
 
 Actor = GaussianActor | CategoricalActor
 
@@ -232,37 +159,38 @@ Actor = GaussianActor | CategoricalActor
 class Critic(nn.Module):
     """State-value network: MLP -> one number per observation."""
 
-    def __init__(self, obs_dim: int, hidden_size: int, num_layers: int, activation: str) -> None:
+    def __init__(self, obs_dim: int, hidden: Sequence[int], activation: str, layer_norm: bool = False) -> None:
         super().__init__()
-        self.net = mlp(obs_dim, 1, hidden_size, num_layers, activation)
+        self.net = mlp(obs_dim, 1, hidden, activation, layer_norm)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.net(obs).squeeze(-1)
 
-    def value_manual(self, obs: torch.Tensor) -> tuple[torch.Tensor, Callable[[torch.Tensor], None]]:
-        """Values without autograd, plus backward(g_values) writing the .grads."""
-        out, inputs = self.net.forward_keep(obs)
-        return out.squeeze(-1), lambda g_values: self.net.backward_into(inputs, g_values.unsqueeze(-1))
-
 
 def build_networks(spec: SpaceSpec, cfg: PPOConfig) -> tuple[Actor, Critic]:
-    """The actor for the env's action space and the critic, initialised as cfg says.
+    """The actor for the env's action space and the critic, as the config describes them.
 
-    Called after the caller seeded torch (the initial weights come from torch's default generator).
+    Called after the caller seeded torch (the initial weights come from torch's default generator): the
+    actor's layers first, then the critic's.
     """
     if spec.discrete:
-        actor: Actor = CategoricalActor(spec.obs_dim, spec.action_dim, cfg.hidden_size, cfg.num_layers,
-                                        cfg.activation)
+        actor: Actor = CategoricalActor(spec.obs_dim, spec.action_dim, cfg.actor_hidden, cfg.activation,
+                                        cfg.layer_norm)
     else:
-        actor = GaussianActor(spec.obs_dim, spec.action_dim, cfg.hidden_size, cfg.num_layers, cfg.activation,
-                              cfg.log_std_init)
-    critic = Critic(spec.obs_dim, cfg.hidden_size, cfg.num_layers, cfg.activation)
+        actor = GaussianActor(spec.obs_dim, spec.action_dim, cfg.actor_hidden, cfg.activation, cfg.log_std_init,
+                              cfg.layer_norm)
+    critic = Critic(spec.obs_dim, cfg.critic_hidden, cfg.activation, cfg.layer_norm)
     if cfg.ortho_init:
         orthogonal_init(actor.net, head_gain=0.01)
         orthogonal_init(critic.net, head_gain=1.0)
     return actor, critic
 
 
+def num_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+# ---------------------------------------------------------------------- one flat parameter vector
 def bind_to_flat(modules: list[nn.Module], flat: torch.Tensor, grad: torch.Tensor, *, copy_values: bool) -> None:
     """Make every parameter of ``modules`` (in order) a view into ``flat`` and its .grad a view into ``grad``.
 
@@ -287,18 +215,20 @@ def combined_norm(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
     return torch.sqrt(first * first + second * second)
 
 
-def num_parameters(module: nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())
-
-
 class FlatAdam:
-    """Adam (the same update as torch.optim.Adam) over actor and critic stored as ONE contiguous vector.
+    """torch.optim.Adam's update over actor and critic stored as ONE contiguous vector.
 
-    Why: with networks this small a minibatch step is dominated by per-tensor overhead, not arithmetic.
-    Making every parameter a view into one flat buffer (and every .grad a view into one flat gradient)
-    turns zero_grad, gradient-norm clipping, the Adam step and the NaN check into a handful of ops on one
-    tensor instead of a Python loop over 13+ tensors; autograd accumulates straight into the views.
-    The modules keep their normal parameters (state_dict, load_state_dict and deepcopy work as usual).
+    Why flat: with networks this small a minibatch step is dominated by per-tensor overhead, not arithmetic.
+    Every parameter is a view into one flat buffer (and every .grad a view into one flat gradient), so
+    zero_grad, gradient-norm clipping, the Adam step and the NaN check are a few ops on one tensor, and
+    autograd accumulates straight into the views. The modules keep their normal parameters (state_dict,
+    load_state_dict and deepcopy work as usual).
+
+    The step is torch's fused CPU Adam through its public functional form ``torch.optim.adam.adam(...,
+    fused=True)``, over two flat leaf tensors: the actor's piece and the critic's. Not the
+    ``torch.optim.Adam`` class around it: constructing one imports torch._dynamo (seconds, in every training
+    process) and its step() adds profiler and hook bookkeeping per call; the arithmetic is the same
+    (tests/test_networks.py compares the two).
     """
 
     def __init__(self, modules: list[nn.Module], lr: float, eps: float = 1e-8,
@@ -311,19 +241,29 @@ class FlatAdam:
         # the same arithmetic whether one process holds both or two processes one each (parallel.py).
         self.split = num_parameters(modules[0]) if len(modules) > 1 else total
         self.lr, self.eps, self.betas = lr, eps, betas
-        self._step_count = torch.zeros(())  # a tensor: what torch's fused Adam kernel reads
-        self._pieces: list[list[torch.Tensor]] | None = None
         self.exp_avg = torch.zeros(total)
         self.exp_avg_sq = torch.zeros(total)
+        self._init_pieces(0)
+
+    def _init_pieces(self, steps: int) -> None:
+        # Actor and critic as two pieces: the fused kernel's vector/tail split then falls on the same elements
+        # as when two processes step one piece each (parallel.py), so both give the same bits. Views, made
+        # once: they stay valid when the tensors move to shared memory or load a checkpoint in place.
+        n = self.flat.numel()
+        bounds = [(0, self.split), (self.split, n)] if self.split < n else [(0, n)]
+        self._pieces = [[t[a:b] for a, b in bounds] for t in (self.flat, self.grad, self.exp_avg, self.exp_avg_sq)]
+        # One step count per piece (the functional Adam increments each), always equal.
+        self._step_counts = [torch.full((), float(steps)) for _ in bounds]
 
     @property
     def steps(self) -> int:
         """Adam steps taken (what the bias correction uses)."""
-        return int(self._step_count)
+        return int(self._step_counts[0])
 
     @steps.setter
     def steps(self, value: int) -> None:
-        self._step_count.fill_(value)
+        for count in self._step_counts:
+            count.fill_(value)
 
     def tensors(self) -> dict[str, torch.Tensor]:
         """Weights, gradient and moments by name: what a second process attaches to (:meth:`attach`)."""
@@ -337,10 +277,9 @@ class FlatAdam:
         opt = object.__new__(cls)
         opt.flat, opt.grad = tensors["flat"], tensors["grad"]
         opt.exp_avg, opt.exp_avg_sq = tensors["exp_avg"], tensors["exp_avg_sq"]
-        opt._step_count = torch.tensor(float(steps))
-        opt._pieces = None
         opt.lr, opt.eps, opt.betas = lr, eps, betas
         opt.split = opt.flat.numel()
+        opt._init_pieces(steps)
         return opt
 
     def share_memory_(self) -> FlatAdam:
@@ -381,29 +320,22 @@ class FlatAdam:
         return norm
 
     def step(self) -> None:
-        """One Adam step with torch's fused CPU kernel (what torch.optim.Adam(fused=True) runs): one pass
-        over the vector instead of six ops, each reading and writing it (measured: about 2x faster)."""
+        """One Adam step of every piece (fused kernel: one pass over the vector instead of six vector ops)."""
+        flat, grad, exp_avg, exp_avg_sq = self._pieces
         beta1, beta2 = self.betas
-        self._step_count += 1  # the kernel reads the count of the step it takes (as torch.optim.Adam does)
-        if self._pieces is None:
-            # Actor and critic as two pieces: the kernel's vector/tail split then falls on the same elements
-            # as when two processes step one piece each (parallel.py), so both give the same bits. Views, made
-            # once: they stay valid when the tensors move to shared memory or load a checkpoint in place.
-            bounds = [(0, self.split), (self.split, None)] if self.split < self.flat.numel() else [(0, None)]
-            self._pieces = [[t[a:b] for a, b in bounds] for t in (self.flat, self.grad, self.exp_avg, self.exp_avg_sq)]
-        torch._fused_adam_(*self._pieces, [], [self._step_count] * len(self._pieces[0]), lr=self.lr, beta1=beta1,
-                           beta2=beta2, weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
+        functional_adam(flat, grad, exp_avg, exp_avg_sq, [], self._step_counts, fused=True, amsgrad=False,
+                        beta1=beta1, beta2=beta2, lr=self.lr, weight_decay=0.0, eps=self.eps, maximize=False)
 
     def params_finite(self) -> bool:
         # One reduction: any NaN/inf makes the sum NaN/inf (finite weights near 1e38 would too, and are no
         # better). Elementwise isfinite over the vector costs more.
         return math.isfinite(float(self.flat.sum()))
 
-    def state_dict(self) -> dict[str, object]:
+    def state_dict(self) -> dict[str, Any]:
         return {"kind": "flat_adam", "steps": self.steps, "lr": self.lr, "eps": self.eps,
                 "betas": list(self.betas), "exp_avg": self.exp_avg.clone(), "exp_avg_sq": self.exp_avg_sq.clone()}
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:
         if state.get("kind") != "flat_adam" or state["exp_avg"].shape != self.exp_avg.shape:
             raise ValueError("optimizer state does not match these networks")
         self.steps = int(state["steps"])

@@ -1,9 +1,7 @@
 """workers=2: a second process that steps half of a run's envs and trains its critic, on the second core.
 
-Why: on this 2-core machine one process reaches about 2.2x the notebook's speed at its settings, no more. Stepping the
-Box2D envs is about a third of a `seed` update's CPU and the actor's and critic's gradient steps most of
-the rest, and all of it is single-threaded Python + small matrices. So the work is split where it
-splits exactly:
+Why: one process is single-threaded Python + small matrices (stepping the Box2D envs, then the actor's and
+critic's gradient steps), so a second core only helps if the work is split where it splits exactly:
 - rollout: env columns [0, k) are stepped by the trainer's process and [k, num_envs) by this one, into
   one buffer in shared memory, with the same pre-drawn noise (rollout.draw_noise), so every transition
   is what one process would have produced;
@@ -15,7 +13,8 @@ splits exactly:
   vector step of the rollout (rollout.Lockstep).
 Same seed, same numbers as workers=1, bit for bit (tests/test_parallel.py). The cost: both cores
 busy, so two such runs side by side, or a dashboard on the same machine, slow each other down; that is
-why it is opt-in.
+why it is opt-in. It needs the fused engine (config refuses workers=2 otherwise): the split gradient norm
+is FlatAdam's per-network formula, while the autograd reference clips over both networks in one process.
 """
 
 from __future__ import annotations
@@ -30,7 +29,8 @@ import torch
 import torch.multiprocessing as mp
 
 from ppo_core.buffer import RolloutBatch, RolloutBuffer
-from ppo_core.config import PPOConfig
+from ppo_core.config import ConfigError, PPOConfig, machine_problem
+from ppo_core.engines import make_engine
 from ppo_core.envs import SpaceSpec
 from ppo_core.networks import FlatAdam, bind_to_flat, build_networks, combined_norm
 from ppo_core.normalization import ObsNormalizer, ReturnScaler
@@ -53,15 +53,18 @@ class SharedPartner:
 
     Why spinning, not a multiprocessing.Barrier: the meetings are frequent (every vector step in lockstep,
     every minibatch when max_grad_norm clips) and short, and a Barrier's semaphores plus waking a sleeping
-    process cost ~0.2-0.5 ms per meeting here, more than an env step (measured: the `fast` preset's
-    lockstep rollout 880 us per step with a Barrier). Spinning on a counter answers in about a microsecond
-    while both processes run; after a short spin the waiter yields its core, so a descheduled partner
-    is not starved. Rows alternate with the round's parity, so a side can write round r+1 while the other
-    still reads round r (the counters keep them at most one round apart). x86 keeps stores in order, so a
-    counter never becomes visible before the value written before it.
+    process cost more than an env step (BENCHMARKS.md). Spinning on a counter answers in about a
+    microsecond while both processes run; after a short spin the waiter yields its core, so a descheduled
+    partner is not starved. Rows alternate with the round's parity, so a side can write round r+1 while the
+    other still reads round r (the counters keep them at most one round apart).
+
+    Memory ordering: a side writes its value, then its counter, and the other reads the counter, then the
+    value. x86 keeps stores in order (and loads in order), so a counter never becomes visible before the value
+    written before it; weaker memory models (ARM, POWER) give no such guarantee and these plain numpy
+    writes have no barrier. Hence workers=2 is refused on other machines (config, and here).
     """
 
-    _SPIN_ROUNDS = 20_000  # ~1-2 ms of polling before yielding the core between polls
+    _SPIN_ROUNDS = 20_000  # polls before yielding the core between polls
 
     def __init__(self, side: int, slots: torch.Tensor, rounds: torch.Tensor) -> None:
         self.side = side
@@ -112,9 +115,10 @@ class SecondWorker:
                  actor_size: int, first: int, reset_seed: int, obs_normalizer: ObsNormalizer | None = None,
                  return_scaler: ReturnScaler | None = None) -> None:
         """Start the process (the buffer and the optimizer are moved to shared memory); :meth:`wait_ready`
-        waits until its envs are reset (it needs ~1-2 s to import torch and gymnasium, which the caller can
-        overlap with its own set-up). Envs [first, num_envs) are its share; the first ``actor_size``
+        waits until its envs are reset (it imports torch and gymnasium first, which the caller can overlap
+        with its own set-up). Envs [first, num_envs) are its share; the first ``actor_size``
         weights are the actor's, the rest the critic's."""
+        require_x86()
         ctx = mp.get_context("spawn")  # never fork a process that holds torch and Box2D state
         buffer.share_memory_()
         optimizer.share_memory_()
@@ -212,6 +216,14 @@ class SecondWorker:
         return note
 
 
+def require_x86() -> None:
+    """ConfigError naming ``workers`` unless this machine keeps stores in order (SharedPartner says why).
+    Checked here as well as in config validation: a run can be validated on one machine and run on another."""
+    problem = machine_problem()
+    if problem is not None:
+        raise ConfigError("workers", 2, problem)
+
+
 def _critic_batch(buffer: RolloutBuffer) -> RolloutBatch:
     """What the critic's half of the update reads: the rollout's observations, values and returns (the
     fields the actor needs are left empty)."""
@@ -257,7 +269,8 @@ def _second_main(conn: Connection, config: dict[str, Any], spec: dict[str, Any],
                 else:  # "update"
                     settings, lr, eps, steps = args
                     part = FlatAdam.attach(adam_tensors, lr, eps, steps).part(actor_size, total)
-                    stats = update_part(None, critic, part, _critic_batch(buffer), settings, orders, partner)
+                    engine = make_engine("fused", None, critic, part)
+                    stats = update_part(engine, _critic_batch(buffer), settings, orders, partner)
                     result = CriticResult(stats.value_loss, stats.problem)
                 conn.send(("ok", result))
             except Exception as exc:

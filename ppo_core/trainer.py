@@ -1,17 +1,20 @@
 """The PPO training loop: rollouts, updates, checkpoints, reporting to sinks, obeying a control.
 
-Speed notes (what each trick buys; measured on the `seed` preset, see the engine report):
+Speed notes (BENCHMARKS.md has the measurements):
 - ``torch.set_num_threads(1)``: intra-op threads only add synchronisation to matrices this small, and
   several runs share the cores.
-- denormal floats are flushed to zero during updates (ppo.py says why).
+- the update's gradients come from the engine the config picks (ppo_core.engines: the hand-derived
+  ``fused`` one wherever it can run the networks); denormal floats are flushed during updates (ppo.py).
 - rollout inference in ``torch.inference_mode`` with the trainer's own generator; per vector step only the
   actor's forward and the sampling run, log-probs and values come from one batched pass per rollout
-  (buffer.RolloutBuffer.evaluate: about half of the per-step inference cost saved); observations reach
-  torch through ``torch.from_numpy`` and land in preallocated buffers (buffer.py).
+  (buffer.RolloutBuffer.evaluate); observations reach torch through ``torch.from_numpy`` and land in
+  preallocated buffers (buffer.py).
 - per-env bookkeeping (episode returns/lengths) is numpy over the vector, no per-env Python loop.
 - envs.SameStepVectorEnv (Gymnasium's SAME_STEP autoreset without SyncVectorEnv's generality) and no
   passive env checker (envs.py).
-- the update's own tricks are listed in ppo.py; the flat-parameter Adam in networks.py.
+
+The engine that runs is reported at the start of every session (an ``engine`` event, data ``{"engine",
+"requested", "reason"}``), saved in checkpoints (key ``engine``) and named at the end of the result's message.
 
 After each update, in this order: the UpdateRecord is reported; the health watchdog judges it (health.py:
 signals become ``health`` events, a fatal one ends the run ``diverged`` keeping final.pt); a periodic
@@ -45,8 +48,9 @@ import torch
 import ppo_core
 from ppo_core.buffer import RolloutBatch, RolloutBuffer
 from ppo_core.checkpoint import FORMAT, FORMAT_VERSION, CheckpointError, load_checkpoint, save_checkpoint
-from ppo_core.config import LIVE_FIELDS, ConfigError, PPOConfig
-from ppo_core.envs import check_env_supported, resolve_env_id
+from ppo_core.config import LIVE_FIELDS, ConfigError, PPOConfig, format_layers
+from ppo_core.engines import EngineChoice, EngineUnsupported, choose_engine, make_engine
+from ppo_core.envs import check_config, resolve_env_id
 from ppo_core.evaluation import EvalResult, evaluate
 from ppo_core.health import HealthMonitor, HealthSignal
 from ppo_core.history import history_path, prune_history
@@ -79,9 +83,9 @@ class Trainer:
     def __init__(self, config: PPOConfig, run_dir: Path | str | None, *, sinks: Sequence[Sink] = (),
                  control: Control | None = None, resume_from: Path | str | None = None) -> None:
         torch.set_num_threads(1)
-        self.config = config.validate()
+        self.spec = check_config(config)
+        self.config = config
         self.env_id, self.alias_note = resolve_env_id(config.env_id)
-        self.spec = check_env_supported(config.env_id)
         self.run_dir = Path(run_dir) if run_dir is not None else named_run_dir(lab_home(), _auto_name(config))
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.sinks = list(sinks)
@@ -92,6 +96,8 @@ class Trainer:
             torch.manual_seed(cfg.seed)
             self.actor, self.critic = build_networks(self.spec, cfg)
         self.optimizer = build_optimizer(self.actor, self.critic, cfg)
+        self.engine_choice = _choose_engine(cfg, self.actor, self.critic)
+        self.engine = make_engine(self.engine_choice.name, self.actor, self.critic, self.optimizer)
         self.action_generator = torch.Generator().manual_seed(cfg.seed)
         # Separate from action sampling so that an update's minibatch order depends only on the checkpoint,
         # not on how many actions were sampled since (what makes the resume test exact).
@@ -141,6 +147,9 @@ class Trainer:
         if self.alias_note:
             warnings.warn(self.alias_note, stacklevel=2)
             self._event("note", self.alias_note)
+        choice = self.engine_choice
+        self._event("engine", f"engine: {choice.describe()}",
+                    {"engine": choice.name, "requested": choice.requested, "reason": choice.reason})
         cfg.save(self.run_dir / "config.json")
         try:
             opening = time.perf_counter()
@@ -238,7 +247,7 @@ class Trainer:
         """One PPO update on ``batch`` at the current learning rate; counts it unless it diverged."""
         self.optimizer.lr = self.current_learning_rate()
         if self._second is None:
-            stats = ppo_update(self.actor, self.critic, self.optimizer, batch, self.settings, self.shuffle_generator)
+            stats = ppo_update(self.engine, batch, self.settings, self.shuffle_generator)
         else:
             stats = self._split_update(batch, self._second)
         if stats.problem is None:
@@ -250,8 +259,9 @@ class Trainer:
         orders = minibatch_orders(batch.size, self.settings.update_epochs, self.shuffle_generator)
         second.begin_update(self.settings, self.optimizer, orders)
         actor_part = self.optimizer.part(0, num_parameters(self.actor))
+        engine = make_engine(self.engine_choice.name, self.actor, None, actor_part)
         try:
-            stats = update_part(self.actor, None, actor_part, batch, self.settings, orders, second.partner)
+            stats = update_part(engine, batch, self.settings, orders, second.partner)
         finally:
             critic = second.end_update()
         self.optimizer.steps = actor_part.steps
@@ -380,7 +390,7 @@ class Trainer:
         """Everything needed to resume this run or replay its policy (see DESIGN.md, Checkpoints)."""
         return {
             "format": FORMAT, "format_version": FORMAT_VERSION, "library_version": ppo_core.__version__,
-            "config": self.config.to_dict(), "spaces": self.spec.to_dict(),
+            "config": self.config.to_dict(), "spaces": self.spec.to_dict(), "engine": self.engine_choice.name,
             # clones: the parameters are views into one flat vector, and saving a view would save it all
             "actor": _cloned(self.actor.state_dict()), "critic": _cloned(self.critic.state_dict()),
             "optimizer": self.optimizer.state_dict(),
@@ -428,10 +438,7 @@ class Trainer:
         if resolve_env_id(str(saved.get("env_id")))[0] != self.env_id:
             raise ConfigError("env_id", self.config.env_id,
                               f"must match the checkpoint being resumed ({saved.get('env_id')!r})")
-        for name in ("norm_obs", "hidden_size", "num_layers", "activation"):
-            if saved.get(name) != getattr(self.config, name):
-                raise ConfigError(name, getattr(self.config, name),
-                                  f"must match the checkpoint being resumed ({saved.get(name)!r})")
+        _check_same_networks(saved, self.config)
         try:
             self.actor.load_state_dict(payload["actor"])
             self.critic.load_state_dict(payload["critic"])
@@ -498,6 +505,7 @@ class Trainer:
         return self._result("diverged", message, final)
 
     def _result(self, status: RunStatus, message: str, final: Path | None) -> TrainResult:
+        message = f"{message}; {self.engine_choice.name} engine"  # every ending says what computed the gradients
         result = TrainResult(status, message, self.global_step, self.best_mean_return, final, self.run_dir)
         self._emit("on_end", result)
         return result
@@ -514,6 +522,37 @@ def train(config: PPOConfig, run_dir: Path | str | None = None, *, sinks: Sequen
           control: Control | None = None, resume_from: Path | str | None = None) -> TrainResult:
     """Train ``config`` to the end (see Trainer); run_dir=None puts the run under the lab home."""
     return Trainer(config, run_dir, sinks=sinks, control=control, resume_from=resume_from).run()
+
+
+def _choose_engine(cfg: PPOConfig, actor: torch.nn.Module, critic: torch.nn.Module) -> EngineChoice:
+    """The engine for these networks (config.engine resolved); fused asked for where it cannot run, or
+    workers=2 on autograd, is the ConfigError validation would have raised."""
+    try:
+        choice = choose_engine(cfg.engine, actor, critic)
+    except EngineUnsupported as exc:
+        raise ConfigError("engine", cfg.engine, f"the fused engine cannot run this network: {exc}; use "
+                                                "engine='autograd' or 'auto'") from None
+    if cfg.workers > 1 and choice.name != "fused":
+        raise ConfigError("workers", cfg.workers, f"needs the fused engine (this run's is {choice.describe()})")
+    return choice
+
+
+def _check_same_networks(saved: dict[str, Any], cfg: PPOConfig) -> None:
+    """A resume must build the networks (and the observation statistics) the checkpoint holds. Checkpoints
+    from before actor_layers/critic_layers/layer_norm describe them by hidden_size x num_layers."""
+    old = PPOConfig.from_dict({k: v for k, v in saved.items() if k in cfg.to_dict()}, validate=False)
+    for name in ("norm_obs", "activation", "layer_norm"):
+        if getattr(old, name) != getattr(cfg, name):
+            raise ConfigError(name, getattr(cfg, name), f"must match the checkpoint being resumed "
+                                                        f"({getattr(old, name)!r})")
+    for side in ("actor", "critic"):
+        before, now = getattr(old, f"{side}_hidden"), getattr(cfg, f"{side}_hidden")
+        if before != now:
+            explicit = getattr(cfg, f"{side}_layers") is not None or getattr(old, f"{side}_layers") is not None
+            name = (f"{side}_layers" if explicit else "hidden_size" if old.hidden_size != cfg.hidden_size
+                    else "num_layers")
+            raise ConfigError(name, getattr(cfg, name), f"must match the checkpoint being resumed (its {side} has "
+                                                        f"hidden layers {format_layers(before)})")
 
 
 def _crossed(before: int, after: int, every: int | None) -> bool:

@@ -7,7 +7,7 @@ import pytest
 
 from dashboard import charts, forms, theme
 from dashboard.series import RunSeries
-from ppo_core.config import ConfigError, PPOConfig, field_specs
+from ppo_core.config import ConfigError, PPOConfig, field_spec, field_specs
 from ppo_core.solved import solved_threshold
 
 # ---------------------------------------------------------------------- downsampling
@@ -208,7 +208,8 @@ def test_every_field_but_env_is_planned_once_in_form_group_order():
 def test_widget_kinds_and_bounds_follow_the_specs():
     plans = {p.name: p for _, ps in forms.grouped_plans() for p in ps}
     assert plans["norm_obs"].kind == "checkbox"
-    assert plans["activation"].kind == "selectbox" and plans["activation"].options == ("relu", "tanh")
+    assert plans["activation"].kind == "selectbox" and plans["activation"].options == field_spec("activation").choices
+    assert {"relu", "tanh", "gelu"} <= set(plans["activation"].options)
     assert plans["num_envs"].kind == "int" and (plans["num_envs"].min_value, plans["num_envs"].max_value) == (1, 256)
     lr = plans["learning_rate"]
     assert lr.kind == "float" and lr.max_value == 1.0 and lr.step == pytest.approx(1e-5)

@@ -198,3 +198,20 @@ def test_atomic_write_keeps_the_old_file_when_saving_fails(tmp_path: Path) -> No
         save_checkpoint(path, {"format": "x", "n": lambda: 2})
     assert torch.load(path, weights_only=True)["n"] == 1
     assert sorted(os.listdir(tmp_path)) == ["latest.pt"]
+
+
+def test_a_checkpoint_from_before_the_engines_loads_and_resumes(trained: Path, tmp_path: Path) -> None:
+    """Checkpoints written before actor_layers / critic_layers / layer_norm / engine existed describe their
+    networks by hidden_size x num_layers and have no ``engine`` key; they load, act and resume the same."""
+    payload = load_checkpoint(trained)
+    assert payload["engine"] == "fused"
+    old = dict(payload, config={k: v for k, v in payload["config"].items()
+                                if k not in ("actor_layers", "critic_layers", "layer_norm", "engine")})
+    del old["engine"]
+    path = save_checkpoint(tmp_path / "old.pt", old)
+    obs = np.linspace(-1, 1, 8, dtype=np.float32)
+    assert np.array_equal(load_policy(path)(obs), load_policy(trained)(obs))
+    a = Trainer(CFG, tmp_path / "a", resume_from=trained)
+    b = Trainer(CFG, tmp_path / "b", resume_from=path)
+    assert all(torch.equal(x, y) for x, y in zip(params_of(a), params_of(b), strict=True))
+    assert b.update == 3 and b.engine_choice.name == "fused"

@@ -26,7 +26,9 @@ from ppo_core.config import (
     read_config_file,
 )
 
-SEED_SCRIPT = Path("/work/shared/seed/seed_ppo.py")
+#: The seed notebook as a script, beside the repository (../shared/seed/), never copied into it.
+SEED_SCRIPT = Path(__file__).resolve().parents[1].parent / "shared" / "seed" / "seed_ppo.py"
+LAYERS = "hidden-layer widths separated by commas, e.g. 64,64 (1 to 8 layers of 1 to 4096 units)"
 
 
 def _error(cfg_or_changes: PPOConfig | dict[str, Any], check_env: bool = False) -> ConfigError:
@@ -70,7 +72,16 @@ def test_defaults_are_valid_and_validate_returns_self() -> None:
         ({"target_kl": -1.0}, "target_kl=-1.0 is not allowed: a number in (0, inf) or none"),
         ({"norm_obs": "yes"}, "norm_obs='yes' is not allowed: true or false"),
         ({"norm_adv": 1}, "norm_adv=1 is not allowed: true or false"),
-        ({"activation": "gelu"}, "activation='gelu' is not allowed: one of 'relu', 'tanh'"),
+        ({"activation": "swish"},
+         "activation='swish' is not allowed: one of 'relu', 'tanh', 'elu', 'gelu', 'silu', 'leaky_relu'"),
+        ({"engine": "jit"}, "engine='jit' is not allowed: one of 'auto', 'autograd', 'fused'"),
+        ({"layer_norm": "no"}, "layer_norm='no' is not allowed: true or false"),
+        ({"actor_layers": "64,,64"}, "actor_layers='64,,64' is not allowed: " + LAYERS),
+        ({"actor_layers": "0"}, "actor_layers='0' is not allowed: " + LAYERS),
+        ({"critic_layers": "4097"}, "critic_layers='4097' is not allowed: " + LAYERS),
+        ({"critic_layers": "1,2,3,4,5,6,7,8,9"}, "critic_layers='1,2,3,4,5,6,7,8,9' is not allowed: " + LAYERS),
+        ({"critic_layers": "64.5"}, "critic_layers='64.5' is not allowed: " + LAYERS),
+        ({"actor_layers": ""}, "actor_layers='' is not allowed: " + LAYERS),
         ({"reward_mode": None},
          "reward_mode=None is not allowed: a value is required (one of 'standardize_rollout', 'scale_returns', "
          "'none')"),
@@ -329,7 +340,9 @@ def test_field_specs_cover_every_field_in_declaration_order() -> None:
         ("obs_clip", float, "a number in (0, inf)"),
         ("log_std_init", float, "a number in [-20, 2]"),
         ("adam_eps", float, "a number in (0, 1]"),
-        ("activation", str, "one of 'relu', 'tanh'"),
+        ("activation", str, "one of 'relu', 'tanh', 'elu', 'gelu', 'silu', 'leaky_relu'"),
+        ("engine", str, "one of 'auto', 'autograd', 'fused'"),
+        ("actor_layers", str, LAYERS + " or none"),
         ("reward_mode", str, "one of 'standardize_rollout', 'scale_returns', 'none'"),
         ("norm_obs", bool, "true or false"),
         ("target_return", float, "any number or none"),
@@ -381,6 +394,15 @@ def _hint(name: str) -> Any:
         ("reward_mode", "none", "none"),  # a choice that looks like a null word is still that choice
         ("reward_mode", "scale_returns", "scale_returns"),
         ("activation", " tanh", "tanh"),
+        ("activation", "leaky_relu", "leaky_relu"),
+        ("engine", "fused", "fused"),
+        ("layer_norm", "true", True),
+        ("actor_layers", "64,64", "64,64"),
+        ("actor_layers", " 256, 128 ,64 ", "256,128,64"),
+        ("actor_layers", "[32, 32]", "32,32"),
+        ("critic_layers", [256, 256], "256,256"),
+        ("critic_layers", 64, "64"),
+        ("critic_layers", "none", None),
         ("env_id", "Pendulum-v1", "Pendulum-v1"),
         ("target_return", "-150", -150.0),
     ],
@@ -517,7 +539,8 @@ def _callee(call: ast.Call) -> str:
 @pytest.fixture(scope="module")
 def notebook() -> _Notebook:
     if not SEED_SCRIPT.exists():
-        pytest.skip(f"{SEED_SCRIPT} is not on this machine; test_seed_preset_equals_the_notebook_literals "
+        pytest.skip(f"the seed notebook is missing: expected it at {SEED_SCRIPT} (../shared/seed/ beside the "
+                    "repository); test_seed_preset_equals_the_notebook_literals "
                     "still compares the preset with the values written out above")
     return _Notebook(SEED_SCRIPT.read_text())
 
@@ -589,3 +612,44 @@ def test_notebook_actor_has_a_tanh_mean_and_state_independent_log_std(notebook: 
     forward = ast.unparse(notebook.method("Actor", "forward"))
     assert "torch.tanh(self.fc3(x))" in forward
     assert "std = torch.exp(self.log_std)" in forward
+
+
+# ---------------------------------------------------------------------------------------------- networks
+def test_layer_widths_default_to_the_hidden_size_shorthand_and_can_differ_per_network() -> None:
+    cfg = PPOConfig(hidden_size=64, num_layers=3)
+    assert cfg.actor_hidden == cfg.critic_hidden == (64, 64, 64)
+    cfg = cfg.replace(actor_layers="256,128", critic_layers=[32])
+    assert (cfg.actor_hidden, cfg.critic_hidden, cfg.critic_layers) == ((256, 128), (32,), "32")
+    assert PPOConfig(actor_layers=(8, 4)).actor_layers == "8,4"  # lists become the one text form
+    assert PPOConfig.from_dict({"actor_layers": [16, 16]}).to_dict()["actor_layers"] == "16,16"
+
+
+def test_a_config_saved_before_the_network_fields_existed_means_the_same_networks() -> None:
+    old = {k: v for k, v in PPOConfig(hidden_size=32, num_layers=3, activation="tanh").to_dict().items()
+           if k not in ("actor_layers", "critic_layers", "layer_norm", "engine")}
+    cfg = PPOConfig.from_dict(old)
+    assert (cfg.actor_hidden, cfg.critic_hidden, cfg.layer_norm, cfg.engine) == ((32,) * 3, (32,) * 3, False, "auto")
+
+
+def test_the_env_check_lives_with_the_envs_and_config_does_not_import_them() -> None:
+    import subprocess
+    import sys
+
+    from ppo_core.envs import check_config
+
+    assert check_config(PPOConfig(env_id="CartPole-v1")).discrete
+    with pytest.raises(ConfigError, match="^env_id="):
+        check_config(PPOConfig(env_id="NoSuchEnvironment-v0"))
+    gym.register("PPOLabNoThreshold-v1", entry_point="gymnasium.envs.classic_control:CartPoleEnv",
+                 max_episode_steps=50)
+    try:
+        with pytest.raises(ConfigError, match="^stop_when_solved=True is not allowed: PPOLabNoThreshold-v1 has no"):
+            check_config(PPOConfig(env_id="PPOLabNoThreshold-v1", stop_when_solved=True, eval_every=1000))
+    finally:
+        gym.registry.pop("PPOLabNoThreshold-v1")
+    # Importing and validating a config loads neither the envs (gymnasium) nor torch.
+    code = ("import sys; from ppo_core.config import PPOConfig; PPOConfig().validate(check_env=False); "
+            "print(sorted(m for m in ('ppo_core.envs', 'gymnasium', 'torch') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.strip() == "[]"

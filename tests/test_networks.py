@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import copy
 import math
+from typing import get_args
 
 import numpy as np
 import pytest
 import torch
 from torch.distributions import Categorical, Normal
 
-from ppo_core.config import PPOConfig
+from ppo_core.config import Activation, PPOConfig
 from ppo_core.envs import SpaceSpec, to_env_actions
 from ppo_core.networks import (
+    ACTIVATIONS,
     CategoricalActor,
     GaussianActor,
     build_networks,
@@ -59,7 +61,7 @@ def test_categorical_log_prob_and_entropy_match_torch_categorical() -> None:
 
 
 def test_gaussian_actor_is_tanh_mean_with_state_independent_log_std() -> None:
-    actor = GaussianActor(8, 2, hidden_size=16, num_layers=2, activation="relu", log_std_init=-0.5)
+    actor = GaussianActor(8, 2, hidden=(16, 16), activation="relu", log_std_init=-0.5)
     obs = 100 * torch.randn(32, 8)
     mean = actor(obs)
     assert mean.shape == (32, 2) and mean.abs().max() <= 1.0
@@ -70,7 +72,7 @@ def test_gaussian_actor_is_tanh_mean_with_state_independent_log_std() -> None:
 
 
 def test_sampling_follows_the_generator_and_returns_log_probs_of_the_raw_action() -> None:
-    actor = GaussianActor(8, 2, hidden_size=16, num_layers=1, activation="tanh", log_std_init=0.5)
+    actor = GaussianActor(8, 2, hidden=(16,), activation="tanh", log_std_init=0.5)
     obs = torch.randn(256, 8)
     a1, lp1 = actor.sample(obs, torch.Generator().manual_seed(3))
     a2, lp2 = actor.sample(obs, torch.Generator().manual_seed(3))
@@ -81,7 +83,7 @@ def test_sampling_follows_the_generator_and_returns_log_probs_of_the_raw_action(
 
 
 def test_categorical_actor_samples_valid_actions_with_matching_frequencies() -> None:
-    actor = CategoricalActor(4, 3, hidden_size=8, num_layers=1, activation="relu")
+    actor = CategoricalActor(4, 3, hidden=(8,), activation="relu")
     obs = torch.zeros(20000, 4)
     actions, log_probs = actor.sample(obs, torch.Generator().manual_seed(0))
     probs = torch.softmax(actor(obs[:1]), -1)[0]
@@ -103,6 +105,39 @@ def test_build_networks_for_box_and_discrete_and_orthogonal_init() -> None:
     assert head.abs().max() < 0.05  # the policy head starts near zero (gain 0.01)
     d_actor, _ = build_networks(DISCRETE, PPOConfig())
     assert isinstance(d_actor, CategoricalActor) and d_actor(torch.zeros(1, 4)).shape == (1, 3)
+
+
+def _layout(net: torch.nn.Sequential) -> list[str | tuple[int, int]]:
+    return [(m.in_features, m.out_features) if isinstance(m, torch.nn.Linear) else type(m).__name__ for m in net]
+
+
+def test_the_networks_are_plain_sequentials_built_from_the_config() -> None:
+    cfg = PPOConfig(actor_layers="32,16", critic_layers="24", activation="gelu", layer_norm=True)
+    actor, critic = build_networks(BOX, cfg)
+    assert type(actor.net) is torch.nn.Sequential and type(critic.net) is torch.nn.Sequential
+    assert _layout(actor.net) == [(8, 32), "LayerNorm", "GELU", (32, 16), "LayerNorm", "GELU", (16, 2)]
+    assert _layout(critic.net) == [(8, 24), "LayerNorm", "GELU", (24, 1)]
+    obs = torch.randn(5, 8)
+    assert torch.equal(actor(obs), torch.tanh(actor.net(obs))) and torch.equal(critic(obs), critic.net(obs)[:, 0])
+    # The shorthand: num_layers x hidden_size for a network whose widths are not listed.
+    actor, critic = build_networks(BOX, PPOConfig(hidden_size=12, num_layers=3, critic_layers="7,5"))
+    assert _layout(actor.net) == [(8, 12), "ReLU", (12, 12), "ReLU", (12, 12), "ReLU", (12, 2)]
+    assert _layout(critic.net) == [(8, 7), "ReLU", (7, 5), "ReLU", (5, 1)]
+
+
+@pytest.mark.parametrize("activation", sorted(ACTIVATIONS))
+def test_every_activation_the_config_names_is_the_torch_module(activation: str) -> None:
+    actor, _ = build_networks(BOX, PPOConfig(activation=activation, hidden_size=8, num_layers=1))
+    assert type(actor.net[1]) is ACTIVATIONS[activation]
+    assert set(get_args(Activation)) == set(ACTIVATIONS)
+
+
+def test_the_state_dict_keys_of_the_default_networks_are_those_old_checkpoints_hold() -> None:
+    actor, critic = build_networks(BOX, PPOConfig(hidden_size=16))
+    assert list(actor.state_dict()) == ["log_std", "net.0.weight", "net.0.bias", "net.2.weight", "net.2.bias",
+                                        "net.4.weight", "net.4.bias"]
+    assert list(critic.state_dict()) == ["net.0.weight", "net.0.bias", "net.2.weight", "net.2.bias",
+                                         "net.4.weight", "net.4.bias"]
 
 
 def test_flat_adam_matches_torch_adam_and_trains_the_modules_in_place() -> None:
@@ -130,6 +165,27 @@ def test_flat_adam_matches_torch_adam_and_trains_the_modules_in_place() -> None:
     with torch.no_grad():
         critic.net[0].bias[0] = float("nan")  # a parameter is a view into the flat vector
     assert not opt.params_finite()
+
+
+def test_flat_adam_steps_exactly_as_the_torch_optim_adam_class_over_the_same_flat_pieces() -> None:
+    """FlatAdam runs torch.optim.adam.adam(fused=True) (the class's own arithmetic, without its start-up and
+    per-call bookkeeping): the class over the actor's and the critic's flat pieces gives the same bits."""
+    torch.manual_seed(1)
+    actor, critic = build_networks(BOX, PPOConfig(hidden_size=16))
+    opt = build_optimizer(actor, critic, PPOConfig(learning_rate=3e-3, adam_eps=1e-5))
+    flat, grad, split = opt.flat.clone(), torch.zeros_like(opt.grad), opt.split
+    pieces = [flat[:split], flat[split:]]
+    for piece, g in zip(pieces, (grad[:split], grad[split:]), strict=True):
+        piece.grad = g
+    ref = torch.optim.Adam(pieces, lr=3e-3, eps=1e-5, fused=True)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(4):
+        opt.grad.copy_(torch.randn(opt.grad.shape, generator=g))
+        grad.copy_(opt.grad)
+        opt.step()
+        ref.step()
+    assert torch.equal(opt.flat, flat) and opt.steps == 4
+    assert torch.equal(opt.exp_avg, torch.cat([ref.state[p]["exp_avg"] for p in pieces]))
 
 
 def test_env_actions_are_clipped_and_rescaled_to_the_box() -> None:

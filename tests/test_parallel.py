@@ -156,6 +156,8 @@ def test_a_dead_second_process_fails_the_run_with_a_message_instead_of_hanging(t
     ({"num_envs": 1}, "num_envs >= 2"),
     ({"vector_mode": "async"}, "vector_mode='sync'"),
     ({"workers": 3}, "an integer in [1, 2]"),
+    ({"engine": "autograd"}, "needs the fused engine"),
+    ({"layer_norm": True}, "needs the fused engine (engine='auto' runs autograd here"),
 ])
 def test_combinations_two_workers_cannot_run_exactly_are_refused_up_front(change: dict, says: str) -> None:
     config = SMALL.replace(workers=2, num_minibatches=1).replace(**change)

@@ -9,17 +9,10 @@ import torch
 
 from ppo_core.buffer import RolloutBatch
 from ppo_core.config import PPOConfig
+from ppo_core.engines import make_engine
 from ppo_core.envs import SpaceSpec
 from ppo_core.networks import build_networks, build_optimizer
-from ppo_core.ppo import (
-    LossSettings,
-    clipped_surrogate_loss,
-    explained_variance,
-    minibatch_grads,
-    minibatch_loss,
-    ppo_update,
-    value_loss,
-)
+from ppo_core.ppo import LossSettings, clipped_surrogate_loss, explained_variance, ppo_update, value_loss
 
 EPS = 0.2
 
@@ -74,18 +67,22 @@ def make_batch(actor, n: int = 256, seed: int = 0) -> RolloutBatch:
     return RolloutBatch(obs, actions, log_probs, values, advantages, values + advantages)
 
 
-def setup(**overrides):
+ENGINES = pytest.mark.parametrize("engine", ["fused", "autograd"])
+
+
+def setup(engine: str = "fused", **overrides):
     cfg = PPOConfig(num_envs=4, num_steps=64, num_minibatches=4, update_epochs=8, learning_rate=3e-3,
                     hidden_size=16, **overrides)
     torch.manual_seed(0)
     actor, critic = build_networks(SPEC, cfg)
-    return cfg, actor, critic, build_optimizer(actor, critic, cfg)
+    return cfg, actor, critic, make_engine(engine, actor, critic, build_optimizer(actor, critic, cfg))
 
 
-def test_update_makes_positive_advantage_actions_more_likely() -> None:
-    cfg, actor, critic, opt = setup(ent_coef=0.0)
+@ENGINES
+def test_update_makes_positive_advantage_actions_more_likely(engine: str) -> None:
+    cfg, actor, critic, eng = setup(engine, ent_coef=0.0)
     batch = make_batch(actor)
-    stats = ppo_update(actor, critic, opt, batch, LossSettings.from_config(cfg), torch.Generator().manual_seed(0))
+    stats = ppo_update(eng, batch, LossSettings.from_config(cfg), torch.Generator().manual_seed(0))
     with torch.no_grad():
         new_log_probs, _ = actor.log_prob_entropy(batch.obs, batch.actions)
     change = new_log_probs - batch.log_probs
@@ -94,67 +91,30 @@ def test_update_makes_positive_advantage_actions_more_likely() -> None:
     assert stats.epochs_done == 8 and stats.problem is None and stats.approx_kl > 0
 
 
-def test_target_kl_stops_the_epochs_early() -> None:
-    cfg, actor, critic, opt = setup(target_kl=1e-6)
-    stats = ppo_update(actor, critic, opt, make_batch(actor), LossSettings.from_config(cfg),
-                       torch.Generator().manual_seed(0))
+@ENGINES
+def test_target_kl_stops_the_epochs_early(engine: str) -> None:
+    cfg, actor, critic, eng = setup(engine, target_kl=1e-6)
+    stats = ppo_update(eng, make_batch(actor), LossSettings.from_config(cfg), torch.Generator().manual_seed(0))
     assert stats.epochs_done == 1 and stats.approx_kl > 1e-6
 
 
-def test_first_update_epoch_starts_at_ratio_one() -> None:
+@ENGINES
+def test_first_update_epoch_starts_at_ratio_one(engine: str) -> None:
     # A single minibatch and one epoch: the ratio is exactly 1 when the loss is taken, so the KL is 0.
-    cfg, actor, critic, opt = setup()
+    cfg, actor, critic, eng = setup(engine)
     settings = dataclasses.replace(LossSettings.from_config(cfg), update_epochs=1, num_minibatches=1)
-    stats = ppo_update(actor, critic, opt, make_batch(actor), settings, torch.Generator().manual_seed(0))
+    stats = ppo_update(eng, make_batch(actor), settings, torch.Generator().manual_seed(0))
     assert stats.approx_kl == pytest.approx(0.0, abs=1e-6) and stats.clip_fraction == 0.0
 
 
-def test_non_finite_loss_is_reported_not_raised() -> None:
-    cfg, actor, critic, opt = setup(norm_adv=False)
+@ENGINES
+def test_non_finite_loss_is_reported_not_raised(engine: str) -> None:
+    cfg, actor, critic, eng = setup(engine, norm_adv=False)
     batch = make_batch(actor)
     poisoned = dataclasses.replace(batch, returns=batch.returns.clone().index_fill_(0, torch.tensor([3]), float("nan")))
-    stats = ppo_update(actor, critic, opt, poisoned, LossSettings.from_config(cfg), torch.Generator().manual_seed(0))
+    stats = ppo_update(eng, poisoned, LossSettings.from_config(cfg), torch.Generator().manual_seed(0))
     assert stats.problem is not None and stats.problem.startswith("value_loss became nan")
     assert stats.epochs_done == 1
 
 
-def autograd_and_manual_grads(spec: SpaceSpec, cfg: PPOConfig, seed: int) -> tuple[torch.Tensor, ...]:
-    torch.manual_seed(seed)
-    actor, critic = build_networks(spec, cfg)
-    opt = build_optimizer(actor, critic, cfg)
-    g = torch.Generator().manual_seed(seed)
-    n = 64
-    obs = torch.randn(n, spec.obs_dim, generator=g)
-    with torch.no_grad():
-        actions, log_probs = actor.sample(obs, g)
-    # Old log-probs far from the current ones, so that many ratios sit outside the clip range.
-    old_log_probs = log_probs + 0.5 * torch.randn(n, generator=g)
-    advantages, returns = torch.randn(n, generator=g), torch.randn(n, generator=g)
-    old_values = critic(obs).detach() + 0.3 * torch.randn(n, generator=g)
-    settings = LossSettings.from_config(cfg)
-    args = (obs, actions, old_log_probs, advantages, returns, old_values)
-    opt.zero_grad()
-    loss, losses, log_ratio = minibatch_loss(actor, critic, *args, settings=settings)
-    loss.backward()
-    reference = opt.grad.clone()
-    opt.grad.fill_(123.0)  # the manual pass must overwrite every gradient, not add to it
-    manual_losses, manual_log_ratio = minibatch_grads(actor, critic, *args, settings=settings)
-    clipped = ((log_ratio.exp() - 1).abs() > cfg.clip_coef).float().mean()
-    return reference, opt.grad.clone(), losses, manual_losses, log_ratio, manual_log_ratio, clipped
-
-
-@pytest.mark.parametrize(("spec", "overrides"), [
-    (SPEC, dict()),
-    (SPEC, dict(activation="tanh", num_layers=3, clip_vloss=True)),
-    (SpaceSpec(obs_dim=4, discrete=True, action_dim=3), dict(ent_coef=0.1)),
-    (SpaceSpec(obs_dim=4, discrete=True, action_dim=3), dict(activation="tanh", num_layers=1, clip_vloss=True)),
-])
-def test_hand_written_gradients_equal_autograd(spec: SpaceSpec, overrides: dict) -> None:
-    cfg = PPOConfig(num_envs=4, num_steps=16, hidden_size=16, vf_coef=0.7, **{"ent_coef": 0.01, **overrides})
-    for seed in range(3):
-        ref, manual, losses, manual_losses, log_ratio, manual_log_ratio, clipped = \
-            autograd_and_manual_grads(spec, cfg, seed)
-        assert 0.1 < clipped < 0.9  # both branches of the clipped surrogate are exercised
-        assert torch.allclose(manual, ref, atol=1e-6, rtol=1e-4), (manual - ref).abs().max()
-        assert torch.allclose(manual_losses, losses, atol=1e-6) and torch.allclose(manual_log_ratio, log_ratio,
-                                                                                    atol=1e-6)
+# The fused engine's gradients against autograd, for every combination it supports: tests/test_engines.py.

@@ -10,7 +10,8 @@ import pytest
 from ppo_core.config import ConfigError, PPOConfig
 from ppo_core.presets import PRESETS, get_preset, preset_names
 
-SEED_SCRIPT = Path("/work/shared/seed/seed_ppo.py")
+#: The seed notebook as a script, beside the repository (../shared/seed/), never copied into it.
+SEED_SCRIPT = Path(__file__).resolve().parents[1].parent / "shared" / "seed" / "seed_ppo.py"
 
 # run_ppo() of the notebook, transcribed. Kept next to the AST check below so a change on either side
 # is caught.
@@ -72,7 +73,8 @@ def _run_ppo_constants() -> dict[str, object]:
     return found
 
 
-@pytest.mark.skipif(not SEED_SCRIPT.exists(), reason="the seed notebook script is not on this machine")
+@pytest.mark.skipif(not SEED_SCRIPT.exists(), reason=f"the seed notebook is missing: expected it at {SEED_SCRIPT} "
+                                                      "(../shared/seed/ beside the repository)")
 def test_seed_preset_matches_the_seed_script_source() -> None:
     """Read the numbers out of the notebook's code itself, so a transcription slip cannot hide."""
     consts = _run_ppo_constants()

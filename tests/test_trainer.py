@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from ppo_core.checkpoint import load_checkpoint
-from ppo_core.config import PPOConfig
+from ppo_core.config import ConfigError, PPOConfig
 from ppo_core.records import BaseSink, EpisodeRecord, UpdateRecord
 from ppo_core.trainer import Trainer, train
 
@@ -168,7 +168,7 @@ def test_nan_from_the_env_ends_the_run_diverged_and_keeps_the_good_checkpoint(tm
     assert "update 4" in result.message
     good = load_checkpoint(tmp_path / "latest.pt")
     assert good["update"] == 3 and all(torch.isfinite(v).all() for v in good["actor"].values())
-    assert not (tmp_path / "final.pt").exists() and [e[0] for e in rec.events] == ["diverged"]
+    assert not (tmp_path / "final.pt").exists() and [e[0] for e in rec.events] == ["engine", "diverged"]
 
 
 class PoisonCritic:
@@ -300,3 +300,34 @@ def test_sps_is_steps_per_wall_clock_second_between_records(tmp_path: Path) -> N
     assert updates[0].extra["startup_seconds"] > 0
     assert not any("startup_seconds" in u.extra for u in updates[1:])
     assert all(u.extra["eval_seconds"] == 0.0 for u in updates)
+
+
+def test_the_engine_that_ran_is_reported_at_the_start_saved_and_named_at_the_end(tmp_path: Path) -> None:
+    rec = Recorder()
+    result = train(PPOConfig(**{**TINY, "total_timesteps": 64}, activation="silu", layer_norm=True), tmp_path,
+                   sinks=[rec])
+    [(kind, message, step, data)] = [e for e in rec.events if e[0] == "engine"]
+    assert step == 0 and data["engine"] == "autograd" and data["requested"] == "auto"
+    assert "LayerNorm" in data["reason"] and message == f"engine: autograd (engine=auto: {data['reason']})"
+    assert result.message.endswith("(1 updates); autograd engine")
+    assert load_checkpoint(tmp_path / "final.pt")["engine"] == "autograd"
+
+
+@pytest.mark.parametrize(("change", "field", "says"), [
+    ({"hidden_size": 16}, "hidden_size", "its actor has hidden layers 32,32"),
+    ({"num_layers": 1}, "num_layers", "its actor has hidden layers 32,32"),
+    ({"critic_layers": "32,16"}, "critic_layers", "its critic has hidden layers 32,32"),
+    ({"activation": "tanh"}, "activation", "'relu'"),
+    ({"layer_norm": True}, "layer_norm", "False"),
+])
+def test_a_resume_must_build_the_networks_the_checkpoint_holds(change: dict, field: str, says: str,
+                                                                tmp_path: Path) -> None:
+    cfg = PPOConfig(**{**TINY, "total_timesteps": 64})
+    train(cfg, tmp_path / "a")
+    with pytest.raises(ConfigError) as err:
+        Trainer(cfg.replace(**change), tmp_path / "b", resume_from=tmp_path / "a" / "final.pt")
+    assert err.value.field_name == field and "must match the checkpoint being resumed" in str(err.value)
+    assert says in str(err.value)
+    # The same widths spelled out instead of by the shorthand are the same networks, and so is another engine.
+    Trainer(cfg.replace(actor_layers="32,32", engine="autograd"), tmp_path / "c",
+            resume_from=tmp_path / "a" / "final.pt")

@@ -33,7 +33,8 @@ from ppo_core.store import ACTIVE_STATUSES, CHECKPOINT_KINDS, RunStore, process_
 JANITOR_EVERY_S = 5.0
 RESUMABLE_STATUSES = ("stopped", "interrupted")
 #: A fork starts from a checkpoint's weights and normalisers, so whatever shapes them must stay as it was.
-FORK_FIXED_FIELDS = ("env_id", "hidden_size", "num_layers", "activation", "norm_obs")
+FORK_FIXED_FIELDS = ("env_id", "hidden_size", "num_layers", "actor_layers", "critic_layers", "activation",
+                     "layer_norm", "norm_obs")
 FORKED_CHECKPOINT_NAME = "forked_from.pt"
 
 
