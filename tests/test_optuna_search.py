@@ -33,6 +33,7 @@ from ppo_core.search.optuna_search import (
 )
 from ppo_core.store import RunStore
 from ppo_core.sweep import SweepStore, parse_sweep, sweep_main
+from tests.local_ray import local_ray_manager
 from tests.waiting import wait_until
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -280,26 +281,8 @@ def test_stopping_a_study_leaves_no_trial_running_and_a_resume_continues_it(tmp_
 # ---------------------------------------------------------------------------------------------- local Ray
 @pytest.fixture
 def ray_manager(tmp_path: Path) -> Any:
-    pytest.importorskip("ray", reason="Ray is not installed (pip install -r requirements-ray.txt)")
-    import shutil
-    import tempfile
-
-    import ray
-
-    from ppo_core.runs.ray_executor import RayExecutor, default_runtime_env, ensure_ray
-
-    temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # Ray's socket paths must stay short
-    starter = threading.Thread(target=ensure_ray, args=("local", default_runtime_env(None)),
-                               kwargs={"num_cpus": 2, "include_dashboard": False, "_temp_dir": temp_dir})
-    starter.start()
-    starter.join()
-    manager = RunManager(tmp_path, max_concurrent=1, executor=RayExecutor())
-    try:
+    with local_ray_manager(tmp_path, max_concurrent=1) as manager:
         yield manager
-    finally:
-        manager.shutdown(timeout=20)
-        ray.shutdown()
-        shutil.rmtree(temp_dir, ignore_errors=True)
 
 
 @pytest.mark.slow

@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import os
 import random
-import threading
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +25,7 @@ from ppo_core.search.pbt import EXPLOIT_EVENT, EXPLORE_EVENT, PBTScheduler, pbt_
 from ppo_core.search.runner import run_search
 from ppo_core.store import RunStore
 from ppo_core.sweep import SweepStore, parse_sweep, sweep_main
+from tests.local_ray import local_ray_manager
 
 CARTPOLE = {"anneal_lr": False, "checkpoint_every": 1, "checkpoint_history_every": None}
 
@@ -172,26 +172,8 @@ def test_a_population_copies_the_best_and_the_copy_trains_with_the_perturbed_rat
 # ---------------------------------------------------------------------------------------------- local Ray
 @pytest.fixture
 def ray_manager(tmp_path: Path) -> Any:
-    pytest.importorskip("ray", reason="Ray is not installed (pip install -r requirements-ray.txt)")
-    import shutil
-    import tempfile
-
-    import ray
-
-    from ppo_core.runs.ray_executor import RayExecutor, default_runtime_env, ensure_ray
-
-    temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # Ray's socket paths must stay short
-    starter = threading.Thread(target=ensure_ray, args=("local", default_runtime_env(None)),
-                               kwargs={"num_cpus": 2, "include_dashboard": False, "_temp_dir": temp_dir})
-    starter.start()
-    starter.join()
-    manager = RunManager(tmp_path, max_concurrent=2, executor=RayExecutor())
-    try:
+    with local_ray_manager(tmp_path, max_concurrent=2) as manager:
         yield manager
-    finally:
-        manager.shutdown(timeout=20)
-        ray.shutdown()
-        shutil.rmtree(temp_dir, ignore_errors=True)
 
 
 @pytest.mark.slow
