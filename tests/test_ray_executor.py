@@ -92,6 +92,9 @@ def test_two_run_sweep_completes_with_metrics_and_checkpoints_in_the_store(manag
         assert done["pid"] != os.getpid()  # trained in a Ray worker, not here
         assert [m["update"] for m in store.metrics(run["id"])] == list(range(1, 9))
         assert store.episodes(run["id"]) and done["best_mean_return"] is not None
+        # the same definition as a local run's (runs/lifecycle.py): the running max over its own metrics rows
+        means = [m["mean_return_100"] for m in store.metrics(run["id"]) if m["mean_return_100"] is not None]
+        assert done["best_mean_return"] == pytest.approx(max(means))
         checkpoints = {c["kind"]: c for c in store.checkpoints(run["id"])}
         assert set(checkpoints) == {"latest", "best", "final"}
         folder = manager.home / done["name"]

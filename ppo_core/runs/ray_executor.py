@@ -35,6 +35,7 @@ from typing import Any
 from ppo_core.atomic import atomic_write
 from ppo_core.history import history_path, list_history, prune_history
 from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, TrainResult, UpdateRecord
+from ppo_core.runs.lifecycle import RunLifecycle
 
 RAY_MISSING = "the 'ray' executor needs Ray, which is not installed: pip install -r requirements-ray.txt"
 POLL_EVERY_S = 0.2  # the same stop latency as a local run's watcher
@@ -428,7 +429,7 @@ class RayRunHandle:
                 pass
         store = RunStore(self.home)
         try:
-            store.set_status(self.run_id, "interrupted", KILLED_MESSAGE, expect=("running",), heartbeat=time.time())
+            RunLifecycle(store, self.run_id).fail("interrupted", KILLED_MESSAGE, expect=("running",))
         finally:
             store.close()
 
@@ -443,8 +444,7 @@ class RayRunHandle:
             status, message, trace = self._classify(exc)
             self._problem = (status, message)
             try:
-                store.set_status(self.run_id, status, message, expect=("running",), traceback=trace,
-                                 heartbeat=time.time())
+                RunLifecycle(store, self.run_id).fail(status, message, trace, expect=("running",))
             except Exception:  # noqa: BLE001 - the manager's owner thread falls back on problem()
                 pass
         finally:
@@ -460,7 +460,8 @@ class RayRunHandle:
 
         ray = require_ray()
         run = store.get_run(self.run_id)
-        self._mark_running(store, run)
+        lifecycle = RunLifecycle(store, self.run_id)
+        lifecycle.start(run, "starting on Ray", executor=self.executor.name)
         folder = run_dir(self.home, run["name"])
         folder.mkdir(parents=True, exist_ok=True)
         resume_path = store.resolve_path(run["resume_from"])
@@ -478,7 +479,7 @@ class RayRunHandle:
             if store.stop_flag_value(self.run_id) != STOP_NONE or self._killed:
                 status = "interrupted" if self._killed or store.stop_flag_value(self.run_id) == STOP_SHUTDOWN \
                     else "stopped"
-                store.set_status(self.run_id, status, "stopped before a Ray worker took it", expect=("running",))
+                lifecycle.fail(status, "stopped before a Ray worker took it", expect=("running",))
                 return
         self.actor_info = info = ray.get(started)
         store.update_run(self.run_id, pid=info["pid"], pid_start=info["pid_start"], host=info["host"],
@@ -511,7 +512,7 @@ class RayRunHandle:
                 for item in items:
                     if item[0] == "history":
                         written.append(self._write_history(folder, item))
-                    elif self._apply(store, sink, folder, item):
+                    elif self._apply(lifecycle, sink, folder, item):
                         return
                 if last_answer - last_beat >= HEARTBEAT_EVERY_S:
                     store.heartbeat(self.run_id)
@@ -530,7 +531,7 @@ class RayRunHandle:
         prune_history(folder, self._history_max)
         return str(name)
 
-    def _apply(self, store: Any, sink: Any, folder: Path, item: tuple[Any, ...]) -> bool:
+    def _apply(self, lifecycle: RunLifecycle, sink: Any, folder: Path, item: tuple[Any, ...]) -> bool:
         """Write one reported item; True once the run has ended (its ending recorded)."""
         kind = item[0]
         if kind == "start":
@@ -555,28 +556,16 @@ class RayRunHandle:
             sink.on_evaluation(item[1])
         elif kind == "end":
             _, status, message, global_step, best = item
-            sink.on_end(TrainResult(status, message, global_step, best, None, folder))  # flushes buffered episodes
-            if status == "stopped" and self._interrupt_reason is not None:
-                status, message = "interrupted", self._interrupt_reason
-            columns: dict[str, Any] = {"global_step": global_step, "heartbeat": time.time()}
-            if best is not None:
-                columns["best_mean_return"] = best
-            store.set_status(self.run_id, status, message or None, **columns)
+            result = TrainResult(status, message, global_step, best, None, folder)
+            sink.on_end(result)  # flushes buffered episodes
+            lifecycle.end(result, self._interrupt_reason)
             return True
         elif kind == "error":
             _, type_name, text, trace = item
             sink.on_end(TrainResult("failed", text, 0, None, None, folder))  # flushes buffered episodes
-            store.set_status(self.run_id, "failed", f"{type_name}: {text}", traceback=trace, heartbeat=time.time())
+            lifecycle.fail("failed", f"{type_name}: {text}", trace)
             return True
         return False
-
-    def _mark_running(self, store: Any, run: dict[str, Any]) -> None:
-        columns = {"heartbeat": time.time(), "started": run["started"] or time.time(), "ended": None,
-                   "traceback": None, "attempt": run["attempt"] + 1, "executor": self.executor.name}
-        if run["status"] == "running":  # claimed by a manager, which already recorded the status event
-            store.update_run(self.run_id, **columns)
-        else:
-            store.set_status(self.run_id, "running", "starting on Ray", **columns)
 
     def _classify(self, exc: BaseException) -> tuple[str, str, str | None]:
         """(status, message, traceback) of a bridge that ended by an exception."""

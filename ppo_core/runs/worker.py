@@ -6,24 +6,22 @@ so a run behaves the same, and shows up in the dashboard the same, wherever it e
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import signal
 import socket
 import sys
 import threading
-import time
-import traceback
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from ppo_core.atomic import NoSpaceError, is_no_space, no_space_in
+from ppo_core.atomic import NoSpaceError, is_no_space
 from ppo_core.config import PPOConfig
 from ppo_core.paths import run_dir
 from ppo_core.records import Control, Sink, TrainResult
 from ppo_core.runs.control import RunWatcher, StoreControl, hold_run, release_run
+from ppo_core.runs.lifecycle import RunLifecycle, ending_of, full_path
 from ppo_core.store import RunStore, StoreError, StoreSink, process_identity
 from ppo_core.tensorboard_sink import TensorBoardSink
 
@@ -71,7 +69,9 @@ def execute_run(
 def _execute(store: RunStore, run: dict[str, Any], control: Control | None, extra_sinks: Sequence[Sink],
              parent_pid: int | None, handle_signals: bool) -> TrainResult:
     run_id, home = run["id"], store.home
-    _mark_running(store, run)
+    lifecycle = RunLifecycle(store, run_id)
+    pid = os.getpid()
+    lifecycle.start(run, pid=pid, pid_start=process_identity(pid), host=socket.gethostname())
     watcher = RunWatcher(store, run_id, parent_pid=parent_pid).start()
     restore_signals = _install_signal_handlers(watcher) if handle_signals else None
     sink = StoreSink(store, run_id)
@@ -89,59 +89,19 @@ def _execute(store: RunStore, run: dict[str, Any], control: Control | None, extr
             sink.flush()  # keep the episodes that finished before the failure
         except Exception:  # noqa: BLE001 - recording the failure matters more than those rows
             pass
-        status, message, trace = _ending_of(exc, home)
         try:
-            store.set_status(run_id, status, message, traceback=trace, heartbeat=time.time())
+            lifecycle.fail(*ending_of(exc, home))
         except Exception:  # noqa: BLE001 - e.g. the store's own disk is full: liveness marks it interrupted later
             pass
         if is_no_space(exc) and not isinstance(exc, NoSpaceError):
-            raise NoSpaceError(_full_path(exc, home)) from None
+            raise NoSpaceError(full_path(exc, home)) from None
         raise
     finally:
         tensorboard.close()  # on_end closed it already, unless training raised: keep the events until then
         if restore_signals is not None:
             restore_signals()
         watcher.close()
-    status, message = result.status, result.message
-    if status == "stopped" and watcher.interrupt_reason is not None:
-        status, message = "interrupted", watcher.interrupt_reason
-    # best_mean_return stays the store's running max over this run's own metrics rows (the trainer's value
-    # only counts means above best_min_return, and a fork's includes its parent's).
-    store.set_status(run_id, status, message or None, global_step=result.global_step, heartbeat=time.time())
-    return dataclasses.replace(result, status=status, message=message)
-
-
-def _ending_of(exc: BaseException, home: Path) -> tuple[str, str, str | None]:
-    """(status, message, traceback) of a run that raised.
-
-    A full disk is not the run's fault and its last checkpoint is intact (writes are atomic): it ends
-    "interrupted", resumable, with one sentence and no traceback (issue 14). Ctrl-C also ends "interrupted".
-    """
-    if isinstance(exc, KeyboardInterrupt):
-        return "interrupted", "aborted by Ctrl-C", traceback.format_exc()
-    if is_no_space(exc):
-        return "interrupted", str(no_space_in(exc) or NoSpaceError(_full_path(exc, home))), None
-    return "failed", f"{type(exc).__name__}: {exc}", traceback.format_exc()
-
-
-def _full_path(exc: BaseException, home: Path) -> Path:
-    """The file a no-space error was about, when it says; else the lab home."""
-    while exc is not None:
-        if isinstance(exc, OSError) and exc.filename:
-            return Path(exc.filename)
-        exc = exc.__cause__ or exc.__context__
-    return home
-
-
-def _mark_running(store: RunStore, run: dict[str, Any]) -> None:
-    pid = os.getpid()
-    columns = {"pid": pid, "pid_start": process_identity(pid), "host": socket.gethostname(),
-               "heartbeat": time.time(), "started": run["started"] or time.time(), "ended": None,
-               "traceback": None, "attempt": run["attempt"] + 1}
-    if run["status"] == "running":  # claimed by a manager, which already recorded the status event
-        store.update_run(run["id"], **columns)
-    else:
-        store.set_status(run["id"], "running", None, **columns)
+    return lifecycle.end(result, watcher.interrupt_reason)
 
 
 def _install_signal_handlers(watcher: RunWatcher) -> Any:
