@@ -19,8 +19,9 @@ from typing import Any
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RESULTS_DIR = REPO_ROOT / "bench" / "results"
-#: The seed notebook's code as a runnable script; imported from its path, never copied into the project.
-SEED_SCRIPT = Path(os.environ.get("PPO_SEED_SCRIPT", "/work/shared/seed/seed_ppo.py"))
+#: The seed notebook's code as a runnable script, in ../shared/seed/ beside the repository (or $PPO_SEED_SCRIPT);
+#: imported from its path, never copied into the project.
+SEED_SCRIPT = Path(os.environ.get("PPO_SEED_SCRIPT", REPO_ROOT.parent / "shared" / "seed" / "seed_ppo.py"))
 STEPS_PER_UPDATE = 4096  # the notebook's steps_per_rollout, = the seed preset's num_envs * num_steps
 
 
@@ -32,6 +33,9 @@ def load_seed_notebook(seed: int) -> Any:
     import numpy as np
     import torch
 
+    if not SEED_SCRIPT.is_file():
+        raise SystemExit(f"the seed notebook's script is missing: expected {SEED_SCRIPT} (../shared/seed/ beside "
+                         "the repository); set PPO_SEED_SCRIPT to its path")
     spec = importlib.util.spec_from_file_location("seed_ppo", SEED_SCRIPT)
     assert spec and spec.loader, SEED_SCRIPT
     notebook = importlib.util.module_from_spec(spec)

@@ -7,7 +7,8 @@ It measures whether ``ppo_core`` with the `seed` preset still learns as the note
 mean training return (the mean of the last min(100, n) finished episodes, the notebook's own "Average
 Reward") after every 10th update of 4096 steps, for each seed, on both sides.
 
-- Notebook: /work/shared/seed/seed_ppo.py imported from its path and its run_ppo() called as is, after
+- Notebook: ../shared/seed/seed_ppo.py (beside the repository; ``bench.common.SEED_SCRIPT``) imported from
+  its path and its run_ppo() called as is, after
   ``torch.manual_seed(s)`` and ``np.random.seed(s)`` (as bench.throughput does). Its stdout is captured: the
   "Update N/..., Average Reward: X, Episodes: E, ..." line it prints every 10 updates is parsed (X has two
   decimals), and the run is ended by raising from that print once update N = --updates has been reported,
