@@ -10,6 +10,7 @@ import streamlit as st
 
 from dashboard import auth, state, theme
 from dashboard.forms import GROUP_BLURBS, GROUP_TITLES, WidgetPlan
+from dashboard.series import X_AXES, XAxis
 from ppo_core.config import PPOConfig
 
 PAGES = {
@@ -118,6 +119,17 @@ def show_failure(run: dict[str, Any]) -> None:
 
 
 # ---------------------------------------------------------------------- the hyperparameter form
+def x_axis_control(key: str) -> XAxis:
+    """The reward charts' x axis (steps / episodes / time), the same control on Live and Compare."""
+    return st.segmented_control("x axis", X_AXES, default="steps", key=key,
+                                format_func=lambda a: "time" if a == "wall time" else a) or "steps"
+
+
+def window_slider(key: str, help: str) -> int:
+    """The moving-average window of the reward charts, in episodes (100: the notebook's and the solved rule's)."""
+    return st.slider("moving average", 1, 500, 100, key=key, format="%d episodes", help=help)
+
+
 def field_key(name: str) -> str:
     return f"hp.{name}"
 

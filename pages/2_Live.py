@@ -13,7 +13,7 @@ import streamlit as st
 
 from dashboard import charts, live_plot, state, theme
 from dashboard.live_controls import controls
-from dashboard.series import X_AXES, RunSeries, XAxis
+from dashboard.series import RunSeries, XAxis
 from dashboard.widgets import (
     PAGES,
     empty_state,
@@ -23,6 +23,8 @@ from dashboard.widgets import (
     run_picker,
     show_failure,
     status_badge,
+    window_slider,
+    x_axis_control,
 )
 from ppo_core.solved import solved_threshold
 
@@ -69,11 +71,10 @@ def _chart_options(current: dict[str, Any], others: list[dict[str, Any]]) -> dic
                                  format_func=lambda i: run_label(next(r for r in others if r["id"] == i)),
                                  key=f"live_compare_{run_id}", placeholder="overlay other runs…")
     with row[1]:
-        x_axis = st.segmented_control("x axis", X_AXES, default="steps", key="live_x_axis",
-                                      format_func=lambda a: "time" if a == "wall time" else a) or "steps"
+        x_axis = x_axis_control("live_x_axis")
     with row[2]:
-        window = st.slider("moving average", 1, 500, 100, key="live_window", format="%d episodes",
-                           help="Trailing mean over this many episodes; 100 is the notebook's and the solved rule's.")
+        window = window_slider("live_window", "Trailing mean over this many episodes; 100 is the notebook's and "
+                                              "the solved rule's.")
     with row[3]:
         smoothing = st.slider("smoothing", 0.0, 0.99, 0.6, 0.01, key="live_smoothing",
                               help="Of the diagnostics: exponential moving average weight, as in TensorBoard "

@@ -12,8 +12,14 @@ from typing import Any
 import streamlit as st
 
 from dashboard import charts, compare, state, theme
-from dashboard.series import X_AXES
-from dashboard.widgets import COMPARE_PARAMS_KEY, empty_state, page_header, page_setup
+from dashboard.widgets import (
+    COMPARE_PARAMS_KEY,
+    empty_state,
+    page_header,
+    page_setup,
+    window_slider,
+    x_axis_control,
+)
 from ppo_core.kept_evaluations import STANDARD_EPISODES, evaluate_and_keep, kept_evaluation
 from ppo_core.solved import solved_threshold
 from ppo_core.stats import MIN_SEEDS
@@ -126,11 +132,9 @@ with st.container(key="compare_diff"):
 def _curves() -> None:
     row = st.columns([3, 3, 2, 2], vertical_alignment="bottom", gap="small")
     with row[0]:
-        x_axis = st.segmented_control("x axis", X_AXES, default="steps", key="compare_x_axis",
-                                      format_func=lambda a: "time" if a == "wall time" else a) or "steps"
+        x_axis = x_axis_control("compare_x_axis")
     with row[1]:
-        window = st.slider("moving average", 1, 500, 100, key="compare_window", format="%d episodes",
-                           help="Trailing mean over this many episodes, as on Live.")
+        window = window_slider("compare_window", "Trailing mean over this many episodes, as on Live.")
     with row[2]:
         show_raw = st.toggle("raw returns", value=False, key="compare_raw")
     with row[3]:
