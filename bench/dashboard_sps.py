@@ -34,10 +34,14 @@ TARGET_RATIO = 0.9
 REPO = Path(__file__).resolve().parent.parent
 
 
-def train_cli(home: Path, name: str, preset: str, steps: int) -> subprocess.Popen:
-    env = dict(os.environ, PPO_LAB_HOME=str(home), OMP_NUM_THREADS="1")
+def train_cli(home: Path, name: str, preset: str, steps: int, sets: tuple[str, ...] = ()) -> subprocess.Popen:
+    """Start ``python -m ppo_core train`` on lab ``home`` (run ``name``, no solved stop, extra ``--set`` values)."""
+    env = dict(os.environ, PPO_LAB_HOME=str(home), OMP_NUM_THREADS="1", SDL_VIDEODRIVER="dummy",
+               PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     command = [sys.executable, "-m", "ppo_core", "train", "--preset", preset, "--total-timesteps", str(steps),
                "--name", name, "--no-progress", "--set", "target_return=none"]
+    for value in sets:
+        command += ["--set", value]
     return subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True)
 

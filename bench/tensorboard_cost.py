@@ -26,7 +26,6 @@ import argparse
 import dataclasses
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -37,25 +36,20 @@ if __package__ in (None, ""):  # run as a file: make the repo importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import log, machine_info, quiet_single_thread, save_results
+from bench.dashboard_sps import train_cli
 from bench.two_runs import cpu_seconds, steady_sps
 from ppo_core.records import BaseSink, EpisodeRecord, TrainResult, UpdateRecord
 from ppo_core.store import RunStore
 from ppo_core.tensorboard_sink import TB_DIR, TensorBoardSink
 
 TARGET_RATIO = 0.98
-REPO = Path(__file__).resolve().parent.parent
 
 
 def train_once(home: Path, name: str, preset: str, steps: int, tensorboard: bool) -> tuple[float, float]:
     """One CLI run in a fresh process: its steady-state steps per second (from the store) and CPU seconds per
     1,000 steps (the process's user + system time between its first and last update, sampled from /proc when
     each metrics row appears; less sensitive than wall time to other processes on a shared machine)."""
-    env = dict(os.environ, PPO_LAB_HOME=str(home), OMP_NUM_THREADS="1", SDL_VIDEODRIVER="dummy",
-               PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    command = [sys.executable, "-m", "ppo_core", "train", "--preset", preset, "--total-timesteps", str(steps),
-               "--name", name, "--no-progress", "--set", "target_return=none",
-               "--set", f"tensorboard={'true' if tensorboard else 'false'}"]
-    proc = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = train_cli(home, name, preset, steps, (f"tensorboard={'true' if tensorboard else 'false'}",))
     store = RunStore(home)
     samples: list[tuple[float, int]] = []  # (process CPU seconds, global_step of the newest metrics row)
     rows = 0
