@@ -3,6 +3,7 @@
     python -m bench.probes env-floor                     # CPU cost of stepping 16 LunarLanders, no learner
     python -m bench.probes split --set num_minibatches=8  # CPU of one rollout vs one update of `fast`
     python -m bench.probes vector-modes                  # sync vs async vector env, wall-clock
+    python -m bench.probes second-start --repeats 5      # workers=2: the second process forked vs spawned
 
 Each answers one question ("what dominates?", "does async help?") in seconds, so it can be re-run on another
 machine before trusting the tuning there.
@@ -88,6 +89,29 @@ def vector_modes(updates: int = 8, repeats: int = 2) -> list[tuple[str, float]]:
     return results
 
 
+def second_start(repeats: int = 5, preset: str = "fast") -> list[tuple[str, float]]:
+    """Wall seconds of ``Trainer.open_envs`` with workers=2 (the second process started, its envs reset, the
+    first meeting passed), its start method forked and spawned alternately (parallel.start_method)."""
+    import os
+
+    from ppo_core.parallel import START_METHOD_ENV
+    from ppo_core.presets import get_preset
+    from ppo_core.trainer import Trainer
+
+    results = []
+    for _ in range(repeats):
+        for method in ("fork", "spawn"):
+            os.environ[START_METHOD_ENV] = method
+            with tempfile.TemporaryDirectory() as run_dir:
+                trainer = Trainer(get_preset(preset).replace(workers=2), run_dir)
+                started = time.perf_counter()
+                trainer.open_envs()
+                results.append((method, time.perf_counter() - started))
+                trainer.close_envs()
+    os.environ.pop(START_METHOD_ENV, None)
+    return results
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="probe", required=True)
@@ -95,6 +119,9 @@ def main(argv: list[str] | None = None) -> None:
     split_parser = sub.add_parser("split", help="CPU ms of a rollout vs an update of the fast preset")
     split_parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     sub.add_parser("vector-modes", help="sync vs async vector env, env steps/s wall-clock")
+    start_parser = sub.add_parser("second-start", help="workers=2 start-up, second process forked vs spawned")
+    start_parser.add_argument("--repeats", type=int, default=5)
+    start_parser.add_argument("--preset", default="fast")
     args = parser.parse_args(argv)
     quiet_single_thread()
     if args.probe == "env-floor":
@@ -105,6 +132,16 @@ def main(argv: list[str] | None = None) -> None:
         rollout, update, batch = split(overrides)
         print(f"fast {overrides or ''}: rollout {rollout:.0f} ms + update {update:.0f} ms CPU per {batch:,} steps "
               f"= {batch / (rollout + update) * 1000:,.0f} steps per CPU second")
+    elif args.probe == "second-start":
+        import os
+        import statistics
+
+        results = second_start(args.repeats, args.preset)
+        for method in ("fork", "spawn"):
+            seconds = [s for m, s in results if m == method]
+            each = ", ".join(f"{s:.3f}" for s in seconds)
+            print(f"{method}: start-up {statistics.median(seconds):.3f} s median ({each})")
+        print(f"load average {os.getloadavg()[0]:.1f}")
     else:
         for mode, sps in vector_modes():
             print(f"{mode}: {sps:,.0f} env steps/s wall-clock")

@@ -2,4 +2,7 @@
 
 from ppo_core.cli import main
 
-raise SystemExit(main())
+# Guarded: a spawned child process (workers=2's second process, a run manager's worker) re-imports the main
+# module, and must not start the command line over inside itself.
+if __name__ == "__main__":
+    raise SystemExit(main())

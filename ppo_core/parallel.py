@@ -19,8 +19,11 @@ is FlatAdam's per-network formula, while the autograd reference clips over both 
 
 from __future__ import annotations
 
+import os
+import signal
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
@@ -41,6 +44,10 @@ from ppo_core.rollout import Lockstep, RolloutShard
 #: microseconds; this only bounds the hang when the other process died mid-rollout or mid-update.
 MEET_TIMEOUT_SECONDS = 60.0
 _START_TIMEOUT_SECONDS = 300.0  # importing torch + gymnasium on a loaded machine
+#: Names a start method for the second process ("fork" or "spawn") instead of :func:`start_method`'s choice.
+START_METHOD_ENV = "PPO_LAB_SECOND_WORKER_START"
+#: Libraries whose own threads (gRPC's, Tornado's) make forking the process that imported them unsafe.
+_FORK_UNSAFE_MODULES = ("ray", "streamlit")
 
 
 class SecondWorkerError(RuntimeError):
@@ -66,25 +73,36 @@ class SharedPartner:
 
     _SPIN_ROUNDS = 20_000  # polls before yielding the core between polls
 
-    def __init__(self, side: int, slots: torch.Tensor, rounds: torch.Tensor) -> None:
+    _ALIVE_EVERY_S = 0.25  # while waiting past the spin: how often to ask whether the other process still lives
+
+    def __init__(self, side: int, slots: torch.Tensor, rounds: torch.Tensor,
+                 other_alive: Callable[[], bool] | None = None) -> None:
         self.side = side
         self._slots, self._rounds = slots.numpy(), rounds.numpy()  # views of the shared memory
         self._round = 0
+        #: Asked while a wait is long: a dead partner ends the wait at once rather than after the timeout.
+        self.other_alive = other_alive
 
     def _exchange(self, value: float) -> float:
         row, other = self._round % 2, 1 - self.side
         self._round += 1
         self._slots[row, self.side] = value
         self._rounds[self.side] = self._round  # after the value: the other side reads the value once it sees this
-        target, spins, deadline = self._round, 0, None
+        target, spins, deadline, next_check = self._round, 0, None, 0.0
         while self._rounds[other] < target:
             spins += 1
             if spins > self._SPIN_ROUNDS:
+                now = time.monotonic()
                 if deadline is None:
-                    deadline = time.monotonic() + MEET_TIMEOUT_SECONDS
-                elif time.monotonic() > deadline:
+                    deadline, next_check = now + MEET_TIMEOUT_SECONDS, now + self._ALIVE_EVERY_S
+                elif now > deadline:
                     raise SecondWorkerError(f"the other process of this run did not reach the meeting point "
                                             f"within {MEET_TIMEOUT_SECONDS:.0f} s")
+                elif now > next_check:
+                    next_check = now + self._ALIVE_EVERY_S
+                    if self.other_alive is not None and not self.other_alive():
+                        raise SecondWorkerError("the other process of this run (workers=2) died at a meeting "
+                                                "point")
                 time.sleep(0)  # yield the core
         return float(self._slots[row, other])
 
@@ -119,7 +137,8 @@ class SecondWorker:
         with its own set-up). Envs [first, num_envs) are its share; the first ``actor_size``
         weights are the actor's, the rest the critic's."""
         require_x86()
-        ctx = mp.get_context("spawn")  # never fork a process that holds torch and Box2D state
+        self.start_method = start_method()
+        ctx = mp.get_context(self.start_method)
         buffer.share_memory_()
         optimizer.share_memory_()
         self._stop_flag = _shared((1,), torch.int32)
@@ -138,6 +157,7 @@ class SecondWorker:
                   first, config.num_envs - first, reset_seed, self._stop_flag, self._orders, slots, rounds,
                   obs_normalizer, return_scaler, self.lockstep.raw_obs if self.lockstep is not None else None))
         self._process.start()
+        self.partner.other_alive = self._alive
         child_conn.close()
         self._busy: str | None = "start"
 
@@ -182,7 +202,7 @@ class SecondWorker:
             pass
         self._process.join(timeout=5.0)
         if self._process.is_alive():
-            self._process.terminate()
+            self._process.kill()  # it ignores SIGTERM (see _second_main)
             self._process.join(timeout=5.0)
         self._conn.close()
 
@@ -207,13 +227,41 @@ class SecondWorker:
             raise SecondWorkerError(f"the second worker failed: {value}")
         return value
 
+    def _alive(self) -> bool:
+        """True while the process lives; once it died, SecondWorkerError saying how (its exit code)."""
+        if self._process.is_alive():
+            return True
+        raise SecondWorkerError(self._death_note())
+
     def _death_note(self) -> str:
         self._process.join(timeout=1.0)
         note = f"the second worker process (workers=2) died (exit code {self._process.exitcode})"
-        if self._busy == "start":  # the usual cause: a script without a main guard, re-run by the spawn
+        if self._busy == "start" and self.start_method == "spawn":  # usually a script without a main guard
             note += ("; it is started with multiprocessing's 'spawn', so a script that trains must do so under "
                      "`if __name__ == '__main__':`")
         return note
+
+
+def start_method() -> str:
+    """How the second process starts: "fork" where that is safe, else "spawn".
+
+    Why fork: a spawned process imports torch and gymnasium again before it can step an env, which costs
+    more than a second of a run that lands in ten (issue 15; BENCHMARKS.md section 3); a forked one starts
+    at once with the modules already imported. It is safe here because the fork happens in
+    ``Trainer.open_envs`` before any env (Box2D state) exists, the child only touches the tensors it was
+    handed (shared memory) and its own envs, and it ends with ``os._exit`` (multiprocessing's fork start),
+    so the parent's SQLite connections and threads are never used or finalised in it. Not where a library
+    runs threads of its own that a fork would cut in half (a Ray worker's gRPC, a Streamlit server running
+    runs in threads), nor where the platform has no fork. ``$PPO_LAB_SECOND_WORKER_START`` overrides.
+    """
+    import sys
+
+    chosen = os.environ.get(START_METHOD_ENV, "").strip().lower()
+    if chosen in ("fork", "spawn"):
+        return chosen
+    if "fork" not in mp.get_all_start_methods() or any(m in sys.modules for m in _FORK_UNSAFE_MODULES):
+        return "spawn"
+    return "fork"
 
 
 def require_x86() -> None:
@@ -239,6 +287,16 @@ def _second_main(conn: Connection, config: dict[str, Any], spec: dict[str, Any],
                  obs_normalizer: ObsNormalizer | None, return_scaler: ReturnScaler | None,
                  raw_obs: torch.Tensor | None) -> None:
     """The second process: attach to the shared buffer and weights, then serve commands until closed."""
+    # The trainer's process owns the stop: Ctrl-C in a terminal (SIGINT to the whole process group) or a
+    # server's SIGTERM makes it finish the step, save and close this process through the pipe. Dying here
+    # on the same signal would leave it waiting at a meeting point instead, so this process ignores both;
+    # it still ends when the trainer's process goes (EOF on the pipe, or the meeting's liveness check).
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    except ValueError:  # not this process's main thread (cannot happen after fork or spawn; be safe anyway)
+        pass
+    parent = os.getppid()
     torch.set_num_threads(1)
     shard = None
     try:
@@ -246,7 +304,7 @@ def _second_main(conn: Connection, config: dict[str, Any], spec: dict[str, Any],
         actor, critic = build_networks(space, cfg)  # the structure; the values are the shared weights
         bind_to_flat([actor, critic], adam_tensors["flat"], adam_tensors["grad"], copy_values=False)
         buffer = RolloutBuffer.from_tensors(buffer_tensors)
-        partner = SharedPartner(1, slots, rounds)
+        partner = SharedPartner(1, slots, rounds, other_alive=lambda: os.getppid() == parent)
         shard = RolloutShard(cfg, space, buffer, actor, critic, first, count, obs_normalizer=obs_normalizer,
                              return_scaler=return_scaler)
         if raw_obs is not None:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
+import sys
+import types
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +21,7 @@ import torch
 
 from ppo_core.checkpoint import load_checkpoint
 from ppo_core.config import ConfigError, PPOConfig
-from ppo_core.parallel import SecondWorkerError
+from ppo_core.parallel import START_METHOD_ENV, SecondWorkerError, start_method
 from ppo_core.records import BaseSink, UpdateRecord
 from ppo_core.runs.manager import RunManager
 from tests.test_trainer import Recorder, StopAfterPolls, learning_metrics
@@ -27,6 +29,13 @@ from tests.waiting import HANG_GUARD_S, wait_until
 
 SMALL = PPOConfig(env_id="LunarLanderContinuous-v3", num_envs=4, num_steps=64, num_minibatches=4,
                   update_epochs=3, hidden_size=32, total_timesteps=4 * 64 * 3)
+
+
+@pytest.fixture(params=["fork", "spawn"])
+def started_by(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Both ways the second process can start (parallel.start_method): the same numbers either way."""
+    monkeypatch.setenv(START_METHOD_ENV, request.param)
+    return str(request.param)
 
 
 def episodes_of(rec: Recorder) -> list[tuple]:
@@ -58,7 +67,7 @@ def train_both(tmp_path: Path, config: PPOConfig, **kwargs: Any) -> tuple[Record
     return one, two
 
 
-def test_two_workers_train_exactly_like_one(tmp_path: Path) -> None:
+def test_two_workers_train_exactly_like_one(tmp_path: Path, started_by: str) -> None:
     # The seed preset's kind of run: standardized rewards, no clipping, no target-KL. Enough steps for
     # LunarLander episodes to end in the middle of rollouts (so env bookkeeping across shards is exercised).
     one, _ = train_both(tmp_path, SMALL.replace(total_timesteps=4 * 64 * 6))
@@ -88,7 +97,7 @@ def test_categorical_policy_samples_the_same_actions(tmp_path: Path) -> None:
     assert len(one.episodes) >= 8
 
 
-def test_running_statistics_put_the_two_processes_in_lockstep_exactly(tmp_path: Path) -> None:
+def test_running_statistics_put_the_two_processes_in_lockstep_exactly(tmp_path: Path, started_by: str) -> None:
     # The fast preset's kind of run: observation normalisation and return scaling (statistics that move
     # every step with every env's data), truncation bootstraps, clipped gradients, an annealed rate.
     from ppo_core.presets import get_preset
@@ -101,7 +110,7 @@ def test_running_statistics_put_the_two_processes_in_lockstep_exactly(tmp_path: 
     assert all(torch.equal(obs_rms[0][k], obs_rms[1][k]) for k in ("mean", "var"))
 
 
-def test_a_stop_in_lockstep_ends_both_processes_at_the_same_step(tmp_path: Path) -> None:
+def test_a_stop_in_lockstep_ends_both_processes_at_the_same_step(tmp_path: Path, started_by: str) -> None:
     from ppo_core.trainer import train
 
     control = StopAfterPolls(64 + 10)
@@ -110,7 +119,7 @@ def test_a_stop_in_lockstep_ends_both_processes_at_the_same_step(tmp_path: Path)
     assert not [p for p in multiprocessing.active_children() if p.name == "ppo-lab-second-worker"]
 
 
-def test_a_resume_continues_the_same_way_with_either_worker_count(tmp_path: Path) -> None:
+def test_a_resume_continues_the_same_way_with_either_worker_count(tmp_path: Path, started_by: str) -> None:
     from ppo_core.trainer import train
 
     first = SMALL.replace(total_timesteps=4 * 64 * 2, norm_obs=True)  # the second process must load obs_rms
@@ -143,7 +152,7 @@ class KillSecondWorkerAfterFirstUpdate(BaseSink):
                 process.join(10)
 
 
-def test_a_dead_second_process_fails_the_run_with_a_message_instead_of_hanging(tmp_path: Path) -> None:
+def test_a_dead_second_process_fails_the_run_with_a_message_instead_of_hanging(tmp_path: Path, started_by: str) -> None:
     from ppo_core.trainer import train
 
     with pytest.raises(SecondWorkerError, match=r"second worker process \(workers=2\) died \(exit code -9\)"):
@@ -178,3 +187,50 @@ def test_a_run_layer_run_with_two_workers_trains_and_stops(tmp_path: Path) -> No
         assert {c["kind"]: c for c in store.checkpoints(run_id)}["latest"]["global_step"] == stopped["global_step"]
     finally:
         manager.shutdown(timeout=15)
+
+
+def test_the_second_process_is_forked_unless_a_library_with_its_own_threads_is_loaded(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv(START_METHOD_ENV, raising=False)
+    for name in ("ray", "streamlit"):
+        monkeypatch.delitem(sys.modules, name, raising=False)
+    assert start_method() == "fork"  # Linux, plain process: starts at once, no second import of torch
+    for name in ("ray", "streamlit"):
+        with monkeypatch.context() as patch:
+            patch.setitem(sys.modules, name, types.ModuleType(name))
+            assert start_method() == "spawn"
+    monkeypatch.setenv(START_METHOD_ENV, "spawn")
+    assert start_method() == "spawn"
+
+
+def test_ctrl_c_in_a_terminal_stops_a_two_worker_cli_run_cleanly(tmp_path: Path, started_by: str) -> None:
+    """A terminal's Ctrl-C reaches the whole process group, the second process too: the run must still stop
+    with its checkpoint (it once died there and left the trainer waiting at a meeting point; and a spawned
+    second process re-ran the command line, `python -m ppo_core` having no main guard)."""
+    import subprocess
+
+    from ppo_core.store import RunStore
+
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PPO_LAB_HOME": str(tmp_path), START_METHOD_ENV: started_by, "SDL_VIDEODRIVER": "dummy",
+           "PYTHONPATH": str(repo) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ppo_core", "train", "--env", "LunarLanderContinuous-v3", "--set", "workers=2",
+         "--set", "norm_obs=true", "--num-envs", "4", "--num-steps", "64", "--num-minibatches", "4",
+         "--update-epochs", "2", "--hidden-size", "16", "--total-timesteps", "10000000", "--name", "two-cores",
+         "--no-progress"],
+        cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        store = RunStore(tmp_path)
+        wait_until(lambda: proc.poll() is not None or (store.find_run("two-cores") or {}).get("global_step"),
+                   "the CLI run's first update")
+        assert proc.poll() is None, proc.communicate()[1]
+        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in its terminal does
+        stdout, stderr = proc.communicate(timeout=HANG_GUARD_S)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 0 and "Traceback" not in stderr, stderr
+    runs = store.list_runs()
+    assert [(r["name"], r["status"]) for r in runs] == [("two-cores", "stopped")]  # one run, not a second one
+    assert load_checkpoint(Path(stdout.strip().splitlines()[-1]))["global_step"] == runs[0]["global_step"]
