@@ -46,8 +46,6 @@ MEET_TIMEOUT_SECONDS = 60.0
 _START_TIMEOUT_SECONDS = 300.0  # importing torch + gymnasium on a loaded machine
 #: Names a start method for the second process ("fork" or "spawn") instead of :func:`start_method`'s choice.
 START_METHOD_ENV = "PPO_LAB_SECOND_WORKER_START"
-#: Libraries whose own threads (gRPC's, Tornado's) make forking the process that imported them unsafe.
-_FORK_UNSAFE_MODULES = ("ray", "streamlit")
 
 
 class SecondWorkerError(RuntimeError):
@@ -250,18 +248,23 @@ def start_method() -> str:
     at once with the modules already imported. It is safe here because the fork happens in
     ``Trainer.open_envs`` before any env (Box2D state) exists, the child only touches the tensors it was
     handed (shared memory) and its own envs, and it ends with ``os._exit`` (multiprocessing's fork start),
-    so the parent's SQLite connections and threads are never used or finalised in it. Not where a library
-    runs threads of its own that a fork would cut in half (a Ray worker's gRPC, a Streamlit server running
-    runs in threads), nor where the platform has no fork. ``$PPO_LAB_SECOND_WORKER_START`` overrides.
+    so the parent's SQLite connections are never used or finalised in it. A fork copies only the calling
+    thread, so it is refused where other threads than PPO Lab's own (named ``ppo-...``, which the child never
+    needs) are running — a Streamlit server executing runs in threads, say — and wherever Ray is loaded (its
+    gRPC threads are native, not in ``threading``), or the platform has no fork.
+    ``$PPO_LAB_SECOND_WORKER_START`` ("fork" / "spawn") overrides.
     """
     import sys
+    import threading
 
     chosen = os.environ.get(START_METHOD_ENV, "").strip().lower()
     if chosen in ("fork", "spawn"):
         return chosen
-    if "fork" not in mp.get_all_start_methods() or any(m in sys.modules for m in _FORK_UNSAFE_MODULES):
+    if "fork" not in mp.get_all_start_methods() or "ray" in sys.modules:
         return "spawn"
-    return "fork"
+    current = threading.current_thread()
+    others = [t for t in threading.enumerate() if t is not current and not t.name.startswith("ppo-")]
+    return "spawn" if others else "fork"
 
 
 def require_x86() -> None:

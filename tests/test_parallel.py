@@ -12,6 +12,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 import types
 from pathlib import Path
 from typing import Any
@@ -189,18 +190,23 @@ def test_a_run_layer_run_with_two_workers_trains_and_stops(tmp_path: Path) -> No
         manager.shutdown(timeout=15)
 
 
-def test_the_second_process_is_forked_unless_a_library_with_its_own_threads_is_loaded(
+def test_the_second_process_is_forked_unless_other_threads_or_ray_are_running(
         monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv(START_METHOD_ENV, raising=False)
-    for name in ("ray", "streamlit"):
-        monkeypatch.delitem(sys.modules, name, raising=False)
-    assert start_method() == "fork"  # Linux, plain process: starts at once, no second import of torch
-    for name in ("ray", "streamlit"):
-        with monkeypatch.context() as patch:
-            patch.setitem(sys.modules, name, types.ModuleType(name))
-            assert start_method() == "spawn"
-    monkeypatch.setenv(START_METHOD_ENV, "spawn")
-    assert start_method() == "spawn"
+    monkeypatch.delitem(sys.modules, "ray", raising=False)
+    monkeypatch.setattr(threading, "enumerate", lambda: [threading.current_thread()])
+    assert start_method() == "fork"  # Linux, no other thread: starts at once, no second import of torch
+    ours = threading.Thread(name="ppo-run-1-watcher")
+    monkeypatch.setattr(threading, "enumerate", lambda: [threading.current_thread(), ours])
+    assert start_method() == "fork"  # PPO Lab's own threads are never needed in the child
+    server = threading.Thread(name="ScriptRunner.scriptThread")
+    monkeypatch.setattr(threading, "enumerate", lambda: [threading.current_thread(), ours, server])
+    assert start_method() == "spawn"  # e.g. a Streamlit server executing runs in threads
+    monkeypatch.setattr(threading, "enumerate", lambda: [threading.current_thread()])
+    monkeypatch.setitem(sys.modules, "ray", types.ModuleType("ray"))
+    assert start_method() == "spawn"  # Ray's gRPC threads are native: not in threading.enumerate()
+    monkeypatch.setenv(START_METHOD_ENV, "fork")
+    assert start_method() == "fork"  # the override wins
 
 
 def test_ctrl_c_in_a_terminal_stops_a_two_worker_cli_run_cleanly(tmp_path: Path, started_by: str) -> None:
