@@ -4,6 +4,7 @@
     python -m bench.probes split --set num_minibatches=8  # CPU of one rollout vs one update of `fast`
     python -m bench.probes vector-modes                  # sync vs async vector env, wall-clock
     python -m bench.probes second-start --repeats 5      # workers=2: the second process forked vs spawned
+    python -m bench.probes eval-split --repeats 3        # a 100-episode evaluation, workers=1 vs split over 2
 
 Each answers one question ("what dominates?", "does async help?") in seconds, so it can be re-run on another
 machine before trusting the tuning there.
@@ -112,6 +113,28 @@ def second_start(repeats: int = 5, preset: str = "fast") -> list[tuple[str, floa
     return results
 
 
+def eval_split(repeats: int = 3) -> list[tuple[int, float]]:
+    """Wall seconds of one periodic evaluation (100 episodes) of the shipped demo agent inside a trainer
+    with workers=1 and with workers=2 (Trainer.evaluate_now: half of the episodes in each process)."""
+    from ppo_core.demo import demo_checkpoint_path
+    from ppo_core.policy import load_policy
+    from ppo_core.trainer import Trainer
+
+    demo = demo_checkpoint_path()
+    config = load_policy(demo).config.replace(eval_every=32_768, eval_episodes=100)
+    results = []
+    for _ in range(repeats):
+        for workers in (1, 2):
+            with tempfile.TemporaryDirectory() as run_dir:
+                trainer = Trainer(config.replace(workers=workers), run_dir, resume_from=demo)
+                trainer.open_envs()
+                started = time.perf_counter()
+                trainer.evaluate_now()
+                results.append((workers, time.perf_counter() - started))
+                trainer.close_envs()
+    return results
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="probe", required=True)
@@ -122,6 +145,8 @@ def main(argv: list[str] | None = None) -> None:
     start_parser = sub.add_parser("second-start", help="workers=2 start-up, second process forked vs spawned")
     start_parser.add_argument("--repeats", type=int, default=5)
     start_parser.add_argument("--preset", default="fast")
+    eval_parser = sub.add_parser("eval-split", help="a 100-episode evaluation, workers=1 vs split over two")
+    eval_parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args(argv)
     quiet_single_thread()
     if args.probe == "env-floor":
@@ -141,6 +166,16 @@ def main(argv: list[str] | None = None) -> None:
             seconds = [s for m, s in results if m == method]
             each = ", ".join(f"{s:.3f}" for s in seconds)
             print(f"{method}: start-up {statistics.median(seconds):.3f} s median ({each})")
+        print(f"load average {os.getloadavg()[0]:.1f}")
+    elif args.probe == "eval-split":
+        import os
+        import statistics
+
+        results = eval_split(args.repeats)
+        for workers in (1, 2):
+            seconds = [s for w, s in results if w == workers]
+            each = ", ".join(f"{s:.2f}" for s in seconds)
+            print(f"workers={workers}: {statistics.median(seconds):.2f} s median ({each})")
         print(f"load average {os.getloadavg()[0]:.1f}")
     else:
         for mode, sps in vector_modes():

@@ -20,6 +20,7 @@ is FlatAdam's per-network formula, while the autograd reference clips over both 
 from __future__ import annotations
 
 import os
+import pickle
 import signal
 import time
 import traceback
@@ -190,6 +191,29 @@ class SecondWorker:
     def end_update(self) -> CriticResult:
         return self._receive()
 
+    # ------------------------------------------------------------------ evaluations
+    def evaluate_beside(self, policy: Any, episodes: int, seed: int, env_id: str) -> Any:
+        """A deterministic evaluation of ``policy`` (ppo_core.evaluation.evaluate), split over both processes.
+
+        The second process plays the second half of the episodes while this one plays the first, so a
+        periodic evaluation takes about half as long. Episode ``i`` still runs on seed ``seed + i`` in its
+        fixed row of the policy's batch (evaluation.POLICY_BATCH_ROWS), so every episode, and so the
+        mean, is bit for bit what one process would have got.
+        """
+        from ppo_core.evaluation import EvalResult, evaluate
+
+        if episodes < 2:
+            return evaluate(policy, episodes=episodes, seed=seed, env_id=env_id)
+        first = episodes // 2
+        # Plain pickle bytes: torch's pickler would move every tensor to a new shared-memory segment instead.
+        self._send("evaluate", pickle.dumps(policy), episodes - first, seed + first, env_id)
+        try:
+            mine = evaluate(policy, episodes=first, seed=seed, env_id=env_id)
+        finally:
+            returns, lengths = self._receive()
+        return EvalResult.from_episodes(mine.returns + returns, mine.lengths + lengths, seed=seed,
+                                        deterministic=True, env_id=mine.env_id)
+
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
         """Stop the process (it also exits by itself when this end of the pipe closes)."""
@@ -327,6 +351,12 @@ def _second_main(conn: Connection, config: dict[str, Any], spec: dict[str, Any],
                     result: Any = shard.collect(lambda: bool(stop_flag[0]))
                 elif command == "values":
                     result = buffer.evaluate(None, critic)
+                elif command == "evaluate":
+                    from ppo_core.evaluation import evaluate
+
+                    policy, episodes, seed, env_id = args
+                    played = evaluate(pickle.loads(policy), episodes=episodes, seed=seed, env_id=env_id)
+                    result = (played.returns, played.lengths)
                 else:  # "update"
                     settings, lr, eps, steps = args
                     part = FlatAdam.attach(adam_tensors, lr, eps, steps).part(actor_size, total)

@@ -303,7 +303,10 @@ class Trainer:
         """
         cfg = self.config
         started = time.perf_counter()
-        result = evaluate(self.policy(), episodes=cfg.eval_episodes, seed=cfg.eval_seed, env_id=self.env_id)
+        if self._second is not None:  # workers=2: the second process plays half of the episodes meanwhile
+            result = self._second.evaluate_beside(self.policy(), cfg.eval_episodes, cfg.eval_seed, self.env_id)
+        else:
+            result = evaluate(self.policy(), episodes=cfg.eval_episodes, seed=cfg.eval_seed, env_id=self.env_id)
         seconds = time.perf_counter() - started
         self._session_eval_seconds += seconds
         record = record_of(result, env_id=self.env_id, global_step=self.global_step, seconds=seconds,

@@ -75,6 +75,32 @@ def test_two_workers_train_exactly_like_one(tmp_path: Path, started_by: str) -> 
     assert len(one.episodes) >= 4 and len(one.updates) == 6
 
 
+class EvaluationRecorder(Recorder):
+    def __init__(self) -> None:
+        super().__init__()
+        self.evaluations: list[Any] = []
+
+    def on_evaluation(self, record: Any) -> None:
+        self.evaluations.append(record)
+
+
+def test_periodic_evaluations_split_over_both_processes_give_every_episode_exactly(tmp_path: Path,
+                                                                                  started_by: str) -> None:
+    from ppo_core.trainer import train
+
+    # 7 episodes: an odd count, so the two halves differ in size; norm_obs: the policy carries statistics.
+    config = SMALL.replace(total_timesteps=4 * 64 * 4, eval_every=4 * 64 * 2, eval_episodes=7, eval_seed=11,
+                           norm_obs=True)
+    recs = []
+    for workers in (1, 2):
+        rec = EvaluationRecorder()
+        assert train(config.replace(workers=workers), tmp_path / f"w{workers}", sinks=[rec]).status == "completed"
+        recs.append(rec)
+    one, two = ([(e.global_step, e.seed, e.returns, e.lengths, e.mean, e.std) for e in r.evaluations]
+                for r in recs)
+    assert len(one) == 2 and two == one  # every episode's return and length, in seed order
+
+
 def test_clipped_gradient_norm_and_target_kl_meet_exactly(tmp_path: Path) -> None:
     # A tiny max_grad_norm clips every minibatch (the global norm needs both processes' gradients); a
     # tiny target_kl with a large learning rate stops the epochs early (both processes must agree).
