@@ -277,8 +277,9 @@ def _params_text(params: dict[str, Any]) -> str:
 
 # ---------------------------------------------------------------------- a PBT population
 def population_figure(curves: list[dict[str, Any]], solved: float | None = None) -> go.Figure:
-    """Each member run's 100-episode training mean by env step, coloured by member slot: a copy continues
-    from the donor's step, so a slot's line jumps where it copied."""
+    """Each member run's 100-episode training mean by env step, coloured by member slot: a copy made in the
+    member's own process goes on in the same line; a fork continues from the donor's step, so a slot's line
+    jumps where it copied."""
     fig = go.Figure()
     seen: set[int] = set()
     for c in curves:
@@ -299,12 +300,13 @@ def population_figure(curves: list[dict[str, Any]], solved: float | None = None)
 
 
 def lineage_figure(lineage: list[dict[str, Any]]) -> go.Figure:
-    """The lineage as a tree: one bar per run on its member's row from the step it started at to the step it
-    reached; an arrow from the donor's row where a member copied it, labelled with the explored values."""
+    """The lineage as a tree: one bar per generation (``pbt_lineage`` row) on its member's row from the step it
+    started at to the step it reached; an arrow from the donor's row where a member copied it, labelled with
+    the explored values."""
     fig = go.Figure()
     for row in lineage:
         colour = run_colour(row["member"])
-        text = (f"{row['name']} ({row['status']})<br>{_params_text(row['values'])}"
+        text = (f"{row['name']} g{row.get('generation', 0)} ({row['status']})<br>{_params_text(row['values'])}"
                 + (f"<br>{row['explore']}" if row["explore"] else ""))
         fig.add_trace(go.Scatter(x=[row["start_step"], max(row["end_step"], row["start_step"])],
                                  y=[row["member"], row["member"]], mode="lines+markers", showlegend=False,

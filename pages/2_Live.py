@@ -37,7 +37,8 @@ IDLE_REFRESH_SECONDS = 5
 # (bench/dashboard_sps.py), but only while they are in view (the chart component skips charts out of view);
 # the issue asks for charts that update at least once a second, so they do.
 DIAGNOSTICS_EVERY_SECONDS = 1
-MARKED_EVENTS = ("hparam_change", "resumed", "forked", "health", "pbt_exploit", "pbt_explore", "pruned")
+MARKED_EVENTS = ("hparam_change", "resumed", "forked", "health", "pbt_exploit", "pbt_explore", "pruned",
+                 "weights_loaded", "load_rejected")
 HEALTH_COLOUR = "#D9480F"  # a health check's marker: warm, apart from the grey of ordinary events
 SEARCH_COLOUR = "#7048E8"  # a search's decision (PBT copy / perturbation, a pruned trial)
 
@@ -123,7 +124,8 @@ def _event_marks(series: RunSeries, events: list[dict[str, Any]], x_axis: XAxis)
         if event["kind"] == "health":
             marks.append(charts.EventMark(float(x), f"⚠ {event['data'].get('signal', 'health')}", HEALTH_COLOUR))
             continue
-        if event["kind"] in ("pbt_exploit", "pbt_explore", "pruned"):  # a search's decision about this run
+        if event["kind"] in ("pbt_exploit", "pbt_explore", "pruned", "weights_loaded", "load_rejected"):
+            # a search's decision about this run, or a weight load it asked for
             marks.append(charts.EventMark(float(x), event["kind"].replace("_", " "), SEARCH_COLOUR))
             continue
         changes = event["data"].get("changes") or {}

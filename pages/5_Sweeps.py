@@ -259,7 +259,7 @@ def _pbt_results(sweep: dict[str, Any]) -> None:
     cols[3].metric("leader now", theme.fmt_return(leader["last_mean_return"]) if leader else "—",
                    help="The highest recent 100-episode training mean among the current members.")
     curves = []
-    for row in lineage:
+    for row in {r["run_id"]: r for r in lineage}.values():  # one curve per run (an in-process copy goes on in it)
         metrics = store.metrics(row["run_id"])
         points = [(m["global_step"], m["mean_return_100"]) for m in metrics if m["mean_return_100"] is not None]
         curves.append({"member": row["member"], "name": row["name"], "status": row["status"],
@@ -270,7 +270,9 @@ def _pbt_results(sweep: dict[str, Any]) -> None:
     st.markdown("**Lineage** (who copied whom, when, with which values)")
     _chart("pbt_lineage", sweeps.lineage_figure(lineage))
     exploits = [{"step": r["start_step"], "member": r["member"], "copied member": r["donor_member"],
-                 "new run": r["name"], "explored": r["explore"], "replaced": r["exploit"]}
+                 "its step": r["donor_step"], "run": r["name"], "generation": r["generation"],
+                 "how": "in its own process" if r["mode"] == "in_process" else "new run (fork)",
+                 "explored": r["explore"], "copy": r["exploit"]}
                 for r in lineage if r["donor_member"] is not None]
     with st.container(key="sweep_table"):
         if exploits:

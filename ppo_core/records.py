@@ -142,10 +142,27 @@ class BaseSink:
         pass
 
 
+@dataclass(frozen=True)
+class WeightLoad:
+    """A request that a running trainer load another checkpoint's weights at its next update boundary (PBT's
+    in-process exploit): actor, critic, optimiser and normalisers from ``checkpoint``; its own step, RNG,
+    episodes and budget kept; then ``changes`` (live fields) applied. ``data`` is echoed in the
+    ``weights_loaded`` / ``load_rejected`` event, with ``request_id``."""
+
+    checkpoint: Path
+    changes: dict[str, Any] = field(default_factory=dict)
+    request_id: int | None = None
+    data: dict[str, Any] = field(default_factory=dict)
+
+
 class Control(Protocol):
     """How the outside world steers a run. ``stop_requested`` is polled every vector step (keep it cheap);
     ``take_changes`` once before each update, returning live hyperparameter changes (keys from
-    ``ppo_core.config.LIVE_FIELDS``) that have not been returned before."""
+    ``ppo_core.config.LIVE_FIELDS``) that have not been returned before.
+
+    Optional: ``take_load() -> WeightLoad | None``, polled once per update boundary (before the rollout), a
+    weight-load request not returned before. A control without the method never loads (the trainer looks it
+    up with ``getattr``, so controls written before it, e.g. the benches', keep working)."""
 
     def stop_requested(self) -> bool: ...
     def take_changes(self) -> dict[str, float | None]: ...
@@ -159,3 +176,6 @@ class NullControl:
 
     def take_changes(self) -> dict[str, float | None]:
         return {}
+
+    def take_load(self) -> WeightLoad | None:
+        return None

@@ -12,6 +12,7 @@ Rows, in short (all timestamps are Unix seconds, floats):
 - ``events``: status changes, live hyperparameter changes, notes; the charts mark them.
 - ``checkpoints``: the newest file of each kind (latest / best / final) per run.
 - ``live_changes``: hyperparameter changes waiting for a running run to take them (the worker polls).
+- ``weight_loads``: requests that a running run load another checkpoint's weights at its next update (PBT).
 """
 
 from __future__ import annotations
@@ -117,6 +118,11 @@ CREATE TABLE IF NOT EXISTS live_changes (
     requested REAL NOT NULL, taken REAL
 );
 CREATE INDEX IF NOT EXISTS live_changes_run ON live_changes (run_id, taken);
+CREATE TABLE IF NOT EXISTS weight_loads (
+    id INTEGER PRIMARY KEY AUTOINCREMENT, run_id INTEGER NOT NULL, checkpoint TEXT NOT NULL, changes TEXT NOT NULL,
+    data TEXT NOT NULL, requested REAL NOT NULL, taken REAL, cancelled INTEGER NOT NULL DEFAULT 0
+);
+CREATE INDEX IF NOT EXISTS weight_loads_run ON weight_loads (run_id, taken);
 CREATE TABLE IF NOT EXISTS evaluations (
     id INTEGER PRIMARY KEY AUTOINCREMENT, run_id INTEGER, checkpoint TEXT, checkpoint_sha256 TEXT,
     checkpoint_kind TEXT, global_step INTEGER NOT NULL, env_id TEXT NOT NULL, seed INTEGER NOT NULL,
@@ -456,7 +462,8 @@ class RunStore:
             raise StoreError(f"run {run['name']!r} is {run['status']}; stop it before deleting it")
         folder = run_dir(self.home, run["name"])  # validated: never outside the home
         with self._write() as conn:
-            for table in ("episodes", "metrics", "events", "checkpoints", "live_changes", "evaluations"):
+            for table in ("episodes", "metrics", "events", "checkpoints", "live_changes", "weight_loads",
+                          "evaluations"):
                 conn.execute(f"DELETE FROM {table} WHERE run_id = ?", (run_id,))
             conn.execute("DELETE FROM runs WHERE id = ?", (run_id,))
         if folder.is_dir():
@@ -486,6 +493,60 @@ class RunStore:
             conn.execute("UPDATE live_changes SET taken = ? WHERE run_id = ? AND taken IS NULL",
                          (time.time(), run_id))
         return merged
+
+    # ------------------------------------------------------------------ weight loads (PBT's in-process copy)
+    def add_weight_load(self, run_id: int, checkpoint: Path | str, changes: dict[str, Any] | None = None,
+                        data: dict[str, Any] | None = None) -> int:
+        """Ask running run ``run_id`` to load ``checkpoint``'s weights at its next update (then apply the live
+        ``changes``); ``data`` is echoed in the trainer's ``weights_loaded`` / ``load_rejected`` event. Returns
+        the request id (the events carry it as ``data["request_id"]``)."""
+        with self._write() as conn:
+            cur = conn.execute("INSERT INTO weight_loads (run_id, checkpoint, changes, data, requested) "
+                               "VALUES (?, ?, ?, ?, ?)", (run_id, self._relative(checkpoint), _dumps(changes or {}),
+                                                          _dumps(data or {}), time.time()))
+            return int(cur.lastrowid)
+
+    def take_weight_load(self, run_id: int) -> dict[str, Any] | None:
+        """The newest pending load request of ``run_id`` (id, checkpoint as an absolute path, changes, data),
+        marked taken so it comes back only once; older pending ones are superseded (marked cancelled)."""
+        conn = self._conn()
+        if not conn.execute("SELECT 1 FROM weight_loads WHERE run_id = ? AND taken IS NULL LIMIT 1",
+                            (run_id,)).fetchone():
+            return None  # the common case, every update: a read, no write lock
+        with self._write() as conn:
+            rows = conn.execute("SELECT * FROM weight_loads WHERE run_id = ? AND taken IS NULL ORDER BY id",
+                                (run_id,)).fetchall()
+            if not rows:
+                return None
+            now = time.time()
+            conn.execute("UPDATE weight_loads SET taken = ?, cancelled = 1 WHERE run_id = ? AND taken IS NULL "
+                         "AND id < ?", (now, run_id, rows[-1]["id"]))
+            conn.execute("UPDATE weight_loads SET taken = ? WHERE id = ?", (now, rows[-1]["id"]))
+        return self._weight_load_row(rows[-1])
+
+    def cancel_weight_load(self, request_id: int) -> bool:
+        """Withdraw a request nobody has taken yet; False if it was taken (its outcome event is coming)."""
+        with self._write() as conn:
+            cur = conn.execute("UPDATE weight_loads SET taken = ?, cancelled = 1 WHERE id = ? AND taken IS NULL",
+                               (time.time(), int(request_id)))
+            return cur.rowcount == 1
+
+    def release_weight_load(self, request_id: int) -> None:
+        """Put a taken request back (the Ray bridge could not deliver it); a cancelled one stays cancelled."""
+        with self._write() as conn:
+            conn.execute("UPDATE weight_loads SET taken = NULL WHERE id = ? AND cancelled = 0", (int(request_id),))
+
+    def weight_load(self, request_id: int) -> dict[str, Any] | None:
+        """One request's row (``taken`` None while pending, ``cancelled`` bool), or None."""
+        row = self._conn().execute("SELECT * FROM weight_loads WHERE id = ?", (int(request_id),)).fetchone()
+        return self._weight_load_row(row) if row else None
+
+    def _weight_load_row(self, row: sqlite3.Row) -> dict[str, Any]:
+        item = dict(row)
+        item["checkpoint"] = self._absolute(item["checkpoint"])
+        item["changes"], item["data"] = json.loads(item["changes"]), json.loads(item["data"])
+        item["cancelled"] = bool(item["cancelled"])
+        return item
 
     # ------------------------------------------------------------------ curve writes (used by StoreSink)
     def write_update(self, run_id: int, episodes: Sequence[EpisodeRecord], record: UpdateRecord | None) -> None:

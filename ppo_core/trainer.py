@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
 import random
 import re
 import time
@@ -73,6 +74,7 @@ from ppo_core.records import (
     Sink,
     TrainResult,
     UpdateRecord,
+    WeightLoad,
 )
 from ppo_core.rollout import RolloutShard, draw_noise
 
@@ -157,6 +159,7 @@ class Trainer:
             self._startup_seconds = time.perf_counter() - opening
             self._last_record_wall = self.wall_time()  # start-up is reported apart, not in the first sps
             while self.update < cfg.num_updates:
+                self._take_load()  # an update boundary: the next rollout and update use whatever it loaded
                 started, steps_before = time.perf_counter(), self.global_step
                 batch = self.collect_rollout()
                 if batch is None:
@@ -373,6 +376,94 @@ class Trainer:
         text = ", ".join(f"{k}={v!r}" for k, v in accepted.items())
         self._event("hparam_change", f"applied at update {self.update + 1}: {text}", {"changes": accepted})
 
+    # ------------------------------------------------------------------ weight loads (PBT's in-process exploit)
+    def _take_load(self) -> None:
+        take = getattr(self.control, "take_load", None)  # optional in the Control protocol
+        request = take() if take is not None else None
+        if request is not None:
+            self.load_weights(request)
+
+    def load_weights(self, request: WeightLoad) -> bool:
+        """Continue from another run's checkpoint, at an update boundary: actor, critic, optimiser (moments and
+        step count) and the observation / return statistics come from ``request.checkpoint``; this run's
+        global step, update count, episodes, RNG, best, health state and budget stay its own. Then the live
+        ``request.changes`` are applied and latest.pt is written (a resume continues the loaded weights).
+
+        Events: ``weights_loaded`` (data: the request's data, ``request_id``, ``checkpoint_step``,
+        ``checkpoint_update``, ``checkpoint_mean``, ``weights_sha256`` of the weights now in memory) or
+        ``load_rejected`` (``reason``; a checkpoint of another env or network shape, an unreadable file,
+        workers=2 with normalisers), after which training goes on unchanged. Returns whether it loaded."""
+        base = {"checkpoint": str(request.checkpoint), **request.data, "request_id": request.request_id,
+                "changes": dict(request.changes)}
+        try:
+            payload = load_checkpoint(request.checkpoint)
+            self._check_loadable(payload)
+        except (CheckpointError, ConfigError) as exc:
+            return self._load_rejected(request, base, str(exc))
+        except (KeyError, TypeError, AttributeError) as exc:  # a checkpoint dict missing a piece
+            return self._load_rejected(request, base, f"an incomplete checkpoint ({type(exc).__name__}: {exc})")
+        before = self._weight_state()
+        try:
+            self._set_weight_state(payload)
+        except (KeyError, RuntimeError, TypeError, ValueError) as exc:
+            self._set_weight_state(before)
+            first_line = str(exc).splitlines()[0] if str(exc) else ""
+            return self._load_rejected(request, base, f"{type(exc).__name__}: {first_line}")
+        step, mean = int(payload["global_step"]), payload.get("mean_return_100")
+        mean_text = f"{mean:.1f}" if isinstance(mean, (int, float)) else "none yet"
+        self._event("weights_loaded", f"loaded the weights of {Path(request.checkpoint).name} (its step {step:,}, "
+                                      f"100-episode mean {mean_text}) at step {self.global_step:,}",
+                    {**base, "checkpoint_step": step, "checkpoint_update": int(payload["update"]),
+                     "checkpoint_mean": mean, "weights_sha256": parameters_sha256(self.actor, self.critic)})
+        self._apply_live_changes(dict(request.changes))
+        self.save("latest")
+        return True
+
+    def _load_rejected(self, request: WeightLoad, base: dict[str, Any], reason: str) -> bool:
+        self._event("load_rejected", f"did not load {Path(request.checkpoint).name}: {reason}; training goes on "
+                                     "with this run's own weights", {**base, "reason": reason})
+        return False
+
+    def _check_loadable(self, payload: dict[str, Any]) -> None:
+        """ConfigError / CheckpointError unless ``payload``'s weights and statistics fit this trainer."""
+        saved = payload["config"]
+        if resolve_env_id(str(saved.get("env_id")))[0] != self.env_id:
+            raise ConfigError("env_id", self.config.env_id,
+                              f"must match the checkpoint being loaded ({saved.get('env_id')!r})")
+        _check_same_networks(saved, self.config, "being loaded")
+        for side, module in (("actor", self.actor), ("critic", self.critic)):
+            own = {k: tuple(v.shape) for k, v in module.state_dict().items()}
+            theirs = {k: tuple(v.shape) for k, v in payload[side].items()}
+            if own != theirs:
+                raise CheckpointError(f"its {side} has other shapes ({theirs}) than this run's ({own})")
+        if tuple(payload["optimizer"]["exp_avg"].shape) != tuple(self.optimizer.exp_avg.shape):
+            raise CheckpointError("its optimizer state does not match these networks")
+        if self.obs_normalizer is not None and payload.get("obs_rms") is None:
+            raise CheckpointError("it has no observation statistics and this run normalises observations")
+        if self.config.workers > 1 and (self.obs_normalizer is not None or self.return_scaler is not None):
+            raise ConfigError("workers", self.config.workers,
+                              "1 for a live weight load with norm_obs or scale_returns: the second process keeps "
+                              "its own copy of those statistics, which a load cannot reach (fork instead)")
+
+    def _weight_state(self) -> dict[str, Any]:
+        """What a load replaces, copied (to put back if a load fails half-way)."""
+        return {"actor": _cloned(self.actor.state_dict()), "critic": _cloned(self.critic.state_dict()),
+                "optimizer": self.optimizer.state_dict(),
+                "obs_rms": self.obs_normalizer.state_dict() if self.obs_normalizer is not None else None,
+                "return_rms": self.return_scaler.state_dict() if self.return_scaler is not None else None}
+
+    def _set_weight_state(self, state: dict[str, Any]) -> None:
+        # load_state_dict copies into the parameters in place, so they stay views into the optimizer's flat
+        # vector, which with workers=2 is shared with the second process: it trains the loaded critic too.
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.optimizer.eps = self.config.adam_eps  # this run's setting; the moments and step count carry over
+        if self.obs_normalizer is not None:
+            self.obs_normalizer.load_state_dict(state["obs_rms"])
+        if self.return_scaler is not None and state.get("return_rms") is not None:
+            self.return_scaler.load_state_dict(state["return_rms"])
+
     # ------------------------------------------------------------------ statistics
     def wall_time(self) -> float:
         """Seconds of training over all sessions of this run (periodic evaluations excluded)."""
@@ -540,13 +631,13 @@ def _choose_engine(cfg: PPOConfig, actor: torch.nn.Module, critic: torch.nn.Modu
     return choice
 
 
-def _check_same_networks(saved: dict[str, Any], cfg: PPOConfig) -> None:
+def _check_same_networks(saved: dict[str, Any], cfg: PPOConfig, what: str = "being resumed") -> None:
     """A resume must build the networks (and the observation statistics) the checkpoint holds. Checkpoints
     from before actor_layers/critic_layers/layer_norm describe them by hidden_size x num_layers."""
     old = PPOConfig.from_dict({k: v for k, v in saved.items() if k in cfg.to_dict()}, validate=False)
     for name in ("norm_obs", "activation", "layer_norm"):
         if getattr(old, name) != getattr(cfg, name):
-            raise ConfigError(name, getattr(cfg, name), f"must match the checkpoint being resumed "
+            raise ConfigError(name, getattr(cfg, name), f"must match the checkpoint {what} "
                                                         f"({getattr(old, name)!r})")
     for side in ("actor", "critic"):
         before, now = getattr(old, f"{side}_hidden"), getattr(cfg, f"{side}_hidden")
@@ -554,8 +645,17 @@ def _check_same_networks(saved: dict[str, Any], cfg: PPOConfig) -> None:
             explicit = getattr(cfg, f"{side}_layers") is not None or getattr(old, f"{side}_layers") is not None
             name = (f"{side}_layers" if explicit else "hidden_size" if old.hidden_size != cfg.hidden_size
                     else "num_layers")
-            raise ConfigError(name, getattr(cfg, name), f"must match the checkpoint being resumed (its {side} has "
+            raise ConfigError(name, getattr(cfg, name), f"must match the checkpoint {what} (its {side} has "
                                                         f"hidden layers {format_layers(before)})")
+
+
+def parameters_sha256(*modules: torch.nn.Module) -> str:
+    """SHA-256 of the modules' parameter values (in ``parameters()`` order): equal iff the weights are bit-equal."""
+    digest = hashlib.sha256()
+    for module in modules:
+        for p in module.parameters():
+            digest.update(p.detach().contiguous().numpy().tobytes())
+    return digest.hexdigest()
 
 
 def _crossed(before: int, after: int, every: int | None) -> bool:
@@ -582,4 +682,4 @@ def _plain(value: Any) -> Any:
     return value
 
 
-__all__ = ["Trainer", "train"]
+__all__ = ["Trainer", "parameters_sha256", "train"]

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ppo_core.records import Control
+from ppo_core.records import Control, WeightLoad
 from ppo_core.store import RunStore
 from ppo_core.store_backup import backup_if_due
 
@@ -112,7 +112,8 @@ class RunWatcher:
 
 
 class StoreControl:
-    """The :class:`~ppo_core.records.Control` of a stored run: stop via the watcher, live changes via the store.
+    """The :class:`~ppo_core.records.Control` of a stored run: stop via the watcher, live changes and weight
+    loads via the store.
 
     ``extra`` is an optional control of the caller's (e.g. the CLI's), combined with ours.
     """
@@ -131,3 +132,11 @@ class StoreControl:
         if self.extra is not None:
             changes.update(self.extra.take_changes())
         return changes
+
+    def take_load(self) -> WeightLoad | None:
+        """A pending weight load of this run (``RunManager.load_weights``), else the extra control's."""
+        request = self.store.take_weight_load(self.run_id)
+        if request is not None:
+            return WeightLoad(Path(request["checkpoint"]), request["changes"], request["id"], request["data"])
+        take = getattr(self.extra, "take_load", None)
+        return take() if take is not None else None

@@ -201,13 +201,9 @@ class RunManager:
         run = self.store.get_run(run_id)
         if not changes:
             raise ConfigError("changes", changes, f"at least one of {', '.join(LIVE_FIELDS)}")
-        for key, value in changes.items():
-            if key not in LIVE_FIELDS:
-                raise ConfigError(key, value, f"only {', '.join(LIVE_FIELDS)} can change while a run trains "
-                                  "(fork the run to change anything else)")
-        config = PPOConfig.from_dict(run["config"], validate=False).replace(**changes).validate(check_env=False)
-        applied = {key: getattr(config, key) for key in changes}
+        applied = _live_values(run, changes)
         if run["status"] == "queued":
+            config = PPOConfig.from_dict(run["config"], validate=False).replace(**applied)
             self.store.update_run(run_id, config=config.to_dict())
             self.store.record_event(run_id, "hparam_change", "changed before start: " + _describe(applied),
                                     run["global_step"], {"changes": applied})
@@ -217,6 +213,53 @@ class RunManager:
             raise RunError(f"run {run['name']!r} is {run['status']}; live changes need a running run "
                            "(fork it with the changes instead)")
         return applied
+
+    def can_load_weights(self, run_id: int) -> bool:
+        """Whether running run ``run_id`` takes in-process weight loads (``load_weights``): runs executed by
+        ``execute_run`` (process, thread, inline/CLI) do, Ray runs do when the Ray bridge relays them."""
+        run = self.store.get_run(run_id)
+        if run["status"] != "running":
+            return False
+        if run["executor"] in ("process", "thread", "inline"):
+            return True
+        return bool(getattr(self.executor, "loads_weights", False)) and run["executor"] == self.executor.name
+
+    def load_weights(self, run_id: int, checkpoint: Path | str, changes: dict[str, Any] | None = None,
+                     data: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Ask running run ``run_id`` to continue, in its own process, from ``checkpoint``'s weights (actor,
+        critic, optimiser, normalisers) at its next update boundary, then apply the live ``changes``; its step
+        count, RNG and budget stay its own. The file is copied into ``<run>/loads/`` first (the donor keeps
+        overwriting its latest.pt). Returns the request row (id, checkpoint = the copy, changes, data); the
+        trainer answers with a ``weights_loaded`` or ``load_rejected`` event whose ``data["request_id"]`` is
+        the id (``load_outcome`` reads it). RunError if the run is not running or its executor cannot."""
+        self._check_open()
+        run = self.store.get_run(run_id)
+        if not self.can_load_weights(run_id):
+            raise RunError(f"run {run['name']!r} cannot load weights while it trains: it is {run['status']}"
+                           + (f" on the {run['executor']} executor" if run["status"] == "running" else "")
+                           + " (fork the checkpoint instead)")
+        source = Path(checkpoint)
+        if not source.is_file():
+            raise RunError(f"no checkpoint file at {source}")
+        applied = _live_values(run, changes) if changes else {}
+        folder = run_dir(self.home, run["name"]) / "loads"
+        folder.mkdir(parents=True, exist_ok=True)
+        copy = folder / f"load-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}-{uuid.uuid4().hex[:6]}.pt"
+        shutil.copy2(source, copy)
+        request_id = self.store.add_weight_load(run_id, copy, applied, {**(data or {}), "source": str(source)})
+        request = self.store.weight_load(request_id)
+        assert request is not None
+        return request
+
+    def load_outcome(self, request_id: int) -> dict[str, Any] | None:
+        """The ``weights_loaded`` / ``load_rejected`` event answering load request ``request_id``, or None yet."""
+        request = self.store.weight_load(request_id)
+        if request is None or request["taken"] is None:
+            return None
+        for event in reversed(self.store.events(request["run_id"], kinds=("weights_loaded", "load_rejected"))):
+            if event["data"].get("request_id") == request_id:
+                return event
+        return None
 
     def delete(self, run_id: int) -> None:
         """Remove a run's rows and its folder; refuses while it is queued or running."""
@@ -381,6 +424,17 @@ class RunManager:
 def _starting_worker_process() -> bool:
     """True while a multiprocessing child is still bootstrapping (importing its parent's main module)."""
     return bool(getattr(multiprocessing.current_process(), "_inheriting", False))
+
+
+def _live_values(run: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
+    """``changes`` as the run's config would hold them (coerced, validated against the whole config); a key
+    that cannot change while a run trains is a ConfigError naming it."""
+    for key, value in changes.items():
+        if key not in LIVE_FIELDS:
+            raise ConfigError(key, value, f"only {', '.join(LIVE_FIELDS)} can change while a run trains "
+                              "(fork the run to change anything else)")
+    config = PPOConfig.from_dict(run["config"], validate=False).replace(**changes).validate(check_env=False)
+    return {key: getattr(config, key) for key in changes}
 
 
 def _describe(changes: dict[str, Any]) -> str:

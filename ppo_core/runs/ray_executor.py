@@ -5,13 +5,15 @@ see this machine's disk. So the actor trains into a private temporary folder and
 trainer reports (episodes, metrics, events, checkpoint *bytes*, the ending); a bridge thread on the
 manager's side polls it every 0.2 s, writes those records into the same SQLite store as local runs (through
 :class:`~ppo_core.store.StoreSink`), writes the checkpoint bytes atomically into ``<home>/<run>/``, and hands
-the actor the run's stop flag and pending live changes on each poll. The bridge also writes the run's
-TensorBoard event files into ``<home>/<run>/tb/`` (a :class:`~ppo_core.tensorboard_sink.TensorBoardSink` beside
-the StoreSink), and the actor ships each new checkpoint-history file (``history/step_<N>.pt``, which the
-trainer writes without telling its sinks) with its poll answer, until the bridge has written it into
-``<home>/<run>/history/`` (thinned there with ``prune_history``, as a local run's). Resume and fork ship the
-starting checkpoint's bytes to the actor. If the actor, its worker process or its node is lost, the poll raises and
-the run is marked ``interrupted`` (resumable from its last shipped ``latest.pt``), like a SIGKILLed worker.
+the actor the run's stop flag, pending live changes and weight loads (``RunManager.load_weights``: the
+checkpoint's bytes, written into the actor's folder and loaded at the trainer's next update) on each poll.
+The bridge also writes the run's TensorBoard event files into ``<home>/<run>/tb/`` (a
+:class:`~ppo_core.tensorboard_sink.TensorBoardSink` beside the StoreSink), and the actor ships each new
+checkpoint-history file (``history/step_<N>.pt``, which the trainer writes without telling its sinks) with its
+poll answer, until the bridge has written it into ``<home>/<run>/history/`` (thinned there with
+``prune_history``, as a local run's). Resume and fork ship the starting checkpoint's bytes to the actor. If
+the actor, its worker process or its node is lost, the poll raises and the run is marked ``interrupted``
+(resumable from its last shipped ``latest.pt``), like a SIGKILLed worker.
 
 Ray stays optional: this module imports ``ray`` only inside functions, and nothing else in ``ppo_core``
 imports this module at import time. Register it with ``RunManager(executor=RayExecutor(address))``.
@@ -176,6 +178,8 @@ class RunActor:
         self._outbox: list[tuple[Any, ...]] = []
         self._stop = threading.Event()
         self._changes: dict[str, Any] = {}
+        self._load: Any = None  # a WeightLoad waiting for the trainer's next update boundary
+        self._loads_seen: set[int] = set()  # request ids already taken (a re-shipped one is not loaded twice)
         sweep_stale_folders()  # leftovers of actors killed on this node earlier
         self._folder = Path(tempfile.mkdtemp(prefix=RAY_FOLDER_PREFIX))
         self._write_owner()
@@ -214,15 +218,22 @@ class RunActor:
         self._thread.start()
         return self.describe()
 
-    def poll(self, stop: bool, changes: dict[str, Any], written: Sequence[str] = ()) -> list[tuple[Any, ...]]:
-        """Take the manager's stop request and live changes; return what was reported since the last poll, then
+    def poll(self, stop: bool, changes: dict[str, Any], written: Sequence[str] = (),
+             load: dict[str, Any] | None = None) -> list[tuple[Any, ...]]:
+        """Take the manager's stop request, live changes and weight load; return what was reported since the last
+        poll, then
         a ``("history", file name, global_step, bytes)`` item per history file not yet written by the manager,
         then the ending if there is one (so the history saved before it arrives first).
 
         ``written``: the history files the manager has written into the lab home since its last answered
         poll; they are removed here (the node's disk stays free, and the trainer's own thinning of this folder
         only ever sees files the manager has not got yet). A lost answer ships the others again.
+
+        ``load``: a weight-load request (``id``, ``bytes`` of the checkpoint, ``changes``, ``data``): the bytes
+        are written into this actor's folder and the trainer loads them at its next update boundary.
         """
+        if load is not None:
+            self._receive_load(load)
         with self._lock:
             if stop:
                 self._stop.set()
@@ -230,6 +241,25 @@ class RunActor:
             out, self._outbox = self._outbox, []
         history = self._history_items(written)
         return [i for i in out if i[0] not in ENDINGS] + history + [i for i in out if i[0] in ENDINGS]
+
+    def _receive_load(self, load: dict[str, Any]) -> None:
+        from ppo_core.records import WeightLoad
+
+        request_id = int(load["id"])
+        with self._lock:
+            if request_id in self._loads_seen:
+                return
+            self._loads_seen.add(request_id)
+        path = self._folder / "loads" / f"load-{request_id}.pt"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_atomically(path, load["bytes"])
+        with self._lock:
+            self._load = WeightLoad(path, dict(load.get("changes") or {}), request_id, dict(load.get("data") or {}))
+
+    def _take_load(self) -> Any:
+        with self._lock:
+            load, self._load = self._load, None
+        return load
 
     def _history_items(self, written: Sequence[str]) -> list[tuple[Any, ...]]:
         if self._run_dir is None:
@@ -313,6 +343,9 @@ class _ActorControl:
     def take_changes(self) -> dict[str, Any]:
         return self.actor._take_changes()
 
+    def take_load(self) -> Any:
+        return self.actor._take_load()
+
 
 # ---------------------------------------------------------------------- the manager side
 def write_atomically(path: Path, data: bytes) -> None:
@@ -363,6 +396,7 @@ class RayExecutor:
     """
 
     name = "ray"
+    loads_weights = True  # the bridge relays RunManager.load_weights requests (checkpoint bytes) to the actor
 
     def __init__(self, address: str | None = None, *, num_cpus: float = 1.0,
                  runtime_env: dict[str, Any] | None = None, init_kwargs: dict[str, Any] | None = None,
@@ -496,12 +530,15 @@ class RayRunHandle:
                 if flag == STOP_SHUTDOWN and self._interrupt_reason is None:
                     self._interrupt_reason = f"the run manager that started it (pid {os.getpid()}) shut down"
                 changes = store.take_live_changes(self.run_id)
+                load = self._load_item(store)
                 try:
-                    items = ray.get(self.actor.poll.remote(flag != STOP_NONE, changes, written),
+                    items = ray.get(self.actor.poll.remote(flag != STOP_NONE, changes, written, load),
                                     timeout=POLL_TIMEOUT_S)
                 except (ray.exceptions.GetTimeoutError, ray.exceptions.ActorUnavailableError):
                     if changes:
                         store.add_live_change(self.run_id, changes)  # not delivered: offer them again next poll
+                    if load is not None:
+                        store.release_weight_load(load["id"])  # offered again; the actor ignores a repeat
                     if time.monotonic() - last_answer > self.executor.lost_after:
                         raise _WorkerLost(f"its Ray worker did not answer for {self.executor.lost_after:.0f} s") \
                             from None
@@ -520,6 +557,22 @@ class RayRunHandle:
                 time.sleep(self.executor.poll_every)
         finally:
             tensorboard.close()  # on_end closed it, unless the actor was lost: keep the events until then
+
+    def _load_item(self, store: Any) -> dict[str, Any] | None:
+        """A pending weight load of this run as a poll argument: the checkpoint's *bytes* (the actor may be on
+        another node), its live changes, and the request's data with the lab-home path of the file."""
+        request = store.take_weight_load(self.run_id)
+        if request is None:
+            return None
+        try:
+            data = Path(request["checkpoint"]).read_bytes()
+        except OSError as exc:  # the copy vanished: answer for the trainer, which would have said the same
+            store.record_event(self.run_id, "load_rejected", f"did not load {request['checkpoint']}: {exc}; training "
+                               "goes on with this run's own weights", None,
+                               {**request["data"], "request_id": request["id"], "reason": str(exc)})
+            return None
+        return {"id": request["id"], "bytes": data, "changes": request["changes"],
+                "data": {**request["data"], "checkpoint": str(request["checkpoint"])}}
 
     def _write_history(self, folder: Path, item: tuple[Any, ...]) -> str:
         """Write one shipped history checkpoint into ``<home>/<run>/history/`` and thin the folder as the

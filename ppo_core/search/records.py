@@ -36,6 +36,9 @@ CREATE INDEX IF NOT EXISTS sweep_runs_run ON sweep_runs (run_id);
 #: Columns newer than the first schema (added to older files when a SweepStore opens them).
 _ADDED_COLUMNS = (("runner_start", "TEXT"), ("finished", "REAL"), ("outcome", "TEXT"), ("method", "TEXT"),
                   ("stop_requested", "INTEGER NOT NULL DEFAULT 0"))
+#: sweep_runs columns newer than the first schema. ``generation``: how many times the PBT member in this run
+#: has copied another (a fork's copy starts at its generation; an in-process copy raises its run's).
+_ADDED_RUN_COLUMNS = (("generation", "INTEGER NOT NULL DEFAULT 0"),)
 
 
 class SweepStore:
@@ -51,17 +54,18 @@ class SweepStore:
         self.path = self.home / DB_FILENAME
         conn = self._conn()
         conn.executescript(f"BEGIN IMMEDIATE; {_SCHEMA} COMMIT;")
-        have = {row[1] for row in conn.execute("PRAGMA table_info(sweeps)")}
-        missing = [(name, kind) for name, kind in _ADDED_COLUMNS if name not in have]
-        if missing:
-            conn.execute("BEGIN IMMEDIATE")
-            try:
-                have = {row[1] for row in conn.execute("PRAGMA table_info(sweeps)")}  # another process may have
-                for name, kind in missing:
-                    if name not in have:
-                        conn.execute(f"ALTER TABLE sweeps ADD COLUMN {name} {kind}")
-            finally:
-                conn.execute("COMMIT")
+        for table, added in (("sweeps", _ADDED_COLUMNS), ("sweep_runs", _ADDED_RUN_COLUMNS)):
+            have = {row[1] for row in conn.execute(f"PRAGMA table_info({table})")}
+            missing = [(name, kind) for name, kind in added if name not in have]
+            if missing:
+                conn.execute("BEGIN IMMEDIATE")
+                try:
+                    have = {row[1] for row in conn.execute(f"PRAGMA table_info({table})")}  # another process may have
+                    for name, kind in missing:
+                        if name not in have:
+                            conn.execute(f"ALTER TABLE {table} ADD COLUMN {name} {kind}")
+                finally:
+                    conn.execute("COMMIT")
 
     def _conn(self) -> sqlite3.Connection:
         return self._runs.connection()
@@ -106,9 +110,17 @@ class SweepStore:
         row = self._conn().execute("SELECT stop_requested FROM sweeps WHERE id = ?", (int(sweep_id),)).fetchone()
         return bool(row and row[0])
 
-    def add_run(self, sweep_id: int, run_id: int, trial: int, seed: int, params: dict[str, Any]) -> None:
-        self._conn().execute("INSERT INTO sweep_runs (sweep_id, run_id, trial, seed, params) VALUES (?, ?, ?, ?, ?)",
-                             (int(sweep_id), int(run_id), int(trial), int(seed), json.dumps(params)))
+    def add_run(self, sweep_id: int, run_id: int, trial: int, seed: int, params: dict[str, Any],
+                generation: int = 0) -> None:
+        self._conn().execute("INSERT INTO sweep_runs (sweep_id, run_id, trial, seed, params, generation) "
+                             "VALUES (?, ?, ?, ?, ?, ?)",
+                             (int(sweep_id), int(run_id), int(trial), int(seed), json.dumps(params), int(generation)))
+
+    def update_member(self, sweep_id: int, run_id: int, params: dict[str, Any], generation: int) -> None:
+        """A PBT member copied another in its own run: the run's row takes the new values and generation (the
+        values before are in the run's ``pbt_exploit`` events)."""
+        self._conn().execute("UPDATE sweep_runs SET params = ?, generation = ? WHERE sweep_id = ? AND run_id = ?",
+                             (json.dumps(params), int(generation), int(sweep_id), int(run_id)))
 
     def add_runs(self, sweep_id: int, trial: Trial, run_ids: Sequence[int], seeds: Sequence[int]) -> None:
         conn = self._conn()
@@ -149,10 +161,11 @@ class SweepStore:
         return _sweep_row(row) if row else None
 
     def runs(self, sweep_id: int) -> list[dict[str, Any]]:
-        """The sweep's runs that still exist: trial, seed, params (dict) + the run's summary columns."""
+        """The sweep's runs that still exist: trial, seed, params (dict; a PBT member's current values),
+        generation + the run's summary columns."""
         rows = self._conn().execute(
-            "SELECT sr.trial, sr.seed, sr.params, r.id, r.name, r.status, r.global_step, r.total_timesteps, "
-            "r.best_mean_return, r.last_mean_return, r.message, r.executor, r.group_id, r.env_id, "
+            "SELECT sr.trial, sr.seed, sr.params, sr.generation, r.id, r.name, r.status, r.global_step, "
+            "r.total_timesteps, r.best_mean_return, r.last_mean_return, r.message, r.executor, r.group_id, r.env_id, "
             "r.parent_run_id, r.created, r.started, r.ended "
             "FROM sweep_runs sr JOIN runs r ON r.id = sr.run_id WHERE sr.sweep_id = ? ORDER BY sr.trial, sr.seed, r.id",
             (int(sweep_id),))

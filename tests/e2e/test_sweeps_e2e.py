@@ -117,10 +117,12 @@ def test_a_pbt_population_launched_from_the_page_shows_its_curves_and_lineage(pa
     first = wait_for_chart_points(page, "pbt_curves", 0, LIVE_MS)
     later = wait_for_chart_points(page, "pbt_curves", first, LIVE_MS)  # the curves grow as the members train
     assert later > first
-    # 2 member bars of 2 points each, then a third bar once the 1e-6 member copied the 3e-3 one.
+    # 2 member bars of 2 points each, then a third bar (a new generation) once the 1e-6 member copied the 3e-3 one.
     wait_for_chart_points(page, "pbt_lineage", 4, LIVE_MS)
     assert_no_exception(page, "the population's results")
-    copy = run_store.find_run("e2e-pbt-m1-g1")
-    assert copy is not None and copy["parent_run_id"] == run_store.find_run("e2e-pbt-m0")["id"]
-    wait_for_table_cells(page, "sweep_table", ["e2e-pbt-m1-g1"])  # the exploit, in the table of copies
+    member = run_store.find_run("e2e-pbt-m1")
+    [exploit, *_] = run_store.events(member["id"], kinds=("pbt_exploit",))
+    assert exploit["data"]["donor_run_id"] == run_store.find_run("e2e-pbt-m0")["id"]
+    assert exploit["data"]["mode"] == "in_process"  # copied inside its own worker process: same run, no fork
+    wait_for_table_cells(page, "sweep_table", ["e2e-pbt-m1", "in its own process"])  # in the table of copies
     screenshot(page, "sweeps-pbt")
