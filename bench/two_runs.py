@@ -29,6 +29,7 @@ if __package__ in (None, ""):  # run as a file: make the repo importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from ppo_core.config import PPOConfig
+from ppo_core.envs import check_config
 from ppo_core.presets import get_preset
 from ppo_core.runs import RunManager
 from ppo_core.store import RunStore
@@ -93,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     config = get_preset(args.preset).replace(total_timesteps=args.steps, target_return=None)
-    config.validate()
+    check_config(config)
     load_before = os.getloadavg()[0]
     solo: list[float] = []
     pairs: list[list[float]] = []

@@ -165,7 +165,7 @@ def config_problem(cfg: PPOConfig, check_env: Callable[[str], str | None] | None
     inspect its spaces is too slow to repeat on every keystroke).
     """
     try:
-        cfg.validate(check_env=False)
+        cfg.validate()
     except ConfigError as exc:
         return str(exc)
     if check_env is not None:

@@ -90,7 +90,7 @@ def _live_changes(run_id: int, config: PPOConfig) -> None:
     changes = _changed(config, values)
     problem = None
     try:
-        config.replace(**changes).validate(check_env=False)
+        config.replace(**changes).validate()
     except ConfigError as exc:
         problem = str(exc)
     if problem:
@@ -137,7 +137,7 @@ def _fork(run: dict[str, Any], config: PPOConfig) -> None:
     start_step = int(checkpoints[kind]["global_step"] or 0)
     try:
         changes = {**_changed(config, values), **_parse_lines(extra, config)}
-        forked = config.replace(**changes).validate(check_env=False)
+        forked = config.replace(**changes).validate()
         for name in FORK_FIXED_FIELDS:  # the checkpoint's networks and normalisers were built with these
             if getattr(forked, name) != getattr(config, name):
                 raise ConfigError(name, getattr(forked, name), f"must stay {getattr(config, name)!r} in a fork "

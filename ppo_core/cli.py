@@ -126,7 +126,10 @@ def config_from_args(args: argparse.Namespace) -> tuple[PPOConfig, list[str]]:
     notes = [note] if note else []
     if canonical != cfg.env_id:
         cfg = cfg.replace(env_id=canonical)
-    return cfg.validate(), notes
+    from ppo_core.envs import check_config  # late: gymnasium; --help stays quick
+
+    check_config(cfg)  # its values and its env
+    return cfg, notes
 
 
 def parse_sets(items: Sequence[str]) -> dict[str, str]:

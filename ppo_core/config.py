@@ -263,8 +263,11 @@ class PPOConfig:
         return max(1, math.ceil(self.total_timesteps / self.batch_size))
 
     # ------------------------------------------------------------------ validation
-    def validate(self, check_env: bool = True) -> PPOConfig:
-        """Raise :class:`ConfigError` for the first value that is not allowed; return self."""
+    def validate(self) -> PPOConfig:
+        """Raise :class:`ConfigError` for the first value that is not allowed; return self.
+
+        Values only: whether the env exists, has spaces we can train on and a solved threshold is
+        :func:`ppo_core.envs.check_config`'s part (it makes an env; config never imports the envs)."""
         hints = get_type_hints(type(self))
         for f in fields(self):
             _check_field(f, hints[f.name], getattr(self, f.name))
@@ -278,13 +281,6 @@ class PPOConfig:
         if self.stop_when_solved and not self.eval_every:
             raise ConfigError("stop_when_solved", True, "needs eval_every > 0: 'solved' is decided by the "
                                                         "periodic deterministic evaluation")
-        if check_env:
-            # Transitional: the env check lives with the envs (envs.check_config). Callers outside config.py
-            # and envs.py still reach it through validate(); once they call envs.check_config themselves,
-            # check_env and this import go, and with them the last config -> envs import.
-            from ppo_core.envs import check_config_env
-
-            check_config_env(self)
         return self
 
     def _check_engine(self) -> None:

@@ -79,7 +79,7 @@ def check_env_supported(env_id: str) -> SpaceSpec:
 def check_config(cfg: PPOConfig) -> SpaceSpec:
     """Validate ``cfg`` completely: its values (``cfg.validate``) and what needs the env: that it exists with
     spaces we can train on, and a solved threshold when ``stop_when_solved``. Returns the env's spaces."""
-    cfg.validate(check_env=False)
+    cfg.validate()
     return check_config_env(cfg)
 
 

@@ -363,7 +363,7 @@ class Trainer:
                 if name not in LIVE_FIELDS:
                     raise ConfigError(name, value, "not changeable during a run; live fields: "
                                                    + ", ".join(LIVE_FIELDS))
-                candidate = self.config.replace(**{name: value}).validate(check_env=False)
+                candidate = self.config.replace(**{name: value}).validate()
             except ConfigError as exc:
                 self._event("hparam_rejected", str(exc), {"field": name, "value": value})
                 continue

@@ -25,6 +25,7 @@ from ppo_core.config import (
     field_specs,
     read_config_file,
 )
+from ppo_core.envs import check_config
 
 #: The seed notebook as a script, beside the repository (../shared/seed/), never copied into it.
 SEED_SCRIPT = Path(__file__).resolve().parents[1].parent / "shared" / "seed" / "seed_ppo.py"
@@ -32,17 +33,21 @@ LAYERS = "hidden-layer widths separated by commas, e.g. 64,64 (1 to 8 layers of 
 
 
 def _error(cfg_or_changes: PPOConfig | dict[str, Any], check_env: bool = False) -> ConfigError:
-    """The ConfigError raised by validating a config (or the defaults with ``changes`` applied)."""
+    """The ConfigError raised by validating a config (or the defaults with ``changes`` applied); with
+    ``check_env``, by envs.check_config (its env too)."""
     cfg = cfg_or_changes if isinstance(cfg_or_changes, PPOConfig) else PPOConfig(**cfg_or_changes)
     with pytest.raises(ConfigError) as info:
-        cfg.validate(check_env=check_env)
+        if check_env:
+            check_config(cfg)
+        else:
+            cfg.validate()
     return info.value
 
 
 # ---------------------------------------------------------------------------------------------- validation
 def test_defaults_are_valid_and_validate_returns_self() -> None:
     cfg = PPOConfig()
-    assert cfg.validate(check_env=False) is cfg
+    assert cfg.validate() is cfg
     assert cfg.batch_size == 16 * 256
     assert cfg.minibatch_size == 4096 // 32
     assert cfg.num_updates == math.ceil(10_000_000 / 4096)
@@ -115,21 +120,21 @@ def test_rollout_that_does_not_split_into_whole_minibatches_names_num_minibatche
     assert str(err) == ("num_minibatches=30 is not allowed: must divide the batch num_envs*num_steps = 4096 "
                         "into whole minibatches (divisors near it: 4, 8, 16, 32)")
     # The same minibatch count is fine once the batch divides.
-    PPOConfig(num_envs=15, num_steps=256, num_minibatches=30).validate(check_env=False)
+    PPOConfig(num_envs=15, num_steps=256, num_minibatches=30).validate()
 
 
 def test_optional_fields_accept_none_and_boundaries_follow_open_and_closed_ends() -> None:
-    PPOConfig(max_grad_norm=None, target_kl=None, target_return=None, best_min_return=None).validate(False)
-    PPOConfig(gamma=1.0, gae_lambda=0.0, ent_coef=0.0, vf_coef=0.0).validate(check_env=False)
-    PPOConfig(num_envs=np.int64(8), learning_rate=np.float32(1e-3)).validate(check_env=False)
+    PPOConfig(max_grad_norm=None, target_kl=None, target_return=None, best_min_return=None).validate()
+    PPOConfig(gamma=1.0, gae_lambda=0.0, ent_coef=0.0, vf_coef=0.0).validate()
+    PPOConfig(num_envs=np.int64(8), learning_rate=np.float32(1e-3)).validate()
 
 
 def test_evaluation_history_and_health_fields_default_to_their_documented_switches() -> None:
     cfg = PPOConfig()
     assert (cfg.eval_every, cfg.checkpoint_history_every, cfg.health_checks) == (None, 50_000, True)
     # 0 and None both mean off for the step intervals; the watchdog has one switch for all its checks.
-    PPOConfig(eval_every=0, checkpoint_history_every=0, health_checks=False).validate(check_env=False)
-    PPOConfig(eval_every=None, checkpoint_history_every=None).validate(check_env=False)
+    PPOConfig(eval_every=0, checkpoint_history_every=0, health_checks=False).validate()
+    PPOConfig(eval_every=None, checkpoint_history_every=None).validate()
     groups = {s.name: s.group for s in field_specs()}
     assert {groups[n] for n in ("eval_every", "eval_episodes", "eval_seed")} == {"evaluation"}
     assert {g for n, g in groups.items() if n.startswith("health_")} == {"health"}
@@ -155,7 +160,7 @@ def test_validation_agrees_with_each_declared_range(spec: Any) -> None:
         value = spec.kind(value)
         cfg = base.replace(**{spec.name: value})
         if allowed:
-            cfg.validate(check_env=False)
+            cfg.validate()
         else:
             err = _error(cfg)
             assert err.field_name == spec.name
@@ -196,7 +201,7 @@ def test_env_with_unsupported_action_space_is_a_config_error_naming_env_id() -> 
 
 @pytest.mark.parametrize("env_id", ["LunarLanderContinuous-v3", "Pendulum-v1", "CartPole-v1"])
 def test_supported_envs_validate_with_the_env_check(env_id: str) -> None:
-    PPOConfig(env_id=env_id).validate(check_env=True)
+    check_config(PPOConfig(env_id=env_id))
 
 
 def test_env_aliases_point_at_registered_ids() -> None:
@@ -364,7 +369,7 @@ def test_every_default_lies_inside_its_declared_range() -> None:
     cfg = PPOConfig()
     for spec in field_specs():
         assert coerce(spec.name, _hint(spec.name), getattr(cfg, spec.name)) == getattr(cfg, spec.name)
-    cfg.validate(check_env=False)
+    cfg.validate()
 
 
 def _hint(name: str) -> Any:
@@ -460,7 +465,7 @@ def test_seed_preset_equals_the_notebook_literals() -> None:
     seed = get_preset("seed")
     assert {name: getattr(seed, name) for name in NOTEBOOK_LITERALS} == NOTEBOOK_LITERALS
     assert seed.batch_size == 4096  # steps_per_rollout
-    seed.validate(check_env=False)
+    seed.validate()
 
 
 class _Notebook:
@@ -635,8 +640,9 @@ def test_the_env_check_lives_with_the_envs_and_config_does_not_import_them() -> 
     import subprocess
     import sys
 
-    from ppo_core.envs import check_config
+    import ppo_core.config
 
+    assert "from ppo_core.envs" not in Path(ppo_core.config.__file__).read_text()  # no config -> envs import
     assert check_config(PPOConfig(env_id="CartPole-v1")).discrete
     with pytest.raises(ConfigError, match="^env_id="):
         check_config(PPOConfig(env_id="NoSuchEnvironment-v0"))
@@ -648,7 +654,7 @@ def test_the_env_check_lives_with_the_envs_and_config_does_not_import_them() -> 
     finally:
         gym.registry.pop("PPOLabNoThreshold-v1")
     # Importing and validating a config loads neither the envs (gymnasium) nor torch.
-    code = ("import sys; from ppo_core.config import PPOConfig; PPOConfig().validate(check_env=False); "
+    code = ("import sys; from ppo_core.config import PPOConfig; PPOConfig().validate(); "
             "print(sorted(m for m in ('ppo_core.envs', 'gymnasium', 'torch') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parents[1])

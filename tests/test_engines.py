@@ -214,14 +214,14 @@ def test_an_extra_parameter_outside_the_mlp_is_refused() -> None:
 # ---------------------------------------------------------------------------------------------- the config fields
 def test_engine_fused_on_a_network_it_cannot_run_is_refused_naming_engine() -> None:
     with pytest.raises(ConfigError) as err:
-        PPOConfig(engine="fused", layer_norm=True).validate(check_env=False)
+        PPOConfig(engine="fused", layer_norm=True).validate()
     assert err.value.field_name == "engine"
     assert str(err.value).startswith("engine='fused' is not allowed: the fused engine cannot run this network: ")
     assert "LayerNorm" in str(err.value)
     for activation in FUSED_ACTIVATIONS:
-        PPOConfig(engine="fused", activation=activation, actor_layers="7,9").validate(check_env=False)
-    PPOConfig(engine="autograd", layer_norm=True).validate(check_env=False)
-    PPOConfig(engine="auto", layer_norm=True, activation="gelu").validate(check_env=False)
+        PPOConfig(engine="fused", activation=activation, actor_layers="7,9").validate()
+    PPOConfig(engine="autograd", layer_norm=True).validate()
+    PPOConfig(engine="auto", layer_norm=True, activation="gelu").validate()
 
 
 def test_fused_problem_for_a_config_does_not_move_the_callers_generator() -> None:
@@ -239,9 +239,9 @@ def test_fused_problem_for_a_config_does_not_move_the_callers_generator() -> Non
 ])
 def test_two_workers_need_the_fused_engine(changes: dict, says: str) -> None:
     with pytest.raises(ConfigError) as err:
-        PPOConfig(workers=2, **changes).validate(check_env=False)
+        PPOConfig(workers=2, **changes).validate()
     assert err.value.field_name == "workers" and says in str(err.value)
-    PPOConfig(workers=2, engine="fused").validate(check_env=False)
+    PPOConfig(workers=2, engine="fused").validate()
 
 
 @pytest.mark.parametrize("machine", ["aarch64", "arm64", "ppc64le"])
@@ -251,11 +251,11 @@ def test_two_workers_are_refused_where_stores_may_be_reordered(machine: str, mon
 
     monkeypatch.setattr(platform, "machine", lambda: machine)
     with pytest.raises(ConfigError) as err:
-        PPOConfig(workers=2).validate(check_env=False)
+        PPOConfig(workers=2).validate()
     assert err.value.field_name == "workers" and "x86" in str(err.value) and machine in str(err.value)
     with pytest.raises(ConfigError, match="^workers=2 is not allowed: needs an x86 machine"):
         require_x86()  # also where the second process starts: a run may be validated on another machine
-    PPOConfig(workers=1).validate(check_env=False)
+    PPOConfig(workers=1).validate()
 
 
 # ---------------------------------------------------------------------------------------------- training

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ppo_core.config import ConfigError, PPOConfig
-from ppo_core.envs import check_env_supported, make_render_env, make_vec_env, resolve_env_id
+from ppo_core.envs import check_config, check_env_supported, make_render_env, make_vec_env, resolve_env_id
 
 
 class MultiDiscreteActions(gym.Env):
@@ -58,7 +58,7 @@ def test_supported_envs(env_id: str, discrete: bool, dims: tuple[int, int]) -> N
 ])
 def test_unsupported_envs_raise_config_error_naming_env_id(env_id: str, reason: str) -> None:
     with pytest.raises(ConfigError, match=re.escape(reason)) as info:
-        PPOConfig(env_id=env_id).validate()
+        check_config(PPOConfig(env_id=env_id))
     assert info.value.field_name == "env_id" and str(info.value).startswith(f"env_id={env_id!r} is not allowed")
 
 

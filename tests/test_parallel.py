@@ -198,7 +198,7 @@ def test_a_dead_second_process_fails_the_run_with_a_message_instead_of_hanging(t
 def test_combinations_two_workers_cannot_run_exactly_are_refused_up_front(change: dict, says: str) -> None:
     config = SMALL.replace(workers=2, num_minibatches=1).replace(**change)
     with pytest.raises(ConfigError, match="^workers=") as err:
-        config.validate(check_env=False)
+        config.validate()
     assert says in str(err.value)
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from ppo_core.config import ConfigError, PPOConfig
+from ppo_core.envs import check_config
 from ppo_core.presets import PRESETS, get_preset, preset_names
 
 #: The seed notebook as a script, beside the repository (../shared/seed/), never copied into it.
@@ -93,7 +94,8 @@ def test_seed_preset_matches_the_seed_script_source() -> None:
 @pytest.mark.parametrize("name", preset_names())
 def test_every_preset_validates_against_its_real_env(name: str) -> None:
     cfg = get_preset(name)
-    assert cfg.validate(check_env=True) is cfg
+    assert cfg.validate() is cfg
+    assert check_config(cfg).obs_dim > 0  # and its env: spaces we can train on
 
 
 @pytest.mark.parametrize("name", preset_names())

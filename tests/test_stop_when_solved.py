@@ -10,6 +10,7 @@ import pytest
 
 from ppo_core.checkpoint import load_checkpoint
 from ppo_core.config import ConfigError, PPOConfig
+from ppo_core.envs import check_config
 from ppo_core.evaluation import evaluate
 from ppo_core.policy import load_policy
 from ppo_core.presets import get_preset
@@ -58,11 +59,11 @@ def test_lunar_lander_fast_stops_when_landed(tmp_path: Path) -> None:
 
 def test_stop_when_solved_is_refused_without_evaluations_or_a_threshold() -> None:
     with pytest.raises(ConfigError, match=r"^stop_when_solved=True is not allowed: needs eval_every > 0"):
-        PPOConfig(stop_when_solved=True).validate(check_env=False)
+        PPOConfig(stop_when_solved=True).validate()
     gym.register("PPOLabNoThreshold-v0", entry_point="gymnasium.envs.classic_control:CartPoleEnv",
                  max_episode_steps=50)
     try:
         with pytest.raises(ConfigError, match="PPOLabNoThreshold-v0 has no solved threshold"):
-            PPOConfig(env_id="PPOLabNoThreshold-v0", eval_every=1000, stop_when_solved=True).validate()
+            check_config(PPOConfig(env_id="PPOLabNoThreshold-v0", eval_every=1000, stop_when_solved=True))
     finally:
         gym.registry.pop("PPOLabNoThreshold-v0")

@@ -91,13 +91,15 @@ class RunManager:
         or taken name. A group's runs are named ``<name>-seed<seed>``.
         """
         self._check_open()
-        config.validate()
+        from ppo_core.envs import check_config  # late: gymnasium
+
+        check_config(config)  # its values and its env, before anything is queued
         seeds = [config.seed] if seeds is None else list(seeds)
         if not seeds:
             raise ConfigError("seeds", seeds, "at least one seed")
         if len(set(seeds)) != len(seeds):
             raise ConfigError("seeds", seeds, "distinct seeds")
-        configs = [config.replace(seed=seed).validate(check_env=False) for seed in seeds]
+        configs = [config.replace(seed=seed).validate() for seed in seeds]
         base = check_run_name(name) if name is not None else self._auto_name(config)
         names = [base] if len(configs) == 1 else [f"{base}-seed{c.seed}" for c in configs]
         for run_name in names:
@@ -148,7 +150,7 @@ class RunManager:
             if key in changes and changes[key] != getattr(parent_config, key):
                 raise ConfigError(key, changes[key], f"must stay {getattr(parent_config, key)!r} in a fork: the "
                                   "checkpoint's network and normalisers depend on it (launch a new run instead)")
-        config = parent_config.replace(**changes).validate(check_env=False)
+        config = parent_config.replace(**changes).validate()
         fork_name = self._check_free(name) if name is not None else self._fork_name(parent["name"])
         folder = run_dir(self.home, fork_name)
         folder.mkdir(parents=True, exist_ok=True)
@@ -433,7 +435,7 @@ def _live_values(run: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]
         if key not in LIVE_FIELDS:
             raise ConfigError(key, value, f"only {', '.join(LIVE_FIELDS)} can change while a run trains "
                               "(fork the run to change anything else)")
-    config = PPOConfig.from_dict(run["config"], validate=False).replace(**changes).validate(check_env=False)
+    config = PPOConfig.from_dict(run["config"], validate=False).replace(**changes).validate()
     return {key: getattr(config, key) for key in changes}
 
 

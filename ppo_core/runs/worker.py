@@ -77,9 +77,11 @@ def _execute(store: RunStore, run: dict[str, Any], control: Control | None, extr
     sink = StoreSink(store, run_id)
     tensorboard = TensorBoardSink()  # <run>/tb/ unless the config's `tensorboard` is off
     try:
+        from ppo_core.envs import check_config
         from ppo_core.trainer import Trainer  # late: torch + gymnasium take seconds to import
 
         config = PPOConfig.from_dict(run["config"])  # validates again: the row may come from anywhere
+        check_config(config)
         trainer = Trainer(config, run_dir(home, run["name"]), sinks=[sink, tensorboard, *extra_sinks],
                           control=StoreControl(store, run_id, watcher, control),
                           resume_from=store.resolve_path(run["resume_from"]))

@@ -225,7 +225,7 @@ class OptunaRunner:
         else:
             seed = self.spec.seeds[0]
             try:
-                config = self.spec.base.replace(**params, seed=seed).validate(check_env=False)
+                config = self.spec.base.replace(**params, seed=seed).validate()
                 name = f"{self.spec.name}-t{trial.number:03d}"
                 run_id = self.manager.launch(config, name=name)[0]
             except ValueError as exc:  # ConfigError (a combination the ranges allow but the config does not)

@@ -298,7 +298,7 @@ def _grid_or_random_spec(data: Mapping[str, Any], common: dict[str, Any]) -> Swe
     env_ids = {base.env_id}
     for trial in trials:  # every run's config, before anything is queued
         for seed in seeds:
-            env_ids.add(base.replace(**trial.params, seed=seed).validate(check_env=False).env_id)
+            env_ids.add(base.replace(**trial.params, seed=seed).validate().env_id)
     _check_envs(base, env_ids)
     return SweepSpec(trials=trials, seeds=tuple(seeds), max_concurrent=max_concurrent, grid=grid, random=rand,
                      **common)
@@ -459,10 +459,10 @@ def _base_config(data: Mapping[str, Any]) -> tuple[PPOConfig, str | None]:
         spec = field_spec("total_timesteps")
         try:
             base = base.replace(total_timesteps=data["budget"])
-            base.validate(check_env=False)
+            base.validate()
         except ConfigError:
             raise ConfigError("budget", data["budget"], f"env steps per run: {spec.range_text()}") from None
-    base.validate(check_env=False)
+    base.validate()
     return base, preset
 
 
@@ -539,7 +539,7 @@ def _check_space_configs(base: PPOConfig, space: dict[str, RandomParam], key: st
         values = param.choices if param.choices is not None else (param.clip(param.low), param.clip(param.high))
         for value in values:
             try:
-                env_ids.add(base.replace(**{param.name: value}).validate(check_env=False).env_id)
+                env_ids.add(base.replace(**{param.name: value}).validate().env_id)
             except ConfigError as exc:
                 if exc.field_name == param.name:
                     raise ConfigError(f"{key}.{param.name}", value, exc.allowed) from None
@@ -548,8 +548,10 @@ def _check_space_configs(base: PPOConfig, space: dict[str, RandomParam], key: st
 
 
 def _check_envs(base: PPOConfig, env_ids: set[str]) -> None:
+    from ppo_core.envs import check_config  # late: gymnasium
+
     for env_id in sorted(env_ids):  # making an env is slow: each distinct one once (env_id may be swept too)
-        base.replace(env_id=env_id).validate(check_env=True)
+        check_config(base.replace(env_id=env_id))
 
 
 def _int(name: str, value: Any, *, low: int, high: int) -> int:
