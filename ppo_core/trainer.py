@@ -387,7 +387,8 @@ class Trainer:
         """Continue from another run's checkpoint, at an update boundary: actor, critic, optimiser (moments and
         step count) and the observation / return statistics come from ``request.checkpoint``; this run's
         global step, update count, episodes, RNG, best, health state and budget stay its own. Then the live
-        ``request.changes`` are applied and latest.pt is written (a resume continues the loaded weights).
+        ``request.changes`` are applied and latest.pt is written (a resume continues the loaded weights). The
+        100-episode training mean restarts from the checkpoint's recent episodes, as a fork's would.
 
         Events: ``weights_loaded`` (data: the request's data, ``request_id``, ``checkpoint_step``,
         ``checkpoint_update``, ``checkpoint_mean``, ``weights_sha256`` of the weights now in memory) or
@@ -409,6 +410,11 @@ class Trainer:
             self._set_weight_state(before)
             first_line = str(exc).splitlines()[0] if str(exc) else ""
             return self._load_rejected(request, base, f"{type(exc).__name__}: {first_line}")
+        # The 100-episode mean follows the weights, as a fork's does: the donor's recent episodes replace this
+        # run's, which another policy played (else a copied PBT member is ranked, and screened for "solved",
+        # by its old returns until 100 new episodes have pushed them out).
+        self.recent_returns.clear()
+        self.recent_returns.extend(float(r) for r in payload.get("recent_returns") or [])
         step, mean = int(payload["global_step"]), payload.get("mean_return_100")
         mean_text = f"{mean:.1f}" if isinstance(mean, (int, float)) else "none yet"
         self._event("weights_loaded", f"loaded the weights of {Path(request.checkpoint).name} (its step {step:,}, "

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 
@@ -21,7 +22,7 @@ from ppo_core.checkpoint import load_checkpoint
 from ppo_core.config import PPOConfig
 from ppo_core.policy import Policy
 from ppo_core.presets import get_preset
-from ppo_core.records import BaseSink, UpdateRecord, WeightLoad
+from ppo_core.records import BaseSink, EpisodeRecord, UpdateRecord, WeightLoad
 from ppo_core.runs import RunManager
 from ppo_core.store import RunStore
 from ppo_core.trainer import Trainer, parameters_sha256
@@ -45,6 +46,10 @@ class Recorder(BaseSink):
     def __init__(self) -> None:
         self.updates: list[UpdateRecord] = []
         self.events: list[tuple[str, str, int, dict[str, Any]]] = []
+        self.episodes: list[EpisodeRecord] = []
+
+    def on_episodes(self, episodes: list[EpisodeRecord]) -> None:
+        self.episodes.extend(episodes)
 
     def on_update(self, record: UpdateRecord) -> None:
         self.updates.append(record)
@@ -158,6 +163,9 @@ def test_the_next_update_starts_from_the_loaded_checkpoint_and_a_mismatched_one_
     spec_policy = Policy.from_checkpoint(donor)
     assert data["weights_sha256"] == parameters_sha256(spec_policy.actor, spec_policy.critic)
     assert trainer.config.learning_rate == pytest.approx(7e-4)
+    # the 100-episode mean follows the weights (as a fork's): the donor's recent episodes, then this run's new ones
+    played = [e.ret for e in rec.episodes if 3 * BATCH < e.global_step <= 4 * BATCH]
+    assert rec.updates[3].mean_return_100 == pytest.approx(float(np.mean((donor["recent_returns"] + played)[-100:])))
 
 
 def test_workers_2_loads_into_the_shared_weights_and_refuses_with_normalisers(tmp_path: Path) -> None:
