@@ -45,6 +45,7 @@ from ppo_core.rollout import Lockstep, RolloutShard
 #: microseconds; this only bounds the hang when the other process died mid-rollout or mid-update.
 MEET_TIMEOUT_SECONDS = 60.0
 _START_TIMEOUT_SECONDS = 300.0  # importing torch + gymnasium on a loaded machine
+_PARENT_CHECK_SECONDS = 1.0  # how often an idle second process checks that the trainer's process lives
 #: Names a start method for the second process ("fork" or "spawn") instead of :func:`start_method`'s choice.
 START_METHOD_ENV = "PPO_LAB_SECOND_WORKER_START"
 
@@ -340,6 +341,12 @@ def _second_main(conn: Connection, config: dict[str, Any], spec: dict[str, Any],
         total = adam_tensors["flat"].numel()
         conn.send(("ok", None))
         while True:
+            # Waiting for the next command, ask now and then whether the trainer's process still lives: EOF
+            # alone is not enough, because a forked child holds a copy of the trainer's end of the pipe.
+            if not conn.poll(_PARENT_CHECK_SECONDS):
+                if os.getppid() != parent:
+                    return
+                continue
             try:
                 command, *args = conn.recv()
             except EOFError:  # the trainer's process is gone

@@ -266,3 +266,35 @@ def test_ctrl_c_in_a_terminal_stops_a_two_worker_cli_run_cleanly(tmp_path: Path,
     runs = store.list_runs()
     assert [(r["name"], r["status"]) for r in runs] == [("two-cores", "stopped")]  # one run, not a second one
     assert load_checkpoint(Path(stdout.strip().splitlines()[-1]))["global_step"] == runs[0]["global_step"]
+
+
+def test_the_second_process_ends_when_the_trainers_process_is_killed(tmp_path: Path, started_by: str) -> None:
+    """A forked second process holds a copy of the trainer's end of their pipe, so it never sees EOF: it must
+    notice by itself that the trainer's process is gone (it once kept waiting for a command forever)."""
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[1]
+    script = ("import sys; from ppo_core.config import PPOConfig; from ppo_core.trainer import train\n"
+              "if __name__ == '__main__':\n"
+              "    cfg = PPOConfig(env_id='LunarLanderContinuous-v3', num_envs=4, num_steps=64, num_minibatches=4,\n"
+              "                    update_epochs=2, hidden_size=16, workers=2, total_timesteps=10_000_000)\n"
+              "    train(cfg, sys.argv[1])\n")
+    (tmp_path / "train_forever.py").write_text(script)
+    env = {**os.environ, START_METHOD_ENV: started_by, "SDL_VIDEODRIVER": "dummy",
+           "PYTHONPATH": str(repo) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.Popen([sys.executable, str(tmp_path / "train_forever.py"), str(tmp_path / "run")], env=env,
+                            stderr=subprocess.DEVNULL)
+    try:
+        wait_until(lambda: (tmp_path / "run" / "latest.pt").is_file() or proc.poll() is not None,
+                   "the first checkpoint")
+        [second] = [int(pid) for pid in subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True,
+                                                       text=True).stdout.split()
+                    if "resource_tracker" not in Path(f"/proc/{pid}/cmdline").read_text(errors="replace")]
+        proc.send_signal(signal.SIGKILL)  # the trainer's process dies at once, no clean-up of any kind
+        proc.wait(timeout=30)
+        wait_until(lambda: not Path(f"/proc/{second}").exists() or
+                   Path(f"/proc/{second}/stat").read_text().split(")")[-1].split()[0] == "Z",
+                   "the orphaned second process to end")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
