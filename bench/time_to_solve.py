@@ -7,13 +7,23 @@ of ``--eval-every`` env steps. Only training time is counted: the clock pauses w
 
     python -m bench.time_to_solve --impl sb3,fast --seeds 0,1,2,3,4 --parallel 2
 
-Each (implementation, seed) runs in a fresh single-thread process; at most ``--parallel`` at a time, the
-job list interleaved (sb3 s0, fast s0, sb3 s1, ...) so each kind runs next to the other kind and both see
-the same load. Results: ``bench/results/time_to_solve-<stamp>.json`` and a markdown table on stdout.
+Each (implementation, seed) runs in a fresh process (one thread each); ``--parallel`` counts cores and a
+job takes as many as its ``workers``. Single-core jobs are interleaved (sb3 s0, fast s0, sb3 s1, ...) so each
+kind runs next to the other kind and both see the same load; two-core jobs (``fastest``) run first, alone.
+Results: ``bench/results/time_to_solve-<stamp>.json`` and a markdown table on stdout.
 
 Implementations: ``sb3`` (PPO, MlpPolicy, RL Baselines3 Zoo's tuned LunarLanderContinuous
-hyperparameters), or any preset name of ``ppo_core.presets`` (``fast``, ``seed``) trained by
-``ppo_core.trainer.Trainer``.
+hyperparameters), or any preset name of ``ppo_core.presets`` (``fast``, ``fastest``, ``seed``) trained by
+``ppo_core.trainer.Trainer`` with the preset's own ``total_timesteps`` (so its learning-rate schedule is the
+one a user gets; ``--cap`` only bounds the search for the first solve) and its own ``workers``. ``fastest``
+uses ``workers=2`` (both cores): ``--parallel`` counts cores, so with ``--parallel 2`` its jobs run alone while
+SB3's single-process jobs run two at a time:
+
+    python -m bench.time_to_solve --impl sb3,fastest --seeds 0-9 --eval-every 32768 --parallel 2
+
+End-of-budget check (ours, on by default, ``--no-end-of-budget`` to skip): after the first solved evaluation
+the same run keeps training to the preset's ``total_timesteps`` and its ``final.pt`` is evaluated on the same
+100 fixed seeds; the table reports that mean per seed and how many seeds end >= 200.
 """
 
 from __future__ import annotations
@@ -164,15 +174,21 @@ def run_sb3(seed: int, cap: int, eval_every: int) -> dict[str, Any]:
 
 
 def run_ours(preset: str, seed: int, cap: int, eval_every: int, overrides: dict[str, str],
-             keep_dir: str | None = None) -> dict[str, Any]:
+             keep_dir: str | None = None, end_of_budget: bool = True) -> dict[str, Any]:
+    """Train preset ``preset`` (its own ``total_timesteps``, so its learning-rate schedule is the user's) until
+    the first solved evaluation or ``cap``; with ``end_of_budget`` keep training the same run to its
+    ``total_timesteps`` and evaluate ``final.pt`` on the same 100 fixed seeds."""
+    from ppo_core.evaluation import evaluate
+    from ppo_core.policy import load_policy
     from ppo_core.presets import get_preset
     from ppo_core.records import BaseSink, UpdateRecord
     from ppo_core.trainer import Trainer
 
     tracker = SolveTracker(cap=cap, eval_every=eval_every, next_eval=eval_every)
-    cfg = get_preset(preset).replace(seed=seed, total_timesteps=cap, target_return=None, **overrides)
+    cfg = get_preset(preset).replace(seed=seed, target_return=None, **overrides)
     cfg.validate()
-    holder: dict[str, Trainer] = {}
+    budget = cfg.total_timesteps
+    holder: dict[str, Any] = {}
 
     class EvalSink(BaseSink):
         def on_update(self, record: UpdateRecord) -> None:
@@ -180,19 +196,30 @@ def run_ours(preset: str, seed: int, cap: int, eval_every: int, overrides: dict[
 
     class StopWhenDone:
         def stop_requested(self) -> bool:
-            return tracker.done
+            return tracker.done and not end_of_budget
 
         def take_changes(self) -> dict[str, float | None]:
             return {}
 
+    extra: dict[str, Any] = {"budget": budget, "end_of_budget": None}
     with tempfile.TemporaryDirectory(prefix="tts-") as tmp:
-        # --keep-runs keeps final.pt (the evaluated weights: the stop comes before any further update).
+        # --keep-runs keeps final.pt: with --no-end-of-budget the first solved weights (the stop comes before
+        # any further update), otherwise the end-of-budget weights evaluated below.
         run_dir = Path(keep_dir) / f"{preset}-s{seed}-{time.strftime('%H%M%S')}" if keep_dir else Path(tmp)
         trainer = Trainer(cfg, run_dir, sinks=[EvalSink()], control=StopWhenDone())
         holder["trainer"] = trainer
         outcome = trainer.run()
+        if end_of_budget:
+            seconds_to_budget = tracker.train_seconds()
+            t0 = time.perf_counter()
+            final = evaluate(load_policy(run_dir / "final.pt"), episodes=tracker.episodes, seed=0,
+                             deterministic=True, num_envs=16)
+            log(f"end of budget: step {outcome.global_step:,} after {seconds_to_budget:.1f}s of training, "
+                f"final.pt eval mean {final.mean:.2f} ± {final.std:.2f} ({time.perf_counter() - t0:.1f}s)")
+            extra["end_of_budget"] = {"global_step": outcome.global_step, "train_seconds": seconds_to_budget,
+                                      "mean_return": final.mean, "std_return": final.std, "solved": final.solved}
     return tracker.result(preset, seed, {"hyperparameters": cfg.to_dict(), "final_step": outcome.global_step,
-                                         "status": outcome.status})
+                                         "status": outcome.status, **extra})
 
 
 # ---------------------------------------------------------------------- orchestration
@@ -207,7 +234,7 @@ def worker_main(args: argparse.Namespace) -> None:
     if impl == "sb3":
         result = run_sb3(seed, cap, args.eval_every)
     else:
-        result = run_ours(impl, seed, cap, args.eval_every, overrides, args.keep_runs)
+        result = run_ours(impl, seed, cap, args.eval_every, overrides, args.keep_runs, args.end_of_budget)
     result["process_seconds"] = time.perf_counter() - started
     result["overrides"] = overrides
     emit_result(result)
@@ -223,20 +250,33 @@ def orchestrate(args: argparse.Namespace) -> None:
         extra += ["--set", item]
     if args.keep_runs:
         extra += ["--keep-runs", args.keep_runs]
-    log(f"{len(jobs)} jobs, {args.parallel} at a time: {jobs}")
+    if not args.end_of_budget:
+        extra += ["--no-end-of-budget"]
+    cores = {impl: 1 if impl == "sb3" else preset_workers(impl, args.set) for impl in impls}
+    if max(cores.values()) > args.parallel:
+        raise SystemExit(f"--parallel {args.parallel} is fewer cores than a {max(cores, key=cores.get)} job uses "
+                         f"({max(cores.values())}, its workers)")
+    log(f"{len(jobs)} jobs on {args.parallel} cores (a job takes as many as its workers): {jobs}")
     started = time.time()
     payload: dict[str, Any] = {
         "command": args.command_line, "machine": machine_info(),
         "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)), "parallel": args.parallel,
-        "eval_every": args.eval_every, "eval_episodes": EVAL_EPISODES, "results": []}
+        "eval_every": args.eval_every, "eval_episodes": EVAL_EPISODES, "end_of_budget": args.end_of_budget,
+        "results": []}
     path = save_results("time_to_solve", payload)
     running: list[tuple[tuple[str, int], Any]] = []
-    pending = list(jobs)
+    pending = sorted(jobs, key=lambda job: -cores[job[0]])  # two-core jobs first: then single ones pair up
     while pending or running:
-        while pending and len(running) < args.parallel:
-            impl, seed = pending.pop(0)
-            running.append(((impl, seed), start_worker("bench.time_to_solve",
-                                                      ["--impl", impl, "--seeds", str(seed), *extra])))
+        # --parallel counts cores: the next job that fits beside the running ones starts (a workers=2 job
+        # waits for the machine to itself, so its wall-clock is the preset's; single-core jobs pair up).
+        for job in list(pending):
+            busy = sum(cores[impl] for (impl, _), _proc in running)
+            if busy + cores[job[0]] > args.parallel:
+                continue
+            pending.remove(job)
+            impl, seed = job
+            running.append((job, start_worker("bench.time_to_solve",
+                                              ["--impl", impl, "--seeds", str(seed), *extra])))
         time.sleep(1.0)
         for job in [job for job in running if job[1].poll() is not None]:
             running.remove(job)
@@ -262,20 +302,38 @@ def describe(result: dict[str, Any]) -> str:
     return f"solved at {result['steps_to_solve']:,} steps after {result['seconds_to_solve']:.1f}s of training"
 
 
+def preset_workers(impl: str, sets: list[str]) -> int:
+    """The ``workers`` a preset job will use (its own, or a ``--set workers=N``)."""
+    for item in reversed(sets):
+        key, _, value = item.partition("=")
+        if key.strip() == "workers":
+            return int(value)
+    from ppo_core.presets import PRESETS
+
+    preset = PRESETS.get(impl)
+    return preset.workers if preset is not None else 1
+
+
 def markdown(payload: dict[str, Any]) -> str:
-    """The per-seed table, the per-implementation summary and the SB3/ours ratios."""
+    """The per-seed table, the per-implementation summary (median, worst, end-of-budget check) and the
+    SB3/ours ratios."""
     results = sorted(payload["results"], key=lambda r: (r["impl"], r["seed"]))
     lines = ["| impl | seed | solved | steps to solve | training s to solve | training CPU s | evals | "
-             "best eval mean |", "|---|---|---|---|---|---|---|---|"]
+             "best eval mean | end-of-budget step | end-of-budget mean |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         best = max((p["mean_return"] for p in r["trace"]), default=float("nan"))
         steps = f"{r['steps_to_solve']:,}" if r["solved"] else f"> {r['cap']:,}"
+        if r.get("error"):
+            steps = f"failed: {r['error']}"
         secs = f"{r['seconds_to_solve']:.1f}" if r["solved"] else "-"
         cpu = f"{r['cpu_seconds_to_solve']:.1f}" if r["solved"] else "-"
+        end = r.get("end_of_budget")
+        end_step = f"{end['global_step']:,}" if end else "-"
+        end_mean = f"{end['mean_return']:.1f}" + (" (>= 200)" if end["solved"] else "") if end else "-"
         lines.append(f"| {r['impl']} | {r['seed']} | {'yes' if r['solved'] else 'no'} | {steps} | {secs} | {cpu} | "
-                     f"{len(r['trace'])} | {best:.1f} |")
-    lines += ["", "| impl | solved | median steps | steps spread | median training s | seconds spread | "
-              "median CPU s |", "|---|---|---|---|---|---|---|"]
+                     f"{len(r['trace'])} | {best:.1f} | {end_step} | {end_mean} |")
+    lines += ["", "| impl | solved | median steps | steps spread | median training s | worst training s | "
+              "seconds spread | median CPU s | end-of-budget >= 200 |", "|---|---|---|---|---|---|---|---|---|"]
     summary: dict[str, tuple[float, float, float]] = {}
     for impl in dict.fromkeys(r["impl"] for r in results):
         rows = [r for r in results if r["impl"] == impl]
@@ -284,22 +342,27 @@ def markdown(payload: dict[str, Any]) -> str:
         secs = [r["seconds_to_solve"] if r["solved"] else math.inf for r in rows]
         cpus = [r["cpu_seconds_to_solve"] if r["solved"] else math.inf for r in rows]
         summary[impl] = (median(steps), median(secs), median(cpus))
+        ends = [r["end_of_budget"] for r in rows if r.get("end_of_budget")]
+        end_cell = f"{sum(e['solved'] for e in ends)}/{len(ends)}" if ends else "-"
         lines.append(f"| {impl} | {sum(r['solved'] for r in rows)}/{len(rows)} | {median(steps):,.0f} | "
-                     f"{spread(steps)} | {median(secs):.1f} | {spread(secs)} | {median(cpus):.1f} |")
+                     f"{spread(steps)} | {median(secs):.1f} | {max(secs):.1f} | {spread(secs)} | "
+                     f"{median(cpus):.1f} | {end_cell} |")
     if "sb3" in summary:
         lines.append("")
         sb3 = summary["sb3"]
         for impl, (steps, secs, cpus) in summary.items():
-            if impl != "sb3":
+            if impl != "sb3" and math.isfinite(secs) and math.isfinite(sb3[1]):
                 lines.append(f"Ratio SB3 / {impl} (medians): wall-clock **{sb3[1] / secs:.2f}x**, "
                              f"CPU time {sb3[2] / cpus:.2f}x, env steps {sb3[0] / steps:.2f}x.")
+            elif impl != "sb3":
+                lines.append(f"Ratio SB3 / {impl}: undefined (a median is unsolved).")
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--impl", default="sb3,fast", help="comma list: sb3 and/or preset names (fast, seed)")
+    parser.add_argument("--impl", default="sb3,fast", help="comma list: sb3 and/or preset names (fast, fastest, seed)")
     parser.add_argument("--seeds", dest="seed", type=parse_int_list, default=[0, 1, 2],
                         help="e.g. 0,1,2 or 0-4")
     parser.add_argument("--parallel", type=int, default=2, help="processes at a time (2 cores: at most 2)")
@@ -308,6 +371,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a hyperparameter of our preset (tuning trials)")
     parser.add_argument("--keep-runs", metavar="DIR", help="keep our runs' checkpoints under DIR (to re-check)")
+    parser.add_argument("--end-of-budget", action=argparse.BooleanOptionalAction, default=True,
+                        help="after the first solve keep training our run to its preset's total_timesteps and "
+                             "evaluate final.pt on the same 100 seeds (--no-end-of-budget: stop at the solve)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     dispatch(args, argv, "bench.time_to_solve", worker_main, orchestrate)

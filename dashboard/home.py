@@ -16,10 +16,16 @@ from ppo_core.kept_evaluations import kept_evaluation
 from ppo_core.presets import get_preset
 
 REFRESH_SECONDS = 2  # the table is a summary; every 2 s is live enough and cheap
-QUICKSTART_PRESETS = ("seed", "fast")
-#: The fast quick-start stops once landed: a deterministic evaluation on 100 fixed unseen env seeds every
-#: 65,536 steps (its time kept apart from training time), ending the run at the first mean >= 200.
-QUICKSTART_UNTIL_SOLVED = {"eval_every": 65_536, "eval_episodes": 100, "stop_when_solved": True}
+#: The landing quick-start stops once landed: a deterministic evaluation on 100 fixed unseen env seeds every
+#: 32,768 steps (its time kept apart from training time), ending the run at the first mean >= 200.
+QUICKSTART_UNTIL_SOLVED = {"eval_every": 32_768, "eval_episodes": 100, "stop_when_solved": True}
+
+
+def landing_preset(active_runs: int) -> str:
+    """The preset of the "until landed" quick-start: ``fastest`` (both cores) on an idle machine; ``fast``
+    (one core, the same learning) while other runs train, since two processes that meet every step slow
+    down far more than one when a third process takes their cores."""
+    return "fastest" if active_runs == 0 else "fast"
 
 
 #: Whose kept evaluation a run's row shows: the end result first, then the best, then the newest.
@@ -103,15 +109,21 @@ def _quickstart_panel(has_runs: bool) -> None:
         if not has_runs:
             st.subheader("Start here", anchor=False)
             st.markdown("No runs yet. One click trains PPO on **LunarLanderContinuous-v3** and opens its live "
-                        "view: the **seed** preset is the notebook exactly (16 envs, 10M steps); **fast** is "
-                        "tuned to land in the least wall-clock time on a small CPU and stops once it has landed "
-                        "(a deterministic evaluation on 100 fixed seeds reaching 200).")
+                        "view: the **seed** preset is the notebook exactly (16 envs, 10M steps); **fastest** is "
+                        "tuned to land in the least wall-clock time on a small CPU (both cores) and stops once it "
+                        "has landed (a deterministic evaluation on 100 fixed seeds reaching 200).")
         with st.container(horizontal=True, gap="medium", vertical_alignment="center"):
             if st.button("Train LunarLanderContinuous with the seed preset", type="primary",
                          icon=":material/rocket_launch:", key="quickstart_seed"):
                 quickstart("seed")
-            if st.button("… or with the fast preset, until landed", icon=":material/bolt:", key="quickstart_fast"):
-                quickstart("fast", **QUICKSTART_UNTIL_SOLVED)
+            preset = landing_preset(len(state.manager().active()))
+            if st.button(f"… or with the {preset} preset, until landed", icon=":material/bolt:",
+                         key="quickstart_fast",
+                         help="Stops at the first deterministic 100-seed evaluation >= 200 (every 32,768 steps). "
+                              + ("Uses both cores." if preset == "fastest" else
+                                 "Other runs are training, so this takes one core (the fast preset) instead of "
+                                 "both (fastest), which they would slow down.")):
+                quickstart(preset, **QUICKSTART_UNTIL_SOLVED)
             st.page_link(PAGES["train"], label="Choose every hyperparameter yourself", icon=":material/tune:")
             if demo_available():
                 st.page_link(PAGES["replay"], label="… or watch a trained lander now", icon=":material/flight_land:",

@@ -79,6 +79,22 @@ FAST = SEED.replace(
     best_min_return=None,
 )
 
+# `fast` on both cores, with a wider critic and smaller minibatches over fewer epochs: the least wall-clock to
+# a landed lander on a 2-core CPU (issue 15; trials and numbers in BENCHMARKS.md section 3). workers=2 learns
+# bit for bit like workers=1 (a second process steps half of the envs and takes the critic's gradient steps),
+# so the learning settings were tuned by env steps to solve, which machine load does not change; the second
+# core then buys the wall-clock. Slow `fast` seeds mostly stall on a plateau just under 200: a 128-unit critic
+# (a better value estimate over the long gamma-0.999 horizon) and minibatches of 128 instead of 256 (more,
+# smaller Adam steps per epoch) get them across it; 5 epochs instead of 10 keep the gradient steps per rollout
+# at `fast`'s 80, so an update costs about what `fast`'s does. Everything else, including the annealed
+# 1M-step budget, is `fast`'s: a user who lets it run to the end gets a settled lander, not a lucky peak.
+FASTEST = FAST.replace(
+    workers=2,
+    num_minibatches=16,
+    update_epochs=5,
+    critic_layers="128,128",
+)
+
 # A quick continuous-control demo: Pendulum learns in about 100k steps (settings after RL Zoo's).
 PENDULUM = PPOConfig(
     env_id="Pendulum-v1",
@@ -131,6 +147,7 @@ CARTPOLE = PPOConfig(
 PRESETS: dict[str, PPOConfig] = {
     "seed": SEED,
     "fast": FAST,
+    "fastest": FASTEST,
     "pendulum": PENDULUM,
     "cartpole": CARTPOLE,
 }

@@ -79,15 +79,19 @@ def test_home_empty_state_offers_the_one_click_start(home: Path) -> None:
     assert not at.dataframe
 
 
-def test_the_fast_quick_start_stops_once_landed(home: Path) -> None:
-    at = open_app()
-    next(b for b in at.button if b.label == "… or with the fast preset, until landed").click().run()
-    [run] = RunStore(home).list_runs()
-    config = RunStore(home).get_run(run["id"])["config"]
-    assert config["stop_when_solved"] is True and config["eval_every"] == 65_536 and config["eval_episodes"] == 100
-    assert config["env_id"] == "LunarLanderContinuous-v3" and config["learning_rate"] == 3e-4  # the fast preset
+def test_the_landing_quick_start_stops_once_landed_on_both_cores_or_one_while_others_train(home: Path) -> None:
     from ppo_core.runs.manager import _managers
 
+    at = open_app()
+    next(b for b in at.button if b.label == "… or with the fastest preset, until landed").click().run()
+    [run] = RunStore(home).list_runs()
+    config = RunStore(home).get_run(run["id"])["config"]
+    assert config["stop_when_solved"] is True and config["eval_every"] == 32_768 and config["eval_episodes"] == 100
+    assert config["env_id"] == "LunarLanderContinuous-v3" and config["workers"] == 2  # the fastest preset
+    # While that run trains, a second click would slow it down on both cores: it takes one (fast) instead.
+    again = open_app()
+    button = next(b for b in again.button if b.key == "quickstart_fast")
+    assert button.label == "… or with the fast preset, until landed"
     _managers[home.resolve()].stop(run["id"])
 
 

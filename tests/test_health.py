@@ -186,6 +186,7 @@ HEALTHY = [  # (preset, seed, steps): the full preset budget where it is short, 
     ("seed", 2, 49_152),
     ("fast", 1, 61_440),
     ("fast", 2, 61_440),
+    ("fastest", 1, 61_440),  # workers=2: the checks see the same records from the split update
     ("pendulum", 1, 151_552),
     ("pendulum", 2, 151_552),
     ("cartpole", 1, 100_096),
