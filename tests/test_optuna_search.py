@@ -206,22 +206,27 @@ def test_objective_eval_is_a_kept_deterministic_evaluation_of_the_final_checkpoi
         manager.shutdown()
 
 
+def kill_a_sweep_runner_mid_trial(home: Path, sweep_file: Path, first_run: str = "opt-t000") -> None:
+    """Run ``python -m ppo_core sweep FILE`` on lab ``home`` and SIGKILL it once the first trial has a checkpoint
+    and is training on: no chance to close anything (what a crashed server leaves)."""
+    env = dict(os.environ, PPO_LAB_HOME=str(home), PYTHONPATH=str(REPO_ROOT), SDL_VIDEODRIVER="dummy")
+    runner = subprocess.Popen([sys.executable, "-m", "ppo_core", "sweep", str(sweep_file)], cwd=REPO_ROOT, env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_until(lambda: (home / first_run / "latest.pt").is_file(), "the first trial's first checkpoint")
+        runner.send_signal(signal.SIGKILL)
+        runner.wait(timeout=60)
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+
+
 @pytest.mark.slow
 def test_a_study_resumes_after_its_runner_is_killed(tmp_path: Path, lab_home: Path,
                                                     capsys: pytest.CaptureFixture) -> None:
     path = tmp_path / "opt.json"
     path.write_text(json.dumps(study_file(budget=20480, pruner="none", executor="thread", sampler="random")))
-    env = dict(os.environ, PPO_LAB_HOME=str(lab_home), PYTHONPATH=str(REPO_ROOT), SDL_VIDEODRIVER="dummy")
-    runner = subprocess.Popen([sys.executable, "-m", "ppo_core", "sweep", str(path)], cwd=REPO_ROOT, env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        # SIGKILL once the first trial has a checkpoint and is training on: no chance to close anything.
-        wait_until(lambda: (lab_home / "opt-t000" / "latest.pt").is_file(), "the first trial's first checkpoint")
-        runner.send_signal(signal.SIGKILL)
-        runner.communicate(timeout=60)
-    finally:
-        if runner.poll() is None:
-            runner.kill()
+    kill_a_sweep_runner_mid_trial(lab_home, path)
     store = RunStore(lab_home)
     killed = store.find_run("opt-t000")
     assert killed["status"] == "running"  # as the dead runner left it ...

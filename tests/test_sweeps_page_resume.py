@@ -12,8 +12,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import optuna
@@ -21,6 +19,7 @@ import optuna
 from ppo_core.search.optuna_search import load_study
 from ppo_core.store import RunStore
 from ppo_core.sweep import SweepStore
+from tests.test_optuna_search import kill_a_sweep_runner_mid_trial
 from tests.waiting import wait_until
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -38,16 +37,7 @@ def study_file() -> dict:
 def kill_a_runner_mid_trial(home: Path) -> None:
     path = home / "opt-file.json"
     path.write_text(json.dumps(study_file()))
-    env = dict(os.environ, PPO_LAB_HOME=str(home), PYTHONPATH=str(REPO_ROOT), SDL_VIDEODRIVER="dummy")
-    runner = subprocess.Popen([sys.executable, "-m", "ppo_core", "sweep", str(path)], cwd=REPO_ROOT, env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        wait_until(lambda: (home / "opt-t000" / "latest.pt").is_file(), "the first trial's first checkpoint")
-        runner.send_signal(signal.SIGKILL)
-        runner.wait(timeout=60)
-    finally:
-        if runner.poll() is None:
-            runner.kill()
+    kill_a_sweep_runner_mid_trial(home, path)
 
 
 def test_resume_sweep_on_the_page_continues_a_study_whose_runner_was_killed(home: Path) -> None:
