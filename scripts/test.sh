@@ -3,7 +3,8 @@
 # The browser tests drive Debian's Chromium; it is installed here when missing (needs root, as in CI).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if ! command -v chromium >/dev/null 2>&1; then
+if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1 \
+    && [ -z "${PPO_LAB_CHROMIUM:-}" ]; then
   export DEBIAN_FRONTEND=noninteractive
   apt-get update -q && apt-get install -y -q chromium
 fi

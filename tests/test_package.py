@@ -2,13 +2,15 @@
 
 The wheel is built from a copy of the checkout (``pip wheel --no-deps``: pip's own build isolation fetches
 the pinned build backend, nothing new to install here; building in the shared checkout would leave
-``build/`` and ``*.egg-info`` in it). The venv is made with ``--system-site-packages`` and the wheel installed
-*with* its dependencies: pip finds every pinned requirement already installed (torch's CPU wheel, gymnasium,
-streamlit, ...) and installs only the wheel (plus a setuptools newer than the one venv seeds, which torch
-needs), so the test checks that the wheel's Requires-Dist resolves against requirements.txt's pins without
-downloading gigabytes (an unpinned torch would pull a CUDA build). The
-commands then run from a folder outside the checkout, with no PYTHONPATH, and the test checks that Python
-imports ppo_core, dashboard and the app from the venv, not from the checkout.
+``build/`` and ``*.egg-info`` in it). The new venv is made to see the packages of the interpreter running the
+suite — through a ``.pth`` file naming that interpreter's site-packages, because ``--system-site-packages``
+would show the *base* interpreter's packages when the suite itself runs in a venv (issue 19) — and the wheel is
+installed *with* its dependencies: pip finds every pinned requirement already installed (torch's CPU wheel,
+gymnasium, streamlit, ...) and installs only the wheel (plus a setuptools newer than the one venv seeds, which
+torch needs), so the test checks that the wheel's Requires-Dist resolves against requirements.txt's pins
+without downloading gigabytes (an unpinned torch would pull a CUDA build). The commands then run from a folder
+outside the checkout, with no PYTHONPATH, and the test checks that Python imports ppo_core, dashboard and the
+app from the venv, not from the checkout.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import sysconfig
 import time
 import urllib.error
 import urllib.request
@@ -62,6 +65,18 @@ class Installed:
                               capture_output=True, text=True, timeout=timeout)
 
 
+def see_the_suites_packages(venv: Path) -> None:
+    """Put the running interpreter's site-packages on the new venv's path, after the venv's own, venv or not.
+
+    A ``.pth`` line is appended to ``sys.path`` at start-up, and pip looks for installed distributions on
+    ``sys.path``, so it sees exactly the packages the suite runs with, yet installs into the venv."""
+    ask = "import sysconfig; print(sysconfig.get_path('purelib'))"
+    own = checked(subprocess.run([str(venv / "bin" / "python"), "-c", ask], capture_output=True, text=True,
+                                 timeout=INSTALL_TIMEOUT_S)).stdout.strip()
+    suites = dict.fromkeys(sysconfig.get_path(kind) for kind in ("purelib", "platlib"))  # one line each, in order
+    (Path(own) / "ppo_lab_test_outer_site.pth").write_text("".join(f"{path}\n" for path in suites))
+
+
 def checked(proc: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
     assert proc.returncode == 0, f"{proc.args} exited {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     return proc
@@ -78,8 +93,9 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Installed:
                            timeout=INSTALL_TIMEOUT_S))
     [wheel] = dist.glob("ppo_lab-*.whl")
     venv = root / "venv"
-    checked(subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)],
-                           capture_output=True, text=True, timeout=INSTALL_TIMEOUT_S))
+    checked(subprocess.run([sys.executable, "-m", "venv", str(venv)], capture_output=True, text=True,
+                           timeout=INSTALL_TIMEOUT_S))
+    see_the_suites_packages(venv)
     outside = root / "elsewhere"
     outside.mkdir()
     done = Installed(wheel, venv, outside)

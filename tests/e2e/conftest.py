@@ -6,6 +6,7 @@ its own process group so that tearing it down also ends the training workers it 
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -14,7 +15,17 @@ from playwright.sync_api import Browser, BrowserContext, Page, sync_playwright
 
 from ppo_core.store import RunStore
 
-from .helpers import CHROMIUM, CHROMIUM_ARGS, StreamlitServer, screenshot, start_streamlit
+from .helpers import CHROMIUM, CHROMIUM_ARGS, CHROMIUM_MISSING, StreamlitServer, screenshot, start_streamlit
+
+
+@pytest.fixture(scope="session", autouse=True)
+def chromium_found() -> None:
+    """Every browser test needs Chromium: skipped with the one sentence that says how to get it, except in CI
+    (``CI`` set), where scripts/test.sh installs it and a missing browser must turn the run red, not skip."""
+    if CHROMIUM is None:
+        if os.environ.get("CI"):
+            pytest.fail(CHROMIUM_MISSING)
+        pytest.skip(CHROMIUM_MISSING)
 
 
 @pytest.fixture(scope="module")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -23,7 +24,25 @@ from playwright.sync_api import Locator, Page
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SCREENSHOTS = REPO_ROOT / "screenshots"
-CHROMIUM = Path("/usr/bin/chromium")
+#: Set it to use a Chromium that is not on PATH under either of its usual names.
+CHROMIUM_VARIABLE = "PPO_LAB_CHROMIUM"
+
+
+def find_chromium() -> Path | None:
+    """The Chromium the browser tests drive: ``$PPO_LAB_CHROMIUM``, else the first of ``chromium`` (Debian) and
+    ``chromium-browser`` (Ubuntu, Fedora) on PATH. Playwright's own browser download cannot reach the network here,
+    so the system's Chromium is the one there is."""
+    chosen = os.environ.get(CHROMIUM_VARIABLE)
+    if chosen:
+        return Path(chosen) if Path(chosen).is_file() else None
+    found = next((shutil.which(name) for name in ("chromium", "chromium-browser") if shutil.which(name)), None)
+    return Path(found) if found else None
+
+
+CHROMIUM = find_chromium()
+CHROMIUM_MISSING = (f"no Chromium for the browser tests: none named chromium or chromium-browser on PATH, nor at "
+                    f"${CHROMIUM_VARIABLE}; install it (apt-get install -y chromium; bash scripts/test.sh does) or "
+                    f"set {CHROMIUM_VARIABLE} to its path")
 # Flags that keep a headless Chromium quiet and self-contained (no network, no sandbox in containers).
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--no-first-run"]

@@ -23,7 +23,6 @@ from ppo_core.runs import execute_run
 from ppo_core.store import RunStore
 
 from .helpers import (
-    CHROMIUM,
     StreamlitServer,
     assert_no_exception,
     open_page,
@@ -37,7 +36,6 @@ from .helpers import (
 pytestmark = [
     pytest.mark.e2e,
     pytest.mark.timeout(240),
-    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} is not installed (apt-get install -y chromium)"),
 ]
 
 STEPS = 8192  # enough for learning_rate 1e-3 to pull clearly ahead of 1e-5 on CartPole, in ~1.5 s a run

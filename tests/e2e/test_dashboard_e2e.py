@@ -19,7 +19,6 @@ from playwright.sync_api import Page, expect
 from ppo_core.store import RunStore
 
 from .helpers import (
-    CHROMIUM,
     StreamlitServer,
     assert_no_exception,
     chart_x_range,
@@ -35,8 +34,6 @@ from .helpers import (
 pytestmark = [
     pytest.mark.e2e,
     pytest.mark.timeout(300),
-    # CI installs Debian's chromium (scripts/test.sh), so there these tests always run.
-    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} is not installed (apt-get install -y chromium)"),
 ]
 
 ENV_ID = "LunarLanderContinuous-v3"

@@ -10,12 +10,11 @@ import re
 import pytest
 from playwright.sync_api import Page, expect
 
-from .helpers import CHROMIUM, StreamlitServer, assert_no_exception, open_page, screenshot, wait_until_script_done
+from .helpers import StreamlitServer, assert_no_exception, open_page, screenshot, wait_until_script_done
 
 pytestmark = [
     pytest.mark.e2e,
     pytest.mark.timeout(240),
-    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} is not installed (apt-get install -y chromium)"),
 ]
 
 

@@ -14,12 +14,11 @@ from ppo_core.config import PPOConfig
 from ppo_core.records import CheckpointRecord
 from ppo_core.store import RunStore
 
-from .helpers import CHROMIUM, StreamlitServer, assert_no_exception, screenshot, start_streamlit, wait_until_script_done
+from .helpers import StreamlitServer, assert_no_exception, screenshot, start_streamlit, wait_until_script_done
 
 pytestmark = [
     pytest.mark.e2e,
     pytest.mark.timeout(240),
-    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} is not installed (apt-get install -y chromium)"),
 ]
 
 PASSWORD = "correct horse battery"

@@ -21,12 +21,11 @@ from ppo_core.records import CheckpointRecord
 from ppo_core.store import RunStore
 from tests.test_learning_video import TINY, train_with_history
 
-from .helpers import CHROMIUM, StreamlitServer, assert_no_exception, open_page, screenshot, start_streamlit
+from .helpers import StreamlitServer, assert_no_exception, open_page, screenshot, start_streamlit
 
 pytestmark = [
     pytest.mark.e2e,
     pytest.mark.timeout(300),
-    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} is not installed (apt-get install -y chromium)"),
 ]
 
 RUN = "lander-history"

@@ -17,7 +17,6 @@ from playwright.sync_api import Page, expect
 from ppo_core.store import RunStore
 
 from .helpers import (
-    CHROMIUM,
     StreamlitServer,
     assert_no_exception,
     chart_points,
@@ -31,7 +30,6 @@ from .helpers import (
 pytestmark = [
     pytest.mark.e2e,
     pytest.mark.timeout(300),
-    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} is not installed (apt-get install -y chromium)"),
 ]
 
 OPTUNA_SWEEP = """\
