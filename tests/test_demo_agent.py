@@ -1,8 +1,13 @@
 """The shipped demo agent: the committed file loads, is small, and really scores what its card says.
 
 The 100-episode evaluation runs for real (~8 s on one core), on env seeds 0-99, deterministic: the standard
-evaluation every page shows. Evaluation is reproducible bit for bit (ppo_core.evaluation), so the mean must
-equal the recorded one exactly; if an engine change moves it, re-run scripts/make_demo_agent.py.
+evaluation every page shows. It is reproducible bit for bit on one machine (tests/test_evaluation.py), but not
+across CPUs: the physics and the policy's float rounding differ by CPU, and a lander's episode amplifies that.
+Measured (issue 19): recorded on an AVX512 machine, 221.371; on an AMD EPYC (AVX2) machine 221.396, the same
+under ATEN_CPU_CAPABILITY=avx2 and =default, with 10 of the 100 episodes of another length and at most 3.5
+points apart. So the mean is held to the record within MEAN_TOLERANCE (80x the measured drift, and below the
+~100+ points one episode moves by if it lands where it crashed, or crashes where it landed); if a change of the
+policy or the engines moves it further, re-run scripts/make_demo_agent.py.
 """
 
 from __future__ import annotations
@@ -22,6 +27,9 @@ from ppo_core.kept_evaluations import kept_evaluation
 from ppo_core.policy import load_policy
 from ppo_core.presets import get_preset
 from ppo_core.store import RunStore
+
+#: How far the 100-episode mean may sit from the recorded one on another CPU (see the module docstring).
+MEAN_TOLERANCE = 2.0
 
 
 def test_the_demo_files_sit_in_the_package_and_are_small() -> None:
@@ -45,15 +53,15 @@ def test_the_demo_files_sit_in_the_package_and_are_small() -> None:
 
 
 @pytest.mark.slow  # ~8-10 s: 100 real episodes
-def test_the_demo_scores_at_least_200_on_seeds_0_to_99_exactly_as_recorded() -> None:
+def test_the_demo_scores_at_least_200_on_seeds_0_to_99_as_recorded() -> None:
     torch.set_num_threads(1)
     policy = load_policy(demo.demo_checkpoint_path())
     assert policy.env_id == "LunarLanderContinuous-v3"
     result = evaluate(policy, episodes=100, seed=0, deterministic=True)
     recorded = demo.demo_evaluation()
     assert result.mean >= 200.0 and result.solved
-    assert result.mean == recorded["mean"] and result.std == recorded["std"]
-    assert result.returns == recorded["returns"] and result.lengths == recorded["lengths"]
+    assert abs(result.mean - recorded["mean"]) <= MEAN_TOLERANCE, (result.mean, recorded["mean"])
+    assert len(result.returns) == len(recorded["returns"]) == 100
     assert policy.global_step == recorded["global_step"]
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import ast
 import copy
 import hashlib
+import json
 import os
 import platform
 import subprocess
@@ -309,43 +310,15 @@ def test_the_same_run_on_either_engine_learns_the_same_numbers_to_float_rounding
 # ---------------------------------------------------------------------------------------------- today's numbers
 # The presets' first updates and final weights (actor, critic, Adam moments) as the engine gave them before
 # the engines were split (recorded with the hand-derived step of commit b2105be, tiny rollouts of each
-# preset's real networks). engine='auto' must still give them bit for bit. Float rounding depends on the
-# torch build and the CPU's vector unit, so the pin holds where it was recorded.
-PINNED_ON = ("2.13.0+cpu", "AVX512")
-PINNED = {
-    "seed": ("e97c4c1292f5e6af", [
-        ("-0x1.082f280000000p-9", "0x1.be426c0000000p+2", "0x1.d683d40000000p+0",
-         "0x1.abf0000000000p-12", "0x0.0p+0", "0x1.04dd7dbbde200p-9"),
-        ("-0x1.f931b00000000p-9", "0x1.9ac5ce0000000p+6", "0x1.d674360000000p+0",
-         "0x1.077d100000000p-11", "0x0.0p+0", "0x1.055042e8e0b80p-8"),
-        ("-0x1.1fda840000000p-9", "0x1.b7d2200000000p+2", "0x1.d667060000000p+0",
-         "0x1.585bf00000000p-12", "0x1.0000000000000p-9", "0x1.9f1967fe1ec80p-6"),
-    ]),
-    "fast": ("19b3cf0cb1d0c197", [
-        ("-0x1.41c5bc0000000p-8", "0x1.1dc8480000000p+3", "0x1.d663ac0000000p+0",
-         "0x1.95f7a40000000p-10", "0x1.8000000000000p-8", "-0x1.90a98ac8fcec0p-6"),
-        ("-0x1.4551400000000p-11", "0x1.4d87480000000p-1", "0x1.d65b580000000p+0",
-         "0x1.9146800000000p-14", "0x0.0p+0", "0x1.0ce82c2ff21b6p-2"),
-        ("-0x1.3ff5000000000p-12", "0x1.07dfb80000000p-1", "0x1.d64c5c0000000p+0",
-         "0x1.8caa000000000p-17", "0x0.0p+0", "0x1.4b3689f133af0p-1"),
-    ]),
-    "pendulum": ("89b8d656db830bbd", [
-        ("-0x1.0e887c0000000p-8", "0x1.e69f180000000p+1", "0x1.6b41600000000p+0",
-         "0x1.df372c0000000p-10", "0x1.4000000000000p-7", "-0x1.25f1b95d34152p-1"),
-        ("-0x1.07e44c0000000p-10", "0x1.3558ec0000000p+1", "0x1.6be1c40000000p+0",
-         "0x1.cebbc00000000p-13", "0x0.0p+0", "0x1.1b4010549f988p-3"),
-        ("-0x1.7085d00000000p-10", "0x1.0f62580000000p+1", "0x1.6cbd480000000p+0",
-         "0x1.3319200000000p-11", "0x0.0p+0", "0x1.13422caaf5472p-1"),
-    ]),
-    "cartpole": ("c787599477affedb", [
-        ("-0x1.d865d60000000p-11", "0x1.d4ab400000000p+3", "0x1.62d7820000000p-1",
-         "0x1.d5a6400000000p-13", "0x0.0p+0", "-0x1.2c90e8ffe67e0p-5"),
-        ("-0x1.59f0ca0000000p-11", "0x1.d7092a0000000p+3", "0x1.6277660000000p-1",
-         "0x1.2303000000000p-13", "0x0.0p+0", "0x1.28a2362ae8d60p-5"),
-        ("-0x1.5ba1700000000p-11", "0x1.c953620000000p+3", "0x1.6208900000000p-1",
-         "0x1.6249000000000p-15", "0x0.0p+0", "0x1.9042feb4b8488p-4"),
-    ]),
-}
+# preset's real networks). engine='auto' must still give them. Float rounding depends on the torch build and
+# on the kernels torch dispatches to by CPU (its capability: DEFAULT, AVX2, AVX512; ATEN_CPU_CAPABILITY picks
+# a lower one), so tests/engine_pins.json holds one record per capability, and on a CPU with a record the
+# numbers must be those bit for bit. Measured (issue 19): numpy's dispatch (NPY_DISABLE_CPU_FEATURES=X86_V3) and
+# MKL's (MKL_ENABLE_INSTRUCTIONS=SSE4_2) leave them unchanged; between capabilities the six numbers differ by at
+# most 7.1e-4 relative (the policy loss, a difference of nearly equal terms), so on any CPU they must also be
+# within CROSS_CPU_RTOL of every record: a change of the learning shows up on every machine.
+PINS = json.loads((Path(__file__).with_name("engine_pins.json")).read_text())
+CROSS_CPU_RTOL, CROSS_CPU_ATOL = 1e-2, 1e-7
 TINY = dict(num_envs=4, num_steps=64, total_timesteps=4 * 64 * 3, tensorboard=False, checkpoint_history_every=None)
 SHRINK = {"seed": dict(num_minibatches=4, update_epochs=2), "fast": dict(num_minibatches=4, update_epochs=2),
           "pendulum": dict(num_minibatches=4, update_epochs=2), "cartpole": dict(num_minibatches=1, update_epochs=3)}
@@ -363,22 +336,33 @@ def weights_digest(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
-@pytest.mark.skipif((torch.__version__, torch.backends.cpu.get_cpu_capability()) != PINNED_ON,
-                    reason=f"the pinned numbers were recorded with torch {PINNED_ON[0]} on {PINNED_ON[1]}")
-@pytest.mark.parametrize("name", list(PINNED))
-def test_the_presets_numbers_are_bit_for_bit_what_they_were(name: str, tmp_path: Path) -> None:
+def preset_numbers(name: str, folder: Path) -> dict[str, Any]:
+    """A tiny run of preset `name` on engine='auto': its updates' six numbers (float.hex) and its weights' digest."""
     from ppo_core.presets import get_preset
     from ppo_core.trainer import train
 
     cfg = get_preset(name).replace(**TINY, **SHRINK[name])
     assert cfg.engine == "auto"
     rec = Engines()
-    train(cfg, tmp_path, sinks=[rec])
-    digest, rows = PINNED[name]
-    got = [tuple(float(x).hex() for x in (u.policy_loss, u.value_loss, u.entropy, u.approx_kl, u.clip_fraction,
-                                          u.explained_variance)) for u in rec.updates]
-    assert got == rows
-    assert weights_digest(tmp_path / "final.pt") == digest
+    train(cfg, folder, sinks=[rec])
+    updates = [[float(x).hex() for x in (u.policy_loss, u.value_loss, u.entropy, u.approx_kl, u.clip_fraction,
+                                         u.explained_variance)] for u in rec.updates]
+    return {"weights_sha256_16": weights_digest(folder / "final.pt"), "updates": updates}
+
+
+@pytest.mark.parametrize("name", list(PINS["capabilities"]["AVX512"]))
+def test_the_presets_numbers_are_what_they_were_bit_for_bit_here_and_to_rounding_anywhere(
+        name: str, tmp_path: Path) -> None:
+    got = preset_numbers(name, tmp_path)
+    numbers = [[float.fromhex(x) for x in row] for row in got["updates"]]
+    for capability, pins in PINS["capabilities"].items():
+        recorded = [[float.fromhex(x) for x in row] for row in pins[name]["updates"]]
+        assert len(numbers) == len(recorded) == 3
+        for row, pinned in zip(numbers, recorded, strict=True):
+            assert row == pytest.approx(pinned, rel=CROSS_CPU_RTOL, abs=CROSS_CPU_ATOL), capability
+    here = torch.backends.cpu.get_cpu_capability()
+    if torch.__version__ == PINS["torch"] and here in PINS["capabilities"]:  # every x86-64 CPU, with this torch
+        assert got == PINS["capabilities"][here][name], f"torch {torch.__version__} on {here}"
 
 
 # ---------------------------------------------------------------------------------------------- no private torch
