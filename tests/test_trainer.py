@@ -15,6 +15,8 @@ import torch
 
 from ppo_core.checkpoint import load_checkpoint
 from ppo_core.config import ConfigError, PPOConfig
+from ppo_core.evaluation import evaluate
+from ppo_core.policy import load_policy
 from ppo_core.records import BaseSink, EpisodeRecord, UpdateRecord
 from ppo_core.trainer import Trainer, train
 
@@ -70,17 +72,23 @@ def learning_metrics(rec: Recorder) -> list[tuple]:
 
 @pytest.mark.slow
 def test_pendulum_return_clearly_improves(tmp_path: Path) -> None:
-    # 6 s on an idle machine (25 s under load). Random torque scores about -1170 per episode; these settings
-    # reach about -200 by 30k steps for every seed tried (0-3): the margin is far outside episode noise.
+    # ~6 s on an idle machine. Random torque scores about -1200 per episode. The last training episodes are a
+    # poor witness across CPUs: they are played by the exploring policy (std ~1) and one CPU's rounding can put
+    # a run in a bad patch at the end (issue 19: the last 16 episodes of seed 0 scored -658 on AVX2, -137 under
+    # ATEN_CPU_CAPABILITY=default). The final policy's deterministic play on 20 fixed seeds is steady: over
+    # seeds 0-8 x {avx2, default} its median was -123..-271 and its mean -144..-454 (one start it fails to swing
+    # up from costs ~-1000), so the bounds below keep a margin of >= 120 points on every run measured.
     cfg = PPOConfig(env_id="Pendulum-v1", num_envs=8, num_steps=128, num_minibatches=8, update_epochs=10,
                     learning_rate=1e-3, gamma=0.98, hidden_size=64, norm_obs=True, reward_mode="scale_returns",
                     ent_coef=0.0, log_std_init=0.0, bootstrap_truncation=True, total_timesteps=30 * 1024)
     rec = Recorder()
     result = train(cfg, tmp_path, sinks=[rec])
     returns = [e.ret for e in rec.episodes]
-    first, last = np.mean(returns[:16]), np.mean(returns[-16:])
     assert result.status == "completed" and len(returns) == 8 * (30 * 128 // 200)  # one episode per 200 steps
-    assert last > first + 600 and last > -500, (first, last)
+    first = float(np.mean(returns[:16]))
+    final = evaluate(load_policy(tmp_path / "final.pt"), episodes=20, seed=0, deterministic=True)
+    assert first < -900, first  # the start really is random play
+    assert float(np.median(final.returns)) > -400 and final.mean > first + 500, (first, final.returns)
 
 
 def test_two_identical_runs_report_identical_numbers(tmp_path: Path) -> None:
