@@ -34,10 +34,19 @@ from ppo_core.engines import (
     fused_problem_for,
     make_engine,
 )
+from ppo_core.engines import autograd as autograd_engine_module
 from ppo_core.engines.autograd import minibatch_loss
 from ppo_core.engines.fused import ACTIVATION_DERIVATIVES, compile_mlp
 from ppo_core.envs import SpaceSpec
-from ppo_core.networks import ACTIVATIONS, GaussianActor, build_networks, build_optimizer
+from ppo_core.networks import (
+    ACTIVATIONS,
+    Critic,
+    GaussianActor,
+    build_networks,
+    build_optimizer,
+    gaussian_entropy,
+    gaussian_log_prob,
+)
 from ppo_core.ppo import LossSettings
 from ppo_core.records import BaseSink, UpdateRecord
 
@@ -210,6 +219,46 @@ def test_an_extra_parameter_outside_the_mlp_is_refused() -> None:
     actor, critic = build_networks(BOX, PPOConfig(hidden_size=8))
     actor.temperature = nn.Parameter(torch.ones(()))
     assert "temperature" in fused_problem(actor, critic)
+
+
+# An edit of a head in place keeps every module type, so only the whole-loss probe (engines/guard.py) sees it.
+def _no_tanh(self: GaussianActor, obs: torch.Tensor) -> torch.Tensor:
+    return self.net(obs)
+
+
+def _clamped_log_std(self: GaussianActor, obs: torch.Tensor, actions: torch.Tensor):
+    log_std = self.log_std.clamp(-5.0, -1.0)  # binds at the probe's log std of -0.5
+    return gaussian_log_prob(self(obs), log_std, actions), gaussian_entropy(log_std)
+
+
+def _scaled_critic(self: Critic, obs: torch.Tensor) -> torch.Tensor:
+    return 3.0 * self.net(obs).squeeze(-1)
+
+
+def _smooth_l1_value_loss(values: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor,
+                          clip_coef: float | None) -> torch.Tensor:
+    return nn.functional.smooth_l1_loss(values, returns)
+
+
+HEAD_EDITS = {
+    "actor without its tanh": (GaussianActor, "forward", _no_tanh, "policy loss"),
+    "log std clamped": (GaussianActor, "log_prob_entropy", _clamped_log_std, "differs"),
+    "critic scaled": (Critic, "forward", _scaled_critic, "value loss"),
+    "value loss smooth L1": (autograd_engine_module, "value_loss", _smooth_l1_value_loss, "value loss"),
+}
+
+
+@pytest.mark.parametrize("edit", list(HEAD_EDITS))
+def test_an_edited_head_makes_auto_choose_autograd_saying_why(edit: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    owner, name, replacement, says = HEAD_EDITS[edit]
+    actor, critic = build_networks(BOX, PPOConfig(hidden_size=16, log_std_init=-0.5))
+    assert choose_engine("auto", actor, critic).name == "fused"  # unedited, the twin agrees
+    monkeypatch.setattr(owner, name, replacement)
+    choice = choose_engine("auto", actor, critic)
+    assert choice.name == "autograd" and "autograd's on a probe minibatch" in choice.reason, choice
+    assert says in choice.reason, choice.reason
+    with pytest.raises(EngineUnsupported, match="probe minibatch"):
+        choose_engine("fused", actor, critic)
 
 
 # ---------------------------------------------------------------------------------------------- the config fields

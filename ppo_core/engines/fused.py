@@ -9,7 +9,9 @@ network must be a ``nn.Sequential`` of ``nn.Linear`` layers with one of the acti
 :data:`ACTIVATION_DERIVATIVES` between them, inside the actor/critic classes of ``ppo_core.networks``
 (whose heads -- tanh Gaussian, categorical, value -- are derived below). Anything else (a LayerNorm, a new
 module type, a subclass with its own forward) is refused with the module named, and ``engine = auto`` then
-runs autograd. As a last check the fused forward must reproduce the modules' own forward on a probe batch.
+runs autograd. As last checks the fused forward must reproduce the modules' own forward on a probe batch, and
+its losses and gradients the autograd reference's on a probe minibatch (engines/guard.py: this is the derived,
+verified twin of engines/autograd.py's loss, and an edited head makes it step aside, saying why).
 tests/test_engines.py compares every gradient and Adam step with the autograd engine on the real modules.
 Only public torch ops.
 """
@@ -26,6 +28,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ppo_core.engines.base import Engine, Minibatch, MinibatchLosses
+from ppo_core.engines.guard import disagreement
 from ppo_core.networks import CategoricalActor, Critic, GaussianActor, gaussian_entropy
 
 if TYPE_CHECKING:
@@ -165,12 +168,18 @@ def _describe(module: nn.Module) -> str:
 
 
 def fused_problem(actor: nn.Module | None, critic: nn.Module | None) -> str | None:
-    """Why the fused engine cannot train these modules, or None when it can."""
+    """Why the fused engine cannot train these modules, or None when it can: the module types it reads, then
+    (with both networks) its whole loss and gradients against autograd's on a probe minibatch (engines/guard.py)."""
     try:
         _compile(actor, critic, probe=True)
     except _Unsupported as exc:
         return str(exc)
-    return None
+    if actor is None or critic is None:
+        return None
+    try:
+        return disagreement(FusedEngine, actor, critic)
+    except (RuntimeError, ValueError, IndexError) as exc:  # a head whose shapes it does not expect
+        return f"it cannot run the probe minibatch through these modules ({exc})"
 
 
 class _Unsupported(Exception):
