@@ -26,11 +26,11 @@ from typing import Any
 
 import pandas as pd
 import plotly.graph_objects as go
-import yaml
 
 from dashboard.theme import PLOTLY_TEMPLATE, run_colour
 from ppo_core.config import ConfigError
 from ppo_core.sweep import SweepSpec, SweepStore, parse_sweep
+from ppo_core.untrusted import UntrustedTextError, parse_yaml
 
 SWEEP_PARAM = "sweep"  # ?sweep=<id> selects a sweep, like ?run=<id> a run
 RUNNER_START_TIMEOUT_S = 60.0
@@ -82,19 +82,21 @@ def ray_installed() -> bool:
     return importlib.util.find_spec("ray") is not None
 
 
-def spec_from_text(text: str, *, executor: str, max_concurrent: int | None, ray_address: str | None) -> SweepSpec:
+def spec_from_text(text: str, *, home: Path, executor: str, max_concurrent: int | None,
+                   ray_address: str | None) -> SweepSpec:
     """The form's YAML (or JSON, a subset of YAML) plus its executor settings, validated; ConfigError otherwise.
-    ``max_concurrent`` None keeps the file's (default 2; PBT: the population)."""
+    ``max_concurrent`` None keeps the file's (default 2; PBT: the population). A ``config:`` file is read only
+    from inside ``home`` (the text comes from whoever can reach the page, not from the server's owner)."""
     try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError("sweep", "<form>", f"valid YAML ({' '.join(str(exc).split())})") from None
+        data = parse_yaml(text, what="the sweep text")  # size, aliases and nesting bounded
+    except UntrustedTextError as exc:
+        raise ConfigError("sweep", "<form>", str(exc)) from None
     if not isinstance(data, dict):
         raise ConfigError("sweep", data, "a mapping with grid, random or space, seeds, ... (see the examples)")
     data = {**data, "executor": executor, "ray_address": ray_address or None}
     if max_concurrent is not None:
         data["max_concurrent"] = max_concurrent
-    return parse_sweep(data)
+    return parse_sweep(data, config_root=home)
 
 
 def start_runner(home: Path, spec: SweepSpec, *, resume: bool = False) -> int:

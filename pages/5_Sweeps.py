@@ -63,7 +63,7 @@ def _new_sweep_form() -> None:
             address = st.text_input("ray address", "", key="sweep_ray_address", disabled=executor != "ray",
                                     placeholder="empty: a local Ray instance; e.g. ray://head:10001 or auto")
         try:
-            spec = sweeps.spec_from_text(text, executor=executor,
+            spec = sweeps.spec_from_text(text, home=home, executor=executor,
                                          max_concurrent=None if max_concurrent is None else int(max_concurrent),
                                          ray_address=address.strip() or None)
         except ConfigError as exc:
@@ -175,7 +175,7 @@ def _runner_line(sweep: dict[str, Any]) -> None:
                    "running trials are closed and re-queued.", icon=":material/pause_circle:")
     if st.button("Resume sweep", icon=":material/play_arrow:", key="sweep_resume"):
         try:
-            spec = parse_sweep(sweep["spec"], default_name=sweep["name"])
+            spec = parse_sweep(sweep["spec"], default_name=sweep["name"], config_root=state.home())
             spec = spec.with_options(executor=sweep["executor"], max_concurrent=sweep["max_concurrent"])
             with st.spinner("Starting the sweep runner…"):
                 sweeps.start_runner(state.home(), spec, resume=True)

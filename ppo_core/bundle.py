@@ -29,6 +29,8 @@ from typing import Any
 
 import yaml
 
+from ppo_core.untrusted import UntrustedTextError, parse_json, parse_yaml, quote, read_text
+
 BUNDLE_FORMAT = "ppo-lab-agent-bundle"
 EVALUATION_FORMAT = "ppo-lab-evaluation"
 FORMAT_VERSION = 1
@@ -370,24 +372,24 @@ def _checked_members(archive: zipfile.ZipFile) -> list[zipfile.ZipInfo]:
     for info in infos:
         name = info.filename
         if "/" in name or "\\" in name or ".." in name or "\x00" in name or name.startswith(".") or ":" in name:
-            raise BundleError(f"the bundle holds a member with a path ({name!r}); a bundle holds plain file "
+            raise BundleError(f"the bundle holds a member with a path ({quote(name)}); a bundle holds plain file "
                               f"names only ({allowed})")
         if name not in MEMBER_LIMITS:
-            raise BundleError(f"the bundle holds an unexpected member {name!r}; a bundle holds only {allowed}")
+            raise BundleError(f"the bundle holds an unexpected member {quote(name)}; a bundle holds only {allowed}")
         if name in seen:
-            raise BundleError(f"the bundle holds {name!r} twice")
+            raise BundleError(f"the bundle holds {quote(name)} twice")
         seen.add(name)
         kind = stat.S_IFMT(info.external_attr >> 16)  # 0 when the tool wrote permission bits only
         if kind and kind != stat.S_IFREG or info.is_dir():
-            raise BundleError(f"{name!r} in the bundle is not a regular file (a link or a device)")
+            raise BundleError(f"{quote(name)} in the bundle is not a regular file (a link or a device)")
         if info.flag_bits & 0x1:
-            raise BundleError(f"{name!r} in the bundle is encrypted")
+            raise BundleError(f"{quote(name)} in the bundle is encrypted")
         if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
-            raise BundleError(f"{name!r} in the bundle uses an unsupported compression (method "
+            raise BundleError(f"{quote(name)} in the bundle uses an unsupported compression (method "
                               f"{info.compress_type}); only stored or deflated members are read")
         limit = MEMBER_LIMITS[name]
         if info.file_size > limit:
-            raise BundleError(f"{name!r} in the bundle unpacks to {info.file_size / _MB:.1f} MB; at most "
+            raise BundleError(f"{quote(name)} in the bundle unpacks to {info.file_size / _MB:.1f} MB; at most "
                               f"{_fmt_bytes(limit)} is allowed")
         declared += info.file_size
     if declared > MAX_TOTAL_BYTES:
@@ -408,16 +410,16 @@ def _extract(archive: zipfile.ZipFile, info: zipfile.ZipInfo, target: Path, budg
             while chunk := src.read(_CHUNK):
                 written += len(chunk)
                 if written > limit:
-                    raise BundleError(f"{info.filename!r} in the bundle unpacks to more than {_fmt_bytes(limit)} "
+                    raise BundleError(f"{quote(info.filename)} in the bundle unpacks to more than {_fmt_bytes(limit)} "
                                       "(more than its header declares): refused as a zip bomb")
                 out.write(chunk)
     except BundleError:
         raise
     except (zipfile.BadZipFile, EOFError, RuntimeError, NotImplementedError, ValueError, OSError) as exc:
-        raise BundleError(f"{info.filename!r} in the bundle is damaged ({type(exc).__name__}: "
+        raise BundleError(f"{quote(info.filename)} in the bundle is damaged ({type(exc).__name__}: "
                           f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
     if written != info.file_size:
-        raise BundleError(f"{info.filename!r} in the bundle is damaged (it unpacks to {written} bytes, its header "
+        raise BundleError(f"{quote(info.filename)} in the bundle is damaged (it unpacks to {written} bytes, its header "
                           f"says {info.file_size})")
     return written
 
@@ -457,18 +459,14 @@ def _validate(staging: Path, names: list[str]) -> BundleInfo:
 def _read_config(path: Path, env_id: str) -> dict[str, Any]:
     from ppo_core.envs import resolve_env_id
 
-    try:
-        text = path.read_text(encoding="utf-8")
-        # aliases are refused before loading: a few lines of nested aliases expand to gigabytes
-        if any(isinstance(event, yaml.AliasEvent) for event in yaml.parse(text, Loader=yaml.SafeLoader)):
-            raise BundleError(f"{CONFIG} in the bundle uses YAML aliases; a bundle's config is plain YAML")
-        data = yaml.safe_load(text)
-    except (UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise BundleError(f"{CONFIG} in the bundle is not readable YAML ({type(exc).__name__})") from None
+    try:  # aliases refused before loading (a few lines of nested aliases expand to gigabytes), size bounded
+        data = parse_yaml(read_text(path, limit=MEMBER_LIMITS[CONFIG]), what=f"{CONFIG} in the bundle")
+    except UntrustedTextError as exc:
+        raise BundleError(str(exc)) from None
     if not isinstance(data, dict):
         raise BundleError(f"{CONFIG} in the bundle is not a mapping of settings")
     if "env_id" in data and resolve_env_id(str(data["env_id"]))[0] != env_id:
-        raise BundleError(f"{CONFIG} in the bundle is for {data['env_id']!r}, its checkpoint for {env_id!r}")
+        raise BundleError(f"{CONFIG} in the bundle is for {quote(data['env_id'])}, its checkpoint for {quote(env_id)}")
     return data
 
 
@@ -477,9 +475,10 @@ def _read_evaluation(path: Path, checkpoint: Path, env_id: str, step: int) -> di
     from ppo_core.envs import resolve_env_id
 
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, ValueError):
-        raise BundleError(f"{EVALUATION} in the bundle is not valid JSON") from None
+        data = parse_json(read_text(path, limit=MEMBER_LIMITS[EVALUATION]), what=f"{EVALUATION} in the bundle",
+                          limit=MEMBER_LIMITS[EVALUATION])
+    except UntrustedTextError as exc:
+        raise BundleError(str(exc)) from None
     problem = _evaluation_problem(data)
     if problem:
         raise BundleError(f"{EVALUATION} in the bundle is refused: {problem}")

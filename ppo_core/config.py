@@ -19,6 +19,8 @@ from typing import Any, Literal, get_args, get_type_hints
 
 import yaml
 
+from ppo_core.untrusted import UntrustedTextError, cut, load_file, quote
+
 GROUPS = ("environment", "rollout", "optimisation", "loss", "network", "normalisation", "run", "evaluation",
           "health")
 
@@ -54,7 +56,8 @@ class ConfigError(ValueError):
         self.field_name = field_name
         self.value = value
         self.allowed = allowed
-        super().__init__(f"{field_name}={value!r} is not allowed: {allowed}")
+        # Both the name and the value may come from a hostile file: quoted with a bound (ppo_core.untrusted).
+        super().__init__(f"{cut(str(field_name))}={quote(value)} is not allowed: {allowed}")
 
 
 def hp(
@@ -373,11 +376,9 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     """
     path = Path(path)
     try:
-        text = path.read_text()
-        data = yaml.safe_load(text) if path.suffix in (".yaml", ".yml") else json.loads(text)
-    except (OSError, UnicodeDecodeError, ValueError, yaml.YAMLError) as exc:
-        reason = " ".join(str(exc).split())  # YAML errors span several lines; keep the message on one
-        raise ConfigError("config", str(path), f"a readable JSON or YAML file ({reason})") from None
+        data = load_file(path, what="the file")  # size, aliases and nesting bounded
+    except UntrustedTextError as exc:
+        raise ConfigError("config", str(path), f"a readable JSON or YAML file ({exc})") from None
     if not isinstance(data, dict):
         raise ConfigError("config", str(path), "a mapping of hyperparameter names to values")
     for key in data:

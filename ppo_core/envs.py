@@ -15,6 +15,7 @@ import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorEnv
 
 from ppo_core.config import ENV_ALIASES, ConfigError, PPOConfig
+from ppo_core.untrusted import cut
 
 _EXAMPLES = "e.g. LunarLanderContinuous-v3, Pendulum-v1, BipedalWalker-v3, LunarLander-v3, CartPole-v1"
 
@@ -102,12 +103,12 @@ def _space_spec(canonical: str, given: str) -> SpaceSpec:
         gym.spec(canonical)
     except gym.error.Error as exc:
         raise ConfigError("env_id", given, f"a registered Gymnasium environment id ({_EXAMPLES}); "
-                                           f"Gymnasium says: {exc}") from None
+                                           f"Gymnasium says: {cut(str(exc), 200)}") from None
     try:
         env = gym.make(canonical, disable_env_checker=True)
     except Exception as exc:  # a missing optional dependency (mujoco, ale-py...) surfaces here
         raise ConfigError("env_id", given, f"an environment that can be created here; creating it failed: "
-                                           f"{type(exc).__name__}: {exc}") from None
+                                           f"{type(exc).__name__}: {cut(str(exc), 200)}") from None
     try:
         return space_spec(env.observation_space, env.action_space, given)
     finally:

@@ -6,6 +6,8 @@ import os
 import re
 from pathlib import Path
 
+from ppo_core.untrusted import quote
+
 HOME_ENV_VAR = "PPO_LAB_HOME"
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
 
@@ -24,7 +26,7 @@ def check_run_name(name: str) -> str:
     """
     if not isinstance(name, str) or not _SAFE_NAME.match(name) or ".." in name:
         raise ValueError(
-            f"run name {name!r} is not allowed: 1-80 characters of letters, digits, '.', '_' or '-', "
+            f"run name {quote(name)} is not allowed: 1-80 characters of letters, digits, '.', '_' or '-', "
             "starting with a letter or digit, and no '..'"
         )
     return name
@@ -34,5 +36,5 @@ def run_dir(home: Path, name: str) -> Path:
     """The folder of run ``name`` inside ``home``; never outside it."""
     path = (home / check_run_name(name)).resolve()
     if path.parent != home.resolve():
-        raise ValueError(f"run name {name!r} would leave {home}")
+        raise ValueError(f"run name {quote(name)} would leave {home}")
     return path

@@ -37,6 +37,7 @@ from ppo_core.config import PPOConfig
 from ppo_core.paths import check_run_name, run_dir
 from ppo_core.processes import process_alive, process_identity  # noqa: F401 - re-exported
 from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, TrainResult, UpdateRecord
+from ppo_core.untrusted import quote
 
 DB_FILENAME = "ppo_lab.sqlite3"
 SCHEMA_VERSION = 1
@@ -373,9 +374,9 @@ class RunStore:
         """
         check_run_name(name)
         if source not in SOURCES:
-            raise StoreError(f"source={source!r} is not allowed: one of {', '.join(SOURCES)}")
+            raise StoreError(f"source={quote(source)} is not allowed: one of {', '.join(SOURCES)}")
         if status not in ("queued", "running"):
-            raise StoreError(f"status={status!r} is not allowed for a new run: 'queued' or 'running'")
+            raise StoreError(f"status={quote(status)} is not allowed for a new run: 'queued' or 'running'")
         owner_pid = os.getpid() if owner_pid is None else owner_pid
         now = time.time()
         with self._write() as conn:

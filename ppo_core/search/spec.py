@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import difflib
 import itertools
-import json
 import math
 import random
 from collections.abc import Mapping
@@ -41,10 +40,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
-import yaml
-
 from ppo_core.config import LIVE_FIELDS, ConfigError, PPOConfig, coerce, field_spec, read_config_file
 from ppo_core.paths import check_run_name
+from ppo_core.untrusted import UntrustedTextError, load_file
 
 EXECUTOR_NAMES = ("process", "thread", "ray")
 METHODS = ("grid", "random", "optuna", "pbt")
@@ -216,16 +214,20 @@ def load_sweep_file(path: str | Path) -> SweepSpec:
     """Read and validate a YAML (.yaml/.yml) or JSON sweep file; ConfigError naming the field otherwise."""
     path = Path(path)
     try:
-        text = path.read_text()
-        data = yaml.safe_load(text) if path.suffix.lower() in (".yaml", ".yml") else json.loads(text)
-    except (OSError, UnicodeDecodeError, ValueError, yaml.YAMLError) as exc:
-        reason = " ".join(str(exc).split())
-        raise ConfigError("sweep", str(path), f"a readable YAML or JSON sweep file ({reason})") from None
+        data = load_file(path, what="the file")  # size, aliases and nesting bounded
+    except UntrustedTextError as exc:
+        raise ConfigError("sweep", str(path), f"a readable YAML or JSON sweep file ({exc})") from None
     return parse_sweep(data, default_name=path.stem, base_dir=path.parent)
 
 
-def parse_sweep(data: Any, *, default_name: str = "sweep", base_dir: Path | None = None) -> SweepSpec:
-    """Validate a sweep mapping (see the module docstring) into a :class:`SweepSpec`."""
+def parse_sweep(data: Any, *, default_name: str = "sweep", base_dir: Path | None = None,
+                config_root: Path | None = None) -> SweepSpec:
+    """Validate a sweep mapping (see the module docstring) into a :class:`SweepSpec`.
+
+    ``config_root`` is for sweeps typed into a web form: a ``config:`` path is then read only from inside
+    that folder (the lab home), and what the file holds is never quoted back (see :func:`_form_config_file`).
+    Without it (the CLI, the library), the path is the user's own, relative to ``base_dir``.
+    """
     if not isinstance(data, Mapping):
         raise ConfigError("sweep", data, "a mapping with grid, random, space, seeds, ... (see ppo_core/search/spec.py)")
     for key in data:
@@ -237,7 +239,10 @@ def parse_sweep(data: Any, *, default_name: str = "sweep", base_dir: Path | None
     data = dict(data)
     if isinstance(data.get("config"), str):  # a config file: inline it, so the recorded sweep stands on its own
         path = Path(data["config"])
-        data["config"] = read_config_file(path if path.is_absolute() or base_dir is None else base_dir / path)
+        if config_root is not None:
+            data["config"] = _form_config_file(path, config_root)
+        else:
+            data["config"] = read_config_file(path if path.is_absolute() or base_dir is None else base_dir / path)
     method = _method(data)
     for key, methods in METHOD_KEYS.items():
         if data.get(key) is not None and method not in methods:
@@ -431,6 +436,23 @@ def _typed(key: str, value: Any, names: tuple[str, ...],
                               f"an option of the {kind} {key}: {', '.join(allowed)}" if allowed
                               else f"no options for {key} {kind}")
     return kind, dict(opts)
+
+
+def _form_config_file(path: Path, root: Path) -> dict[str, Any]:
+    """A ``config:`` file named in a web form: read only from inside ``root`` (symlinks resolved first, so
+    one pointing out is refused too), never quoting its contents in an error (the form's user may not read
+    the server's files; what a refused file held is not theirs to learn)."""
+    root = root.resolve()
+    target = (path if path.is_absolute() else root / path).resolve()
+    shown = str(path)  # (ConfigError quotes it with a bound)
+    if not target.is_relative_to(root):
+        raise ConfigError("config", shown, "a config file inside the lab home: a sweep typed into the dashboard "
+                          "reads no other file (or write the settings inline, config: {num_envs: 8})")
+    try:
+        return read_config_file(target)
+    except ConfigError:
+        raise ConfigError("config", shown, "a readable JSON or YAML mapping of known hyperparameters (check it "
+                          "with python -m ppo_core train --config <file>)") from None
 
 
 def _name(value: Any, default: str) -> str:
