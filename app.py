@@ -1,4 +1,10 @@
-"""PPO Lab's dashboard: `streamlit run app.py`. This entry point is the Home page (the runs table).
+"""PPO Lab's dashboard: `streamlit run app.py`. This file has two roles.
+
+- ``streamlit run app.py`` finds ``app = st.App(...)`` below and serves that ASGI app: Streamlit's own server
+  with the password gate (dashboard/gate.py) in front of every route. The module is imported then, under its
+  own name, so only the ``else`` branch runs.
+- That App runs this same file as its main page script, under the name ``__main__``: the Home page (the
+  runs table). Tests run it the same way (``AppTest.from_file("app.py")``).
 
 The other pages live in ``pages/`` (Streamlit's multipage folder, so /Train, /Live, /Replay and
 /Checkpoints are real URLs that work on their own, e.g. a bookmarked /Live?run=3); everything they
@@ -7,8 +13,16 @@ share lives in ``dashboard/``.
 
 from __future__ import annotations
 
-from dashboard import home
-from dashboard.widgets import page_setup
+if __name__ == "__main__":  # the Home page
+    from dashboard import home
+    from dashboard.widgets import page_setup
 
-page_setup("Home")
-home.render()
+    page_setup("Home")
+    home.render()
+else:  # the server: Streamlit behind the password gate
+    import streamlit as st
+    from starlette.middleware import Middleware
+
+    from dashboard.gate import LoginGate
+
+    app = st.App(__file__, middleware=[Middleware(LoginGate)])

@@ -1,12 +1,15 @@
-"""An optional password in front of every page, and a warning when the dashboard is open to a network.
+"""An optional password in front of the whole server, and a warning when the dashboard is open to a network.
 
 The dashboard can start processes and delete runs, so serving it beyond this machine without a login lets
 anyone on the network do that. Opt in with the environment variable ``PPO_LAB_PASSWORD`` or, in
-``.streamlit/secrets.toml``, ``[ppo_lab] password = "..."``. The password is compared in constant time
-(``hmac.compare_digest`` of SHA-256 digests, so neither its length nor its bytes leak through timing) and a
-wrong one costs a second. It is one shared secret for a small team; Streamlit's own OIDC login
-(``st.login`` with an identity provider, configured in secrets.toml) is the stronger choice where one is
-available (README, "Serving the dashboard to a team").
+``.streamlit/secrets.toml``, ``[ppo_lab] password = "..."``. The login itself is the gate's
+(dashboard/gate.py: middleware in front of every route, pages, media, downloads and uploads alike, with a
+signed HttpOnly cookie and throttled guesses); every page script checks that login once more (so a page
+never runs for a logged-out or expired login, even if it was served some other way) and carries Log out.
+The password is compared in constant time (``hmac.compare_digest`` of SHA-256 digests, so neither its
+length nor its bytes leak through timing). It is one shared secret for a small team; Streamlit's own OIDC
+login (``st.login`` with an identity provider, configured in secrets.toml) is the stronger choice where
+one is available (docs/SECURITY.md).
 """
 
 from __future__ import annotations
@@ -14,14 +17,11 @@ from __future__ import annotations
 import hashlib
 import hmac
 import os
-import time
 
 import streamlit as st
 
 PASSWORD_ENV = "PPO_LAB_PASSWORD"
-_SESSION_KEY = "_ppo_lab_logged_in"
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
-WRONG_PASSWORD_DELAY_S = 1.0
 
 
 def configured_password() -> str | None:
@@ -48,11 +48,23 @@ def listens_beyond_loopback() -> bool:
     return address not in LOOPBACK
 
 
+def login_token() -> str | None:
+    """The gate's login cookie this session's browser sent when it connected (None without one)."""
+    from dashboard.gate import COOKIE
+
+    try:
+        return st.context.cookies.get(COOKIE)
+    except Exception:  # noqa: BLE001 - no request behind this run (a bare script): no login
+        return None
+
+
 def require_login() -> None:
-    """Stop the page at a login form until this browser session has given the password (when one is set).
+    """Stop the page unless this session's browser holds a live login (when a password is set).
 
     Without a password: nothing to do, but a server that listens beyond loopback shows a warning on every page.
     """
+    from dashboard import gate
+
     password = configured_password()
     if password is None:
         if listens_beyond_loopback():
@@ -61,25 +73,34 @@ def require_login() -> None:
                        "(or [ppo_lab] password in .streamlit/secrets.toml), or serve it on 127.0.0.1.",
                        icon=":material/lock_open:")
         return
-    if st.session_state.get(_SESSION_KEY):
-        with st.sidebar:
-            if st.button("Log out", icon=":material/logout:", key="logout"):
-                st.session_state.pop(_SESSION_KEY, None)
-                st.rerun()
-        return
-    _login_form(password)
-    st.stop()
+    if not gate.installed():  # fail closed: the media, download and upload routes would be open
+        st.error("This server was started without its login gate, so it shows nothing while a password is set: "
+                 "start it with `streamlit run app.py` (or `ppo-lab dashboard`).", icon=":material/lock:")
+        st.stop()
+    login_id = gate.LOGINS.login_id(login_token())
+    if login_id is None:  # logged out or expired since this tab connected
+        _leave_for(gate.LOGIN_PATH.lstrip("/"), "Your login has ended.")
+        st.stop()
+    with st.sidebar:
+        if st.button("Log out", icon=":material/logout:", key="logout"):
+            _leave_for(f"{gate.LOGOUT_PATH.lstrip('/')}?k={gate.LOGINS.logout_key(login_id)}", "Logging out…")
+            st.stop()
 
 
-def _login_form(password: str) -> None:
-    st.title("PPO Lab", anchor=False)
-    st.caption("This dashboard asks for its password before it shows anything.")
-    with st.form("login", border=True, width=420):
-        entered = st.text_input("password", type="password", key="login_password")
-        submitted = st.form_submit_button("Log in", type="primary", icon=":material/login:")
-    if submitted:
-        if password_matches(entered, password):
-            st.session_state[_SESSION_KEY] = True
-            st.rerun()
-        time.sleep(WRONG_PASSWORD_DELAY_S)  # makes guessing slow
-        st.error("Wrong password.", icon=":material/lock:")
+def _leave_for(path: str, note: str) -> None:
+    """Send the browser to one of the gate's pages (it ends or starts a login over plain HTTP, where the
+    cookie can be set or cleared): the same message ``st.logout`` sends, with a link in case it does not."""
+    base = str(st.get_option("server.baseUrlPath") or "").strip("/")
+    url = f"/{base}/{path}" if base else f"/{path}"
+    st.markdown(f"{note} [Continue]({url})")
+    try:
+        from streamlit.proto.ForwardMsg_pb2 import ForwardMsg
+        from streamlit.runtime.scriptrunner_utils.script_run_context import get_script_run_ctx
+
+        context = get_script_run_ctx()
+        if context is not None:
+            message = ForwardMsg()
+            message.auth_redirect.url = url
+            context.enqueue(message)
+    except Exception:  # noqa: BLE001 - a Streamlit without that message: the link above still works
+        pass

@@ -13,6 +13,7 @@ import pandas as pd
 import pytest
 from streamlit.testing.v1 import AppTest
 
+from dashboard.logins import Logins
 from ppo_core.config import PPOConfig
 from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, UpdateRecord
 from ppo_core.store import RunStore
@@ -458,33 +459,60 @@ def test_upload_of_a_bad_file_shows_why_on_the_page(home: Path) -> None:
 
 
 # ---------------------------------------------------------------------- the optional login
-@pytest.mark.parametrize("page", [None, "pages/1_Train.py", "pages/2_Live.py", "pages/3_Replay.py",
-                                  "pages/4_Checkpoints.py", "pages/5_Sweeps.py", "pages/6_Compare.py"])
-def test_with_a_password_no_page_shows_anything_before_the_login(home: Path, page: str | None,
-                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+# The login itself is the gate's (dashboard/gate.py, tests/test_gate.py, tests/e2e/test_login_e2e.py); here, each
+# page's own check of it: no page runs for a session without a live login, nor on a server without the gate.
+LOGIN_PAGES = [None, "pages/1_Train.py", "pages/2_Live.py", "pages/3_Replay.py", "pages/4_Checkpoints.py",
+               "pages/5_Sweeps.py", "pages/6_Compare.py"]
+
+
+@pytest.fixture
+def behind_the_gate(monkeypatch: pytest.MonkeyPatch) -> Logins:
+    """A password, the gate installed (as `streamlit run app.py` does) and a fresh set of logins."""
+    from dashboard import gate
+
+    monkeypatch.setenv("PPO_LAB_PASSWORD", "correct horse")
+    monkeypatch.setattr(gate, "_installed", True)
+    logins = Logins()
+    monkeypatch.setattr(gate, "LOGINS", logins)
+    return logins
+
+
+def nothing_shown(at: AppTest) -> bool:
+    return ("secret-run" not in texts(at) and not at.dataframe and not at.get("file_uploader") and not at.button
+            and not at.text_input)
+
+
+@pytest.mark.parametrize("page", LOGIN_PAGES)
+def test_with_a_password_no_page_runs_without_a_live_login(home: Path, page: str | None, behind_the_gate: Logins,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     run_id = seed_run(home, "secret-run", checkpoint=True)
-    monkeypatch.setenv("PPO_LAB_PASSWORD", "correct horse")
-    monkeypatch.setattr("dashboard.auth.WRONG_PASSWORD_DELAY_S", 0.0)
-    at = open_app(page, run=run_id if page else None)
-    assert "secret-run" not in texts(at) and not at.dataframe and not at.get("file_uploader")
-    assert [b.label for b in at.button] == ["Log in"] and len(at.text_input) == 1  # the login form only
-    at.text_input(key="login_password").set_value("wrong")
-    at.button[0].click().run()
-    assert any("Wrong password" in e.value for e in at.error)
-    assert "secret-run" not in texts(at)
+    for token in (None, "forged.1.x"):
+        monkeypatch.setattr("dashboard.auth.login_token", lambda token=token: token)
+        at = open_app(page, run=run_id if page else None)
+        assert nothing_shown(at) and "Your login has ended" in texts(at)
 
 
-def test_the_right_password_opens_the_pages_and_logout_closes_them(home: Path,
+@pytest.mark.parametrize("page", [None, "pages/4_Checkpoints.py"])
+def test_with_a_password_no_page_runs_on_a_server_without_the_gate(home: Path, page: str | None,
                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
-    seed_run(home, "secret-run")
+    seed_run(home, "secret-run", checkpoint=True)
     monkeypatch.setenv("PPO_LAB_PASSWORD", "correct horse")
+    at = open_app(page)
+    assert nothing_shown(at) and any("without its login gate" in e.value for e in at.error)
+
+
+def test_a_live_login_opens_the_pages_and_log_out_leaves_for_the_gate(home: Path, behind_the_gate: Logins,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    seed_run(home, "secret-run")
+    token = behind_the_gate.issue()
+    monkeypatch.setattr("dashboard.auth.login_token", lambda: token)
     at = open_app()
-    at.text_input(key="login_password").set_value("correct horse")
-    at.button[0].click().run()
-    assert not at.exception
     assert list(at.dataframe[0].value["name"]) == ["secret-run"]
     next(b for b in at.button if b.label == "Log out").click().run()
-    assert not at.dataframe and len(at.text_input) == 1
+    assert not at.exception and not at.dataframe and "Logging out" in texts(at)
+    behind_the_gate.revoke(behind_the_gate.login_id(token))  # what the gate's logout route does
+    at.run()
+    assert nothing_shown(at)
 
 
 def test_without_a_password_a_server_open_to_the_network_warns_on_every_page(home: Path) -> None:

@@ -1,0 +1,334 @@
+"""The password gate: ASGI middleware in front of every route Streamlit serves (app.py installs it).
+
+Why here and not in the page scripts: a script only sees its own websocket session, while the server also
+answers ``/media/*`` (replay videos, every download button's bytes), ``/_stcore/upload_file`` (uploads,
+held in memory), ``/_stcore/metrics``, ``/_stcore/host-config``, the agent API and the static files, none
+of which runs a script. Streamlit 1.67's ``st.App`` takes Starlette middleware, which sees every HTTP
+request and websocket handshake before Streamlit's own routes do; it is a public API, so the gate does not
+depend on Streamlit's internals (see docs/SECURITY.md for what else was considered).
+
+With a password set (auth.configured_password), a client without a live login gets:
+
+- the gate's own login page for a page address (``/``, ``/Live?run=3``, a bookmark: it comes back there
+  after the login), 401 for anything else, and a refused websocket handshake; a request body (an upload) is
+  never read;
+- a login: ``POST /_ppo_lab/login`` with the password (compared in constant time, throttled per address and
+  globally with lockouts: dashboard/logins.py; a wrong one answers after a second) sets a signed HttpOnly
+  cookie that lasts LOGIN_TTL_S across reloads, tabs and bookmarks;
+- ``/_ppo_lab/logout?k=...`` ends the login everywhere: every request carrying it is refused from then on
+  and every open websocket of it is closed (no further data reaches a tab that stayed open).
+
+``/_stcore/health`` stays open: it answers "ok" and nothing else, and health checks need it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import html
+import urllib.parse
+from collections.abc import Awaitable, Callable, MutableMapping
+from http.cookies import SimpleCookie
+from typing import Any
+
+from dashboard.logins import LOGIN_TTL_S, Logins, Throttle
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+COOKIE = "ppo_lab_login"
+LOGIN_PATH, LOGOUT_PATH = "/_ppo_lab/login", "/_ppo_lab/logout"
+OPEN_PATHS = ("/_stcore/health",)
+WRONG_PASSWORD_DELAY_S = 1.0
+MAX_FORM_BYTES = 4096
+#: Paths whose GET is a page of the app (answered with the login page), not a resource (answered 401).
+_RESOURCE_PREFIXES = ("/_stcore/", "/media/", "/component/", "/static/", "/app/static/", "/_ppo_lab/")
+
+# One registry per server process, shared with the page scripts (auth.py) that run in the same process.
+LOGINS = Logins()
+THROTTLE = Throttle()
+_installed = False
+
+
+def installed() -> bool:
+    """Whether this process serves the app behind the gate (the pages refuse to run without it)."""
+    return _installed
+
+
+class LoginGate:
+    """The middleware (``st.App(..., middleware=[Middleware(LoginGate)])``)."""
+
+    def __init__(self, app: ASGIApp, *, password: Callable[[], str | None] | None = None,
+                 logins: Logins = LOGINS, throttle: Throttle = THROTTLE,
+                 wrong_password_delay_s: float = WRONG_PASSWORD_DELAY_S) -> None:
+        global _installed
+        _installed = True
+        self.app = app
+        self._password = password or _configured_password
+        self.logins, self.throttle = logins, throttle
+        self._delay_s = wrong_password_delay_s
+        self._sockets: dict[str, set[asyncio.Event]] = {}  # login id -> one event per open websocket
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)  # lifespan
+            return
+        password = self._password()
+        path = _local_path(scope)
+        if password is None or path in OPEN_PATHS:
+            await self.app(scope, receive, send)
+            return
+        if scope["type"] == "http" and path == LOGIN_PATH:
+            await self._login(scope, receive, send, password)
+            return
+        login_id = self.logins.login_id(_cookie(scope))
+        if scope["type"] == "http" and path == LOGOUT_PATH:
+            await self._logout(scope, send, login_id)
+            return
+        if login_id is None:
+            await self._refuse(scope, send, path)
+            return
+        if scope["type"] == "websocket":
+            await self._websocket(scope, receive, send, login_id)
+            return
+        await self.app(scope, receive, send)
+
+    # ------------------------------------------------------------------------------------------ logged in
+    async def _websocket(self, scope: Scope, receive: Receive, send: Send, login_id: str) -> None:
+        """Pass the session through, but end it the moment its login is logged out."""
+        ended = asyncio.Event()
+        self._sockets.setdefault(login_id, set()).add(ended)
+
+        async def guarded_receive() -> Message:
+            if ended.is_set():
+                return {"type": "websocket.disconnect", "code": 1008}
+            incoming = asyncio.ensure_future(receive())
+            stop = asyncio.ensure_future(ended.wait())
+            done, _ = await asyncio.wait({incoming, stop}, return_when=asyncio.FIRST_COMPLETED)
+            if incoming in done:
+                stop.cancel()
+                return incoming.result()
+            incoming.cancel()
+            return {"type": "websocket.disconnect", "code": 1008}
+
+        async def guarded_send(message: Message) -> None:
+            if ended.is_set() and message["type"] == "websocket.send":
+                return  # logged out: not one more byte of the lab
+            await send(message)
+
+        try:
+            await self.app(scope, guarded_receive, guarded_send)
+        finally:
+            sockets = self._sockets.get(login_id, set())
+            sockets.discard(ended)
+            if not sockets:
+                self._sockets.pop(login_id, None)
+
+    async def _logout(self, scope: Scope, send: Send, login_id: str | None) -> None:
+        key = _query(scope).get("k", "")
+        if login_id is not None and key == self.logins.logout_key(login_id):
+            self.logins.revoke(login_id)
+            for ended in self._sockets.pop(login_id, set()):
+                ended.set()
+        elif login_id is not None:  # a bare link from elsewhere: no logout, back to the app
+            await _redirect(send, _root(scope))
+            return
+        await _redirect(send, _root(scope) + LOGIN_PATH.lstrip("/") + "?logged_out=1",
+                        cookie=_set_cookie(scope, "", max_age=0))
+
+    # ------------------------------------------------------------------------------------------ logging in
+    async def _login(self, scope: Scope, receive: Receive, send: Send, password: str) -> None:
+        query = _query(scope)
+        target = _safe_next(query.get("next"), _root(scope))
+        if scope["method"] != "POST":
+            note = "You have logged out." if "logged_out" in query else ""
+            await _page(send, 200, _login_page(target, note))
+            return
+        form = await _read_form(receive)
+        if form is None:
+            await _page(send, 413, _login_page(target, "That request was too large."))
+            return
+        target = _safe_next(form.get("next"), _root(scope))
+        if not _same_origin(scope):
+            await _page(send, 403, _login_page(target, "Log in from this dashboard's own page."))
+            return
+        address = (scope.get("client") or ("unknown",))[0]
+        verdict = self.throttle.attempt(address)
+        if not verdict.allowed:
+            who = "from this address" if verdict.scope == "address" else "on this server"
+            await _page(send, 429, _login_page(target, f"Too many failed logins {who}: try again in "
+                                                       f"{_minutes(verdict.retry_after_s)}."),
+                        headers=[(b"retry-after", str(verdict.retry_after_s).encode())])
+            return
+        from dashboard.auth import password_matches
+
+        if password_matches(form.get("password", ""), password):
+            self.throttle.succeeded(address)
+            cookie = _set_cookie(scope, self.logins.issue(), max_age=LOGIN_TTL_S)
+            await _redirect(send, target, cookie=cookie)
+            return
+        await asyncio.sleep(self._delay_s)  # a guess costs a second (without holding the server up)
+        await _page(send, 401, _login_page(target, "Wrong password."))
+
+    async def _refuse(self, scope: Scope, send: Send, path: str) -> None:
+        if scope["type"] == "websocket":
+            await send({"type": "websocket.close", "code": 1008})  # before accepting: a 403 handshake
+            return
+        wants_page = scope["method"] in ("GET", "HEAD") and not path.startswith(_RESOURCE_PREFIXES)
+        if wants_page:
+            here = scope.get("raw_path", b"").decode("latin-1") or scope["path"]
+            if scope.get("query_string"):
+                here += "?" + scope["query_string"].decode("latin-1")
+            await _redirect(send, _root(scope) + LOGIN_PATH.lstrip("/") + "?" + urllib.parse.urlencode(
+                {"next": here}))
+            return
+        await _page(send, 401, "Log in first.", content_type=b"text/plain; charset=utf-8")
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _configured_password() -> str | None:
+    from dashboard.auth import configured_password
+
+    return configured_password()
+
+
+def _base_path() -> str:
+    """Streamlit's server.baseUrlPath as "/base" ("" without one)."""
+    try:
+        from streamlit import config
+
+        base = str(config.get_option("server.baseUrlPath") or "").strip("/")
+    except Exception:  # noqa: BLE001 - outside a Streamlit server (unit tests): no base path
+        base = ""
+    return f"/{base}" if base else ""
+
+
+def _root(scope: Scope) -> str:
+    return _base_path() + "/"
+
+
+def _local_path(scope: Scope) -> str:
+    """The request's path without the base path, normalised so "//media" or "/./media" match "/media"."""
+    path, base = scope.get("path", "/"), _base_path()
+    if base and (path == base or path.startswith(base + "/")):
+        path = path[len(base):] or "/"
+    parts = [p for p in path.split("/") if p not in ("", ".")]
+    return "/" + "/".join(parts) + ("/" if path.endswith("/") and parts else "")
+
+
+def _headers(scope: Scope) -> dict[bytes, bytes]:
+    return {k.lower(): v for k, v in scope.get("headers", [])}
+
+
+def _cookie(scope: Scope) -> str | None:
+    raw = _headers(scope).get(b"cookie")
+    if not raw or len(raw) > 8192:
+        return None
+    jar = SimpleCookie()
+    try:
+        jar.load(raw.decode("latin-1"))
+    except Exception:  # noqa: BLE001 - a malformed cookie header is simply no login
+        return None
+    morsel = jar.get(COOKIE)
+    return morsel.value if morsel else None
+
+
+def _query(scope: Scope) -> dict[str, str]:
+    raw = scope.get("query_string", b"")[:4096].decode("latin-1")
+    return {k: v[-1] for k, v in urllib.parse.parse_qs(raw, keep_blank_values=True).items()}
+
+
+def _safe_next(target: str | None, root: str) -> str:
+    """Where to go after the login: a path of this server only (never "//elsewhere" or "https://...")."""
+    if not target or not target.startswith("/") or target.startswith("//") or "\\" in target or len(target) > 2000:
+        return root
+    return target
+
+
+def _same_origin(scope: Scope) -> bool:
+    """A login POST from another site's page is refused (the browser names the page's origin)."""
+    headers = _headers(scope)
+    origin = headers.get(b"origin")
+    if origin is None:
+        return True  # no Origin header: not a cross-site browser form (curl, an old browser)
+    netloc = urllib.parse.urlsplit(origin.decode("latin-1")).netloc.encode("latin-1")
+    # A reverse proxy may rewrite Host; it names the public one in X-Forwarded-Host (a page cannot set it).
+    return netloc in (headers.get(b"host"), headers.get(b"x-forwarded-host"))
+
+
+def _is_https(scope: Scope) -> bool:
+    return scope.get("scheme") in ("https", "wss") or _headers(scope).get(b"x-forwarded-proto") == b"https"
+
+
+def _set_cookie(scope: Scope, value: str, *, max_age: int) -> bytes:
+    parts = [f"{COOKIE}={value}", f"Max-Age={max_age}", f"Path={_root(scope)}", "HttpOnly", "SameSite=Lax"]
+    if _is_https(scope):
+        parts.append("Secure")
+    return "; ".join(parts).encode("latin-1")
+
+
+async def _read_form(receive: Receive) -> dict[str, str] | None:
+    """The login form's fields; None when the body is larger than MAX_FORM_BYTES (read no further)."""
+    body = b""
+    while True:
+        message = await receive()
+        body += message.get("body", b"")
+        if len(body) > MAX_FORM_BYTES:
+            return None
+        if not message.get("more_body"):
+            break
+    fields = urllib.parse.parse_qs(body.decode("utf-8", errors="replace"), keep_blank_values=True)
+    return {k: v[-1] for k, v in fields.items()}
+
+
+async def _redirect(send: Send, location: str, *, cookie: bytes | None = None) -> None:
+    headers = [(b"location", location.encode("latin-1", errors="replace")), (b"cache-control", b"no-store"),
+               (b"content-length", b"0")]
+    if cookie is not None:
+        headers.append((b"set-cookie", cookie))
+    await send({"type": "http.response.start", "status": 303, "headers": headers})
+    await send({"type": "http.response.body", "body": b""})
+
+
+async def _page(send: Send, status: int, body: str, *, content_type: bytes = b"text/html; charset=utf-8",
+                headers: list[tuple[bytes, bytes]] | None = None) -> None:
+    data = body.encode()
+    await send({"type": "http.response.start", "status": status, "headers": [
+        (b"content-type", content_type), (b"content-length", str(len(data)).encode()),
+        (b"cache-control", b"no-store"), (b"x-frame-options", b"DENY"), *(headers or [])]})
+    await send({"type": "http.response.body", "body": data})
+
+
+def _minutes(seconds: int) -> str:
+    minutes = max(1, round(seconds / 60))
+    return f"{minutes} minute{'s' if minutes != 1 else ''}"
+
+
+def _login_page(target: str, note: str) -> str:
+    """A self-contained page (no script, no lab data): the password field and one button."""
+    message = f'<p class="note" role="alert">{html.escape(note)}</p>' if note else ""
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
+<title>Log in · PPO Lab</title>
+<style>
+body {{ font-family: system-ui, sans-serif; background: #0e1117; color: #fafafa; display: flex;
+       justify-content: center; padding-top: 12vh; margin: 0; }}
+form {{ background: #1a1c24; padding: 2rem; border-radius: 0.75rem; width: 22rem; }}
+h1 {{ margin: 0 0 0.25rem; font-size: 1.6rem; }} p {{ color: #a3a8b4; margin: 0 0 1.25rem; }}
+label {{ display: block; font-size: 0.9rem; margin-bottom: 0.35rem; }}
+input[type=password] {{ width: 100%; box-sizing: border-box; padding: 0.55rem; border-radius: 0.4rem;
+       border: 1px solid #3b3f4b; background: #262730; color: #fafafa; font-size: 1rem; }}
+button {{ margin-top: 1rem; padding: 0.55rem 1.2rem; border: 0; border-radius: 0.4rem; background: #ff4b4b;
+       color: white; font-size: 1rem; cursor: pointer; }}
+.note {{ color: #ffbd45; margin: 1rem 0 0; }}
+</style></head>
+<body><form method="post" action="{html.escape(_base_path() + LOGIN_PATH)}">
+<h1>PPO Lab</h1><p>This dashboard asks for its password before it shows anything.</p>
+<label for="password">password</label>
+<input id="password" name="password" type="password" autocomplete="current-password" autofocus required>
+<input type="hidden" name="next" value="{html.escape(target)}">
+<button type="submit">Log in</button>{message}
+</form></body></html>
+"""
