@@ -2,7 +2,7 @@
 
 - ``streamlit run app.py`` finds ``app = st.App(...)`` below and serves that ASGI app: Streamlit's own server
   with the password gate (dashboard/gate.py) in front of every route. The module is imported then, under its
-  own name, so only the ``else`` branch runs.
+  own name, so only the second branch runs.
 - That App runs this same file as its main page script, under the name ``__main__``: the Home page (the
   runs table). Tests run it the same way (``AppTest.from_file("app.py")``).
 
@@ -19,10 +19,12 @@ if __name__ == "__main__":  # the Home page
 
     page_setup("Home")
     home.render()
-else:  # the server: Streamlit behind the password gate
+elif __name__ != "__mp_main__":  # the server (not a worker process re-importing its parent's main module)
     import streamlit as st
     from starlette.middleware import Middleware
 
     from dashboard.gate import LoginGate
+    from dashboard.media_ids import salt_media_ids
 
+    salt_media_ids()  # /media ids only this process can compute (dashboard/media_ids.py)
     app = st.App(__file__, middleware=[Middleware(LoginGate)])

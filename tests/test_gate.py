@@ -5,6 +5,7 @@ per address and over all addresses. The real server with a real browser: tests/e
 from __future__ import annotations
 
 import asyncio
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -202,3 +203,24 @@ def test_a_login_post_from_another_site_is_refused_and_large_bodies_are_not_read
 def test_without_a_password_the_gate_lets_everything_through() -> None:
     gate = LoginGate(lab, password=lambda: None)
     assert request(gate, "GET", "/media/a.mp4")[2] == b"LAB DATA"
+
+
+def test_media_ids_are_keyed_by_a_secret_of_this_server_process(monkeypatch: pytest.MonkeyPatch) -> None:
+    import subprocess
+    import sys
+
+    from streamlit.runtime import memory_media_file_storage as storage
+
+    from dashboard.media_ids import salt_media_ids
+
+    plain = storage._calculate_file_id(b"a replay video", "video/mp4")
+    code = ("from dashboard.media_ids import salt_media_ids; salt_media_ids(); "
+            "from streamlit.runtime import memory_media_file_storage as s; "
+            "print(s._calculate_file_id(b'a replay video', 'video/mp4'))")
+    ids = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1]).stdout.strip() for _ in range(2)]
+    assert ids[0] != ids[1] and plain not in ids and all(len(i) >= 32 for i in ids)  # a new server, new ids
+    monkeypatch.setattr(storage, "_calculate_file_id", storage._calculate_file_id)  # restored after the test
+    assert salt_media_ids() and salt_media_ids()  # wrapping twice is a no-op
+    first = storage._calculate_file_id(b"a replay video", "video/mp4")
+    assert first == storage._calculate_file_id(b"a replay video", "video/mp4") != plain  # stable within it
