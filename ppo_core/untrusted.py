@@ -8,7 +8,8 @@ reader of such text had its own subset of the defences; here they are once, each
 - size: at most :data:`MAX_BYTES` (1 MB: a config or sweep is a few hundred bytes), read from a regular file
   only (no devices, pipes or folders), never more than one byte past the limit;
 - YAML: aliases refused while parsing (before anything expands), tags beyond the safe ones
-  refused by ``yaml.SafeLoader``, nesting at most :data:`MAX_DEPTH` levels;
+  refused by ``yaml.SafeLoader``, nesting at most :data:`MAX_DEPTH` levels, at most :data:`MAX_NODES`
+  values (which also bounds the time a parse takes);
 - JSON: the same nesting bound (checked without recursion, so a deep document cannot overflow the stack);
 - quoting: :func:`quote` shows at most :data:`QUOTE_CHARS` characters of any value's repr, however large
   the value (``reprlib`` never builds the full repr).
@@ -28,6 +29,7 @@ import yaml
 
 MAX_BYTES = 1_000_000
 MAX_DEPTH = 32
+MAX_NODES = 10_000  # values in one YAML document (a sweep or config holds tens): bounds the parse time too
 QUOTE_CHARS = 80
 
 
@@ -115,9 +117,14 @@ def read_text(path: str | Path, *, limit: int = MAX_BYTES, what: str | None = No
 def parse_yaml(text: str, *, what: str = "the text", limit: int = MAX_BYTES) -> Any:
     """``yaml.safe_load`` of ``text`` without aliases, anchors or deep nesting; UntrustedTextError otherwise."""
     _check_size(text, what, limit)
-    depth = 0
+    depth = nodes = 0
     try:
         for event in yaml.parse(text, Loader=_LOADER):
+            if isinstance(event, yaml.NodeEvent):
+                nodes += 1
+                if nodes > MAX_NODES:
+                    raise UntrustedTextError(f"{what} holds more than {MAX_NODES:,} values; a config or sweep "
+                                             "holds a few dozen")
             if isinstance(event, yaml.AliasEvent):
                 raise UntrustedTextError(f"{what} uses YAML aliases (*name), which are refused (a few of "
                                          "them expand to gigabytes); write the values out instead")

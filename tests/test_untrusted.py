@@ -57,6 +57,8 @@ def test_plain_yaml_and_json_still_load_and_deep_or_huge_documents_do_not(tmp_pa
         assert len(str(refused.value)) < SHORT
     with pytest.raises(UntrustedTextError, match="longer than"):
         parse_yaml("a: " + "x" * MAX_BYTES)
+    with pytest.raises(UntrustedTextError, match="more than 10,000 values"):  # refused early: parsing is slow
+        parse_yaml("a: [" + ",".join(["1"] * 300_000) + "]")
     big = tmp_path / "big.json"
     big.write_text(json.dumps({"learning_rate": "x" * (2 * MAX_BYTES)}))
     with pytest.raises(ConfigError, match="larger than") as too_big:
