@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import html
+import time
 import urllib.parse
 from collections.abc import Awaitable, Callable, MutableMapping
 from http.cookies import SimpleCookie
@@ -188,10 +189,21 @@ class LoginGate:
 
 
 # ---------------------------------------------------------------------------------------------- helpers
+_password_cache: tuple[float, str | None] = (-1e9, None)
+PASSWORD_CACHE_S = 2.0
+
+
 def _configured_password() -> str | None:
+    """auth.configured_password, looked up at most every PASSWORD_CACHE_S (a lookup that falls through to
+    secrets.toml costs ~0.2 ms, and a page load makes dozens of requests)."""
+    global _password_cache
     from dashboard.auth import configured_password
 
-    return configured_password()
+    checked, password = _password_cache
+    if time.monotonic() - checked > PASSWORD_CACHE_S:
+        password = configured_password()
+        _password_cache = (time.monotonic(), password)
+    return password
 
 
 def _base_path() -> str:

@@ -224,3 +224,17 @@ def test_media_ids_are_keyed_by_a_secret_of_this_server_process(monkeypatch: pyt
     assert salt_media_ids() and salt_media_ids()  # wrapping twice is a no-op
     first = storage._calculate_file_id(b"a replay video", "video/mp4")
     assert first == storage._calculate_file_id(b"a replay video", "video/mp4") != plain  # stable within it
+
+
+def test_under_a_base_path_the_gate_guards_and_serves_its_pages_there(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`--server.baseUrlPath lab` (a proxy's sub-path): the same rules under /lab/."""
+    monkeypatch.setattr("dashboard.gate._base_path", lambda: "/lab")
+    gate = make_gate()
+    status, headers, _ = request(gate, "GET", "/lab/Live?run=3")
+    assert status == 303 and headers["location"] == "/lab/_ppo_lab/login?next=%2Flab%2FLive%3Frun%3D3"
+    assert b'action="/lab/_ppo_lab/login"' in request(gate, "GET", "/lab/_ppo_lab/login")[2]
+    assert request(gate, "GET", "/lab/media/a.mp4")[0] == 401
+    assert request(gate, "GET", "/lab/_stcore/health")[0] == 200
+    status, headers, _ = request(gate, "POST", "/lab/_ppo_lab/login", body=f"password={PASSWORD}&next=/lab/".encode())
+    assert status == 303 and headers["location"] == "/lab/" and "Path=/lab/" in headers["set-cookie"]
+    assert request(gate, "GET", "/lab/media/a.mp4", cookie=cookie_of(headers))[2] == b"LAB DATA"
