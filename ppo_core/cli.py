@@ -20,6 +20,7 @@ from typing import Any, NoReturn
 
 from ppo_core.config import ConfigError, FieldSpec, PPOConfig, field_specs, read_config_file
 from ppo_core.records import BaseSink, CheckpointRecord, EpisodeRecord, EvaluationRecord, TrainResult, UpdateRecord
+from ppo_core.untrusted import quote
 
 EXIT_OK = 0
 EXIT_RUN_FAILED = 1  # the run itself ended badly (diverged / failed)
@@ -333,9 +334,10 @@ def resolve_checkpoint(arg: str) -> Path:
         for file_name in RUN_DIR_CHECKPOINTS:
             if (path / file_name).is_file():
                 return (path / file_name).resolve()
-        raise BadInput(f"checkpoint={arg!r} is not allowed: the folder holds none of {', '.join(RUN_DIR_CHECKPOINTS)}")
+        raise BadInput(f"checkpoint={quote(arg)} is not allowed: the folder holds none of "
+                       f"{', '.join(RUN_DIR_CHECKPOINTS)}")
     if not path.is_file():
-        raise BadInput(f"checkpoint={arg!r} is not allowed: no such file (give a .pt file, a run folder or a "
+        raise BadInput(f"checkpoint={quote(arg)} is not allowed: no such file (give a .pt file, a run folder or a "
                        "run name)")
     return path.resolve()
 
