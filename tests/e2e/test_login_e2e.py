@@ -58,11 +58,11 @@ def server(e2e_home: Path) -> Iterator[StreamlitServer]:
 
 
 def fetch(server: StreamlitServer, method: str, url: str, *, cookie: str | None = None,
-          body: bytes | None = None) -> tuple[int, str, bytes]:
+          body: bytes | None = None, headers: dict[str, str] | None = None) -> tuple[int, str, bytes]:
     """One request without following redirects: (status, Location, body)."""
     parts = urllib.parse.urlsplit(url)
     connection = http.client.HTTPConnection(parts.hostname, parts.port, timeout=30)
-    headers = {"Cookie": f"ppo_lab_login={cookie}"} if cookie else {}
+    headers = {**(headers or {}), **({"Cookie": f"ppo_lab_login={cookie}"} if cookie else {})}
     try:
         connection.request(method, parts.path + (f"?{parts.query}" if parts.query else ""), body=body,
                            headers=headers)
@@ -199,15 +199,20 @@ def test_no_url_a_logged_in_browser_loaded_serves_lab_data_without_the_login(ser
 
 
 def test_guessing_from_one_address_is_locked_out(server: StreamlitServer) -> None:
-    """Last in the module: it locks this machine's address out of the login for the next minutes."""
+    """A guesser behind a proxy on this machine: the server (uvicorn) takes the client's address from
+    X-Forwarded-For when the connection comes from 127.0.0.1, so this locks out that address only."""
     from dashboard.logins import ADDRESS_LIMIT
 
+    guesser = {"X-Forwarded-For": "203.0.113.7"}
     statuses = []
     for _ in range(ADDRESS_LIMIT + 1):
-        statuses.append(fetch(server, "POST", f"{server.url}/_ppo_lab/login", body=b"password=guess")[0])
-        if statuses[-1] == 429:
-            break
-    assert statuses[-1] == 429 and set(statuses[:-1]) <= {401}, statuses
+        statuses.append(fetch(server, "POST", f"{server.url}/_ppo_lab/login", body=b"password=guess",
+                              headers=guesser)[0])
+    assert statuses == [401] * ADDRESS_LIMIT + [429], statuses
     status, _, body = fetch(server, "POST", f"{server.url}/_ppo_lab/login",
-                            body=urllib.parse.urlencode({"password": PASSWORD}).encode())
+                            body=urllib.parse.urlencode({"password": PASSWORD}).encode(), headers=guesser)
     assert status == 429 and b"Too many failed logins from this address" in body  # even the right one, for now
+    status, location, _ = fetch(server, "POST", f"{server.url}/_ppo_lab/login",
+                                body=urllib.parse.urlencode({"password": PASSWORD}).encode(),
+                                headers={"X-Forwarded-For": "203.0.113.8"})
+    assert status == 303 and location == "/"  # another address still logs in
