@@ -24,6 +24,7 @@ With a password set (auth.configured_password), a client without a live login ge
 from __future__ import annotations
 
 import asyncio
+import hmac
 import html
 import time
 import urllib.parse
@@ -78,7 +79,7 @@ class LoginGate:
             return
         password = self._password()
         path = _local_path(scope)
-        if password is None or path in OPEN_PATHS:
+        if password is None or scope.get("path") in {_base_path() + p for p in OPEN_PATHS}:  # exactly those
             await self.app(scope, receive, send)
             return
         if scope["type"] == "http" and path == LOGIN_PATH:
@@ -92,13 +93,14 @@ class LoginGate:
             await self._refuse(scope, send, path)
             return
         if scope["type"] == "websocket":
-            await self._websocket(scope, receive, send, login_id)
+            await self._websocket(scope, receive, send, login_id, _cookie(scope) or "")
             return
         await self.app(scope, receive, send)
 
     # ------------------------------------------------------------------------------------------ logged in
-    async def _websocket(self, scope: Scope, receive: Receive, send: Send, login_id: str) -> None:
-        """Pass the session through, but end it the moment its login is logged out."""
+    async def _websocket(self, scope: Scope, receive: Receive, send: Send, login_id: str, token: str) -> None:
+        """Pass the session through, but end it the moment its login is logged out (or, at the tab's next
+        message, once the login has expired)."""
         ended = asyncio.Event()
         self._sockets.setdefault(login_id, set()).add(ended)
 
@@ -110,6 +112,9 @@ class LoginGate:
             done, _ = await asyncio.wait({incoming, stop}, return_when=asyncio.FIRST_COMPLETED)
             if incoming in done:
                 stop.cancel()
+                if self.logins.login_id(token) is None:  # expired while the tab stayed open
+                    ended.set()
+                    return {"type": "websocket.disconnect", "code": 1008}
                 return incoming.result()
             incoming.cancel()
             return {"type": "websocket.disconnect", "code": 1008}
@@ -129,7 +134,7 @@ class LoginGate:
 
     async def _logout(self, scope: Scope, send: Send, login_id: str | None) -> None:
         key = _query(scope).get("k", "")
-        if login_id is not None and key == self.logins.logout_key(login_id):
+        if login_id is not None and hmac.compare_digest(key, self.logins.logout_key(login_id)):
             self.logins.revoke(login_id)
             for ended in self._sockets.pop(login_id, set()):
                 ended.set()

@@ -238,3 +238,40 @@ def test_under_a_base_path_the_gate_guards_and_serves_its_pages_there(monkeypatc
     status, headers, _ = request(gate, "POST", "/lab/_ppo_lab/login", body=f"password={PASSWORD}&next=/lab/".encode())
     assert status == 303 and headers["location"] == "/lab/" and "Path=/lab/" in headers["set-cookie"]
     assert request(gate, "GET", "/lab/media/a.mp4", cookie=cookie_of(headers))[2] == b"LAB DATA"
+
+
+def test_only_the_exact_health_path_is_open() -> None:
+    gate = make_gate()
+    assert request(gate, "GET", "/_stcore/health")[0] == 200
+    for path in ("//_stcore/health", "/./_stcore/health", "/_stcore/health/", "/_stcore/health/../metrics"):
+        assert request(gate, "GET", path)[0] == 401, path
+
+
+def test_a_websocket_ends_at_its_next_message_once_its_login_has_expired() -> None:
+    clock = FakeClock()
+    gate = make_gate(clock)
+    cookie = cookie_of(log_in(gate)[1])
+
+    async def scenario() -> list[dict]:
+        inbox: asyncio.Queue[dict] = asyncio.Queue()
+        sent: list[dict] = []
+
+        async def send(message: dict) -> None:
+            sent.append(message)
+
+        scope = {"type": "websocket", "path": "/_stcore/stream", "query_string": b"", "client": ("10.0.0.1", 1),
+                 "headers": [(b"cookie", f"{COOKIE}={cookie}".encode())]}
+        for message in ({"type": "websocket.connect"}, {"type": "websocket.receive", "text": "rerun"}):
+            await inbox.put(message)
+        session = asyncio.create_task(gate(scope, inbox.get, send))
+        for _ in range(100):  # the accept, then an answer to the connect and to the rerun
+            if len(sent) == 3:
+                break
+            await asyncio.sleep(0.01)
+        clock.now += 12 * 3600 + 1
+        await inbox.put({"type": "websocket.receive", "text": "rerun"})
+        await asyncio.wait_for(session, timeout=10)
+        return sent
+
+    sent = asyncio.run(scenario())
+    assert [m.get("text") for m in sent] == [None, "lab data", "lab data"]  # nothing after the expiry
