@@ -80,6 +80,7 @@ def test_home_empty_state_offers_the_one_click_start(home: Path) -> None:
     assert not at.dataframe
 
 
+@pytest.mark.slow
 def test_the_landing_quick_start_stops_once_landed_on_both_cores_or_one_while_others_train(home: Path) -> None:
     from ppo_core.runs.manager import _managers
 
@@ -173,6 +174,7 @@ def test_train_fields_are_grouped_with_ranges(home: Path) -> None:
     assert _field(at, "num_minibatches").value == fast.num_minibatches
 
 
+@pytest.mark.slow
 def test_train_launches_a_tiny_run_into_the_store(home: Path) -> None:
     at = open_app("pages/1_Train.py")
     at.selectbox(key="env_choice").set_value("CartPole-v1").run()
@@ -414,6 +416,7 @@ def test_checkpoints_evaluates_once_and_shows_the_kept_score_after_a_restart(hom
     assert "Evaluate (100 seeds)" in [b.label for b in open_app("pages/4_Checkpoints.py").button]
 
 
+@pytest.mark.slow
 def test_an_agent_bundle_round_trips_through_two_lab_homes_and_replays(home: Path, real_checkpoint: Path,
                                                                        tmp_path: Path,
                                                                        monkeypatch: pytest.MonkeyPatch) -> None:

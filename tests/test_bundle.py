@@ -67,6 +67,7 @@ def tree(root: Path) -> set[str]:
 
 
 # ------------------------------------------------------------------------------------------------ making
+@pytest.mark.slow
 def test_bundle_holds_exactly_the_documented_members(made) -> None:
     with zipfile.ZipFile(made["bundle"]) as archive:
         names = archive.namelist()
@@ -101,6 +102,7 @@ def test_closest_preset_names_the_fields_that_differ() -> None:
     assert name == "cartpole" and diffs == {}
 
 
+@pytest.mark.slow
 def test_a_second_bundle_reuses_the_kept_evaluation(made, tmp_path: Path) -> None:
     before = len(made["store"].evaluations())
     make_bundle(made["store"], made["checkpoint"], tmp_path / "again.zip", video_seeds=(1,), video_max_steps=20)
@@ -240,6 +242,7 @@ def hostile_cases(made, marker_folder: Path) -> dict[str, tuple[bytes, str]]:
     }
 
 
+@pytest.mark.slow
 def test_hostile_bundles_are_refused_with_one_sentence_and_nothing_is_written(made, tmp_path: Path) -> None:
     marker_folder = tmp_path / "marker"
     marker_folder.mkdir()
@@ -256,6 +259,7 @@ def test_hostile_bundles_are_refused_with_one_sentence_and_nothing_is_written(ma
     assert not (marker_folder / "pwned.txt").exists()  # the pickled os.system never ran
 
 
+@pytest.mark.slow
 def test_the_sum_of_members_within_their_own_limits_is_still_capped(made, tmp_path: Path) -> None:
     zeros = memoryview(bytes(63 * MB))
     data = zip_of([(CHECKPOINT, zeros[:49 * MB]), (ONNX, zeros[:49 * MB]), (VIDEO, zeros)])

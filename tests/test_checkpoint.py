@@ -91,6 +91,7 @@ class Recorder(BaseSink):
         self.updates.append(record)
 
 
+@pytest.mark.slow
 def test_resumed_run_continues_step_update_episode_index_and_wall_time(tmp_path: Path) -> None:
     first = Recorder()
     cfg = CFG.replace(num_steps=256, num_minibatches=4, total_timesteps=512 * 2)  # long enough for episodes

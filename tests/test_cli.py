@@ -18,6 +18,8 @@ import pytest
 
 from ppo_core.store import RunStore
 
+pytestmark = pytest.mark.slow  # every test runs the CLI in its own Python process
+
 REPO = Path(__file__).resolve().parents[1]
 TINY_STEPS = 2048
 RUN_NAME = "cli-tiny"

@@ -231,6 +231,7 @@ def test_page_compares_groups_named_in_the_url(lab: Path) -> None:
     assert dict(at.query_params) == {"groups": f"{a},{b}"}  # the URL reproduces the view
 
 
+@pytest.mark.slow
 def test_page_with_one_pick_asks_for_another_and_with_few_runs_explains(lab: Path) -> None:
     store = RunStore(lab)
     a = _finished_group(store, "good", [90.0, 95.0])

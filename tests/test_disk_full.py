@@ -25,6 +25,8 @@ from ppo_core.runs import RunManager
 from ppo_core.store import RunStore
 from ppo_core.video import encode_mp4
 
+pytestmark = pytest.mark.slow  # real runs on a real full disk
+
 REPO = Path(__file__).resolve().parents[1]
 
 

@@ -164,6 +164,7 @@ def test_the_fused_forward_is_the_modules_own_sequential_forward(activation: str
 
 
 # ---------------------------------------------------------------------------------------------- what fused runs
+@pytest.mark.slow
 def test_layer_norm_is_refused_by_fused_naming_the_module_and_taken_by_autograd_under_auto() -> None:
     actor, critic = build_networks(BOX, PPOConfig(hidden_size=8, layer_norm=True))
     problem = fused_problem(actor, critic)
@@ -450,6 +451,7 @@ def run_cli(home: Path, *args: str) -> subprocess.CompletedProcess[str]:
                            *args, "--no-progress"], cwd=home, env=env, capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_cli_trains_gelu_with_layer_norm_on_autograd_and_says_so() -> None:
     with tempfile.TemporaryDirectory(prefix="engines-cli-") as home:
         proc = run_cli(Path(home), "--set", "activation=gelu", "--set", "layer_norm=true",
@@ -459,6 +461,7 @@ def test_cli_trains_gelu_with_layer_norm_on_autograd_and_says_so() -> None:
         assert load_checkpoint(proc.stdout.strip().splitlines()[-1])["engine"] == "autograd"
 
 
+@pytest.mark.slow
 def test_cli_refuses_fused_with_layer_norm_in_one_line_naming_engine() -> None:
     with tempfile.TemporaryDirectory(prefix="engines-cli-") as home:
         proc = run_cli(Path(home), "--set", "engine=fused", "--set", "layer_norm=true")

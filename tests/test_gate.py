@@ -205,6 +205,7 @@ def test_without_a_password_the_gate_lets_everything_through() -> None:
     assert request(gate, "GET", "/media/a.mp4")[2] == b"LAB DATA"
 
 
+@pytest.mark.slow
 def test_media_ids_are_keyed_by_a_secret_of_this_server_process(monkeypatch: pytest.MonkeyPatch) -> None:
     import subprocess
     import sys

@@ -104,6 +104,7 @@ BELOW = slice(60, 400)
 
 
 # ---------------------------------------------------------------------- which checkpoints are played
+@pytest.mark.slow
 def test_history_checkpoints_in_order_then_the_newer_final(run_dir: Path, rendered) -> None:
     video, _ = rendered
     history = list_history(run_dir)
@@ -217,6 +218,7 @@ def test_banner_changes_only_the_top_band_and_writes_readable_text(plain_first_f
 
 
 # ---------------------------------------------------------------------- options and refusals
+@pytest.mark.slow
 def test_max_steps_caps_every_segment(run_dir: Path) -> None:
     points = learning_checkpoints(run_dir)[:3]
     video = render_learning_video(points, SEED, max_steps=20, title_seconds=0.2)
@@ -226,6 +228,7 @@ def test_max_steps_caps_every_segment(run_dir: Path) -> None:
     assert Decoded(video.data, set()).count == video.num_frames
 
 
+@pytest.mark.slow
 def test_sampled_actions_play_the_same_episode_in_both_passes(run_dir: Path) -> None:
     # Rendering raises if the rendered episode is not the scored one; sampled actions must repeat exactly.
     points = learning_checkpoints(run_dir)[:2]

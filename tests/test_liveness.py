@@ -11,10 +11,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from ppo_core.processes import process_alive, process_identity
 from ppo_core.runs.liveness import mark_abandoned_runs
 from ppo_core.store import RunStore
 from tests.waiting import wait_until
+
+pytestmark = pytest.mark.slow  # CLI runs killed and watched
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -140,6 +140,7 @@ def test_the_state_dict_keys_of_the_default_networks_are_those_old_checkpoints_h
                                          "net.4.weight", "net.4.bias"]
 
 
+@pytest.mark.slow
 def test_flat_adam_matches_torch_adam_and_trains_the_modules_in_place() -> None:
     torch.manual_seed(0)
     actor, critic = build_networks(BOX, PPOConfig(hidden_size=16))

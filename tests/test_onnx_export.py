@@ -24,6 +24,8 @@ from ppo_core.policy import Policy, load_policy
 from ppo_core.presets import get_preset
 from ppo_core.trainer import train
 
+pytestmark = pytest.mark.slow  # three real training runs and their exports (module fixture)
+
 #: (preset, env id, tiny budget): two rollouts of the `fast` and `pendulum` presets, 32 of `cartpole`'s.
 CASES = {
     "lunar": ("fast", "LunarLanderContinuous-v3", 4096),

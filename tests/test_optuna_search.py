@@ -175,6 +175,7 @@ def check_one_completed_one_pruned(manager: RunManager, study: Any, sweep_id: in
                                                                    (1, "opt-t001", "pruned")]
 
 
+@pytest.mark.slow
 def test_a_trial_the_median_pruner_prunes_ends_pruned_with_a_checkpoint(tmp_path: Path) -> None:
     manager = RunManager(tmp_path, max_concurrent=1, executor="thread")
     try:
@@ -189,6 +190,7 @@ def test_a_trial_the_median_pruner_prunes_ends_pruned_with_a_checkpoint(tmp_path
         manager.shutdown()
 
 
+@pytest.mark.slow
 def test_objective_eval_is_a_kept_deterministic_evaluation_of_the_final_checkpoint(tmp_path: Path) -> None:
     manager = RunManager(tmp_path, max_concurrent=2, executor="thread")
     try:
@@ -299,6 +301,7 @@ def test_the_pruned_study_on_local_ray(ray_manager: RunManager) -> None:
         assert run["executor"] == "ray" and run["pid"] != os.getpid()  # trained in a Ray actor
 
 
+@pytest.mark.slow
 def test_the_sweeps_page_shows_a_study_and_trains_its_best_again_with_more_seeds(lab_home: Path) -> None:
     from streamlit.testing.v1 import AppTest
 

@@ -28,6 +28,8 @@ from ppo_core.runs.manager import RunManager
 from tests.test_trainer import Recorder, StopAfterPolls, learning_metrics
 from tests.waiting import HANG_GUARD_S, wait_until
 
+pytestmark = pytest.mark.slow  # two training processes per test
+
 SMALL = PPOConfig(env_id="LunarLanderContinuous-v3", num_envs=4, num_steps=64, num_minibatches=4,
                   update_epochs=3, hidden_size=32, total_timesteps=4 * 64 * 3)
 

@@ -305,6 +305,7 @@ def check_the_population_copied_in_process(manager: RunManager, sweep_id: int, b
     assert rows[1]["end_step"] == store.get_run(member["id"])["global_step"] <= budget
 
 
+@pytest.mark.slow
 def test_a_population_copies_the_best_in_the_members_own_worker_process(tmp_path: Path,
                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     manager = RunManager(tmp_path, max_concurrent=2, executor="process")
@@ -354,6 +355,7 @@ def check_the_sweeps_page_draws_the_lineage(home: Path, sweep_id: int, monkeypat
             page_manager.shutdown(timeout=20)
 
 
+@pytest.mark.slow
 def test_a_population_that_cannot_load_in_process_forks_the_best(tmp_path: Path,
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(RunManager, "can_load_weights", lambda self, run_id: False)  # an executor that cannot

@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import pytest
 import torch
 
 from ppo_core.checkpoint import load_checkpoint, save_checkpoint
@@ -15,6 +16,8 @@ from ppo_core.policy import load_policy
 from ppo_core.records import EvaluationRecord, UpdateRecord
 from ppo_core.trainer import train
 from tests.test_trainer import Recorder, learning_metrics
+
+pytestmark = pytest.mark.slow  # real runs with periodic evaluations
 
 # Pendulum: every episode is 200 steps, so an evaluation's cost is fixed. 128 steps per update.
 EVAL = PPOConfig(env_id="Pendulum-v1", num_envs=2, num_steps=64, num_minibatches=2, update_epochs=2, hidden_size=16,

@@ -135,6 +135,7 @@ def test_fast_preset_differs_from_seed_where_it_claims_to() -> None:
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", preset_names())
 def test_every_preset_trains_with_the_real_engine(name: str, tmp_path: Path) -> None:
     """Two real updates on the real env: the preset is accepted end to end, not only by validate()."""

@@ -37,6 +37,8 @@ from ppo_core.store import RunStore  # noqa: E402
 from ppo_core.sweep import SweepStore, launch_sweep, parse_sweep, sweep_table  # noqa: E402
 from tests.waiting import HANG_GUARD_S, wait_until  # noqa: E402
 
+pytestmark = pytest.mark.slow  # a local Ray cluster and its actors
+
 TINY = {"env_id": "Pendulum-v1", "num_envs": 2, "num_steps": 64, "num_minibatches": 2, "update_epochs": 2,
         "hidden_size": 32, "checkpoint_every": 2}
 LONG = PPOConfig(**TINY, total_timesteps=10_000_000)  # runs until stopped

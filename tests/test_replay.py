@@ -77,6 +77,7 @@ def count_frames(path: Path) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- play_episodes
+@pytest.mark.slow
 def test_trace_holds_frames_actions_values_rewards_for_each_seed(traces: list[EpisodeTrace]) -> None:
     space = gym.make(ENV_ID).action_space
     assert [t.seed for t in traces] == [0, 1]
@@ -155,6 +156,7 @@ def test_bad_replay_input_names_the_field(policy, kwargs, field) -> None:
     assert info.value.field_name == field and "[" in str(info.value)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("env_id", "labels", "size"), [("CartPole-v1", ("action",), (600, 400)),
                                                       ("Pendulum-v1", ("torque",), (500, 500))])
 def test_other_action_spaces_replay_and_encode(env_id, labels, size, tmp_path: Path) -> None:
@@ -196,6 +198,7 @@ def test_mp4_is_h264_600x400_50fps_with_one_frame_per_step(traces, tmp_path: Pat
     assert "moov" in boxes and "mdat" in boxes and boxes.index("moov") < boxes.index("mdat")
 
 
+@pytest.mark.slow
 def test_encode_episodes_concatenated_with_gap_and_one_per_episode(traces, tmp_path: Path) -> None:
     (joined,) = encode_episodes(traces, tmp_path, gap_seconds=0.2)
     gap = 10  # 0.2 s at 50 fps
@@ -210,6 +213,7 @@ def test_encode_episodes_concatenated_with_gap_and_one_per_episode(traces, tmp_p
         assert video.data == video.path.read_bytes() and count_frames(video.path) == trace.length
 
 
+@pytest.mark.slow
 def test_play_and_encode_streams_the_same_episodes_and_video(policy, traces) -> None:
     reports: list[float] = []
     streamed, video = play_and_encode(policy, [0, 1], gap_seconds=0.2, progress=lambda f, m: reports.append(f))
@@ -280,6 +284,7 @@ class HoverPilot:
         return self.policy.value(obs)
 
 
+@pytest.mark.slow
 def test_a_1000_step_episode_renders_and_encodes(policy, tmp_path: Path, record_property) -> None:
     start = time.perf_counter()
     trace = play_episodes(HoverPilot(policy), [0], max_steps=1000)[0]
@@ -317,6 +322,7 @@ def test_dashboard_evaluation_is_kept_in_the_store_and_read_back(checkpoints, tm
     assert len(store.evaluations()) == 1
 
 
+@pytest.mark.slow
 def test_dashboard_learning_video_is_cached_per_files_and_seed(checkpoints, tmp_path: Path) -> None:
     import os
 

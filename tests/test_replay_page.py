@@ -78,6 +78,7 @@ def evaluation_cards(at: AppTest) -> list[str]:
 
 
 # ---------------------------------------------------------------------- kept evaluations
+@pytest.mark.slow
 def test_evaluation_is_kept_and_shown_again_without_recomputing(home: Path, trained: Path) -> None:
     run_id = add_run(home, trained)
     store = RunStore(home)
@@ -110,6 +111,7 @@ def test_evaluation_is_kept_and_shown_again_without_recomputing(home: Path, trai
     assert not evaluation_cards(open_replay(run_id))
 
 
+@pytest.mark.slow
 def test_compare_mode_shows_both_kept_evaluations(home: Path, trained: Path) -> None:
     run_id = add_run(home, trained)
     store = RunStore(home)
@@ -133,6 +135,7 @@ def test_compare_mode_shows_both_kept_evaluations(home: Path, trained: Path) -> 
 
 
 # ---------------------------------------------------------------------- watch it learn
+@pytest.mark.slow
 def test_watch_it_learn_renders_a_downloadable_video_of_every_kept_checkpoint(home: Path, trained: Path) -> None:
     run_id = add_run(home, trained)
     at = open_replay(run_id)

@@ -255,6 +255,8 @@ import json, sys
 from ppo_core.config import PPOConfig
 from ppo_core.runs import get_manager
 
+pytestmark = pytest.mark.slow  # real worker processes
+
 manager = get_manager(sys.argv[1])  # at import, like a Streamlit page that AppTest runs as __main__
 if __name__ == "__main__":
     [run_id] = manager.launch(PPOConfig.from_dict(json.loads(sys.argv[2])), name="from-page")

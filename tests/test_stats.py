@@ -54,6 +54,7 @@ def test_probability_of_improvement_matches_the_analytic_value() -> None:
     assert est.low > 0.5 and est.high - est.low < 0.35
 
 
+@pytest.mark.slow
 def test_probability_of_improvement_covers_the_analytic_value_about_95_percent_of_the_time() -> None:
     truth = float(norm.cdf(0.5 / math.sqrt(2)))
     rng = np.random.default_rng(11)

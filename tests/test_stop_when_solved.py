@@ -17,6 +17,8 @@ from ppo_core.presets import get_preset
 from ppo_core.records import BaseSink, EvaluationRecord
 from ppo_core.trainer import train
 
+pytestmark = pytest.mark.slow  # runs until a real env is solved
+
 
 class Evaluations(BaseSink):
     def __init__(self) -> None:

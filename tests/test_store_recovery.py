@@ -121,6 +121,7 @@ def test_recovery_moves_the_damage_aside_restores_the_backup_and_rebuilds_later_
     assert recover_store(home).rebuilt == []  # a sound store: nothing moved, nothing rebuilt twice
 
 
+@pytest.mark.slow
 def test_a_rebuilt_unfinished_run_resumes_from_its_checkpoint(home: Path) -> None:
     manager = RunManager(home, executor="thread")
     try:
@@ -148,6 +149,7 @@ def test_a_rebuilt_unfinished_run_resumes_from_its_checkpoint(home: Path) -> Non
         manager.shutdown()
 
 
+@pytest.mark.slow
 def test_the_store_command_checks_backs_up_and_recovers(home: Path) -> None:
     trained_run(home, "first")
     env = {**os.environ, "PPO_LAB_HOME": str(home), "PYTHONPATH": str(REPO)}

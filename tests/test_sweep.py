@@ -259,6 +259,7 @@ def test_nothing_imports_ray_and_a_missing_ray_gives_the_install_hint(tmp_path: 
 
 
 # ---------------------------------------------------------------------------------------------- the Sweeps page
+@pytest.mark.slow
 def test_sweeps_page_validates_launches_a_runner_shows_results_and_forks_the_best(lab_home: Path) -> None:
     from streamlit.testing.v1 import AppTest
 
@@ -328,6 +329,7 @@ def test_parallel_coordinates_has_an_axis_per_param_seed_and_result() -> None:
     assert "seed" not in [d.label for d in parallel_coordinates(one_seed, ["activation"]).data[0].dimensions]
 
 
+@pytest.mark.slow
 def test_ctrl_c_in_a_sweep_runner_interrupts_its_runs_and_stops_the_queued_ones(tmp_path: Path) -> None:
     import os
     import signal
@@ -354,6 +356,7 @@ def test_ctrl_c_in_a_sweep_runner_interrupts_its_runs_and_stops_the_queued_ones(
     assert runs["long-t001"]["message"] == "the sweep was interrupted before it started"
 
 
+@pytest.mark.slow
 def test_an_interrupted_grid_sweep_resumes_its_unfinished_runs(tmp_path: Path) -> None:
     import threading
 

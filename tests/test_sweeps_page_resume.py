@@ -15,12 +15,15 @@ import signal
 from pathlib import Path
 
 import optuna
+import pytest
 
 from ppo_core.search.optuna_search import load_study
 from ppo_core.store import RunStore
 from ppo_core.sweep import SweepStore
 from tests.test_optuna_search import kill_a_sweep_runner_mid_trial
 from tests.waiting import wait_until
+
+pytestmark = pytest.mark.slow  # a sweep runner process killed and resumed
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 TrialState = optuna.trial.TrialState

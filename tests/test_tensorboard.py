@@ -38,6 +38,8 @@ from ppo_core.store import RunStore
 from ppo_core.tensorboard_sink import TB_DIR, UPDATE_FIELDS
 from tests.waiting import HANG_GUARD_S
 
+pytestmark = pytest.mark.slow  # CLI runs write event files
+
 REPO = Path(__file__).resolve().parents[1]
 TINY = {"env_id": "Pendulum-v1", "num_envs": 2, "num_steps": 64, "num_minibatches": 2, "update_epochs": 2,
         "hidden_size": 16}

@@ -27,6 +27,8 @@ from ppo_core.runs import RunManager
 from ppo_core.store import RunStore
 from ppo_core.trainer import Trainer, parameters_sha256
 
+pytestmark = pytest.mark.slow  # runs in worker processes load weights
+
 BATCH = 256  # the CartPole preset's steps per update
 
 
