@@ -92,15 +92,24 @@ def _keep_demo_score(db: RunStore) -> None:
 
 def damaged_store_stop(exc: Exception) -> None:
     """The one sentence for a damaged store, the Recover button, and the end of this page's run."""
-    from ppo_core.store_backup import recover_store
+    from ppo_core.store_backup import RecoveryRefused, recover_store
 
-    st.error(str(exc)[0].upper() + str(exc)[1:] + ".", icon=":material/database:")
+    st.error(_sentence(exc), icon=":material/database:")
     if st.button("Recover the store", type="primary", icon=":material/healing:", key="recover_store"):
         with st.spinner("Moving the damaged file aside and restoring the newest backup…"):
-            report = recover_store(home())
+            try:
+                report = recover_store(home())
+            except RecoveryRefused as refused:  # a run still trains, or the file could not be checked
+                st.warning(_sentence(refused), icon=":material/block:")
+                st.stop()
         st.session_state["_store_recovered"] = report.lines()
         st.rerun()
     st.stop()
+
+
+def _sentence(exc: Exception) -> str:
+    text = str(exc)
+    return text[:1].upper() + text[1:] + "."
 
 
 def recovery_notice() -> None:

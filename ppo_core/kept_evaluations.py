@@ -97,6 +97,9 @@ def evaluate_and_keep(store: Any, path: str | Path, *, episodes: int = STANDARD_
                        seconds=time.perf_counter() - started, source=source, checkpoint=path,
                        checkpoint_kind=checkpoint_kind)
     eval_id = store.record_evaluation(record, run_id, sha)
+    from ppo_core.store_backup import backup_quietly
+
+    backup_quietly(store)  # a kept evaluation is in a backup at once: recovery brings it back (issue 21)
     return next(row for row in store.evaluations(checkpoint_sha256=sha) if row["id"] == eval_id)
 
 

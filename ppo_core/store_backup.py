@@ -62,15 +62,30 @@ def list_backups(home: Path) -> list[Path]:
     return sorted(found, key=lambda p: (p.stat().st_mtime, p.name), reverse=True)
 
 
-def _sound(path: Path) -> bool:
-    """Whether ``path`` is a SQLite file that passes quick_check."""
+def quick_check(path: Path) -> list[str]:
+    """SQLite's ``quick_check`` of ``path``, read-only: ``["ok"]`` for a sound file, else its problems.
+
+    A file SQLite cannot read as a database at all is a problem too; an error that says nothing about the
+    file's content (a disk I/O error, a locked or unopenable file: ``sqlite3.OperationalError``) is raised,
+    since only a check that ran can prove damage (issue 21: a removed -wal was taken for damage).
+    """
     try:
-        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=30.0)
         try:
-            return [row[0] for row in conn.execute("PRAGMA quick_check(1)")] == ["ok"]
+            return [row[0] for row in conn.execute("PRAGMA quick_check(3)")]
         finally:
             conn.close()
-    except sqlite3.DatabaseError:
+    except sqlite3.OperationalError:
+        raise
+    except sqlite3.DatabaseError as exc:
+        return [str(exc)]
+
+
+def _sound(path: Path) -> bool:
+    """Whether ``path`` is a SQLite file that passes quick_check (a check that cannot run: not sound)."""
+    try:
+        return quick_check(path) == ["ok"]
+    except sqlite3.OperationalError:
         return False
 
 
@@ -89,6 +104,8 @@ def backup_store(store: RunStore, keep: int = BACKUP_KEEP) -> Path:
         target = sqlite3.connect(temp)
         try:
             store.connection().backup(target)
+            # One self-contained file: a WAL-mode copy would leave .tmp-*-wal / -shm files behind once read.
+            target.execute("PRAGMA journal_mode = DELETE")
         except sqlite3.DatabaseError as exc:
             raise StoreDamagedError(store.path, str(exc)) from None
         finally:
@@ -97,10 +114,35 @@ def backup_store(store: RunStore, keep: int = BACKUP_KEEP) -> Path:
             raise StoreDamagedError(store.path, "its backup copy fails SQLite's integrity check")
         os.replace(temp, final)
     finally:
-        temp.unlink(missing_ok=True)
+        for part in _db_files(temp):
+            part.unlink(missing_ok=True)
     for old in list_backups(store.home)[keep:]:
         old.unlink(missing_ok=True)
+    _remove_leftovers(folder)
     return final
+
+
+def _remove_leftovers(folder: Path, older_than_s: float = 600.0) -> None:
+    """Temporary files of backups that never finished (a killed process): old ones only, never a live copy."""
+    now = time.time()
+    for part in folder.glob(".tmp-*"):
+        try:
+            if now - part.stat().st_mtime > older_than_s:
+                part.unlink()
+        except OSError:
+            continue
+
+
+def backup_quietly(store: RunStore) -> Path | None:
+    """:func:`backup_store` after something finished (a run ended, an evaluation was kept), never raising.
+
+    Why now and not only every BACKUP_EVERY_S: a short session's curves and evaluations were in no backup
+    when its store was damaged (issue 21). A damaged or full store skips it: the last good backups stay.
+    """
+    try:
+        return backup_store(store)
+    except (StoreError, OSError, sqlite3.Error):
+        return None
 
 
 def backup_if_due(store: RunStore, every_s: float = BACKUP_EVERY_S, keep: int = BACKUP_KEEP) -> Path | None:
@@ -118,27 +160,78 @@ def _db_files(path: Path) -> list[Path]:
     return [path, path.with_name(path.name + "-wal"), path.with_name(path.name + "-shm")]
 
 
+class RecoveryRefused(StoreError):
+    """Recovery would risk losing data (a run is training, the file could not be checked); nothing changed."""
+
+
+def _readable_rows(path: Path) -> list[dict]:
+    """The store's queued / running rows if the file can be read at all (read-only), else none."""
+    try:
+        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5.0)
+        try:
+            conn.row_factory = sqlite3.Row
+            return [dict(r) for r in conn.execute(
+                "SELECT id, name, status, pid, pid_start, host, heartbeat FROM runs WHERE status = 'running'")]
+        finally:
+            conn.close()
+    except sqlite3.Error:
+        return []
+
+
+def refuse_while_live(home: Path) -> None:
+    """RecoveryRefused naming the runs a live process is training (their writes would be lost)."""
+    from ppo_core.runs.liveness import live_runs  # late: ppo_core.runs imports this module
+
+    path = home / DB_FILENAME
+    live = live_runs(home, _readable_rows(path) if path.is_file() else [])
+    if live:
+        named = ", ".join(f"{name} ({who})" for name, who in sorted(live.items()))
+        raise RecoveryRefused(f"store recovery refused: {len(live)} run(s) still training ({named}); stop them "
+                              f"or let them end, then recover again (nothing was changed in {home})")
+
+
+def _aside_name(folder: Path, name: str, stamp: str) -> Path:
+    """A name in ``_damaged/`` no earlier recovery used (two recoveries never overwrite each other's files)."""
+    target, counter = folder / f"{name}.{stamp}", 1
+    while target.exists():
+        counter += 1
+        target = folder / f"{name}.{stamp}-{counter}"
+    return target
+
+
 def recover_store(home: Path | str) -> RecoveryReport:
     """Move a damaged store aside, restore the newest sound backup, rebuild runs from their folders.
 
-    Safe to run on a sound store too: nothing is moved then, and only runs missing from it are rebuilt.
+    Never makes things worse (issue 21): it refuses while any run is training (naming them), it moves a
+    file only once ``quick_check`` has proved it damaged (a disk I/O error or a locked file is refused, not
+    taken for damage), and the damaged file goes to ``_damaged/`` with its -wal and -shm, under names no
+    earlier recovery used. Safe to run on a sound store too: nothing is moved then, and only runs missing
+    from it are rebuilt.
     """
     home = Path(home).expanduser().resolve()
     path = home / DB_FILENAME
     report = RecoveryReport()
-    if path.exists() and not _sound(path):
-        aside = home / DAMAGED_DIR
-        aside.mkdir(exist_ok=True)
-        stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
-        for part in _db_files(path):
-            if part.exists():
-                target = aside / f"{part.name}.{stamp}"
-                os.replace(part, target)
-                report.moved_aside.append(target)
-        backup = next((b for b in list_backups(home) if _sound(b)), None)
-        if backup is not None:
-            shutil.copy2(backup, path)
-            report.restored_from = backup
+    refuse_while_live(home)
+    if path.exists():
+        try:
+            problems = quick_check(path)
+        except sqlite3.OperationalError as exc:
+            raise RecoveryRefused(f"store recovery refused: {path} could not be checked ({exc}), which does not "
+                                  "prove it damaged; nothing was moved (retry once the disk or the process "
+                                  "holding it is fine)") from None
+        if problems != ["ok"]:
+            aside = home / DAMAGED_DIR
+            aside.mkdir(exist_ok=True)
+            stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S-%f")
+            for part in _db_files(path):
+                if part.exists():
+                    target = _aside_name(aside, part.name, stamp)
+                    os.replace(part, target)
+                    report.moved_aside.append(target)
+            backup = next((b for b in list_backups(home) if _sound(b)), None)
+            if backup is not None:
+                shutil.copy2(backup, path)
+                report.restored_from = backup
     store = RunStore(home)
     try:
         _rebuild_runs(store, report)
@@ -188,6 +281,16 @@ def _rebuild_runs(store: RunStore, report: RecoveryReport) -> None:
                              "rebuilt from its folder by store recovery (its curves are gone)" if finished else
                              "rebuilt from its folder by store recovery (its curves are gone); resume it to "
                              "continue from latest.pt", global_step=steps)
+        elif known["status"] == "running":
+            # Restored from a backup taken while it trained; no process trains it now (recovery refuses
+            # while one does), so its folder says how far it got.
+            steps = max([known["global_step"], *(int(p["global_step"]) for p in checkpoints.values())])
+            finished = "final" in checkpoints and int(checkpoints["final"]["global_step"]) >= known["total_timesteps"]
+            store.set_status(run_id, "completed" if finished else "interrupted",
+                             "restored by store recovery from a backup taken while it trained (its curve after "
+                             "the backup is gone)" + ("" if finished else "; resume it to continue from latest.pt"),
+                             global_step=steps)
+            report.refreshed.append(folder.name)
         elif refreshed:
             report.refreshed.append(folder.name)
 
@@ -201,19 +304,19 @@ def store_main(argv: Sequence[str] | None = None) -> int:
     if action not in ("check", "backup", "recover") or len(args) > 1:
         print("usage: python -m ppo_core store check|backup|recover", file=sys.stderr)
         return 2
-    home = lab_home()
-    if action == "recover":
-        for line in recover_store(home).lines():
-            print(line)
-        return 0
     try:
+        home = lab_home()
+        if action == "recover":
+            for line in recover_store(home).lines():
+                print(line)
+            return 0
         store = RunStore(home)
         try:
             print(backup_store(store) if action == "backup" else f"{store.path} is sound")
         finally:
             store.close()
-    except StoreDamagedError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except StoreError as exc:  # damaged, refused, unreadable: one sentence (RecoveryRefused changed nothing)
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     return 0
 

@@ -74,6 +74,9 @@ def test_an_open_store_that_gets_damaged_says_so_at_its_next_query(home: Path) -
 
 def test_backups_are_consistent_bounded_and_never_made_of_a_damaged_store(home: Path) -> None:
     trained_run(home, "first")
+    assert list_backups(home)  # made when the run ended (issue 21)
+    for made in list_backups(home):
+        made.unlink()
     store = RunStore(home)
     first = backup_if_due(store)
     assert first is not None and list_backups(home) == [first]
@@ -100,7 +103,9 @@ def test_recovery_moves_the_damage_aside_restores_the_backup_and_rebuilds_later_
     episodes_before = len(store.episodes(1))
     backup = backup_store(store)
     store.close()
-    trained_run(home, "after-backup")  # only its folder will know it
+    trained_run(home, "after-backup")  # only its folder will know it (its own end-of-run backup removed)
+    for newer in list_backups(home)[: list_backups(home).index(backup)]:
+        newer.unlink()
     damaged = damage(home / DB_FILENAME)
 
     report = recover_store(home)

@@ -64,8 +64,10 @@ class RunWatcher:
     """
 
     def __init__(self, store: RunStore, run_id: int, *, parent_pid: int | None = None,
-                 poll_every: float = POLL_EVERY_S, heartbeat_every: float = HEARTBEAT_EVERY_S) -> None:
+                 poll_every: float = POLL_EVERY_S, heartbeat_every: float = HEARTBEAT_EVERY_S,
+                 folder: Path | None = None) -> None:
         self.store = store
+        self.folder = folder  # the run's folder: its process marker gets the heartbeat too
         self.run_id = run_id
         self.parent_pid = parent_pid
         self.poll_every = poll_every
@@ -102,6 +104,10 @@ class RunWatcher:
                     self.interrupt(f"the dashboard server (pid {self.parent_pid}) that started this worker exited")
                 now = time.monotonic()
                 if now - last_beat >= self.heartbeat_every:
+                    if self.folder is not None:
+                        from ppo_core.runs.liveness import touch_process_marker
+
+                        touch_process_marker(self.folder)
                     self.store.heartbeat(self.run_id)
                     last_beat = now
                     if self.parent_pid is None:  # a CLI run: no dashboard's manager may be there to back up

@@ -21,6 +21,7 @@ from typing import Any
 from ppo_core.atomic import NoSpaceError, is_no_space, no_space_in
 from ppo_core.records import TrainResult
 from ppo_core.store import RunStore
+from ppo_core.store_backup import backup_quietly
 
 
 class RunLifecycle:
@@ -48,14 +49,17 @@ class RunLifecycle:
             status, message = "interrupted", interrupt_reason
         self.store.set_status(self.run_id, status, message or None, global_step=result.global_step,
                               heartbeat=time.time())
+        backup_quietly(self.store)  # a finished run is in a backup at once (issue 21), not 5 minutes later
         return dataclasses.replace(result, status=status, message=message)
 
     def fail(self, status: str, message: str, trace: str | None = None,
              expect: Sequence[str] | None = None) -> bool:
         """Record an ending the trainer did not report (it raised, or its worker was lost); with ``expect``
         only if the run is still in one of those statuses (an ending already recorded wins)."""
-        return self.store.set_status(self.run_id, status, message, expect=expect, traceback=trace,
-                                     heartbeat=time.time())
+        changed = self.store.set_status(self.run_id, status, message, expect=expect, traceback=trace,
+                                        heartbeat=time.time())
+        backup_quietly(self.store)
+        return changed
 
 
 def ending_of(exc: BaseException, home: Path) -> tuple[str, str, str | None]:

@@ -8,12 +8,14 @@ each running run's recorded process (pid + creation time, ``ppo_core.processes``
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import time
+from pathlib import Path
 from typing import Any
 
-from ppo_core.processes import process_alive
+from ppo_core.processes import process_alive, process_identity
 from ppo_core.runs.control import held_here
 from ppo_core.store import RunStore
 
@@ -52,3 +54,67 @@ def mark_abandoned_runs(store: RunStore) -> list[int]:
         if reason and store.set_status(run["id"], "interrupted", reason, expect=("running",)):
             marked.append(run["id"])
     return marked
+
+
+# ---------------------------------------------------------------------- a run folder's process marker
+#: Written into a run's folder while a process executes it: recovery reads it when the store cannot be read.
+PROCESS_MARKER = ".process.json"
+
+
+def write_process_marker(folder: Path) -> None:
+    """Note in ``folder`` that this process executes its run (pid, creation time, host).
+
+    Why a file beside the checkpoints: a damaged store cannot say which runs are training, yet recovery must
+    know, since swapping the file under a live writer loses what it writes (issue 21). Best effort.
+    """
+    pid = os.getpid()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / PROCESS_MARKER).write_text(json.dumps({"pid": pid, "pid_start": process_identity(pid),
+                                                         "host": socket.gethostname()}))
+    except OSError:
+        pass
+
+
+def touch_process_marker(folder: Path) -> None:
+    """A heartbeat on the marker (its mtime), for readers on another host that cannot check the pid."""
+    try:
+        os.utime(folder / PROCESS_MARKER)
+    except OSError:
+        pass
+
+
+def remove_process_marker(folder: Path) -> None:
+    """The run's process is done with it: remove the marker if it is still ours."""
+    marker = folder / PROCESS_MARKER
+    try:
+        if json.loads(marker.read_text()).get("pid") == os.getpid():
+            marker.unlink()
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
+def live_runs(home: Path, rows: list[dict[str, Any]] | None = None) -> dict[str, str]:
+    """Runs of ``home`` a live process is executing: name -> who (e.g. "pid 123").
+
+    From the store's running rows when given (``rows``: lifecycle rows) and from every run folder's marker,
+    so it answers even when the store's file cannot be read. This process's own runs count as live.
+    """
+    now, host, me = time.time(), socket.gethostname(), os.getpid()
+    found: dict[str, str] = {}
+    for run in rows or []:
+        if run["status"] != "running":
+            continue
+        if held_here(home, run["id"]) or abandoned_reason(run, now, host=host, reader_pid=me) is None:
+            found[run["name"]] = f"pid {run['pid']}"
+    for marker in sorted(Path(home).glob(f"*/{PROCESS_MARKER}")):
+        try:
+            data = json.loads(marker.read_text())
+            pid, start, where = int(data["pid"]), data.get("pid_start"), str(data.get("host"))
+            age = now - marker.stat().st_mtime
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        alive = process_alive(pid, start) if where == host else age <= STALE_AFTER_S
+        if alive:
+            found.setdefault(marker.parent.name, f"pid {pid}" + ("" if where == host else f" on {where}"))
+    return found

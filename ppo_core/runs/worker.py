@@ -22,6 +22,7 @@ from ppo_core.paths import run_dir
 from ppo_core.records import Control, Sink, TrainResult
 from ppo_core.runs.control import RunWatcher, StoreControl, hold_run, release_run
 from ppo_core.runs.lifecycle import RunLifecycle, ending_of, full_path
+from ppo_core.runs.liveness import remove_process_marker, write_process_marker
 from ppo_core.store import RunStore, StoreError, StoreSink, process_identity
 from ppo_core.tensorboard_sink import TensorBoardSink
 
@@ -72,7 +73,9 @@ def _execute(store: RunStore, run: dict[str, Any], control: Control | None, extr
     lifecycle = RunLifecycle(store, run_id)
     pid = os.getpid()
     lifecycle.start(run, pid=pid, pid_start=process_identity(pid), host=socket.gethostname())
-    watcher = RunWatcher(store, run_id, parent_pid=parent_pid).start()
+    folder = run_dir(home, run["name"])
+    write_process_marker(folder)  # what store recovery reads when the store itself cannot say who is live
+    watcher = RunWatcher(store, run_id, parent_pid=parent_pid, folder=folder).start()
     restore_signals = _install_signal_handlers(watcher) if handle_signals else None
     sink = StoreSink(store, run_id)
     tensorboard = TensorBoardSink()  # <run>/tb/ unless the config's `tensorboard` is off
@@ -82,7 +85,7 @@ def _execute(store: RunStore, run: dict[str, Any], control: Control | None, extr
 
         config = PPOConfig.from_dict(run["config"])  # validates again: the row may come from anywhere
         check_config(config)
-        trainer = Trainer(config, run_dir(home, run["name"]), sinks=[sink, tensorboard, *extra_sinks],
+        trainer = Trainer(config, folder, sinks=[sink, tensorboard, *extra_sinks],
                           control=StoreControl(store, run_id, watcher, control),
                           resume_from=store.resolve_path(run["resume_from"]))
         result = trainer.run()
@@ -103,6 +106,7 @@ def _execute(store: RunStore, run: dict[str, Any], control: Control | None, extr
         if restore_signals is not None:
             restore_signals()
         watcher.close()
+        remove_process_marker(folder)
     return lifecycle.end(result, watcher.interrupt_reason)
 
 

@@ -1,0 +1,171 @@
+"""Issue 21: recovery never destroys, backups hold every finished thing.
+
+Real lab homes, real CLI processes (``python -m ppo_core``), real SQLite files damaged by hand.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ppo_core.processes import process_identity
+from ppo_core.runs.liveness import PROCESS_MARKER
+from ppo_core.store import DB_FILENAME, RunStore
+from ppo_core.store_backup import BACKUP_DIR, DAMAGED_DIR, list_backups
+from tests.test_store_recovery import damage
+from tests.waiting import wait_until
+
+REPO = Path(__file__).resolve().parents[1]
+#: Drops root's power to ignore file modes, so a test running as root feels chmod 444 / 555 like a user.
+NO_OVERRIDE = ["setpriv", "--bounding-set=-dac_override,-dac_read_search", "--"]
+
+
+def cli_env(home: Path) -> dict[str, str]:
+    return {**os.environ, "PPO_LAB_HOME": str(home), "SDL_VIDEODRIVER": "dummy",
+            "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+
+
+def run_cli(home: Path, *args: str, prefix: list[str] | None = None,
+            timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*(prefix or []), sys.executable, "-m", "ppo_core", *args], cwd=REPO, env=cli_env(home),
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def counts(path: Path, run_name: str) -> dict[str, int]:
+    conn = sqlite3.connect(path)
+    try:
+        run_id = conn.execute("SELECT id FROM runs WHERE name = ?", (run_name,)).fetchone()[0]
+        return {table: conn.execute(f"SELECT COUNT(*) FROM {table} WHERE run_id = ?", (run_id,)).fetchone()[0]
+                for table in ("metrics", "episodes", "evaluations")}
+    finally:
+        conn.close()
+
+
+@pytest.fixture(scope="module")
+def evaluated_home(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A lab home with one completed CLI run, evaluated from the CLI: the short session of the issue."""
+    home = tmp_path_factory.mktemp("lab")
+    trained = run_cli(home, "train", "--name", "a", "--preset", "cartpole", "--total-timesteps", "2048",
+                      "--no-progress")
+    assert trained.returncode == 0, trained.stderr
+    evaluated = run_cli(home, "eval", "a", "--episodes", "3", "--no-progress")
+    assert evaluated.returncode == 0, evaluated.stderr
+    return home
+
+
+def test_a_completed_evaluated_run_comes_back_completed_with_its_curve_and_evaluations(evaluated_home: Path,
+                                                                                       tmp_path: Path) -> None:
+    import shutil
+
+    home = tmp_path / "lab"
+    shutil.copytree(evaluated_home, home)
+    before = counts(home / DB_FILENAME, "a")
+    assert before["metrics"] == 8 and before["evaluations"] == 1 and before["episodes"] > 0
+    assert not list((home / BACKUP_DIR).glob(".tmp-*"))  # no -wal / -shm left by the backups
+    damaged = damage(home / DB_FILENAME)
+
+    recovered = run_cli(home, "store", "recover")
+    assert recovered.returncode == 0, recovered.stderr
+    listed = run_cli(home, "list")
+    assert "a  completed  CartPole-v1  step 2048/2048" in listed.stdout, listed.stdout
+    assert counts(home / DB_FILENAME, "a") == before  # every curve row and the kept evaluation
+    aside = list((home / DAMAGED_DIR).iterdir())
+    assert [p.read_bytes() for p in aside] == [damaged]  # the damaged file kept as it was
+
+
+def test_recovery_refuses_while_a_run_trains_and_changes_nothing(tmp_path: Path) -> None:
+    home = tmp_path / "lab"
+    train = subprocess.Popen([sys.executable, "-m", "ppo_core", "train", "--name", "busy", "--preset", "cartpole",
+                              "--total-timesteps", "10000000", "--no-progress"], cwd=REPO, env=cli_env(home),
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_until(lambda: (home / "busy" / "latest.pt").is_file(), "the run's first checkpoint")
+        inode = (home / DB_FILENAME).stat().st_ino
+        refused = run_cli(home, "store", "recover")
+        assert refused.returncode == 2
+        assert len(refused.stderr.strip().splitlines()) == 1 and "refused" in refused.stderr
+        assert f"busy (pid {train.pid})" in refused.stderr and "nothing was changed" in refused.stderr
+        assert (home / DB_FILENAME).stat().st_ino == inode and not (home / DAMAGED_DIR).exists()
+    finally:
+        train.send_signal(signal.SIGINT)  # a clean stop: checkpointed, "stopped"
+        train.wait(timeout=120)
+    listed = run_cli(home, "list")
+    assert "busy  stopped" in listed.stdout, listed.stdout
+
+
+def test_a_damaged_store_is_not_swapped_under_a_live_process_its_folder_names(evaluated_home: Path,
+                                                                              tmp_path: Path) -> None:
+    """The store cannot be read, so only the run folder's marker says who trains: a real live process."""
+    import shutil
+
+    home = tmp_path / "lab"
+    shutil.copytree(evaluated_home, home)
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    try:
+        (home / "a" / PROCESS_MARKER).write_text(json.dumps(
+            {"pid": sleeper.pid, "pid_start": process_identity(sleeper.pid), "host": os.uname().nodename}))
+        damaged = damage(home / DB_FILENAME)
+        refused = run_cli(home, "store", "recover")
+        assert refused.returncode == 2 and f"a (pid {sleeper.pid})" in refused.stderr, refused.stderr
+        assert (home / DB_FILENAME).read_bytes() == damaged
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    assert run_cli(home, "store", "recover").returncode == 0  # its process is gone: now it may
+
+
+def test_a_store_that_cannot_be_checked_is_not_taken_for_damage(evaluated_home: Path, tmp_path: Path) -> None:
+    """An unreadable file (here mode 000, felt by a process without root's override) is an error SQLite
+    cannot check through, like a disk I/O error: recovery refuses instead of moving a sound store aside."""
+    import shutil
+
+    home = tmp_path / "lab"
+    shutil.copytree(evaluated_home, home)
+    store_file = home / DB_FILENAME
+    before = store_file.read_bytes()
+    store_file.chmod(0)
+    try:
+        refused = run_cli(home, "store", "recover", prefix=NO_OVERRIDE)
+    finally:
+        store_file.chmod(0o644)
+    assert refused.returncode == 2, refused.stdout + refused.stderr
+    assert "could not be checked" in refused.stderr and "nothing was moved" in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1
+    assert store_file.read_bytes() == before and not (home / DAMAGED_DIR).exists()
+
+
+def test_backups_are_made_when_a_run_ends_and_after_a_kept_evaluation(evaluated_home: Path) -> None:
+    backups = list_backups(evaluated_home)
+    assert 2 <= len(backups) <= 5
+    newest = sqlite3.connect(backups[0])
+    try:  # the newest backup holds the finished run and its evaluation
+        assert newest.execute("SELECT status FROM runs WHERE name = 'a'").fetchone() == ("completed",)
+        assert newest.execute("SELECT COUNT(*) FROM evaluations").fetchone() == (1,)
+    finally:
+        newest.close()
+    assert RunStore(evaluated_home).find_run("a")["status"] == "completed"
+
+
+def test_the_dashboards_recover_button_refuses_while_a_run_trains(home: Path) -> None:
+    from ppo_core.store_backup import backup_store
+    from tests.test_app_pages import open_app, seed_run
+
+    seed_run(home, "kept-run")
+    backup_store(RunStore(home))
+    (home / "kept-run").mkdir(exist_ok=True)
+    (home / "kept-run" / PROCESS_MARKER).write_text(json.dumps(  # trained by a thread of this very process
+        {"pid": os.getpid(), "pid_start": process_identity(os.getpid()), "host": os.uname().nodename}))
+    damaged = damage(home / DB_FILENAME)
+    at = open_app()
+    next(b for b in at.button if b.label == "Recover the store").click().run()
+    assert not at.exception
+    warnings = [w.value for w in at.warning]
+    assert len(warnings) == 1 and "refused" in warnings[0] and "kept-run (pid" in warnings[0], warnings
+    assert (home / DB_FILENAME).read_bytes() == damaged
