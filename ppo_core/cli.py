@@ -1,4 +1,4 @@
-"""``python -m ppo_core train|eval|list|sweep|export|bundle|store``: headless training and evaluation.
+"""``python -m ppo_core train|resume|eval|list|sweep|export|bundle|store``: headless training and evaluation.
 
 Every hyperparameter flag is generated from :func:`ppo_core.config.field_specs`, so the CLI accepts exactly
 what the dashboard's form does, with the same ranges and messages. Runs land in the same store as the
@@ -50,7 +50,7 @@ def flag_name(spec: FieldSpec) -> str:
 def build_parser(prog: str = "python -m ppo_core") -> argparse.ArgumentParser:
     """The full command line; hyperparameter flags come from the config's field declarations."""
     parser = _OneLineParser(prog=prog, description="PPO Lab: train and evaluate PPO agents.")
-    commands = parser.add_subparsers(dest="command", metavar="{train,eval,list,sweep,export,bundle,store}",
+    commands = parser.add_subparsers(dest="command", metavar="{train,resume,eval,list,sweep,export,bundle,store}",
                                      parser_class=_OneLineParser)
 
     train = commands.add_parser(
@@ -75,6 +75,9 @@ def build_parser(prog: str = "python -m ppo_core") -> argparse.ArgumentParser:
                            help=help_text.replace("%", "%%"),
                            **({"nargs": "?", "const": "true"} if spec.kind is bool else {}))
 
+    from ppo_core import cli_resume
+
+    cli_resume.add_parser(commands)
     evaluate = commands.add_parser(
         "eval", help="deterministic mean ± std return of a checkpoint over fixed seeds",
         description="Evaluate a checkpoint: episode i runs on env seed SEED+i. The result is kept in the lab's "
@@ -298,16 +301,31 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)  # one core per run: the dashboard and other runs share the machine
     home, run_id = create_cli_run(cfg, args.name)
-    progress = ProgressSink(cfg.total_timesteps, enabled=not args.no_progress)
+    return train_and_report(home, run_id, cfg.total_timesteps, progress=not args.no_progress)
+
+
+def train_and_report(home: Path, run_id: int, total_steps: int, *, progress: bool = True) -> int:
+    """Execute stored run ``run_id`` here (train, resume) and print how it ended; returns the exit code.
+
+    A fault that leaves the run resumable (a full disk, a lost second worker) is its status line and one
+    sentence saying how to resume, never a traceback (issue 21)."""
+    from ppo_core.atomic import NoSpaceError
+    from ppo_core.processes import ProcessLost
+
+    bar = ProgressSink(total_steps, enabled=progress)
     health = HealthReport()
     with SignalStopControl() as control:
         try:
-            result = execute_cli_run(home, run_id, control, [progress, health])
+            result = execute_cli_run(home, run_id, control, [bar, health])
         except KeyboardInterrupt:  # the second Ctrl-C; execute_run has recorded the run as interrupted
             print("aborted without a final checkpoint", file=sys.stderr)
             return EXIT_ABORTED
+        except (ProcessLost, NoSpaceError):  # recorded "interrupted" with its sentence by execute_run
+            bar.close()
+            print_resumable(home, run_id)
+            return EXIT_RUN_FAILED
         finally:
-            progress.close()  # a crash's traceback must not be interleaved with a half-drawn bar
+            bar.close()  # a crash's traceback must not be interleaved with a half-drawn bar
     for line in health.lines:  # the last lines say what the watchdog saw; the status line names a fatal one
         print(line)
     print(f"run {result.run_dir.name}: {result.status} at step {result.global_step}"
@@ -317,6 +335,20 @@ def cmd_train(args: argparse.Namespace) -> int:
         return EXIT_RUN_FAILED
     print(Path(result.final_checkpoint).resolve())
     return EXIT_OK if result.status in ("completed", "stopped") else EXIT_RUN_FAILED
+
+
+def print_resumable(home: Path, run_id: int) -> None:
+    """The status line of a run that ended resumable, and the command that resumes it."""
+    from ppo_core.store import RunStore
+
+    store = RunStore(home)
+    try:
+        run = store.get_run(run_id)
+    finally:
+        store.close()
+    print(f"run {run['name']}: {run['status']} at step {run['global_step']} ({run['message']})")
+    print(f"error: run {run['name']} is {run['status']}: {run['message']} (`python -m ppo_core resume {run['name']}` "
+          "continues it)", file=sys.stderr)
 
 
 # ---------------------------------------------------------------------------------------------- eval
@@ -441,9 +473,12 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m ppo_core") ->
         return store_main(argv[1:])
     parser = build_parser(prog)
     args = parser.parse_args(argv)
-    handlers = {"train": cmd_train, "eval": cmd_eval, "list": cmd_list, "export": _exports, "bundle": _exports}
+    from ppo_core.cli_resume import cmd_resume
+
+    handlers = {"train": cmd_train, "resume": cmd_resume, "eval": cmd_eval, "list": cmd_list, "export": _exports,
+                "bundle": _exports}
     if args.command not in handlers:
-        parser.error("choose a command: train, eval, list, sweep, export, bundle or store")
+        parser.error("choose a command: train, resume, eval, list, sweep, export, bundle or store")
     from ppo_core.atomic import NoSpaceError
     from ppo_core.store import StoreDamagedError
 

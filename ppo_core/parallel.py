@@ -39,6 +39,7 @@ from ppo_core.envs import SpaceSpec
 from ppo_core.networks import FlatAdam, bind_to_flat, build_networks, combined_norm
 from ppo_core.normalization import ObsNormalizer, ReturnScaler
 from ppo_core.ppo import LossSettings, update_part
+from ppo_core.processes import ProcessLost
 from ppo_core.rollout import Lockstep, RolloutShard
 
 #: How long one side waits for the other at a meeting point before giving up. Normal waits are
@@ -52,6 +53,11 @@ START_METHOD_ENV = "PPO_LAB_SECOND_WORKER_START"
 
 class SecondWorkerError(RuntimeError):
     """The second process failed or died; the message says what it reported."""
+
+
+class SecondWorkerLost(SecondWorkerError, ProcessLost):
+    """The second process died or stopped answering: a process fault, not the run's. The run ends
+    "interrupted" and resumes from its last checkpoint (issue 21)."""
 
 
 class SharedPartner:
@@ -96,12 +102,12 @@ class SharedPartner:
                 if deadline is None:
                     deadline, next_check = now + MEET_TIMEOUT_SECONDS, now + self._ALIVE_EVERY_S
                 elif now > deadline:
-                    raise SecondWorkerError(f"the other process of this run did not reach the meeting point "
+                    raise SecondWorkerLost(f"the other process of this run did not reach the meeting point "
                                             f"within {MEET_TIMEOUT_SECONDS:.0f} s")
                 elif now > next_check:
                     next_check = now + self._ALIVE_EVERY_S
                     if self.other_alive is not None and not self.other_alive():
-                        raise SecondWorkerError("the other process of this run (workers=2) died at a meeting "
+                        raise SecondWorkerLost("the other process of this run (workers=2) died at a meeting "
                                                 "point")
                 time.sleep(0)  # yield the core
         return float(self._slots[row, other])
@@ -234,16 +240,16 @@ class SecondWorker:
         try:
             self._conn.send(message)
         except (BrokenPipeError, OSError):
-            raise SecondWorkerError(self._death_note()) from None
+            raise SecondWorkerLost(self._death_note()) from None
         self._busy = str(message[0])
 
     def _receive(self, timeout: float | None = None) -> Any:
         try:
             if timeout is not None and not self._conn.poll(timeout):
-                raise SecondWorkerError(f"the second worker did not start within {timeout:.0f} s")
+                raise SecondWorkerLost(f"the second worker did not start within {timeout:.0f} s")
             status, value = self._conn.recv()
         except (EOFError, OSError):
-            raise SecondWorkerError(self._death_note()) from None
+            raise SecondWorkerLost(self._death_note()) from None
         finally:
             self._busy = None
         if status == "error":
@@ -254,7 +260,7 @@ class SecondWorker:
         """True while the process lives; once it died, SecondWorkerError saying how (its exit code)."""
         if self._process.is_alive():
             return True
-        raise SecondWorkerError(self._death_note())
+        raise SecondWorkerLost(self._death_note())
 
     def _death_note(self) -> str:
         self._process.join(timeout=1.0)

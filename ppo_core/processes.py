@@ -42,3 +42,11 @@ def process_alive(pid: int | None, identity: str | None) -> bool:
         return True
     current = process_identity(pid)
     return current is None or current == identity
+
+
+class ProcessLost(RuntimeError):
+    """A process a run depends on died or stopped answering (e.g. the second worker of workers=2).
+
+    A fault of the machine, not of the run: whoever records the ending makes it "interrupted", resumable from
+    the last checkpoint, with this one sentence (issue 21); light to import, so the run layer need not load torch.
+    """

@@ -169,3 +169,63 @@ def test_the_dashboards_recover_button_refuses_while_a_run_trains(home: Path) ->
     warnings = [w.value for w in at.warning]
     assert len(warnings) == 1 and "refused" in warnings[0] and "kept-run (pid" in warnings[0], warnings
     assert (home / DB_FILENAME).read_bytes() == damaged
+
+
+# ---------------------------------------------------------------------- every fault resumable, from the CLI too
+TWO_WORKERS = ["--env", "LunarLanderContinuous-v3", "--total-timesteps", "4096", "--no-progress",
+               *(f"--set={kv}" for kv in ("num_envs=4", "num_steps=64", "num_minibatches=4", "update_epochs=3",
+                                           "hidden_size=32", "workers=2", "checkpoint_every=1"))]
+
+
+def second_worker(train: subprocess.Popen) -> int | None:
+    """The pid of the run's second process (a child of the CLI process that is not multiprocessing's
+    resource tracker), once it is there."""
+    import psutil
+
+    try:
+        children = psutil.Process(train.pid).children()
+    except psutil.NoSuchProcess:
+        return None
+    workers = [c.pid for c in children if "resource_tracker" not in " ".join(c.cmdline())]
+    return workers[0] if workers else None
+
+
+@pytest.mark.slow
+def test_a_killed_second_worker_leaves_the_run_interrupted_and_resume_completes_it(tmp_path: Path) -> None:
+    home = tmp_path / "lab"
+    train = subprocess.Popen([sys.executable, "-m", "ppo_core", "train", "--name", "w2", *TWO_WORKERS], cwd=REPO,
+                             env=cli_env(home), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_until(lambda: (home / "w2" / "latest.pt").is_file(), "the run's first checkpoint", timeout=180)
+        os.kill(wait_until(lambda: second_worker(train), "the second worker"), signal.SIGKILL)
+        out, err = train.communicate(timeout=120)
+    finally:
+        if train.poll() is None:
+            train.kill()
+    assert train.returncode == 1, out + err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert "second worker process (workers=2) died" in err and "`python -m ppo_core resume w2` continues it" in err
+    assert "w2: interrupted at step" in out and "second worker process (workers=2) died" in out, out
+    assert "w2  interrupted" in run_cli(home, "list").stdout
+
+    resumed = run_cli(home, "resume", "w2", "--no-progress")
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert "run w2: completed at step 4096" in resumed.stdout
+    run = RunStore(home).find_run("w2")
+    assert run["status"] == "completed" and run["attempt"] == 2
+    assert any(e["kind"] == "resumed" for e in RunStore(home).events(run["id"]))
+
+
+def test_resume_says_so_when_there_is_no_checkpoint_and_starts_nothing(tmp_path: Path) -> None:
+    from ppo_core.presets import get_preset
+
+    home = tmp_path / "lab"
+    store = RunStore(home)
+    run_id = store.create_run(get_preset("cartpole"), "never-saved")
+    store.set_status(run_id, "interrupted", "killed before its first checkpoint")
+    refused = run_cli(home, "resume", "never-saved")
+    assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1
+    assert "has no checkpoint to resume from" in refused.stderr and "nothing was started" in refused.stderr
+    assert store.get_run(run_id)["status"] == "interrupted"
+    missing = run_cli(home, "resume", "nosuch")
+    assert missing.returncode == 2 and "no such run" in missing.stderr

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from ppo_core.atomic import NoSpaceError, is_no_space, no_space_in
+from ppo_core.processes import ProcessLost
 from ppo_core.records import TrainResult
 from ppo_core.store import RunStore
 from ppo_core.store_backup import backup_quietly
@@ -66,12 +67,15 @@ def ending_of(exc: BaseException, home: Path) -> tuple[str, str, str | None]:
     """(status, message, traceback) of a run whose training raised ``exc``.
 
     A full disk is not the run's fault and its last checkpoint is intact (writes are atomic): it ends
-    "interrupted", resumable, with one sentence and no traceback (issue 14). Ctrl-C also ends "interrupted".
+    "interrupted", resumable, with one sentence and no traceback (issue 14); so does a lost process the run
+    depended on (issue 21). Ctrl-C also ends "interrupted".
     """
     if isinstance(exc, KeyboardInterrupt):
         return "interrupted", "aborted by Ctrl-C", traceback.format_exc()
     if is_no_space(exc):
         return "interrupted", str(no_space_in(exc) or NoSpaceError(full_path(exc, home))), None
+    if isinstance(exc, ProcessLost):  # e.g. the second worker was killed: resumable, one sentence
+        return "interrupted", f"{exc}; resume it to continue from its last checkpoint", None
     return "failed", f"{type(exc).__name__}: {exc}", traceback.format_exc()
 
 
