@@ -1,15 +1,23 @@
-"""Checkpoint files: one self-contained ``.pt`` dict, written atomically, read safely.
+"""Checkpoint files: one self-contained ``.pt`` dict, written atomically, read safely, verified.
 
 Reading always uses ``torch.load(weights_only=True)``: a checkpoint is plain data (tensors, numbers,
 strings, lists, dicts), so loading one can never run code from the file. Every way a file can be wrong
 ends in one CheckpointError with a one-line message saying what is wrong with which file.
+
+Verified on every load (issue 21: one flipped bit in a tensor was evaluated and kept as if sound): the zip's
+own CRC-32 of every member (torch never checks them), and the SHA-256 of the content (every tensor's bytes
+and every value, :func:`content_sha256`) that :func:`save_checkpoint` records inside the file itself. Inside,
+not beside it: the digest travels with every copy (a fork's origin, an upload, a bundle), with no sidecar to
+lose or to race a rewrite of latest.pt. Files written before issue 21 carry no digest: the CRCs still hold.
 """
 
 from __future__ import annotations
 
+import hashlib
 import pickle
 import pickletools
 import zipfile
+import zlib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -29,12 +37,58 @@ class CheckpointError(ValueError):
     """A file that is missing, truncated, corrupt or not a PPO Lab checkpoint."""
 
 
+#: The payload key holding :func:`content_sha256` of the rest, written by save_checkpoint.
+DIGEST_KEY = "content_sha256"
+
+
 def save_checkpoint(path: Path | str, payload: Mapping[str, Any]) -> Path:
-    """Write ``payload`` to ``path`` atomically: readers see the old file or the new one, never half."""
+    """Write ``payload`` to ``path`` atomically (readers see the old file or the new one, never half), with
+    the SHA-256 of its content recorded inside for :func:`load_checkpoint` to check."""
     path = Path(path)
+    data = {key: value for key, value in payload.items() if key != DIGEST_KEY}
+    data[DIGEST_KEY] = content_sha256(data)
     with atomic_write(path) as handle:
-        torch.save(dict(payload), handle)
+        torch.save(data, handle)
     return path
+
+
+def content_sha256(payload: Mapping[str, Any]) -> str:
+    """SHA-256 over a payload's content: every tensor's dtype, shape and bytes, every other value's repr,
+    in order (a loaded payload hashes as the saved one did; the digest key itself is left out)."""
+    digest = hashlib.sha256()
+
+    def walk(value: Any) -> None:
+        if isinstance(value, torch.Tensor):
+            flat = value.detach().cpu().contiguous().reshape(-1)
+            digest.update(f"T{value.dtype}{tuple(value.shape)}:".encode())
+            digest.update(flat.view(torch.uint8).numpy().tobytes() if flat.numel() else b"")
+        elif isinstance(value, Mapping):
+            digest.update(b"{")
+            for key, item in value.items():
+                if key != DIGEST_KEY:
+                    digest.update(repr(key).encode() + b":")
+                    walk(item)
+            digest.update(b"}")
+        elif isinstance(value, (list, tuple)):
+            digest.update(b"[")
+            for item in value:
+                walk(item)
+            digest.update(b"]")
+        else:
+            digest.update(repr(value).encode() + b",")
+
+    walk(payload)
+    return digest.hexdigest()
+
+
+def _crc_problem(path: Path) -> str | None:
+    """The first zip member whose bytes fail their recorded CRC-32 (or why the archive cannot be read)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (OSError, zipfile.BadZipFile, zlib.error, ValueError, EOFError) as exc:
+        return _first_line(exc)
+    return None if bad is None else f"its member {bad} fails the zip's CRC check"
 
 
 def load_checkpoint(path: Path | str) -> dict[str, Any]:
@@ -48,6 +102,9 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
         raise CheckpointError(f"{path} is empty (0 bytes): not a checkpoint")
     if not zipfile.is_zipfile(path):  # torch.save always writes a zip archive; anything else is damaged
         raise CheckpointError(f"{path} is truncated or corrupt (not a torch zip archive)")
+    problem = _crc_problem(path)
+    if problem is not None:
+        raise CheckpointError(f"{path} is damaged ({problem}): use another checkpoint of the run or a sound copy")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
@@ -58,7 +115,12 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
                               "run") from None
     except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError, KeyError, IndexError) as exc:
         raise CheckpointError(f"{path} is truncated or corrupt ({_first_line(exc)})") from None
-    return check_payload(data, path)
+    data = check_payload(data, path)
+    recorded = data.get(DIGEST_KEY)
+    if recorded is not None and recorded != content_sha256(data):
+        raise CheckpointError(f"{path} is damaged (its content does not match the SHA-256 recorded when it was "
+                              "written): use another checkpoint of the run or a sound copy")
+    return data
 
 
 def check_payload(data: Any, path: Path | str = "<checkpoint>") -> dict[str, Any]:

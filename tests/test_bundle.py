@@ -32,7 +32,7 @@ from ppo_core.bundle import (
     make_bundle,
     read_bundle,
 )
-from ppo_core.checkpoint import CheckpointError, load_checkpoint
+from ppo_core.checkpoint import DIGEST_KEY, CheckpointError, content_sha256, load_checkpoint
 from ppo_core.config import PPOConfig
 from ppo_core.kept_evaluations import kept_evaluation
 from ppo_core.policy import load_policy
@@ -211,8 +211,8 @@ def hostile_cases(made, marker_folder: Path) -> dict[str, tuple[bytes, str]]:
     evil_payload = io.BytesIO()
     torch.save({"format": "ppo-lab-checkpoint", "evil": RunsCode(marker)}, evil_payload)
     other = load_checkpoint(made["checkpoint"]) | {"global_step": 12}
-    other_bytes = io.BytesIO()
-    torch.save(other, other_bytes)
+    other_bytes = io.BytesIO()  # a sound checkpoint of its own (its content digest recomputed), not the evaluated one
+    torch.save(other | {DIGEST_KEY: content_sha256(other)}, other_bytes)
     zeros = bytes(65 * MB)
     return {
         "path traversal": (zip_of([(CHECKPOINT, ckpt), ("../evil", b"x")]), "with a path ('../evil')"),

@@ -229,3 +229,82 @@ def test_resume_says_so_when_there_is_no_checkpoint_and_starts_nothing(tmp_path:
     assert store.get_run(run_id)["status"] == "interrupted"
     missing = run_cli(home, "resume", "nosuch")
     assert missing.returncode == 2 and "no such run" in missing.stderr
+
+
+# ---------------------------------------------------------------------- checkpoints verified on load
+def flip_a_bit_in_tensor_data(path: Path) -> None:
+    """Flip one bit inside the stored bytes of the checkpoint's first sizeable tensor (a zip member
+    ``archive/data/N``), leaving every other byte, the zip's directory and its recorded CRCs alone."""
+    import struct
+    import zipfile
+
+    with zipfile.ZipFile(path) as archive:
+        member = next(i for i in archive.infolist() if "/data/" in i.filename and i.file_size >= 64)
+    raw = bytearray(path.read_bytes())
+    name_len, extra_len = struct.unpack("<HH", raw[member.header_offset + 26: member.header_offset + 30])
+    raw[member.header_offset + 30 + name_len + extra_len + 17] ^= 0x04
+    path.write_bytes(bytes(raw))
+
+
+def test_one_flipped_bit_is_refused_by_eval_bundle_resume_upload_and_replay(evaluated_home: Path,
+                                                                            tmp_path: Path) -> None:
+    import shutil
+
+    from ppo_core.checkpoint import CheckpointError
+
+    home = tmp_path / "lab"
+    shutil.copytree(evaluated_home, home)
+    kept = counts(home / DB_FILENAME, "a")["evaluations"]
+    for name in ("final.pt", "latest.pt"):
+        flip_a_bit_in_tensor_data(home / "a" / name)
+    for args in (("eval", str(home / "a" / "final.pt"), "--episodes", "2", "--no-progress"),
+                 ("bundle", str(home / "a" / "final.pt"), "--out", str(tmp_path / "agent.zip"))):
+        refused = run_cli(home, *args)
+        assert refused.returncode == 2, refused.stdout + refused.stderr
+        lines = refused.stderr.strip().splitlines()
+        assert len(lines) == 1 and "is damaged" in lines[0] and "fails the zip's CRC check" in lines[0], lines
+    assert counts(home / DB_FILENAME, "a")["evaluations"] == kept  # nothing kept of a damaged file
+    assert not (tmp_path / "agent.zip").exists()
+
+    store = RunStore(home)
+    store.set_status(store.find_run("a")["id"], "stopped", "stopped by hand")
+    resumed = run_cli(home, "resume", "a")
+    assert resumed.returncode == 2 and "cannot resume run 'a'" in resumed.stderr and "is damaged" in resumed.stderr
+    assert store.find_run("a")["status"] == "stopped"
+    from ppo_core.runs import RunError, RunManager
+
+    manager = RunManager(home, executor="thread")  # the dashboard's Resume button
+    try:
+        with pytest.raises(RunError, match="cannot resume run 'a'.*is damaged"):
+            manager.resume(store.find_run("a")["id"])
+    finally:
+        manager.shutdown()
+    assert store.find_run("a")["status"] == "stopped"
+
+    from dashboard.replaying import render_replay
+    from dashboard.uploads import UploadError, save_upload
+
+    with pytest.raises(UploadError, match="is damaged"):
+        save_upload(home, "shared.pt", (home / "a" / "final.pt").read_bytes())
+    with pytest.raises(CheckpointError, match="is damaged"):
+        render_replay(home / "a" / "final.pt", [0])
+
+
+def test_a_changed_tensor_with_consistent_crcs_fails_the_recorded_sha256(tmp_path: Path) -> None:
+    """Rewritten by a tool that recomputes the CRCs (here torch.save itself) yet changed: the SHA-256
+    recorded inside at write time catches what the CRCs cannot."""
+    import torch
+
+    from ppo_core.checkpoint import DIGEST_KEY, CheckpointError, load_checkpoint, save_checkpoint
+    from ppo_core.presets import get_preset
+    from ppo_core.trainer import Trainer
+
+    torch.set_num_threads(1)
+    trainer = Trainer(get_preset("cartpole").replace(total_timesteps=512), tmp_path / "run")
+    path = save_checkpoint(tmp_path / "sound.pt", trainer.checkpoint_payload())
+    payload = load_checkpoint(path)
+    assert len(payload[DIGEST_KEY]) == 64
+    payload["actor"][next(iter(payload["actor"]))].view(-1)[0] += 1e-3
+    torch.save(payload, tmp_path / "changed.pt")
+    with pytest.raises(CheckpointError, match="does not match the SHA-256 recorded when it was written"):
+        load_checkpoint(tmp_path / "changed.pt")

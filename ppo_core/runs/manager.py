@@ -119,8 +119,17 @@ class RunManager:
             raise RunError(f"run {run['name']!r} is {run['status']}; only "
                            f"{' or '.join(RESUMABLE_STATUSES)} runs can be resumed (fork it to train further)")
         latest = run_dir(self.home, run["name"]) / "latest.pt"
-        resume_from = latest if latest.is_file() else None
-        message = "queued to resume" if resume_from else "queued to start over (no latest.pt to resume from)"
+        origin = self.store.resolve_path(run["resume_from"])  # a fork not yet checkpointed: where it started
+        resume_from = latest if latest.is_file() else origin if origin is not None and origin.is_file() else None
+        if resume_from is not None:
+            from ppo_core.checkpoint import CheckpointError, load_checkpoint  # late: torch
+
+            try:  # a damaged checkpoint is refused here, in one sentence, not as a failed run
+                load_checkpoint(resume_from)
+            except CheckpointError as exc:
+                raise RunError(f"cannot resume run {run['name']!r}: {exc}") from None
+        message = ("queued to resume" if resume_from else
+                   "queued to start over (no latest.pt to resume from)")
         if run["executor"] not in (self.executor.name, "inline"):
             # Said plainly: a Ray run resumed from a local dashboard continues on local processes.
             message += f" on the {self.executor.name} executor (it was launched on {run['executor']})"
