@@ -81,7 +81,7 @@ _demo_kept: set[str] = set()
 
 def _keep_demo_score(db: RunStore) -> None:
     """The demo agent's recorded evaluation, kept once per store, so its score shows without evaluating."""
-    if str(db.path) in _demo_kept:
+    if str(db.path) in _demo_kept or db.read_only:
         return
     _demo_kept.add(str(db.path))
     from ppo_core.demo import demo_available, keep_demo_evaluation
@@ -121,13 +121,25 @@ def recovery_notice() -> None:
 
 def manager() -> RunManager:
     """The process-wide run manager (created on first use, then shared by every session)."""
-    from ppo_core.store import StoreDamagedError
+    from ppo_core.paths import LabHomeError
+    from ppo_core.store import StoreDamagedError, StoreUnavailableError
 
     try:
         return _manager(str(home()))
     except StoreDamagedError as exc:  # opening the store found it damaged (not cached: the next view retries)
         damaged_store_stop(exc)
         raise  # unreachable: st.stop() raises
+    except (StoreUnavailableError, LabHomeError) as exc:  # a home that is a file, a store that is a folder
+        st.error(_sentence(exc), icon=":material/folder_off:")
+        st.stop()
+        raise  # unreachable
+
+
+def read_only_notice(db: RunStore) -> None:
+    """Said once per page (``widgets.page_setup``): the store is shown as it is and nothing can change it."""
+    if db.read_only:
+        st.info(f"The run store {db.path} is read-only: every page shows it as it is, but training, evaluating "
+                "and changing runs need it (and its folder) writable.", icon=":material/lock:")
 
 
 # ---------------------------------------------------------------------- the selected run

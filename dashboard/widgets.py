@@ -57,7 +57,8 @@ def page_setup(title: str) -> None:
             st.page_link(PAGES[key], label=label, icon=page_icon, query_params=params)
         st.divider()
         st.caption("Train, watch and replay PPO agents on Gymnasium environments.")
-    state.store()  # a damaged store stops every page here with one sentence and a Recover button
+    db = state.store()  # a damaged store stops every page here with one sentence and a Recover button
+    state.read_only_notice(db)
 
 
 def page_header(title: str, caption: str) -> None:

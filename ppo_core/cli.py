@@ -254,15 +254,32 @@ def create_cli_run(cfg: PPOConfig, name: str | None) -> tuple[Path, int]:
 
     A bad or taken name is the user's to fix, so it raises BadInput here, before any training starts.
     """
-    from ppo_core.paths import check_run_name, lab_home
-    from ppo_core.store import RunStore
+    from ppo_core.paths import check_run_name, lab_home, run_dir
+    from ppo_core.store import RunStore, StoreReadOnlyError
 
     home = lab_home()
     store = RunStore(home)
     try:
         if name is not None:
             check_run_name(name)
-        return home, store.create_run(cfg, name or auto_run_name(store, cfg), source="cli")
+        name = name or auto_run_name(store, cfg)
+        if store.read_only:
+            raise StoreReadOnlyError(store.path)
+        if store.find_run(name) is not None:
+            raise BadInput(f"run name {name!r} is already taken; choose another or delete that run")
+        folder = run_dir(home, name)
+        made = not folder.exists()
+        try:  # before the row: a folder that cannot be made must not leave a "failed" run behind (issue 21)
+            folder.mkdir(exist_ok=True)
+        except OSError as exc:
+            raise BadInput(f"cannot create the run folder {folder} ({exc.strerror or exc}): make {home} "
+                           "writable or set PPO_LAB_HOME to another folder") from None
+        try:
+            return home, store.create_run(cfg, name, source="cli")
+        except BaseException:
+            if made:
+                folder.rmdir()
+            raise
     except ValueError as exc:  # StoreError is a ValueError too
         raise BadInput(str(exc)) from None
     finally:
@@ -397,9 +414,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from ppo_core.kept_evaluations import as_result, evaluate_and_keep
     from ppo_core.paths import lab_home
     from ppo_core.runs.liveness import mark_abandoned_runs
-    from ppo_core.store import RunStore
+    from ppo_core.store import RunStore, StoreReadOnlyError
 
     store = RunStore(lab_home())  # kept: the dashboard shows this score without recomputing it
+    if store.read_only:
+        store.close()
+        raise StoreReadOnlyError(store.path)
     mark_abandoned_runs(store)
     try:
         row = evaluate_and_keep(store, path, episodes=args.episodes, seed=args.seed,
@@ -424,7 +444,11 @@ def cmd_list(args: argparse.Namespace) -> int:
     home = lab_home()
     store = RunStore(home)
     try:
-        mark_abandoned_runs(store)  # a run whose process was killed is interrupted, not "running" forever
+        if store.read_only:  # shown as it is, said once
+            print(f"note: the run store {store.path} is read-only: listed as it is (a run whose process died "
+                  "may still say running)", file=sys.stderr)
+        else:
+            mark_abandoned_runs(store)  # a run whose process was killed is interrupted, not "running" forever
         runs = store.list_runs()
     finally:
         store.close()
@@ -480,11 +504,12 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m ppo_core") ->
     if args.command not in handlers:
         parser.error("choose a command: train, resume, eval, list, sweep, export, bundle or store")
     from ppo_core.atomic import NoSpaceError
-    from ppo_core.store import StoreDamagedError
+    from ppo_core.paths import LabHomeError
+    from ppo_core.store import StoreError
 
     try:
         return handlers[args.command](args)
-    except (BadInput, ConfigError, StoreDamagedError) as exc:
+    except (BadInput, ConfigError, StoreError, LabHomeError) as exc:  # damaged, read-only, odd paths
         message = " ".join(str(exc).split())  # one line, whatever the message held
         print(f"error: {message}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -10,10 +10,26 @@ HOME_ENV_VAR = "PPO_LAB_HOME"
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
 
 
+class LabHomeError(ValueError):
+    """The lab home is not a folder that can be used (a file of that name, a folder that cannot be made)."""
+
+
 def lab_home() -> Path:
     """The folder holding the run store and every run's checkpoints (created if missing)."""
-    home = Path(os.environ.get(HOME_ENV_VAR) or Path.cwd() / "checkpoints").expanduser().resolve()
-    home.mkdir(parents=True, exist_ok=True)
+    return make_home(Path(os.environ.get(HOME_ENV_VAR) or Path.cwd() / "checkpoints"))
+
+
+def make_home(path: Path) -> Path:
+    """``path`` resolved and created if missing; LabHomeError in one sentence when it cannot be a lab home."""
+    home = path.expanduser().resolve()
+    if home.exists() and not home.is_dir():
+        raise LabHomeError(f"the lab home {home} is a file, not a folder: set {HOME_ENV_VAR} to a folder "
+                           "(or move the file away)")
+    try:
+        home.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise LabHomeError(f"the lab home {home} cannot be created ({exc.strerror or exc}): set {HOME_ENV_VAR} "
+                           "to a folder you can write") from None
     return home
 
 

@@ -153,6 +153,20 @@ class StoreDamagedError(StoreError):
                          "rebuild the missing runs from their folders")
 
 
+class StoreReadOnlyError(StoreError):
+    """A write to a store this process may only read (file or folder without write permission)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        super().__init__(f"the run store {path} is read-only (no permission to write the file or its folder): "
+                         "it can be looked at, not changed; make both writable (e.g. chmod u+w) to train, "
+                         "evaluate or change runs")
+
+
+class StoreUnavailableError(StoreError):
+    """The store cannot be opened at all (a folder where its file should be, a file it cannot read)."""
+
+
 #: What SQLite says of a file that is not (or no longer) a database; "database is locked" and the like are
 #: sqlite3.OperationalError, a subclass, and mean a busy file, not a damaged one.
 _DAMAGE_WORDS = ("not a database", "malformed", "disk image", "file is encrypted", "corrupt")
@@ -161,6 +175,11 @@ _DAMAGE_WORDS = ("not a database", "malformed", "disk image", "file is encrypted
 def _is_damage(exc: BaseException) -> bool:
     return (isinstance(exc, sqlite3.DatabaseError) and not isinstance(exc, sqlite3.OperationalError)
             and any(word in str(exc).lower() for word in _DAMAGE_WORDS))
+
+
+def _is_read_only(exc: BaseException) -> bool:
+    """SQLITE_READONLY and its kin ("attempt to write a readonly database")."""
+    return isinstance(exc, sqlite3.OperationalError) and "readonly" in str(exc).lower()
 
 
 class _GuardedConnection(sqlite3.Connection):
@@ -199,6 +218,8 @@ class _GuardedConnection(sqlite3.Connection):
             raise StoreDamagedError(self.store_path, str(exc)) from None
         if is_no_space(exc):
             raise NoSpaceError(self.store_path) from None
+        if _is_read_only(exc):
+            raise StoreReadOnlyError(self.store_path) from None
 
 
 def _finite_or_none(value: float | None) -> float | None:
@@ -272,11 +293,46 @@ class RunStore:
     """
 
     def __init__(self, home: Path | str) -> None:
-        self.home = Path(home).expanduser().resolve()
-        self.home.mkdir(parents=True, exist_ok=True)
+        from ppo_core.paths import make_home
+
+        self.home = make_home(Path(home))
         self.path = self.home / DB_FILENAME
         self._local = threading.local()
-        self._init_schema()
+        #: True when the store could only be opened for reading (issue 21): pages and ``list`` show it as it
+        #: is, and every write is a StoreReadOnlyError (one sentence) instead of a traceback.
+        self.read_only = False
+        self._uri: str | None = None  # a read-only store's connection URI
+        if self.path.is_dir():
+            raise StoreUnavailableError(f"the run store {self.path} is a folder, not a SQLite file: move it away "
+                                        "(or set PPO_LAB_HOME to another lab home)")
+        try:
+            self._init_schema()
+        except (sqlite3.OperationalError, StoreReadOnlyError) as exc:
+            self.close()
+            if not self.path.is_file() or not (isinstance(exc, StoreReadOnlyError) or _is_read_only(exc)):
+                raise StoreUnavailableError(f"the run store {self.path} cannot be opened ({exc}): check that it "
+                                            "and its folder can be read and written") from None
+            self._open_read_only()
+
+    def _open_read_only(self) -> None:
+        """Open for reading only: ``mode=ro`` (sees the -wal), else ``immutable`` (a read-only folder without
+        the -shm SQLite needs; nothing can write there, so nothing changes under it)."""
+        from urllib.parse import quote
+
+        problem: Exception | None = None
+        for option in ("mode=ro", "immutable=1"):
+            self._uri = f"file:{quote(str(self.path))}?{option}"
+            try:
+                problems = [row[0] for row in self._conn().execute("PRAGMA quick_check(3)")]
+            except (sqlite3.OperationalError, StoreReadOnlyError) as exc:  # (mode=ro in a read-only folder)
+                problem = exc
+                self.close()
+                continue
+            if problems != ["ok"]:
+                raise StoreDamagedError(self.path, "; ".join(problems))
+            self.read_only = True
+            return
+        raise StoreUnavailableError(f"the run store {self.path} cannot be read ({problem}): check its permissions")
 
     # ------------------------------------------------------------------ connections
     def _conn(self) -> sqlite3.Connection:
@@ -288,8 +344,8 @@ class RunStore:
             conn = None
         if conn is None or self._local.pid != os.getpid():
             # isolation_level=None: we issue BEGIN/COMMIT ourselves, so every write is one explicit transaction.
-            conn = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None,
-                                   factory=_GuardedConnection)
+            conn = sqlite3.connect(self._uri or self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None,
+                                   factory=_GuardedConnection, uri=self._uri is not None)
             conn.store_path = self.path
             conn.row_factory = sqlite3.Row
             conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
@@ -336,6 +392,13 @@ class RunStore:
         conn.executescript(f"BEGIN IMMEDIATE; {_SCHEMA} INSERT OR IGNORE INTO meta (key, value) "
                            f"VALUES ('schema_version', '{SCHEMA_VERSION}'); COMMIT;")
         self._add_missing_columns(conn)
+        # A write that changes nothing, rolled back: a file SQLite opened read-only (mode 444) passes every
+        # statement above when the schema exists, and would only fail at the first real write.
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            conn.execute("UPDATE meta SET value = value WHERE key = 'schema_version'")
+        finally:
+            conn.execute("ROLLBACK")
 
     @staticmethod
     def _add_missing_columns(conn: sqlite3.Connection) -> None:

@@ -69,16 +69,21 @@ def quick_check(path: Path) -> list[str]:
     file's content (a disk I/O error, a locked or unopenable file: ``sqlite3.OperationalError``) is raised,
     since only a check that ran can prove damage (issue 21: a removed -wal was taken for damage).
     """
-    try:
-        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=30.0)
+    from urllib.parse import quote
+
+    for option in ("mode=ro", "immutable=1"):  # immutable: a read-only folder without the -shm WAL reads need
         try:
-            return [row[0] for row in conn.execute("PRAGMA quick_check(3)")]
-        finally:
-            conn.close()
-    except sqlite3.OperationalError:
-        raise
-    except sqlite3.DatabaseError as exc:
-        return [str(exc)]
+            conn = sqlite3.connect(f"file:{quote(str(path))}?{option}", uri=True, timeout=30.0)
+            try:
+                return [row[0] for row in conn.execute("PRAGMA quick_check(3)")]
+            finally:
+                conn.close()
+        except sqlite3.OperationalError as exc:
+            if option != "mode=ro" or "readonly" not in str(exc).lower():
+                raise
+        except sqlite3.DatabaseError as exc:
+            return [str(exc)]
+    raise AssertionError("unreachable")
 
 
 def _sound(path: Path) -> bool:
@@ -211,6 +216,9 @@ def recover_store(home: Path | str) -> RecoveryReport:
     home = Path(home).expanduser().resolve()
     path = home / DB_FILENAME
     report = RecoveryReport()
+    if path.is_dir():
+        raise RecoveryRefused(f"store recovery refused: {path} is a folder, not a SQLite file; move it away "
+                              "(nothing was changed)")
     refuse_while_live(home)
     if path.exists():
         try:
@@ -234,6 +242,9 @@ def recover_store(home: Path | str) -> RecoveryReport:
                 report.restored_from = backup
     store = RunStore(home)
     try:
+        if store.read_only:
+            raise RecoveryRefused(f"store recovery refused: {store.path} is read-only (it passed SQLite's check; "
+                                  "nothing was moved): make it and its folder writable to rebuild runs into it")
         _rebuild_runs(store, report)
     finally:
         store.close()
@@ -297,7 +308,7 @@ def _rebuild_runs(store: RunStore, report: RecoveryReport) -> None:
 
 def store_main(argv: Sequence[str] | None = None) -> int:
     """``python -m ppo_core store check|backup|recover``: exit 0 ok, 2 damaged / bad input."""
-    from ppo_core.paths import lab_home
+    from ppo_core.paths import LabHomeError, lab_home
 
     args = list(sys.argv[1:] if argv is None else argv)
     action = args[0] if args else ""
@@ -312,11 +323,18 @@ def store_main(argv: Sequence[str] | None = None) -> int:
             return 0
         store = RunStore(home)
         try:
-            print(backup_store(store) if action == "backup" else f"{store.path} is sound")
+            if action == "backup":
+                print(backup_store(store))
+            else:
+                print(f"{store.path} is sound" + (" (read-only: it can be looked at, not changed)"
+                                                  if store.read_only else ""))
         finally:
             store.close()
-    except StoreError as exc:  # damaged, refused, unreadable: one sentence (RecoveryRefused changed nothing)
+    except (StoreError, LabHomeError) as exc:  # damaged, refused, odd paths: one sentence (nothing changed)
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # e.g. _backups/ cannot be written
+        print(f"error: {exc.strerror or exc}: {exc.filename or home}", file=sys.stderr)
         return 2
     return 0
 

@@ -308,3 +308,86 @@ def test_a_changed_tensor_with_consistent_crcs_fails_the_recorded_sha256(tmp_pat
     torch.save(payload, tmp_path / "changed.pt")
     with pytest.raises(CheckpointError, match="does not match the SHA-256 recorded when it was written"):
         load_checkpoint(tmp_path / "changed.pt")
+
+
+# ---------------------------------------------------------------------- read-only stores and odd paths
+PAGES_SCRIPT = """
+import json, sys
+from streamlit.testing.v1 import AppTest
+out = {}
+for page in [None, "pages/1_Train.py", "pages/2_Live.py", "pages/4_Checkpoints.py", "pages/5_Sweeps.py"]:
+    at = AppTest.from_file(sys.argv[1], default_timeout=120).run()
+    if page:
+        at.switch_page(page).run()
+    out[page or "home"] = {"exception": [e.value for e in at.exception], "error": [e.value for e in at.error],
+                           "read_only": [e.value for e in at.info if "read-only" in e.value],
+                           "runs": [str(df.value["name"].tolist()) for df in at.dataframe if "name" in df.value]}
+print(json.dumps(out))
+"""
+
+
+def pages_seen(home: Path, tmp_path: Path) -> dict:
+    """Each page as a user without root's override sees it (AppTest in a process under setpriv)."""
+    script = tmp_path / "pages_seen.py"
+    script.write_text(PAGES_SCRIPT)
+    seen = subprocess.run([*NO_OVERRIDE, sys.executable, str(script), str(REPO / "app.py")], cwd=REPO,
+                          env=cli_env(home), capture_output=True, text=True, timeout=600)
+    assert seen.returncode == 0, seen.stderr[-3000:]
+    return json.loads(seen.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("made_read_only", ["file 444", "folder 555"])
+def test_a_read_only_store_is_listed_checked_and_shown_and_says_so_once(evaluated_home: Path, tmp_path: Path,
+                                                                         made_read_only: str) -> None:
+    import shutil
+
+    home = tmp_path / "lab"
+    shutil.copytree(evaluated_home, home)
+    before = (home / DB_FILENAME).read_bytes()
+    target, mode = (home / DB_FILENAME, 0o444) if made_read_only == "file 444" else (home, 0o555)
+    target.chmod(mode)
+    try:
+        listed = run_cli(home, "list", prefix=NO_OVERRIDE)
+        checked = run_cli(home, "store", "check", prefix=NO_OVERRIDE)
+        trained = run_cli(home, "train", "--preset", "cartpole", "--total-timesteps", "512", "--no-progress",
+                          prefix=NO_OVERRIDE)
+        seen = pages_seen(home, tmp_path) if made_read_only == "folder 555" else {}  # the harder case
+    finally:
+        target.chmod(0o644 if target.is_file() else 0o755)
+    assert listed.returncode == 0 and "a  completed  CartPole-v1  step 2048/2048" in listed.stdout, listed.stderr
+    assert len(listed.stderr.strip().splitlines()) == 1 and "is read-only" in listed.stderr
+    assert checked.returncode == 0 and "is sound (read-only" in checked.stdout, checked.stderr
+    assert trained.returncode == 2 and len(trained.stderr.strip().splitlines()) == 1
+    assert "is read-only" in trained.stderr and "Traceback" not in trained.stderr
+    for page, view in seen.items():
+        assert not view["exception"] and not [e for e in view["error"] if DB_FILENAME in e], (page, view)
+        assert len(view["read_only"]) == 1, (page, view)  # said once
+    assert not seen or any("'a'" in table for table in seen["home"]["runs"]), seen["home"]
+    assert (home / DB_FILENAME).read_bytes() == before
+    assert RunStore(home).find_run("a")["status"] == "completed"
+
+
+def test_odd_paths_are_one_sentence_and_a_failed_mkdir_leaves_no_run(tmp_path: Path) -> None:
+    home_file = tmp_path / "home-is-a-file"
+    home_file.write_text("not a folder")
+    store_folder = tmp_path / "store-is-a-folder"
+    (store_folder / DB_FILENAME).mkdir(parents=True)
+    for home, says in ((home_file, "is a file, not a folder"), (store_folder, "is a folder, not a SQLite file")):
+        for args in (("list",), ("store", "check"), ("store", "recover"), ("resume", "x")):
+            out = run_cli(home, *args)
+            assert out.returncode == 2 and says in out.stderr, (home, args, out.stderr)
+            assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
+
+    home = tmp_path / "lab"
+    RunStore(home).close()
+    held = sqlite3.connect(home / DB_FILENAME)  # keeps the -wal and -shm: the store stays writable
+    held.execute("SELECT COUNT(*) FROM runs").fetchone()
+    home.chmod(0o555)  # but no run folder can be made
+    try:
+        refused = run_cli(home, "train", "--name", "b", "--preset", "cartpole", "--total-timesteps", "512",
+                          "--no-progress", prefix=NO_OVERRIDE)
+    finally:
+        home.chmod(0o755)
+        held.close()
+    assert refused.returncode == 2 and "cannot create the run folder" in refused.stderr, refused.stderr
+    assert RunStore(home).find_run("b") is None  # a retry is not told "name already taken"

@@ -328,6 +328,8 @@ class RunManager:
         A running run is left alone while its process is alive on this host and its heartbeat is fresh, so a
         CLI run training in another terminal is never touched (``liveness.py``). Returns the ids marked.
         """
+        if self.store.read_only:  # shown as it is (issue 21): nothing can be marked or adopted
+            return []
         marked = mark_abandoned_runs(self.store)
         for run in self.store.lifecycle_rows():
             if held_here(self.home, run["id"]) or run["status"] != "queued":

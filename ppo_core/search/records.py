@@ -53,6 +53,11 @@ class SweepStore:
         self._runs = RunStore(self.home)
         self.path = self.home / DB_FILENAME
         conn = self._conn()
+        #: False for a read-only store that never held a sweep (shown as it is: no tables can be added).
+        self._tables = True
+        if self._runs.read_only:
+            self._tables = conn.execute("SELECT 1 FROM sqlite_master WHERE name = 'sweep_runs'").fetchone() is not None
+            return
         conn.executescript(f"BEGIN IMMEDIATE; {_SCHEMA} COMMIT;")
         for table, added in (("sweeps", _ADDED_COLUMNS), ("sweep_runs", _ADDED_RUN_COLUMNS)):
             have = {row[1] for row in conn.execute(f"PRAGMA table_info({table})")}
@@ -142,6 +147,8 @@ class SweepStore:
     # ------------------------------------------------------------------ reading
     def list(self) -> list[dict[str, Any]]:
         """Every sweep, newest first, with counts of its runs by status."""
+        if not self._tables:
+            return []
         rows = self._conn().execute(
             "SELECT s.*, COUNT(r.id) AS runs, "
             "SUM(r.status IN ('queued', 'running')) AS active, SUM(r.status = 'completed') AS completed, "
