@@ -310,8 +310,10 @@ class RunStore:
         except (sqlite3.OperationalError, StoreReadOnlyError) as exc:
             self.close()
             if not self.path.is_file() or not (isinstance(exc, StoreReadOnlyError) or _is_read_only(exc)):
-                raise StoreUnavailableError(f"the run store {self.path} cannot be opened ({exc}): check that it "
-                                            "and its folder can be read and written") from None
+                raise StoreUnavailableError(f"the run store {self.path} cannot be opened right now ({exc}): "
+                                            "nothing was changed; retry in a moment (a run writing it may hold "
+                                            "its -wal), and check that it and its folder can be read and "
+                                            "written") from None
             self._open_read_only()
 
     def _open_read_only(self) -> None:

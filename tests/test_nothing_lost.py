@@ -93,11 +93,21 @@ def test_recovery_refuses_while_a_run_trains_and_changes_nothing(tmp_path: Path)
         assert len(refused.stderr.strip().splitlines()) == 1 and "refused" in refused.stderr
         assert f"busy (pid {train.pid})" in refused.stderr and "nothing was changed" in refused.stderr
         assert (home / DB_FILENAME).stat().st_ino == inode and not (home / DAMAGED_DIR).exists()
+
+        (home / (DB_FILENAME + "-wal")).unlink()  # the probe of the issue: other processes get disk I/O errors
+        listed = run_cli(home, "list")
+        assert listed.returncode == 2 and len(listed.stderr.strip().splitlines()) == 1, listed.stderr
+        # Without its -wal the main file reads as damaged or fails with an I/O error, depending on timing.
+        assert ("cannot be opened right now" in listed.stderr or "is damaged" in listed.stderr), listed.stderr
+        refused = run_cli(home, "store", "recover")
+        assert refused.returncode == 2 and "busy (pid" in refused.stderr, refused.stderr
+        assert (home / DB_FILENAME).stat().st_ino == inode and not (home / DAMAGED_DIR).exists()
     finally:
         train.send_signal(signal.SIGINT)  # a clean stop: checkpointed, "stopped"
         train.wait(timeout=120)
-    listed = run_cli(home, "list")
-    assert "busy  stopped" in listed.stdout, listed.stdout
+    listed = run_cli(home, "list")  # the writer kept its -wal open and folded it back in: nothing was lost
+    assert "busy  stopped" in listed.stdout, listed.stdout + listed.stderr
+    assert counts(home / DB_FILENAME, "busy")["metrics"] > 0
 
 
 def test_a_damaged_store_is_not_swapped_under_a_live_process_its_folder_names(evaluated_home: Path,
