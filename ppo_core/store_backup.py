@@ -2,13 +2,17 @@
 
 Why: the store is one SQLite file; if it is overwritten or truncated, every page and command would fail and
 the runs' curves would be gone. So a few consistent copies are kept (SQLite's online backup API, safe while
-runs write), made every :data:`BACKUP_EVERY_S` by whichever process looks after runs (a dashboard's run
-manager, a CLI run's watcher), at most :data:`BACKUP_KEEP` of them. Recovery never touches the damaged file
-in place: it is moved aside to ``_damaged/``, the newest sound backup is copied in, and every run folder
-the backup does not know (config.json + checkpoints are on disk) is rebuilt as an ``interrupted`` run, so a
-damaged file loses at most the curve rows written after the last backup, never a run or a checkpoint.
-"""
+runs write): one whenever a run ends and after every kept evaluation (so whatever has finished is in a
+backup at once, issue 21), and one every :data:`BACKUP_EVERY_S` while runs train, made by whichever process
+looks after them (a dashboard's run manager, a CLI run's watcher); at most :data:`BACKUP_KEEP` of them.
 
+Recovery never makes things worse: it refuses while any run is training (its writes would go to a file
+about to be moved), moves a file only once ``quick_check`` proved it damaged (a disk I/O error proves
+nothing), and never touches the damaged file in place: it goes to ``_damaged/`` with its -wal and -shm, the
+newest sound backup is copied in, and every run folder the backup does not know (config.json + checkpoints
+are on disk) is rebuilt, so a damaged file loses at most the curve rows a training run wrote after the last
+backup, never a run, a finished curve, a kept evaluation or a checkpoint.
+"""
 from __future__ import annotations
 
 import os
