@@ -83,7 +83,8 @@ def test_a_completed_evaluated_run_comes_back_completed_with_its_curve_and_evalu
 def test_recovery_refuses_while_a_run_trains_and_changes_nothing(tmp_path: Path) -> None:
     home = tmp_path / "lab"
     train = subprocess.Popen([sys.executable, "-m", "ppo_core", "train", "--name", "busy", "--preset", "cartpole",
-                              "--total-timesteps", "10000000", "--no-progress"], cwd=REPO, env=cli_env(home),
+                              "--total-timesteps", "10000000", "--set", "checkpoint_every=1", "--no-progress"],
+                             cwd=REPO, env=cli_env(home),
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         wait_until(lambda: (home / "busy" / "latest.pt").is_file(), "the run's first checkpoint")
@@ -256,29 +257,32 @@ def flip_a_bit_in_tensor_data(path: Path) -> None:
     path.write_bytes(bytes(raw))
 
 
-def test_one_flipped_bit_is_refused_by_eval_bundle_resume_upload_and_replay(evaluated_home: Path,
-                                                                            tmp_path: Path) -> None:
+def test_one_flipped_bit_is_refused_by_eval_bundle_resume_upload_and_replay(
+        evaluated_home: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
     import shutil
 
     from ppo_core.checkpoint import CheckpointError
+    from ppo_core.cli import main
 
     home = tmp_path / "lab"
     shutil.copytree(evaluated_home, home)
+    monkeypatch.setenv("PPO_LAB_HOME", str(home))
     kept = counts(home / DB_FILENAME, "a")["evaluations"]
     for name in ("final.pt", "latest.pt"):
         flip_a_bit_in_tensor_data(home / "a" / name)
+    capsys.readouterr()
     for args in (("eval", str(home / "a" / "final.pt"), "--episodes", "2", "--no-progress"),
                  ("bundle", str(home / "a" / "final.pt"), "--out", str(tmp_path / "agent.zip"))):
-        refused = run_cli(home, *args)
-        assert refused.returncode == 2, refused.stdout + refused.stderr
-        lines = refused.stderr.strip().splitlines()
+        assert main(list(args)) == 2  # the CLI's own entry point, in this process (saves a torch import each)
+        lines = capsys.readouterr().err.strip().splitlines()
         assert len(lines) == 1 and "is damaged" in lines[0] and "fails the zip's CRC check" in lines[0], lines
     assert counts(home / DB_FILENAME, "a")["evaluations"] == kept  # nothing kept of a damaged file
     assert not (tmp_path / "agent.zip").exists()
 
     store = RunStore(home)
     store.set_status(store.find_run("a")["id"], "stopped", "stopped by hand")
-    resumed = run_cli(home, "resume", "a")
+    resumed = run_cli(home, "resume", "a")  # a real process, as a user types it
     assert resumed.returncode == 2 and "cannot resume run 'a'" in resumed.stderr and "is damaged" in resumed.stderr
     assert store.find_run("a")["status"] == "stopped"
     from ppo_core.runs import RunError, RunManager
