@@ -405,3 +405,23 @@ def test_odd_paths_are_one_sentence_and_a_failed_mkdir_leaves_no_run(tmp_path: P
         held.close()
     assert refused.returncode == 2 and "cannot create the run folder" in refused.stderr, refused.stderr
     assert RunStore(home).find_run("b") is None  # a retry is not told "name already taken"
+
+
+def test_a_worker_crashing_in_native_code_ends_interrupted_and_resumable(tmp_path: Path) -> None:
+    """A dashboard run's worker process dies of SIGSEGV (as a crash in an env's C code would)."""
+    from ppo_core.presets import get_preset
+    from ppo_core.runs import RunManager
+
+    manager = RunManager(tmp_path / "lab", executor="process")
+    try:
+        [run_id] = manager.launch(get_preset("cartpole").replace(total_timesteps=10_000_000, checkpoint_every=1),
+                                  name="crashy")
+        worker = wait_until(lambda: (lambda r: r["status"] == "running" and r["pid"] != os.getpid()
+                                     and r["global_step"] > 0 and r["pid"])(manager.store.get_run(run_id)),
+                            "the worker's first update", timeout=180)
+        os.kill(worker, signal.SIGSEGV)
+        run = manager.wait(run_id, timeout=60)
+    finally:
+        manager.shutdown()
+    assert run["status"] == "interrupted", run
+    assert "crashed with SIGSEGV; resume it" in run["message"]

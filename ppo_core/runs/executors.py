@@ -67,7 +67,9 @@ class ProcessHandle:
             sig = signal.Signals(-code)
             if sig in _INTERRUPTING_SIGNALS:
                 return "interrupted", f"the worker process (pid {self.pid}) was killed by {sig.name}"
-            return "failed", f"the worker process (pid {self.pid}) crashed with {sig.name}"
+            # A crash in native code is a process fault too: its last checkpoint is intact (issue 21).
+            return "interrupted", (f"the worker process (pid {self.pid}) crashed with {sig.name}; resume it to "
+                                   "continue from its last checkpoint")
         return "failed", f"the worker process (pid {self.pid}) exited with code {code} before recording an end"
 
     def kill(self) -> None:
