@@ -321,17 +321,22 @@ class RunStore:
         the -shm SQLite needs; nothing can write there, so nothing changes under it)."""
         from urllib.parse import quote
 
+        stat = self.path.stat()
+        key = (str(self.path), stat.st_ino, stat.st_size, stat.st_mtime_ns)  # checked once, as check_integrity does
         problem: Exception | None = None
         for option in ("mode=ro", "immutable=1"):
             self._uri = f"file:{quote(str(self.path))}?{option}"
+            check = "SELECT 'ok' FROM meta LIMIT 1" if key in _checked else "PRAGMA quick_check(3)"
             try:
-                problems = [row[0] for row in self._conn().execute("PRAGMA quick_check(3)")]
+                problems = [row[0] for row in self._conn().execute(check)]
             except (sqlite3.OperationalError, StoreReadOnlyError) as exc:  # (mode=ro in a read-only folder)
                 problem = exc
                 self.close()
                 continue
             if problems != ["ok"]:
                 raise StoreDamagedError(self.path, "; ".join(problems))
+            with _checked_lock:
+                _checked.add(key)
             self.read_only = True
             return
         raise StoreUnavailableError(f"the run store {self.path} cannot be read ({problem}): check its permissions")
