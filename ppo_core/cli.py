@@ -11,6 +11,7 @@ scripts and people both read that line, and a traceback would bury it.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import sys
 from collections.abc import Sequence
@@ -265,8 +266,6 @@ def create_cli_run(cfg: PPOConfig, name: str | None) -> tuple[Path, int]:
         name = name or auto_run_name(store, cfg)
         if store.read_only:
             raise StoreReadOnlyError(store.path)
-        if store.find_run(name) is not None:
-            raise BadInput(f"run name {name!r} is already taken; choose another or delete that run")
         folder = run_dir(home, name)
         made = not folder.exists()
         try:  # before the row: a folder that cannot be made must not leave a "failed" run behind (issue 21)
@@ -276,9 +275,10 @@ def create_cli_run(cfg: PPOConfig, name: str | None) -> tuple[Path, int]:
                            "writable or set PPO_LAB_HOME to another folder") from None
         try:
             return home, store.create_run(cfg, name, source="cli")
-        except BaseException:
+        except BaseException:  # e.g. the name is taken: leave no empty folder of ours behind
             if made:
-                folder.rmdir()
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
             raise
     except ValueError as exc:  # StoreError is a ValueError too
         raise BadInput(str(exc)) from None
