@@ -289,7 +289,11 @@ class RunActor:
             result = trainer.run()
             self._send(("end", result.status, result.message, result.global_step, result.best_mean_return))
         except BaseException as exc:  # noqa: BLE001 - reported to the manager, which records it as "failed"
-            self._send(("error", type(exc).__name__, str(exc), traceback.format_exc()))
+            from ppo_core.processes import ProcessLost
+
+            # A lost process (the second worker) is named as such: the bridge ends the run resumable.
+            name = ProcessLost.__name__ if isinstance(exc, ProcessLost) else type(exc).__name__
+            self._send(("error", name, str(exc), traceback.format_exc()))
 
     def _send(self, item: tuple[Any, ...]) -> None:
         with self._lock:
@@ -616,7 +620,10 @@ class RayRunHandle:
         elif kind == "error":
             _, type_name, text, trace = item
             sink.on_end(TrainResult("failed", text, 0, None, None, folder))  # flushes buffered episodes
-            lifecycle.fail("failed", f"{type_name}: {text}", trace)
+            if type_name == "ProcessLost":  # interrupted and resumable, one sentence (as ending_of says locally)
+                lifecycle.fail("interrupted", f"{text}; resume it to continue from its last checkpoint")
+            else:
+                lifecycle.fail("failed", f"{type_name}: {text}", trace)
             return True
         return False
 
