@@ -8,6 +8,7 @@ each watched by an owner thread of the manager that records how it ended and sta
 from __future__ import annotations
 
 import atexit
+import contextlib
 import multiprocessing
 import multiprocessing.util  # noqa: F401 - imported before our atexit hook, so its own exit hook runs after ours
 import os
@@ -105,9 +106,16 @@ class RunManager:
         for run_name in names:
             self._check_free(run_name)
         group_id = self.store.next_group_id() if len(configs) > 1 else None
-        ids = [self.store.create_run(c, n, source="dashboard", executor=self.executor.name, group_id=group_id,
-                                     owner_pid=self._pid, owner_manager=self.token)
-               for c, n in zip(configs, names, strict=True)]
+        folders = _make_folders([run_dir(self.home, n) for n in names])  # before the rows (issue 21)
+        try:
+            ids = [self.store.create_run(c, n, source="dashboard", executor=self.executor.name, group_id=group_id,
+                                         owner_pid=self._pid, owner_manager=self.token)
+                   for c, n in zip(configs, names, strict=True)]
+        except BaseException:
+            for folder in folders:  # a store that refused the rows (read-only, say) leaves no folders either
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
+            raise
         self._schedule()
         return ids
 
@@ -432,6 +440,23 @@ class RunManager:
             counter += 1
             name = f"{base}-{counter}"
         return check_run_name(name)
+
+
+def _make_folders(folders: list[Path]) -> list[Path]:
+    """Create the new runs' folders; a folder that cannot be made is a RunError naming it, and none of the
+    others is left behind (a run row whose folder could never exist would end "failed" and hold its name)."""
+    made: list[Path] = []
+    for folder in folders:
+        try:
+            folder.mkdir()
+        except OSError as exc:
+            for done in made:
+                with contextlib.suppress(OSError):
+                    done.rmdir()
+            raise RunError(f"cannot create the run folder {folder} ({exc.strerror or exc}): make the lab home "
+                           "writable or point PPO_LAB_HOME at another folder") from None
+        made.append(folder)
+    return made
 
 
 def _starting_worker_process() -> bool:
