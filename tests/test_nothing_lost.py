@@ -397,14 +397,21 @@ def test_odd_paths_are_one_sentence_and_a_failed_mkdir_leaves_no_run(tmp_path: P
     held = sqlite3.connect(home / DB_FILENAME)  # keeps the -wal and -shm: the store stays writable
     held.execute("SELECT COUNT(*) FROM runs").fetchone()
     home.chmod(0o555)  # but no run folder can be made
+    launch = ("import sys; from ppo_core.presets import get_preset; from ppo_core.runs import RunError, RunManager\n"
+              "manager = RunManager(sys.argv[1], executor='thread')\n"
+              "try:\n    manager.launch(get_preset('cartpole'), name='c')\nexcept RunError as exc:\n    print(exc)\n"
+              "manager.shutdown()\n")
     try:
         refused = run_cli(home, "train", "--name", "b", "--preset", "cartpole", "--total-timesteps", "512",
                           "--no-progress", prefix=NO_OVERRIDE)
+        launched = subprocess.run([*NO_OVERRIDE, sys.executable, "-c", launch, str(home)], cwd=REPO,
+                                  env=cli_env(home), capture_output=True, text=True, timeout=240)
     finally:
         home.chmod(0o755)
         held.close()
     assert refused.returncode == 2 and "cannot create the run folder" in refused.stderr, refused.stderr
-    assert RunStore(home).find_run("b") is None  # a retry is not told "name already taken"
+    assert "cannot create the run folder" in launched.stdout, launched.stdout + launched.stderr  # the dashboard's
+    assert RunStore(home).find_run("b") is None and RunStore(home).find_run("c") is None  # no "name taken" later
 
 
 def test_a_worker_crashing_in_native_code_ends_interrupted_and_resumable(tmp_path: Path) -> None:
