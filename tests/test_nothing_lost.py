@@ -432,3 +432,31 @@ def test_a_worker_crashing_in_native_code_ends_interrupted_and_resumable(tmp_pat
         manager.shutdown()
     assert run["status"] == "interrupted", run
     assert "crashed with SIGSEGV; resume it" in run["message"]
+
+
+def test_a_run_the_restored_backup_caught_training_gets_its_folders_ending(tmp_path: Path) -> None:
+    from ppo_core.presets import get_preset
+    from ppo_core.runs import RunManager
+    from ppo_core.store_backup import backup_store, recover_store
+
+    home = tmp_path / "lab"
+    manager = RunManager(home, executor="thread")
+    try:
+        [run_id] = manager.launch(get_preset("cartpole").replace(total_timesteps=1_000_000, checkpoint_every=1),
+                                  name="mid")
+        wait_until(lambda: (home / "mid" / "latest.pt").is_file(), "the first checkpoint", timeout=120)
+        caught = backup_store(manager.store)  # taken while it trains: the row says "running"
+        manager.stop(run_id)
+        stopped = manager.wait(run_id, timeout=60)
+    finally:
+        manager.shutdown()
+    for newer in list_backups(home)[: list_backups(home).index(caught)]:
+        newer.unlink()  # as if the store was damaged before its end-of-run backup
+    damage(home / DB_FILENAME)
+    report = recover_store(home)
+    assert report.restored_from == caught and report.refreshed == ["mid"]
+    run = RunStore(home).find_run("mid")
+    assert run["status"] == "interrupted" and "taken while it trained" in run["message"]
+    assert run["global_step"] == stopped["global_step"]  # how far its folder says it got
+    kinds = {c["kind"]: c["global_step"] for c in RunStore(home).checkpoints(run["id"])}
+    assert kinds["final"] == stopped["global_step"]
