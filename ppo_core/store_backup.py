@@ -180,7 +180,8 @@ def _readable_rows(path: Path) -> list[dict]:
         try:
             conn.row_factory = sqlite3.Row
             return [dict(r) for r in conn.execute(
-                "SELECT id, name, status, pid, pid_start, host, heartbeat FROM runs WHERE status = 'running'")]
+                "SELECT id, name, status, pid, pid_start, host, heartbeat, owner_pid, owner_start FROM runs "
+                "WHERE status IN ('queued', 'running')")]
         finally:
             conn.close()
     except sqlite3.Error:
@@ -195,7 +196,7 @@ def refuse_while_live(home: Path) -> None:
     live = live_runs(home, _readable_rows(path) if path.is_file() else [])
     if live:
         named = ", ".join(f"{name} ({who})" for name, who in sorted(live.items()))
-        raise RecoveryRefused(f"store recovery refused: {len(live)} run(s) still training ({named}); stop them "
+        raise RecoveryRefused(f"store recovery refused: {len(live)} run(s) queued or training ({named}); stop them "
                               f"or let them end, then recover again (nothing was changed in {home})")
 
 

@@ -97,16 +97,19 @@ def remove_process_marker(folder: Path) -> None:
 def live_runs(home: Path, rows: list[dict[str, Any]] | None = None) -> dict[str, str]:
     """Runs of ``home`` a live process is executing: name -> who (e.g. "pid 123").
 
-    From the store's running rows when given (``rows``: lifecycle rows) and from every run folder's marker,
-    so it answers even when the store's file cannot be read. This process's own runs count as live.
+    From the store's queued and running rows when given (``rows``: lifecycle rows; a queued run counts while
+    the process that will start it lives) and from every run folder's marker, so it answers even when the
+    store's file cannot be read. This process's own runs count as live.
     """
     now, host, me = time.time(), socket.gethostname(), os.getpid()
     found: dict[str, str] = {}
     for run in rows or []:
-        if run["status"] != "running":
-            continue
-        if held_here(home, run["id"]) or abandoned_reason(run, now, host=host, reader_pid=me) is None:
-            found[run["name"]] = f"pid {run['pid']}"
+        if run["status"] == "queued":  # about to start: its owner (a dashboard's manager, a CLI resume) lives
+            if run.get("host") == host and process_alive(run.get("owner_pid"), run.get("owner_start")):
+                found[run["name"]] = f"queued by pid {run['owner_pid']}"
+        elif run["status"] == "running":
+            if held_here(home, run["id"]) or abandoned_reason(run, now, host=host, reader_pid=me) is None:
+                found[run["name"]] = f"pid {run['pid']}"
     for marker in sorted(Path(home).glob(f"*/{PROCESS_MARKER}")):
         try:
             data = json.loads(marker.read_text())
