@@ -238,7 +238,8 @@ def test_resume_says_so_when_there_is_no_checkpoint_and_starts_nothing(tmp_path:
     assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1
     assert "has no checkpoint to resume from" in refused.stderr and "nothing was started" in refused.stderr
     assert store.get_run(run_id)["status"] == "interrupted"
-    missing = run_cli(home, "resume", "nosuch")
+    missing = subprocess.run([sys.executable, "-m", "ppo_core.lab_command", "resume", "nosuch"], cwd=REPO,
+                             env=cli_env(home), capture_output=True, text=True, timeout=120)  # = ppo-lab resume
     assert missing.returncode == 2 and "no such run" in missing.stderr
 
 
