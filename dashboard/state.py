@@ -81,7 +81,7 @@ _demo_kept: set[str] = set()
 
 def _keep_demo_score(db: RunStore) -> None:
     """The demo agent's recorded evaluation, kept once per store, so its score shows without evaluating."""
-    if str(db.path) in _demo_kept:
+    if str(db.path) in _demo_kept or db.read_only:
         return
     _demo_kept.add(str(db.path))
     from ppo_core.demo import demo_available, keep_demo_evaluation
@@ -92,15 +92,24 @@ def _keep_demo_score(db: RunStore) -> None:
 
 def damaged_store_stop(exc: Exception) -> None:
     """The one sentence for a damaged store, the Recover button, and the end of this page's run."""
-    from ppo_core.store_backup import recover_store
+    from ppo_core.store_backup import RecoveryRefused, recover_store
 
-    st.error(str(exc)[0].upper() + str(exc)[1:] + ".", icon=":material/database:")
+    st.error(_sentence(exc), icon=":material/database:")
     if st.button("Recover the store", type="primary", icon=":material/healing:", key="recover_store"):
         with st.spinner("Moving the damaged file aside and restoring the newest backup…"):
-            report = recover_store(home())
+            try:
+                report = recover_store(home())
+            except RecoveryRefused as refused:  # a run still trains, or the file could not be checked
+                st.warning(_sentence(refused), icon=":material/block:")
+                st.stop()
         st.session_state["_store_recovered"] = report.lines()
         st.rerun()
     st.stop()
+
+
+def _sentence(exc: Exception) -> str:
+    text = str(exc)
+    return text[:1].upper() + text[1:] + "."
 
 
 def recovery_notice() -> None:
@@ -112,13 +121,25 @@ def recovery_notice() -> None:
 
 def manager() -> RunManager:
     """The process-wide run manager (created on first use, then shared by every session)."""
-    from ppo_core.store import StoreDamagedError
+    from ppo_core.paths import LabHomeError
+    from ppo_core.store import StoreDamagedError, StoreUnavailableError
 
     try:
         return _manager(str(home()))
     except StoreDamagedError as exc:  # opening the store found it damaged (not cached: the next view retries)
         damaged_store_stop(exc)
         raise  # unreachable: st.stop() raises
+    except (StoreUnavailableError, LabHomeError) as exc:  # a home that is a file, a store that is a folder
+        st.error(_sentence(exc), icon=":material/folder_off:")
+        st.stop()
+        raise  # unreachable
+
+
+def read_only_notice(db: RunStore) -> None:
+    """Said once per page (``widgets.page_setup``): the store is shown as it is and nothing can change it."""
+    if db.read_only:
+        st.info(f"The run store {db.path} is read-only: every page shows it as it is, but training, evaluating "
+                "and changing runs need it (and its folder) writable.", icon=":material/lock:")
 
 
 # ---------------------------------------------------------------------- the selected run

@@ -1,4 +1,4 @@
-"""``python -m ppo_core train|eval|list|sweep|export|bundle|store``: headless training and evaluation.
+"""``python -m ppo_core train|resume|eval|list|sweep|export|bundle|store``: headless training and evaluation.
 
 Every hyperparameter flag is generated from :func:`ppo_core.config.field_specs`, so the CLI accepts exactly
 what the dashboard's form does, with the same ranges and messages. Runs land in the same store as the
@@ -11,6 +11,7 @@ scripts and people both read that line, and a traceback would bury it.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import sys
 from collections.abc import Sequence
@@ -51,7 +52,7 @@ def flag_name(spec: FieldSpec) -> str:
 def build_parser(prog: str = "python -m ppo_core") -> argparse.ArgumentParser:
     """The full command line; hyperparameter flags come from the config's field declarations."""
     parser = _OneLineParser(prog=prog, description="PPO Lab: train and evaluate PPO agents.")
-    commands = parser.add_subparsers(dest="command", metavar="{train,eval,list,sweep,export,bundle,store}",
+    commands = parser.add_subparsers(dest="command", metavar="{train,resume,eval,list,sweep,export,bundle,store}",
                                      parser_class=_OneLineParser)
 
     train = commands.add_parser(
@@ -76,6 +77,9 @@ def build_parser(prog: str = "python -m ppo_core") -> argparse.ArgumentParser:
                            help=help_text.replace("%", "%%"),
                            **({"nargs": "?", "const": "true"} if spec.kind is bool else {}))
 
+    from ppo_core import cli_resume
+
+    cli_resume.add_parser(commands)
     evaluate = commands.add_parser(
         "eval", help="deterministic mean ± std return of a checkpoint over fixed seeds",
         description="Evaluate a checkpoint: episode i runs on env seed SEED+i. The result is kept in the lab's "
@@ -252,15 +256,31 @@ def create_cli_run(cfg: PPOConfig, name: str | None) -> tuple[Path, int]:
 
     A bad or taken name is the user's to fix, so it raises BadInput here, before any training starts.
     """
-    from ppo_core.paths import check_run_name, lab_home
-    from ppo_core.store import RunStore
+    from ppo_core.paths import check_run_name, lab_home, run_dir
+    from ppo_core.store import RunStore, StoreReadOnlyError
 
     home = lab_home()
     store = RunStore(home)
     try:
         if name is not None:
             check_run_name(name)
-        return home, store.create_run(cfg, name or auto_run_name(store, cfg), source="cli")
+        name = name or auto_run_name(store, cfg)
+        if store.read_only:
+            raise StoreReadOnlyError(store.path)
+        folder = run_dir(home, name)
+        made = not folder.exists()
+        try:  # before the row: a folder that cannot be made must not leave a "failed" run behind (issue 21)
+            folder.mkdir(exist_ok=True)
+        except OSError as exc:
+            raise BadInput(f"cannot create the run folder {folder} ({exc.strerror or exc}): make {home} "
+                           "writable or set PPO_LAB_HOME to another folder") from None
+        try:
+            return home, store.create_run(cfg, name, source="cli")
+        except BaseException:  # e.g. the name is taken: leave no empty folder of ours behind
+            if made:
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
+            raise
     except ValueError as exc:  # StoreError is a ValueError too
         raise BadInput(str(exc)) from None
     finally:
@@ -299,16 +319,31 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)  # one core per run: the dashboard and other runs share the machine
     home, run_id = create_cli_run(cfg, args.name)
-    progress = ProgressSink(cfg.total_timesteps, enabled=not args.no_progress)
+    return train_and_report(home, run_id, cfg.total_timesteps, progress=not args.no_progress)
+
+
+def train_and_report(home: Path, run_id: int, total_steps: int, *, progress: bool = True) -> int:
+    """Execute stored run ``run_id`` here (train, resume) and print how it ended; returns the exit code.
+
+    A fault that leaves the run resumable (a full disk, a lost second worker) is its status line and one
+    sentence saying how to resume, never a traceback (issue 21)."""
+    from ppo_core.atomic import NoSpaceError
+    from ppo_core.processes import ProcessLost
+
+    bar = ProgressSink(total_steps, enabled=progress)
     health = HealthReport()
     with SignalStopControl() as control:
         try:
-            result = execute_cli_run(home, run_id, control, [progress, health])
+            result = execute_cli_run(home, run_id, control, [bar, health])
         except KeyboardInterrupt:  # the second Ctrl-C; execute_run has recorded the run as interrupted
             print("aborted without a final checkpoint", file=sys.stderr)
             return EXIT_ABORTED
+        except (ProcessLost, NoSpaceError):  # recorded "interrupted" with its sentence by execute_run
+            bar.close()
+            print_resumable(home, run_id)
+            return EXIT_RUN_FAILED
         finally:
-            progress.close()  # a crash's traceback must not be interleaved with a half-drawn bar
+            bar.close()  # a crash's traceback must not be interleaved with a half-drawn bar
     for line in health.lines:  # the last lines say what the watchdog saw; the status line names a fatal one
         print(line)
     print(f"run {result.run_dir.name}: {result.status} at step {result.global_step}"
@@ -318,6 +353,20 @@ def cmd_train(args: argparse.Namespace) -> int:
         return EXIT_RUN_FAILED
     print(Path(result.final_checkpoint).resolve())
     return EXIT_OK if result.status in ("completed", "stopped") else EXIT_RUN_FAILED
+
+
+def print_resumable(home: Path, run_id: int) -> None:
+    """The status line of a run that ended resumable, and the command that resumes it."""
+    from ppo_core.store import RunStore
+
+    store = RunStore(home)
+    try:
+        run = store.get_run(run_id)
+    finally:
+        store.close()
+    print(f"run {run['name']}: {run['status']} at step {run['global_step']} ({run['message']})")
+    print(f"error: run {run['name']} is {run['status']}: {run['message']} (`python -m ppo_core resume {run['name']}` "
+          "continues it)", file=sys.stderr)
 
 
 # ---------------------------------------------------------------------------------------------- eval
@@ -367,9 +416,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from ppo_core.kept_evaluations import as_result, evaluate_and_keep
     from ppo_core.paths import lab_home
     from ppo_core.runs.liveness import mark_abandoned_runs
-    from ppo_core.store import RunStore
+    from ppo_core.store import RunStore, StoreReadOnlyError
 
     store = RunStore(lab_home())  # kept: the dashboard shows this score without recomputing it
+    if store.read_only:
+        store.close()
+        raise StoreReadOnlyError(store.path)
     mark_abandoned_runs(store)
     try:
         row = evaluate_and_keep(store, path, episodes=args.episodes, seed=args.seed,
@@ -394,7 +446,11 @@ def cmd_list(args: argparse.Namespace) -> int:
     home = lab_home()
     store = RunStore(home)
     try:
-        mark_abandoned_runs(store)  # a run whose process was killed is interrupted, not "running" forever
+        if store.read_only:  # shown as it is, said once
+            print(f"note: the run store {store.path} is read-only: listed as it is (a run whose process died "
+                  "may still say running)", file=sys.stderr)
+        else:
+            mark_abandoned_runs(store)  # a run whose process was killed is interrupted, not "running" forever
         runs = store.list_runs()
     finally:
         store.close()
@@ -443,15 +499,19 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m ppo_core") ->
         return store_main(argv[1:])
     parser = build_parser(prog)
     args = parser.parse_args(argv)
-    handlers = {"train": cmd_train, "eval": cmd_eval, "list": cmd_list, "export": _exports, "bundle": _exports}
+    from ppo_core.cli_resume import cmd_resume
+
+    handlers = {"train": cmd_train, "resume": cmd_resume, "eval": cmd_eval, "list": cmd_list, "export": _exports,
+                "bundle": _exports}
     if args.command not in handlers:
-        parser.error("choose a command: train, eval, list, sweep, export, bundle or store")
+        parser.error("choose a command: train, resume, eval, list, sweep, export, bundle or store")
     from ppo_core.atomic import NoSpaceError
-    from ppo_core.store import StoreDamagedError
+    from ppo_core.paths import LabHomeError
+    from ppo_core.store import StoreError
 
     try:
         return handlers[args.command](args)
-    except (BadInput, ConfigError, StoreDamagedError) as exc:
+    except (BadInput, ConfigError, StoreError, LabHomeError) as exc:  # damaged, read-only, odd paths
         message = " ".join(str(exc).split())  # one line, whatever the message held
         print(f"error: {message}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -19,8 +19,10 @@ from pathlib import Path
 from typing import Any
 
 from ppo_core.atomic import NoSpaceError, is_no_space, no_space_in
+from ppo_core.processes import ProcessLost
 from ppo_core.records import TrainResult
 from ppo_core.store import RunStore
+from ppo_core.store_backup import backup_quietly
 
 
 class RunLifecycle:
@@ -48,26 +50,32 @@ class RunLifecycle:
             status, message = "interrupted", interrupt_reason
         self.store.set_status(self.run_id, status, message or None, global_step=result.global_step,
                               heartbeat=time.time())
+        backup_quietly(self.store)  # a finished run is in a backup at once (issue 21), not 5 minutes later
         return dataclasses.replace(result, status=status, message=message)
 
     def fail(self, status: str, message: str, trace: str | None = None,
              expect: Sequence[str] | None = None) -> bool:
         """Record an ending the trainer did not report (it raised, or its worker was lost); with ``expect``
         only if the run is still in one of those statuses (an ending already recorded wins)."""
-        return self.store.set_status(self.run_id, status, message, expect=expect, traceback=trace,
-                                     heartbeat=time.time())
+        changed = self.store.set_status(self.run_id, status, message, expect=expect, traceback=trace,
+                                        heartbeat=time.time())
+        backup_quietly(self.store)
+        return changed
 
 
 def ending_of(exc: BaseException, home: Path) -> tuple[str, str, str | None]:
     """(status, message, traceback) of a run whose training raised ``exc``.
 
     A full disk is not the run's fault and its last checkpoint is intact (writes are atomic): it ends
-    "interrupted", resumable, with one sentence and no traceback (issue 14). Ctrl-C also ends "interrupted".
+    "interrupted", resumable, with one sentence and no traceback (issue 14); so does a lost process the run
+    depended on (issue 21). Ctrl-C also ends "interrupted".
     """
     if isinstance(exc, KeyboardInterrupt):
         return "interrupted", "aborted by Ctrl-C", traceback.format_exc()
     if is_no_space(exc):
         return "interrupted", str(no_space_in(exc) or NoSpaceError(full_path(exc, home))), None
+    if isinstance(exc, ProcessLost):  # e.g. the second worker was killed: resumable, one sentence
+        return "interrupted", f"{exc}; resume it to continue from its last checkpoint", None
     return "failed", f"{type(exc).__name__}: {exc}", traceback.format_exc()
 
 

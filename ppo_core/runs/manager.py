@@ -8,6 +8,7 @@ each watched by an owner thread of the manager that records how it ended and sta
 from __future__ import annotations
 
 import atexit
+import contextlib
 import multiprocessing
 import multiprocessing.util  # noqa: F401 - imported before our atexit hook, so its own exit hook runs after ours
 import os
@@ -105,9 +106,16 @@ class RunManager:
         for run_name in names:
             self._check_free(run_name)
         group_id = self.store.next_group_id() if len(configs) > 1 else None
-        ids = [self.store.create_run(c, n, source="dashboard", executor=self.executor.name, group_id=group_id,
-                                     owner_pid=self._pid, owner_manager=self.token)
-               for c, n in zip(configs, names, strict=True)]
+        folders = _make_folders([run_dir(self.home, n) for n in names])  # before the rows (issue 21)
+        try:
+            ids = [self.store.create_run(c, n, source="dashboard", executor=self.executor.name, group_id=group_id,
+                                         owner_pid=self._pid, owner_manager=self.token)
+                   for c, n in zip(configs, names, strict=True)]
+        except BaseException:
+            for folder in folders:  # a store that refused the rows (read-only, say) leaves no folders either
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
+            raise
         self._schedule()
         return ids
 
@@ -119,8 +127,17 @@ class RunManager:
             raise RunError(f"run {run['name']!r} is {run['status']}; only "
                            f"{' or '.join(RESUMABLE_STATUSES)} runs can be resumed (fork it to train further)")
         latest = run_dir(self.home, run["name"]) / "latest.pt"
-        resume_from = latest if latest.is_file() else None
-        message = "queued to resume" if resume_from else "queued to start over (no latest.pt to resume from)"
+        origin = self.store.resolve_path(run["resume_from"])  # a fork not yet checkpointed: where it started
+        resume_from = latest if latest.is_file() else origin if origin is not None and origin.is_file() else None
+        if resume_from is not None:
+            from ppo_core.checkpoint import CheckpointError, load_checkpoint  # late: torch
+
+            try:  # a damaged checkpoint is refused here, in one sentence, not as a failed run
+                load_checkpoint(resume_from)
+            except CheckpointError as exc:
+                raise RunError(f"cannot resume run {run['name']!r}: {exc}") from None
+        message = ("queued to resume" if resume_from else
+                   "queued to start over (no latest.pt to resume from)")
         if run["executor"] not in (self.executor.name, "inline"):
             # Said plainly: a Ray run resumed from a local dashboard continues on local processes.
             message += f" on the {self.executor.name} executor (it was launched on {run['executor']})"
@@ -319,6 +336,8 @@ class RunManager:
         A running run is left alone while its process is alive on this host and its heartbeat is fresh, so a
         CLI run training in another terminal is never touched (``liveness.py``). Returns the ids marked.
         """
+        if self.store.read_only:  # shown as it is (issue 21): nothing can be marked or adopted
+            return []
         marked = mark_abandoned_runs(self.store)
         for run in self.store.lifecycle_rows():
             if held_here(self.home, run["id"]) or run["status"] != "queued":
@@ -421,6 +440,23 @@ class RunManager:
             counter += 1
             name = f"{base}-{counter}"
         return check_run_name(name)
+
+
+def _make_folders(folders: list[Path]) -> list[Path]:
+    """Create the new runs' folders; a folder that cannot be made is a RunError naming it, and none of the
+    others is left behind (a run row whose folder could never exist would end "failed" and hold its name)."""
+    made: list[Path] = []
+    for folder in folders:
+        try:
+            folder.mkdir()
+        except OSError as exc:
+            for done in made:
+                with contextlib.suppress(OSError):
+                    done.rmdir()
+            raise RunError(f"cannot create the run folder {folder} ({exc.strerror or exc}): make the lab home "
+                           "writable or point PPO_LAB_HOME at another folder") from None
+        made.append(folder)
+    return made
 
 
 def _starting_worker_process() -> bool:
