@@ -12,13 +12,14 @@ import difflib
 import json
 import math
 import numbers
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Literal, get_args, get_type_hints
+from typing import Any, get_args, get_type_hints
 
 import yaml
 
+from ppo_core.choices import ACTIVATIONS, ENGINES, REWARD_MODES, VECTOR_MODES
 from ppo_core.untrusted import UntrustedTextError, cut, load_file, quote
 
 GROUPS = ("environment", "rollout", "optimisation", "loss", "network", "normalisation", "run", "evaluation",
@@ -37,12 +38,6 @@ ENV_ALIASES = {
 _TRUE_WORDS = ("true", "1", "yes", "on")
 _FALSE_WORDS = ("false", "0", "no", "off")
 
-RewardMode = Literal["standardize_rollout", "scale_returns", "none"]
-#: torch.nn activations by name (networks.ACTIVATIONS maps each to its module).
-Activation = Literal["relu", "tanh", "elu", "gelu", "silu", "leaky_relu"]
-#: How an update computes its gradients (ppo_core.engines): "auto" is "fused" where it can run the network.
-Engine = Literal["auto", "autograd", "fused"]
-VectorMode = Literal["sync", "async"]
 #: Hidden-layer width lists ("64,64"): the limits of hidden_size / num_layers, per layer and in count.
 MAX_LAYER_WIDTH, MAX_LAYERS = 4096, 8
 #: Machines whose memory model keeps stores in order, which the workers=2 meeting points rely on (parallel.py).
@@ -71,16 +66,19 @@ def hp(
     high_open: bool = False,
     optional: bool = False,
     layers: bool = False,
+    choices: Collection[str] | None = None,
 ) -> Any:
     """Declare one hyperparameter: its default, help, group and allowed range.
 
     ``low_open``/``high_open`` make a bound exclusive (gamma lives in (0, 1]); ``optional`` lets the
     value be ``None`` to switch the feature off (target_kl, max_grad_norm). ``layers`` marks a text field
-    holding hidden-layer widths ("64,64"; lists are accepted and written that way).
+    holding hidden-layer widths ("64,64"; lists are accepted and written that way). ``choices`` is a list of
+    ppo_core.choices, kept by reference and read at each use, so one registered there is allowed everywhere.
     """
     assert group in GROUPS, group
     meta = {"help": help, "group": group, "low": low, "high": high,
-            "low_open": low_open, "high_open": high_open, "optional": optional, "layers": layers}
+            "low_open": low_open, "high_open": high_open, "optional": optional, "layers": layers,
+            "choices": choices}
     return field(default=default, metadata=meta)
 
 
@@ -93,8 +91,8 @@ class PPOConfig:
                      group="environment")
     num_envs: int = hp(16, "Environments stepped in parallel by the vector env.", group="environment",
                        low=1, high=256)
-    vector_mode: VectorMode = hp("sync", "'sync' steps all envs in this process; 'async' in subprocesses.",
-                                 group="environment")
+    vector_mode: str = hp("sync", "'sync' steps all envs in this process; 'async' in subprocesses.",
+                          group="environment", choices=VECTOR_MODES)
     workers: int = hp(1, "Processes (cores) one run uses. 2: a second process steps half of the envs and "
                          "trains the critic, about 1.4x the steps/s with the same numbers; leave 1 when other "
                          "runs or the dashboard share the machine's cores.", group="environment", low=1, high=2)
@@ -123,11 +121,12 @@ class PPOConfig:
     target_kl: float | None = hp(None, "Stop the epochs early once approx KL exceeds this (None: never).",
                                  group="optimisation", low=0.0, low_open=True, optional=True)
     adam_eps: float = hp(1e-8, "Adam epsilon.", group="optimisation", low=0.0, high=1.0, low_open=True)
-    engine: Engine = hp(
+    engine: str = hp(
         "auto", "How each minibatch's gradients are computed. 'fused': derived by hand from the built modules "
-                "(faster; networks of Linear layers with relu, tanh, elu, gelu, silu or leaky_relu, no "
-                "layer_norm). 'autograd': the modules' own forward and loss.backward() (any network; the "
-                "reference). 'auto': fused where it can run the network, else autograd.", group="optimisation")
+                "(faster; networks of Linear layers and activations it has a derivative for, no layer_norm). "
+                "'autograd': the modules' own forward and loss.backward() (any network; the reference). "
+                "'auto': fused where it can run the network, else autograd.", group="optimisation",
+        choices=ENGINES)
     # loss
     clip_coef: float = hp(0.2, "PPO clip epsilon of the probability ratio.", group="loss",
                           low=0.0, high=10.0, low_open=True)
@@ -145,8 +144,8 @@ class PPOConfig:
                                         "hidden_size).", group="network", optional=True, layers=True)
     critic_layers: str | None = hp(None, "The critic's hidden-layer widths, e.g. 256,256 (none: num_layers layers "
                                          "of hidden_size).", group="network", optional=True, layers=True)
-    activation: Activation = hp("relu", "Hidden-layer activation (torch.nn's ReLU, Tanh, ELU, GELU, SiLU, "
-                                        "LeakyReLU).", group="network")
+    activation: str = hp("relu", "Hidden-layer activation: the torch.nn module of that name (ReLU, Tanh, ...; "
+                                 "ppo_core/choices.py lists them).", group="network", choices=ACTIVATIONS)
     layer_norm: bool = hp(False, "LayerNorm after each hidden layer's Linear, before the activation (runs on the "
                                  "autograd engine).", group="network")
     log_std_init: float = hp(-0.5, "Initial state-independent log std of the Gaussian policy.",
@@ -158,10 +157,10 @@ class PPOConfig:
                         group="normalisation")
     obs_clip: float = hp(10.0, "Clip normalised observations to +-this.", group="normalisation",
                          low=0.0, low_open=True)
-    reward_mode: RewardMode = hp("standardize_rollout",
-                                 "'standardize_rollout' (the notebook: per-rollout z-score), 'scale_returns' "
-                                 "(divide by running std of discounted returns) or 'none'.",
-                                 group="normalisation")
+    reward_mode: str = hp("standardize_rollout",
+                          "'standardize_rollout' (the notebook: per-rollout z-score), 'scale_returns' "
+                          "(divide by running std of discounted returns) or 'none'.",
+                          group="normalisation", choices=REWARD_MODES)
     reward_clip: float = hp(10.0, "With scale_returns, clip scaled rewards to +-this.",
                             group="normalisation", low=0.0, low_open=True)
     # run
@@ -451,21 +450,15 @@ def field_spec(name: str) -> FieldSpec:
 
 
 def _spec(f: dataclasses.Field, hint: Any) -> FieldSpec:
-    kind, choices = _base_kind(hint)
     m = f.metadata
-    return FieldSpec(f.name, kind, f.default, m["help"], m["group"], m["low"], m["high"], m["low_open"],
-                     m["high_open"], m["optional"], choices, f.name in LIVE_FIELDS, m["layers"])
+    choices = None if m["choices"] is None else tuple(m["choices"])  # read now: a registry may have grown
+    return FieldSpec(f.name, _base_kind(hint), f.default, m["help"], m["group"], m["low"], m["high"],
+                     m["low_open"], m["high_open"], m["optional"], choices, f.name in LIVE_FIELDS, m["layers"])
 
 
-def _base_kind(hint: Any) -> tuple[type, tuple[str, ...] | None]:
+def _base_kind(hint: Any) -> type:
     args = [a for a in get_args(hint) if a is not type(None)]
-    if getattr(hint, "__origin__", None) is Literal:
-        return str, tuple(get_args(hint))
-    if args and getattr(args[0], "__origin__", None) is Literal:
-        return str, tuple(get_args(args[0]))
-    if args:
-        return args[0], None
-    return hint, None
+    return args[0] if args else hint
 
 
 def coerce(name: str, hint: Any, value: Any) -> Any:

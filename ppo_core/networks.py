@@ -21,15 +21,18 @@ import torch
 from torch import nn
 from torch.optim.adam import adam as functional_adam
 
+from ppo_core.choices import ACTIVATIONS
+
 if TYPE_CHECKING:  # types only: this module must not import config or envs (they sit below the engines)
     from ppo_core.config import PPOConfig
     from ppo_core.envs import SpaceSpec
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
-#: The hidden-layer activations a config can name, as torch.nn modules (config.Activation lists the same names).
-ACTIVATIONS: dict[str, type[nn.Module]] = {
-    "relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "gelu": nn.GELU, "silu": nn.SiLU, "leaky_relu": nn.LeakyReLU,
-}
+
+
+def activation_type(name: str) -> type[nn.Module]:
+    """The torch.nn module class a config's activation names (the registry: ppo_core.choices.ACTIVATIONS)."""
+    return getattr(nn, ACTIVATIONS[name])
 
 
 # ---------------------------------------------------------------------- closed-form distributions
@@ -67,7 +70,7 @@ def mlp(in_dim: int, out_dim: int, hidden: Sequence[int], activation: str, layer
         layers.append(nn.Linear(width, size))
         if layer_norm:
             layers.append(nn.LayerNorm(size))
-        layers.append(ACTIVATIONS[activation]())
+        layers.append(activation_type(activation)())
         width = size
     layers.append(nn.Linear(width, out_dim))
     return nn.Sequential(*layers)

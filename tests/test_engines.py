@@ -1,9 +1,10 @@
 """The two engines (ppo_core.engines): fused against the autograd reference on the real modules, what fused
 agrees to run, the config fields that pick them, and the presets' numbers staying what they were.
 
-Every supported combination (each activation the fused engine derives, Box and Discrete, value clipping
-on/off, gradient clipping on/off, different actor/critic widths) is compared on modules built by
-``networks.build_networks``, the same ones training uses.
+Every supported combination (each registered activation the fused engine derives, Box and Discrete, value
+clipping on/off, gradient clipping on/off, different actor/critic widths) is compared on modules built by
+``networks.build_networks``, the same ones training uses. A registered activation without a derivative is
+checked to be refused by fused and to train on autograd under auto.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import torch
 from torch import nn
 
 from ppo_core.checkpoint import load_checkpoint
+from ppo_core.choices import ACTIVATIONS
 from ppo_core.config import ConfigError, PPOConfig
 from ppo_core.engines import (
     EngineUnsupported,
@@ -39,9 +41,9 @@ from ppo_core.engines.autograd import minibatch_loss
 from ppo_core.engines.fused import ACTIVATION_DERIVATIVES, compile_mlp
 from ppo_core.envs import SpaceSpec
 from ppo_core.networks import (
-    ACTIVATIONS,
     Critic,
     GaussianActor,
+    activation_type,
     build_networks,
     build_optimizer,
     gaussian_entropy,
@@ -53,12 +55,10 @@ from ppo_core.records import BaseSink, UpdateRecord
 REPO = Path(__file__).resolve().parents[1]
 BOX = SpaceSpec(obs_dim=4, discrete=False, action_dim=2, low=(-1.0, -1.0), high=(1.0, 1.0))
 DISCRETE = SpaceSpec(obs_dim=4, discrete=True, action_dim=3)
-#: The activations the fused engine derives (by module type): all that a config can name.
-FUSED_ACTIVATIONS = sorted(ACTIVATIONS)
-
-
-def test_the_fused_engine_derives_every_activation_a_config_can_name() -> None:
-    assert {ACTIVATIONS[name] for name in FUSED_ACTIVATIONS} <= set(ACTIVATION_DERIVATIVES)
+#: The registered activations the fused engine derives (by module type), compared with autograd below, and
+#: those it has no derivative for, which must run on autograd (plus one registered by the test itself).
+FUSED_ACTIVATIONS = sorted(name for name in ACTIVATIONS if activation_type(name) in ACTIVATION_DERIVATIVES)
+AUTOGRAD_ONLY = sorted(set(ACTIVATIONS) - set(FUSED_ACTIVATIONS))
 
 
 # ---------------------------------------------------------------------------------------------- gradients
@@ -340,6 +340,28 @@ def test_every_activation_and_layer_norm_trains_with_auto_and_reports_its_engine
     assert (data["reason"] is not None) == layer_norm
     assert len(rec.updates) == 3 and all(torch.isfinite(torch.tensor(u.policy_loss)) for u in rec.updates)
     assert load_checkpoint(tmp_path / "final.pt")["engine"] == expected
+
+
+@pytest.mark.parametrize("activation", [*AUTOGRAD_ONLY, "mish"])
+def test_an_activation_without_a_derivative_is_refused_by_fused_and_trains_on_autograd_under_auto(
+        activation: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from ppo_core.trainer import train
+
+    if activation not in ACTIVATIONS:  # registering an activation is this one line of ppo_core/choices.py
+        monkeypatch.setitem(ACTIVATIONS, activation, "Mish")
+    module = activation_type(activation).__name__
+    assert activation_type(activation) not in ACTIVATION_DERIVATIVES
+    with pytest.raises(ConfigError, match=f"no hand-derived backward for {module}"):
+        PPOConfig(engine="fused", activation=activation).validate()
+    cfg = PPOConfig(env_id="CartPole-v1", num_envs=2, num_steps=32, num_minibatches=2, update_epochs=1,
+                    hidden_size=8, activation=activation, total_timesteps=2 * 32 * 2, reward_mode="none",
+                    tensorboard=False, checkpoint_history_every=None)
+    rec = Engines()
+    result = train(cfg, tmp_path, sinks=[rec])
+    assert result.status == "completed" and result.message.endswith("; autograd engine"), result.message
+    [(_, _, data)] = [e for e in rec.events if e[0] == "engine"]
+    assert data["engine"] == "autograd" and module in data["reason"]
+    assert len(rec.updates) == 2 and all(torch.isfinite(torch.tensor(u.policy_loss)) for u in rec.updates)
 
 
 def test_the_same_run_on_either_engine_learns_the_same_numbers_to_float_rounding(tmp_path: Path) -> None:

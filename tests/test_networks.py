@@ -4,17 +4,17 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import get_args
 
 import numpy as np
 import pytest
 import torch
+from torch import nn
 from torch.distributions import Categorical, Normal
 
-from ppo_core.config import Activation, PPOConfig
+from ppo_core.choices import ACTIVATIONS
+from ppo_core.config import PPOConfig, field_spec
 from ppo_core.envs import SpaceSpec, to_env_actions
 from ppo_core.networks import (
-    ACTIVATIONS,
     CategoricalActor,
     GaussianActor,
     build_networks,
@@ -128,8 +128,8 @@ def test_the_networks_are_plain_sequentials_built_from_the_config() -> None:
 @pytest.mark.parametrize("activation", sorted(ACTIVATIONS))
 def test_every_activation_the_config_names_is_the_torch_module(activation: str) -> None:
     actor, _ = build_networks(BOX, PPOConfig(activation=activation, hidden_size=8, num_layers=1))
-    assert type(actor.net[1]) is ACTIVATIONS[activation]
-    assert set(get_args(Activation)) == set(ACTIVATIONS)
+    assert type(actor.net[1]) is getattr(nn, ACTIVATIONS[activation])
+    assert field_spec("activation").choices == tuple(ACTIVATIONS)  # the config allows exactly the registry's
 
 
 def test_the_state_dict_keys_of_the_default_networks_are_those_old_checkpoints_hold() -> None:

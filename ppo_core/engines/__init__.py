@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
+from ppo_core import choices
 from ppo_core.engines.autograd import AutogradEngine
 from ppo_core.engines.base import Engine, Minibatch, MinibatchLosses
 from ppo_core.engines.fused import FusedEngine, fused_problem
@@ -66,7 +67,7 @@ def choose_engine(requested: str, actor: nn.Module, critic: nn.Module) -> Engine
             raise EngineUnsupported(problem)
         return EngineChoice("fused", requested)
     if requested != "auto":
-        raise ValueError(f"unknown engine {requested!r}; known: auto, {', '.join(ENGINES)}")
+        raise ValueError(f"unknown engine {requested!r}; known: {', '.join(choices.ENGINES)}")
     return EngineChoice("fused", requested) if problem is None else EngineChoice("autograd", requested, problem)
 
 
