@@ -178,11 +178,12 @@ class SolveWatch:
 
 def _pbt_arm(home: Path, args: argparse.Namespace, use_pbt: bool, result: dict[str, Any]) -> None:
     from ppo_core.presets import get_preset
+    from ppo_core.records import ACTIVE_STATUSES
     from ppo_core.runs import RunManager
+    from ppo_core.search.grid import stop_sweep
     from ppo_core.search.pbt import PBTRunner
     from ppo_core.search.records import SweepStore
     from ppo_core.search.spec import parse_sweep
-    from ppo_core.sweep import stop_sweep
 
     name = "pbt" if use_pbt else "plain"
     data = {"name": name, "method": "pbt", "preset": "fast", "config": {**QUIET, "learning_rate": args.lr,
@@ -215,7 +216,7 @@ def _pbt_arm(home: Path, args: argparse.Namespace, use_pbt: bool, result: dict[s
             if use_pbt:
                 active = runner.poll()
             else:
-                active = any(manager.store.get_run(i)["status"] in ("queued", "running") for i in ids)
+                active = any(manager.store.get_run(i)["status"] in ACTIVE_STATUSES for i in ids)
             watch.poll()
             if not active:
                 break

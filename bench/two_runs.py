@@ -31,6 +31,7 @@ if __package__ in (None, ""):  # run as a file: make the repo importable
 from ppo_core.config import PPOConfig
 from ppo_core.envs import check_config
 from ppo_core.presets import get_preset
+from ppo_core.records import ACTIVE_STATUSES
 from ppo_core.runs import RunManager
 from ppo_core.store import RunStore
 
@@ -63,7 +64,7 @@ def run_batch(manager: RunManager, config: PPOConfig, names: list[str]) -> tuple
     ids = [manager.launch(config, name=name)[0] for name in names]
     first: dict[int, tuple[float, float]] = {}  # run -> (wall, cpu) at its first metrics row
     last: dict[int, tuple[float, float]] = {}  # run -> latest (wall, cpu) sample while it ran
-    while any(manager.store.get_run(i)["status"] in ("queued", "running") for i in ids):
+    while any(manager.store.get_run(i)["status"] in ACTIVE_STATUSES for i in ids):
         for run_id in ids:
             pid = manager.store.get_run(run_id)["pid"]
             used = cpu_seconds(pid) if pid and pid != os.getpid() else None

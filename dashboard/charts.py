@@ -19,25 +19,17 @@ import numpy as np
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
-from dashboard.series import DIAGNOSTIC_COLUMNS, RunSeries, XAxis, axis_title
+from dashboard.series import RunSeries, XAxis, axis_title
 from dashboard.theme import EVENT_COLOUR, PLOTLY_TEMPLATE, SOLVED_COLOUR
+from ppo_core.records import DIAGNOSTIC_NAMES
 
 DASHES = ("solid", "dot", "dash", "longdash", "dashdot")
 MAX_POINTS = 3000  # per trace; min/max buckets keep the visual envelope at this size
 # Schedules, not noisy measurements: smoothing would only blur where they change.
 UNSMOOTHED = ("learning_rate",)
 
-DIAGNOSTIC_TITLES = {
-    "policy_loss": "policy loss",
-    "value_loss": "value loss",
-    "entropy": "entropy",
-    "approx_kl": "approx KL",
-    "clip_fraction": "clip fraction",
-    "explained_variance": "explained variance",
-    "learning_rate": "learning rate",
-    "action_std": "action std",
-    "sps": "steps / second",
-}
+_TITLES = {"approx_kl": "approx KL", "sps": "steps / second"}  # the rest read as their names with spaces
+DIAGNOSTIC_TITLES = {name: _TITLES.get(name, name.replace("_", " ")) for name in DIAGNOSTIC_NAMES}
 
 
 # ---------------------------------------------------------------------- numerics
@@ -273,7 +265,7 @@ def _grid_layout(titles: tuple[str, ...], cols: int) -> dict[str, Any]:
 
 
 def diagnostics_spec(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", smoothing: float = 0.0,
-                     columns: Sequence[str] = DIAGNOSTIC_COLUMNS, max_points: int = MAX_POINTS // 2,
+                     columns: Sequence[str] = DIAGNOSTIC_NAMES, max_points: int = MAX_POINTS // 2,
                      cols: int = 3) -> dict[str, Any]:
     """Small multiples of the PPO diagnostics, one panel per quantity, every run in each panel."""
     rows = -(-len(columns) // cols)

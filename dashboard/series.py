@@ -13,13 +13,13 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ppo_core.records import DIAGNOSTIC_NAMES
+
 XAxis = Literal["steps", "episodes", "wall time"]
 X_AXES: tuple[XAxis, ...] = ("steps", "episodes", "wall time")
 
 EPISODE_COLUMNS = ("episode", "global_step", "wall_time", "ret", "length")
-DIAGNOSTIC_COLUMNS = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction",
-                      "explained_variance", "learning_rate", "action_std", "sps")
-METRIC_COLUMNS = ("update", "global_step", "wall_time", *DIAGNOSTIC_COLUMNS, "mean_return_100")
+METRIC_COLUMNS = ("update", "global_step", "wall_time", *DIAGNOSTIC_NAMES, "mean_return_100")
 
 # Names the store might use for the same value (a column called "return" cannot be a Python field name).
 _ALIASES = {"ret": ("ret", "return", "episode_return"), "episode": ("episode", "episode_index", "index")}

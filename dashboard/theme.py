@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from datetime import datetime
 
+from ppo_core.records import ACTIVE_STATUSES as ACTIVE_STATUSES  # the pages read it here, with the badges
+
 # One colour per run, in order; the same run keeps its colour across the reward chart and the diagnostics.
 RUN_COLOURS = ("#4C78A8", "#F58518", "#54A24B", "#E45756", "#72B7B2", "#B279A2", "#FF9DA6", "#9D755D",
                "#EECA3B", "#BAB0AC")
@@ -33,7 +35,6 @@ STATUS_CSS: dict[str, str] = {
     "pruned": "#6C757D",
     "interrupted": "#F08C00",
 }
-ACTIVE_STATUSES = ("queued", "running")
 
 # The look st.plotly_chart gives a figure with this app's light theme (Streamlit's plotly theme, as the
 # browser applies it), written out for the Live page's charts: those are drawn by dashboard/live_plot.js,

@@ -25,6 +25,7 @@ import torch
 from ppo_core.buffer import RolloutBatch
 from ppo_core.engines import Engine, Minibatch
 from ppo_core.engines.autograd import clipped_surrogate_loss, minibatch_loss, value_loss
+from ppo_core.records import DIAGNOSTIC_NAMES
 
 if TYPE_CHECKING:
     from ppo_core.config import PPOConfig
@@ -33,7 +34,7 @@ if TYPE_CHECKING:
 __all__ = ["LossSettings", "UpdateStats", "Partner", "clipped_surrogate_loss", "value_loss", "minibatch_loss",
            "explained_variance", "ratio_stats", "minibatch_orders", "ppo_update", "update_part"]
 
-_STAT_NAMES = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
+_STAT_NAMES = DIAGNOSTIC_NAMES[:5]  # the minibatch means of an epoch, in the order ppo_update stacks them
 
 
 @dataclass(frozen=True)

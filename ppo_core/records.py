@@ -15,6 +15,8 @@ from typing import Any, Literal, Protocol
 #: checkpoint and is never a failure.
 RunStatus = Literal["queued", "running", "completed", "stopped", "failed", "diverged", "interrupted", "pruned"]
 CheckpointKind = Literal["latest", "best", "final"]
+#: Statuses in which a process is (or is about to be) working on the run: it may still change.
+ACTIVE_STATUSES: tuple[RunStatus, ...] = ("queued", "running")
 
 
 @dataclass(frozen=True)
@@ -53,6 +55,13 @@ class UpdateRecord:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+#: The UpdateRecord fields that are an update's diagnostics, in the order the dashboard plots them: what
+#: TensorBoard, the charts and the store's readers show. The first five are the minibatch means ppo.py
+#: averages, in its order.
+DIAGNOSTIC_NAMES = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance",
+                    "learning_rate", "action_std", "sps")
 
 
 @dataclass(frozen=True)

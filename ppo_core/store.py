@@ -36,14 +36,19 @@ from ppo_core.atomic import NoSpaceError, is_no_space
 from ppo_core.config import PPOConfig
 from ppo_core.paths import check_run_name, run_dir
 from ppo_core.processes import process_alive, process_identity  # noqa: F401 - re-exported
-from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, TrainResult, UpdateRecord
+from ppo_core.records import (
+    ACTIVE_STATUSES,
+    CheckpointRecord,
+    EpisodeRecord,
+    EvaluationRecord,
+    TrainResult,
+    UpdateRecord,
+)
 from ppo_core.untrusted import quote
 
 DB_FILENAME = "ppo_lab.sqlite3"
 SCHEMA_VERSION = 1
 BUSY_TIMEOUT_S = 30.0
-#: Statuses in which a process is (or is about to be) working on the run.
-ACTIVE_STATUSES = ("queued", "running")
 FINISHED_STATUSES = ("completed", "stopped", "failed", "diverged", "interrupted", "pruned")
 SOURCES = ("dashboard", "cli")
 CHECKPOINT_KINDS = ("latest", "best", "final")
@@ -375,7 +380,7 @@ class RunStore:
         check_run_name(name)
         if source not in SOURCES:
             raise StoreError(f"source={quote(source)} is not allowed: one of {', '.join(SOURCES)}")
-        if status not in ("queued", "running"):
+        if status not in ACTIVE_STATUSES:
             raise StoreError(f"status={quote(status)} is not allowed for a new run: 'queued' or 'running'")
         owner_pid = os.getpid() if owner_pid is None else owner_pid
         now = time.time()

@@ -41,14 +41,20 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, TrainResult, UpdateRecord
+from ppo_core.records import (
+    DIAGNOSTIC_NAMES,
+    CheckpointRecord,
+    EpisodeRecord,
+    EvaluationRecord,
+    TrainResult,
+    UpdateRecord,
+)
 
 TB_DIR = "tb"
 FLUSH_EVERY_S = 5.0  # TensorBoard reloads every 5 s by default; a flush is one write() of what is buffered
 CLOSE_TIMEOUT_S = 30.0
 #: UpdateRecord fields written as ``train/<name>`` (mean_return_100 and sps get their own groups).
-UPDATE_FIELDS = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance",
-                 "learning_rate", "action_std", "epochs_done")
+UPDATE_FIELDS = (*(name for name in DIAGNOSTIC_NAMES if name != "sps"), "epochs_done")
 #: hparams plugin session statuses (tensorboard/plugins/hparams/api.proto).
 STATUS_SUCCESS, STATUS_FAILURE = 1, 2
 ENDING_STATUS = {"completed": STATUS_SUCCESS, "diverged": STATUS_FAILURE, "failed": STATUS_FAILURE}

@@ -32,9 +32,9 @@ from tensorboardX.record_writer import masked_crc32c
 from ppo_core.checkpoint import load_checkpoint
 from ppo_core.config import PPOConfig
 from ppo_core.history import list_history
-from ppo_core.records import BaseSink, UpdateRecord
+from ppo_core.records import DIAGNOSTIC_NAMES, BaseSink, UpdateRecord
 from ppo_core.runs import execute_run
-from ppo_core.store import RunStore
+from ppo_core.store import METRIC_FIELDS, RunStore
 from ppo_core.tensorboard_sink import TB_DIR, UPDATE_FIELDS
 from tests.waiting import HANG_GUARD_S
 
@@ -173,6 +173,14 @@ def assert_board_matches_store(store: RunStore, run_id: int, board: Board) -> No
 
 
 # ---------------------------------------------------------------------------------------------- local runs
+def test_the_one_list_of_diagnostics_is_what_the_store_keeps_tensorboard_writes_and_the_charts_title() -> None:
+    from dashboard.charts import DIAGNOSTIC_TITLES
+
+    assert set(DIAGNOSTIC_NAMES) <= set(METRIC_FIELDS)  # UpdateRecord fields, each a metrics column
+    assert set(UPDATE_FIELDS) == set(DIAGNOSTIC_NAMES) - {"sps"} | {"epochs_done"}  # sps is time/sps
+    assert list(DIAGNOSTIC_TITLES) == list(DIAGNOSTIC_NAMES) and DIAGNOSTIC_TITLES["approx_kl"] == "approx KL"
+
+
 def test_a_cli_run_writes_event_files_that_match_the_store(tmp_path: Path) -> None:
     home = tmp_path / "lab"
     env = {**os.environ, "PPO_LAB_HOME": str(home), "SDL_VIDEODRIVER": "dummy",

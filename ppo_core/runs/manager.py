@@ -25,10 +25,11 @@ from typing import Any
 
 from ppo_core.config import LIVE_FIELDS, ConfigError, PPOConfig
 from ppo_core.paths import check_run_name, lab_home, run_dir
+from ppo_core.records import ACTIVE_STATUSES
 from ppo_core.runs.control import STOP_SHUTDOWN, STOP_USER, held_here, hold_run, release_run
 from ppo_core.runs.executors import Executor, RunHandle, make_executor
 from ppo_core.runs.liveness import mark_abandoned_runs
-from ppo_core.store import ACTIVE_STATUSES, CHECKPOINT_KINDS, RunStore, process_alive, process_identity
+from ppo_core.store import CHECKPOINT_KINDS, RunStore, process_alive, process_identity
 
 JANITOR_EVERY_S = 5.0
 RESUMABLE_STATUSES = ("stopped", "interrupted")

@@ -19,14 +19,11 @@ from typing import Any
 from ppo_core.atomic import NoSpaceError, is_no_space
 from ppo_core.config import PPOConfig
 from ppo_core.paths import run_dir
-from ppo_core.records import Control, Sink, TrainResult
+from ppo_core.records import ACTIVE_STATUSES, Control, Sink, TrainResult
 from ppo_core.runs.control import RunWatcher, StoreControl, hold_run, release_run
 from ppo_core.runs.lifecycle import RunLifecycle, ending_of, full_path
 from ppo_core.store import RunStore, StoreError, StoreSink, process_identity
 from ppo_core.tensorboard_sink import TensorBoardSink
-
-#: Statuses execute_run accepts: a fresh CLI run is "queued"; a manager has already claimed it as "running".
-EXECUTABLE_STATUSES = ("queued", "running")
 
 
 def execute_run(
@@ -56,7 +53,7 @@ def execute_run(
     home = Path(home).resolve()
     store = RunStore(home)
     run = store.get_run(run_id)
-    if run["status"] not in EXECUTABLE_STATUSES:
+    if run["status"] not in ACTIVE_STATUSES:  # a fresh CLI run is queued; a manager claimed it as running
         raise StoreError(f"run {run['name']!r} is {run['status']}; only a queued run can be executed "
                          "(resume or fork it instead)")
     hold_run(home, run_id)

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from ppo_core.config import ConfigError
+from ppo_core.records import ACTIVE_STATUSES
 from ppo_core.search.records import SweepStore
 from ppo_core.search.spec import SweepSpec, Trial
 from ppo_core.solved import solved_threshold
@@ -118,7 +119,7 @@ def stop_sweep(manager: Any, sweep_id: int) -> list[int]:
         sweeps.request_stop(sweep_id)  # an Optuna or PBT runner would otherwise start new runs
         stopped = []
         for run in sweeps.runs(sweep_id):
-            if run["status"] in ("queued", "running"):
+            if run["status"] in ACTIVE_STATUSES:
                 try:
                     manager.stop(run["id"])
                     stopped.append(run["id"])

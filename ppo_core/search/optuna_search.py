@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from ppo_core.config import ConfigError
+from ppo_core.records import ACTIVE_STATUSES
 from ppo_core.search.records import SweepStore
 from ppo_core.search.spec import OptunaSettings, RandomParam, SweepSpec, describe_params
 
@@ -252,7 +253,7 @@ class OptunaRunner:
                 self._finish_evaluation(item)
             return
         run = self.store.get_run(item.run_id)
-        training = run["status"] in ("queued", "running")
+        training = run["status"] in ACTIVE_STATUSES
         for step in self._report(item):
             # Asked after each report, as Optuna's own loop does: however late this runner reads the curve,
             # the decision at a step is the one it would have taken watching live.
@@ -398,7 +399,7 @@ class OptunaRunner:
             trial = optuna.trial.Trial(self.study, frozen._trial_id)
             run_id = frozen.user_attrs.get("run_id")
             run = self._run_or_none(run_id)
-            if run is not None and run["status"] in ("queued", "running"):
+            if run is not None and run["status"] in ACTIVE_STATUSES:
                 # Alive after all (adopted by our manager, or another process still trains it): go on with it.
                 self.active[frozen.number] = _Active(trial, int(run_id), next_report=self.settings.report_every)
                 continue

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ppo_core.records import ACTIVE_STATUSES
 from ppo_core.search.records import SweepStore
 from ppo_core.search.spec import PBTSettings, RandomParam, SweepSpec, describe_params
 
@@ -43,7 +44,6 @@ EXPLORE_EVENT = "pbt_explore"
 POLL_SECONDS = 0.5
 LOAD_TIMEOUT_S = 120.0  # how long a member may take to reach its next update boundary and answer a weight load
 LOAD_POLL_SECONDS = 0.1
-_ACTIVE = ("queued", "running")
 
 Log = Callable[[str], None]
 
@@ -198,7 +198,8 @@ class PBTRunner:
             run = runs[slot]
             if not decide or run["status"] != "running" or run["global_step"] < member.next_decision:
                 continue
-            if any(other != slot and other not in scores and runs[other]["status"] in _ACTIVE for other in runs):
+            if any(other != slot and other not in scores and runs[other]["status"] in ACTIVE_STATUSES
+                   for other in runs):
                 continue  # a member has not reported yet: rank once everyone can be ranked
             decision = member.next_decision  # however late this poll sees it, the ranking is for this step
             while member.next_decision <= run["global_step"]:
@@ -219,7 +220,7 @@ class PBTRunner:
                 continue  # a fork continues the donor's step count: in its last interval it would not train one
             if self._exploit(member, run, donor, scores, in_process):
                 runs[slot] = self.store.get_run(self.members[slot].run_id)
-        return any(self.store.get_run(m.run_id)["status"] in _ACTIVE for m in self.members.values())
+        return any(self.store.get_run(m.run_id)["status"] in ACTIVE_STATUSES for m in self.members.values())
 
     def _loads_in_process(self, run_id: int) -> bool:
         can = getattr(self.manager, "can_load_weights", None)

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from typing import Any
 
 from ppo_core.config import ConfigError
+from ppo_core.records import ACTIVE_STATUSES
 from ppo_core.search.grid import NOT_STARTED_MESSAGE, best_run, launch_sweep, resume_grid
 from ppo_core.search.records import SweepStore, runner_alive
 from ppo_core.search.spec import SweepSpec
@@ -103,12 +104,12 @@ def _wait_for_runs(manager: Any, sweeps: SweepStore, sweep_id: int, interrupted:
     while not interrupted.is_set():
         runs = sweeps.runs(sweep_id)
         for run in runs:
-            if run["status"] not in ("queued", "running") and run["id"] not in reported:
+            if run["status"] not in ACTIVE_STATUSES and run["id"] not in reported:
                 reported.add(run["id"])
                 best = run["best_mean_return"]
                 log(f"  {run['name']}: {run['status']}" + (f", best mean {best:.1f}" if best is not None else "")
                     + (f" ({run['message']})" if run["status"] != "completed" and run["message"] else ""))
-        if all(run["status"] not in ("queued", "running") for run in runs):
+        if all(run["status"] not in ACTIVE_STATUSES for run in runs):
             if sweeps.stop_requested(sweep_id):
                 return "stopped"
             bad = [r for r in runs if r["status"] in ("failed", "diverged", "interrupted")]
