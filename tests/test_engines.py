@@ -27,7 +27,7 @@ from torch import nn
 
 from ppo_core.checkpoint import load_checkpoint
 from ppo_core.choices import ACTIVATIONS
-from ppo_core.config import ConfigError, PPOConfig
+from ppo_core.config import ConfigError, PPOConfig, field_spec
 from ppo_core.engines import (
     EngineUnsupported,
     Minibatch,
@@ -349,6 +349,7 @@ def test_an_activation_without_a_derivative_is_refused_by_fused_and_trains_on_au
 
     if activation not in ACTIVATIONS:  # registering an activation is this one line of ppo_core/choices.py
         monkeypatch.setitem(ACTIVATIONS, activation, "Mish")
+    assert activation in field_spec("activation").choices  # so the CLI's flag and the Train form offer it
     module = activation_type(activation).__name__
     assert activation_type(activation) not in ACTIVATION_DERIVATIVES
     with pytest.raises(ConfigError, match=f"no hand-derived backward for {module}"):

@@ -89,7 +89,8 @@ def _gelu(module: nn.GELU) -> Activation | None:
 
 
 #: Activation module types the fused engine has a derivative for (exact types: a subclass may compute
-#: something else), each read from the module itself (slopes, alphas).
+#: something else), each read from the module itself (slopes, alphas). An activation registered in
+#: ppo_core/choices.py without an entry here is refused by fused, naming it, and trains on autograd under auto.
 ACTIVATION_DERIVATIVES: dict[type[nn.Module], Callable[[nn.Module], Activation | None]] = {
     nn.ReLU: lambda m: Activation(torch.relu, _relu_backward),
     nn.Tanh: lambda m: Activation(torch.tanh, _tanh_backward),
