@@ -4,7 +4,7 @@ Figures for every method: the parallel coordinates of a grid/random sweep; an Op
 history, intermediate values (pruned trials dimmed) and parameter importances; a PBT population's curves and
 its lineage tree. All are built from plain rows (``ppo_core.search``), with no Streamlit here.
 
-Why a runner process (``python -m ppo_core.sweep FILE``) instead of queueing on the dashboard's manager: a
+Why a runner process (``python -m ppo_core sweep FILE``) instead of queueing on the dashboard's manager: a
 sweep chooses its own executor (e.g. Ray, whose driver session then lives outside the Streamlit server) and
 its own concurrency limit, and it goes on through page reruns and browser tabs closing. The runner is exactly
 the CLI's sweep, so a sweep started here and one started in a terminal behave the same; both land in the
@@ -29,7 +29,8 @@ import plotly.graph_objects as go
 
 from dashboard.theme import PLOTLY_TEMPLATE, run_colour
 from ppo_core.config import ConfigError
-from ppo_core.sweep import SweepSpec, SweepStore, parse_sweep
+from ppo_core.search.records import SweepStore
+from ppo_core.search.spec import SweepSpec, parse_sweep
 from ppo_core.untrusted import UntrustedTextError, parse_yaml
 
 SWEEP_PARAM = "sweep"  # ?sweep=<id> selects a sweep, like ?run=<id> a run
@@ -117,7 +118,7 @@ def start_runner(home: Path, spec: SweepSpec, *, resume: bool = False) -> int:
     root = str(Path(__file__).resolve().parents[1])
     env = dict(os.environ, PPO_LAB_HOME=str(home),
                PYTHONPATH=os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p))
-    command = [sys.executable, "-m", "ppo_core.sweep", str(path), *(["--resume"] if resume else [])]
+    command = [sys.executable, "-m", "ppo_core", "sweep", str(path), *(["--resume"] if resume else [])]
     with open(log_path, "ab") as log:
         process = subprocess.Popen(command, cwd=root, env=env, stdout=log, stderr=subprocess.STDOUT,
                                    stdin=subprocess.DEVNULL)

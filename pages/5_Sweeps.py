@@ -15,9 +15,11 @@ from dashboard import charts, state, sweeps, theme
 from dashboard.widgets import PAGES, empty_state, page_header, page_setup
 from ppo_core.config import ConfigError, PPOConfig
 from ppo_core.runs import RunError
+from ppo_core.search.grid import stop_sweep, sweep_table
+from ppo_core.search.records import SweepStore, runner_alive
+from ppo_core.search.spec import EXECUTOR_NAMES, parse_sweep
 from ppo_core.solved import solved_threshold
 from ppo_core.store import StoreError
-from ppo_core.sweep import EXECUTOR_NAMES, SweepStore, parse_sweep, runner_alive, stop_sweep, sweep_table
 
 REFRESH_SECONDS = 2
 CURVE_WINDOW = 100
@@ -341,7 +343,7 @@ def render() -> None:
     _new_sweep_form()
     recorded = SweepStore(state.home()).list()
     if not recorded:
-        empty_state("No sweeps yet. Describe one above, or run `python -m ppo_core.sweep FILE` in a terminal.")
+        empty_state("No sweeps yet. Describe one above, or run `python -m ppo_core sweep FILE` in a terminal.")
         return
     chosen_id = _selected_sweep_id(recorded)
     by_id = {s["id"]: s for s in recorded}

@@ -434,7 +434,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m ppo_core") ->
     """Entry point of ``python -m ppo_core`` (and of ``ppo-lab``, whose name is ``prog``); returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["sweep"]:
-        from ppo_core.sweep import sweep_main
+        from ppo_core.search.cli import sweep_main
 
         return sweep_main(argv[1:])
     if argv[:1] == ["store"]:

@@ -23,6 +23,7 @@ import pytest
 from ppo_core.checkpoint import load_checkpoint
 from ppo_core.config import ConfigError
 from ppo_core.runs import RunManager
+from ppo_core.search.cli import sweep_main
 from ppo_core.search.optuna_search import (
     OPTUNA_FILENAME,
     OptunaRunner,
@@ -31,8 +32,9 @@ from ppo_core.search.optuna_search import (
     param_importances,
     study_trials,
 )
+from ppo_core.search.records import SweepStore
+from ppo_core.search.spec import parse_sweep
 from ppo_core.store import RunStore
-from ppo_core.sweep import SweepStore, parse_sweep, sweep_main
 from tests.local_ray import local_ray_manager
 from tests.waiting import wait_until
 
@@ -253,8 +255,8 @@ def test_a_study_resumes_after_its_runner_is_killed(tmp_path: Path, lab_home: Pa
 
 
 def test_stopping_a_study_leaves_no_trial_running_and_a_resume_continues_it(tmp_path: Path) -> None:
+    from ppo_core.search.grid import stop_sweep
     from ppo_core.search.runner import run_search
-    from ppo_core.sweep import stop_sweep
 
     manager = RunManager(tmp_path, max_concurrent=1, executor="thread")
     try:

@@ -33,8 +33,10 @@ from ppo_core.runs.ray_executor import (  # noqa: E402
     ensure_ray,
     sweep_stale_folders,
 )
+from ppo_core.search.grid import launch_sweep, sweep_table  # noqa: E402
+from ppo_core.search.records import SweepStore  # noqa: E402
+from ppo_core.search.spec import parse_sweep  # noqa: E402
 from ppo_core.store import RunStore  # noqa: E402
-from ppo_core.sweep import SweepStore, launch_sweep, parse_sweep, sweep_table  # noqa: E402
 from tests.waiting import HANG_GUARD_S, wait_until  # noqa: E402
 
 TINY = {"env_id": "Pendulum-v1", "num_envs": 2, "num_steps": 64, "num_minibatches": 2, "update_epochs": 2,

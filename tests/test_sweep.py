@@ -17,18 +17,11 @@ import pytest
 from ppo_core.config import ConfigError
 from ppo_core.policy import load_policy
 from ppo_core.runs import RunManager
+from ppo_core.search.cli import sweep_main
+from ppo_core.search.grid import best_run, launch_sweep, stop_sweep, sweep_table, time_to_solve
+from ppo_core.search.records import SweepStore
+from ppo_core.search.spec import load_sweep_file, parse_sweep
 from ppo_core.store import RunStore
-from ppo_core.sweep import (
-    SweepStore,
-    best_run,
-    launch_sweep,
-    load_sweep_file,
-    parse_sweep,
-    stop_sweep,
-    sweep_main,
-    sweep_table,
-    time_to_solve,
-)
 from tests.waiting import wait_until
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -234,14 +227,14 @@ def test_nothing_imports_ray_and_a_missing_ray_gives_the_install_hint(tmp_path: 
     code = (
         "import sys\n"
         "sys.modules['ray'] = None  # as if Ray were not installed: import ray raises ImportError\n"
-        "import ppo_core, ppo_core.runs, ppo_core.store, ppo_core.sweep, ppo_core.runs.ray_executor as rx\n"
+        "import ppo_core, ppo_core.runs, ppo_core.store, ppo_core.search.cli, ppo_core.runs.ray_executor as rx\n"
         "from ppo_core.config import ConfigError\n"
         "try:\n"
         "    rx.RayExecutor()\n"
         "except RuntimeError as exc:\n"
         "    print('hint:', exc)\n"
         "try:\n"
-        "    ppo_core.sweep.make_executor('ray')\n"
+        "    ppo_core.search.cli.make_executor('ray')\n"
         "except ConfigError as exc:\n"
         "    print('config:', exc)\n"
     )
@@ -252,7 +245,7 @@ def test_nothing_imports_ray_and_a_missing_ray_gives_the_install_hint(tmp_path: 
         in result.stdout
     assert "config: executor='ray' is not allowed: the 'ray' executor needs Ray" in result.stdout
     # and with Ray installed, importing everything still does not import it
-    check = subprocess.run([sys.executable, "-c", "import sys, ppo_core.sweep, ppo_core.runs.ray_executor, "
+    check = subprocess.run([sys.executable, "-c", "import sys, ppo_core.search.cli, ppo_core.runs.ray_executor, "
                             "ppo_core.runs; print('ray' in sys.modules)"], cwd=REPO_ROOT, capture_output=True,
                            text=True, timeout=60, env={"PYTHONPATH": str(REPO_ROOT), "PATH": "/usr/bin:/bin"})
     assert check.stdout.strip() == "False", check.stderr
@@ -281,7 +274,7 @@ def test_sweeps_page_validates_launches_a_runner_shows_results_and_forks_the_bes
     at.selectbox(key="sweep_exec").set_value("thread")
     at.run()
     assert not at.error and any("2 runs" in c.value for c in at.caption)
-    at.button(key="sweep_launch").click().run()  # starts `python -m ppo_core.sweep` and waits for its record
+    at.button(key="sweep_launch").click().run()  # starts `python -m ppo_core sweep` and waits for its record
     assert not at.exception and not at.error
     sweep_id = SweepStore(lab_home).find("ui")["id"]
     assert at.query_params["sweep"] == str(sweep_id)  # the page now shows the new sweep
@@ -337,7 +330,7 @@ def test_ctrl_c_in_a_sweep_runner_interrupts_its_runs_and_stops_the_queued_ones(
     path.write_text(json.dumps(sweep(name="long", budget=10_000_000, grid={"learning_rate": [1e-3, 3e-4, 1e-4]},
                                      executor="thread", max_concurrent=1)))
     env = dict(os.environ, PPO_LAB_HOME=str(home), PYTHONPATH=str(REPO_ROOT), SDL_VIDEODRIVER="dummy")
-    runner = subprocess.Popen([sys.executable, "-m", "ppo_core.sweep", str(path)], cwd=REPO_ROOT, env=env,
+    runner = subprocess.Popen([sys.executable, "-m", "ppo_core", "sweep", str(path)], cwd=REPO_ROOT, env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_until(lambda: (home / "long-t000" / "latest.pt").is_file(), "the first run's first checkpoint")
@@ -357,7 +350,7 @@ def test_ctrl_c_in_a_sweep_runner_interrupts_its_runs_and_stops_the_queued_ones(
 def test_an_interrupted_grid_sweep_resumes_its_unfinished_runs(tmp_path: Path) -> None:
     import threading
 
-    from ppo_core.sweep import run_search
+    from ppo_core.search.runner import run_search
 
     spec = parse_sweep(sweep(budget=8192, grid={"learning_rate": [1e-3, 3e-4]}, max_concurrent=1))
     manager = RunManager(tmp_path, max_concurrent=1, executor="thread")

@@ -2,7 +2,7 @@
 
 A study's runner process is SIGKILLed while its first trial trains (nothing gets closed: the trial stays
 RUNNING in Optuna's storage and its run "running" in the store). The page then says the runner is not running
-and offers "Resume sweep"; clicking it starts a new runner (``python -m ppo_core.sweep FILE --resume``), which
+and offers "Resume sweep"; clicking it starts a new runner (``python -m ppo_core sweep FILE --resume``), which
 closes the dead runner's trial, re-queues its values so the same run resumes from its latest.pt, and finishes
 the study: no trial is left running, and the page shows the runner finished.
 """
@@ -17,8 +17,8 @@ from pathlib import Path
 import optuna
 
 from ppo_core.search.optuna_search import load_study
+from ppo_core.search.records import SweepStore
 from ppo_core.store import RunStore
-from ppo_core.sweep import SweepStore
 from tests.test_optuna_search import kill_a_sweep_runner_mid_trial
 from tests.waiting import wait_until
 

@@ -1,4 +1,4 @@
-"""``python -m ppo_core sweep FILE`` (and ``python -m ppo_core.sweep FILE``): validate, run, exit with a code.
+"""``python -m ppo_core sweep FILE``: validate, run, exit with a code.
 
 Exit codes: 0 every run completed (or was stopped / pruned), 1 some failed / diverged / were interrupted,
 2 bad input (one stderr line naming the key and what is allowed, nothing started), 130 Ctrl-C / SIGTERM
