@@ -1,8 +1,8 @@
 """A plotly chart that stays mounted while its data changes: the Live page's reward and diagnostics charts.
 
 Why not ``st.plotly_chart``: it hashes the figure into the element's id, so a chart whose data changes every
-second was unmounted and drawn from scratch every second, and the user's zoom went with the old plot. In a
-browser on the same two cores as the trainer those redraws were most of what watching a run cost the run
+second is unmounted and drawn from scratch every second, and the user's zoom goes with the old plot. In a
+browser on the same two cores as the trainer those redraws are most of what watching a run costs the run
 (bench/dashboard_sps.py). Here one plot stays in the page and takes new data through ``Plotly.react``
 (``dashboard/live_plot.js``, a ``st.components.v2`` component drawn straight into the page).
 

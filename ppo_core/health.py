@@ -1,7 +1,7 @@
 """Training health: a watchdog over the update diagnostics that names a collapsing run.
 
-Only NaN/inf used to count as diverged, so a run whose approx KL reached 1e8 and whose action std fell to
-0.0006 "completed" with a green badge. :class:`HealthMonitor` is fed every :class:`UpdateRecord` (and the
+Why: NaN/inf alone is too late a sign; a run whose approx KL reaches 1e8 and whose action std falls to
+0.0006 would "complete" with a green badge. :class:`HealthMonitor` is fed every :class:`UpdateRecord` (and the
 recent episode returns) and reports each signal once, when it starts:
 
 - ``approx_kl`` (fatal): approx KL above ``health_max_kl`` for ``health_kl_patience`` updates in a row. A

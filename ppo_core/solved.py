@@ -2,7 +2,7 @@
 
 The env spec's ``reward_threshold`` where Gymnasium declares one (LunarLander 200, CartPole-v1 475); else the
 ``target_return`` of a preset made for that env (Pendulum: the pendulum preset's -200); else none, and then
-no solved line and no solved badge are drawn. (Until issue 10 every env was "solved" at 200.)
+no solved line and no solved badge are drawn (one number, say 200, would be meaningless for most envs).
 """
 
 from __future__ import annotations
@@ -29,11 +29,3 @@ def solved_threshold(env_id: str) -> float | None:
         if resolve_env_id(preset.env_id)[0] == canonical and preset.target_return is not None:
             return float(preset.target_return)
     return None
-
-
-def is_solved(mean: float | None, env_id: str) -> bool | None:
-    """Whether ``mean`` reaches the env's threshold; None when there is no threshold (or no mean)."""
-    threshold = solved_threshold(env_id)
-    if threshold is None or mean is None:
-        return None
-    return bool(mean >= threshold)

@@ -576,11 +576,6 @@ class RunStore:
                  mean, mean, mean, run_id),
             )
 
-    def write_episodes(self, run_id: int, episodes: Sequence[EpisodeRecord]) -> None:
-        if episodes:
-            with self._write() as conn:
-                self._insert_episodes(conn, run_id, episodes)
-
     @staticmethod
     def _insert_episodes(conn: sqlite3.Connection, run_id: int, episodes: Sequence[EpisodeRecord]) -> None:
         conn.executemany(

@@ -1,12 +1,12 @@
-"""Where a run's training executes: a worker process (default) or a thread of the server.
+"""Where a run's training executes: a worker process (default), a thread of the server, or a Ray actor.
 
-The interface is deliberately small so another backend (e.g. a Ray actor) can sit beside these two:
-``start(home, run_id)`` begins executing stored run ``run_id`` (by calling
-:func:`ppo_core.runs.worker.execute_run` wherever it runs) and returns a :class:`RunHandle` the manager's
-owner thread waits on. Everything the run reports flows through the store (``StoreSink``), and stop /
-live changes flow back through it (``StoreControl``), so an executor only has to start the work and say
-how it ended. A Ray executor would call ``execute_run`` inside a remote task on a node that shares the lab
-home (or give it a sink that forwards records to the manager), and report the task's end in ``problem()``.
+An executor has one method, ``start(home, run_id)``: it begins executing stored run ``run_id`` and returns a
+:class:`RunHandle` the manager's owner thread waits on. The process and thread executors here call
+:func:`ppo_core.runs.worker.execute_run`, so everything the run reports flows through the store
+(``StoreSink``) and stop / live changes flow back through it (``StoreControl``); the handle only says how the
+execution ended when execute_run could not (``problem()``: killed, crashed in native code). The "ray"
+executor (runs/ray_executor.py, an optional extra imported only when asked for) trains in an actor that
+need not see this disk, and a bridge thread here writes what it reports into the same store.
 """
 
 from __future__ import annotations

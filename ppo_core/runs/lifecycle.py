@@ -3,10 +3,9 @@
 A run's row goes queued -> running -> one ending (completed / stopped / diverged / pruned / interrupted /
 failed). The process worker (:func:`~ppo_core.runs.worker.execute_run`) and the Ray executor's bridge
 (:class:`~ppo_core.runs.ray_executor.RayRunHandle`) both call :class:`RunLifecycle`, so a run's row means the
-same on every executor. Before (issue 13) each wrote its own, and they had drifted: the Ray bridge set
-``best_mean_return`` to the trainer's value at the end (which only counts means above ``best_min_return``
-and, for a fork, includes its parent's), while a local run kept the store's running max over its own
-metrics rows. Now neither touches it at the end: the store's running max is the one definition.
+same on every executor. Neither touches ``best_mean_return`` at the end: the store's running max over the
+run's own metrics rows is its one definition (the trainer's value differs: it only counts means above
+``best_min_return`` and, for a fork, includes its parent's).
 """
 
 from __future__ import annotations
