@@ -7,8 +7,8 @@ the lab home's run folder. The config field ``tensorboard`` (on by default) swit
 What is written, x axis = env steps (``global_step``, as in the store):
 - ``rollout/episode_return``, ``rollout/episode_length`` per finished episode (episodes that end in the same
   vector step get consecutive steps: :func:`episode_steps`); ``rollout/mean_return_100``,
-  ``train/<diagnostic>`` (every UpdateRecord field: losses, entropy, approx_kl, clip_fraction,
-  explained_variance, learning_rate, action_std, epochs_done), ``time/sps`` and ``time/<extra>`` per update;
+  ``train/<diagnostic>`` (:data:`UPDATE_FIELDS`: records.DIAGNOSTIC_NAMES but sps, plus epochs_done),
+  ``time/sps`` and ``time/<extra>`` per update;
   ``eval/mean``, ``eval/std`` per periodic evaluation; ``final/best_mean_return`` at the end. Non-finite
   values (a Discrete policy's action_std) are left out, as the store keeps them as NULL.
 - The hyperparameters (the run's config) as the hparams plugin's session start info, and a session end
