@@ -7,8 +7,8 @@ the lab home's run folder. The config field ``tensorboard`` (on by default) swit
 What is written, x axis = env steps (``global_step``, as in the store):
 - ``rollout/episode_return``, ``rollout/episode_length`` per finished episode (episodes that end in the same
   vector step get consecutive steps: :func:`episode_steps`); ``rollout/mean_return_100``,
-  ``train/<diagnostic>`` (every UpdateRecord field: losses, entropy, approx_kl, clip_fraction,
-  explained_variance, learning_rate, action_std, epochs_done), ``time/sps`` and ``time/<extra>`` per update;
+  ``train/<diagnostic>`` (:data:`UPDATE_FIELDS`: records.DIAGNOSTIC_NAMES but sps, plus epochs_done),
+  ``time/sps`` and ``time/<extra>`` per update;
   ``eval/mean``, ``eval/std`` per periodic evaluation; ``final/best_mean_return`` at the end. Non-finite
   values (a Discrete policy's action_std) are left out, as the store keeps them as NULL.
 - The hyperparameters (the run's config) as the hparams plugin's session start info, and a session end
@@ -41,14 +41,20 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, TrainResult, UpdateRecord
+from ppo_core.records import (
+    DIAGNOSTIC_NAMES,
+    CheckpointRecord,
+    EpisodeRecord,
+    EvaluationRecord,
+    TrainResult,
+    UpdateRecord,
+)
 
 TB_DIR = "tb"
 FLUSH_EVERY_S = 5.0  # TensorBoard reloads every 5 s by default; a flush is one write() of what is buffered
 CLOSE_TIMEOUT_S = 30.0
 #: UpdateRecord fields written as ``train/<name>`` (mean_return_100 and sps get their own groups).
-UPDATE_FIELDS = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance",
-                 "learning_rate", "action_std", "epochs_done")
+UPDATE_FIELDS = (*(name for name in DIAGNOSTIC_NAMES if name != "sps"), "epochs_done")
 #: hparams plugin session statuses (tensorboard/plugins/hparams/api.proto).
 STATUS_SUCCESS, STATUS_FAILURE = 1, 2
 ENDING_STATUS = {"completed": STATUS_SUCCESS, "diverged": STATUS_FAILURE, "failed": STATUS_FAILURE}
