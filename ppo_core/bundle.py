@@ -72,7 +72,7 @@ def make_bundle(store: Any, checkpoint_path: Path | str, out_path: Path | str, *
                 progress: ProgressFn | None = None) -> Path:
     """Write the agent bundle of ``checkpoint_path`` to ``out_path`` (atomically) and return its path.
 
-    The evaluation is the newest kept one of this file's content on seeds 0..episodes_for_eval-1; when
+    The evaluation is the newest kept one of this file's content on env seeds 1,000,000..+episodes_for_eval-1; when
     there is none it is evaluated and kept in ``store`` first (``source`` is recorded with it). The video
     plays ``video_seeds`` (one episode each) with the deterministic policy.
     Raises CheckpointError for a bad checkpoint, BundleError for an unwritable ``out_path``.
@@ -223,6 +223,7 @@ def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, vid
         f"| Preset it resembles | `{preset}`; differs in: {differs} |",
         f"| Training | {int(payload['global_step']):,} env steps, {int(payload.get('update') or 0):,} updates, "
         f"{int(payload.get('episodes') or 0):,} episodes, {_fmt_seconds(wall)} of training |",
+        f"| Result | {_result_text(evaluation, env_id)} |",
         f"| Evaluation | {result.mean:.2f} ± {result.std:.2f} mean return over {result.episodes} fixed env seeds "
         f"({result.seed}-{result.seed + result.episodes - 1}, {mode}){_solved_text(result)} |",
         f"| Evaluated by | `{evaluation.get('source')}` on {evaluation.get('created_utc') or '?'}, "
@@ -278,6 +279,16 @@ def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, vid
         "",
     ]
     return "\n".join(lines)
+
+
+def _result_text(evaluation: Mapping[str, Any], env_id: str) -> str:
+    """The sentence every page says of this evaluation (ppo_core.results), e.g. "solved at step 196,608: mean
+    201.1 on the standard evaluation"."""
+    from ppo_core.results import evaluation_label, evaluation_sentence, is_standard
+
+    standard = is_standard(dict(evaluation))
+    text = evaluation_sentence(float(evaluation["mean"]), int(evaluation["global_step"]), env_id, standard=standard)
+    return text if standard else f"{text} ({evaluation_label(dict(evaluation))})"
 
 
 def _solved_text(result: Any) -> str:

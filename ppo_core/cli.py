@@ -82,7 +82,9 @@ def build_parser(prog: str = "python -m ppo_core") -> argparse.ArgumentParser:
     evaluate.add_argument("checkpoint", metavar="CHECKPOINT",
                           help="a .pt file, a run folder, or a run name under the lab home")
     evaluate.add_argument("--episodes", type=int, default=100, help="episodes to run (default 100)")
-    evaluate.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
+    evaluate.add_argument("--seed", type=int, default=1_000_000,
+                          help="seed of the first episode (default 1000000: with 100 episodes, the standard "
+                               "evaluation every page shows, on seeds training never uses)")
     evaluate.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
     evaluate.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -377,8 +379,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if bar is not None:
             bar.close()
         store.close()
+    from ppo_core.results import evaluation_label, evaluation_sentence, is_standard
+
     print(f"{policy.env_id} {path}")
-    print(as_result(row).summary())
+    print(f"{evaluation_label(row)}: "
+          f"{evaluation_sentence(row['mean'], int(row['global_step']), policy.env_id, standard=is_standard(row))}")
+    print(as_result(row).summary())  # the last line, as scripts read it
     return EXIT_OK
 
 
@@ -394,12 +400,15 @@ def cmd_list(args: argparse.Namespace) -> int:
     try:
         mark_abandoned_runs(store)  # a run whose process was killed is interrupted, not "running" forever
         runs = store.list_runs()
+        from ppo_core.results import run_results
+
+        results = run_results(store, runs)
     finally:
         store.close()
     if not runs:
         print(f"no runs in {home}")
     for run in runs:
-        print(run_line(run))
+        print(f"{run_line(run)}  {results[run['id']].text}")
     return EXIT_OK
 
 

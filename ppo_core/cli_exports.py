@@ -33,7 +33,8 @@ def add_parsers(commands: Any) -> None:
                     "a short replay video, the ONNX policy and a model card (README.md).")
     bundle.add_argument("checkpoint", metavar="CHECKPOINT", help="a .pt file, a run folder, or a run name")
     bundle.add_argument("--out", required=True, metavar="FILE", help="the .zip file to write")
-    bundle.add_argument("--episodes", type=int, default=100, help="evaluation episodes, seeds 0..N-1 (default 100)")
+    bundle.add_argument("--episodes", type=int, default=100,
+                        help="evaluation episodes, env seeds 1000000..+N-1 (default 100: the standard evaluation)")
     bundle.add_argument("--video-seeds", default="0", help="comma-separated env seeds of the replay (default 0)")
     bundle.add_argument("--video-max-steps", type=int, default=None, help="cut each replayed episode at N steps")
     bundle.add_argument("--no-progress", action="store_true", help="no progress bar")

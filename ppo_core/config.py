@@ -188,13 +188,16 @@ class PPOConfig:
         optional=True)
     eval_episodes: int = hp(10, "Episodes of each periodic evaluation (env seeds eval_seed, eval_seed+1, ...).",
                             group="evaluation", low=1, high=1000)
-    eval_seed: int = hp(1_000_000, "Env seed of the first episode of each periodic evaluation: the same fixed "
-                                   "seeds every time, far from the seeds training resets its envs with.",
+    eval_seed: int = hp(1_000_000, "Env seed of the first episode of each periodic evaluation. The default "
+                                   "makes it the first eval_episodes of the standard evaluation (100 episodes on "
+                                   "env seeds 1,000,000-1,000,099, which training never resets an env with); "
+                                   "stop_when_solved always confirms on the standard evaluation.",
                         group="evaluation", low=0, high=2**31 - 1001)
     stop_when_solved: bool = hp(
-        False, "End the run 'completed' at the first periodic evaluation whose mean reaches the env's solved "
-               "threshold (its spec's reward_threshold, e.g. 200 for LunarLander); that checkpoint is kept as "
-               "best.pt and final.pt. Needs eval_every.", group="evaluation")
+        False, "End the run 'completed' once a periodic evaluation reaches the env's solved threshold (its "
+               "spec's reward_threshold, e.g. 200 for LunarLander) and the standard evaluation (100 episodes, env "
+               "seeds 1,000,000-1,000,099; the periodic one itself when eval_episodes=100) agrees; those weights "
+               "are kept as best.pt and final.pt, with that evaluation. Needs eval_every.", group="evaluation")
     # health
     health_checks: bool = hp(
         True, "Watch the update diagnostics for a collapsing run: each signal is reported as a 'health' event; "

@@ -16,11 +16,10 @@ from typing import Any
 
 from ppo_core.evaluation import EvalResult, ProgressFn, evaluate
 from ppo_core.records import EvaluationRecord
+from ppo_core.results import STANDARD_EPISODES, STANDARD_SEED, is_standard
 from ppo_core.version import code_version
 
-#: Episodes of "the" evaluation every page shows and Compare compares (seeds 0..99, deterministic).
-STANDARD_EPISODES = 100
-STANDARD_SEED = 0
+__all__ = ["STANDARD_EPISODES", "STANDARD_SEED", "all_kept_evaluations", "evaluate_and_keep", "kept_evaluation"]
 
 
 def file_sha256(path: str | Path) -> str | None:
@@ -72,6 +71,16 @@ def kept_evaluation(store: Any, path: str | Path, *, episodes: int | None = STAN
     if sha is None:
         return None
     return store.latest_evaluation(sha, episodes=episodes, seed=seed, deterministic=deterministic)
+
+
+def all_kept_evaluations(store: Any, path: str | Path) -> list[dict[str, Any]]:
+    """Every kept evaluation of this exact file content, the standard ones first, newest first within each
+    (what a page lists wherever the checkpoint is shown)."""
+    sha = file_sha256(path)
+    if sha is None:
+        return []
+    rows = store.evaluations(checkpoint_sha256=sha)[::-1]
+    return [r for r in rows if is_standard(r)] + [r for r in rows if not is_standard(r)]
 
 
 def evaluate_and_keep(store: Any, path: str | Path, *, episodes: int = STANDARD_EPISODES, seed: int = STANDARD_SEED,

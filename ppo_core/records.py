@@ -61,6 +61,9 @@ class CheckpointRecord:
     path: Path
     global_step: int
     mean_return_100: float | None
+    #: The evaluation of exactly these weights, when one was made at this step (final.pt at the end of a run
+    #: with eval_every): the store keeps it as this file's, so every page shows the run's own score for it.
+    evaluation: EvaluationRecord | None = None
 
 
 @dataclass(frozen=True)
@@ -80,7 +83,8 @@ class EvaluationRecord:
     mean: float
     std: float  # population std (ddof=0), as EvalResult
     seconds: float  # wall-clock seconds the evaluation took (kept apart from training time)
-    source: str  # "training" (periodic, during a run), "cli", "dashboard"
+    source: str  # "training" (periodic), "standard" (stop_when_solved's check), "final" (the run's own evaluation
+    #              kept as its final.pt's), "cli", "dashboard"
     code_version: str  # ppo_core.version.code_version() of the process that evaluated
     checkpoint: str | None = None  # the evaluated file (None: the live policy during training)
     checkpoint_kind: str | None = None  # latest / best / final / history / uploaded, or None

@@ -18,6 +18,7 @@ Rows, in short (all timestamps are Unix seconds, floats):
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -563,11 +564,16 @@ class RunStore:
                 (run_id, *values, _dumps(record.extra or {})),
             )
             mean = _finite_or_none(record.mean_return_100)
+            # a window still holding a fork parent's / PBT donor's episodes ranks the run but is not its best
+            best = None if (record.extra or {}).get("borrowed_returns") else mean
+            # The run's own speed: all its steps over all its training time (evaluations excluded), not the
+            # last update's, which a moment's load (a browser redrawing charts) dips.
+            sps = record.global_step / record.wall_time if record.wall_time and record.wall_time > 0 else record.sps
             conn.execute(
                 "UPDATE runs SET global_step = ?, last_mean_return = ?, sps = ?, updated = ?, heartbeat = ?, "
                 f"best_mean_return = {_RAISE_BEST_SQL} WHERE id = ?",
-                (record.global_step, mean, _finite_or_none(record.sps), time.time(), time.time(),
-                 mean, mean, mean, run_id),
+                (record.global_step, mean, _finite_or_none(sps), time.time(), time.time(),
+                 best, best, best, run_id),
             )
 
     def write_episodes(self, run_id: int, episodes: Sequence[EpisodeRecord]) -> None:
@@ -827,6 +833,11 @@ class StoreSink:
 
     def on_checkpoint(self, record: CheckpointRecord) -> None:
         self.store.record_checkpoint(self.run_id, record)
+        if record.evaluation is not None:  # the run's own evaluation of exactly this file's weights
+            from ppo_core.kept_evaluations import file_sha256
+
+            kept = dataclasses.replace(record.evaluation, checkpoint=str(record.path), checkpoint_kind=record.kind)
+            self.store.record_evaluation(kept, self.run_id, file_sha256(record.path))
 
     def on_event(self, kind: str, message: str, global_step: int, data: dict[str, Any]) -> None:
         self.store.record_event(self.run_id, kind, message, global_step, data)

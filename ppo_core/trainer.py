@@ -76,6 +76,14 @@ from ppo_core.records import (
     UpdateRecord,
     WeightLoad,
 )
+from ppo_core.results import (
+    STANDARD_EPISODES,
+    STANDARD_SEED,
+    evaluation_sentence,
+    is_standard,
+    seeds_text,
+    training_reset_seed,
+)
 from ppo_core.rollout import RolloutShard, draw_noise
 
 
@@ -118,6 +126,9 @@ class Trainer:
         self.episodes = 0  # episodes finished
         self.best_mean_return: float | None = None
         self.recent_returns: deque[float] = deque(maxlen=100)
+        # How many of recent_returns another run played (a fork's parent, a PBT donor): while any are left, the
+        # 100-episode mean is reported (for ranking) but is not this run's best (it showed the donor's).
+        self.borrowed_returns = 0
         self.resumed_from_step = 0
         self._wall_offset = 0.0  # wall time of earlier sessions of this run (evaluations excluded)
         self._session_start = time.perf_counter()
@@ -138,6 +149,9 @@ class Trainer:
         self._ep_lengths = np.zeros(cfg.num_envs, dtype=np.int64)
         if resume_from is not None:
             self._restore(load_checkpoint(resume_from))
+            if not Path(resume_from).resolve().is_relative_to(self.run_dir.resolve()):  # a fork, not a resume
+                self.borrowed_returns = len(self.recent_returns)
+                self.best_mean_return = None  # the parent's best is the parent's
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> TrainResult:
@@ -184,8 +198,8 @@ class Trainer:
                 # (self.last_evaluation is there for a stop rule on the evaluated score).
                 if _crossed(steps_before, self.global_step, cfg.eval_every):
                     self.evaluate_now()
-                    if cfg.stop_when_solved and self.last_evaluation is not None and self.last_evaluation.solved:
-                        return self._solved(self.last_evaluation)
+                    if cfg.stop_when_solved and self._solved_on_standard():
+                        return self._solved()
                 self._checkpoint_after_update(mean100)
                 if _crossed(steps_before, self.global_step, cfg.checkpoint_history_every):
                     self.save_history()
@@ -202,6 +216,7 @@ class Trainer:
         if self._shard.is_open:
             return
         reset_seed = self.config.seed if self.update == 0 else int(self.np_rng.integers(2**31 - 1))
+        reset_seed = training_reset_seed(reset_seed, self.config.num_envs)  # never the standard evaluation's
         if self.config.workers > 1:
             self._second = SecondWorker(self.config, self.spec, self.buffer, self.optimizer,
                                         num_parameters(self.actor), self._shard.count, reset_seed,
@@ -281,6 +296,8 @@ class Trainer:
                  "eval_seconds": self.eval_seconds}
         if self._startup_seconds is not None:
             extra["startup_seconds"], self._startup_seconds = self._startup_seconds, None
+        if self.borrowed_returns:  # the store does not raise the run's best on a window that is not its own
+            extra["borrowed_returns"] = self.borrowed_returns
         return UpdateRecord(
             update=self.update, global_step=self.global_step, wall_time=wall,
             policy_loss=stats.policy_loss, value_loss=stats.value_loss, entropy=stats.entropy,
@@ -298,25 +315,49 @@ class Trainer:
             self._event("health", f"{kind} at update {signal.update}: {signal.describe()}", signal.data())
         return next((s for s in started if s.fatal), None)
 
-    def evaluate_now(self) -> EvaluationRecord:
-        """Evaluate the current deterministic policy on the fixed eval seeds and report it (``on_evaluation``).
+    def evaluate_now(self, episodes: int | None = None, seed: int | None = None,
+                     source: str = "training") -> EvaluationRecord:
+        """Evaluate the current deterministic policy on fixed seeds (default: the periodic evaluation's) and
+        report it (``on_evaluation``).
 
         Its wall time is kept out of :meth:`wall_time` (and so out of sps and time-to-solve) and summed in
         :attr:`eval_seconds`; the result stays in :attr:`last_evaluation` for the loop's decisions.
         """
         cfg = self.config
+        episodes = cfg.eval_episodes if episodes is None else episodes
+        seed = cfg.eval_seed if seed is None else seed
         started = time.perf_counter()
         if self._second is not None:  # workers=2: the second process plays half of the episodes meanwhile
-            result = self._second.evaluate_beside(self.policy(), cfg.eval_episodes, cfg.eval_seed, self.env_id)
+            result = self._second.evaluate_beside(self.policy(), episodes, seed, self.env_id)
         else:
-            result = evaluate(self.policy(), episodes=cfg.eval_episodes, seed=cfg.eval_seed, env_id=self.env_id)
+            result = evaluate(self.policy(), episodes=episodes, seed=seed, env_id=self.env_id)
         seconds = time.perf_counter() - started
         self._session_eval_seconds += seconds
         record = record_of(result, env_id=self.env_id, global_step=self.global_step, seconds=seconds,
-                           source="training")
+                           source=source)
         self.last_evaluation, self.last_evaluation_step = result, self.global_step
         self._emit("on_evaluation", record)
         return record
+
+    def _solved_on_standard(self) -> bool:
+        """``stop_when_solved``: whether the weights just evaluated are solved by the standard evaluation.
+
+        A periodic evaluation that is not the standard one (fewer episodes, other seeds) only nominates: the
+        standard evaluation is then run (source ``standard``) and decides, so a run never ends "solved" on a
+        score its final checkpoint would not get on the seeds every page and command shows."""
+        last = self.last_evaluation
+        if last is None or not last.solved:
+            return False
+        if is_standard(last):
+            return True
+        self.evaluate_now(STANDARD_EPISODES, STANDARD_SEED, source="standard")
+        standard = self.last_evaluation
+        assert standard is not None
+        if not standard.solved:
+            self._event("note", f"the periodic evaluation's mean {last.mean:.1f} reached the solved threshold, but "
+                                f"{evaluation_sentence(standard.mean, self.global_step, self.env_id)}: "
+                                "training goes on")
+        return bool(standard.solved)
 
     @property
     def eval_seconds(self) -> float:
@@ -341,6 +382,8 @@ class Trainer:
             for i in np.flatnonzero(dones[t]):  # loops over finished episodes only (rare), not over envs
                 ret = float(self._ep_returns[i])
                 records.append(EpisodeRecord(self.episodes, self.global_step, now, ret, int(self._ep_lengths[i])))
+                if self.borrowed_returns and len(self.recent_returns) == self.recent_returns.maxlen:
+                    self.borrowed_returns -= 1  # the oldest, a borrowed one, drops out
                 self.recent_returns.append(ret)
                 self.episodes += 1
             self._ep_returns[dones[t]] = 0.0
@@ -415,6 +458,8 @@ class Trainer:
         # by its old returns until 100 new episodes have pushed them out).
         self.recent_returns.clear()
         self.recent_returns.extend(float(r) for r in payload.get("recent_returns") or [])
+        self.last_evaluation_step = None  # the last evaluation no longer describes the weights in memory
+        self.borrowed_returns = len(self.recent_returns)
         step, mean = int(payload["global_step"]), payload.get("mean_return_100")
         mean_text = f"{mean:.1f}" if isinstance(mean, (int, float)) else "none yet"
         self._event("weights_loaded", f"loaded the weights of {Path(request.checkpoint).name} (its step {step:,}, "
@@ -499,18 +544,22 @@ class Trainer:
             "global_step": self.global_step, "update": self.update, "episodes": self.episodes,
             "wall_time": self.wall_time(), "best_mean_return": self.best_mean_return,
             "mean_return_100": self.mean_return_100(), "recent_returns": list(self.recent_returns),
+            "borrowed_returns": self.borrowed_returns,
             "eval_seconds": self.eval_seconds, "health": self.health.state_dict(),
             "rng": {"torch": torch.get_rng_state(), "action_generator": self.action_generator.get_state(),
                     "shuffle_generator": self.shuffle_generator.get_state(),
                     "numpy": _plain(self.np_rng.bit_generator.state), "python": random.getstate()},
         }
 
-    def save(self, kind: CheckpointKind) -> Path:
-        """Write run_dir/<kind>.pt and tell the sinks."""
-        path = save_checkpoint(self.run_dir / f"{kind}.pt", self.checkpoint_payload())
+    def save(self, kind: CheckpointKind, payload: dict[str, Any] | None = None,
+             evaluation: EvaluationRecord | None = None) -> Path:
+        """Write run_dir/<kind>.pt (``payload``: one already taken, to write the same bytes) and tell the sinks
+        (``evaluation``: of exactly these weights, see CheckpointRecord)."""
+        path = save_checkpoint(self.run_dir / f"{kind}.pt", payload or self.checkpoint_payload())
         if kind == "latest":
             self._latest_update = self.update
-        self._emit("on_checkpoint", CheckpointRecord(kind, path, self.global_step, self.mean_return_100()))
+        mean = None if self.borrowed_returns else self.mean_return_100()  # a borrowed window is not this file's
+        self._emit("on_checkpoint", CheckpointRecord(kind, path, self.global_step, mean, evaluation))
         return path
 
     def save_history(self) -> Path:
@@ -527,7 +576,8 @@ class Trainer:
         if self.update % self.config.checkpoint_every == 0:
             self.save("latest")
         floor = self.config.best_min_return
-        improved = mean100 is not None and (self.best_mean_return is None or mean100 > self.best_mean_return)
+        improved = (mean100 is not None and not self.borrowed_returns
+                    and (self.best_mean_return is None or mean100 > self.best_mean_return))
         if improved and (floor is None or mean100 > floor):
             self.best_mean_return = mean100
             self.save("best")
@@ -563,23 +613,33 @@ class Trainer:
         self.health.load_state_dict(payload.get("health"))
         self.best_mean_return = payload["best_mean_return"]
         self.recent_returns.extend(float(r) for r in payload["recent_returns"])
+        self.borrowed_returns = int(payload.get("borrowed_returns") or 0)  # absent before issue 22
         self.resumed_from_step = self.global_step
 
     # ------------------------------------------------------------------ endings and reporting
-    def _end(self, status: RunStatus, message: str) -> TrainResult:
+    def _end(self, status: RunStatus, message: str, *, also: Sequence[CheckpointKind] = ()) -> TrainResult:
+        """Write latest.pt, final.pt (and ``also``) from one payload, so they are the same bytes, and keep the
+        evaluation of exactly these weights (if one was just made) as final.pt's."""
         if status == "completed" and self.config.eval_every and self.last_evaluation_step != self.global_step:
             self.evaluate_now()  # the end of the score curve (a stop request is obeyed at once instead)
-        self.save("latest")
-        final = self.save("final")
+        payload = self.checkpoint_payload()
+        for kind in (*also, "latest"):
+            self.save(kind, payload)
+        evaluated = None
+        if self.last_evaluation is not None and self.last_evaluation_step == self.global_step:
+            # these very weights were just evaluated: the store keeps those numbers as final.pt's
+            evaluated = record_of(self.last_evaluation, env_id=self.env_id, global_step=self.global_step,
+                                  seconds=0.0, source="final", checkpoint_kind="final")
+        final = self.save("final", payload, evaluated)
         return self._result(status, message, final)
 
-    def _solved(self, result: EvalResult) -> TrainResult:
-        """``stop_when_solved``: the evaluated weights become best.pt and final.pt, and the run is done."""
-        self.save("best")
-        return self._end("completed", f"solved at step {self.global_step}: mean {result.mean:.1f} ± "
-                                      f"{result.std:.1f} over {result.episodes} episodes (env seeds {result.seed}-"
-                                      f"{result.seed + result.episodes - 1}, deterministic; threshold "
-                                      f"{result.threshold:g})")
+    def _solved(self) -> TrainResult:
+        """``stop_when_solved``: the weights the standard evaluation solved become best.pt and final.pt."""
+        result = self.last_evaluation
+        assert result is not None
+        return self._end("completed", f"{evaluation_sentence(result.mean, self.global_step, self.env_id)} "
+                                      f"(± {result.std:.1f}, {seeds_text(result.seed, result.episodes)})",
+                         also=("best",))
 
     def _diverged(self, problem: str) -> TrainResult:
         # The weights in memory are NaN now: no checkpoint is written, the last good latest.pt stays.

@@ -3,12 +3,17 @@
     python scripts/make_demo_agent.py                 # seeds 0, 1, 2, ... until one solves
     python scripts/make_demo_agent.py --seeds 3 --target 220
 
+    python scripts/make_demo_agent.py --reevaluate    # only re-record the shipped file's standard evaluation
+
 For each seed in turn: the `fast` preset (only `seed` changed, plus periodic evaluation: every
-``--eval-every`` env steps, 100 deterministic episodes on env seeds 0-99, the standard evaluation) trains
+``--eval-every`` env steps, 100 deterministic episodes on the standard evaluation's env seeds) trains
 until an evaluation reaches ``--target``; the run then stops at once, so its final.pt holds exactly the
 evaluated weights. That file is evaluated again from disk (the number recorded is the shipped file's)
-and, if its mean is >= 200, copied with its card and evaluation into ``--out``. The checkpoint is kept whole
-(~150 KB: within the 1 MB budget, and still resumable / forkable); only a Policy is needed to replay it.
+and, if its mean is >= 200, copied with its card and evaluation into ``--out``. ``--reevaluate`` trains
+nothing: it evaluates the shipped file on the standard seeds (ppo_core.results) and rewrites
+evaluation.json and the card's Evaluation row (the agent shipped before issue 22 was evaluated on 0-99).
+The checkpoint is kept whole (~150 KB: within the 1 MB budget, and still resumable / forkable); only a Policy is
+needed to replay it.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import platform
+import re
 import shlex
 import shutil
 import sys
@@ -30,6 +36,7 @@ if str(ROOT) not in sys.path:  # run as a plain script from a checkout
 
 from ppo_core import demo  # noqa: E402
 from ppo_core.records import BaseSink, EvaluationRecord  # noqa: E402
+from ppo_core.results import STANDARD_EPISODES, STANDARD_SEED, seeds_text  # noqa: E402
 
 SOLVED = 200.0
 MAX_BYTES = 1024 * 1024
@@ -60,7 +67,8 @@ def train_one(seed: int, target: float, eval_every: int, folder: Path) -> tuple[
     from ppo_core.presets import get_preset
     from ppo_core.trainer import Trainer
 
-    cfg = get_preset("fast").replace(seed=seed, eval_every=eval_every, eval_episodes=100, eval_seed=0)
+    cfg = get_preset("fast").replace(seed=seed, eval_every=eval_every, eval_episodes=STANDARD_EPISODES,
+                                        eval_seed=STANDARD_SEED)
     sink = StopWhenSolved(target)
     started = time.perf_counter()
     result = Trainer(cfg, folder, sinks=[sink], control=sink).run()
@@ -100,8 +108,7 @@ has trained. Read-only: load it with `ppo_core.load_policy(ppo_core.demo.demo_ch
 | Training | {int(payload['global_step']):,} env steps, {int(payload['update']):,} updates, \
 {int(payload['episodes']):,} episodes, {float(payload['wall_time']):.1f} s of training (evaluations excluded; \
 {elapsed:.0f} s in all) |
-| Evaluation | **{evaluation['mean']:.2f} ± {evaluation['std']:.2f}** mean return over 100 episodes, env seeds 0-99, \
-deterministic (solved: mean >= 200) |
+{evaluation_row(evaluation)}
 | File | `{demo.CHECKPOINT_NAME}`, {target.stat().st_size / 1024:.0f} KB, SHA-256 `{evaluation['checkpoint_sha256']}` |
 | Made | {dt.datetime.now(dt.UTC).isoformat(timespec='seconds')} with ppo_core {__version__} (code \
 `{evaluation['code_version']}`), torch {torch.__version__}, Python {platform.python_version()}, one thread |
@@ -109,6 +116,49 @@ deterministic (solved: mean >= 200) |
 `tests/test_demo_agent.py` evaluates the shipped file again and checks it still scores exactly this.
 """
     (out / demo.CARD_NAME).write_text(card, encoding="utf-8")
+
+
+def evaluation_row(evaluation: dict[str, Any]) -> str:
+    """The card's Evaluation row (the test compares its mean with evaluation.json's)."""
+    return (f"| Evaluation | **{evaluation['mean']:.2f} ± {evaluation['std']:.2f}** mean return over "
+            f"{evaluation['episodes']} episodes, {seeds_text(evaluation['seed'], evaluation['episodes'])} (the "
+            f"standard evaluation), deterministic (solved: mean >= {SOLVED:g}) |")
+
+
+def evaluate_file(checkpoint: Path) -> tuple[Any, dict[str, Any]]:
+    """(the policy, its standard evaluation as a storable row) of a checkpoint file."""
+    from ppo_core.evaluation import evaluate
+    from ppo_core.kept_evaluations import record_of
+    from ppo_core.policy import load_policy
+
+    policy = load_policy(checkpoint)
+    started = time.perf_counter()
+    final = evaluate(policy, episodes=STANDARD_EPISODES, seed=STANDARD_SEED, deterministic=True)
+    seconds = time.perf_counter() - started
+    print(f"the file scores {final.summary()} ({seconds:.1f} s)", flush=True)
+    record = record_of(final, env_id=policy.env_id, global_step=policy.global_step, seconds=seconds,
+                       source="make_demo_agent").to_dict()
+    return final, record | {"created": time.time()}
+
+
+def reevaluate(out: Path) -> int:
+    """Re-record the shipped file's standard evaluation (evaluation.json, the card's Evaluation row)."""
+    from ppo_core.bundle import evaluation_document, evaluation_json
+    from ppo_core.kept_evaluations import file_sha256
+
+    checkpoint = out / demo.CHECKPOINT_NAME
+    final, row = evaluate_file(checkpoint)
+    if final.mean < SOLVED:
+        print(f"{checkpoint} no longer solves the standard evaluation; train a new one", file=sys.stderr)
+        return 1
+    evaluation = evaluation_document(row, file_sha256(checkpoint))
+    (out / demo.EVALUATION_NAME).write_text(evaluation_json(evaluation), encoding="utf-8")
+    card_path = out / demo.CARD_NAME
+    card = re.sub(r"^\| Evaluation \|.*\|$", lambda _: evaluation_row(evaluation),
+                  card_path.read_text(encoding="utf-8"), count=1, flags=re.MULTILINE)
+    card_path.write_text(card, encoding="utf-8")
+    print(f"rewrote {demo.EVALUATION_NAME} and the Evaluation row of {demo.CARD_NAME}", flush=True)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,17 +169,17 @@ def main(argv: list[str] | None = None) -> int:
                         help="periodic evaluation mean that stops training (>= 200; higher leaves a margin)")
     parser.add_argument("--eval-every", type=int, default=65_536, help="env steps between evaluations")
     parser.add_argument("--out", type=Path, default=demo.demo_folder(), help="where the demo files go")
+    parser.add_argument("--reevaluate", action="store_true",
+                        help="train nothing: re-record the shipped file's standard evaluation")
     args = parser.parse_args(args_list)
     if args.target < SOLVED:
         parser.error(f"--target={args.target:g} is not allowed: at least {SOLVED:g}")
 
     import torch
 
-    from ppo_core.evaluation import evaluate
-    from ppo_core.kept_evaluations import record_of
-    from ppo_core.policy import load_policy
-
     torch.set_num_threads(1)
+    if args.reevaluate:
+        return reevaluate(args.out)
     for seed in (int(s) for s in args.seeds.split(",") if s.strip()):
         print(f"seed {seed}: training `fast` until an evaluation reaches {args.target:g}", flush=True)
         with tempfile.TemporaryDirectory(prefix="ppo-lab-demo-") as scratch:
@@ -137,19 +187,12 @@ def main(argv: list[str] | None = None) -> int:
             if not sink.solved:
                 print(f"seed {seed}: not solved ({result.status}: {result.message}); next seed", flush=True)
                 continue
-            policy = load_policy(checkpoint)
-            started = time.perf_counter()
-            final = evaluate(policy, episodes=100, seed=0, deterministic=True)
-            seconds = time.perf_counter() - started
-            print(f"seed {seed}: the file scores {final.summary()} ({seconds:.1f} s)", flush=True)
+            final, row = evaluate_file(checkpoint)
             if final.mean < SOLVED:
                 continue
             if checkpoint.stat().st_size >= MAX_BYTES:
                 print(f"seed {seed}: {checkpoint.stat().st_size:,} bytes is over the 1 MB budget", file=sys.stderr)
                 return 1
-            record = record_of(final, env_id=policy.env_id, global_step=policy.global_step, seconds=seconds,
-                               source="make_demo_agent").to_dict()
-            row = record | {"created": time.time()}
             write_demo(args.out, checkpoint, row, seed, args_list, sink, elapsed)
             print(f"wrote {args.out / demo.CHECKPOINT_NAME} ({checkpoint.stat().st_size / 1024:.0f} KB), "
                   f"{demo.CARD_NAME}, {demo.EVALUATION_NAME}", flush=True)

@@ -38,6 +38,7 @@ from ppo_core.kept_evaluations import kept_evaluation
 from ppo_core.policy import load_policy
 from ppo_core.presets import get_preset
 from ppo_core.replay import play_episodes
+from ppo_core.results import STANDARD_SEED
 from ppo_core.store import RunStore
 from ppo_core.trainer import train
 
@@ -80,7 +81,8 @@ def test_bundle_holds_exactly_the_documented_members(made) -> None:
     kept = kept_evaluation(made["store"], made["checkpoint"])  # make_bundle evaluated and kept it
     assert kept is not None
     assert evaluation["returns"] == kept["returns"] and evaluation["lengths"] == kept["lengths"]
-    assert evaluation["seeds"] == list(range(100)) and evaluation["deterministic"] is True
+    assert evaluation["seeds"] == list(range(STANDARD_SEED, STANDARD_SEED + 100))  # the standard evaluation
+    assert evaluation["deterministic"] is True
     assert evaluation["mean"] == pytest.approx(np.mean(kept["returns"]))
     assert evaluation["std"] == pytest.approx(np.std(kept["returns"]))
     assert evaluation["code_version"] and evaluation["created_utc"]
@@ -88,7 +90,10 @@ def test_bundle_holds_exactly_the_documented_members(made) -> None:
     assert "`LunarLanderContinuous-v3`" in card and "`fast`" in card
     assert "`total_timesteps=4096` (preset: `1000000`)" in card and "`seed=5`" in card
     assert "4,096 env steps" in card and "of training" in card
-    assert f"{kept['mean']:.2f} ± {kept['std']:.2f} mean return over 100 fixed env seeds (0-99" in card
+    assert f"{kept['mean']:.2f} ± {kept['std']:.2f} mean return over 100 fixed env seeds (1000000-1000099" in card
+    # the same sentence as every page: not solved (a barely trained lander), on the standard evaluation
+    assert f"| Result | not solved at step {kept['global_step']:,}: mean {kept['mean']:.1f} on the standard " \
+           "evaluation" in card
     assert "ppo_core 0.1.0" in card and 'load_policy("checkpoint.pt")' in card
     assert "ort.InferenceSession(\"policy.onnx\"" in card
 

@@ -217,7 +217,7 @@ def test_eval_is_kept_in_the_store_with_its_episodes_and_checkpoint(home: Path, 
 
 
 def test_eval_accepts_a_run_name_under_the_lab_home(home: Path, tiny_run) -> None:
-    proc = run_cli(home, "eval", RUN_NAME, "--episodes", "3", "--no-progress")
+    proc = run_cli(home, "eval", RUN_NAME, "--episodes", "3", "--seed", "0", "--no-progress")
     assert proc.returncode == 0, proc.stderr
     assert EVAL_LINE.match(last_line(proc.stdout))
     assert str((home / RUN_NAME / "final.pt").resolve()) in proc.stdout

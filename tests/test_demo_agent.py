@@ -1,8 +1,9 @@
 """The shipped demo agent: the committed file loads, is small, and really scores what its card says.
 
-The 100-episode evaluation runs for real (~8 s on one core), on env seeds 0-99, deterministic: the standard
-evaluation every page shows. Evaluation is reproducible bit for bit (ppo_core.evaluation), so the mean must
-equal the recorded one exactly; if an engine change moves it, re-run scripts/make_demo_agent.py.
+The 100-episode evaluation runs for real (~8 s on one core), on env seeds 1,000,000-1,000,099, deterministic:
+the standard evaluation every page shows (ppo_core.results). Evaluation is reproducible bit for bit
+(ppo_core.evaluation), so the mean must equal the recorded one exactly; if an engine change
+moves it, re-run scripts/make_demo_agent.py.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from ppo_core.evaluation import evaluate
 from ppo_core.kept_evaluations import kept_evaluation
 from ppo_core.policy import load_policy
 from ppo_core.presets import get_preset
+from ppo_core.results import STANDARD_SEED
 from ppo_core.store import RunStore
 
 
@@ -40,16 +42,17 @@ def test_the_demo_files_sit_in_the_package_and_are_small() -> None:
     assert f"{evaluation['mean']:.2f} ± {evaluation['std']:.2f}" in card
     assert f"{payload['global_step']:,} env steps" in card
     assert evaluation["checkpoint_sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
-    assert evaluation["seeds"] == list(range(100)) and evaluation["deterministic"] is True
+    assert evaluation["seeds"] == list(range(STANDARD_SEED, STANDARD_SEED + 100))
+    assert evaluation["deterministic"] is True
     assert json.loads((demo.demo_folder() / "evaluation.json").read_text()) == evaluation
 
 
 @pytest.mark.slow  # ~8-10 s: 100 real episodes
-def test_the_demo_scores_at_least_200_on_seeds_0_to_99_exactly_as_recorded() -> None:
+def test_the_demo_scores_at_least_200_on_the_standard_seeds_exactly_as_recorded() -> None:
     torch.set_num_threads(1)
     policy = load_policy(demo.demo_checkpoint_path())
     assert policy.env_id == "LunarLanderContinuous-v3"
-    result = evaluate(policy, episodes=100, seed=0, deterministic=True)
+    result = evaluate(policy, episodes=100, seed=STANDARD_SEED, deterministic=True)
     recorded = demo.demo_evaluation()
     assert result.mean >= 200.0 and result.solved
     assert result.mean == recorded["mean"] and result.std == recorded["std"]

@@ -1,5 +1,6 @@
-"""stop_when_solved: the run ends at the first periodic evaluation at the env's solved threshold, with that
-checkpoint kept as best and final. Real training: CartPole for speed, one LunarLander run (slow)."""
+"""stop_when_solved: the run ends at the first periodic evaluation at the env's solved threshold that the
+standard evaluation confirms, with that checkpoint kept as best and final. Real training: CartPole for speed,
+one LunarLander run (slow)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from ppo_core.evaluation import evaluate
 from ppo_core.policy import load_policy
 from ppo_core.presets import get_preset
 from ppo_core.records import BaseSink, EvaluationRecord
+from ppo_core.results import STANDARD_EPISODES, STANDARD_SEED, is_standard
 from ppo_core.trainer import train
 
 
@@ -28,17 +30,22 @@ class Evaluations(BaseSink):
 
 def assert_stopped_at_the_first_solved_evaluation(result, sink: Evaluations, threshold: float, folder: Path,
                                                   total: int) -> None:
+    """The run ended at the first periodic evaluation at the threshold that the standard evaluation agreed
+    with; final.pt holds those weights, with the same bytes as best.pt."""
     assert result.status == "completed", result.message
-    solved = [r for r in sink.records if r.mean >= threshold]
-    assert solved and solved[0] is sink.records[-1]  # the first evaluation at the threshold was the last one
-    last = sink.records[-1]
-    assert result.global_step == last.global_step < total
-    assert result.message.startswith(f"solved at step {last.global_step}: mean {last.mean:.1f} ± {last.std:.1f} "
-                                     f"over {last.episodes} episodes")
+    standard = sink.records[-1]
+    assert is_standard(standard) and standard.mean >= threshold
+    periodic = [r for r in sink.records if r.source == "training"]
+    solved = [r for r in periodic if r.mean >= threshold]
+    # every periodic evaluation at the threshold was confirmed or refused by a standard one right after it
+    assert solved and solved[-1].global_step == standard.global_step == result.global_step < total
+    assert result.message.startswith(f"solved at step {standard.global_step:,}: mean {standard.mean:.1f} on the "
+                                     "standard evaluation")
     best, final = load_checkpoint(folder / "best.pt"), load_checkpoint(folder / "final.pt")
-    assert best["global_step"] == final["global_step"] == last.global_step
-    again = evaluate(load_policy(folder / "final.pt"), episodes=last.episodes, seed=last.seed)
-    assert again.returns == last.returns  # final.pt holds exactly the evaluated weights
+    assert best["global_step"] == final["global_step"] == standard.global_step
+    assert (folder / "best.pt").read_bytes() == (folder / "final.pt").read_bytes()  # one file: one row, one score
+    again = evaluate(load_policy(folder / "final.pt"), episodes=STANDARD_EPISODES, seed=STANDARD_SEED)
+    assert again.returns == standard.returns  # final.pt holds exactly the evaluated weights
 
 
 def test_cartpole_stops_at_its_first_solved_evaluation(tmp_path: Path) -> None:

@@ -16,6 +16,7 @@ import pytest
 from ppo_core.config import PPOConfig
 from ppo_core.kept_evaluations import kept_evaluation
 from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, UpdateRecord
+from ppo_core.results import STANDARD_SEED
 from ppo_core.store import (
     DB_FILENAME,
     METRIC_FIELDS,
@@ -99,7 +100,8 @@ def test_sink_writes_curves_that_come_back_incrementally(store: RunStore, tmp_pa
 
     run = store.get_run(run_id)
     assert run["global_step"] == 512 and run["last_mean_return"] == pytest.approx(-1066.7)
-    assert run["best_mean_return"] == pytest.approx(-1066.7) and run["sps"] == 902.0
+    # the run's own speed: all its steps over all its training time, not the last update's 902
+    assert run["best_mean_return"] == pytest.approx(-1066.7) and run["sps"] == pytest.approx(512 / 1.0)
     sink.on_update(update(3, 768, -1300.0))
     assert store.get_run(run_id)["best_mean_return"] == pytest.approx(-1066.7)  # best is a running max
 
@@ -252,7 +254,7 @@ def test_an_older_database_gains_the_newer_columns(tmp_path: Path) -> None:
 
 # ---------------------------------------------------------------------- kept evaluations
 def evaluation(step: int, source: str, checkpoint: Path | None = None, mean: float = 10.0) -> EvaluationRecord:
-    return EvaluationRecord(env_id="Pendulum-v1", global_step=step, seed=0, deterministic=True,
+    return EvaluationRecord(env_id="Pendulum-v1", global_step=step, seed=STANDARD_SEED, deterministic=True,
                             returns=[mean - 1, mean + 1, math.nan], lengths=[200, 200, 200], mean=mean, std=1.0,
                             seconds=0.25, source=source, code_version="0.1.0+gtest",
                             checkpoint=None if checkpoint is None else str(checkpoint), checkpoint_kind="latest")

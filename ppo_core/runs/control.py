@@ -54,6 +54,24 @@ def held_here(home: Path, run_id: int) -> bool:
         return (str(Path(home).resolve()), int(run_id)) in _held
 
 
+def owner_description(pid: int | None) -> str:
+    """What started this worker, for the message of a run it leaves behind: a sweep runner
+    (``python -m ppo_core sweep`` or ``ppo_core.sweep``), the dashboard server (streamlit), else "the process"."""
+    if pid is None:
+        return "the process"
+    import psutil
+
+    try:
+        command = " ".join(psutil.Process(pid).cmdline())
+    except (psutil.Error, OSError):
+        return "the process"
+    if "ppo_core.sweep" in command or "ppo_core sweep" in command or "ppo-lab sweep" in command:
+        return "the sweep runner"
+    if "streamlit" in command or "ppo-lab dashboard" in command:
+        return "the dashboard server"
+    return "the process"
+
+
 class RunWatcher:
     """A daemon thread beside the training loop: refreshes the stop flag, writes heartbeats, notices orphaning.
 
@@ -68,6 +86,7 @@ class RunWatcher:
         self.store = store
         self.run_id = run_id
         self.parent_pid = parent_pid
+        self.owner = owner_description(parent_pid)  # named now: once it has died there is no asking it
         self.poll_every = poll_every
         self.heartbeat_every = heartbeat_every
         self.stop_event = threading.Event()
@@ -95,11 +114,11 @@ class RunWatcher:
             try:
                 flag = self.store.stop_flag_value(self.run_id)
                 if flag == STOP_SHUTDOWN:
-                    self.interrupt("the dashboard server shut down")
+                    self.interrupt(f"{self.owner} shut down")
                 elif flag == STOP_USER:
                     self.stop_event.set()
                 if self.parent_pid is not None and os.getppid() != self.parent_pid:
-                    self.interrupt(f"the dashboard server (pid {self.parent_pid}) that started this worker exited")
+                    self.interrupt(f"{self.owner} (pid {self.parent_pid}) that started this worker exited")
                 now = time.monotonic()
                 if now - last_beat >= self.heartbeat_every:
                     self.store.heartbeat(self.run_id)

@@ -321,7 +321,8 @@ class _QueueSink:
 
     def on_checkpoint(self, record: CheckpointRecord) -> None:
         data = Path(record.path).read_bytes()
-        self.actor._send(("checkpoint", record.kind, data, record.global_step, record.mean_return_100))
+        self.actor._send(("checkpoint", record.kind, data, record.global_step, record.mean_return_100,
+                          record.evaluation))
 
     def on_event(self, kind: str, message: str, global_step: int, data: dict[str, Any]) -> None:
         self.actor._send(("event", kind, message, global_step, data))
@@ -598,10 +599,10 @@ class RayRunHandle:
         elif kind == "update":
             sink.on_update(item[1])
         elif kind == "checkpoint":
-            _, ckpt_kind, data, global_step, mean = item
+            _, ckpt_kind, data, global_step, mean, evaluation = item
             path = folder / f"{ckpt_kind}.pt"
             write_atomically(path, data)
-            sink.on_checkpoint(CheckpointRecord(ckpt_kind, path, global_step, mean))
+            sink.on_checkpoint(CheckpointRecord(ckpt_kind, path, global_step, mean, evaluation))
         elif kind == "event":
             _, event_kind, message, global_step, data = item
             sink.on_event(event_kind, message, global_step, data)

@@ -340,8 +340,11 @@ class OptunaRunner:
 
     def _evaluate(self, run_id: int, path: str) -> dict[str, Any]:
         from ppo_core.kept_evaluations import evaluate_and_keep
+        from ppo_core.results import STANDARD_SEED
 
-        return evaluate_and_keep(self.store, path, episodes=self.settings.eval_episodes, seed=0, source="cli",
+        # The first eval_episodes of the standard evaluation's seeds (all of it at 100): unseen in training.
+        return evaluate_and_keep(self.store, path, episodes=self.settings.eval_episodes, seed=STANDARD_SEED,
+                                 source="cli",
                                  run_id=run_id, checkpoint_kind="final")
 
     def _finish_evaluation(self, item: _Active) -> None:

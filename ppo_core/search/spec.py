@@ -17,7 +17,9 @@ A sweep file (YAML or JSON) names a method and its search::
     #                trials: 8, sample_seed: 0
     # method optuna: space: (as random), trials: 24, sample_seed: 0,
     #                sampler: tpe | random | cmaes  (or {type: tpe, startup_trials: 5}),
-    #                pruner: median | halving | none (or {type: median, startup_trials: 5, warmup_steps: 0};
+    #                pruner: median | halving | none (or {type: median, startup_trials: N, warmup_steps: 0};
+    #                        startup_trials: completed trials before any is pruned, default
+    #                        max(1, min(5, trials // 3)): 2 of 6, 5 of 24;
     #                        {type: halving, min_resource: <steps>, reduction_factor: 3}),
     #                objective: train_mean | eval, eval_episodes: 10, direction: maximize | minimize,
     #                report_every: <env steps between intermediate values>
@@ -325,7 +327,7 @@ def _optuna_spec(data: Mapping[str, Any], common: dict[str, Any]) -> SweepSpec:
     objective = data.get("objective", "train_mean")
     if objective not in OBJECTIVES:
         raise ConfigError("objective", objective, "train_mean (the final 100-episode training mean) or eval (a "
-                          "deterministic evaluation of the final checkpoint on seeds 0..eval_episodes-1)")
+                          "deterministic evaluation of the final checkpoint on env seeds 1,000,000..+eval_episodes-1)")
     direction = data.get("direction", "maximize")
     if direction not in DIRECTIONS:
         raise ConfigError("direction", direction, "maximize or minimize")
@@ -336,8 +338,8 @@ def _optuna_spec(data: Mapping[str, Any], common: dict[str, Any]) -> SweepSpec:
         sampler_startup=_int("sampler.startup_trials", sampler_opts.get("startup_trials", min(5, trials)), low=0,
                              high=MAX_RUNS),
         pruner=pruner,
-        pruner_startup=_int("pruner.startup_trials", pruner_opts.get("startup_trials", min(5, trials)), low=0,
-                            high=MAX_RUNS),
+        pruner_startup=_int("pruner.startup_trials",
+                            pruner_opts.get("startup_trials", pruner_startup_default(trials)), low=0, high=MAX_RUNS),
         warmup_steps=_int("pruner.warmup_steps", pruner_opts.get("warmup_steps", 0), low=0, high=budget),
         min_resource=(_int("pruner.min_resource", pruner_opts["min_resource"], low=1, high=budget)
                       if pruner_opts.get("min_resource") is not None else None),
@@ -585,3 +587,9 @@ def _seeds(seeds: Any) -> list[int]:
 def describe_params(params: Mapping[str, Any]) -> str:
     """``lr=0.001, activation=tanh``: values as a log line shows them."""
     return ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items())
+
+
+def pruner_startup_default(trials: int) -> int:
+    """Completed trials before the pruner may prune: a third of the study, 1 to 5. (It was min(5, trials): a
+    6-trial median study then pruned at most one trial.)"""
+    return max(1, min(5, trials // 3))
