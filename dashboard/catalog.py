@@ -46,6 +46,18 @@ def run_checkpoints(store: Any, run_id: int, run_name: str | None = None) -> lis
                              c["mean_return_100"]) for c in rows]
 
 
+def distinct_files(options: list[CheckpointOption]) -> list[tuple[CheckpointOption, tuple[str, ...]]]:
+    """One entry per distinct file content (best.pt and final.pt written from the same weights are one policy):
+    the first option of each content and the kinds that name it, in ``options``' order."""
+    from ppo_core.kept_evaluations import file_sha256
+
+    groups: dict[str, tuple[CheckpointOption, list[str]]] = {}
+    for option in options:
+        sha = file_sha256(option.path) or option.path  # unreadable: its own row
+        groups.setdefault(sha, (option, []))[1].append(option.kind)
+    return [(first, tuple(kinds)) for first, kinds in groups.values()]
+
+
 def history_checkpoints(home: Path, run_id: int, run_name: str) -> list[CheckpointOption]:
     """A run's kept history files (``<run>/history/step_<N>.pt``), oldest first; [] if it kept none."""
     try:

@@ -12,8 +12,8 @@ from dashboard import compare, state, theme
 from dashboard.widgets import PAGES, page_header, run_label
 from ppo_core.config import ConfigError
 from ppo_core.demo import demo_available
-from ppo_core.kept_evaluations import kept_evaluation
 from ppo_core.presets import get_preset
+from ppo_core.results import STANDARD_TEXT, RunResult, run_results
 
 REFRESH_SECONDS = 2  # the table is a summary; every 2 s is live enough and cheap
 #: The landing quick-start stops once landed: a deterministic evaluation on 100 fixed unseen env seeds every
@@ -28,43 +28,71 @@ def landing_preset(active_runs: int) -> str:
     return "fastest" if active_runs == 0 else "fast"
 
 
-#: Whose kept evaluation a run's row shows: the end result first, then the best, then the newest.
-EVALUATED_KINDS = ("final", "best", "latest")
+#: Fields that are not what makes a run different from its preset (a seed group differs in its seeds).
+NOT_A_DIFFERENCE = ("seed",)
 
 
-def kept_scores(db: Any, runs: list[dict[str, Any]]) -> dict[int, float | None]:
-    """Each run's kept evaluation mean (100 seeds) of its final, else best, else latest checkpoint (never
-    computed here: Checkpoints, Replay, Compare and the CLI's eval keep them)."""
-    scores: dict[int, float | None] = {}
+@st.cache_data(max_entries=4096, show_spinner=False)
+def differs_text(config_json: str) -> str:
+    """``fast; learning_rate=0.001, gamma=0.99``: the preset a config resembles and what it changes."""
+    import json
+
+    from ppo_core.bundle import closest_preset
+
+    preset, diffs = closest_preset(json.loads(config_json))
+    changed = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={'none' if v is None else v}"
+                        for k, (_, v) in diffs.items() if k not in NOT_A_DIFFERENCE)
+    return f"{preset}; {changed}" if changed else preset
+
+
+def group_labels(runs: list[dict[str, Any]], seeds: dict[int, int]) -> dict[int, str]:
+    """``group 3 · seeds 0–2`` for each run launched in a seed group of two or more, else nothing."""
+    members: dict[int, list[int]] = {}
     for run in runs:
-        files = {c["kind"]: c["path"] for c in db.checkpoints(run["id"]) if c["exists"]}
-        scores[run["id"]] = None
-        for kind in EVALUATED_KINDS:
-            if kind in files:
-                kept = kept_evaluation(db, files[kind])
-                if kept is not None:
-                    scores[run["id"]] = kept["mean"]
-                    break
-    return scores
+        if run["group_id"] is not None:
+            members.setdefault(run["group_id"], []).append(run["id"])
+    labels = {}
+    for group, ids in members.items():
+        if len(ids) < 2:
+            continue
+        values = sorted(seeds.get(i, 0) for i in ids)
+        for i in ids:
+            labels[i] = f"group {group} · seeds {values[0]}–{values[-1]}"
+    return labels
 
 
-def runs_frame(runs: list[dict[str, Any]], scores: dict[int, float | None] | None = None) -> pd.DataFrame:
-    """The runs table's rows: what TensorBoard / W&B users look for first."""
+def runs_frame(runs: list[dict[str, Any]], results: dict[int, RunResult] | None = None,
+               configs: dict[int, dict[str, Any]] | None = None) -> pd.DataFrame:
+    """The runs table's rows: what TensorBoard / W&B users look for first. Seed groups sit together; an empty
+    cell is empty (never the text "None")."""
+    import json
+
+    results, configs = results or {}, configs or {}
+    groups = group_labels(runs, {i: int(c.get("seed") or 0) for i, c in configs.items()})
+    newest = {}  # a group sits where its newest member would: the table stays newest first
+    for run in runs:
+        anchor = run["group_id"] if run["id"] in groups else ("run", run["id"])
+        newest[anchor] = max(newest.get(anchor, 0), run["id"])
+    ordered = sorted(runs, key=lambda r: (-newest[r["group_id"] if r["id"] in groups else ("run", r["id"])],
+                                          r["id"]))
     rows = []
-    scores = scores or {}
-    for run in runs:
+    for run in ordered:
+        result = results.get(run["id"])
+        started = run["started"] if run["status"] != "queued" else None  # a queued run has not started
         rows.append({
             "id": run["id"],
             "name": run["name"],
+            "group": groups.get(run["id"], ""),
+            "differs": differs_text(json.dumps(configs[run["id"]], sort_keys=True)) if run["id"] in configs else "",
             "env": run["env_id"],
             "status": [run["status"]],  # a one-item list: MultiselectColumn draws it as a coloured label
+            "result": result.text if result is not None else "",
+            "evaluation": result.mean if result is not None and result.mean is not None else float("nan"),
             "steps": run["global_step"] or 0,
             "progress": 100.0 * min(1.0, (run["global_step"] or 0) / max(1, run["total_timesteps"] or 1)),
-            "best 100-ep mean": run["best_mean_return"],
-            "evaluation": scores.get(run["id"]),
-            "SPS": run["sps"],
-            "started": pd.to_datetime(run["started"] or run["created"], unit="s", utc=True).tz_convert(None)
-            if (run["started"] or run["created"]) else None,
+            "best 100-ep mean": float("nan") if run["best_mean_return"] is None else run["best_mean_return"],
+            "SPS": float("nan") if run["sps"] is None else run["sps"],
+            "started": pd.to_datetime(started, unit="s", utc=True).tz_convert(None) if started else pd.NaT,
             "live view": f"/Live?run={run['id']}",
         })
     return pd.DataFrame(rows)
@@ -74,8 +102,14 @@ def _column_config() -> dict[str, Any]:
     statuses = list(theme.STATUS_CSS)
     return {
         "id": st.column_config.NumberColumn("id", width=36, format="%d"),
-        "name": st.column_config.TextColumn("name", width=170),
-        "env": st.column_config.TextColumn("env", width=165),
+        "name": st.column_config.TextColumn("name", width=230),
+        "group": st.column_config.TextColumn("seed group", width=130,
+                                             help="Runs launched together with different seeds; select them all "
+                                                  "to compare the group with statistics over its seeds"),
+        "differs": st.column_config.TextColumn("config", width=170,
+                                               help="The preset the run resembles, and the hyperparameters it "
+                                                    "sets differently (the seed aside)"),
+        "env": st.column_config.TextColumn("env", width=150),
         "status": st.column_config.MultiselectColumn("status", options=statuses, width=95,
                                                      color=[theme.STATUS_CSS[s] for s in statuses]),
         "steps": st.column_config.NumberColumn("steps", format="compact", width=60),
@@ -83,10 +117,12 @@ def _column_config() -> dict[str, Any]:
                                                     width=80, help="Steps done of total_timesteps"),
         "best 100-ep mean": st.column_config.NumberColumn("best mean", format="%.1f", width=80,
                                                           help="Best mean return over 100 consecutive episodes"),
-        "evaluation": st.column_config.NumberColumn("eval (100 seeds)", format="%.1f", width=80,
-                                                    help="Kept deterministic evaluation of the final (else best, "
-                                                         "else latest) checkpoint on env seeds 0-99; empty "
-                                                         "until one is made (Checkpoints, Replay, Compare, CLI)"),
+        "result": st.column_config.TextColumn("result", width=260,
+                                              help=f"The run's status and {STANDARD_TEXT} of its final (else best, "
+                                                   "else latest) checkpoint, as every page and `list` say it"),
+        "evaluation": st.column_config.NumberColumn("standard eval", format="%.1f", width=80,
+                                                    help=f"Mean of {STANDARD_TEXT}; empty until one is kept "
+                                                         "(stop_when_solved, Checkpoints, Replay, Compare, CLI)"),
         "SPS": st.column_config.NumberColumn("SPS", format="%.0f", width=55,
                                              help="Environment steps per second of training wall time"),
         "started": st.column_config.DatetimeColumn("started (UTC)", format="MM-DD HH:mm", width=90),
@@ -147,14 +183,28 @@ def _runs_table() -> None:
             for status, count in counts.most_common():
                 label, colour, icon = theme.status_badge(status)
                 st.badge(f"{count} {label}", color=colour, icon=icon)  # type: ignore[arg-type]
-        frame = runs_frame(runs, kept_scores(state.store(), runs))
+        frame = runs_frame(runs, run_results(state.store(), runs), _configs(runs))
         st.dataframe(frame, column_config=_column_config(), hide_index=True, width="stretch",
                      key="runs_dataframe", on_select="rerun", selection_mode="multi-row",
                      height=min(38 + 35 * len(runs), 560))
         selection = st.session_state.get("runs_dataframe")
         rows = list(getattr(getattr(selection, "selection", None), "rows", []) or [])
-        selected = [runs[i] for i in rows if i < len(runs)]
+        by_id = {r["id"]: r for r in runs}
+        selected = [by_id[int(frame.iloc[i]["id"])] for i in rows if i < len(frame)]
         _run_actions(selected[0] if selected else runs[0], selected, runs)
+
+
+def _configs(runs: list[dict[str, Any]]) -> dict[int, dict[str, Any]]:
+    """Each run's config, read once per run and kept for the session (what Home shows of it is what it
+    was launched with; live changes show on Live)."""
+    cache: dict[int, dict[str, Any]] = st.session_state.setdefault("_home_configs", {})
+    for run in runs:
+        if run["id"] not in cache:
+            try:
+                cache[run["id"]] = state.store().get_run(run["id"])["config"]
+            except ValueError:  # deleted meanwhile
+                continue
+    return cache
 
 
 def _run_actions(run: dict[str, Any], selected: list[dict[str, Any]], runs: list[dict[str, Any]]) -> None:

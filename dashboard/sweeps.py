@@ -50,8 +50,9 @@ preset: fast
 budget: 300000
 trials: 24
 sampler: tpe            # tpe | random | cmaes
-pruner: median          # median | halving | none
-objective: eval         # train_mean | eval (deterministic, seeds 0..eval_episodes-1)
+pruner: median          # median | halving | none; or {type: median, startup_trials: 5, warmup_steps: 0}:
+                        # prune only after startup_trials completed (default: a third of trials, 1 to 5)
+objective: eval         # train_mean | eval (deterministic, seeds 1,000,000..+eval_episodes-1)
 eval_episodes: 10
 space:
   learning_rate: {low: 0.00005, high: 0.003, log: true}

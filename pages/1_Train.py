@@ -21,7 +21,8 @@ KNOWN_ENVS = ("LunarLanderContinuous-v3", "LunarLander-v3", "BipedalWalker-v3", 
 OTHER_ENV = "other…"
 PRESET_HELP = {
     "seed": "the notebook's settings, exactly",
-    "fast": "tuned for the least wall-clock to a solved lander",
+    "fast": "tuned for the least wall-clock to a solved lander on one core",
+    "fastest": "the fast preset's learning on both cores (workers=2): the quickest to land on an idle machine",
     "pendulum": "a quick continuous-control demo",
     "cartpole": "a discrete-action demo",
 }

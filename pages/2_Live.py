@@ -13,6 +13,7 @@ import streamlit as st
 
 from dashboard import charts, live_plot, state, theme
 from dashboard.live_controls import controls
+from dashboard.results_view import result_badge
 from dashboard.series import RunSeries, XAxis
 from dashboard.widgets import (
     PAGES,
@@ -26,17 +27,20 @@ from dashboard.widgets import (
     window_slider,
     x_axis_control,
 )
+from ppo_core.results import run_result, seeds_text
 from ppo_core.solved import solved_threshold
 
 REFRESH_SECONDS = 1
 # A run that is not training changes only when someone resumes it elsewhere (another tab, the CLI); its page
 # looks for that less often, since every tick costs the browser and the server CPU a training run may need.
 IDLE_REFRESH_SECONDS = 5
-# While a run trains, the diagnostics panels (nine plots) redraw at most this often. One redraw costs the
-# browser ~0.1 s of CPU (Plotly.react in the page), taken from training on a 2-core machine
-# (bench/dashboard_sps.py), but only while they are in view (the chart component skips charts out of view);
-# the issue asks for charts that update at least once a second, so they do.
-DIAGNOSTICS_EVERY_SECONDS = 1
+# While a run trains, the diagnostics panels (nine plots) redraw at most this often, and the reward chart at
+# most every REWARD_EVERY_SECONDS. One redraw of the nine panels costs a browser without a GPU ~0.1-0.4 s of
+# CPU (Plotly.react in the page), taken from training on a 2-core machine, whenever they are in view (the
+# chart component skips charts out of view): at one a second, three tabs took most of a core (issue 22,
+# BENCHMARKS.md "What watching costs"). The numbers and the summary tiles still update every second.
+DIAGNOSTICS_EVERY_SECONDS = 5
+REWARD_EVERY_SECONDS = 2
 MARKED_EVENTS = ("hparam_change", "resumed", "forked", "health", "pbt_exploit", "pbt_explore", "pruned",
                  "weights_loaded", "load_rejected")
 HEALTH_COLOUR = "#D9480F"  # a health check's marker: warm, apart from the grey of ordinary events
@@ -49,6 +53,14 @@ runs = state.store().list_runs()
 if not runs:
     empty_state("No runs yet. Launch one and it shows up here, live.", link_to="train",
                 link_label="Train a run", link_icon=":material/model_training:")
+    st.stop()
+
+asked = state.selected_run_id()
+if asked is not None and state.find_run(runs, asked) is None:
+    # A stale or mistyped link: say so rather than silently showing some other run.
+    st.error(f"Run #{asked} does not exist in this lab (deleted, or a link from another lab). Pick a run below "
+             "or see them all on Home.", icon=":material/search_off:")
+    st.page_link(PAGES["home"], label="Every run (Home)", icon=":material/table_rows:")
     st.stop()
 
 head = st.columns([2, 3], vertical_alignment="bottom", gap="medium")
@@ -179,11 +191,14 @@ def _summary(current: dict[str, Any], series: RunSeries) -> None:
                   if current["parent_run_id"] else "")
         engines = state.store().events(run_id, kinds=("engine",))  # one per session; the newest ran last
         engine = f" · {engines[-1]['data'].get('engine')} engine" if engines else ""
-        st.caption(f"{current['env_id']} · started {theme.fmt_time(current['started'] or current['created'])}"
-                   f"{parent}{engine}", help=engines[-1]["message"] if engines else None)
+        queued = current["status"] == "queued" or not current["started"]  # a queued run has not started
+        when = (f"queued {theme.fmt_time(current['created'])}" if queued
+                else f"started {theme.fmt_time(current['started'])}")
+        st.caption(f"{current['env_id']} · {when}{parent}{engine}", help=engines[-1]["message"] if engines else None)
         params = {"run": str(run_id)}
         st.page_link(PAGES["replay"], label="Replay", icon=":material/movie:", query_params=params)
         st.page_link(PAGES["checkpoints"], label="Checkpoints", icon=":material/inventory_2:", query_params=params)
+    result_badge(run_result(state.store(), current), key="run_result")
     total = max(1, current["total_timesteps"] or 1)
     step = current["global_step"] or 0
     st.progress(min(1.0, step / total), text=f"{theme.fmt_steps(step)} of {theme.fmt_steps(total)} steps")
@@ -196,18 +211,27 @@ def _summary(current: dict[str, Any], series: RunSeries) -> None:
     cards = st.columns(6)
     cards[0].metric("episodes", f"{series.num_episodes:,}", border=True)
     threshold = solved_threshold(current["env_id"])
-    cards[1].metric("last 100-ep mean", theme.fmt_return(last_mean), border=True,
-                    delta=None if last_mean is None or threshold is None else f"{last_mean - threshold:+.0f} vs solved")
+    # grey, not red: the training mean (stochastic actions, exploring) is not what decides "solved"
+    cards[1].metric("last 100-ep mean", theme.fmt_return(last_mean), border=True, delta_color="off",
+                    delta=None if last_mean is None or threshold is None else f"{last_mean - threshold:+.0f} vs solved",
+                    help="Training episodes (stochastic actions). Whether the run is solved is decided by the "
+                         "standard evaluation (the line above).")
     cards[2].metric("best 100-ep mean", theme.fmt_return(current["best_mean_return"]), border=True)
-    cards[3].metric("steps / second", theme.fmt_sps(current["sps"]), border=True)
+    cards[3].metric("steps / second", theme.fmt_sps(current["sps"]), border=True,
+                    help="The run's own training speed: all its steps over all its training time (evaluations "
+                         "excluded). The diagnostics' SPS panel shows each update's.")
     cards[4].metric("training time", theme.fmt_duration(wall), border=True,
                     help="Wall time of training; periodic evaluations are not counted (their time is beside).")
     if kept:
         last = kept[-1]
-        cards[5].metric("last evaluation", f"{theme.fmt_return(last['mean'])} ± {last['std'] or 0:.0f}", border=True,
-                        help=f"Deterministic, {last['episodes']} episodes on fixed env seeds from {last['seed']}, at "
-                             f"step {last['global_step']:,}; {sum(r['seconds'] or 0 for r in kept):.1f} s spent "
-                             f"evaluating so far (not in the training time).")
+        # the mean alone as the value (with ± it was cut off at 1400 px); the spread and step below it
+        cards[5].metric("last evaluation", theme.fmt_return(last["mean"]), border=True, delta_color="off",
+                        delta_arrow="off",
+                        delta=f"± {last['std'] or 0:.0f} · step {theme.fmt_steps(last['global_step'])}",
+                        help=f"Deterministic, {last['episodes']} episodes on "
+                             f"{seeds_text(last['seed'], last['episodes'])}, at step {last['global_step']:,}; "
+                             f"{sum(r['seconds'] or 0 for r in kept):.1f} s spent evaluating so far (not in the "
+                             "training time).")
     else:
         cards[5].metric("last evaluation", "—", border=True,
                         help="Set eval_every (env steps) to evaluate the deterministic policy while it trains.")
@@ -237,9 +261,11 @@ def live_panel() -> None:
         evals = _eval_curves(lines, opts["x_axis"])
         key = (_data_key(lines, bands, "episodes"), tuple(marks), tuple((c.label, len(c.x)) for c in evals),
                opts["x_axis"], opts["window"], opts["show_raw"])
+        active = current["status"] in theme.ACTIVE_STATUSES
         figure = state.memo("reward", key, lambda: live_plot.encode(charts.reward_spec(
             lines, groups=bands, x_axis=opts["x_axis"], window=opts["window"], show_raw=opts["show_raw"],
-            events=marks, evaluations=evals, solved=solved_threshold(current["env_id"]))))
+            events=marks, evaluations=evals, solved=solved_threshold(current["env_id"]))),
+            min_interval=REWARD_EVERY_SECONDS if active else 0.0)
         live_plot.live_plot(figure, key="reward_plot")
         if not series.num_episodes:
             st.caption("Waiting for the first finished episode…" if current["status"] in theme.ACTIVE_STATUSES
@@ -252,7 +278,7 @@ def live_panel() -> None:
         if not any(len(s.series.metrics["global_step"]) for s in shown):
             st.caption("Diagnostics appear after the first PPO update.")
         key = (_data_key(shown, [], "metrics"), opts["x_axis"], opts["smoothing"])
-        throttle = DIAGNOSTICS_EVERY_SECONDS if current["status"] in theme.ACTIVE_STATUSES else 0.0
+        throttle = DIAGNOSTICS_EVERY_SECONDS if active else 0.0
         figure = state.memo("diagnostics", key, lambda: live_plot.encode(charts.diagnostics_spec(
             shown, x_axis=opts["x_axis"], smoothing=opts["smoothing"])), min_interval=throttle)
         live_plot.live_plot(figure, key="diagnostics_plot")

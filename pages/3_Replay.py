@@ -19,14 +19,16 @@ from dashboard.catalog import (
     run_checkpoints,
     uploaded_checkpoints,
 )
+from dashboard.results_view import other_evaluations, result_badge
 from dashboard.widgets import empty_state, page_header, page_setup, run_picker
 from ppo_core.checkpoint import CheckpointError
 from ppo_core.config import ConfigError
-from ppo_core.kept_evaluations import as_result
+from ppo_core.kept_evaluations import all_kept_evaluations, as_result
 from ppo_core.paths import run_dir
+from ppo_core.results import STANDARD_EPISODES, STANDARD_SEED, STANDARD_TEXT, run_result, seeds_text
 from ppo_core.version import code_version
 
-EVAL_EPISODES = 100
+EVAL_EPISODES = STANDARD_EPISODES  # the Evaluate button makes the standard evaluation, whatever the replay's seeds
 MAX_REPLAY_EPISODES = 10
 
 page_setup("Replay")
@@ -43,6 +45,8 @@ with pick[0]:
     run = run_picker(runs, state.selected_run_id(), key="replay_run", on_pick=state.select_run) if runs else None
     if run is not None:
         state.select_run(run["id"])
+if run is not None:
+    result_badge(run_result(db, run), key="run_result")
 history = history_checkpoints(state.home(), run["id"], run["name"]) if run else []
 demo = demo_checkpoints()  # the shipped, already trained lander: something to watch on a first visit
 options: list[CheckpointOption] = ((run_checkpoints(db, run["id"], run["name"]) if run else []) + history + uploads
@@ -95,8 +99,10 @@ buttons = st.container(horizontal=True, gap="small")
 with buttons:
     render_clicked = st.button("Render replay", type="primary", icon=":material/play_circle:")
     eval_clicked = st.button(f"Evaluate on {EVAL_EPISODES} seeds", icon=":material/fact_check:",
-                             help=f"Deterministic returns on env seeds {int(env_seed)}–{int(env_seed) + 99}; "
-                                  "solved means a mean at the env's solved threshold or above.")
+                             help=f"Make {STANDARD_TEXT}, kept for every page; solved means a mean at the env's "
+                                  "solved threshold or above.")
+# The demo link ("watch a trained lander now") plays at once: no Render click on a first visit.
+autoplay = wants_demo and first.kind == "demo" and replaying.cached_replay(first.path, seeds, deterministic) is None
 
 
 def _progress_bar(label: str) -> Any:
@@ -123,7 +129,7 @@ def _evaluate(option: CheckpointOption) -> dict[str, Any] | None:
         bar.progress(min(1.0, done / max(1, total)), text=f"Evaluating {option.label()}: {done}/{total} episodes")
 
     try:
-        return replaying.evaluate_and_keep(db, option.path, EVAL_EPISODES, int(env_seed), run_id=option.run_id,
+        return replaying.evaluate_and_keep(db, option.path, EVAL_EPISODES, STANDARD_SEED, run_id=option.run_id,
                                            kind=option.kind, progress=report)
     except (ConfigError, ValueError, OSError) as exc:
         st.error(f"Could not evaluate {option.label()}: {exc}", icon=":material/error:")
@@ -162,9 +168,9 @@ def _show_replay(result: replaying.ReplayResult, option: CheckpointOption, slot:
 
 
 def _kept(option: CheckpointOption) -> dict[str, Any] | None:
-    """The kept evaluation of this file's current content on the page's seeds, if any (a bad file: none)."""
+    """The kept standard evaluation of this file's current content, if any (a bad file: none)."""
     try:
-        return replaying.kept_evaluation(db, option.path, EVAL_EPISODES, int(env_seed))
+        return replaying.kept_evaluation(db, option.path, EVAL_EPISODES, STANDARD_SEED)
     except (CheckpointError, OSError):
         return None
 
@@ -177,7 +183,7 @@ def _show_evaluation(row: dict[str, Any], slot: int, narrow: bool) -> None:
         left, right = (st.container(), st.container()) if narrow else st.columns([2, 3], vertical_alignment="center")
         with left:
             st.metric(f"mean return over {result.episodes} seeds", f"{result.mean:.1f} ± {result.std:.1f}",
-                      help=f"Deterministic episodes on env seeds {result.seed}–{result.seed + result.episodes - 1}")
+                      help=f"Deterministic episodes on {seeds_text(result.seed, result.episodes)}")
             threshold = result.threshold
             if threshold is None:
                 st.caption(f"no solved threshold for {result.env_id} · worst {min(result.returns):.0f} · "
@@ -213,9 +219,10 @@ for slot, (column, option) in enumerate(zip(columns, chosen, strict=True)):
         if evaluation is not None:
             _show_evaluation(evaluation, slot, narrow=len(chosen) > 1)
         elif not eval_clicked:
-            st.caption(f"Not evaluated on seeds {int(env_seed)}–{int(env_seed) + EVAL_EPISODES - 1} yet: "
-                       f"**Evaluate on {EVAL_EPISODES} seeds** keeps the result for every later visit.")
-        result = (_render(option, slot) if render_clicked
+            st.caption(f"Not evaluated on the standard seeds ({seeds_text(STANDARD_SEED, EVAL_EPISODES)}) yet: "
+                       f"**Evaluate** keeps the result for every later visit and every page.")
+        other_evaluations(all_kept_evaluations(db, option.path), key=f"replay_evaluations_{slot}")
+        result = (_render(option, slot) if render_clicked or (autoplay and slot == 0)
                   else replaying.cached_replay(option.path, seeds, deterministic))
         if result is not None:
             _show_replay(result, option, slot, side_by_side=len(chosen) > 1)

@@ -9,7 +9,8 @@ from typing import Any
 import streamlit as st
 
 from dashboard import state, theme
-from dashboard.catalog import demo_checkpoints, run_checkpoints
+from dashboard.catalog import demo_checkpoints, distinct_files, run_checkpoints
+from dashboard.results_view import evaluation_help, evaluation_text, other_evaluations, result_badge
 from dashboard.uploads import (
     MAX_UPLOAD_BYTES,
     UPLOAD_TYPES,
@@ -21,7 +22,8 @@ from dashboard.uploads import (
 )
 from dashboard.widgets import PAGES, empty_state, page_header, page_setup, status_badge
 from ppo_core.checkpoint import CheckpointError
-from ppo_core.kept_evaluations import STANDARD_EPISODES, STANDARD_SEED, evaluate_and_keep, kept_evaluation
+from ppo_core.kept_evaluations import STANDARD_EPISODES, STANDARD_SEED, all_kept_evaluations, evaluate_and_keep
+from ppo_core.results import STANDARD_TEXT, is_standard, run_results
 
 page_setup("Checkpoints")
 page_header("Checkpoints", "Self-contained .pt files (weights, normalisers, config): download them, "
@@ -74,16 +76,20 @@ def _delete_run(run: dict[str, Any]) -> None:
 
 
 def _evaluation_cell(option: Any, key: str) -> None:
-    """The checkpoint's kept score on the standard 100 seeds (never recomputed here), or a button to make it."""
-    kept = kept_evaluation(db, option.path)
-    if kept is not None:
-        st.markdown(f"**{theme.fmt_return(kept['mean'])}** ± {kept['std'] or 0:.1f}",
-                    help=f"Deterministic, {kept['episodes']} episodes on env seeds {kept['seed']}–"
-                         f"{kept['seed'] + kept['episodes'] - 1}; evaluated {theme.fmt_time(kept['created'])} "
-                         f"({kept['source']}, code {kept['code_version']}).")
-        return
+    """The checkpoint's kept standard evaluation (never recomputed here), or a button to make it; every other
+    kept evaluation of the same file in a popover beside it."""
+    rows = all_kept_evaluations(db, option.path)
+    with st.container(horizontal=True, gap="small", vertical_alignment="center"):
+        if rows and is_standard(rows[0]):
+            st.markdown(f"**{evaluation_text(rows[0])}**", help=evaluation_help(rows[0]))
+        else:
+            _evaluate_button(option, key)
+        other_evaluations(rows, key=f"evaluations_{key}")
+
+
+def _evaluate_button(option: Any, key: str) -> None:
     if st.button(f"Evaluate ({STANDARD_EPISODES} seeds)", key=f"evaluate_{key}", icon=":material/fact_check:",
-                 help="Deterministic returns on env seeds 0–99, kept: every page shows them from then on."):
+                 help=f"Make {STANDARD_TEXT}, kept: every page shows it from then on."):
         bar = st.progress(0.0, text="evaluating…")
         try:
             evaluate_and_keep(db, option.path, episodes=STANDARD_EPISODES, seed=STANDARD_SEED, source="dashboard",
@@ -142,7 +148,7 @@ def _prepare_bundle(path: str, key: str, bundles: dict[str, bytes]) -> None:
         st.rerun()
 
 
-def _run_block(run: dict[str, Any]) -> None:
+def _run_block(run: dict[str, Any], result: Any) -> None:
     with st.container(border=True):
         head = st.container(horizontal=True, vertical_alignment="center", gap="medium")
         with head:
@@ -150,17 +156,20 @@ def _run_block(run: dict[str, Any]) -> None:
             status_badge(run["status"])
             st.caption(f"{run['env_id']} · {theme.fmt_steps(run['global_step'])} steps · best 100-ep mean "
                        f"{theme.fmt_return(run['best_mean_return'])}")
-        checkpoints = run_checkpoints(db, run["id"], run["name"])
+        result_badge(result, key=f"result_{run['id']}")
+        checkpoints = distinct_files(run_checkpoints(db, run["id"], run["name"]))
         if not checkpoints:
             st.caption("No checkpoint yet: latest.pt is written every few updates and when the run stops.")
         if checkpoints:
             labels = st.columns([1, 2, 2, 3, 1, 2, 3])
-            for cell, text in zip(labels, ("kind", "step", "training", f"evaluation ({STANDARD_EPISODES} seeds)",
-                                           "size", "written", ""), strict=True):
+            for cell, text in zip(labels, ("file", "step", "training", "standard evaluation", "size", "written", ""),
+                                  strict=True):
                 cell.caption(text)
-        for option in checkpoints:
+        for option, kinds in checkpoints:
             cells = st.columns([1, 2, 2, 3, 1, 2, 3], vertical_alignment="center")
-            cells[0].markdown(f"**{option.kind}**")
+            with cells[0], st.container(horizontal=True, gap="small"):
+                for kind in kinds:  # one file under several names (best = final after stop_when_solved)
+                    st.badge(kind, color="blue" if kind == option.kind else "gray")
             cells[1].markdown(f"step {option.global_step:,}")
             cells[2].markdown(f"100-ep mean {theme.fmt_return(option.mean_return_100)}")
             with cells[3]:
@@ -255,10 +264,11 @@ if selected is not None:
     with st.container(horizontal=True, gap="small"):
         st.caption(f"Showing run #{selected['id']} only.")
         st.page_link(PAGES["checkpoints"], label="Show every run", icon=":material/list:")
-    _run_block(selected)
+    _run_block(selected, run_results(db, [selected])[selected["id"]])
 elif runs:
+    results = run_results(db, runs)
     for run in runs:
-        _run_block(run)
+        _run_block(run, results[run["id"]])
 else:
     empty_state("No runs yet, so no checkpoints. Train one, or upload a checkpoint below.", link_to="train",
                 link_label="Train a run", link_icon=":material/model_training:")

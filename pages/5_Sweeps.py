@@ -14,6 +14,7 @@ import streamlit as st
 from dashboard import charts, state, sweeps, theme
 from dashboard.widgets import PAGES, empty_state, page_header, page_setup
 from ppo_core.config import ConfigError, PPOConfig
+from ppo_core.results import run_results
 from ppo_core.runs import RunError
 from ppo_core.solved import solved_threshold
 from ppo_core.store import StoreError
@@ -229,7 +230,8 @@ def _study_results(sweep: dict[str, Any]) -> None:
             st.plotly_chart(sweeps.parallel_coordinates(sweep_table(home, sweep["id"]), sweep["params"]),
                             width="stretch", key="sweep_parcoords_chart")
     with st.container(key="sweep_table"):
-        st.dataframe(sweeps.study_frame(trials, sweep["params"], runs), hide_index=True, width="stretch",
+        st.dataframe(_with_results(sweeps.study_frame(trials, sweep["params"], runs)), hide_index=True,
+                     width="stretch",
                      column_config={"value": st.column_config.NumberColumn("objective", format="%.1f"),
                                     "run_id": st.column_config.NumberColumn("run id", format="%d")})
     _retrain_best(sweep, best)
@@ -284,6 +286,20 @@ def _pbt_results(sweep: dict[str, Any]) -> None:
                     "best_mean_return": leader["last_mean_return"]}, what="recent mean")
 
 
+def _with_results(frame: Any) -> Any:
+    """The table with each run's result (ppo_core.results: the sentence every page says) after its run id."""
+    if frame.empty or "run_id" not in frame:
+        return frame
+    store = state.store()
+    by_id = {r["id"]: r for r in store.list_runs()}
+    ids = [int(i) if i is not None and i == i else None for i in frame["run_id"]]  # NaN / None: no run yet
+    results = run_results(store, [by_id[i] for i in ids if i in by_id])
+    texts = [results[i].text if i in results else "" for i in ids]
+    frame = frame.copy()
+    frame.insert(list(frame.columns).index("run_id") + 1, "result", texts)
+    return frame
+
+
 def _results(sweep: dict[str, Any]) -> None:
     rows = sweep_table(state.home(), sweep["id"])
     active = [r for r in rows if r["status"] in theme.ACTIVE_STATUSES]
@@ -312,7 +328,7 @@ def _grid_results(sweep: dict[str, Any], rows: list[dict[str, Any]], active: lis
     if not rows:
         st.caption("This sweep's runs were deleted.")
         return
-    frame = sweeps.results_frame(rows)
+    frame = _with_results(sweeps.results_frame(rows))
     with st.container(key="sweep_table"):
         st.dataframe(frame, hide_index=True, width="stretch", column_config={
             "run_id": st.column_config.NumberColumn("run", format="%d"),
@@ -341,7 +357,7 @@ def render() -> None:
     _new_sweep_form()
     recorded = SweepStore(state.home()).list()
     if not recorded:
-        empty_state("No sweeps yet. Describe one above, or run `python -m ppo_core.sweep FILE` in a terminal.")
+        empty_state("No sweeps yet. Describe one above, or run `python -m ppo_core sweep FILE` in a terminal.")
         return
     chosen_id = _selected_sweep_id(recorded)
     by_id = {s["id"]: s for s in recorded}

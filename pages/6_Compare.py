@@ -20,7 +20,8 @@ from dashboard.widgets import (
     window_slider,
     x_axis_control,
 )
-from ppo_core.kept_evaluations import STANDARD_EPISODES, evaluate_and_keep, kept_evaluation
+from ppo_core.kept_evaluations import STANDARD_EPISODES, evaluate_and_keep
+from ppo_core.results import STANDARD_TEXT, run_results
 from ppo_core.solved import solved_threshold
 from ppo_core.stats import MIN_SEEDS
 
@@ -86,7 +87,7 @@ def _run_scores() -> tuple[dict[int, compare.RunScore], list[tuple[dict[str, Any
     missing: list[tuple[dict[str, Any], dict[str, Any]]] = []
     for run_id, run in members.items():
         checkpoint = compare.evaluation_checkpoint(db.checkpoints(run_id))
-        kept = kept_evaluation(db, checkpoint["path"]) if checkpoint else None
+        kept = results[run_id].evaluation  # the run's result: what Home, Live and the CLI show
         if kept is not None:
             returns = tuple(float("nan") if r is None else float(r) for r in kept["returns"])
             scores[run_id] = compare.RunScore(run_id, kept["mean"], returns, run["last_mean_return"])
@@ -97,6 +98,7 @@ def _run_scores() -> tuple[dict[int, compare.RunScore], list[tuple[dict[str, Any
     return scores, missing
 
 
+results = run_results(db, list(members.values()))
 scores, missing = _run_scores()
 source = compare.score_source(scores.values())
 with st.spinner("Bootstrapping the intervals…"):
@@ -112,6 +114,10 @@ with st.container(key="compare_verdict", border=True):
         "evaluations")
     st.caption(f"Score per run: {compare.SCORE_LABELS[source]}{note}. P(A > B): the chance that a run of A "
                "scores higher than a run of B (ties count half); 95% stratified-bootstrap interval.")
+
+with st.expander("Each run's result", icon=":material/verified:"):
+    for run_id, run in members.items():
+        st.markdown(f"**#{run_id} · {run['name']}**: {results[run_id].text}")
 
 # ---------------------------------------------------------------------- what differs
 st.subheader("What differs", anchor=False)
@@ -187,9 +193,8 @@ with st.container(key="compare_evals"):
             if missing:
                 clicked = st.button(f"Evaluate missing ({len(missing)} runs)", icon=":material/playlist_play:",
                                     key="compare_evaluate_missing",
-                                    help=f"{STANDARD_EPISODES} deterministic episodes per run on env seeds 0–"
-                                         f"{STANDARD_EPISODES - 1}, kept in the store (Replay and Checkpoints "
-                                         "show them too).")
+                                    help=f"{STANDARD_TEXT} of each run's final (else latest) checkpoint, "
+                                         "kept in the store (every page shows them too).")
             training = sum(1 for m in unevaluated if m["status"] in theme.ACTIVE_STATUSES)
             no_file = len(unevaluated) - len(missing) - training
             reasons = [f"{training} still training" if training else "",

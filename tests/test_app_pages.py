@@ -300,7 +300,7 @@ def test_home_shows_each_runs_kept_evaluation_without_computing_one(home: Path, 
     final.parent.mkdir(exist_ok=True)
     final.write_bytes(real_checkpoint.read_bytes())
     store.record_checkpoint(scored, CheckpointRecord("final", final, 64, None))
-    kept = evaluate_and_keep(store, final, episodes=100, seed=0)
+    kept = evaluate_and_keep(store, final)  # the standard evaluation
     frame = open_app().dataframe[0].value
     by_name = dict(zip(frame["name"], frame["evaluation"], strict=True))
     assert by_name["scored"] == pytest.approx(kept["mean"]) and pd.isna(by_name["unscored"])
@@ -400,12 +400,12 @@ def test_checkpoints_evaluates_once_and_shows_the_kept_score_after_a_restart(hom
     assert not at.exception and not at.error, [e.value for e in at.error]
     rows = store.evaluations(run_id)
     assert len(rows) == 1 and rows[0]["episodes"] == 100 and rows[0]["checkpoint_kind"] == "final"
-    assert rows[0]["source"] == "dashboard" and rows[0]["seed"] == 0 and len(rows[0]["returns"]) == 100
+    assert rows[0]["source"] == "dashboard" and rows[0]["seed"] == 1_000_000 and len(rows[0]["returns"]) == 100
 
     # A new script run in a fresh AppTest is what a restarted server serves: the score is read, not recomputed.
     again = open_app("pages/4_Checkpoints.py")
     assert "Evaluate (100 seeds)" not in [b.label for b in again.button]
-    assert f"**{rows[0]['mean']:.1f}**" in texts(again)
+    assert f"**{rows[0]['mean']:.1f} ± " in texts(again)
     assert len(store.evaluations(run_id)) == 1
 
     # Overwritten by other weights (as latest.pt is while a run trains): the old score is not shown for them.

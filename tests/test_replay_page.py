@@ -83,7 +83,8 @@ def test_evaluation_is_kept_and_shown_again_without_recomputing(home: Path, trai
     store = RunStore(home)
     at = open_replay(run_id)
     assert at.selectbox(key=f"replay_ckpt_{run_id}").value.endswith("final.pt")
-    assert "Not evaluated on seeds 0–99 yet" in texts(at) and not evaluation_cards(at)
+    assert "Not evaluated on the standard seeds (env seeds 1,000,000–1,000,099) yet" in texts(at)
+    assert not evaluation_cards(at)
 
     click(at, "Evaluate on 100 seeds")
     rows = users_evaluations(store)
@@ -91,7 +92,7 @@ def test_evaluation_is_kept_and_shown_again_without_recomputing(home: Path, trai
     row = rows[0]
     final = home / "cartpole-history" / "final.pt"
     assert row["run_id"] == run_id and row["checkpoint_kind"] == "final" and row["source"] == "dashboard"
-    assert row["episodes"] == 100 and row["seed"] == 0 and row["deterministic"]
+    assert row["episodes"] == 100 and row["seed"] == 1_000_000 and row["deterministic"]  # the standard one
     assert row["checkpoint_sha256"] == file_sha256(final) and row["code_version"] == code_version()
     shown = evaluation_cards(at)
     assert shown == [f"{row['mean']:.1f} ± {row['std']:.1f}"]
@@ -103,9 +104,10 @@ def test_evaluation_is_kept_and_shown_again_without_recomputing(home: Path, trai
     provenance = texts(again)
     assert "kept evaluation, made" in provenance and code_version() in provenance and "by dashboard" in provenance
 
-    # Other seeds are another evaluation; a changed file is another policy: neither shows the kept score.
+    # The replay's own seeds do not change which evaluation is shown (the standard one, issue 22); a changed
+    # file is another policy: it does not show the kept score.
     again.number_input(key="replay_seed").set_value(5).run()
-    assert not evaluation_cards(again) and "Not evaluated on seeds 5–104 yet" in texts(again)
+    assert evaluation_cards(again) == shown
     shutil.copyfile(list_history(home / "cartpole-history")[0].path, final)
     assert not evaluation_cards(open_replay(run_id))
 
