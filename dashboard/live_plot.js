@@ -133,9 +133,12 @@ async function draw(state) {
 }
 
 export default function ({ data, parentElement }) {
-  const spec = JSON.parse(data);
-  const state = plotOf(parentElement, spec.figure.layout.height);
-  if (!state.wanted || state.wanted.data !== data) {
+  // Called on every rerun of the page's fragment, mostly with the same data as before: parse (a nine-panel
+  // figure is hundreds of kB of JSON) only what is new.
+  let state = parentElement.__ppoLabPlot;
+  if (!state || !state.wanted || state.wanted.data !== data) {
+    const spec = JSON.parse(data);
+    state = plotOf(parentElement, spec.figure.layout.height);
     // The chart's own shapes, copied before plotly.js sees the layout: it keeps the object it is given and
     // relayout (the Replay cursor) changes it.
     spec.ownShapes = JSON.parse(JSON.stringify(spec.figure.layout.shapes || []));

@@ -30,7 +30,7 @@ from dashboard.widgets import (
 from ppo_core.results import run_result, seeds_text
 from ppo_core.solved import solved_threshold
 
-REFRESH_SECONDS = 1
+REFRESH_SECONDS = 2  # the tiles; the charts at most as often as REWARD_EVERY / DIAGNOSTICS_EVERY_SECONDS
 # A run that is not training changes only when someone resumes it elsewhere (another tab, the CLI); its page
 # looks for that less often, since every tick costs the browser and the server CPU a training run may need.
 IDLE_REFRESH_SECONDS = 5
@@ -39,8 +39,8 @@ IDLE_REFRESH_SECONDS = 5
 # CPU (Plotly.react in the page), taken from training on a 2-core machine, whenever they are in view (the
 # chart component skips charts out of view): at one a second, three tabs took most of a core (issue 22,
 # BENCHMARKS.md "What watching costs"). The numbers and the summary tiles still update every second.
-DIAGNOSTICS_EVERY_SECONDS = 5
-REWARD_EVERY_SECONDS = 2
+DIAGNOSTICS_EVERY_SECONDS = 8
+REWARD_EVERY_SECONDS = 4
 MARKED_EVENTS = ("hparam_change", "resumed", "forked", "health", "pbt_exploit", "pbt_explore", "pruned",
                  "weights_loaded", "load_rejected")
 HEALTH_COLOUR = "#D9480F"  # a health check's marker: warm, apart from the grey of ordinary events
@@ -48,7 +48,7 @@ SEARCH_COLOUR = "#7048E8"  # a search's decision (PBT copy / perturbation, a pru
 
 page_setup("Live")
 page_header("Live", "Episode returns with their moving average, PPO diagnostics and the run's controls; "
-            "the curves update every second without losing your zoom.")
+            "the numbers update every two seconds and the curves without losing your zoom.")
 runs = state.store().list_runs()
 if not runs:
     empty_state("No runs yet. Launch one and it shows up here, live.", link_to="train",

@@ -25,6 +25,8 @@ from ppo_core.checkpoint import CheckpointError
 from ppo_core.kept_evaluations import STANDARD_EPISODES, STANDARD_SEED, all_kept_evaluations, evaluate_and_keep
 from ppo_core.results import STANDARD_TEXT, is_standard, run_results
 
+RUNS_PER_PAGE = 10
+
 page_setup("Checkpoints")
 page_header("Checkpoints", "Self-contained .pt files (weights, normalisers, config): download them, "
             "load them with `ppo_core.load_policy`, or upload one to replay it.")
@@ -177,7 +179,7 @@ def _run_block(run: dict[str, Any], result: Any) -> None:
             cells[4].caption(theme.fmt_bytes(_size(option.path)))
             cells[5].caption(_modified(option.path))
             with cells[6]:
-                st.download_button("Download checkpoint", _read(option.path),
+                st.download_button("Download checkpoint", lambda path=option.path: _read(path),
                                    file_name=f"{run['name']}_{option.kind}.pt", mime="application/octet-stream",
                                    key=f"download_{run['id']}_{option.kind}", icon=":material/download:",
                                    on_click="ignore")
@@ -266,9 +268,13 @@ if selected is not None:
         st.page_link(PAGES["checkpoints"], label="Show every run", icon=":material/list:")
     _run_block(selected, run_results(db, [selected])[selected["id"]])
 elif runs:
-    results = run_results(db, runs)
-    for run in runs:
+    # A page of runs, not all of them: every row is a dozen elements, and 50 runs took seconds to draw.
+    shown = runs if st.session_state.get("checkpoints_all") or len(runs) <= RUNS_PER_PAGE else runs[:RUNS_PER_PAGE]
+    results = run_results(db, shown)
+    for run in shown:
         _run_block(run, results[run["id"]])
+    if len(runs) > RUNS_PER_PAGE:
+        st.toggle(f"Show all {len(runs)} runs (the {RUNS_PER_PAGE} newest are shown)", key="checkpoints_all")
 else:
     empty_state("No runs yet, so no checkpoints. Train one, or upload a checkpoint below.", link_to="train",
                 link_label="Train a run", link_icon=":material/model_training:")
