@@ -1,4 +1,4 @@
-"""Live: the notebook's reward plot and PPO's diagnostics, updating every second, plus the run's controls.
+"""Live: the notebook's reward plot and PPO's diagnostics, updating every few seconds, plus the run's controls.
 
 Curves are fetched incrementally (only rows after the last seen step) into this session's state, and every
 trace is downsampled before it is drawn, so a run of millions of steps stays as quick as a fresh one.
@@ -38,7 +38,7 @@ IDLE_REFRESH_SECONDS = 5
 # most every REWARD_EVERY_SECONDS. One redraw of the nine panels costs a browser without a GPU ~0.1-0.4 s of
 # CPU (Plotly.react in the page), taken from training on a 2-core machine, whenever they are in view (the
 # chart component skips charts out of view): at one a second, three tabs took most of a core (issue 22,
-# BENCHMARKS.md "What watching costs"). The numbers and the summary tiles still update every second.
+# BENCHMARKS.md "What watching costs"). The numbers and the summary tiles update every REFRESH_SECONDS.
 DIAGNOSTICS_EVERY_SECONDS = 8
 REWARD_EVERY_SECONDS = 4
 MARKED_EVENTS = ("hparam_change", "resumed", "forked", "health", "pbt_exploit", "pbt_explore", "pruned",

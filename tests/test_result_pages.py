@@ -73,3 +73,21 @@ def test_home_shows_seed_groups_and_what_they_change_and_no_none(home: Path) -> 
     assert all("learning_rate=0.0007" in text and "seed=" not in text for text in grouped["differs"])
     assert frame[frame["name"] == "alone"]["group"].item() == ""
     assert "None" not in frame.astype(str).drop(columns=["status"]).to_string()
+
+
+def test_an_old_evaluation_on_seeds_0_to_99_still_shows_labelled_but_is_not_the_result(home: Path) -> None:
+    run_id = seed_run(home, "old-lander")
+    store = RunStore(home)
+    path = home / "old-lander" / "final.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"weights evaluated before issue 22")
+    store.record_checkpoint(run_id, CheckpointRecord("final", path, 3072, -140.0))
+    old = EvaluationRecord(env_id="LunarLanderContinuous-v3", global_step=3072, seed=0, deterministic=True,
+                           returns=[199.8] * 100, lengths=[300] * 100, mean=199.8, std=0.0, seconds=1.0,
+                           source="dashboard", code_version="old", checkpoint=str(path), checkpoint_kind="final")
+    store.record_evaluation(old, run_id, file_sha256(path))
+    page = open_app("pages/4_Checkpoints.py", run=run_id)
+    shown = texts(page)
+    assert "completed at step 3,072; not evaluated on the standard seeds yet" in shown
+    assert "199.8 ± 0.0" in shown and "the standard set before issue 22" in shown  # in "1 other evaluation"
+    assert "Evaluate (100 seeds)" in [b.label for b in page.button]  # the standard one can be made
