@@ -62,12 +62,14 @@ def owner_description(pid: int | None) -> str:
     import psutil
 
     try:
-        command = " ".join(psutil.Process(pid).cmdline())
+        argv = psutil.Process(pid).cmdline()
     except (psutil.Error, OSError):
         return "the process"
-    if "ppo_core.sweep" in command or "ppo_core sweep" in command or "ppo-lab sweep" in command:
+    words = [Path(word).name for word in argv]  # whole words only: a `python -c` body is not the command
+    pairs = set(zip(words, words[1:], strict=False))
+    if "ppo_core.sweep" in words or {("ppo_core", "sweep"), ("ppo-lab", "sweep")} & pairs:
         return "the sweep runner"
-    if "streamlit" in command or "ppo-lab dashboard" in command:
+    if "streamlit" in words or ("ppo-lab", "dashboard") in pairs:
         return "the dashboard server"
     return "the process"
 
