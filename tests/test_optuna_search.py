@@ -199,7 +199,9 @@ def test_objective_eval_is_a_kept_deterministic_evaluation_of_the_final_checkpoi
             assert trial.state == TrialState.COMPLETE
             [row] = manager.store.evaluations(trial.user_attrs["run_id"])
             assert row["id"] == trial.user_attrs["evaluation_id"] and trial.value == row["mean"]
-            assert (row["episodes"], row["seed"], row["deterministic"], row["checkpoint_kind"]) == (3, 0, True, "final")
+            # the first episodes of the standard evaluation's seeds (issue 22): unseen in training
+            assert (row["episodes"], row["seed"], row["deterministic"], row["checkpoint_kind"]) == \
+                (3, 1_000_000, True, "final")
         importances = param_importances(tmp_path, "opt")  # Optuna's default evaluator: no scikit-learn needed
         assert list(importances) == ["learning_rate"] and importances["learning_rate"] == pytest.approx(1.0)
     finally:
