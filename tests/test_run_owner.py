@@ -6,9 +6,11 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import psutil
 import pytest
 
 from ppo_core.runs.control import owner_description
+from tests.waiting import wait_until
 
 
 @pytest.mark.parametrize(("argv_tail", "expected"), [
@@ -21,6 +23,8 @@ def test_the_owner_is_named_by_its_command_line(argv_tail: list[str], expected: 
     # a sleeping Python whose argv carries the words a real runner's would (sys.argv[1:] is not parsed)
     proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)", *argv_tail])
     try:
+        # until the child has exec'ed, its command line is still the forking pytest's
+        wait_until(lambda: psutil.Process(proc.pid).cmdline()[-len(argv_tail):] == argv_tail, "the child's exec")
         assert owner_description(proc.pid) == expected
     finally:
         proc.kill()

@@ -28,6 +28,8 @@ from ppo_core.runs.worker import process_main
 from ppo_core.store import RunStore, process_identity
 from tests.waiting import HANG_GUARD_S, wait_until
 
+pytestmark = pytest.mark.slow  # real worker processes
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 TINY = PPOConfig(env_id="Pendulum-v1", num_envs=2, num_steps=64, num_minibatches=2, update_epochs=2,
                  hidden_size=32, learning_rate=1e-3, checkpoint_every=2, total_timesteps=10_000_000)
@@ -255,8 +257,6 @@ UNGUARDED_MAIN = """
 import json, sys
 from ppo_core.config import PPOConfig
 from ppo_core.runs import get_manager
-
-pytestmark = pytest.mark.slow  # real worker processes
 
 manager = get_manager(sys.argv[1])  # at import, like a Streamlit page that AppTest runs as __main__
 if __name__ == "__main__":
