@@ -305,6 +305,7 @@ def lineage_figure(lineage: list[dict[str, Any]]) -> go.Figure:
     started at to the step it reached; an arrow from the donor's row where a member copied it, labelled with
     the explored values."""
     fig = go.Figure()
+    copies: dict[int, int] = {}  # per member: its copies so far, to alternate their labels above / below its row
     for row in lineage:
         colour = run_colour(row["member"])
         text = (f"{row['name']} g{row.get('generation', 0)} ({row['status']})<br>{_params_text(row['values'])}"
@@ -318,8 +319,13 @@ def lineage_figure(lineage: list[dict[str, Any]]) -> go.Figure:
                                xref="x", yref="y", axref="x", ayref="y", showarrow=True, arrowhead=3,
                                arrowcolor=colour, arrowwidth=1.5,
                                hovertext=row["exploit"] or "", text="")
+            # Consecutive copies of one member sit one interval apart: alternating sides keeps their labels
+            # from printing over each other (issue 22); the full values are in the hover text.
+            nth = copies[row["member"]] = copies.get(row["member"], -1) + 1
             fig.add_annotation(x=row["start_step"], y=row["member"], text=_params_text(row["values"]),
-                               showarrow=False, yshift=14, font={"size": 10, "color": colour}, xanchor="left")
+                               hovertext=_params_text(row["values"]), showarrow=False,
+                               yshift=14 if nth % 2 == 0 else -14, font={"size": 10, "color": colour},
+                               xanchor="left")
     members = sorted({row["member"] for row in lineage})
     layout = _layout(max(220, 90 + 60 * len(members)), "env steps", "member", "lineage")
     layout["yaxis"] = {"title": {"text": "member"}, "tickvals": members, "ticktext": [f"member {m}" for m in members],
