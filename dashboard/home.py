@@ -16,8 +16,9 @@ from ppo_core.presets import get_preset
 from ppo_core.results import STANDARD_TEXT, RunResult, run_results
 
 REFRESH_SECONDS = 2  # the table is a summary; every 2 s is live enough and cheap
-#: The landing quick-start stops once landed: a deterministic evaluation on 100 fixed unseen env seeds every
-#: 32,768 steps (its time kept apart from training time), ending the run at the first mean >= 200.
+#: The landing quick-start stops once landed: the standard evaluation (100 deterministic episodes on env seeds
+#: 1,000,000-1,000,099, ppo_core.results) every 32,768 steps (its time kept apart from training time), ending
+#: the run at the first mean >= 200, which every page then shows as its result.
 QUICKSTART_UNTIL_SOLVED = {"eval_every": 32_768, "eval_episodes": 100, "stop_when_solved": True}
 
 
