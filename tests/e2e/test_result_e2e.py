@@ -75,7 +75,8 @@ def test_every_page_and_the_bundle_say_solved_with_the_same_mean(page: Page, ser
         expect(page.get_by_text(sentence).first).to_be_visible(timeout=30_000)
 
     # Checkpoints: best, final and latest are one file (one row, its names as tags); its bundle's card agrees.
-    assert page.get_by_role("button", name="Download checkpoint").count() == 2  # the run's one file + the demo's
+    # the run's one file + the demo's (drawn after the result badge the page's `ready` waits for)
+    expect(page.get_by_role("button", name="Download checkpoint")).to_have_count(2, timeout=30_000)
     page.get_by_role("button", name="Prepare agent").first.click()
     wait_until_script_done(page, 180_000)
     assert_no_exception(page, "Checkpoints after Prepare agent")
