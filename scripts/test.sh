@@ -12,4 +12,7 @@ python -m pip install -q -r requirements-dev.txt
 # Ray is an optional extra; CI installs it so the Ray executor and sweep tests run too.
 python -m pip install -q -r requirements-ray.txt
 ruff check .
-python -m pytest "$@"
+# Both cores (pytest-xdist): each test module on one worker (--dist loadgroup, see tests/conftest.py), so its
+# shared fixtures (a dashboard server, a trained run) are made once and its tests keep their order.
+# PPO_LAB_TEST_WORKERS=0 runs everything in one process.
+python -m pytest -n "${PPO_LAB_TEST_WORKERS:-2}" --dist loadgroup "$@"

@@ -32,3 +32,15 @@ def home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
     manager = _managers.get(tmp_path.resolve())
     if manager is not None:
         manager.shutdown(timeout=20)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Keep each test module on one pytest-xdist worker (scripts/test.sh runs ``--dist loadgroup``), so its
+    module fixtures (a dashboard server, a trained run) are made once and its tests keep their order. A module
+    of long tests that share nothing sets ``SPREAD_OVER_WORKERS = True`` so that its tests go to whichever
+    worker is free: one worker would otherwise run all of them while the other has finished."""
+    for item in items:
+        module = getattr(item, "module", None)
+        if module is None or getattr(module, "SPREAD_OVER_WORKERS", False) or item.get_closest_marker("xdist_group"):
+            continue
+        item.add_marker(pytest.mark.xdist_group(module.__name__))

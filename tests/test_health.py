@@ -24,6 +24,8 @@ from ppo_core.trainer import train
 from tests.test_cli import last_line, run_cli
 from tests.test_trainer import Recorder
 
+#: Long runs that share nothing: each may go to either pytest-xdist worker (tests/conftest.py).
+SPREAD_OVER_WORKERS = True
 pytestmark = pytest.mark.slow  # presets trained on several seeds
 
 EVENT_KEYS = {"signal", "value", "update", "threshold", "fatal"}

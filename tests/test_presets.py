@@ -11,6 +11,8 @@ from ppo_core.config import ConfigError, PPOConfig
 from ppo_core.envs import check_config
 from ppo_core.presets import PRESETS, get_preset, preset_names
 
+#: Long runs that share nothing: each may go to either pytest-xdist worker (tests/conftest.py).
+SPREAD_OVER_WORKERS = True
 #: The seed notebook as a script, beside the repository (../shared/seed/), never copied into it.
 SEED_SCRIPT = Path(__file__).resolve().parents[1].parent / "shared" / "seed" / "seed_ppo.py"
 

@@ -19,6 +19,8 @@ from ppo_core.records import BaseSink, EvaluationRecord
 from ppo_core.results import STANDARD_EPISODES, STANDARD_SEED, is_standard
 from ppo_core.trainer import train
 
+#: Long runs that share nothing: each may go to either pytest-xdist worker (tests/conftest.py).
+SPREAD_OVER_WORKERS = True
 pytestmark = pytest.mark.slow  # runs until a real env is solved
 
 
