@@ -34,6 +34,7 @@ def home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
         manager.shutdown(timeout=20)
 
 
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist's own hook turns the groups into its work units
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Keep each test module on one pytest-xdist worker (scripts/test.sh runs ``--dist loadgroup``), so its
     module fixtures (a dashboard server, a trained run) are made once and its tests keep their order. A module
