@@ -39,7 +39,16 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     """Keep each test module on one pytest-xdist worker (scripts/test.sh runs ``--dist loadgroup``), so its
     module fixtures (a dashboard server, a trained run) are made once and its tests keep their order. A module
     of long tests that share nothing sets ``SPREAD_OVER_WORKERS = True`` so that its tests go to whichever
-    worker is free: one worker would otherwise run all of them while the other has finished."""
+    worker is free. Modules with the most slow and browser tests are handed out first, so that the last minutes
+    are the many short tests filling both workers rather than one long module holding one worker alone (the
+    spread modules' long runs go first of all)."""
+    weight: dict[str, int] = {}
+    for item in items:
+        heavy = item.get_closest_marker("slow") is not None or item.get_closest_marker("e2e") is not None
+        spread = getattr(getattr(item, "module", None), "SPREAD_OVER_WORKERS", False)
+        path = item.nodeid.split("::")[0]
+        weight[path] = weight.get(path, 0) + heavy + 1000 * spread
+    items.sort(key=lambda item: -weight[item.nodeid.split("::")[0]])  # stable: each module's own order stays
     for item in items:
         module = getattr(item, "module", None)
         if module is None or getattr(module, "SPREAD_OVER_WORKERS", False) or item.get_closest_marker("xdist_group"):
