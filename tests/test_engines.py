@@ -39,6 +39,7 @@ from ppo_core.engines import (
 from ppo_core.engines import autograd as autograd_engine_module
 from ppo_core.engines.autograd import minibatch_loss
 from ppo_core.engines.fused import ACTIVATION_DERIVATIVES, compile_mlp
+from ppo_core.engines.guard import probe_minibatch
 from ppo_core.envs import SpaceSpec
 from ppo_core.networks import (
     Critic,
@@ -63,18 +64,11 @@ AUTOGRAD_ONLY = sorted(set(ACTIVATIONS) - set(FUSED_ACTIVATIONS))
 
 # ---------------------------------------------------------------------------------------------- gradients
 def networks_and_batch(spec: SpaceSpec, cfg: PPOConfig, seed: int, n: int = 64):
-    """Actor, critic (initialised as training would) and a minibatch whose ratios straddle the clip range."""
+    """Actor, critic (initialised as training would) and a minibatch whose ratios straddle the clip range (the
+    fused engine's guard probes with the same kind of batch)."""
     torch.manual_seed(seed)
     actor, critic = build_networks(spec, cfg)
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(n, spec.obs_dim, generator=g)
-    with torch.no_grad():
-        actions, log_probs = actor.sample(obs, g)
-        old_values = critic(obs) + 0.3 * torch.randn(n, generator=g)
-    # Old log-probs far from the current ones, so that many ratios sit outside the clip range.
-    mb = Minibatch(obs, actions, log_probs + 0.5 * torch.randn(n, generator=g), torch.randn(n, generator=g),
-                   torch.randn(n, generator=g), old_values)
-    return actor, critic, mb
+    return actor, critic, probe_minibatch(actor, critic, rows=n, seed=seed)
 
 
 def engine_on_copies(name: str, actor: nn.Module, critic: nn.Module, cfg: PPOConfig):

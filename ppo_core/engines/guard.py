@@ -39,16 +39,16 @@ class ProbeSettings:
     max_grad_norm: float | None = None
 
 
-def _probe_minibatch(actor: nn.Module, critic: nn.Module) -> Minibatch:
+def probe_minibatch(actor: nn.Module, critic: nn.Module, rows: int = PROBE_ROWS, seed: int = 0) -> Minibatch:
     """A minibatch drawn from the actor's own distribution, with old log-probs and values moved away from the
-    current ones so that both branches of each clipped term are exercised."""
-    g = torch.Generator().manual_seed(0)
-    obs = torch.randn(PROBE_ROWS, actor.net[0].in_features, generator=g)
+    current ones so that both branches of each clipped term are exercised (tests/test_engines.py uses it too)."""
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(rows, actor.net[0].in_features, generator=g)
     with torch.no_grad():
         actions, log_probs = actor.sample(obs, g)
-        old_values = critic(obs) + 0.3 * torch.randn(PROBE_ROWS, generator=g)
-    return Minibatch(obs, actions, log_probs + 0.5 * torch.randn(PROBE_ROWS, generator=g),
-                     torch.randn(PROBE_ROWS, generator=g), torch.randn(PROBE_ROWS, generator=g), old_values)
+        old_values = critic(obs) + 0.3 * torch.randn(rows, generator=g)
+    return Minibatch(obs, actions, log_probs + 0.5 * torch.randn(rows, generator=g),
+                     torch.randn(rows, generator=g), torch.randn(rows, generator=g), old_values)
 
 
 def _on_copies(engine: type[Engine], actor: nn.Module, critic: nn.Module) -> Engine:
@@ -59,7 +59,7 @@ def _on_copies(engine: type[Engine], actor: nn.Module, critic: nn.Module) -> Eng
 def disagreement(fused: type[Engine], actor: nn.Module, critic: nn.Module) -> str | None:
     """Where the engine class ``fused`` and autograd disagree on these modules' loss, or None if nowhere."""
     with torch.random.fork_rng(devices=[]):  # the probe must not move the run's generator
-        mb = _probe_minibatch(actor, critic)
+        mb = probe_minibatch(actor, critic)
         for clip_vloss in (False, True):
             settings = ProbeSettings(clip_vloss)
             ours, theirs = _on_copies(fused, actor, critic), _on_copies(AutogradEngine, actor, critic)
