@@ -83,11 +83,12 @@ def runs_frame(runs: list[dict[str, Any]], results: dict[int, RunResult] | None 
         rows.append({
             "id": run["id"],
             "name": run["name"],
+            # the status and result right after the name: at 1400 px the columns after "config" scroll out of view
+            "status": [run["status"]],  # a one-item list: MultiselectColumn draws it as a coloured label
+            "result": result.text if result is not None else "",
             "group": groups.get(run["id"], ""),
             "differs": differs_text(json.dumps(configs[run["id"]], sort_keys=True)) if run["id"] in configs else "",
             "env": run["env_id"],
-            "status": [run["status"]],  # a one-item list: MultiselectColumn draws it as a coloured label
-            "result": result.text if result is not None else "",
             "evaluation": result.mean if result is not None and result.mean is not None else float("nan"),
             "steps": run["global_step"] or 0,
             "progress": 100.0 * min(1.0, (run["global_step"] or 0) / max(1, run["total_timesteps"] or 1)),
