@@ -50,7 +50,8 @@ def _optuna_arm(home: Path, name: str, data: dict[str, Any], step_budget: int | 
                 result: dict[str, Any]) -> None:
     """One study to its end on its own manager; fills ``result`` (timeline of the best score, steps, wall)."""
     from ppo_core.runs import RunManager
-    from ppo_core.search.optuna_search import OptunaRunner, create_study
+    from ppo_core.search.optuna_runner import OptunaRunner
+    from ppo_core.search.optuna_search import create_study
     from ppo_core.search.records import SweepStore
     from ppo_core.search.spec import parse_sweep
 

@@ -49,12 +49,14 @@ name: lunar-optuna
 method: optuna
 preset: fast
 budget: 300000
-trials: 24
+trials: 12
 sampler: tpe            # tpe | random | cmaes
 pruner: median          # median | halving | none; or {type: median, startup_trials: 5, warmup_steps: 0}:
                         # prune only after startup_trials completed (default: a third of trials, 1 to 5)
-objective: eval         # train_mean | eval (deterministic, seeds 1,000,000..+eval_episodes-1)
+objective: eval         # train_mean | eval (deterministic, seeds 1,000,000..+eval_episodes-1) | time_to_solve
 eval_episodes: 10
+seeds: [0, 1, 2]        # every trial trains each seed (a seed group) ...
+aggregate: iqm          # ... and is scored by iqm | mean | median | min | max of their scores
 space:
   learning_rate: {low: 0.00005, high: 0.003, log: true}
   gamma: {low: 0.98, high: 0.9995}
@@ -154,8 +156,10 @@ def spec_caption(spec: SweepSpec) -> str:
     steps = f"{spec.base.total_timesteps:,} steps on {spec.base.env_id}"
     if spec.optuna is not None:
         o = spec.optuna
-        return (f"Optuna study: **{o.trials} trials** of {steps}, {o.sampler} sampler, {o.pruner} pruner, objective "
-                f"{o.objective}, {where}.")
+        seeds = (f" × seeds {', '.join(map(str, spec.seeds))} (each trial a seed group scored by their "
+                 f"{o.aggregate})" if len(spec.seeds) > 1 else "")
+        return (f"Optuna study: **{o.trials} trials**{seeds} of {steps}, {o.sampler} sampler, {o.pruner} pruner, "
+                f"objective {o.objective}, {where}.")
     if spec.pbt is not None:
         p = spec.pbt
         return (f"PBT: a population of **{p.population}** training {steps} each, ranked every {p.interval:,} steps "
@@ -234,7 +238,7 @@ def optimization_history(trials: list[dict[str, Any]], direction: str = "maximiz
     return fig
 
 
-def intermediate_values(trials: list[dict[str, Any]]) -> go.Figure:
+def intermediate_values(trials: list[dict[str, Any]], y_title: str = "100-episode training mean") -> go.Figure:
     """Every trial's reported values by env step: running and completed trials in colour, pruned ones dimmed."""
     fig = go.Figure()
     for t in trials:
@@ -249,7 +253,7 @@ def intermediate_values(trials: list[dict[str, Any]]) -> go.Figure:
             line={"color": colour, "width": 1.2 if dim else 2, "dash": "dot" if dim else "solid"},
             marker={"size": 4 if dim else 6, "color": colour},
             hovertemplate=f"trial {t['number']} ({t['state']}): " + "%{y:.1f} at step %{x:,}<extra></extra>"))
-    fig.update_layout(**_layout(340, "env steps", "100-episode training mean", "intermediate"))
+    fig.update_layout(**_layout(340, "env steps", y_title, "intermediate"))
     return fig
 
 
@@ -263,16 +267,62 @@ def importances_figure(importances: dict[str, float]) -> go.Figure:
 
 
 def study_frame(trials: list[dict[str, Any]], params: list[str], runs: dict[int, dict[str, Any]]) -> pd.DataFrame:
-    """One row per trial: number, state, objective, values, its run and the run's status."""
+    """One row per trial: number, state, objective, values, its run and the run's status; a seed-group trial
+    also its seeds' spread and a Compare link to its group (its first seed's run stands for it)."""
+    grouped = any(len(t["user_attrs"].get("run_ids") or ()) > 1 for t in trials)
     rows = []
     for t in trials:
         run = runs.get(t["run_id"]) if t["run_id"] is not None else None
         state = "closed (re-queued)" if t["superseded"] else t["state"]
-        rows.append({"trial": t["number"], "state": state, "value": t["value"],
-                     **{p: t["params"].get(p) for p in params}, "run_id": t["run_id"],
+        row = {"trial": t["number"], "state": state, "value": t["value"]}
+        if grouped:
+            ids = t["user_attrs"].get("run_ids") or ()
+            members = [runs[i] for i in ids if i in runs]
+            row["seeds"] = seed_spread_text(t, members)
+            group = t["user_attrs"].get("group_id")
+            row["compare"] = f"/Compare?groups={group}" if group is not None else None
+        rows.append({**row, **{p: t["params"].get(p) for p in params}, "run_id": t["run_id"],
                      "run": run["name"] if run else None, "run status": run["status"] if run else None,
                      "steps": run["global_step"] if run else None})
     return pd.DataFrame(rows)
+
+
+def seed_spread_text(trial: dict[str, Any], members: list[dict[str, Any]]) -> str:
+    """``3 seeds: min 180.2 / median 221.0 / max 250.3`` of a finished trial's seed scores; while it trains,
+    its runs' statuses (``2 running, 1 completed``)."""
+    from ppo_core.search.seed_groups import spread_text
+
+    values = list((trial["user_attrs"].get("seed_values") or {}).values())
+    if values:
+        return f"{len(values)} seeds: {spread_text(values)}"
+    counts: dict[str, int] = {}
+    for member in members:
+        counts[member["status"]] = counts.get(member["status"], 0) + 1
+    return ", ".join(f"{n} {status}" for status, n in counts.items())
+
+
+def seed_spread(trials: list[dict[str, Any]], direction: str = "maximize") -> go.Figure:
+    """Per trial, each seed's score (a dot, hover names the seed) and the trial's value (the aggregate, a
+    diamond): how much one trial's value owes to one seed."""
+    fig = go.Figure()
+    done = [t for t in trials if t["user_attrs"].get("seed_values")]
+    xs, ys, texts = [], [], []
+    for t in done:
+        for seed, value in t["user_attrs"]["seed_values"].items():
+            xs.append(t["number"])
+            ys.append(value)
+            texts.append(f"seed {seed}")
+    fig.add_trace(go.Scatter(x=xs, y=ys, mode="markers", name="one seed", text=texts,
+                             marker={"color": run_colour(0), "size": 7, "opacity": 0.7},
+                             hovertemplate="trial %{x}, %{text}: %{y:.1f}<extra></extra>"))
+    scored = [t for t in done if t["value"] is not None]
+    fig.add_trace(go.Scatter(x=[t["number"] for t in scored], y=[t["value"] for t in scored], mode="markers",
+                             name="trial value (aggregate)", marker={"color": run_colour(1), "size": 11,
+                                                                     "symbol": "diamond"},
+                             hovertemplate="trial %{x}: %{y:.1f}<extra></extra>"))
+    fig.update_layout(**_layout(340, "trial", "objective" + (" (lower is better)" if direction == "minimize" else ""),
+                                "seed_spread"))
+    return fig
 
 
 def _params_text(params: dict[str, Any]) -> str:
@@ -339,5 +389,5 @@ def lineage_figure(lineage: list[dict[str, Any]]) -> go.Figure:
 
 __all__ = ["EXAMPLES", "EXAMPLE_OPTUNA", "EXAMPLE_PBT", "EXAMPLE_SWEEP", "SWEEP_PARAM", "importances_figure",
            "intermediate_values", "lineage_figure", "optimization_history", "parallel_coordinates",
-           "population_figure", "ray_installed", "results_frame", "spec_caption", "spec_from_text", "start_runner",
-           "study_frame", "trials_frame"]
+           "population_figure", "ray_installed", "results_frame", "seed_spread", "seed_spread_text", "spec_caption",
+           "spec_from_text", "start_runner", "study_frame", "trials_frame"]

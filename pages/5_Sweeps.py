@@ -48,8 +48,9 @@ def _new_sweep_form() -> None:
         text = st.text_area("sweep (YAML or JSON)", sweeps.EXAMPLE_SWEEP, height=260, key="sweep_text",
                             help="Keys: name, method (grid | random | optuna | pbt), preset, config, budget (steps per "
                                  "run), grid {param: [values]} / random or space {param: {low, high, log} or "
-                                 "[choices]}, trials, seeds; optuna: sampler, pruner, objective, eval_episodes; "
-                                 "pbt: population, interval, fraction, factors, resample_probability, init.")
+                                 "[choices]}, trials, seeds; optuna: sampler, pruner, objective, aggregate, "
+                                 "eval_episodes; pbt: population, interval, fraction, factors, resample_probability, "
+                                 "init.")
         cols = st.columns([2, 2, 3], vertical_alignment="bottom")
         ray_ok = sweeps.ray_installed()
         with cols[0]:
@@ -153,13 +154,19 @@ def _retrain_best(sweep: dict[str, Any], trial: dict[str, Any] | None) -> None:
                                  help="New seeds (after the study's) the best values are trained with from scratch.")
     if cols[2].button("Train the best again with more seeds", icon=":material/replay:", key="sweep_retrain"):
         config = PPOConfig.from_dict(run["config"], validate=False)
-        seeds = [config.seed + 1 + i for i in range(int(count))]
+        after = max([config.seed, *_spec_seeds(sweep["spec"])])  # new seeds: none the study trained
+        seeds = [after + 1 + i for i in range(int(count))]
         try:
             ids = state.manager().launch(config, name=f"{sweep['name']}-best-t{trial['number']:03d}", seeds=seeds)
         except (ConfigError, RunError, StoreError, ValueError) as exc:
             st.error(str(exc), icon=":material/error:")
             return
         st.switch_page(PAGES["live"], query_params={"run": str(ids[0])})
+
+
+def _spec_seeds(spec: dict[str, Any]) -> list[int]:
+    seeds = spec.get("seeds")
+    return [seeds] if isinstance(seeds, int) else list(seeds or [])
 
 
 def _runner_line(sweep: dict[str, Any]) -> None:
@@ -217,7 +224,14 @@ def _study_results(sweep: dict[str, Any]) -> None:
         _chart("sweep_history", sweeps.optimization_history(trials, direction))
     with right:
         st.markdown("**Intermediate values** (pruned trials dimmed)")
-        _chart("sweep_intermediate", sweeps.intermediate_values(trials))
+        seeds = _spec_seeds(spec)
+        y_title = {"time_to_solve": "steps to solve"}.get(spec.get("objective"), "100-episode training mean")
+        if len(seeds) > 1:
+            y_title = f"{spec.get('aggregate', 'iqm')} of {len(seeds)} seeds' {y_title}"
+        _chart("sweep_intermediate", sweeps.intermediate_values(trials, y_title))
+    if any(t["user_attrs"].get("seed_values") and len(t["user_attrs"]["seed_values"]) > 1 for t in trials):
+        st.markdown("**Seed spread** (each seed's score, and the trial's aggregate)")
+        _chart("sweep_seed_spread", sweeps.seed_spread(trials, direction))
     left, right = st.columns(2, gap="medium")
     with left:
         st.markdown("**Parameter importances** (Optuna's, PED-ANOVA)")
@@ -235,7 +249,8 @@ def _study_results(sweep: dict[str, Any]) -> None:
         st.dataframe(_with_results(sweeps.study_frame(trials, sweep["params"], runs)), hide_index=True,
                      width="stretch",
                      column_config={"value": st.column_config.NumberColumn("objective", format="%.1f"),
-                                    "run_id": st.column_config.NumberColumn("run id", format="%d")})
+                                    "run_id": st.column_config.NumberColumn("run id", format="%d"),
+                                    "compare": st.column_config.LinkColumn("compare", display_text="seed group")})
     _retrain_best(sweep, best)
     if best is not None and best["run_id"] in runs:
         run = runs[best["run_id"]]

@@ -24,9 +24,9 @@ from ppo_core.checkpoint import load_checkpoint
 from ppo_core.config import ConfigError
 from ppo_core.runs import RunManager
 from ppo_core.search.cli import sweep_main
+from ppo_core.search.optuna_runner import OptunaRunner
 from ppo_core.search.optuna_search import (
     OPTUNA_FILENAME,
-    OptunaRunner,
     create_study,
     load_study,
     param_importances,
@@ -83,7 +83,9 @@ def test_optuna_file_defaults_and_options() -> None:
     ({"direction": "up"}, "direction", "maximize or minimize"),
     ({"eval_episodes": 5}, "eval_episodes", "only with objective: eval"),
     ({"trials": 0}, "trials", "an integer in [1, 1000]"),
-    ({"seeds": [0, 1]}, "seeds", "one seed with method optuna"),
+    ({"seeds": list(range(40))}, "seeds", "at most 32 seeds"),
+    ({"aggregate": "mode"}, "aggregate", "one of iqm, mean, median, min, max"),
+    ({"objective": "time_to_solve", "direction": "maximize"}, "direction", "minimize with objective time_to_solve"),
     ({"report_every": 10**9}, "report_every", "an integer in [1, 16384]"),
     ({"population": 4}, "population", "only with method pbt"),
     ({"grid": {"learning_rate": [1e-3]}}, "grid", "only with method grid"),

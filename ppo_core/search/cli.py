@@ -81,11 +81,13 @@ def dry_run_lines(spec: SweepSpec) -> list[str]:
     if spec.optuna is not None:
         o = spec.optuna
         space = "; ".join(p.describe() for p in o.space.values())
+        seeds = (f"seed {spec.seeds[0]}" if len(spec.seeds) == 1 else
+                 f"each trial a group of seeds {', '.join(map(str, spec.seeds))}, scored by their {o.aggregate}")
         return [f"optuna: {o.trials} trials of {space}",
                 f"sampler {o.sampler}, pruner {o.pruner}, objective {o.objective} ({o.direction}), intermediate "
-                f"values every {o.report_every:,} steps, seed {spec.seeds[0]}",
-                f"{o.trials} runs of {spec.base.total_timesteps:,} steps, {spec.max_concurrent} at a time on "
-                f"{spec.executor}"]
+                f"values every {o.report_every:,} steps, {seeds}",
+                f"{o.trials * len(spec.seeds)} runs of {spec.base.total_timesteps:,} steps, {spec.max_concurrent} at "
+                f"a time on {spec.executor}"]
     if spec.pbt is not None:
         p = spec.pbt
         return [f"pbt: population {p.population}, ranked every {p.interval:,} steps, bottom/top {p.fraction:.0%}, "

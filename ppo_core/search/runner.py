@@ -64,6 +64,8 @@ def _record(manager: Any, sweeps: SweepStore, spec: SweepSpec) -> int:
     if spec.method in ("grid", "random"):
         return launch_sweep(manager, spec)
     first = f"{spec.name}-t000" if spec.method == "optuna" else f"{spec.name}-m0"
+    if spec.method == "optuna" and len(spec.seeds) > 1:
+        first += f"-seed{spec.seeds[0]}"
     if manager.store.find_run(first) is not None:
         raise ConfigError("name", spec.name, f"a sweep name whose run names are free ({first!r} is taken)")
     if spec.method == "optuna":
@@ -91,8 +93,9 @@ def _take_over(sweeps: SweepStore, spec: SweepSpec) -> int:
 def _summary(spec: SweepSpec) -> str:
     if spec.optuna is not None:
         o = spec.optuna
-        return (f"{o.trials} Optuna trials ({o.sampler} sampler, {o.pruner} pruner, objective {o.objective}), "
-                f"{spec.max_concurrent} at a time on {spec.executor}")
+        seeds = f" x seeds {', '.join(map(str, spec.seeds))} ({o.aggregate})" if len(spec.seeds) > 1 else ""
+        return (f"{o.trials} Optuna trials{seeds} ({o.sampler} sampler, {o.pruner} pruner, objective {o.objective}), "
+                f"{spec.max_concurrent} runs at a time on {spec.executor}")
     if spec.pbt is not None:
         return (f"PBT population of {spec.pbt.population}, ranked every {spec.pbt.interval:,} steps, "
                 f"{spec.max_concurrent} at a time on {spec.executor}")
@@ -120,7 +123,8 @@ def _wait_for_runs(manager: Any, sweeps: SweepStore, sweep_id: int, interrupted:
 
 def _run_optuna(manager: Any, spec: SweepSpec, sweep_id: int, resume: bool, interrupted: threading.Event,
                 log: Log) -> str:
-    from ppo_core.search.optuna_search import OptunaRunner, create_study, load_study
+    from ppo_core.search.optuna_runner import OptunaRunner
+    from ppo_core.search.optuna_search import create_study, load_study
 
     study = load_study(manager.home, spec.name, spec) if resume else create_study(manager.home, spec)
     runner = OptunaRunner(manager, spec, sweep_id, study, log=log)

@@ -7,7 +7,7 @@ A sweep file (YAML or JSON) names a method and its search::
     preset: pendulum                  # optional base preset (default: PPOConfig's defaults)
     config: {num_envs: 8}             # optional overrides of the base (or a path to a config file)
     budget: 200000                    # optional: total_timesteps of every run (of every PBT member)
-    seeds: [0, 1]                     # grid/random: every trial once per seed; optuna: one seed; pbt: one a member
+    seeds: [0, 1]                     # grid/random/optuna: every trial once per seed (a seed group); pbt: one a member
     executor: process                 # process | thread | ray
     max_concurrent: 2                 # runs of this sweep training at once (pbt: at least the population)
     ray_address: null                 # with executor ray: the cluster (null: a local Ray instance)
@@ -21,7 +21,9 @@ A sweep file (YAML or JSON) names a method and its search::
     #                        startup_trials: completed trials before any is pruned, default
     #                        max(1, min(5, trials // 3)): 2 of 6, 5 of 24;
     #                        {type: halving, min_resource: <steps>, reduction_factor: 3}),
-    #                objective: train_mean | eval, eval_episodes: 10, direction: maximize | minimize,
+    #                objective: train_mean | eval | time_to_solve, eval_episodes: 10,
+    #                direction: maximize | minimize (time_to_solve: minimize),
+    #                aggregate: iqm | mean | median | min | max (the trial's value over its seeds; default iqm),
     #                report_every: <env steps between intermediate values>
     # method pbt:    space: (live fields only: learning_rate, ent_coef, clip_coef, target_kl), population: 4,
     #                interval: <env steps>, fraction: 0.25, factors: [0.8, 1.25], resample_probability: 0.25,
@@ -59,6 +61,7 @@ METHOD_KEYS: dict[str, tuple[str, ...]] = {
     "sampler": ("optuna",),
     "pruner": ("optuna",),
     "objective": ("optuna",),
+    "aggregate": ("optuna",),
     "direction": ("optuna",),
     "eval_episodes": ("optuna",),
     "report_every": ("optuna",),
@@ -72,7 +75,10 @@ METHOD_KEYS: dict[str, tuple[str, ...]] = {
 SWEEP_KEYS = COMMON_KEYS + tuple(METHOD_KEYS)
 SAMPLERS = ("tpe", "random", "cmaes")
 PRUNERS = ("median", "halving", "none")
-OBJECTIVES = ("train_mean", "eval")
+OBJECTIVES = ("train_mean", "eval", "time_to_solve")
+#: How a trial's seeds' scores become its value (ppo_core.search.seed_groups.AGGREGATES).
+AGGREGATES = ("iqm", "mean", "median", "min", "max")
+MAX_TRIAL_SEEDS = 32
 DIRECTIONS = ("maximize", "minimize")
 PBT_INITS = ("sample", "config")
 MAX_RUNS = 1000  # a typo like a 100-value grid of 5 params must not queue ten billion runs
@@ -139,6 +145,7 @@ class OptunaSettings:
     min_resource: int | None = None  # halving: env steps of the first rung (None: report_every)
     reduction_factor: int = 3  # halving
     objective: str = "train_mean"
+    aggregate: str = "iqm"  # over the trial's seeds (one seed: its score whatever this says)
     direction: str = "maximize"
     eval_episodes: int = 10
     report_every: int = 10_000
@@ -190,9 +197,9 @@ class SweepSpec:
 
     @property
     def num_runs(self) -> int:
-        """Runs the search starts (optuna: one per trial; pbt: the first members, before any copy)."""
+        """Runs the search starts (optuna: one per trial and seed; pbt: the first members, before any copy)."""
         if self.optuna is not None:
-            return self.optuna.trials
+            return self.optuna.trials * len(self.seeds)
         if self.pbt is not None:
             return self.pbt.population
         return len(self.trials) * len(self.seeds)
@@ -318,24 +325,33 @@ def _optuna_spec(data: Mapping[str, Any], common: dict[str, Any]) -> SweepSpec:
     space = _space("space", data["space"])
     trials = _int("trials", data.get("trials"), low=1, high=MAX_RUNS)
     seeds = _seeds(data.get("seeds", [base.seed]))
-    if len(seeds) != 1:
-        raise ConfigError("seeds", seeds, "one seed with method optuna (a trial is one run; train the best again "
-                          "with more seeds afterwards)")
+    if len(seeds) > MAX_TRIAL_SEEDS or trials * len(seeds) > MAX_RUNS:
+        raise ConfigError("seeds", seeds, f"at most {MAX_TRIAL_SEEDS} seeds and {MAX_RUNS} runs per sweep (trials x "
+                          f"seeds = {trials} x {len(seeds)})")
     max_concurrent = _int("max_concurrent", data.get("max_concurrent", 2), low=1, high=256)
     sampler, sampler_opts = _typed("sampler", data.get("sampler", "tpe"), SAMPLERS, ("startup_trials",))
     pruner, pruner_opts = _typed("pruner", data.get("pruner", "median"), PRUNERS,
                                  {"median": ("startup_trials", "warmup_steps"),
                                   "halving": ("min_resource", "reduction_factor"), "none": ()})
-    budget = base.total_timesteps
-    report_every = _int("report_every", data.get("report_every", max(base.batch_size, budget // 10)), low=1,
-                        high=budget)
     objective = data.get("objective", "train_mean")
     if objective not in OBJECTIVES:
-        raise ConfigError("objective", objective, "train_mean (the final 100-episode training mean) or eval (a "
-                          "deterministic evaluation of the final checkpoint on env seeds 1,000,000..+eval_episodes-1)")
-    direction = data.get("direction", "maximize")
+        raise ConfigError("objective", objective, "train_mean (the final 100-episode training mean), eval (a "
+                          "deterministic evaluation of the final checkpoint on env seeds 1,000,000..+eval_episodes-1) "
+                          "or time_to_solve (env steps until the standard evaluation says solved, minimised)")
+    aggregate = data.get("aggregate", "iqm")
+    if aggregate not in AGGREGATES:
+        raise ConfigError("aggregate", aggregate, f"one of {', '.join(AGGREGATES)}: how a trial's value is made "
+                          "from its seeds' scores (iqm: the interquartile mean, the default)")
+    if objective == "time_to_solve":
+        base = common["base"] = _time_to_solve_base(base, data)
+    budget = base.total_timesteps
+    default_every = base.eval_every if objective == "time_to_solve" else max(base.batch_size, budget // 10)
+    report_every = _int("report_every", data.get("report_every", default_every), low=1, high=budget)
+    direction = data.get("direction", "minimize" if objective == "time_to_solve" else "maximize")
     if direction not in DIRECTIONS:
         raise ConfigError("direction", direction, "maximize or minimize")
+    if objective == "time_to_solve" and direction != "minimize":
+        raise ConfigError("direction", direction, "minimize with objective time_to_solve (fewer steps are better)")
     if data.get("eval_episodes") is not None and objective != "eval":
         raise ConfigError("eval_episodes", data["eval_episodes"], "only with objective: eval")
     settings = OptunaSettings(
@@ -349,11 +365,23 @@ def _optuna_spec(data: Mapping[str, Any], common: dict[str, Any]) -> SweepSpec:
         min_resource=(_int("pruner.min_resource", pruner_opts["min_resource"], low=1, high=budget)
                       if pruner_opts.get("min_resource") is not None else None),
         reduction_factor=_int("pruner.reduction_factor", pruner_opts.get("reduction_factor", 3), low=2, high=100),
-        objective=objective, direction=direction,
+        objective=objective, aggregate=aggregate, direction=direction,
         eval_episodes=_int("eval_episodes", data.get("eval_episodes", 10), low=1, high=1000),
         report_every=report_every, sample_seed=common["sample_seed"])
     _check_space_configs(base.replace(seed=seeds[0]), space, "space")
     return SweepSpec(trials=(), seeds=tuple(seeds), max_concurrent=max_concurrent, optuna=settings, **common)
+
+
+def _time_to_solve_base(base: PPOConfig, data: Mapping[str, Any]) -> PPOConfig:
+    """objective time_to_solve: every run evaluates periodically and stops once the standard evaluation says
+    solved (``stop_when_solved``), so a trial costs only the steps it needs."""
+    from ppo_core.solved import solved_threshold  # late: gymnasium
+
+    if solved_threshold(base.env_id) is None:
+        raise ConfigError("objective", "time_to_solve", f"train_mean or eval for {base.env_id}: it has no solved "
+                          "threshold (no reward_threshold in its spec, no preset target)")
+    every = base.eval_every or data.get("report_every") or max(base.batch_size, base.total_timesteps // 20)
+    return base.replace(eval_every=every, stop_when_solved=True).validate()
 
 
 def _pbt_spec(data: Mapping[str, Any], common: dict[str, Any]) -> SweepSpec:
