@@ -1,7 +1,9 @@
 """Training wall-clock until LunarLanderContinuous is solved: Stable-Baselines3 (RL Zoo settings) vs ours.
 
 "Solved" = the deterministic policy's mean return >= 200 over 100 evaluation episodes, episode i on env
-seed i (``ppo_core.evaluation.evaluate`` for every implementation, so the test is identical). Every
+seed 1,000,000 + i: the lab's standard evaluation, whose seeds no training run resets an env with
+(``ppo_core.evaluation.evaluate`` for every implementation, so the test is identical; before issue 27 this
+bench played env seeds 0-99, which overlap the training envs' seeds 0-25). Every
 implementation is evaluated on the same schedule: at the first update boundary at or after each multiple
 of ``--eval-every`` env steps. Only training time is counted: the clock pauses while evaluating.
 
@@ -23,7 +25,13 @@ SB3's single-process jobs run two at a time:
 
 End-of-budget check (ours, on by default, ``--no-end-of-budget`` to skip): after the first solved evaluation
 the same run keeps training to the preset's ``total_timesteps`` and its ``final.pt`` is evaluated on the same
-100 fixed seeds; the table reports that mean per seed and how many seeds end >= 200.
+100 fixed seeds; the table reports that mean per seed and how many seeds end >= 200. ``--sb3-budget 1000000``
+does the same for SB3 (RL Zoo trains LunarLanderContinuous for 1e6 steps).
+
+Held-out protocol (issue 27): ``--tuning-seeds 0-4 --held-out-seeds 100-109`` runs both sets and reports them
+apart (a preset is tuned on its tuning seeds; only held-out seeds say how it does on seeds it never saw).
+Training seed s resets env i with seed s + i, so tuning seeds 0-9, held-out seeds 100-109 and the evaluation
+seeds 1,000,000-1,000,099 never meet.
 """
 
 from __future__ import annotations
@@ -58,6 +66,7 @@ from bench.common import (
 ENV_ID = "LunarLanderContinuous-v3"
 EVAL_EPISODES = 100
 EVAL_EVERY = 65_536
+EVAL_SEED = 1_000_000  # = ppo_core.results.STANDARD_SEED: the standard evaluation's first env seed
 #: Step caps after which a run counts as unsolved (SB3-Zoo needs ~0.65M-1M steps, so 2M is generous).
 DEFAULT_CAPS = {"sb3": 2_097_152, "default": 1_048_576}
 #: RL Baselines3 Zoo, hyperparams/ppo.yml, LunarLanderContinuous: everything else is SB3's default.
@@ -99,8 +108,9 @@ class SolveTracker:
         return time.process_time() - self.started_cpu - self.eval_cpu_total
 
     def at_update_boundary(self, global_step: int, policy_factory: Callable[[], Any]) -> None:
-        """Call after every update; evaluates if a multiple of eval_every was crossed, then checks the cap."""
-        if self.done or global_step < self.next_eval:
+        """Call after every update; evaluates if a multiple of eval_every was crossed, then checks the cap
+        (``eval_every`` 0: never evaluates, only the cap ends it)."""
+        if self.done or self.eval_every <= 0 or global_step < self.next_eval:
             if global_step >= self.cap:
                 self.done = True
             return
@@ -108,7 +118,7 @@ class SolveTracker:
         t0, cpu0 = time.perf_counter(), time.process_time()
         from ppo_core.evaluation import evaluate
 
-        result = evaluate(policy_factory(), episodes=self.episodes, seed=0, deterministic=True, num_envs=16)
+        result = evaluate(policy_factory(), episodes=self.episodes, seed=EVAL_SEED, deterministic=True, num_envs=16)
         eval_seconds = time.perf_counter() - t0
         self.eval_seconds_total += eval_seconds
         self.eval_cpu_total += time.process_time() - cpu0
@@ -147,11 +157,17 @@ class SB3Policy:
         return actions
 
 
-def run_sb3(seed: int, cap: int, eval_every: int) -> dict[str, Any]:
+def run_sb3(seed: int, cap: int, eval_every: int, budget: int = 0) -> dict[str, Any]:
+    """SB3 with RL Zoo's settings until the first solved evaluation or ``cap``; with ``budget`` it trains
+    exactly ``budget`` steps (evaluating until the first solve within them) and its final model is evaluated
+    on the same 100 seeds, as ours is at the end of its preset's budget."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
 
+    from ppo_core.evaluation import evaluate
+
+    cap = min(cap, budget) if budget else cap
     tracker = SolveTracker(cap=cap, eval_every=eval_every, next_eval=eval_every)
 
     class EvalCallback(BaseCallback):
@@ -160,17 +176,26 @@ def run_sb3(seed: int, cap: int, eval_every: int) -> dict[str, Any]:
             tracker.at_update_boundary(self.num_timesteps, lambda: SB3Policy(self.model, ENV_ID))
 
         def _on_step(self) -> bool:
-            return not tracker.done
+            return bool(budget) or not tracker.done
 
         def _on_training_end(self) -> None:
             tracker.at_update_boundary(self.num_timesteps, lambda: SB3Policy(self.model, ENV_ID))
 
     env = make_vec_env(ENV_ID, n_envs=SB3_ZOO_ENVS, seed=seed)
     model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **SB3_ZOO)
-    model.learn(total_timesteps=cap, callback=EvalCallback())
+    model.learn(total_timesteps=budget or cap, callback=EvalCallback())
     env.close()
-    return tracker.result("sb3", seed, {"hyperparameters": {"n_envs": SB3_ZOO_ENVS, **SB3_ZOO},
-                                         "final_step": int(model.num_timesteps)})
+    extra: dict[str, Any] = {"hyperparameters": {"n_envs": SB3_ZOO_ENVS, **SB3_ZOO},
+                             "final_step": int(model.num_timesteps), "budget": budget or None, "end_of_budget": None}
+    if budget:
+        seconds_to_budget = tracker.train_seconds()
+        final = evaluate(SB3Policy(model, ENV_ID), episodes=tracker.episodes, seed=EVAL_SEED, deterministic=True,
+                         num_envs=16)
+        log(f"end of budget: step {model.num_timesteps:,} after {seconds_to_budget:.1f}s of training, "
+            f"final model eval mean {final.mean:.2f} ± {final.std:.2f}")
+        extra["end_of_budget"] = {"global_step": int(model.num_timesteps), "train_seconds": seconds_to_budget,
+                                  "mean_return": final.mean, "std_return": final.std, "solved": final.solved}
+    return tracker.result("sb3", seed, extra)
 
 
 def run_ours(preset: str, seed: int, cap: int, eval_every: int, overrides: dict[str, str],
@@ -212,7 +237,7 @@ def run_ours(preset: str, seed: int, cap: int, eval_every: int, overrides: dict[
         if end_of_budget:
             seconds_to_budget = tracker.train_seconds()
             t0 = time.perf_counter()
-            final = evaluate(load_policy(run_dir / "final.pt"), episodes=tracker.episodes, seed=0,
+            final = evaluate(load_policy(run_dir / "final.pt"), episodes=tracker.episodes, seed=EVAL_SEED,
                              deterministic=True, num_envs=16)
             log(f"end of budget: step {outcome.global_step:,} after {seconds_to_budget:.1f}s of training, "
                 f"final.pt eval mean {final.mean:.2f} ± {final.std:.2f} ({time.perf_counter() - t0:.1f}s)")
@@ -232,7 +257,7 @@ def worker_main(args: argparse.Namespace) -> None:
     log(f"worker {impl} seed {seed} cap {cap:,} {overrides or ''}")
     started = time.perf_counter()
     if impl == "sb3":
-        result = run_sb3(seed, cap, args.eval_every)
+        result = run_sb3(seed, cap, args.eval_every, args.sb3_budget)
     else:
         result = run_ours(impl, seed, cap, args.eval_every, overrides, args.keep_runs, args.end_of_budget)
     result["process_seconds"] = time.perf_counter() - started
@@ -240,9 +265,29 @@ def worker_main(args: argparse.Namespace) -> None:
     emit_result(result)
 
 
-def orchestrate(args: argparse.Namespace) -> None:
+def seed_roles(args: argparse.Namespace) -> dict[int, str]:
+    """Each seed of the run and its role: ``tuning`` (a preset was tuned on it), ``held-out`` (never used in
+    tuning), or "" (``--seeds``: not said)."""
+    roles: dict[int, str] = {}
+    for seed in args.held_out_seeds or []:
+        roles[seed] = "held-out"
+    for seed in args.tuning_seeds or []:
+        if seed in roles:
+            raise SystemExit(f"seed {seed} is both a tuning and a held-out seed: a held-out seed is one tuning "
+                             "never saw")
+        roles[seed] = "tuning"
+    if not roles:
+        roles = {seed: "" for seed in args.seed}
+    return dict(sorted(roles.items(), key=lambda kv: (kv[1] != "tuning", kv[0])))
+
+
+def orchestrate(args: argparse.Namespace, render: Callable[[dict[str, Any]], str] | None = None,
+                name: str = "time_to_solve") -> None:
     impls = [name.strip() for name in args.impl.split(",") if name.strip()]
-    jobs = [(impl, seed) for seed in args.seed for impl in impls]  # interleaved so kinds run side by side
+    roles = seed_roles(args)
+    # Interleaved so kinds run side by side; SB3 on --sb3-seeds only, when given (its runs cost ~30x ours).
+    jobs = [(impl, seed) for seed in roles for impl in impls
+            if impl != "sb3" or not args.sb3_seeds or seed in args.sb3_seeds]
     extra: list[str] = ["--eval-every", str(args.eval_every)]
     if args.cap:
         extra += ["--cap", str(args.cap)]
@@ -252,6 +297,8 @@ def orchestrate(args: argparse.Namespace) -> None:
         extra += ["--keep-runs", args.keep_runs]
     if not args.end_of_budget:
         extra += ["--no-end-of-budget"]
+    if args.sb3_budget:
+        extra += ["--sb3-budget", str(args.sb3_budget)]
     cores = {impl: 1 if impl == "sb3" else preset_workers(impl, args.set) for impl in impls}
     if max(cores.values()) > args.parallel:
         raise SystemExit(f"--parallel {args.parallel} is fewer cores than a {max(cores, key=cores.get)} job uses "
@@ -261,9 +308,10 @@ def orchestrate(args: argparse.Namespace) -> None:
     payload: dict[str, Any] = {
         "command": args.command_line, "machine": machine_info(),
         "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)), "parallel": args.parallel,
-        "eval_every": args.eval_every, "eval_episodes": EVAL_EPISODES, "end_of_budget": args.end_of_budget,
-        "results": []}
-    path = save_results("time_to_solve", payload)
+        "eval_every": args.eval_every, "eval_episodes": EVAL_EPISODES, "eval_seeds": f"{EVAL_SEED}-"
+        f"{EVAL_SEED + EVAL_EPISODES - 1}", "end_of_budget": args.end_of_budget, "sb3_budget": args.sb3_budget,
+        "roles": {str(seed): role for seed, role in roles.items()}, "results": []}
+    path = save_results(name, payload)
     running: list[tuple[tuple[str, int], Any]] = []
     pending = sorted(jobs, key=lambda job: -cores[job[0]])  # two-core jobs first: then single ones pair up
     while pending or running:
@@ -290,7 +338,7 @@ def orchestrate(args: argparse.Namespace) -> None:
             payload["wall_seconds"] = time.time() - started
             path.write_text(json.dumps(payload, indent=2))  # after every job: partial results survive a crash
             log(f"done {job[0]}: {describe(result)}")
-    print(markdown(payload))
+    print((render or markdown)(payload))
     log(f"results: {path}")
 
 
@@ -314,12 +362,18 @@ def preset_workers(impl: str, sets: list[str]) -> int:
     return preset.workers if preset is not None else 1
 
 
+def role_of(payload: dict[str, Any], seed: int) -> str:
+    return (payload.get("roles") or {}).get(str(seed), "")
+
+
 def markdown(payload: dict[str, Any]) -> str:
-    """The per-seed table, the per-implementation summary (median, worst, end-of-budget check) and the
-    SB3/ours ratios."""
-    results = sorted(payload["results"], key=lambda r: (r["impl"], r["seed"]))
-    lines = ["| impl | seed | solved | steps to solve | training s to solve | training CPU s | evals | "
-             "best eval mean | end-of-budget step | end-of-budget mean |", "|---|---|---|---|---|---|---|---|---|---|"]
+    """The per-seed table, the per-implementation summary (median, worst, end-of-budget check; tuning and
+    held-out seeds apart) and the SB3/ours ratios (per role)."""
+    results = sorted(payload["results"], key=lambda r: (r["impl"], role_of(payload, r["seed"]) != "tuning",
+                                                        r["seed"]))
+    lines = ["| impl | seeds | seed | solved | steps to solve | training s to solve | training CPU s | evals | "
+             "best eval mean | end-of-budget step | end-of-budget mean |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         best = max((p["mean_return"] for p in r["trace"]), default=float("nan"))
         steps = f"{r['steps_to_solve']:,}" if r["solved"] else f"> {r['cap']:,}"
@@ -330,41 +384,51 @@ def markdown(payload: dict[str, Any]) -> str:
         end = r.get("end_of_budget")
         end_step = f"{end['global_step']:,}" if end else "-"
         end_mean = f"{end['mean_return']:.1f}" + (" (>= 200)" if end["solved"] else "") if end else "-"
-        lines.append(f"| {r['impl']} | {r['seed']} | {'yes' if r['solved'] else 'no'} | {steps} | {secs} | {cpu} | "
+        lines.append(f"| {r['impl']} | {role_of(payload, r['seed']) or '-'} | {r['seed']} | "
+                     f"{'yes' if r['solved'] else 'no'} | {steps} | {secs} | {cpu} | "
                      f"{len(r['trace'])} | {best:.1f} | {end_step} | {end_mean} |")
-    lines += ["", "| impl | solved | median steps | steps spread | median training s | worst training s | "
-              "seconds spread | median CPU s | end-of-budget >= 200 |", "|---|---|---|---|---|---|---|---|---|"]
-    summary: dict[str, tuple[float, float, float]] = {}
-    for impl in dict.fromkeys(r["impl"] for r in results):
-        rows = [r for r in results if r["impl"] == impl]
+    lines += ["", "| impl | seeds | solved | median steps | worst steps | steps spread | median training s | "
+              "worst training s | seconds spread | median CPU s | end-of-budget >= 200 |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    summary: dict[tuple[str, str], tuple[float, float, float]] = {}
+    for key in dict.fromkeys((r["impl"], role_of(payload, r["seed"])) for r in results):
+        rows = [r for r in results if (r["impl"], role_of(payload, r["seed"])) == key]
         # An unsolved run counts as infinitely slow, so a median is only finite if most runs solved.
         steps = [r["steps_to_solve"] if r["solved"] else math.inf for r in rows]
         secs = [r["seconds_to_solve"] if r["solved"] else math.inf for r in rows]
         cpus = [r["cpu_seconds_to_solve"] if r["solved"] else math.inf for r in rows]
-        summary[impl] = (median(steps), median(secs), median(cpus))
+        summary[key] = (median(steps), median(secs), median(cpus))
         ends = [r["end_of_budget"] for r in rows if r.get("end_of_budget")]
         end_cell = f"{sum(e['solved'] for e in ends)}/{len(ends)}" if ends else "-"
-        lines.append(f"| {impl} | {sum(r['solved'] for r in rows)}/{len(rows)} | {median(steps):,.0f} | "
-                     f"{spread(steps)} | {median(secs):.1f} | {max(secs):.1f} | {spread(secs)} | "
-                     f"{median(cpus):.1f} | {end_cell} |")
-    if "sb3" in summary:
-        lines.append("")
-        sb3 = summary["sb3"]
-        for impl, (steps, secs, cpus) in summary.items():
-            if impl != "sb3" and math.isfinite(secs) and math.isfinite(sb3[1]):
-                lines.append(f"Ratio SB3 / {impl} (medians): wall-clock **{sb3[1] / secs:.2f}x**, "
-                             f"CPU time {sb3[2] / cpus:.2f}x, env steps {sb3[0] / steps:.2f}x.")
-            elif impl != "sb3":
-                lines.append(f"Ratio SB3 / {impl}: undefined (a median is unsolved).")
+        lines.append(f"| {key[0]} | {key[1] or '-'} | {sum(r['solved'] for r in rows)}/{len(rows)} | "
+                     f"{median(steps):,.0f} | {max(steps):,.0f} | {spread(steps)} | {median(secs):.1f} | "
+                     f"{max(secs):.1f} | {spread(secs)} | {median(cpus):.1f} | {end_cell} |")
+    for (impl, role), (steps, secs, cpus) in summary.items():
+        sb3 = summary.get(("sb3", role))
+        if impl == "sb3" or sb3 is None:
+            continue
+        seeds = sorted(r["seed"] for r in results if r["impl"] == "sb3" and role_of(payload, r["seed"]) == role)
+        ours = sorted(r["seed"] for r in results if r["impl"] == impl and role_of(payload, r["seed"]) == role)
+        subset = "" if seeds == ours else f" (SB3 on seeds {', '.join(map(str, seeds))} only)"
+        what = f"{role} seeds" if role else "seeds"
+        if math.isfinite(secs) and math.isfinite(sb3[1]):
+            lines.append(f"\nRatio SB3 / {impl}, {what} (medians){subset}: wall-clock **{sb3[1] / secs:.2f}x**, "
+                         f"CPU time {sb3[2] / cpus:.2f}x, env steps {sb3[0] / steps:.2f}x.")
+        else:
+            lines.append(f"\nRatio SB3 / {impl}, {what}: undefined (a median is unsolved).")
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
-
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def build_parser(description: str = __doc__.split("\n\n")[0]) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--impl", default="sb3,fast", help="comma list: sb3 and/or preset names (fast, fastest, seed)")
     parser.add_argument("--seeds", dest="seed", type=parse_int_list, default=[0, 1, 2],
-                        help="e.g. 0,1,2 or 0-4")
+                        help="e.g. 0,1,2 or 0-4 (ignored when --tuning-seeds / --held-out-seeds are given)")
+    parser.add_argument("--tuning-seeds", type=parse_int_list, help="seeds the preset was tuned on (reported apart)")
+    parser.add_argument("--held-out-seeds", type=parse_int_list, help="seeds no tuning used (reported apart)")
+    parser.add_argument("--sb3-seeds", type=parse_int_list, help="SB3 on these of the seeds only (a subset, for time)")
+    parser.add_argument("--sb3-budget", type=int, default=0,
+                        help="train SB3 exactly this many steps and evaluate its final model (0: stop at the solve)")
     parser.add_argument("--parallel", type=int, default=2, help="processes at a time (2 cores: at most 2)")
     parser.add_argument("--eval-every", type=int, default=EVAL_EVERY, help="env steps between evaluations")
     parser.add_argument("--cap", type=int, default=0, help="step cap (0: 2,097,152 for sb3, 1,048,576 ours)")
@@ -375,7 +439,11 @@ def main(argv: list[str] | None = None) -> None:
                         help="after the first solve keep training our run to its preset's total_timesteps and "
                              "evaluate final.pt on the same 100 seeds (--no-end-of-budget: stop at the solve)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
     dispatch(args, argv, "bench.time_to_solve", worker_main, orchestrate)
 
 

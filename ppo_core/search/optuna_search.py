@@ -93,8 +93,11 @@ def create_study(home: Path | str, spec: SweepSpec) -> Any:
 
     assert spec.optuna is not None
     try:
-        return optuna.create_study(storage=open_storage(home), study_name=spec.name, direction=spec.optuna.direction,
-                                   sampler=make_sampler(spec.optuna), pruner=make_pruner(spec.optuna))
+        study = optuna.create_study(storage=open_storage(home), study_name=spec.name, direction=spec.optuna.direction,
+                                    sampler=make_sampler(spec.optuna), pruner=make_pruner(spec.optuna))
+        for point in spec.optuna.enqueue:  # asked first, in order (then the sampler's own)
+            study.enqueue_trial(point)
+        return study
     except optuna.exceptions.DuplicatedStudyError:
         raise ConfigError("name", spec.name, f"a sweep name whose Optuna study is free ({spec.name!r} exists in "
                           f"{OPTUNA_FILENAME})") from None

@@ -24,6 +24,7 @@ A sweep file (YAML or JSON) names a method and its search::
     #                objective: train_mean | eval | time_to_solve, eval_episodes: 10,
     #                direction: maximize | minimize (time_to_solve: minimize),
     #                aggregate: iqm | mean | median | min | max (the trial's value over its seeds; default iqm),
+    #                enqueue: [{learning_rate: 3e-4, ...}, ...] (trials tried first, every dimension given),
     #                report_every: <env steps between intermediate values>
     # method pbt:    space: (live fields only: learning_rate, ent_coef, clip_coef, target_kl), population: 4,
     #                interval: <env steps>, fraction: 0.25, factors: [0.8, 1.25], resample_probability: 0.25,
@@ -62,6 +63,7 @@ METHOD_KEYS: dict[str, tuple[str, ...]] = {
     "pruner": ("optuna",),
     "objective": ("optuna",),
     "aggregate": ("optuna",),
+    "enqueue": ("optuna",),
     "direction": ("optuna",),
     "eval_episodes": ("optuna",),
     "report_every": ("optuna",),
@@ -146,6 +148,7 @@ class OptunaSettings:
     reduction_factor: int = 3  # halving
     objective: str = "train_mean"
     aggregate: str = "iqm"  # over the trial's seeds (one seed: its score whatever this says)
+    enqueue: tuple[dict[str, Any], ...] = ()  # points tried first (e.g. a preset's own values), in order
     direction: str = "maximize"
     eval_episodes: int = 10
     report_every: int = 10_000
@@ -365,11 +368,20 @@ def _optuna_spec(data: Mapping[str, Any], common: dict[str, Any]) -> SweepSpec:
         min_resource=(_int("pruner.min_resource", pruner_opts["min_resource"], low=1, high=budget)
                       if pruner_opts.get("min_resource") is not None else None),
         reduction_factor=_int("pruner.reduction_factor", pruner_opts.get("reduction_factor", 3), low=2, high=100),
-        objective=objective, aggregate=aggregate, direction=direction,
+        objective=objective, aggregate=aggregate, direction=direction, enqueue=_enqueue(data.get("enqueue"), space),
         eval_episodes=_int("eval_episodes", data.get("eval_episodes", 10), low=1, high=1000),
         report_every=report_every, sample_seed=common["sample_seed"])
     _check_space_configs(base.replace(seed=seeds[0]), space, "space")
     return SweepSpec(trials=(), seeds=tuple(seeds), max_concurrent=max_concurrent, optuna=settings, **common)
+
+
+def _enqueue(points: Any, space: dict[str, RandomParam]) -> tuple[dict[str, Any], ...]:
+    if points is None:
+        return ()
+    if not isinstance(points, list) or not all(isinstance(p, Mapping) for p in points):
+        raise ConfigError("enqueue", points, "a list of mappings, each a value for every dimension of the space "
+                          "(the first trials, e.g. the preset's own values)")
+    return _points("enqueue", points, space, complete=True)
 
 
 def _time_to_solve_base(base: PPOConfig, data: Mapping[str, Any]) -> PPOConfig:
@@ -431,19 +443,30 @@ def _pbt_init(init: Any, space: dict[str, RandomParam], population: int) -> str 
     if not isinstance(init, list) or len(init) != population or not all(isinstance(m, Mapping) for m in init):
         raise ConfigError("init", init, f"sample (each member's values drawn from space), config (every member starts "
                           f"from the base config's values) or a list of {population} mappings, one per member")
+    return _points("init", init, space)
+
+
+def _points(key: str, points: list[Mapping[str, Any]], space: dict[str, RandomParam],
+            complete: bool = False) -> tuple[dict[str, Any], ...]:
+    """Points of the search space given by hand (PBT's ``init``, Optuna's ``enqueue``), each value inside its
+    dimension; ``complete``: every dimension given."""
     hints = get_type_hints(PPOConfig)
     members = []
-    for i, values in enumerate(init):
+    for i, values in enumerate(points):
         member = {}
         for name, value in values.items():
             if name not in space:
-                raise ConfigError(f"init[{i}].{name}", value, f"one of the space's fields: {', '.join(space)}")
+                raise ConfigError(f"{key}[{i}].{name}", value, f"one of the space's fields: {', '.join(space)}")
             value = coerce(str(name), hints[str(name)], value)
             param = space[name]
             inside = value in param.choices if param.choices is not None else param.low <= value <= param.high
             if not inside:
-                raise ConfigError(f"init[{i}].{name}", value, f"inside the space: {param.describe()}")
+                raise ConfigError(f"{key}[{i}].{name}", value, f"inside the space: {param.describe()}")
             member[str(name)] = value
+        missing = [name for name in space if name not in member]
+        if complete and missing:
+            raise ConfigError(f"{key}[{i}]", dict(values), f"a value for every dimension of the space (missing: "
+                              f"{', '.join(missing)})")
         members.append(member)
     return tuple(members)
 
