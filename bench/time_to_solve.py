@@ -278,7 +278,8 @@ def seed_roles(args: argparse.Namespace) -> dict[int, str]:
         roles[seed] = "tuning"
     if not roles:
         roles = {seed: "" for seed in args.seed}
-    return dict(sorted(roles.items(), key=lambda kv: (kv[1] != "tuning", kv[0])))
+    # Held-out seeds first: if the machine's time runs out, what was measured is what matters most.
+    return dict(sorted(roles.items(), key=lambda kv: (kv[1] == "tuning", kv[0])))
 
 
 def orchestrate(args: argparse.Namespace, render: Callable[[dict[str, Any]], str] | None = None,

@@ -21,7 +21,7 @@ from ppo_core.records import EvaluationRecord
 from ppo_core.runs import RunManager
 from ppo_core.search.cli import sweep_main
 from ppo_core.search.optuna_runner import OptunaRunner
-from ppo_core.search.optuna_search import create_study, load_study, study_trials
+from ppo_core.search.optuna_search import create_study, load_study, study_trials, suggest_params
 from ppo_core.search.records import SweepStore
 from ppo_core.search.seed_groups import GroupReader, SeedRun, aggregate
 from ppo_core.search.spec import parse_sweep
@@ -109,6 +109,14 @@ def test_the_sweeps_page_shows_each_trials_seed_spread(group_study: dict[str, An
     at.run()
     assert not at.exception, [e.value for e in at.exception]
     assert any("Seed spread" in m.value for m in at.markdown)
+
+
+def test_a_seed_group_study_file_and_its_points_asked_first(tmp_path: Path) -> None:
+    spec = parse_sweep(study_file(seeds=SEEDS, objective="time_to_solve", enqueue=[{"learning_rate": 1e-6}]))
+    o = spec.optuna
+    assert (o.aggregate, o.direction, spec.num_runs, o.report_every) == ("iqm", "minimize", 6, spec.base.eval_every)
+    study = create_study(tmp_path, spec)
+    assert suggest_params(study.ask(), o.space) == {"learning_rate": 1e-6}
 
 
 def test_time_to_solve_is_read_from_the_standard_evaluation_and_a_nomination_waits_for_it(tmp_path: Path) -> None:

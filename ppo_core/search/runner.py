@@ -40,9 +40,7 @@ def run_search(manager: Any, spec: SweepSpec, *, resume: bool = False, interrupt
                 log(f"  resumed {len(resume_grid(manager, sweep_id))} unfinished runs")
             outcome = _wait_for_runs(manager, sweeps, sweep_id, interrupted, log)
             if outcome == "interrupted":
-                for run in sweeps.runs(sweep_id):  # else another manager would adopt and train them after we exit
-                    if run["status"] == "queued":
-                        manager.store.set_status(run["id"], "stopped", NOT_STARTED_MESSAGE, expect=("queued",))
+                _unqueue(manager, sweeps, sweep_id)
                 manager.shutdown()
         elif spec.method == "optuna":
             outcome = _run_optuna(manager, spec, sweep_id, resume, interrupted, log)
@@ -55,6 +53,14 @@ def run_search(manager: Any, spec: SweepSpec, *, resume: bool = False, interrupt
         return sweep_id, outcome
     finally:
         sweeps.close()
+
+
+def _unqueue(manager: Any, sweeps: SweepStore, sweep_id: int) -> None:
+    """An interrupted sweep's queued runs become stopped (not started): else another manager would adopt and
+    train them after the runner exits. A resume starts them again."""
+    for run in sweeps.runs(sweep_id):
+        if run["status"] == "queued":
+            manager.store.set_status(run["id"], "stopped", NOT_STARTED_MESSAGE, expect=("queued",))
 
 
 def _record(manager: Any, sweeps: SweepStore, spec: SweepSpec) -> int:
@@ -132,6 +138,7 @@ def _run_optuna(manager: Any, spec: SweepSpec, sweep_id: int, resume: bool, inte
         runner.close_orphans()
     outcome = runner.run(interrupted)
     if outcome == "interrupted":
+        _unqueue(manager, SweepStore(manager.home), sweep_id)  # a seed group's runs still waiting for a slot
         manager.shutdown()  # the runs end interrupted, checkpointed
         runner.close_orphans()  # ... and their trials are closed and re-queued: none is left RUNNING
         runner.drain_evaluations()
