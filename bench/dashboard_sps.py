@@ -27,7 +27,7 @@ if __package__ in (None, ""):  # run as a file: make the repo importable
 
 from bench.common import log, machine_info, save_results
 from bench.two_runs import cpu_seconds, steady_sps
-from ppo_core.store import RunStore
+from ppo_core.store.run_store import RunStore
 from tests.e2e.helpers import CHROMIUM, CHROMIUM_ARGS, start_streamlit
 
 TARGET_RATIO = 0.9

@@ -32,7 +32,7 @@ import psutil
 
 from bench.common import log, machine_info, save_results
 from bench.dashboard_sps import run_id_of
-from ppo_core.store import RunStore
+from ppo_core.store.run_store import RunStore
 from tests.e2e.helpers import CHROMIUM, CHROMIUM_ARGS, start_streamlit
 
 REPO = Path(__file__).resolve().parent.parent

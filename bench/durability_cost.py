@@ -35,10 +35,10 @@ def checkpoint_costs(preset: str, folder: Path, rounds: int) -> dict:
     """Median ms of verified vs plain load and save of one preset's checkpoint, alternating A B / B A."""
     import torch
 
-    from ppo_core.atomic import atomic_write
-    from ppo_core.checkpoint import check_payload, load_checkpoint, save_checkpoint
-    from ppo_core.presets import get_preset
-    from ppo_core.trainer import Trainer
+    from ppo_core.common.atomic import atomic_write
+    from ppo_core.config.presets import get_preset
+    from ppo_core.store.checkpoint import check_payload, load_checkpoint, save_checkpoint
+    from ppo_core.training.trainer import Trainer
 
     payload = Trainer(get_preset(preset), folder / preset).checkpoint_payload()
     path = save_checkpoint(folder / f"{preset}.pt", payload)
@@ -66,10 +66,10 @@ def checkpoint_costs(preset: str, folder: Path, rounds: int) -> dict:
 
 def backup_cost(runs: int, folder: Path, rounds: int) -> dict:
     """Median seconds of one backup_store of a store with ``runs`` runs of 200 updates + 400 episodes each."""
-    from ppo_core.config import PPOConfig
-    from ppo_core.records import EpisodeRecord, UpdateRecord
-    from ppo_core.store import RunStore
-    from ppo_core.store_backup import backup_store
+    from ppo_core.common.records import EpisodeRecord, UpdateRecord
+    from ppo_core.config.ppo_config import PPOConfig
+    from ppo_core.store.backup import backup_store
+    from ppo_core.store.run_store import RunStore
 
     home = folder / f"store-{runs}"
     store = RunStore(home)

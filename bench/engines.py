@@ -41,11 +41,11 @@ def measure(preset: str, kind: str, updates: int, seed: int) -> dict[str, Any]:
     """Time ``updates`` updates of the preset's learner; the engine is ``kind`` (or the baseline's own)."""
     import torch
 
-    from ppo_core import ppo
-    from ppo_core.buffer import RolloutBatch
-    from ppo_core.envs import SpaceSpec
-    from ppo_core.networks import build_networks, build_optimizer
-    from ppo_core.presets import get_preset
+    from ppo_core.algorithm import ppo
+    from ppo_core.algorithm.buffer import RolloutBatch
+    from ppo_core.algorithm.networks import build_networks, build_optimizer
+    from ppo_core.config.presets import get_preset
+    from ppo_core.envs.factory import SpaceSpec
 
     cfg = get_preset(preset)
     spec = SpaceSpec(8, False, 2, (-1.0, -1.0), (1.0, 1.0))
@@ -65,7 +65,7 @@ def measure(preset: str, kind: str, updates: int, seed: int) -> dict[str, Any]:
         def update() -> Any:
             return ppo.ppo_update(actor, critic, optimizer, batch, settings, generator)
     else:
-        from ppo_core.engines import make_engine
+        from ppo_core.algorithm.engines import make_engine
 
         engine = make_engine(kind, actor, critic, optimizer)
 

@@ -136,8 +136,8 @@ def run_notebook(updates: int, seed: int) -> dict[str, Any]:
 def run_ours(updates: int, seed: int) -> dict[str, Any]:
     """Train the `seed` preset through ppo_core.train for the same budget; keep every 10th update's mean."""
     from ppo_core import train
-    from ppo_core.presets import get_preset
-    from ppo_core.records import BaseSink, EpisodeRecord, UpdateRecord
+    from ppo_core.common.records import BaseSink, EpisodeRecord, UpdateRecord
+    from ppo_core.config.presets import get_preset
 
     cfg = get_preset("seed").replace(total_timesteps=updates * STEPS_PER_UPDATE, seed=seed, workers=2)
     points: list[dict[str, Any]] = []

@@ -3,9 +3,9 @@
 Both sides play the same env seed with the same N checkpoints of one real run (its history files, plus
 final.pt when newer) and end with encoded MP4s:
 
-- **video**: ``ppo_core.learning_video.render_learning_video`` — one MP4, each episode played twice (once
+- **video**: ``ppo_core.sharing.learning_video.render_learning_video`` — one MP4, each episode played twice (once
   unrendered for the return its caption shows, then rendered and captioned) plus a title card per segment;
-- **singles**: for each checkpoint ``load_policy`` + ``ppo_core.replay.play_and_encode`` of that one
+- **singles**: for each checkpoint ``load_policy`` + ``ppo_core.sharing.replay.play_and_encode`` of that one
   episode — what the Replay page's "Render replay" does N times.
 
 Target (issue 10): video <= 1.5x singles, wall clock, medians. Each measurement is a fresh single-thread
@@ -18,7 +18,7 @@ return before rendering) and both report peak memory (frames are streamed, never
 
 Without ``--run-dir`` the run is trained with the ``fast`` preset on LunarLanderContinuous-v3, a history
 checkpoint kept every ``--history-every`` env steps (the trainer's ``checkpoint_history_every`` when the
-config has it, else a sink here writing ``ppo_core.history.history_path`` files the same way).
+config has it, else a sink here writing ``ppo_core.store.history.history_path`` files the same way).
 """
 
 from __future__ import annotations
@@ -52,12 +52,12 @@ MIN_CHECKPOINTS = 5
 # ---------------------------------------------------------------------- the run whose history is replayed
 def train_run(run_dir: Path, steps: int, history_every: int, seed: int) -> None:
     """A fast-preset run that keeps a history checkpoint every ``history_every`` env steps."""
-    from ppo_core.checkpoint import save_checkpoint
-    from ppo_core.config import PPOConfig
-    from ppo_core.history import history_path
-    from ppo_core.presets import get_preset
-    from ppo_core.records import BaseSink
-    from ppo_core.trainer import Trainer
+    from ppo_core.common.records import BaseSink
+    from ppo_core.config.ppo_config import PPOConfig
+    from ppo_core.config.presets import get_preset
+    from ppo_core.store.checkpoint import save_checkpoint
+    from ppo_core.store.history import history_path
+    from ppo_core.training.trainer import Trainer
 
     config = get_preset("fast").replace(total_timesteps=steps, seed=seed)
     if "checkpoint_history_every" in PPOConfig.__dataclass_fields__:  # the trainer keeps history itself
@@ -88,9 +88,9 @@ def warm_up(env_id: str) -> None:
     """Pay the one-off costs (imports, Box2D/pygame start, ffmpeg's first start) before the clock."""
     import numpy as np
 
-    from ppo_core.envs import make_render_env
-    from ppo_core.learning_video import Banner
-    from ppo_core.video import encode_mp4
+    from ppo_core.envs.factory import make_render_env
+    from ppo_core.sharing.learning_video import Banner
+    from ppo_core.sharing.video import encode_mp4
 
     env = make_render_env(env_id)
     try:
@@ -104,10 +104,10 @@ def warm_up(env_id: str) -> None:
 
 def worker_main(args: argparse.Namespace) -> None:
     quiet_single_thread()
-    from ppo_core.evaluation import evaluate
-    from ppo_core.learning_video import learning_checkpoints, render_learning_video
-    from ppo_core.policy import load_policy
-    from ppo_core.replay import play_and_encode
+    from ppo_core.sharing.evaluation import evaluate
+    from ppo_core.sharing.learning_video import learning_checkpoints, render_learning_video
+    from ppo_core.sharing.policy import load_policy
+    from ppo_core.sharing.replay import play_and_encode
 
     points = learning_checkpoints(args.run_dir)
     warm_up(load_policy(points[0].path).env_id)
@@ -144,7 +144,7 @@ def worker_main(args: argparse.Namespace) -> None:
 
 # ---------------------------------------------------------------------- the orchestrator
 def orchestrate(args: argparse.Namespace) -> None:
-    from ppo_core.learning_video import learning_checkpoints
+    from ppo_core.sharing.learning_video import learning_checkpoints
 
     temp: str | None = None
     if args.run_dir is None:

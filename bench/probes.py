@@ -44,8 +44,8 @@ def env_floor(num_envs: int = 16, steps: int = 256, repeats: int = 3) -> list[fl
 
 def split(overrides: dict[str, str], updates: int = 5) -> tuple[float, float, int]:
     """Mean CPU ms of one rollout and of one update of the `fast` preset (+ overrides), after a warm-up."""
-    from ppo_core.presets import get_preset
-    from ppo_core.trainer import Trainer
+    from ppo_core.config.presets import get_preset
+    from ppo_core.training.trainer import Trainer
 
     cfg = get_preset("fast").replace(**overrides)
     rollout = update = 0.0
@@ -70,8 +70,8 @@ def vector_modes(updates: int = 8, repeats: int = 2) -> list[tuple[str, float]]:
     Wall-clock, not CPU: async moves the env stepping into child processes, whose CPU this process does
     not see.
     """
-    from ppo_core.presets import get_preset
-    from ppo_core.trainer import Trainer
+    from ppo_core.config.presets import get_preset
+    from ppo_core.training.trainer import Trainer
 
     results = []
     for _ in range(repeats):
@@ -95,9 +95,9 @@ def second_start(repeats: int = 5, preset: str = "fast") -> list[tuple[str, floa
     first meeting passed), its start method forked and spawned alternately (parallel.start_method)."""
     import os
 
-    from ppo_core.parallel import START_METHOD_ENV
-    from ppo_core.presets import get_preset
-    from ppo_core.trainer import Trainer
+    from ppo_core.config.presets import get_preset
+    from ppo_core.training.parallel import START_METHOD_ENV
+    from ppo_core.training.trainer import Trainer
 
     results = []
     for _ in range(repeats):
@@ -116,9 +116,9 @@ def second_start(repeats: int = 5, preset: str = "fast") -> list[tuple[str, floa
 def eval_split(repeats: int = 3) -> list[tuple[int, float]]:
     """Wall seconds of one periodic evaluation (100 episodes) of the shipped demo agent inside a trainer
     with workers=1 and with workers=2 (Trainer.evaluate_now: half of the episodes in each process)."""
-    from ppo_core.demo import demo_checkpoint_path
-    from ppo_core.policy import load_policy
-    from ppo_core.trainer import Trainer
+    from ppo_core.sharing.demo import demo_checkpoint_path
+    from ppo_core.sharing.policy import load_policy
+    from ppo_core.training.trainer import Trainer
 
     demo = demo_checkpoint_path()
     config = load_policy(demo).config.replace(eval_every=32_768, eval_episodes=100)

@@ -94,8 +94,8 @@ def _optuna_arm(home: Path, name: str, data: dict[str, Any], step_budget: int | 
 
 
 def run_optuna_bench(args: argparse.Namespace) -> dict[str, Any]:
-    from ppo_core.kept_evaluations import evaluate_and_keep
-    from ppo_core.store import RunStore
+    from ppo_core.sharing.kept_evaluations import evaluate_and_keep
+    from ppo_core.store.run_store import RunStore
 
     home = Path(args.home or tempfile.mkdtemp(prefix="bench-search-"))
     base = {"preset": "fast", "config": QUIET, "budget": args.steps, "space": SPACE, "method": "optuna",
@@ -141,7 +141,7 @@ class SolveWatch:
     def poll(self) -> None:
         import shutil as _shutil
 
-        from ppo_core.kept_evaluations import evaluate_and_keep
+        from ppo_core.sharing.kept_evaluations import evaluate_and_keep
 
         for run_id in list(self.run_ids()):
             run = self.store.get_run(run_id)
@@ -177,8 +177,8 @@ class SolveWatch:
 
 
 def _pbt_arm(home: Path, args: argparse.Namespace, use_pbt: bool, result: dict[str, Any]) -> None:
-    from ppo_core.presets import get_preset
-    from ppo_core.records import ACTIVE_STATUSES
+    from ppo_core.common.records import ACTIVE_STATUSES
+    from ppo_core.config.presets import get_preset
     from ppo_core.runs import RunManager
     from ppo_core.search.grid import stop_sweep
     from ppo_core.search.pbt import PBTRunner

@@ -38,9 +38,9 @@ if __package__ in (None, ""):  # run as a file: make the repo importable
 from bench.common import log, machine_info, quiet_single_thread, save_results
 from bench.dashboard_sps import train_cli
 from bench.two_runs import cpu_seconds, steady_sps
-from ppo_core.records import BaseSink, EpisodeRecord, TrainResult, UpdateRecord
-from ppo_core.store import RunStore
-from ppo_core.tensorboard_sink import TB_DIR, TensorBoardSink
+from ppo_core.common.records import BaseSink, EpisodeRecord, TrainResult, UpdateRecord
+from ppo_core.sharing.tensorboard_sink import TB_DIR, TensorBoardSink
+from ppo_core.store.run_store import RunStore
 
 TARGET_RATIO = 0.98
 
@@ -114,8 +114,8 @@ class _Clock(BaseSink):
 def in_process(preset: str, steps: int, tensorboard: bool) -> tuple[float, float]:
     """The same deterministic training (same seed, same work) in this process: CPU ms per update of the
     process and of the training thread, updates 2..n. The difference on - off is the sink's whole cost."""
-    from ppo_core.presets import get_preset
-    from ppo_core.trainer import Trainer
+    from ppo_core.config.presets import get_preset
+    from ppo_core.training.trainer import Trainer
 
     cfg = get_preset(preset).replace(target_return=None, tensorboard=tensorboard)
     per_update = cfg.num_envs * cfg.num_steps

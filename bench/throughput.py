@@ -106,8 +106,8 @@ def run_ours(updates: int, seed: int, workers: int, engine: str | None = None) -
     import resource
 
     from ppo_core import train
-    from ppo_core.presets import get_preset
-    from ppo_core.records import BaseSink, UpdateRecord
+    from ppo_core.common.records import BaseSink, UpdateRecord
+    from ppo_core.config.presets import get_preset
 
     cfg = get_preset("seed").replace(total_timesteps=updates * STEPS_PER_UPDATE, seed=seed, workers=workers,
                                      **({"engine": engine} if engine else {}))

@@ -1,7 +1,7 @@
 """Training wall-clock until LunarLanderContinuous is solved: Stable-Baselines3 (RL Zoo settings) vs ours.
 
 "Solved" = the deterministic policy's mean return >= 200 over 100 evaluation episodes, episode i on env
-seed i (``ppo_core.evaluation.evaluate`` for every implementation, so the test is identical). Every
+seed i (``ppo_core.sharing.evaluation.evaluate`` for every implementation, so the test is identical). Every
 implementation is evaluated on the same schedule: at the first update boundary at or after each multiple
 of ``--eval-every`` env steps. Only training time is counted: the clock pauses while evaluating.
 
@@ -13,8 +13,8 @@ kind runs next to the other kind and both see the same load; two-core jobs (``fa
 Results: ``bench/results/time_to_solve-<stamp>.json`` and a markdown table on stdout.
 
 Implementations: ``sb3`` (PPO, MlpPolicy, RL Baselines3 Zoo's tuned LunarLanderContinuous
-hyperparameters), or any preset name of ``ppo_core.presets`` (``fast``, ``fastest``, ``seed``) trained by
-``ppo_core.trainer.Trainer`` with the preset's own ``total_timesteps`` (so its learning-rate schedule is the
+hyperparameters), or any preset name of ``ppo_core.config.presets`` (``fast``, ``fastest``, ``seed``) trained by
+``ppo_core.training.trainer.Trainer`` with the preset's own ``total_timesteps`` (so its learning-rate schedule is the
 one a user gets; ``--cap`` only bounds the search for the first solve) and its own ``workers``. ``fastest``
 uses ``workers=2`` (both cores): ``--parallel`` counts cores, so with ``--parallel 2`` its jobs run alone while
 SB3's single-process jobs run two at a time:
@@ -106,7 +106,7 @@ class SolveTracker:
             return
         train_seconds, train_cpu = self.train_seconds(), self.train_cpu_seconds()
         t0, cpu0 = time.perf_counter(), time.process_time()
-        from ppo_core.evaluation import evaluate
+        from ppo_core.sharing.evaluation import evaluate
 
         result = evaluate(policy_factory(), episodes=self.episodes, seed=0, deterministic=True, num_envs=16)
         eval_seconds = time.perf_counter() - t0
@@ -136,7 +136,7 @@ class SolveTracker:
 
 # ---------------------------------------------------------------------- implementations (run in a worker)
 class SB3Policy:
-    """Adapts an SB3 model to what ``ppo_core.evaluation.evaluate`` calls: env_id + policy(obs)."""
+    """Adapts an SB3 model to what ``ppo_core.sharing.evaluation.evaluate`` calls: env_id + policy(obs)."""
 
     def __init__(self, model: Any, env_id: str) -> None:
         self.model = model
@@ -178,11 +178,11 @@ def run_ours(preset: str, seed: int, cap: int, eval_every: int, overrides: dict[
     """Train preset ``preset`` (its own ``total_timesteps``, so its learning-rate schedule is the user's) until
     the first solved evaluation or ``cap``; with ``end_of_budget`` keep training the same run to its
     ``total_timesteps`` and evaluate ``final.pt`` on the same 100 fixed seeds."""
-    from ppo_core.evaluation import evaluate
-    from ppo_core.policy import load_policy
-    from ppo_core.presets import get_preset
-    from ppo_core.records import BaseSink, UpdateRecord
-    from ppo_core.trainer import Trainer
+    from ppo_core.common.records import BaseSink, UpdateRecord
+    from ppo_core.config.presets import get_preset
+    from ppo_core.sharing.evaluation import evaluate
+    from ppo_core.sharing.policy import load_policy
+    from ppo_core.training.trainer import Trainer
 
     tracker = SolveTracker(cap=cap, eval_every=eval_every, next_eval=eval_every)
     cfg = get_preset(preset).replace(seed=seed, target_return=None, **overrides)
@@ -308,7 +308,7 @@ def preset_workers(impl: str, sets: list[str]) -> int:
         key, _, value = item.partition("=")
         if key.strip() == "workers":
             return int(value)
-    from ppo_core.presets import PRESETS
+    from ppo_core.config.presets import PRESETS
 
     preset = PRESETS.get(impl)
     return preset.workers if preset is not None else 1

@@ -28,12 +28,12 @@ from typing import Any
 if __package__ in (None, ""):  # run as a file: make the repo importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from ppo_core.config import PPOConfig
-from ppo_core.envs import check_config
-from ppo_core.presets import get_preset
-from ppo_core.records import ACTIVE_STATUSES
+from ppo_core.common.records import ACTIVE_STATUSES
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.presets import get_preset
+from ppo_core.envs.factory import check_config
 from ppo_core.runs import RunManager
-from ppo_core.store import RunStore
+from ppo_core.store.run_store import RunStore
 
 TARGET_RATIO = 0.8
 UNDISTURBED_SHARE = 0.9  # CPU seconds per wall second a worker needs for its round to count as undisturbed

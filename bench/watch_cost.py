@@ -36,7 +36,7 @@ if __package__ in (None, ""):  # run as a file: make the repo importable
 from bench.common import log, machine_info, save_results
 from bench.dashboard_sps import dashboard_cpu, run_id_of
 from bench.two_runs import steady_sps
-from ppo_core.store import RunStore
+from ppo_core.store.run_store import RunStore
 from tests.e2e.helpers import CHROMIUM, CHROMIUM_ARGS, start_streamlit, wait_until_script_done
 
 REPO = Path(__file__).resolve().parent.parent
@@ -121,11 +121,11 @@ def make_lab(home: Path, runs: int) -> list[int]:
     """``runs`` completed runs with curves, checkpoints and kept evaluations, from one real checkpoint."""
     import math
 
-    from ppo_core.config import PPOConfig
-    from ppo_core.kept_evaluations import file_sha256
-    from ppo_core.presets import get_preset
-    from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, UpdateRecord
-    from ppo_core.trainer import train
+    from ppo_core.common.file_hash import file_sha256
+    from ppo_core.common.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, UpdateRecord
+    from ppo_core.config.ppo_config import PPOConfig
+    from ppo_core.config.presets import get_preset
+    from ppo_core.training.trainer import train
 
     seed_dir = home / "_seed_run"
     cfg = get_preset("cartpole").replace(total_timesteps=2048, num_envs=4, num_steps=128, tensorboard=False)

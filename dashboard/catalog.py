@@ -9,8 +9,8 @@ from typing import Any
 
 from dashboard.theme import fmt_return, fmt_steps
 from dashboard.uploads import list_uploads
-from ppo_core.history import list_history
-from ppo_core.paths import run_dir
+from ppo_core.common.paths import run_dir
+from ppo_core.store.history import list_history
 
 KIND_ORDER = ("best", "final", "latest")  # what people replay first: the best, then the end result
 
@@ -31,7 +31,7 @@ class CheckpointOption:
         if self.kind == "uploaded":
             return f"uploaded · {Path(self.path).name} · step {fmt_steps(self.global_step)}"
         if self.kind == "demo":
-            from ppo_core.demo import DEMO_LABEL
+            from ppo_core.sharing.demo import DEMO_LABEL
 
             return f"{DEMO_LABEL} · step {fmt_steps(self.global_step)}"
         where = f"#{self.run_id} {self.run_name} · " if with_run else ""
@@ -49,7 +49,7 @@ def run_checkpoints(store: Any, run_id: int, run_name: str | None = None) -> lis
 def distinct_files(options: list[CheckpointOption]) -> list[tuple[CheckpointOption, tuple[str, ...]]]:
     """One entry per distinct file content (best.pt and final.pt written from the same weights are one policy):
     the first option of each content and the kinds that name it, in ``options``' order."""
-    from ppo_core.kept_evaluations import file_sha256
+    from ppo_core.common.file_hash import file_sha256
 
     groups: dict[str, tuple[CheckpointOption, list[str]]] = {}
     for option in options:
@@ -74,7 +74,7 @@ def uploaded_checkpoints(home: Path) -> list[CheckpointOption]:
 
 def demo_checkpoints() -> list[CheckpointOption]:
     """The shipped demo agent (read-only; never one of the user's runs), or [] if the install lost it."""
-    from ppo_core.demo import DEMO_KIND, demo_available, demo_checkpoint_path, demo_evaluation
+    from ppo_core.sharing.demo import DEMO_KIND, demo_available, demo_checkpoint_path, demo_evaluation
 
     if not demo_available():
         return []

@@ -21,7 +21,7 @@ from plotly.subplots import make_subplots
 
 from dashboard.series import RunSeries, XAxis, axis_title
 from dashboard.theme import EVENT_COLOUR, PLOTLY_TEMPLATE, SOLVED_COLOUR
-from ppo_core.records import DIAGNOSTIC_NAMES
+from ppo_core.common.records import DIAGNOSTIC_NAMES
 
 DASHES = ("solid", "dot", "dash", "longdash", "dashdot")
 MAX_POINTS = 3000  # per trace; min/max buckets keep the visual envelope at this size
@@ -185,7 +185,7 @@ def reward_spec(runs: Sequence[ShownRun], *, x_axis: XAxis = "steps", window: in
                 max_points: int = MAX_POINTS, height: int = 440) -> dict[str, Any]:
     """The notebook's plot, live: each episode's return (faint) and its trailing ``window`` mean (bold).
 
-    ``solved``: the env's threshold (``ppo_core.solved.solved_threshold``), drawn as a dashed line; None: none.
+    ``solved``: the env's threshold (``ppo_core.envs.solved.solved_threshold``), drawn as a dashed line; None: none.
     ``evaluations``: periodic deterministic evaluations, a second line (markers with ± std bars) beside the
     training curve: the training mean is of sampled actions and a moving target, this is the policy's score.
 

@@ -1,4 +1,4 @@
-"""The Train page's hyperparameter form, planned from ``ppo_core.config.field_specs()`` (no Streamlit here).
+"""The Train page's hyperparameter form, planned from ``ppo_core.config.ppo_config.field_specs()`` (no Streamlit here).
 
 Each :class:`FieldSpec` becomes a :class:`WidgetPlan` (which widget, its bounds, step and format) so the
 form can never offer a value the config declaration does not know about, and the planning is unit-tested
@@ -13,7 +13,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from ppo_core.config import ConfigError, FieldSpec, PPOConfig, field_specs
+from ppo_core.config.ppo_config import ConfigError, FieldSpec, PPOConfig, field_specs
 
 # The order PPO people think in: what is collected, how it is optimised, the loss, the model, then plumbing.
 FORM_GROUPS = ("rollout", "optimisation", "loss", "network", "normalisation", "environment", "run",

@@ -10,14 +10,14 @@ import streamlit as st
 
 from dashboard import compare, state, theme
 from dashboard.widgets import PAGES, page_header, run_label
-from ppo_core.config import ConfigError
-from ppo_core.demo import demo_available
-from ppo_core.presets import get_preset
-from ppo_core.results import STANDARD_TEXT, RunResult, run_results
+from ppo_core.config.ppo_config import ConfigError
+from ppo_core.config.presets import get_preset
+from ppo_core.sharing.demo import demo_available
+from ppo_core.sharing.results import STANDARD_TEXT, RunResult, run_results
 
 REFRESH_SECONDS = 2  # the table is a summary; every 2 s is live enough and cheap
 #: The landing quick-start stops once landed: the standard evaluation (100 deterministic episodes on env seeds
-#: 1,000,000-1,000,099, ppo_core.results) every 32,768 steps (its time kept apart from training time), ending
+#: 1,000,000-1,000,099, ppo_core.sharing.results) every 32,768 steps (its time kept apart from training time), ending
 #: the run at the first mean >= 200, which every page then shows as its result.
 QUICKSTART_UNTIL_SOLVED = {"eval_every": 32_768, "eval_episodes": 100, "stop_when_solved": True}
 
@@ -38,7 +38,7 @@ def differs_text(config_json: str) -> str:
     """``fast; learning_rate=0.001, gamma=0.99``: the preset a config resembles and what it changes."""
     import json
 
-    from ppo_core.bundle import closest_preset
+    from ppo_core.sharing.bundle import closest_preset
 
     preset, diffs = closest_preset(json.loads(config_json))
     changed = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={'none' if v is None else v}"

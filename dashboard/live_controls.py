@@ -13,7 +13,7 @@ import streamlit as st
 from dashboard import state, theme
 from dashboard.forms import plan_widget
 from dashboard.widgets import PAGES
-from ppo_core.config import LIVE_FIELDS, ConfigError, PPOConfig, coerce, field_spec
+from ppo_core.config.ppo_config import LIVE_FIELDS, ConfigError, PPOConfig, coerce, field_spec
 from ppo_core.runs import FORK_FIXED_FIELDS
 
 RESUMABLE = ("stopped", "interrupted")

@@ -5,7 +5,7 @@ Rendering a LunarLander episode and encoding it takes seconds; a page rerun (any
 repeat it. Videos are cached per (checkpoint path, mtime, seeds, mode), learning videos per (run folder,
 every played file's name and mtime, seed): a checkpoint that was overwritten (latest.pt during training) has
 a new mtime, so it is rendered again rather than served stale. Evaluations are not cached here but kept in
-the store (``ppo_core.kept_evaluations``, matched by the file's SHA-256), so they survive a server restart.
+the store (``ppo_core.sharing.kept_evaluations``, matched by the file's SHA-256), so they survive a server restart.
 No Streamlit here; the page passes progress callbacks.
 """
 
@@ -106,8 +106,8 @@ def render_replay(path: str | Path, seeds: Sequence[int], deterministic: bool = 
     if hit is not None:
         return hit
     _quiet_torch()
-    from ppo_core.policy import load_policy
-    from ppo_core.replay import play_and_encode
+    from ppo_core.sharing.policy import load_policy
+    from ppo_core.sharing.replay import play_and_encode
 
     policy = load_policy(path)
     # Streaming: each frame goes to ffmpeg as it is rendered, so memory stays at a few frames (keeping
@@ -134,7 +134,7 @@ def render_replay(path: str | Path, seeds: Sequence[int], deterministic: bool = 
 def kept_evaluation(store: Any, path: str | Path, episodes: int = 100, seed: int = 0) -> dict[str, Any] | None:
     """The newest kept evaluation row of this checkpoint's current content on seeds seed..seed+episodes-1
     (deterministic), or None: never evaluated, or the file changed since (latest.pt while training)."""
-    from ppo_core.kept_evaluations import kept_evaluation as kept
+    from ppo_core.sharing.kept_evaluations import kept_evaluation as kept
 
     return kept(store, path, episodes=episodes, seed=seed)
 
@@ -145,7 +145,7 @@ def evaluate_and_keep(store: Any, path: str | Path, episodes: int = 100, seed: i
     """Evaluate the checkpoint on seeds seed..seed+episodes-1 (deterministic) and keep the result in the store;
     returns the stored row. Without ``run_id`` / ``kind`` the store looks up which run's file it is."""
     _quiet_torch()
-    from ppo_core.kept_evaluations import evaluate_and_keep as keep
+    from ppo_core.sharing.kept_evaluations import evaluate_and_keep as keep
 
     return keep(store, path, episodes=episodes, seed=seed, source="dashboard", progress=progress, run_id=run_id,
                 checkpoint_kind=kind)
@@ -154,7 +154,7 @@ def evaluate_and_keep(store: Any, path: str | Path, episodes: int = 100, seed: i
 # ---------------------------------------------------------------------- learning videos
 def learning_points(run_dir: str | Path) -> list[Any]:
     """The checkpoints a run's learning video plays (its kept history, then final.pt when newer)."""
-    from ppo_core.learning_video import learning_checkpoints
+    from ppo_core.sharing.learning_video import learning_checkpoints
 
     return learning_checkpoints(run_dir)
 
@@ -177,7 +177,7 @@ def cached_learning_video(run_dir: str | Path, points: Sequence[Any], seed: int)
 
 def render_learning_video(run_dir: str | Path, points: Sequence[Any], seed: int,
                           progress: ProgressFn | None = None) -> Any:
-    """``ppo_core.learning_video.render_learning_video`` of ``points`` on env seed ``seed`` (cached).
+    """``ppo_core.sharing.learning_video.render_learning_video`` of ``points`` on env seed ``seed`` (cached).
 
     Returns a LearningVideo. Raises CheckpointError (a ValueError) for an unreadable file and ConfigError for
     a bad seed.
@@ -187,7 +187,7 @@ def render_learning_video(run_dir: str | Path, points: Sequence[Any], seed: int,
     if hit is not None:
         return hit
     _quiet_torch()
-    from ppo_core.learning_video import render_learning_video as render
+    from ppo_core.sharing.learning_video import render_learning_video as render
 
     video = render(list(points), int(seed), progress=progress)
     _learning_videos.put(key, video)

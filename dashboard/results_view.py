@@ -1,4 +1,4 @@
-"""How every page shows a run's result and a checkpoint's kept evaluations (ppo_core.results decides what
+"""How every page shows a run's result and a checkpoint's kept evaluations (ppo_core.sharing.results decides what
 they are; this only draws them, the same way on every page)."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from typing import Any
 import streamlit as st
 
 from dashboard import theme
-from ppo_core.results import STANDARD_TEXT, RunResult, evaluation_label, is_standard
+from ppo_core.sharing.results import STANDARD_TEXT, RunResult, evaluation_label, is_standard
 
 
 def result_badge(result: RunResult, *, key: str | None = None) -> None:

@@ -13,7 +13,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ppo_core.records import DIAGNOSTIC_NAMES
+from ppo_core.common.records import DIAGNOSTIC_NAMES
 
 XAxis = Literal["steps", "episodes", "wall time"]
 X_AXES: tuple[XAxis, ...] = ("steps", "episodes", "wall time")

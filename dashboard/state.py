@@ -22,11 +22,11 @@ from typing import TYPE_CHECKING, Any
 import streamlit as st
 
 from dashboard.series import RunSeries
-from ppo_core.paths import lab_home
+from ppo_core.common.paths import lab_home
 
 if TYPE_CHECKING:
     from ppo_core.runs import RunManager
-    from ppo_core.store import RunStore
+    from ppo_core.store.run_store import RunStore
 
 RUN_PARAM = "run"  # the UI contract: a page's run is chosen by ?run=<id>
 
@@ -64,7 +64,7 @@ def store() -> RunStore:
     fresh server also runs its recovery: runs a dead server left "running" show as interrupted at once.
     A damaged database file stops the page with one sentence and a Recover button (never a traceback).
     """
-    from ppo_core.store import StoreDamagedError
+    from ppo_core.store.run_store import StoreDamagedError
 
     db = manager().store
     try:
@@ -84,7 +84,7 @@ def _keep_demo_score(db: RunStore) -> None:
     if str(db.path) in _demo_kept or db.read_only:
         return
     _demo_kept.add(str(db.path))
-    from ppo_core.demo import demo_available, keep_demo_evaluation
+    from ppo_core.sharing.demo import demo_available, keep_demo_evaluation
 
     if demo_available():
         keep_demo_evaluation(db)
@@ -92,7 +92,7 @@ def _keep_demo_score(db: RunStore) -> None:
 
 def damaged_store_stop(exc: Exception) -> None:
     """The one sentence for a damaged store, the Recover button, and the end of this page's run."""
-    from ppo_core.store_backup import RecoveryRefused, recover_store
+    from ppo_core.store.backup import RecoveryRefused, recover_store
 
     st.error(_sentence(exc), icon=":material/database:")
     if st.button("Recover the store", type="primary", icon=":material/healing:", key="recover_store"):
@@ -121,8 +121,8 @@ def recovery_notice() -> None:
 
 def manager() -> RunManager:
     """The process-wide run manager (created on first use, then shared by every session)."""
-    from ppo_core.paths import LabHomeError
-    from ppo_core.store import StoreDamagedError, StoreUnavailableError
+    from ppo_core.common.paths import LabHomeError
+    from ppo_core.store.run_store import StoreDamagedError, StoreUnavailableError
 
     try:
         return _manager(str(home()))

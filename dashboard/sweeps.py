@@ -28,10 +28,10 @@ import pandas as pd
 import plotly.graph_objects as go
 
 from dashboard.theme import PLOTLY_TEMPLATE, run_colour
-from ppo_core.config import ConfigError
+from ppo_core.common.untrusted import UntrustedTextError, parse_yaml
+from ppo_core.config.ppo_config import ConfigError
 from ppo_core.search.records import SweepStore
 from ppo_core.search.spec import SweepSpec, parse_sweep
-from ppo_core.untrusted import UntrustedTextError, parse_yaml
 
 SWEEP_PARAM = "sweep"  # ?sweep=<id> selects a sweep, like ?run=<id> a run
 RUNNER_START_TIMEOUT_S = 60.0

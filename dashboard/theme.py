@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from datetime import datetime
 
-from ppo_core.records import ACTIVE_STATUSES as ACTIVE_STATUSES  # the pages read it here, with the badges
+from ppo_core.common.records import ACTIVE_STATUSES as ACTIVE_STATUSES
 
 # One colour per run, in order; the same run keeps its colour across the reward chart and the diagnostics.
 RUN_COLOURS = ("#4C78A8", "#F58518", "#54A24B", "#E45756", "#72B7B2", "#B279A2", "#FF9DA6", "#9D755D",

@@ -4,7 +4,7 @@ An upload is written to a temporary file first and only kept if ``load_policy`` 
 ``torch.load(weights_only=True)``: no pickled code runs). Kept files live in ``<lab home>/_uploads``; a run
 name can never start with "_", so that folder can never collide with a run's.
 
-An agent bundle (``.zip``, ``ppo_core.bundle``) is unpacked by ``read_bundle`` into a hidden staging folder
+An agent bundle (``.zip``, ``ppo_core.sharing.bundle``) is unpacked by ``read_bundle`` into a hidden staging folder
 inside the uploads folder (checked member by member); its checkpoint is kept like a ``.pt`` upload and its
 evaluation is kept in the store, so Replay and Checkpoints show the score it came with.
 """
@@ -22,7 +22,7 @@ from typing import Any
 
 UPLOAD_DIR = "_uploads"
 MAX_UPLOAD_BYTES = 50 * 1024 * 1024  # same as server.maxUploadSize; a LunarLander checkpoint is ~100 KB
-#: What the Checkpoints page's file_uploader accepts: a checkpoint, or an agent bundle (ppo_core.bundle).
+#: What the Checkpoints page's file_uploader accepts: a checkpoint, or an agent bundle (ppo_core.sharing.bundle).
 UPLOAD_TYPES = ("pt", "zip")
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
@@ -89,12 +89,12 @@ def save_upload(home: Path, filename: str, data: bytes, max_bytes: int = MAX_UPL
 def save_bundle_upload(home: Path, filename: str, data: bytes, *, store: Any = None) -> UploadedCheckpoint:
     """Keep an agent bundle's checkpoint as an upload and its evaluation in the store; UploadError if refused.
 
-    ``ppo_core.bundle.read_bundle`` checks every member (names, sizes, the checkpoint with weights_only, the
+    ``ppo_core.sharing.bundle.read_bundle`` checks every member (names, sizes, the checkpoint with weights_only, the
     evaluation against the checkpoint's SHA-256) inside a hidden staging folder of the uploads folder, which
     is removed afterwards: only ``<stem>.pt`` is kept (the video and ONNX file can be made again from it).
     ``store`` defaults to the lab home's RunStore.
     """
-    from ppo_core.bundle import BundleError, keep_evaluation_document, read_bundle
+    from ppo_core.sharing.bundle import BundleError, keep_evaluation_document, read_bundle
 
     folder = uploads_dir(home)
     folder.mkdir(parents=True, exist_ok=True)
@@ -108,7 +108,7 @@ def save_bundle_upload(home: Path, filename: str, data: bytes, *, store: Any = N
         os.replace(info.checkpoint, target)
         if info.evaluation is not None:
             if store is None:
-                from ppo_core.store import RunStore
+                from ppo_core.store.run_store import RunStore
 
                 store = RunStore(home)
             keep_evaluation_document(store, target, info.evaluation, checkpoint_kind="uploaded")
@@ -127,8 +127,8 @@ def _free_name(folder: Path, filename: str) -> Path:
 
 
 def _check_loadable(path: Path, shown_name: str) -> None:
-    from ppo_core.checkpoint import CheckpointError  # late: imports torch
-    from ppo_core.policy import load_policy
+    from ppo_core.sharing.policy import load_policy
+    from ppo_core.store.checkpoint import CheckpointError
 
     try:
         load_policy(path)
@@ -146,7 +146,7 @@ def describe(path: Path) -> UploadedCheckpoint:
 def _describe(path: str, modified: float, size: int) -> UploadedCheckpoint:
     # Keyed by mtime and size too: pages list uploads on every rerun, and reading a file with torch each
     # time would be wasted work; a replaced file has a new mtime and is read again.
-    from ppo_core.checkpoint import load_checkpoint
+    from ppo_core.store.checkpoint import load_checkpoint
 
     payload = load_checkpoint(path)
     env_id = str((payload.get("config") or {}).get("env_id", "?"))

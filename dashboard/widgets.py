@@ -11,7 +11,7 @@ import streamlit as st
 from dashboard import auth, state, theme
 from dashboard.forms import GROUP_BLURBS, GROUP_TITLES, WidgetPlan
 from dashboard.series import X_AXES, XAxis
-from ppo_core.config import PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
 
 PAGES = {
     "home": "app.py",

@@ -27,8 +27,8 @@ from dashboard.widgets import (
     window_slider,
     x_axis_control,
 )
-from ppo_core.results import run_result, seeds_text
-from ppo_core.solved import solved_threshold
+from ppo_core.envs.solved import solved_threshold
+from ppo_core.sharing.results import run_result, seeds_text
 
 REFRESH_SECONDS = 2  # the tiles; the charts at most as often as REWARD_EVERY / DIAGNOSTICS_EVERY_SECONDS
 # A run that is not training changes only when someone resumes it elsewhere (another tab, the CLI); its page

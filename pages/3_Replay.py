@@ -21,12 +21,12 @@ from dashboard.catalog import (
 )
 from dashboard.results_view import other_evaluations, result_badge
 from dashboard.widgets import empty_state, page_header, page_setup, run_picker
-from ppo_core.checkpoint import CheckpointError
-from ppo_core.config import ConfigError
-from ppo_core.kept_evaluations import all_kept_evaluations, as_result
-from ppo_core.paths import run_dir
-from ppo_core.results import STANDARD_EPISODES, STANDARD_SEED, STANDARD_TEXT, run_result, seeds_text
-from ppo_core.version import code_version
+from ppo_core.common.paths import run_dir
+from ppo_core.common.version import code_version
+from ppo_core.config.ppo_config import ConfigError
+from ppo_core.sharing.kept_evaluations import all_kept_evaluations, as_result
+from ppo_core.sharing.results import STANDARD_EPISODES, STANDARD_SEED, STANDARD_TEXT, run_result, seeds_text
+from ppo_core.store.checkpoint import CheckpointError
 
 EVAL_EPISODES = STANDARD_EPISODES  # the Evaluate button makes the standard evaluation, whatever the replay's seeds
 MAX_REPLAY_EPISODES = 10

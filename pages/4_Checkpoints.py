@@ -21,9 +21,9 @@ from dashboard.uploads import (
     save_upload,
 )
 from dashboard.widgets import PAGES, empty_state, page_header, page_setup, status_badge
-from ppo_core.checkpoint import CheckpointError
-from ppo_core.kept_evaluations import STANDARD_EPISODES, STANDARD_SEED, all_kept_evaluations, evaluate_and_keep
-from ppo_core.results import STANDARD_TEXT, is_standard, run_results
+from ppo_core.sharing.kept_evaluations import all_kept_evaluations, evaluate_and_keep
+from ppo_core.sharing.results import STANDARD_EPISODES, STANDARD_SEED, STANDARD_TEXT, is_standard, run_results
+from ppo_core.store.checkpoint import CheckpointError
 
 RUNS_PER_PAGE = 10
 
@@ -106,7 +106,7 @@ def _onnx_bytes(path: str) -> bytes:
     """The checkpoint's deterministic policy as ONNX (made on the download click, in a temp folder)."""
     import tempfile
 
-    from ppo_core.onnx_export import export_onnx
+    from ppo_core.sharing.onnx_export import export_onnx
 
     with tempfile.TemporaryDirectory(prefix="ppo-lab-onnx-") as folder:
         out = Path(folder) / "policy.onnx"
@@ -136,7 +136,7 @@ def _exports(path: str, stem: str, key: str) -> None:
 def _prepare_bundle(path: str, key: str, bundles: dict[str, bytes]) -> None:
     import tempfile
 
-    from ppo_core.bundle import BundleError, make_bundle
+    from ppo_core.sharing.bundle import BundleError, make_bundle
 
     bar = st.progress(0.0, text="bundling…")
     try:
@@ -197,7 +197,7 @@ def _run_block(run: dict[str, Any], result: Any) -> None:
 
 def _demo() -> None:
     """The shipped demo agent: read-only (no delete), never mixed with the user's runs or uploads."""
-    from ppo_core.demo import DEMO_LABEL, demo_card_path
+    from ppo_core.sharing.demo import DEMO_LABEL, demo_card_path
 
     demos = demo_checkpoints()
     if not demos:

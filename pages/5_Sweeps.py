@@ -13,14 +13,14 @@ import streamlit as st
 
 from dashboard import charts, state, sweeps, theme
 from dashboard.widgets import PAGES, empty_state, page_header, page_setup
-from ppo_core.config import ConfigError, PPOConfig
-from ppo_core.results import run_results
+from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.envs.solved import solved_threshold
 from ppo_core.runs import RunError
 from ppo_core.search.grid import stop_sweep, sweep_table
 from ppo_core.search.records import SweepStore, runner_alive
 from ppo_core.search.spec import EXECUTOR_NAMES, parse_sweep
-from ppo_core.solved import solved_threshold
-from ppo_core.store import StoreError
+from ppo_core.sharing.results import run_results
+from ppo_core.store.run_store import StoreError
 
 REFRESH_SECONDS = 2
 CURVE_WINDOW = 100
@@ -289,7 +289,7 @@ def _pbt_results(sweep: dict[str, Any]) -> None:
 
 
 def _with_results(frame: Any) -> Any:
-    """The table with each run's result (ppo_core.results: the sentence every page says) after its run id."""
+    """The table with each run's result (ppo_core.sharing.results: the sentence every page says) after its run id."""
     if frame.empty or "run_id" not in frame:
         return frame
     store = state.store()

@@ -20,10 +20,10 @@ from dashboard.widgets import (
     window_slider,
     x_axis_control,
 )
-from ppo_core.kept_evaluations import STANDARD_EPISODES, evaluate_and_keep
-from ppo_core.results import STANDARD_TEXT, run_results
-from ppo_core.solved import solved_threshold
-from ppo_core.stats import MIN_SEEDS
+from ppo_core.envs.solved import solved_threshold
+from ppo_core.sharing.kept_evaluations import evaluate_and_keep
+from ppo_core.sharing.results import STANDARD_EPISODES, STANDARD_TEXT, run_results
+from ppo_core.sharing.stats import MIN_SEEDS
 
 PICK_KEY = "compare_pick"
 URL_SEEN_KEY = "compare_pick.url"  # the query string the picker last matched, to tell a new link from our own

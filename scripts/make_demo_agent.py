@@ -10,7 +10,7 @@ For each seed in turn: the `fast` preset (only `seed` changed, plus periodic eva
 until an evaluation reaches ``--target``; the run then stops at once, so its final.pt holds exactly the
 evaluated weights. That file is evaluated again from disk (the number recorded is the shipped file's)
 and, if its mean is >= 200, copied with its card and evaluation into ``--out``. ``--reevaluate`` trains
-nothing: it evaluates the shipped file on the standard seeds (ppo_core.results) and rewrites
+nothing: it evaluates the shipped file on the standard seeds (ppo_core.sharing.results) and rewrites
 evaluation.json and the card's Evaluation row (the agent shipped before issue 22 was evaluated on 0-99).
 The checkpoint is kept whole (~150 KB: within the 1 MB budget, and still resumable / forkable); only a Policy is
 needed to replay it.
@@ -34,9 +34,9 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:  # run as a plain script from a checkout
     sys.path.insert(0, str(ROOT))
 
-from ppo_core import demo  # noqa: E402
-from ppo_core.records import BaseSink, EvaluationRecord  # noqa: E402
-from ppo_core.results import STANDARD_EPISODES, STANDARD_SEED, seeds_text  # noqa: E402
+from ppo_core.common.records import BaseSink, EvaluationRecord  # noqa: E402
+from ppo_core.sharing import demo  # noqa: E402
+from ppo_core.sharing.results import STANDARD_EPISODES, STANDARD_SEED, seeds_text  # noqa: E402
 
 SOLVED = 200.0
 MAX_BYTES = 1024 * 1024
@@ -64,8 +64,8 @@ class StopWhenSolved(BaseSink):
 
 def train_one(seed: int, target: float, eval_every: int, folder: Path) -> tuple[Path, Any, StopWhenSolved, float]:
     """Train `fast` with ``seed`` until an evaluation reaches ``target``; (final.pt, result, sink, seconds)."""
-    from ppo_core.presets import get_preset
-    from ppo_core.trainer import Trainer
+    from ppo_core.config.presets import get_preset
+    from ppo_core.training.trainer import Trainer
 
     cfg = get_preset("fast").replace(seed=seed, eval_every=eval_every, eval_episodes=STANDARD_EPISODES,
                                         eval_seed=STANDARD_SEED)
@@ -81,9 +81,9 @@ def write_demo(out: Path, checkpoint: Path, row: dict[str, Any], seed: int, argv
     import torch
 
     from ppo_core import __version__
-    from ppo_core.bundle import closest_preset, evaluation_document, evaluation_json
-    from ppo_core.checkpoint import load_checkpoint
-    from ppo_core.kept_evaluations import file_sha256
+    from ppo_core.common.file_hash import file_sha256
+    from ppo_core.sharing.bundle import closest_preset, evaluation_document, evaluation_json
+    from ppo_core.store.checkpoint import load_checkpoint
 
     out.mkdir(parents=True, exist_ok=True)
     target = out / demo.CHECKPOINT_NAME
@@ -98,7 +98,7 @@ def write_demo(out: Path, checkpoint: Path, row: dict[str, Any], seed: int, argv
     card = f"""# Demo agent: LunarLanderContinuous-v3, `fast` preset, seed {seed}
 
 A lander trained by this project's own `fast` preset, shipped so there is something to watch before any run
-has trained. Read-only: load it with `ppo_core.load_policy(ppo_core.demo.demo_checkpoint_path())`.
+has trained. Read-only: load it with `ppo_core.load_policy(ppo_core.sharing.demo.demo_checkpoint_path())`.
 
 | | |
 |---|---|
@@ -127,9 +127,9 @@ def evaluation_row(evaluation: dict[str, Any]) -> str:
 
 def evaluate_file(checkpoint: Path) -> tuple[Any, dict[str, Any]]:
     """(the policy, its standard evaluation as a storable row) of a checkpoint file."""
-    from ppo_core.evaluation import evaluate
-    from ppo_core.kept_evaluations import record_of
-    from ppo_core.policy import load_policy
+    from ppo_core.sharing.evaluation import evaluate
+    from ppo_core.sharing.kept_evaluations import record_of
+    from ppo_core.sharing.policy import load_policy
 
     policy = load_policy(checkpoint)
     started = time.perf_counter()
@@ -143,8 +143,8 @@ def evaluate_file(checkpoint: Path) -> tuple[Any, dict[str, Any]]:
 
 def reevaluate(out: Path) -> int:
     """Re-record the shipped file's standard evaluation (evaluation.json, the card's Evaluation row)."""
-    from ppo_core.bundle import evaluation_document, evaluation_json
-    from ppo_core.kept_evaluations import file_sha256
+    from ppo_core.common.file_hash import file_sha256
+    from ppo_core.sharing.bundle import evaluation_document, evaluation_json
 
     checkpoint = out / demo.CHECKPOINT_NAME
     final, row = evaluate_file(checkpoint)

@@ -7,8 +7,8 @@ import pytest
 
 from dashboard import charts, forms, theme
 from dashboard.series import RunSeries
-from ppo_core.config import ConfigError, PPOConfig, field_spec, field_specs
-from ppo_core.solved import solved_threshold
+from ppo_core.config.ppo_config import ConfigError, PPOConfig, field_spec, field_specs
+from ppo_core.envs.solved import solved_threshold
 
 # ---------------------------------------------------------------------- downsampling
 
@@ -248,7 +248,7 @@ def test_formatting_helpers():
 
 
 def test_cli_command_names_only_what_differs_from_the_preset():
-    from ppo_core.presets import get_preset
+    from ppo_core.config.presets import get_preset
 
     seed = get_preset("seed")
     changed = seed.replace(num_envs=8, target_kl=None, norm_obs=True, env_id="Pendulum-v1")

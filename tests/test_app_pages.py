@@ -14,9 +14,9 @@ import pytest
 from streamlit.testing.v1 import AppTest
 
 from dashboard.logins import Logins
-from ppo_core.config import PPOConfig
-from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, UpdateRecord
-from ppo_core.store import RunStore
+from ppo_core.common.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, UpdateRecord
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.store.run_store import RunStore
 
 APP = str(Path(__file__).resolve().parents[1] / "app.py")
 TIMEOUT = 60  # seconds per script run: the first import of torch/gymnasium on a busy 2-core box is slow
@@ -167,7 +167,7 @@ def test_train_fields_are_grouped_with_ranges(home: Path) -> None:
     assert {"activation", "reward_mode"} <= {s.label for s in at.selectbox}
     # a preset change reloads every field
     at.selectbox(key="preset").set_value("fast").run()
-    from ppo_core.presets import get_preset
+    from ppo_core.config.presets import get_preset
 
     fast = get_preset("fast")
     assert _field(at, "learning_rate").value == pytest.approx(fast.learning_rate)
@@ -274,8 +274,8 @@ def test_live_fork_explains_a_change_the_checkpoint_cannot_take(home: Path) -> N
 @pytest.mark.parametrize("page", [None, "pages/1_Train.py", "pages/2_Live.py", "pages/4_Checkpoints.py",
                                   "pages/3_Replay.py", "pages/5_Sweeps.py", "pages/6_Compare.py"])
 def test_a_damaged_store_is_one_sentence_and_a_recover_button_on_every_page(home: Path, page: str | None) -> None:
-    from ppo_core.store import DB_FILENAME
-    from ppo_core.store_backup import backup_store
+    from ppo_core.store.backup import backup_store
+    from ppo_core.store.run_store import DB_FILENAME
     from tests.test_store_recovery import damage
 
     run_id = seed_run(home, "kept-run")
@@ -294,7 +294,7 @@ def test_a_damaged_store_is_one_sentence_and_a_recover_button_on_every_page(home
 
 
 def test_home_shows_each_runs_kept_evaluation_without_computing_one(home: Path, real_checkpoint: Path) -> None:
-    from ppo_core.kept_evaluations import evaluate_and_keep
+    from ppo_core.sharing.kept_evaluations import evaluate_and_keep
 
     store = RunStore(home)
     scored = seed_run(home, "scored")
@@ -349,7 +349,7 @@ def real_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A genuine (tiny, untrained) CartPole checkpoint written by the trainer, for upload / replay / eval."""
     import torch
 
-    from ppo_core.trainer import train
+    from ppo_core.training.trainer import train
 
     torch.set_num_threads(1)
     folder = tmp_path_factory.mktemp("tiny_run")

@@ -20,7 +20,9 @@ import torch
 import yaml
 
 from dashboard.uploads import UploadError, list_uploads, save_upload, uploads_dir
-from ppo_core.bundle import (
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.presets import get_preset
+from ppo_core.sharing.bundle import (
     CHECKPOINT,
     CONFIG,
     EVALUATION,
@@ -32,15 +34,13 @@ from ppo_core.bundle import (
     make_bundle,
     read_bundle,
 )
-from ppo_core.checkpoint import DIGEST_KEY, CheckpointError, content_sha256, load_checkpoint
-from ppo_core.config import PPOConfig
-from ppo_core.kept_evaluations import kept_evaluation
-from ppo_core.policy import load_policy
-from ppo_core.presets import get_preset
-from ppo_core.replay import play_episodes
-from ppo_core.results import STANDARD_SEED
-from ppo_core.store import RunStore
-from ppo_core.trainer import train
+from ppo_core.sharing.kept_evaluations import kept_evaluation
+from ppo_core.sharing.policy import load_policy
+from ppo_core.sharing.replay import play_episodes
+from ppo_core.sharing.results import STANDARD_SEED
+from ppo_core.store.checkpoint import DIGEST_KEY, CheckpointError, content_sha256, load_checkpoint
+from ppo_core.store.run_store import RunStore
+from ppo_core.training.trainer import train
 
 MEMBERS = {CHECKPOINT, CONFIG, EVALUATION, VIDEO, ONNX, README}
 MB = 1024 * 1024

@@ -15,11 +15,11 @@ import pytest
 import torch
 
 import ppo_core
-from ppo_core.checkpoint import REQUIRED_KEYS, CheckpointError, load_checkpoint, save_checkpoint
-from ppo_core.config import PPOConfig
-from ppo_core.policy import load_policy
-from ppo_core.records import BaseSink, EpisodeRecord, UpdateRecord
-from ppo_core.trainer import Trainer, train
+from ppo_core.common.records import BaseSink, EpisodeRecord, UpdateRecord
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.sharing.policy import load_policy
+from ppo_core.store.checkpoint import REQUIRED_KEYS, CheckpointError, load_checkpoint, save_checkpoint
+from ppo_core.training.trainer import Trainer, train
 
 CFG = PPOConfig(env_id="LunarLanderContinuous-v3", num_envs=2, num_steps=64, num_minibatches=2, update_epochs=3,
                 hidden_size=32, total_timesteps=128 * 20, norm_obs=True, reward_mode="scale_returns",

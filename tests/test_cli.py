@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from ppo_core.store import RunStore
+from ppo_core.store.run_store import RunStore
 
 pytestmark = pytest.mark.slow  # every test runs the CLI in its own Python process
 
@@ -67,7 +67,7 @@ def tiny_run(home: Path) -> subprocess.CompletedProcess[str]:
 
 # ---------------------------------------------------------------------------------------------- train
 def test_train_prints_an_existing_final_checkpoint_as_its_last_line(home: Path, tiny_run) -> None:
-    from ppo_core.policy import load_policy
+    from ppo_core.sharing.policy import load_policy
 
     path = Path(last_line(tiny_run.stdout))
     assert path.is_absolute() and path.is_file()
@@ -85,7 +85,7 @@ def test_train_shows_a_progress_bar_with_steps_sps_and_mean_return(tiny_run) -> 
 
 
 def test_train_layers_preset_then_config_file_then_flags_then_set(home: Path, tiny_run) -> None:
-    from ppo_core.presets import get_preset
+    from ppo_core.config.presets import get_preset
 
     store = RunStore(home)
     config = store.get_run(store.find_run(RUN_NAME)["id"])["config"]
@@ -130,7 +130,7 @@ def test_old_env_alias_prints_what_it_maps_to_and_trains_the_new_env(home: Path)
 
 
 def test_ctrl_c_stops_cleanly_saving_and_printing_a_checkpoint(home: Path) -> None:
-    from ppo_core.policy import load_policy
+    from ppo_core.sharing.policy import load_policy
 
     env = {**os.environ, "PPO_LAB_HOME": str(home), "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen(
@@ -170,8 +170,8 @@ EVAL_LINE = re.compile(r"^mean return (-?\d+\.\d\d) ± (\d+\.\d\d) over 3 episod
 
 
 def test_eval_prints_mean_plus_minus_std_over_fixed_seeds(home: Path, tiny_run) -> None:
-    from ppo_core.evaluation import evaluate
-    from ppo_core.policy import load_policy
+    from ppo_core.sharing.evaluation import evaluate
+    from ppo_core.sharing.policy import load_policy
 
     path = last_line(tiny_run.stdout)
     proc = run_cli(home, "eval", path, "--episodes", "3", "--seed", "0")
@@ -190,9 +190,9 @@ def test_eval_prints_mean_plus_minus_std_over_fixed_seeds(home: Path, tiny_run) 
 
 
 def test_eval_is_kept_in_the_store_with_its_episodes_and_checkpoint(home: Path, tiny_run) -> None:
-    from ppo_core.evaluation import evaluate
-    from ppo_core.kept_evaluations import file_sha256
-    from ppo_core.policy import load_policy
+    from ppo_core.common.file_hash import file_sha256
+    from ppo_core.sharing.evaluation import evaluate
+    from ppo_core.sharing.policy import load_policy
 
     path = last_line(tiny_run.stdout)
     before = RunStore(home).evaluations(source="cli", seed=7)
@@ -278,7 +278,7 @@ def test_export_writes_an_onnx_policy_that_onnxruntime_runs(home: Path, tiny_run
     import numpy as np
     import onnxruntime as ort
 
-    from ppo_core.policy import load_policy
+    from ppo_core.sharing.policy import load_policy
 
     out = tmp_path / "policy.onnx"
     proc = run_cli(home, "export", RUN_NAME, "--format", "onnx", "--out", str(out))
@@ -309,7 +309,7 @@ def test_bundle_writes_an_agent_zip_and_bad_input_is_one_line(home: Path, tiny_r
 
 
 def test_a_damaged_store_is_one_line_and_exit_2_for_list_and_train(tmp_path: Path) -> None:
-    from ppo_core.store import DB_FILENAME, RunStore
+    from ppo_core.store.run_store import DB_FILENAME, RunStore
     from tests.test_store_recovery import damage
 
     home = tmp_path / "damaged"

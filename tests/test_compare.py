@@ -12,9 +12,9 @@ import pytest
 
 from dashboard import compare
 from dashboard.series import RunSeries
-from ppo_core import stats
-from ppo_core.config import PPOConfig
-from ppo_core.store import RunStore
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.sharing import stats
+from ppo_core.store.run_store import RunStore
 
 BASE = PPOConfig(env_id="CartPole-v1", num_envs=2, num_steps=64, num_minibatches=2, total_timesteps=1024)
 

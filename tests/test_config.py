@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from ppo_core.config import (
+from ppo_core.config.ppo_config import (
     ENV_ALIASES,
     GROUPS,
     LIVE_FIELDS,
@@ -25,7 +25,7 @@ from ppo_core.config import (
     field_specs,
     read_config_file,
 )
-from ppo_core.envs import check_config
+from ppo_core.envs.factory import check_config
 
 #: The seed notebook as a script, beside the repository (../shared/seed/), never copied into it.
 SEED_SCRIPT = Path(__file__).resolve().parents[1].parent / "shared" / "seed" / "seed_ppo.py"
@@ -460,7 +460,7 @@ NOTEBOOK_LITERALS: dict[str, Any] = {
 
 
 def test_seed_preset_equals_the_notebook_literals() -> None:
-    from ppo_core.presets import get_preset
+    from ppo_core.config.presets import get_preset
 
     seed = get_preset("seed")
     assert {name: getattr(seed, name) for name in NOTEBOOK_LITERALS} == NOTEBOOK_LITERALS
@@ -602,7 +602,7 @@ def test_notebook_reading_finds_every_literal(notebook: _Notebook) -> None:
 
 
 def test_seed_preset_equals_the_notebook_source(notebook: _Notebook) -> None:
-    from ppo_core.presets import get_preset
+    from ppo_core.config.presets import get_preset
 
     seed = get_preset("seed")
     found = read_notebook_hyperparameters(notebook)
@@ -640,9 +640,10 @@ def test_the_env_check_lives_with_the_envs_and_config_does_not_import_them() -> 
     import subprocess
     import sys
 
-    import ppo_core.config
+    import ppo_core.config.ppo_config
 
-    assert "from ppo_core.envs" not in Path(ppo_core.config.__file__).read_text()  # no config -> envs import
+    config_source = Path(ppo_core.config.ppo_config.__file__).read_text()
+    assert "from ppo_core.envs.factory" not in config_source  # no config -> envs import
     assert check_config(PPOConfig(env_id="CartPole-v1")).discrete
     with pytest.raises(ConfigError, match="^env_id="):
         check_config(PPOConfig(env_id="NoSuchEnvironment-v0"))
@@ -654,8 +655,8 @@ def test_the_env_check_lives_with_the_envs_and_config_does_not_import_them() -> 
     finally:
         gym.registry.pop("PPOLabNoThreshold-v1")
     # Importing and validating a config loads neither the envs (gymnasium) nor torch.
-    code = ("import sys; from ppo_core.config import PPOConfig; PPOConfig().validate(); "
-            "print(sorted(m for m in ('ppo_core.envs', 'gymnasium', 'torch') if m in sys.modules))")
+    code = ("import sys; from ppo_core.config.ppo_config import PPOConfig; PPOConfig().validate(); "
+            "print(sorted(m for m in ('ppo_core.envs.factory', 'gymnasium', 'torch') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parents[1])
     assert out.stdout.strip() == "[]"

@@ -1,7 +1,7 @@
 """The shipped demo agent: the committed file loads, is small, and really scores what its card says.
 
 The 100-episode evaluation runs for real (~8 s on one core), on env seeds 1,000,000-1,000,099, deterministic:
-the standard evaluation every page shows (ppo_core.results). It is reproducible bit for bit on one machine
+the standard evaluation every page shows (ppo_core.sharing.results). It is reproducible bit for bit on one machine
 (tests/test_evaluation.py), but not across CPUs: the physics and the policy's float rounding differ by CPU, and a
 lander's episode amplifies that. Measured (issue 19) on seeds 0-99: 221.371 on an AVX512 machine, 221.396 on an
 AMD EPYC (AVX2) one, the same under ATEN_CPU_CAPABILITY=avx2 and =default, with 10 of the 100 episodes of another
@@ -21,14 +21,14 @@ import pytest
 import torch
 
 import ppo_core
-from ppo_core import demo
-from ppo_core.checkpoint import load_checkpoint
-from ppo_core.evaluation import evaluate
-from ppo_core.kept_evaluations import kept_evaluation
-from ppo_core.policy import load_policy
-from ppo_core.presets import get_preset
-from ppo_core.results import STANDARD_SEED
-from ppo_core.store import RunStore
+from ppo_core.config.presets import get_preset
+from ppo_core.sharing import demo
+from ppo_core.sharing.evaluation import evaluate
+from ppo_core.sharing.kept_evaluations import kept_evaluation
+from ppo_core.sharing.policy import load_policy
+from ppo_core.sharing.results import STANDARD_SEED
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.store.run_store import RunStore
 
 #: How far the 100-episode mean may sit from the recorded one on another CPU (see the module docstring).
 MEAN_TOLERANCE = 2.0

@@ -18,12 +18,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ppo_core.atomic import NoSpaceError, atomic_write, is_no_space
-from ppo_core.checkpoint import load_checkpoint
-from ppo_core.presets import get_preset
+from ppo_core.common.atomic import NoSpaceError, atomic_write, is_no_space
+from ppo_core.config.presets import get_preset
 from ppo_core.runs import RunManager
-from ppo_core.store import RunStore
-from ppo_core.video import encode_mp4
+from ppo_core.sharing.video import encode_mp4
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.store.run_store import RunStore
 
 pytestmark = pytest.mark.slow  # real runs on a real full disk
 

@@ -1,4 +1,4 @@
-"""The two engines (ppo_core.engines): fused against the autograd reference on the real modules, what fused
+"""The two engines (ppo_core.algorithm.engines): fused against the autograd reference on the real modules, what fused
 agrees to run, the config fields that pick them, and the presets' numbers staying what they were.
 
 Every supported combination (each registered activation the fused engine derives, Box and Discrete, value
@@ -25,10 +25,7 @@ import pytest
 import torch
 from torch import nn
 
-from ppo_core.checkpoint import load_checkpoint
-from ppo_core.choices import ACTIVATIONS
-from ppo_core.config import ConfigError, PPOConfig, field_spec
-from ppo_core.engines import (
+from ppo_core.algorithm.engines import (
     EngineUnsupported,
     Minibatch,
     choose_engine,
@@ -36,12 +33,11 @@ from ppo_core.engines import (
     fused_problem_for,
     make_engine,
 )
-from ppo_core.engines import autograd as autograd_engine_module
-from ppo_core.engines.autograd import minibatch_loss
-from ppo_core.engines.fused import ACTIVATION_DERIVATIVES, compile_mlp
-from ppo_core.engines.guard import probe_minibatch
-from ppo_core.envs import SpaceSpec
-from ppo_core.networks import (
+from ppo_core.algorithm.engines import autograd as autograd_engine_module
+from ppo_core.algorithm.engines.autograd import minibatch_loss
+from ppo_core.algorithm.engines.fused import ACTIVATION_DERIVATIVES, compile_mlp
+from ppo_core.algorithm.engines.guard import probe_minibatch
+from ppo_core.algorithm.networks import (
     Critic,
     GaussianActor,
     activation_type,
@@ -50,8 +46,14 @@ from ppo_core.networks import (
     gaussian_entropy,
     gaussian_log_prob,
 )
-from ppo_core.ppo import LossSettings
-from ppo_core.records import BaseSink, UpdateRecord
+from ppo_core.algorithm.ppo import LossSettings
+from ppo_core.common import choices
+from ppo_core.common.choices import ACTIVATIONS
+from ppo_core.common.records import BaseSink, UpdateRecord
+from ppo_core.config.engine_fit import fused_refusal
+from ppo_core.config.ppo_config import ConfigError, PPOConfig, field_spec
+from ppo_core.envs.factory import SpaceSpec
+from ppo_core.store.checkpoint import load_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 BOX = SpaceSpec(obs_dim=4, discrete=False, action_dim=2, low=(-1.0, -1.0), high=(1.0, 1.0))
@@ -269,6 +271,17 @@ def test_engine_fused_on_a_network_it_cannot_run_is_refused_naming_engine() -> N
     PPOConfig(engine="auto", layer_norm=True, activation="gelu").validate()
 
 
+@pytest.mark.parametrize("layer_norm", [False, True])
+@pytest.mark.parametrize("activation", sorted(ACTIVATIONS))
+def test_the_configs_fused_verdict_agrees_with_the_engines_inspection_of_real_modules(activation: str,
+                                                                                      layer_norm: bool) -> None:
+    # config validation decides without torch (config/engine_fit.py); the engine inspects built modules.
+    cfg = PPOConfig(activation=activation, layer_norm=layer_norm)
+    static, built = fused_refusal(cfg), fused_problem_for(cfg.actor_hidden, cfg.critic_hidden, activation, layer_norm)
+    assert (static is None) == (built is None), (static, built)
+    assert sorted(choices.FUSED_ACTIVATIONS) == FUSED_ACTIVATIONS
+
+
 def test_fused_problem_for_a_config_does_not_move_the_callers_generator() -> None:
     fused_problem_for.cache_clear()
     torch.manual_seed(5)
@@ -292,7 +305,7 @@ def test_two_workers_need_the_fused_engine(changes: dict, says: str) -> None:
 @pytest.mark.parametrize("machine", ["aarch64", "arm64", "ppc64le"])
 def test_two_workers_are_refused_where_stores_may_be_reordered(machine: str, monkeypatch: pytest.MonkeyPatch
                                                                ) -> None:
-    from ppo_core.parallel import require_x86
+    from ppo_core.training.parallel import require_x86
 
     monkeypatch.setattr(platform, "machine", lambda: machine)
     with pytest.raises(ConfigError) as err:
@@ -320,7 +333,7 @@ class Engines(BaseSink):
 @pytest.mark.parametrize("activation", FUSED_ACTIVATIONS)
 def test_every_activation_and_layer_norm_trains_with_auto_and_reports_its_engine(
         activation: str, layer_norm: bool, tmp_path: Path) -> None:
-    from ppo_core.trainer import train
+    from ppo_core.training.trainer import train
 
     env_id = "Pendulum-v1" if activation in ("gelu", "elu") else "CartPole-v1"  # both kinds of actor
     cfg = PPOConfig(env_id=env_id, num_envs=2, num_steps=32, num_minibatches=2, update_epochs=2, hidden_size=16,
@@ -340,9 +353,9 @@ def test_every_activation_and_layer_norm_trains_with_auto_and_reports_its_engine
 @pytest.mark.parametrize("activation", [*AUTOGRAD_ONLY, "mish"])
 def test_an_activation_without_a_derivative_is_refused_by_fused_and_trains_on_autograd_under_auto(
         activation: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from ppo_core.trainer import train
+    from ppo_core.training.trainer import train
 
-    if activation not in ACTIVATIONS:  # registering an activation is this one line of ppo_core/choices.py
+    if activation not in ACTIVATIONS:  # registering an activation is this one line of ppo_core/common/choices.py
         monkeypatch.setitem(ACTIVATIONS, activation, "Mish")
     assert activation in field_spec("activation").choices  # so the CLI's flag and the Train form offer it
     module = activation_type(activation).__name__
@@ -361,7 +374,7 @@ def test_an_activation_without_a_derivative_is_refused_by_fused_and_trains_on_au
 
 
 def test_the_same_run_on_either_engine_learns_the_same_numbers_to_float_rounding(tmp_path: Path) -> None:
-    from ppo_core.trainer import train
+    from ppo_core.training.trainer import train
 
     cfg = PPOConfig(env_id="Pendulum-v1", num_envs=2, num_steps=64, num_minibatches=2, update_epochs=2,
                     hidden_size=16, max_grad_norm=0.5, total_timesteps=2 * 64 * 2, tensorboard=False)
@@ -405,8 +418,8 @@ def weights_digest(path: Path) -> str:
 
 def preset_numbers(name: str, folder: Path) -> dict[str, Any]:
     """A tiny run of preset `name` on engine='auto': its updates' six numbers (float.hex) and its weights' digest."""
-    from ppo_core.presets import get_preset
-    from ppo_core.trainer import train
+    from ppo_core.config.presets import get_preset
+    from ppo_core.training.trainer import train
 
     cfg = get_preset(name).replace(**TINY, **SHRINK[name])
     assert cfg.engine == "auto"

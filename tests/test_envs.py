@@ -9,8 +9,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from ppo_core.config import ConfigError, PPOConfig
-from ppo_core.envs import check_config, check_env_supported, make_render_env, make_vec_env, resolve_env_id
+from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.envs.factory import check_config, check_env_supported, make_render_env, make_vec_env
+from ppo_core.envs.names import resolve_env_id
 
 
 class MultiDiscreteActions(gym.Env):

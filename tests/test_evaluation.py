@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from ppo_core.config import ConfigError
-from ppo_core.evaluation import POLICY_BATCH_ROWS, EvalResult, evaluate
+from ppo_core.config.ppo_config import ConfigError
+from ppo_core.sharing.evaluation import POLICY_BATCH_ROWS, EvalResult, evaluate
 
 
 class TorchMLPPolicy:
@@ -201,11 +201,11 @@ def test_bad_arguments_name_the_argument_and_the_range(kwargs: dict, message: st
 
 @pytest.mark.parametrize("preset", ["fast", "cartpole"])
 def test_the_projects_own_policy_class_evaluates_identically_at_any_width(preset: str) -> None:
-    """ppo_core.policy.Policy (untrained weights, real networks and action conversion), Box and Discrete."""
-    from ppo_core.envs import check_env_supported
-    from ppo_core.networks import build_networks
-    from ppo_core.policy import Policy
-    from ppo_core.presets import get_preset
+    """ppo_core.sharing.policy.Policy (untrained weights, real networks and action conversion), Box and Discrete."""
+    from ppo_core.algorithm.networks import build_networks
+    from ppo_core.config.presets import get_preset
+    from ppo_core.envs.factory import check_env_supported
+    from ppo_core.sharing.policy import Policy
 
     cfg = get_preset(preset)
     torch.manual_seed(0)

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from ppo_core.config import PPOConfig
-from ppo_core.envs import check_config
-from ppo_core.presets import PRESETS, get_preset, preset_names
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.presets import PRESETS, get_preset, preset_names
+from ppo_core.envs.factory import check_config
 
 
 def test_fastest_is_listed_after_fast_and_uses_both_cores() -> None:

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from ppo_core.buffer import RolloutBuffer
-from ppo_core.gae import compute_gae, standardize_rewards
+from ppo_core.algorithm.buffer import RolloutBuffer
+from ppo_core.algorithm.gae import compute_gae, standardize_rewards
 
 GAMMA, LAM = 0.9, 0.8
 

@@ -14,13 +14,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from ppo_core.checkpoint import load_checkpoint
-from ppo_core.config import PPOConfig
-from ppo_core.health import HealthMonitor
-from ppo_core.presets import get_preset
-from ppo_core.records import UpdateRecord
-from ppo_core.store import RunStore
-from ppo_core.trainer import train
+from ppo_core.algorithm.health import HealthMonitor
+from ppo_core.common.records import UpdateRecord
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.presets import get_preset
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.store.run_store import RunStore
+from ppo_core.training.trainer import train
 from tests.test_cli import last_line, run_cli
 from tests.test_trainer import Recorder
 

@@ -7,12 +7,12 @@ from pathlib import Path
 
 import torch
 
-from ppo_core.checkpoint import load_checkpoint
-from ppo_core.config import PPOConfig
-from ppo_core.history import history_dir, list_history
-from ppo_core.policy import load_policy
-from ppo_core.presets import get_preset
-from ppo_core.trainer import train
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.presets import get_preset
+from ppo_core.sharing.policy import load_policy
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.store.history import history_dir, list_history
+from ppo_core.training.trainer import train
 from tests.test_trainer import Recorder
 
 # 64 steps per update, 10 updates; a history file after the updates crossing 128, 256, ... 640.

@@ -15,11 +15,9 @@ import numpy as np
 import pytest
 import torch
 
-from ppo_core.checkpoint import save_checkpoint
-from ppo_core.config import ConfigError, PPOConfig
-from ppo_core.evaluation import evaluate
-from ppo_core.history import history_path, list_history
-from ppo_core.learning_video import (
+from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.sharing.evaluation import evaluate
+from ppo_core.sharing.learning_video import (
     Banner,
     LearningVideo,
     caption_text,
@@ -27,9 +25,11 @@ from ppo_core.learning_video import (
     render_learning_video,
     render_run_learning_video,
 )
-from ppo_core.policy import load_policy
-from ppo_core.replay import play_episodes
-from ppo_core.trainer import Trainer
+from ppo_core.sharing.policy import load_policy
+from ppo_core.sharing.replay import play_episodes
+from ppo_core.store.checkpoint import save_checkpoint
+from ppo_core.store.history import history_path, list_history
+from ppo_core.training.trainer import Trainer
 
 ENV_ID = "LunarLanderContinuous-v3"
 HISTORY_UPDATES = 5

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from ppo_core.processes import process_alive, process_identity
-from ppo_core.runs.liveness import mark_abandoned_runs
-from ppo_core.store import RunStore
+from ppo_core.common.processes import process_alive, process_identity
+from ppo_core.store.liveness import mark_abandoned_runs
+from ppo_core.store.run_store import RunStore
 from tests.waiting import wait_until
 
 pytestmark = pytest.mark.slow  # CLI runs killed and watched

@@ -11,10 +11,7 @@ import torch
 from torch import nn
 from torch.distributions import Categorical, Normal
 
-from ppo_core.choices import ACTIVATIONS
-from ppo_core.config import PPOConfig, field_spec
-from ppo_core.envs import SpaceSpec, to_env_actions
-from ppo_core.networks import (
+from ppo_core.algorithm.networks import (
     CategoricalActor,
     GaussianActor,
     build_networks,
@@ -24,6 +21,9 @@ from ppo_core.networks import (
     gaussian_entropy,
     gaussian_log_prob,
 )
+from ppo_core.common.choices import ACTIVATIONS
+from ppo_core.config.ppo_config import PPOConfig, field_spec
+from ppo_core.envs.factory import SpaceSpec, to_env_actions
 
 BOX = SpaceSpec(obs_dim=8, discrete=False, action_dim=2, low=(-1.0, -1.0), high=(1.0, 1.0))
 PENDULUM = SpaceSpec(obs_dim=3, discrete=False, action_dim=1, low=(-2.0,), high=(2.0,))

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import pytest
 
-from ppo_core.processes import process_identity
-from ppo_core.runs.liveness import PROCESS_MARKER
-from ppo_core.store import DB_FILENAME, RunStore
-from ppo_core.store_backup import BACKUP_DIR, DAMAGED_DIR, list_backups
+from ppo_core.common.processes import process_identity
+from ppo_core.store.backup import BACKUP_DIR, DAMAGED_DIR, list_backups
+from ppo_core.store.liveness import PROCESS_MARKER
+from ppo_core.store.run_store import DB_FILENAME, RunStore
 from tests.test_store_recovery import damage
 from tests.waiting import wait_until
 
@@ -165,7 +165,7 @@ def test_backups_are_made_when_a_run_ends_and_after_a_kept_evaluation(evaluated_
 
 
 def test_the_dashboards_recover_button_refuses_while_a_run_trains(home: Path) -> None:
-    from ppo_core.store_backup import backup_store
+    from ppo_core.store.backup import backup_store
     from tests.test_app_pages import open_app, seed_run
 
     seed_run(home, "kept-run")
@@ -228,7 +228,7 @@ def test_a_killed_second_worker_leaves_the_run_interrupted_and_resume_completes_
 
 
 def test_resume_says_so_when_there_is_no_checkpoint_and_starts_nothing(tmp_path: Path) -> None:
-    from ppo_core.presets import get_preset
+    from ppo_core.config.presets import get_preset
 
     home = tmp_path / "lab"
     store = RunStore(home)
@@ -238,7 +238,7 @@ def test_resume_says_so_when_there_is_no_checkpoint_and_starts_nothing(tmp_path:
     assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1
     assert "has no checkpoint to resume from" in refused.stderr and "nothing was started" in refused.stderr
     assert store.get_run(run_id)["status"] == "interrupted"
-    missing = subprocess.run([sys.executable, "-m", "ppo_core.lab_command", "resume", "nosuch"], cwd=REPO,
+    missing = subprocess.run([sys.executable, "-m", "ppo_core.cli.lab_command", "resume", "nosuch"], cwd=REPO,
                              env=cli_env(home), capture_output=True, text=True, timeout=120)  # = ppo-lab resume
     assert missing.returncode == 2 and "no such run" in missing.stderr
 
@@ -263,8 +263,8 @@ def test_one_flipped_bit_is_refused_by_eval_bundle_resume_upload_and_replay(
         capsys: pytest.CaptureFixture[str]) -> None:
     import shutil
 
-    from ppo_core.checkpoint import CheckpointError
-    from ppo_core.cli import main
+    from ppo_core.cli.main import main
+    from ppo_core.store.checkpoint import CheckpointError
 
     home = tmp_path / "lab"
     shutil.copytree(evaluated_home, home)
@@ -310,9 +310,9 @@ def test_a_changed_tensor_with_consistent_crcs_fails_the_recorded_sha256(tmp_pat
     recorded inside at write time catches what the CRCs cannot."""
     import torch
 
-    from ppo_core.checkpoint import DIGEST_KEY, CheckpointError, load_checkpoint, save_checkpoint
-    from ppo_core.presets import get_preset
-    from ppo_core.trainer import Trainer
+    from ppo_core.config.presets import get_preset
+    from ppo_core.store.checkpoint import DIGEST_KEY, CheckpointError, load_checkpoint, save_checkpoint
+    from ppo_core.training.trainer import Trainer
 
     torch.set_num_threads(1)
     trainer = Trainer(get_preset("cartpole").replace(total_timesteps=512), tmp_path / "run")
@@ -398,7 +398,8 @@ def test_odd_paths_are_one_sentence_and_a_failed_mkdir_leaves_no_run(tmp_path: P
     held = sqlite3.connect(home / DB_FILENAME)  # keeps the -wal and -shm: the store stays writable
     held.execute("SELECT COUNT(*) FROM runs").fetchone()
     home.chmod(0o555)  # but no run folder can be made
-    launch = ("import sys; from ppo_core.presets import get_preset; from ppo_core.runs import RunError, RunManager\n"
+    launch = ("import sys; from ppo_core.config.presets import get_preset\n"
+              "from ppo_core.runs import RunError, RunManager\n"
               "manager = RunManager(sys.argv[1], executor='thread')\n"
               "try:\n    manager.launch(get_preset('cartpole'), name='c')\nexcept RunError as exc:\n    print(exc)\n"
               "manager.shutdown()\n")
@@ -417,7 +418,7 @@ def test_odd_paths_are_one_sentence_and_a_failed_mkdir_leaves_no_run(tmp_path: P
 
 def test_a_worker_crashing_in_native_code_ends_interrupted_and_resumable(tmp_path: Path) -> None:
     """A dashboard run's worker process dies of SIGSEGV (as a crash in an env's C code would)."""
-    from ppo_core.presets import get_preset
+    from ppo_core.config.presets import get_preset
     from ppo_core.runs import RunManager
 
     manager = RunManager(tmp_path / "lab", executor="process")
@@ -436,9 +437,9 @@ def test_a_worker_crashing_in_native_code_ends_interrupted_and_resumable(tmp_pat
 
 
 def test_a_run_the_restored_backup_caught_training_gets_its_folders_ending(tmp_path: Path) -> None:
-    from ppo_core.presets import get_preset
+    from ppo_core.config.presets import get_preset
     from ppo_core.runs import RunManager
-    from ppo_core.store_backup import backup_store, recover_store
+    from ppo_core.store.backup import backup_store, recover_store
 
     home = tmp_path / "lab"
     manager = RunManager(home, executor="thread")

@@ -18,11 +18,11 @@ import pytest
 import torch
 
 import ppo_core
-from ppo_core.checkpoint import CheckpointError
-from ppo_core.onnx_export import DEFAULT_OPSET, ExportError, export_onnx, read_metadata
-from ppo_core.policy import Policy, load_policy
-from ppo_core.presets import get_preset
-from ppo_core.trainer import train
+from ppo_core.config.presets import get_preset
+from ppo_core.sharing.onnx_export import DEFAULT_OPSET, ExportError, export_onnx, read_metadata
+from ppo_core.sharing.policy import Policy, load_policy
+from ppo_core.store.checkpoint import CheckpointError
+from ppo_core.training.trainer import train
 
 pytestmark = pytest.mark.slow  # three real training runs and their exports (module fixture)
 

@@ -20,8 +20,7 @@ from typing import Any
 import optuna
 import pytest
 
-from ppo_core.checkpoint import load_checkpoint
-from ppo_core.config import ConfigError
+from ppo_core.config.ppo_config import ConfigError
 from ppo_core.runs import RunManager
 from ppo_core.search.cli import sweep_main
 from ppo_core.search.optuna_search import (
@@ -34,7 +33,8 @@ from ppo_core.search.optuna_search import (
 )
 from ppo_core.search.records import SweepStore
 from ppo_core.search.spec import parse_sweep
-from ppo_core.store import RunStore
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.store.run_store import RunStore
 from tests.local_ray import local_ray_manager
 from tests.waiting import wait_until
 

@@ -128,7 +128,7 @@ def test_the_wheel_holds_the_library_the_dashboard_its_pages_and_data(installed:
 
 
 def test_python_imports_the_installed_package_not_the_checkout(installed: Installed) -> None:
-    proc = checked(installed.run(installed.python, "-c", "import ppo_core, dashboard, ppo_core.demo as demo; "
+    proc = checked(installed.run(installed.python, "-c", "import ppo_core, dashboard, ppo_core.sharing.demo as demo; "
                                  "print(ppo_core.__file__); print(dashboard.__file__); "
                                  "print(demo.demo_checkpoint_path())"))
     library, dashboard, demo = (Path(line) for line in proc.stdout.split())

@@ -1,6 +1,6 @@
 """workers=2 (a second process steps half of the envs and trains the critic) against workers=1, on real envs.
 
-The claim in ppo_core/parallel.py is strong: same seed, same numbers, bit for bit. These tests hold it to
+The claim in ppo_core/training/parallel.py is strong: same seed, same numbers, bit for bit. These tests hold it to
 that on every path where the two processes have to meet (clipped gradient norms, target-KL early stops,
 truncation bootstraps, categorical sampling, a resume), and check that a stop, a dead second process
 and a run started from the run layer behave.
@@ -20,11 +20,11 @@ from typing import Any
 import pytest
 import torch
 
-from ppo_core.checkpoint import load_checkpoint
-from ppo_core.config import ConfigError, PPOConfig
-from ppo_core.parallel import START_METHOD_ENV, SecondWorkerError, start_method
-from ppo_core.records import BaseSink, UpdateRecord
+from ppo_core.common.records import BaseSink, UpdateRecord
+from ppo_core.config.ppo_config import ConfigError, PPOConfig
 from ppo_core.runs.manager import RunManager
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.training.parallel import START_METHOD_ENV, SecondWorkerError, start_method
 from tests.test_trainer import Recorder, StopAfterPolls, learning_metrics
 from tests.waiting import HANG_GUARD_S, wait_until
 
@@ -54,7 +54,7 @@ def weights_of(run_dir: Path) -> dict[str, torch.Tensor]:
 
 def train_both(tmp_path: Path, config: PPOConfig, **kwargs: Any) -> tuple[Recorder, Recorder]:
     """Train ``config`` with workers=1 and workers=2; assert the same records and the same final weights."""
-    from ppo_core.trainer import train
+    from ppo_core.training.trainer import train
 
     recs = []
     for workers in (1, 2):
@@ -88,7 +88,7 @@ class EvaluationRecorder(Recorder):
 
 def test_periodic_evaluations_split_over_both_processes_give_every_episode_exactly(tmp_path: Path,
                                                                                   started_by: str) -> None:
-    from ppo_core.trainer import train
+    from ppo_core.training.trainer import train
 
     # 7 episodes: an odd count, so the two halves differ in size; norm_obs: the policy carries statistics.
     config = SMALL.replace(total_timesteps=4 * 64 * 4, eval_every=4 * 64 * 2, eval_episodes=7, eval_seed=11,
@@ -129,7 +129,7 @@ def test_categorical_policy_samples_the_same_actions(tmp_path: Path) -> None:
 def test_running_statistics_put_the_two_processes_in_lockstep_exactly(tmp_path: Path, started_by: str) -> None:
     # The fast preset's kind of run: observation normalisation and return scaling (statistics that move
     # every step with every env's data), truncation bootstraps, clipped gradients, an annealed rate.
-    from ppo_core.presets import get_preset
+    from ppo_core.config.presets import get_preset
 
     config = get_preset("fast").replace(num_envs=4, num_steps=64, num_minibatches=4, update_epochs=2,
                                         total_timesteps=4 * 64 * 5)
@@ -140,7 +140,7 @@ def test_running_statistics_put_the_two_processes_in_lockstep_exactly(tmp_path: 
 
 
 def test_a_stop_in_lockstep_ends_both_processes_at_the_same_step(tmp_path: Path, started_by: str) -> None:
-    from ppo_core.trainer import train
+    from ppo_core.training.trainer import train
 
     control = StopAfterPolls(64 + 10)
     result = train(SMALL.replace(workers=2, norm_obs=True, total_timesteps=10_000), tmp_path, control=control)
@@ -149,7 +149,7 @@ def test_a_stop_in_lockstep_ends_both_processes_at_the_same_step(tmp_path: Path,
 
 
 def test_a_resume_continues_the_same_way_with_either_worker_count(tmp_path: Path, started_by: str) -> None:
-    from ppo_core.trainer import train
+    from ppo_core.training.trainer import train
 
     first = SMALL.replace(total_timesteps=4 * 64 * 2, norm_obs=True)  # the second process must load obs_rms
     train(first, tmp_path / "start")
@@ -164,7 +164,7 @@ def test_a_resume_continues_the_same_way_with_either_worker_count(tmp_path: Path
 
 
 def test_stop_mid_rollout_keeps_the_last_update_and_ends_the_second_process(tmp_path: Path) -> None:
-    from ppo_core.trainer import train
+    from ppo_core.training.trainer import train
 
     control = StopAfterPolls(64 + 10)  # one full rollout of 64 steps, then 9 steps of the next
     result = train(SMALL.replace(workers=2, total_timesteps=10_000), tmp_path, control=control)
@@ -182,7 +182,7 @@ class KillSecondWorkerAfterFirstUpdate(BaseSink):
 
 
 def test_a_dead_second_process_fails_the_run_with_a_message_instead_of_hanging(tmp_path: Path, started_by: str) -> None:
-    from ppo_core.trainer import train
+    from ppo_core.training.trainer import train
 
     with pytest.raises(SecondWorkerError, match=r"second worker process \(workers=2\) died \(exit code -9\)"):
         train(SMALL.replace(workers=2, total_timesteps=10_000, checkpoint_every=1), tmp_path,
@@ -243,7 +243,7 @@ def test_ctrl_c_in_a_terminal_stops_a_two_worker_cli_run_cleanly(tmp_path: Path,
     second process re-ran the command line, `python -m ppo_core` having no main guard)."""
     import subprocess
 
-    from ppo_core.store import RunStore
+    from ppo_core.store.run_store import RunStore
 
     repo = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PPO_LAB_HOME": str(tmp_path), START_METHOD_ENV: started_by, "SDL_VIDEODRIVER": "dummy",
@@ -276,7 +276,8 @@ def test_the_second_process_ends_when_the_trainers_process_is_killed(tmp_path: P
     import subprocess
 
     repo = Path(__file__).resolve().parents[1]
-    script = ("import sys; from ppo_core.config import PPOConfig; from ppo_core.trainer import train\n"
+    script = ("import sys; from ppo_core.config.ppo_config import PPOConfig\n"
+              "from ppo_core.training.trainer import train\n"
               "if __name__ == '__main__':\n"
               "    cfg = PPOConfig(env_id='LunarLanderContinuous-v3', num_envs=4, num_steps=64, num_minibatches=4,\n"
               "                    update_epochs=2, hidden_size=16, workers=2, total_timesteps=10_000_000)\n"

@@ -9,12 +9,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from ppo_core.checkpoint import load_checkpoint, save_checkpoint
-from ppo_core.config import PPOConfig
-from ppo_core.evaluation import evaluate
-from ppo_core.policy import load_policy
-from ppo_core.records import EvaluationRecord, UpdateRecord
-from ppo_core.trainer import train
+from ppo_core.common.records import EvaluationRecord, UpdateRecord
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.sharing.evaluation import evaluate
+from ppo_core.sharing.policy import load_policy
+from ppo_core.store.checkpoint import load_checkpoint, save_checkpoint
+from ppo_core.training.trainer import train
 from tests.test_trainer import Recorder, learning_metrics
 
 pytestmark = pytest.mark.slow  # real runs with periodic evaluations

@@ -7,12 +7,12 @@ import dataclasses
 import pytest
 import torch
 
-from ppo_core.buffer import RolloutBatch
-from ppo_core.config import PPOConfig
-from ppo_core.engines import make_engine
-from ppo_core.envs import SpaceSpec
-from ppo_core.networks import build_networks, build_optimizer
-from ppo_core.ppo import LossSettings, clipped_surrogate_loss, explained_variance, ppo_update, value_loss
+from ppo_core.algorithm.buffer import RolloutBatch
+from ppo_core.algorithm.engines import make_engine
+from ppo_core.algorithm.networks import build_networks, build_optimizer
+from ppo_core.algorithm.ppo import LossSettings, clipped_surrogate_loss, explained_variance, ppo_update, value_loss
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.envs.factory import SpaceSpec
 
 EPS = 0.2
 

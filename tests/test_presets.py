@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from ppo_core.config import ConfigError, PPOConfig
-from ppo_core.envs import check_config
-from ppo_core.presets import PRESETS, get_preset, preset_names
+from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.presets import PRESETS, get_preset, preset_names
+from ppo_core.envs.factory import check_config
 
 #: Long runs that share nothing: each may go to either pytest-xdist worker (tests/conftest.py).
 SPREAD_OVER_WORKERS = True
@@ -141,8 +141,8 @@ def test_fast_preset_differs_from_seed_where_it_claims_to() -> None:
 @pytest.mark.parametrize("name", preset_names())
 def test_every_preset_trains_with_the_real_engine(name: str, tmp_path: Path) -> None:
     """Two real updates on the real env: the preset is accepted end to end, not only by validate()."""
-    from ppo_core.records import BaseSink, UpdateRecord
-    from ppo_core.trainer import train
+    from ppo_core.common.records import BaseSink, UpdateRecord
+    from ppo_core.training.trainer import train
 
     cfg = get_preset(name)
     cfg = cfg.replace(total_timesteps=2 * cfg.batch_size, target_return=None)

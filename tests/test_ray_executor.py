@@ -21,9 +21,7 @@ import pytest
 
 ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -r requirements-ray.txt)")
 
-from ppo_core.checkpoint import load_checkpoint  # noqa: E402 - after the skip: nothing to import without Ray
-from ppo_core.config import PPOConfig  # noqa: E402
-from ppo_core.policy import load_policy  # noqa: E402
+from ppo_core.config.ppo_config import PPOConfig  # noqa: E402
 from ppo_core.runs import RunManager  # noqa: E402
 from ppo_core.runs.ray_executor import (  # noqa: E402
     KILLED_MESSAGE,
@@ -36,7 +34,9 @@ from ppo_core.runs.ray_executor import (  # noqa: E402
 from ppo_core.search.grid import launch_sweep, sweep_table  # noqa: E402
 from ppo_core.search.records import SweepStore  # noqa: E402
 from ppo_core.search.spec import parse_sweep  # noqa: E402
-from ppo_core.store import RunStore  # noqa: E402
+from ppo_core.sharing.policy import load_policy  # noqa: E402
+from ppo_core.store.checkpoint import load_checkpoint  # noqa: E402 - after the skip: nothing to import without Ray
+from ppo_core.store.run_store import RunStore  # noqa: E402
 from tests.waiting import HANG_GUARD_S, wait_until  # noqa: E402
 
 pytestmark = pytest.mark.slow  # a local Ray cluster and its actors
@@ -214,7 +214,7 @@ def test_the_sweep_removes_only_folders_whose_actor_is_gone(tmp_path: Path) -> N
     import subprocess
     import sys
 
-    from ppo_core.processes import process_identity
+    from ppo_core.common.processes import process_identity
 
     gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
                           check=True)

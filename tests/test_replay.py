@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 import torch
 
-from ppo_core.config import ConfigError, PPOConfig
-from ppo_core.evaluation import evaluate
-from ppo_core.policy import load_policy
-from ppo_core.replay import EpisodeTrace, action_labels, encode_episodes, play_and_encode, play_episodes
-from ppo_core.trainer import train
-from ppo_core.video import encode_mp4, macro_block_size, side_by_side_frames
+from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.sharing.evaluation import evaluate
+from ppo_core.sharing.policy import load_policy
+from ppo_core.sharing.replay import EpisodeTrace, action_labels, encode_episodes, play_and_encode, play_episodes
+from ppo_core.sharing.video import encode_mp4, macro_block_size, side_by_side_frames
+from ppo_core.training.trainer import train
 
 ENV_ID = "LunarLanderContinuous-v3"
 TINY = dict(env_id=ENV_ID, num_envs=2, num_steps=64, num_minibatches=2, update_epochs=1, total_timesteps=256)
@@ -305,7 +305,7 @@ def test_a_1000_step_episode_renders_and_encodes(policy, tmp_path: Path, record_
 # ---------------------------------------------------------------------- the dashboard's replaying helpers
 def test_dashboard_evaluation_is_kept_in_the_store_and_read_back(checkpoints, tmp_path: Path) -> None:
     from dashboard import replaying
-    from ppo_core.store import RunStore
+    from ppo_core.store.run_store import RunStore
 
     store = RunStore(tmp_path / "lab")
     assert replaying.kept_evaluation(store, checkpoints[0], episodes=5, seed=2) is None
@@ -327,7 +327,7 @@ def test_dashboard_learning_video_is_cached_per_files_and_seed(checkpoints, tmp_
     import os
 
     from dashboard import replaying
-    from ppo_core.history import history_path
+    from ppo_core.store.history import history_path
 
     run = tmp_path / "run"
     for step, source in zip((1000, 2000), checkpoints, strict=True):

@@ -14,13 +14,13 @@ from pathlib import Path
 import pytest
 from streamlit.testing.v1 import AppTest
 
-from ppo_core.checkpoint import load_checkpoint
-from ppo_core.config import PPOConfig
-from ppo_core.history import list_history
-from ppo_core.kept_evaluations import file_sha256
-from ppo_core.records import CheckpointRecord
-from ppo_core.store import RunStore
-from ppo_core.version import code_version
+from ppo_core.common.file_hash import file_sha256
+from ppo_core.common.records import CheckpointRecord
+from ppo_core.common.version import code_version
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.store.history import list_history
+from ppo_core.store.run_store import RunStore
 from tests.test_learning_video import train_with_history  # the same run-with-history recipe
 
 APP = str(Path(__file__).resolve().parents[1] / "app.py")

@@ -6,11 +6,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ppo_core.config import PPOConfig
-from ppo_core.kept_evaluations import file_sha256
-from ppo_core.records import CheckpointRecord, EvaluationRecord
-from ppo_core.results import STANDARD_SEED
-from ppo_core.store import RunStore
+from ppo_core.common.file_hash import file_sha256
+from ppo_core.common.records import CheckpointRecord, EvaluationRecord
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.sharing.results import STANDARD_SEED
+from ppo_core.store.run_store import RunStore
 from tests.test_app_pages import open_app, seed_run, texts
 
 

@@ -1,4 +1,4 @@
-"""One definition of a run's result (ppo_core.results): a run that ends "solved" is solved by the standard
+"""One definition of a run's result (ppo_core.sharing.results): a run that ends "solved" is solved by the standard
 evaluation of its final checkpoint, with the same mean, and the CLI's train, list and eval say so alike."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from ppo_core.records import EvaluationRecord
-from ppo_core.results import (
+from ppo_core.common.records import EvaluationRecord
+from ppo_core.sharing.results import (
     STANDARD_EPISODES,
     STANDARD_SEED,
     evaluation_label,
@@ -21,7 +21,7 @@ from ppo_core.results import (
     run_result,
     training_reset_seed,
 )
-from ppo_core.store import RunStore
+from ppo_core.store.run_store import RunStore
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -54,7 +54,7 @@ def test_old_and_partial_evaluations_are_labelled_never_called_standard() -> Non
 
 
 def test_a_run_without_a_standard_evaluation_says_so(tmp_path: Path) -> None:
-    from ppo_core.config import PPOConfig
+    from ppo_core.config.ppo_config import PPOConfig
 
     store = RunStore(tmp_path)
     run_id = store.create_run(PPOConfig(env_id="CartPole-v1"), name="waiting")
@@ -94,10 +94,11 @@ def test_a_solved_run_is_solved_by_the_standard_evaluation_of_its_final_checkpoi
 
 def test_a_kept_final_evaluation_is_stored_with_the_files_hash(tmp_path: Path) -> None:
     """The store keeps the evaluation a checkpoint record carries as that file's (matched by its bytes)."""
-    from ppo_core.config import PPOConfig
-    from ppo_core.kept_evaluations import file_sha256, kept_evaluation
-    from ppo_core.records import CheckpointRecord
-    from ppo_core.store import StoreSink
+    from ppo_core.common.file_hash import file_sha256
+    from ppo_core.common.records import CheckpointRecord
+    from ppo_core.config.ppo_config import PPOConfig
+    from ppo_core.sharing.kept_evaluations import kept_evaluation
+    from ppo_core.store.run_store import StoreSink
 
     store = RunStore(tmp_path)
     run_id = store.create_run(PPOConfig(env_id="CartPole-v1"), name="kept")
@@ -115,9 +116,9 @@ def test_a_kept_final_evaluation_is_stored_with_the_files_hash(tmp_path: Path) -
 def test_a_forks_best_mean_is_its_own_never_its_parents(tmp_path: Path) -> None:
     """A fork (and a PBT copy) starts with its parent's recent episodes, for ranking; until it has played 100 of
     its own, its 100-episode mean is not its best (the Sweeps table showed a copy's donor's 330.33)."""
-    from ppo_core.config import PPOConfig
-    from ppo_core.records import BaseSink, UpdateRecord
-    from ppo_core.trainer import train
+    from ppo_core.common.records import BaseSink, UpdateRecord
+    from ppo_core.config.ppo_config import PPOConfig
+    from ppo_core.training.trainer import train
 
     class Updates(BaseSink):
         def __init__(self) -> None:

@@ -21,11 +21,12 @@ import gymnasium as gym
 import pytest
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
 
-from ppo_core.config import ConfigError, PPOConfig
+from ppo_core.common.processes import process_identity
+from ppo_core.config.ppo_config import ConfigError, PPOConfig
 from ppo_core.runs import RunError, RunManager, get_manager
 from ppo_core.runs.executors import ProcessExecutor
 from ppo_core.runs.worker import process_main
-from ppo_core.store import RunStore, process_identity
+from ppo_core.store.run_store import RunStore
 from tests.waiting import HANG_GUARD_S, wait_until
 
 pytestmark = pytest.mark.slow  # real worker processes
@@ -169,7 +170,7 @@ def test_killed_worker_is_interrupted_and_resumable(managers: list, tmp_path: Pa
 
 SERVER_SCRIPT = """
 import json, sys, time
-from ppo_core.config import PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.runs import RunManager
 manager = RunManager(sys.argv[1], executor=sys.argv[2])
 manager.launch(PPOConfig.from_dict(json.loads(sys.argv[3])), name=sys.argv[4])
@@ -178,7 +179,7 @@ time.sleep(600)
 
 EXITING_SERVER_SCRIPT = """
 import json, sys, time
-from ppo_core.config import PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.runs import RunManager
 if __name__ == "__main__":
     manager = RunManager(sys.argv[1])
@@ -190,9 +191,9 @@ if __name__ == "__main__":
 
 CLI_SCRIPT = """
 import json, sys
-from ppo_core.config import PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.runs import execute_run
-from ppo_core.store import RunStore, process_identity
+from ppo_core.store.run_store import RunStore, process_identity
 store = RunStore(sys.argv[1])
 run_id = store.create_run(PPOConfig.from_dict(json.loads(sys.argv[2])), "from-cli", source="cli")
 result = execute_run(sys.argv[1], run_id)
@@ -255,7 +256,7 @@ def test_exiting_server_stops_its_runs_with_a_checkpoint(tmp_path: Path) -> None
 
 UNGUARDED_MAIN = """
 import json, sys
-from ppo_core.config import PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.runs import get_manager
 
 manager = get_manager(sys.argv[1])  # at import, like a Streamlit page that AppTest runs as __main__

@@ -1,4 +1,4 @@
-"""ppo_core.stats against distributions whose answers are known (normal groups with a known shift)."""
+"""ppo_core.sharing.stats against distributions whose answers are known (normal groups with a known shift)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from ppo_core import stats
+from ppo_core.sharing import stats
 
 
 def _normal_groups(shift: float, n: int = 30, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:

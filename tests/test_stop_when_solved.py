@@ -9,15 +9,15 @@ from pathlib import Path
 import gymnasium as gym
 import pytest
 
-from ppo_core.checkpoint import load_checkpoint
-from ppo_core.config import ConfigError, PPOConfig
-from ppo_core.envs import check_config
-from ppo_core.evaluation import evaluate
-from ppo_core.policy import load_policy
-from ppo_core.presets import get_preset
-from ppo_core.records import BaseSink, EvaluationRecord
-from ppo_core.results import STANDARD_EPISODES, STANDARD_SEED, is_standard
-from ppo_core.trainer import train
+from ppo_core.common.records import BaseSink, EvaluationRecord
+from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.presets import get_preset
+from ppo_core.envs.factory import check_config
+from ppo_core.sharing.evaluation import evaluate
+from ppo_core.sharing.policy import load_policy
+from ppo_core.sharing.results import STANDARD_EPISODES, STANDARD_SEED, is_standard
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.training.trainer import train
 
 #: Long runs that share nothing: each may go to either pytest-xdist worker (tests/conftest.py).
 SPREAD_OVER_WORKERS = True

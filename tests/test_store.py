@@ -13,19 +13,12 @@ from pathlib import Path
 
 import pytest
 
-from ppo_core.config import PPOConfig
-from ppo_core.kept_evaluations import kept_evaluation
-from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, UpdateRecord
-from ppo_core.results import STANDARD_SEED
-from ppo_core.store import (
-    DB_FILENAME,
-    METRIC_FIELDS,
-    RunStore,
-    StoreError,
-    StoreSink,
-    process_alive,
-    process_identity,
-)
+from ppo_core.common.processes import process_alive, process_identity
+from ppo_core.common.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, UpdateRecord
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.sharing.kept_evaluations import kept_evaluation
+from ppo_core.sharing.results import STANDARD_SEED
+from ppo_core.store.run_store import DB_FILENAME, METRIC_FIELDS, RunStore, StoreError, StoreSink
 
 CONFIG = PPOConfig(env_id="Pendulum-v1", num_envs=2, num_steps=64, num_minibatches=2, update_epochs=2,
                    hidden_size=32, total_timesteps=1024)

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import pytest
 
-from ppo_core.config import PPOConfig
-from ppo_core.presets import get_preset
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.presets import get_preset
 from ppo_core.runs import RunManager, execute_run
-from ppo_core.store import DB_FILENAME, RunStore, StoreDamagedError
-from ppo_core.store_backup import BACKUP_KEEP, backup_if_due, backup_store, list_backups, recover_store
+from ppo_core.store.backup import BACKUP_KEEP, backup_if_due, backup_store, list_backups, recover_store
+from ppo_core.store.run_store import DB_FILENAME, RunStore, StoreDamagedError
 from tests.waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -160,7 +160,7 @@ def test_the_store_command_checks_backs_up_and_recovers(home: Path) -> None:
     env = {**os.environ, "PPO_LAB_HOME": str(home), "PYTHONPATH": str(REPO)}
 
     def store_cli(*args: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([sys.executable, "-m", "ppo_core.store_backup", *args], capture_output=True,
+        return subprocess.run([sys.executable, "-m", "ppo_core.store.backup", *args], capture_output=True,
                               text=True, env=env, timeout=120)
 
     assert "is sound" in store_cli("check").stdout

@@ -14,14 +14,14 @@ from typing import Any
 
 import pytest
 
-from ppo_core.config import ConfigError
-from ppo_core.policy import load_policy
+from ppo_core.config.ppo_config import ConfigError
 from ppo_core.runs import RunManager
 from ppo_core.search.cli import sweep_main
 from ppo_core.search.grid import best_run, launch_sweep, stop_sweep, sweep_table, time_to_solve
 from ppo_core.search.records import SweepStore
 from ppo_core.search.spec import load_sweep_file, parse_sweep
-from ppo_core.store import RunStore
+from ppo_core.sharing.policy import load_policy
+from ppo_core.store.run_store import RunStore
 from tests.waiting import wait_until
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -227,8 +227,9 @@ def test_nothing_imports_ray_and_a_missing_ray_gives_the_install_hint(tmp_path: 
     code = (
         "import sys\n"
         "sys.modules['ray'] = None  # as if Ray were not installed: import ray raises ImportError\n"
-        "import ppo_core, ppo_core.runs, ppo_core.store, ppo_core.search.cli, ppo_core.runs.ray_executor as rx\n"
-        "from ppo_core.config import ConfigError\n"
+        "import ppo_core, ppo_core.runs, ppo_core.store.run_store, ppo_core.search.cli\n"
+        "import ppo_core.runs.ray_executor as rx\n"
+        "from ppo_core.config.ppo_config import ConfigError\n"
         "try:\n"
         "    rx.RayExecutor()\n"
         "except RuntimeError as exc:\n"

@@ -19,7 +19,7 @@ import pytest
 
 from ppo_core.search.optuna_search import load_study
 from ppo_core.search.records import SweepStore
-from ppo_core.store import RunStore
+from ppo_core.store.run_store import RunStore
 from tests.test_optuna_search import kill_a_sweep_runner_mid_trial
 from tests.waiting import wait_until
 

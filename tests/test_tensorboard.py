@@ -29,13 +29,13 @@ from tensorboardX.proto.event_pb2 import Event, SessionLog
 from tensorboardX.proto.plugin_hparams_pb2 import HParamsPluginData
 from tensorboardX.record_writer import masked_crc32c
 
-from ppo_core.checkpoint import load_checkpoint
-from ppo_core.config import PPOConfig
-from ppo_core.history import list_history
-from ppo_core.records import DIAGNOSTIC_NAMES, BaseSink, UpdateRecord
+from ppo_core.common.records import DIAGNOSTIC_NAMES, BaseSink, UpdateRecord
+from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.runs import execute_run
-from ppo_core.store import METRIC_FIELDS, RunStore
-from ppo_core.tensorboard_sink import TB_DIR, UPDATE_FIELDS
+from ppo_core.sharing.tensorboard_sink import TB_DIR, UPDATE_FIELDS
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.store.history import list_history
+from ppo_core.store.run_store import METRIC_FIELDS, RunStore
 from tests.waiting import HANG_GUARD_S
 
 pytestmark = pytest.mark.slow  # CLI runs write event files

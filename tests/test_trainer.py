@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 import torch
 
-from ppo_core.checkpoint import load_checkpoint
-from ppo_core.config import ConfigError, PPOConfig
-from ppo_core.evaluation import evaluate
-from ppo_core.policy import load_policy
-from ppo_core.records import BaseSink, EpisodeRecord, UpdateRecord
-from ppo_core.trainer import Trainer, train
+from ppo_core.common.records import BaseSink, EpisodeRecord, UpdateRecord
+from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.sharing.evaluation import evaluate
+from ppo_core.sharing.policy import load_policy
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.training.trainer import Trainer, train
 
 TINY = dict(env_id="LunarLanderContinuous-v3", num_envs=2, num_steps=32, num_minibatches=2, update_epochs=2,
             hidden_size=32, total_timesteps=64 * 3)

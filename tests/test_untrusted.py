@@ -11,12 +11,20 @@ from pathlib import Path
 
 import pytest
 
-from ppo_core.cli import main as cli_main
-from ppo_core.config import ConfigError, PPOConfig, read_config_file
-from ppo_core.envs import check_config
-from ppo_core.paths import check_run_name
+from ppo_core.cli.main import main as cli_main
+from ppo_core.common.paths import check_run_name
+from ppo_core.common.untrusted import (
+    MAX_BYTES,
+    MAX_DEPTH,
+    UntrustedTextError,
+    parse_json,
+    parse_yaml,
+    quote,
+    read_text,
+)
+from ppo_core.config.ppo_config import ConfigError, PPOConfig, read_config_file
+from ppo_core.envs.factory import check_config
 from ppo_core.search.spec import load_sweep_file, parse_sweep
-from ppo_core.untrusted import MAX_BYTES, MAX_DEPTH, UntrustedTextError, parse_json, parse_yaml, quote, read_text
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # The classic "billion laughs": 9 levels of 9 aliases each, ~350 bytes that expand to 9**9 strings.

@@ -18,14 +18,14 @@ import numpy as np
 import pytest
 import torch
 
-from ppo_core.checkpoint import load_checkpoint
-from ppo_core.config import PPOConfig
-from ppo_core.policy import Policy
-from ppo_core.presets import get_preset
-from ppo_core.records import BaseSink, EpisodeRecord, UpdateRecord, WeightLoad
+from ppo_core.common.records import BaseSink, EpisodeRecord, UpdateRecord, WeightLoad
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.presets import get_preset
 from ppo_core.runs import RunManager
-from ppo_core.store import RunStore
-from ppo_core.trainer import Trainer, parameters_sha256
+from ppo_core.sharing.policy import Policy
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.store.run_store import RunStore
+from ppo_core.training.trainer import Trainer, parameters_sha256
 
 pytestmark = pytest.mark.slow  # runs in worker processes load weights
 

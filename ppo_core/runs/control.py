@@ -13,45 +13,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ppo_core.records import Control, WeightLoad
-from ppo_core.store import RunStore
-from ppo_core.store_backup import backup_if_due
+from ppo_core.common.records import Control, WeightLoad
+from ppo_core.store.backup import backup_if_due
+from ppo_core.store.liveness import touch_process_marker
+from ppo_core.store.run_store import RunStore
 
 #: Values of runs.stop_requested. A user's stop ends the run as "stopped"; a shutting-down server's as
 #: "interrupted" (the user did not ask for it, and should resume it later).
 STOP_NONE, STOP_USER, STOP_SHUTDOWN = 0, 1, 2
 POLL_EVERY_S = 0.2  # stop flag refresh: "stop takes effect within a second" with room to spare
 HEARTBEAT_EVERY_S = 2.0
-
-
-_held_lock = threading.Lock()
-_held: dict[tuple[str, int], int] = {}
-
-
-def hold_run(home: Path, run_id: int) -> None:
-    """Note that this process is executing (or about to execute) ``run_id`` of ``home``.
-
-    A run whose recorded pid is this very process, but which nothing here holds, is a leftover of an
-    earlier server that had the same pid (common after a container restart): recovery marks it interrupted.
-    """
-    key = (str(Path(home).resolve()), int(run_id))
-    with _held_lock:
-        _held[key] = _held.get(key, 0) + 1
-
-
-def release_run(home: Path, run_id: int) -> None:
-    key = (str(Path(home).resolve()), int(run_id))
-    with _held_lock:
-        count = _held.get(key, 0) - 1
-        if count > 0:
-            _held[key] = count
-        else:
-            _held.pop(key, None)
-
-
-def held_here(home: Path, run_id: int) -> bool:
-    with _held_lock:
-        return (str(Path(home).resolve()), int(run_id)) in _held
 
 
 def owner_description(pid: int | None) -> str:
@@ -126,7 +97,6 @@ class RunWatcher:
                 now = time.monotonic()
                 if now - last_beat >= self.heartbeat_every:
                     if self.folder is not None:
-                        from ppo_core.runs.liveness import touch_process_marker
 
                         touch_process_marker(self.folder)
                     self.store.heartbeat(self.run_id)
@@ -139,7 +109,7 @@ class RunWatcher:
 
 
 class StoreControl:
-    """The :class:`~ppo_core.records.Control` of a stored run: stop via the watcher, live changes and weight
+    """The :class:`~ppo_core.common.records.Control` of a stored run: stop via the watcher, live changes and weight
     loads via the store.
 
     ``extra`` is an optional control of the caller's (e.g. the CLI's), combined with ours.

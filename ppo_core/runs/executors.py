@@ -19,6 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol
 
+from ppo_core.runs.ray_executor import RayExecutor
 from ppo_core.runs.worker import execute_run, process_main
 
 #: Signals that mean "someone ended this worker" rather than "it crashed": the run can simply be resumed.
@@ -147,7 +148,6 @@ def make_executor(name: str | Executor) -> Executor:
     if not isinstance(name, str):
         return name
     if name == "ray":  # an optional extra: imported only when asked for, so the app runs without Ray
-        from ppo_core.runs.ray_executor import RayExecutor
 
         return RayExecutor()
     if name not in EXECUTORS:

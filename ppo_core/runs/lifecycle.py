@@ -17,11 +17,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ppo_core.atomic import NoSpaceError, is_no_space, no_space_in
-from ppo_core.processes import ProcessLost
-from ppo_core.records import TrainResult
-from ppo_core.store import RunStore
-from ppo_core.store_backup import backup_quietly
+from ppo_core.common.atomic import NoSpaceError, is_no_space, no_space_in
+from ppo_core.common.processes import ProcessLost
+from ppo_core.common.records import TrainResult
+from ppo_core.store.backup import backup_quietly
+from ppo_core.store.run_store import RunStore
 
 
 class RunLifecycle:

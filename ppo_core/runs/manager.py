@@ -24,13 +24,17 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ppo_core.config import LIVE_FIELDS, ConfigError, PPOConfig
-from ppo_core.paths import check_run_name, lab_home, run_dir
-from ppo_core.records import ACTIVE_STATUSES
-from ppo_core.runs.control import STOP_SHUTDOWN, STOP_USER, held_here, hold_run, release_run
+from ppo_core.common.paths import check_run_name, lab_home, run_dir
+from ppo_core.common.processes import process_alive, process_identity
+from ppo_core.common.records import ACTIVE_STATUSES
+from ppo_core.config.ppo_config import LIVE_FIELDS, ConfigError, PPOConfig
+from ppo_core.envs.factory import check_config
+from ppo_core.runs.control import STOP_SHUTDOWN, STOP_USER
 from ppo_core.runs.executors import Executor, RunHandle, make_executor
-from ppo_core.runs.liveness import mark_abandoned_runs
-from ppo_core.store import CHECKPOINT_KINDS, RunStore, process_alive, process_identity
+from ppo_core.store.backup import backup_if_due
+from ppo_core.store.checkpoint import CheckpointError, load_checkpoint
+from ppo_core.store.liveness import held_here, hold_run, mark_abandoned_runs, release_run
+from ppo_core.store.run_store import CHECKPOINT_KINDS, RunStore
 
 JANITOR_EVERY_S = 5.0
 RESUMABLE_STATUSES = ("stopped", "interrupted")
@@ -49,7 +53,7 @@ class RunManager:
 
     ``max_concurrent`` bounds the runs this manager executes at once (default: one per CPU); the rest wait
     as "queued". ``executor`` is "process" (default), "thread" or an :class:`Executor` object.
-    Read the runs through ``manager.store`` (a :class:`ppo_core.store.RunStore`).
+    Read the runs through ``manager.store`` (a :class:`ppo_core.store.run_store.RunStore`).
     """
 
     def __init__(self, home: Path | str | None = None, max_concurrent: int | None = None,
@@ -93,7 +97,6 @@ class RunManager:
         or taken name. A group's runs are named ``<name>-seed<seed>``.
         """
         self._check_open()
-        from ppo_core.envs import check_config  # late: gymnasium
 
         check_config(config)  # its values and its env, before anything is queued
         seeds = [config.seed] if seeds is None else list(seeds)
@@ -131,7 +134,6 @@ class RunManager:
         origin = self.store.resolve_path(run["resume_from"])  # a fork not yet checkpointed: where it started
         resume_from = latest if latest.is_file() else origin if origin is not None and origin.is_file() else None
         if resume_from is not None:
-            from ppo_core.checkpoint import CheckpointError, load_checkpoint  # late: torch
 
             try:  # a damaged checkpoint is refused here, in one sentence, not as a failed run
                 load_checkpoint(resume_from)
@@ -408,7 +410,6 @@ class RunManager:
 
     def _janitor_loop(self, every: float) -> None:
         # Catches CLI runs that died without a word, and queued runs left by another server.
-        from ppo_core.store_backup import backup_if_due
 
         while not self._closed.wait(every):
             try:

@@ -4,11 +4,11 @@ Why an actor plus a bridge thread, rather than ``execute_run`` inside a Ray task
 see this machine's disk. So the actor trains into a private temporary folder and queues everything the
 trainer reports (episodes, metrics, events, checkpoint *bytes*, the ending); a bridge thread on the
 manager's side polls it every 0.2 s, writes those records into the same SQLite store as local runs (through
-:class:`~ppo_core.store.StoreSink`), writes the checkpoint bytes atomically into ``<home>/<run>/``, and hands
+:class:`~ppo_core.store.run_store.StoreSink`), writes the checkpoint bytes atomically into ``<home>/<run>/``, and hands
 the actor the run's stop flag, pending live changes and weight loads (``RunManager.load_weights``: the
 checkpoint's bytes, written into the actor's folder and loaded at the trainer's next update) on each poll.
 The bridge also writes the run's TensorBoard event files into ``<home>/<run>/tb/`` (a
-:class:`~ppo_core.tensorboard_sink.TensorBoardSink` beside the StoreSink), and the actor ships each new
+:class:`~ppo_core.sharing.tensorboard_sink.TensorBoardSink` beside the StoreSink), and the actor ships each new
 checkpoint-history file (``history/step_<N>.pt``, which the trainer writes without telling its sinks) with its
 poll answer, until the bridge has written it into ``<home>/<run>/history/`` (thinned there with
 ``prune_history``, as a local run's). Resume and fork ship the starting checkpoint's bytes to the actor. If
@@ -34,10 +34,24 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from ppo_core.atomic import atomic_write
-from ppo_core.history import history_path, list_history, prune_history
-from ppo_core.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, TrainResult, UpdateRecord
+from ppo_core.common.atomic import atomic_write
+from ppo_core.common.paths import run_dir
+from ppo_core.common.processes import ProcessLost, process_alive, process_identity
+from ppo_core.common.records import (
+    CheckpointRecord,
+    EpisodeRecord,
+    EvaluationRecord,
+    TrainResult,
+    UpdateRecord,
+    WeightLoad,
+)
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.runs.control import STOP_NONE, STOP_SHUTDOWN
 from ppo_core.runs.lifecycle import RunLifecycle
+from ppo_core.sharing.tensorboard_sink import TensorBoardSink
+from ppo_core.store.history import history_path, list_history, prune_history
+from ppo_core.store.run_store import RunStore, StoreSink
+from ppo_core.training.trainer import Trainer
 
 RAY_MISSING = "the 'ray' executor needs Ray, which is not installed: pip install -r requirements-ray.txt"
 POLL_EVERY_S = 0.2  # the same stop latency as a local run's watcher
@@ -142,7 +156,6 @@ def sweep_stale_folders(parent: str | Path | None = None) -> list[str]:
     """
     import json
 
-    from ppo_core.processes import process_alive
 
     removed = []
     for folder in Path(parent or tempfile.gettempdir()).glob(f"{RAY_FOLDER_PREFIX}*"):
@@ -189,14 +202,12 @@ class RunActor:
     def _write_owner(self) -> None:
         import json
 
-        from ppo_core.processes import process_identity
 
         (self._folder / OWNER_FILE).write_text(json.dumps({"pid": os.getpid(),
                                                              "pid_start": process_identity(os.getpid())}))
 
     def describe(self) -> dict[str, Any]:
         """Where this actor runs: pid (+ start identity, computed here, on its own host) and host name."""
-        from ppo_core.store import process_identity
 
         pid = os.getpid()
         try:
@@ -243,7 +254,6 @@ class RunActor:
         return [i for i in out if i[0] not in ENDINGS] + history + [i for i in out if i[0] in ENDINGS]
 
     def _receive_load(self, load: dict[str, Any]) -> None:
-        from ppo_core.records import WeightLoad
 
         request_id = int(load["id"])
         with self._lock:
@@ -281,15 +291,12 @@ class RunActor:
     # -- called from the training thread
     def _train(self, config: dict[str, Any], run_name: str, resume_from: Path | None) -> None:
         try:
-            from ppo_core.config import PPOConfig
-            from ppo_core.trainer import Trainer
 
             trainer = Trainer(PPOConfig.from_dict(config), self._folder / run_name, sinks=[_QueueSink(self)],
                               control=_ActorControl(self), resume_from=resume_from)
             result = trainer.run()
             self._send(("end", result.status, result.message, result.global_step, result.best_mean_return))
         except BaseException as exc:  # noqa: BLE001 - reported to the manager, which records it as "failed"
-            from ppo_core.processes import ProcessLost
 
             # A lost process (the second worker) is named as such: the bridge ends the run resumable.
             name = ProcessLost.__name__ if isinstance(exc, ProcessLost) else type(exc).__name__
@@ -457,7 +464,6 @@ class RayRunHandle:
     def kill(self) -> None:
         """End the actor without a checkpoint and record the run as interrupted right here: the caller (a
         manager shutting down) may exit before the bridge thread gets to write it."""
-        from ppo_core.store import RunStore
 
         self._killed = True
         actor = self.actor
@@ -474,7 +480,6 @@ class RayRunHandle:
 
     # -- the bridge thread
     def _bridge(self) -> None:
-        from ppo_core.store import RunStore
 
         store = RunStore(self.home)
         try:
@@ -491,11 +496,6 @@ class RayRunHandle:
             store.close()
 
     def _relay(self, store: Any) -> None:
-        from ppo_core.config import PPOConfig
-        from ppo_core.paths import run_dir
-        from ppo_core.runs.control import STOP_NONE, STOP_SHUTDOWN
-        from ppo_core.store import StoreSink
-        from ppo_core.tensorboard_sink import TensorBoardSink
 
         ray = require_ray()
         run = store.get_run(self.run_id)
@@ -594,7 +594,6 @@ class RayRunHandle:
         kind = item[0]
         if kind == "start":
             _, config, resumed_from_step = item
-            from ppo_core.config import PPOConfig
 
             PPOConfig.from_dict(config, validate=False).save(folder / "config.json")
             sink.on_start(config, folder, resumed_from_step)

@@ -16,15 +16,18 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from ppo_core.atomic import NoSpaceError, is_no_space
-from ppo_core.config import PPOConfig
-from ppo_core.paths import run_dir
-from ppo_core.records import ACTIVE_STATUSES, Control, Sink, TrainResult
-from ppo_core.runs.control import RunWatcher, StoreControl, hold_run, release_run
+from ppo_core.common.atomic import NoSpaceError, is_no_space
+from ppo_core.common.paths import run_dir
+from ppo_core.common.processes import process_identity
+from ppo_core.common.records import ACTIVE_STATUSES, Control, Sink, TrainResult
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.envs.factory import check_config
+from ppo_core.runs.control import RunWatcher, StoreControl
 from ppo_core.runs.lifecycle import RunLifecycle, ending_of, full_path
-from ppo_core.runs.liveness import remove_process_marker, write_process_marker
-from ppo_core.store import RunStore, StoreError, StoreSink, process_identity
-from ppo_core.tensorboard_sink import TensorBoardSink
+from ppo_core.sharing.tensorboard_sink import TensorBoardSink
+from ppo_core.store.liveness import hold_run, release_run, remove_process_marker, write_process_marker
+from ppo_core.store.run_store import RunStore, StoreError, StoreSink
+from ppo_core.training.trainer import Trainer
 
 
 def execute_run(
@@ -39,7 +42,7 @@ def execute_run(
     """Train stored run ``run_id`` here and now; return how it ended.
 
     Marks the run running (pid, host, heartbeat), trains it with a :class:`StoreSink` and a
-    :class:`~ppo_core.tensorboard_sink.TensorBoardSink` (plus ``extra_sinks``)
+    :class:`~ppo_core.sharing.tensorboard_sink.TensorBoardSink` (plus ``extra_sinks``)
     and a :class:`StoreControl` (combined with ``control``), then records the ending: completed / stopped /
     diverged from the trainer, interrupted when a signal or the loss of the parent server stopped it, failed
     with the traceback when it raised (the exception is re-raised after it is recorded).
@@ -77,8 +80,6 @@ def _execute(store: RunStore, run: dict[str, Any], control: Control | None, extr
     sink = StoreSink(store, run_id)
     tensorboard = TensorBoardSink()  # <run>/tb/ unless the config's `tensorboard` is off
     try:
-        from ppo_core.envs import check_config
-        from ppo_core.trainer import Trainer  # late: torch + gymnasium take seconds to import
 
         config = PPOConfig.from_dict(run["config"])  # validates again: the row may come from anywhere
         check_config(config)

@@ -14,8 +14,10 @@ import threading
 from collections.abc import Sequence
 from typing import Any, NoReturn
 
-from ppo_core.config import ConfigError
-from ppo_core.paths import lab_home
+from ppo_core.common.paths import lab_home
+from ppo_core.config.ppo_config import ConfigError
+from ppo_core.runs import RunManager
+from ppo_core.runs.ray_executor import RayExecutor, shutdown_ray
 from ppo_core.search.runner import OUTCOME_EXIT, run_search
 from ppo_core.search.spec import EXECUTOR_NAMES, SweepSpec, describe_params, load_sweep_file
 
@@ -25,7 +27,6 @@ EXIT_OK, EXIT_RUNS_FAILED, EXIT_BAD_INPUT, EXIT_ABORTED = 0, 1, 2, 130
 def make_executor(name: str, ray_address: str | None = None) -> Any:
     """The executor object for ``name``; "ray" needs Ray installed (ConfigError with the install hint)."""
     if name == "ray":
-        from ppo_core.runs.ray_executor import RayExecutor
 
         try:
             return RayExecutor(ray_address)
@@ -99,7 +100,6 @@ def dry_run_lines(spec: SweepSpec) -> list[str]:
 
 
 def _run(spec: SweepSpec, executor: Any, *, resume: bool = False) -> int:
-    from ppo_core.runs import RunManager
 
     manager = RunManager(lab_home(), max_concurrent=spec.max_concurrent, executor=executor)
     interrupted = threading.Event()
@@ -118,7 +118,6 @@ def _run(spec: SweepSpec, executor: Any, *, resume: bool = False) -> int:
     finally:
         manager.shutdown()
         if spec.executor == "ray":
-            from ppo_core.runs.ray_executor import shutdown_ray
 
             shutdown_ray()  # this process owns its Ray session: end it (and a local instance) cleanly now
         for sig, handler in previous.items():

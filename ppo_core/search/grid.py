@@ -10,11 +10,12 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from ppo_core.config import ConfigError
-from ppo_core.records import ACTIVE_STATUSES
+from ppo_core.common.records import ACTIVE_STATUSES
+from ppo_core.config.ppo_config import ConfigError
+from ppo_core.envs.solved import solved_threshold
 from ppo_core.search.records import SweepStore
 from ppo_core.search.spec import SweepSpec, Trial
-from ppo_core.solved import solved_threshold
+from ppo_core.store.run_store import RunStore
 
 SOLVED_WINDOW = 100  # episodes in the moving mean that must reach the threshold
 #: The message a queued run of an interrupted sweep ends with; a resume starts these again.
@@ -66,7 +67,7 @@ def _run_names(spec: SweepSpec, trial: Trial) -> list[str]:
 def time_to_solve(episodes: Sequence[Mapping[str, Any]], threshold: float | None,
                   window: int = SOLVED_WINDOW) -> float | None:
     """Training wall time (s) of the first episode at which the mean of the last ``window`` returns reaches
-    ``threshold``; None if it never does or there is no threshold (ppo_core.solved). A mean over fewer
+    ``threshold``; None if it never does or there is no threshold (ppo_core.envs.solved). A mean over fewer
     than ``window`` episodes does not count."""
     if threshold is None:
         return None
@@ -85,7 +86,6 @@ def sweep_table(home: Path | str, sweep_id: int) -> list[dict[str, Any]]:
     """One row per run of the sweep: run id/name, trial, seed, each swept value, status, steps, best mean of
     100 episodes and time to solve (to the run's env's solved threshold). Best runs first (by best mean,
     unknown last)."""
-    from ppo_core.store import RunStore
 
     store, sweeps = RunStore(home), SweepStore(home)
     try:

@@ -28,10 +28,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ppo_core.config import ConfigError
-from ppo_core.records import ACTIVE_STATUSES
+from ppo_core.common.records import ACTIVE_STATUSES
+from ppo_core.config.ppo_config import ConfigError
 from ppo_core.search.records import SweepStore
 from ppo_core.search.spec import OptunaSettings, RandomParam, SweepSpec, describe_params
+from ppo_core.sharing.kept_evaluations import evaluate_and_keep
+from ppo_core.sharing.results import STANDARD_SEED
+from ppo_core.store.liveness import mark_abandoned_runs
 
 OPTUNA_FILENAME = "optuna.sqlite3"
 POLL_SECONDS = 0.5
@@ -340,8 +343,6 @@ class OptunaRunner:
             self.log(f"  trial {trial.number}: run {status} ({run['message']})")
 
     def _evaluate(self, run_id: int, path: str) -> dict[str, Any]:
-        from ppo_core.kept_evaluations import evaluate_and_keep
-        from ppo_core.results import STANDARD_SEED
 
         # The first eval_episodes of the standard evaluation's seeds (all of it at 100): unseen in training.
         return evaluate_and_keep(self.store, path, episodes=self.settings.eval_episodes, seed=STANDARD_SEED,
@@ -393,7 +394,6 @@ class OptunaRunner:
         params re-queued so that the next ask resumes the same run. Returns the re-queued trial numbers."""
         import optuna
 
-        from ppo_core.runs.liveness import mark_abandoned_runs
 
         mark_abandoned_runs(self.store)
         requeued = []

@@ -35,9 +35,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ppo_core.records import ACTIVE_STATUSES
+from ppo_core.common.paths import run_dir
+from ppo_core.common.records import ACTIVE_STATUSES
+from ppo_core.runs.manager import FORKED_CHECKPOINT_NAME, RunError
 from ppo_core.search.records import SweepStore
 from ppo_core.search.spec import PBTSettings, RandomParam, SweepSpec, describe_params
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.store.run_store import RunStore
 
 EXPLOIT_EVENT = "pbt_exploit"
 EXPLORE_EVENT = "pbt_explore"
@@ -249,8 +253,6 @@ class PBTRunner:
         """The loser's trainer loads the donor's latest checkpoint at its next update and goes on with its own
         step count and budget. True: copied; False: the run ended first (nothing to copy into); None: the
         load was refused or not taken in time (the caller forks instead)."""
-        from ppo_core.paths import run_dir
-        from ppo_core.runs.manager import RunError
 
         donor_run = self.store.get_run(donor.run_id)
         loser_mean, donor_mean = scores[loser.slot], scores[donor.slot]
@@ -321,9 +323,6 @@ class PBTRunner:
 
     def _exploit_by_fork(self, loser: Member, loser_run: dict[str, Any], donor: Member, scores: dict[int, float],
                          values: dict[str, Any], how: dict[str, str]) -> bool:
-        from ppo_core.checkpoint import load_checkpoint
-        from ppo_core.paths import run_dir
-        from ppo_core.runs.manager import FORKED_CHECKPOINT_NAME, RunError
 
         donor_run = self.store.get_run(donor.run_id)
         step, loser_mean, donor_mean = loser_run["global_step"], scores[loser.slot], scores[donor.slot]
@@ -377,7 +376,6 @@ def pbt_lineage(home: Path | str, sweep_id: int) -> list[dict[str, Any]]:
     for a stretch its run went on from), the donor it copied (parent_run_id, donor_member, donor_step), the
     step it started from and the step it reached, its values, generation, mode (start | in_process | fork)
     and the exploit/explore texts."""
-    from ppo_core.store import RunStore
 
     store, sweeps = RunStore(home), SweepStore(home)
     try:

@@ -17,9 +17,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ppo_core.config import ConfigError
-from ppo_core.processes import process_alive, process_identity
+from ppo_core.common.processes import process_alive, process_identity
+from ppo_core.config.ppo_config import ConfigError
 from ppo_core.search.spec import SweepSpec, Trial
+from ppo_core.store.run_store import DB_FILENAME, RunStore
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS sweeps (
@@ -45,7 +46,6 @@ class SweepStore:
     """The sweeps tables, in the lab's SQLite file next to the run store's tables (one connection per thread)."""
 
     def __init__(self, home: Path | str) -> None:
-        from ppo_core.store import DB_FILENAME, RunStore
 
         self.home = Path(home).expanduser().resolve()
         # The run store's per-thread connections serve the sweep tables too; its tables (and WAL mode)

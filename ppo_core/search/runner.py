@@ -14,9 +14,11 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from ppo_core.config import ConfigError
-from ppo_core.records import ACTIVE_STATUSES
+from ppo_core.common.records import ACTIVE_STATUSES
+from ppo_core.config.ppo_config import ConfigError
 from ppo_core.search.grid import NOT_STARTED_MESSAGE, best_run, launch_sweep, resume_grid
+from ppo_core.search.optuna_search import OptunaRunner, create_study, load_study, study_exists
+from ppo_core.search.pbt import PBTRunner
 from ppo_core.search.records import SweepStore, runner_alive
 from ppo_core.search.spec import SweepSpec
 
@@ -67,7 +69,6 @@ def _record(manager: Any, sweeps: SweepStore, spec: SweepSpec) -> int:
     if manager.store.find_run(first) is not None:
         raise ConfigError("name", spec.name, f"a sweep name whose run names are free ({first!r} is taken)")
     if spec.method == "optuna":
-        from ppo_core.search.optuna_search import study_exists
 
         if study_exists(manager.home, spec.name):
             raise ConfigError("name", spec.name, "a sweep name whose Optuna study is free (one of that name exists)")
@@ -120,7 +121,6 @@ def _wait_for_runs(manager: Any, sweeps: SweepStore, sweep_id: int, interrupted:
 
 def _run_optuna(manager: Any, spec: SweepSpec, sweep_id: int, resume: bool, interrupted: threading.Event,
                 log: Log) -> str:
-    from ppo_core.search.optuna_search import OptunaRunner, create_study, load_study
 
     study = load_study(manager.home, spec.name, spec) if resume else create_study(manager.home, spec)
     runner = OptunaRunner(manager, spec, sweep_id, study, log=log)
@@ -136,7 +136,6 @@ def _run_optuna(manager: Any, spec: SweepSpec, sweep_id: int, resume: bool, inte
 
 def _run_pbt(manager: Any, spec: SweepSpec, sweep_id: int, resume: bool, interrupted: threading.Event,
              log: Log) -> str:
-    from ppo_core.search.pbt import PBTRunner
 
     runner = PBTRunner(manager, spec, sweep_id, log=log)
     if resume:

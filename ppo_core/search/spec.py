@@ -27,7 +27,7 @@ A sweep file (YAML or JSON) names a method and its search::
     #                interval: <env steps>, fraction: 0.25, factors: [0.8, 1.25], resample_probability: 0.25,
     #                init: sample | config | [{learning_rate: 3e-3}, ...] (one a member), sample_seed: 0
 
-Every error is a :class:`~ppo_core.config.ConfigError` naming the key (``space.learning_rate``,
+Every error is a :class:`~ppo_core.config.ppo_config.ConfigError` naming the key (``space.learning_rate``,
 ``population``, ...) and what is allowed, raised before any row, study or run exists.
 """
 
@@ -42,9 +42,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
-from ppo_core.config import LIVE_FIELDS, ConfigError, PPOConfig, coerce, field_spec, read_config_file
-from ppo_core.paths import check_run_name
-from ppo_core.untrusted import UntrustedTextError, load_file
+from ppo_core.common.paths import check_run_name
+from ppo_core.common.untrusted import UntrustedTextError, load_file
+from ppo_core.config.ppo_config import LIVE_FIELDS, ConfigError, PPOConfig, coerce, field_spec, read_config_file
+from ppo_core.config.presets import get_preset
+from ppo_core.envs.factory import check_config
 
 EXECUTOR_NAMES = ("process", "thread", "ray")
 METHODS = ("grid", "random", "optuna", "pbt")
@@ -471,7 +473,6 @@ def _name(value: Any, default: str) -> str:
 
 
 def _base_config(data: Mapping[str, Any]) -> tuple[PPOConfig, str | None]:
-    from ppo_core.presets import get_preset
 
     preset = data.get("preset")
     base = get_preset(preset) if preset is not None else PPOConfig()
@@ -572,7 +573,6 @@ def _check_space_configs(base: PPOConfig, space: dict[str, RandomParam], key: st
 
 
 def _check_envs(base: PPOConfig, env_ids: set[str]) -> None:
-    from ppo_core.envs import check_config  # late: gymnasium
 
     for env_id in sorted(env_ids):  # making an env is slow: each distinct one once (env_id may be swept too)
         check_config(base.replace(env_id=env_id))

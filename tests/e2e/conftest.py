@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Browser, BrowserContext, Page, sync_playwright
 
-from ppo_core.store import RunStore
+from ppo_core.store.run_store import RunStore
 
 from .helpers import CHROMIUM, CHROMIUM_ARGS, CHROMIUM_MISSING, StreamlitServer, screenshot, start_streamlit
 

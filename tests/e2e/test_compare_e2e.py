@@ -17,10 +17,11 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Page, expect
 
-from ppo_core.kept_evaluations import STANDARD_EPISODES, evaluate_and_keep
-from ppo_core.presets import get_preset
+from ppo_core.config.presets import get_preset
 from ppo_core.runs import execute_run
-from ppo_core.store import RunStore
+from ppo_core.sharing.kept_evaluations import evaluate_and_keep
+from ppo_core.sharing.results import STANDARD_EPISODES
+from ppo_core.store.run_store import RunStore
 
 from .helpers import (
     StreamlitServer,

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from playwright.sync_api import Page, expect
 
-from ppo_core.store import RunStore
+from ppo_core.store.run_store import RunStore
 
 from .helpers import (
     StreamlitServer,

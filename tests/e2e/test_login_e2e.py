@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Browser, BrowserContext, Page, Request, expect
 
-from ppo_core.config import PPOConfig
-from ppo_core.records import CheckpointRecord
-from ppo_core.store import RunStore
+from ppo_core.common.records import CheckpointRecord
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.store.run_store import RunStore
 
 from .helpers import StreamlitServer, assert_no_exception, screenshot, start_streamlit, wait_until_script_done
 

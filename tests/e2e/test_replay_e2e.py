@@ -14,11 +14,11 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Page, expect
 
-from ppo_core.checkpoint import load_checkpoint
-from ppo_core.config import PPOConfig
-from ppo_core.history import list_history
-from ppo_core.records import CheckpointRecord
-from ppo_core.store import RunStore
+from ppo_core.common.records import CheckpointRecord
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.store.history import list_history
+from ppo_core.store.run_store import RunStore
 from tests.test_learning_video import TINY, train_with_history
 
 from .helpers import StreamlitServer, assert_no_exception, open_page, screenshot, start_streamlit

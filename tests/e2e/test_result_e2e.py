@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Page, expect
 
-from ppo_core.store import RunStore
+from ppo_core.store.run_store import RunStore
 
 from .helpers import (
     CHROMIUM,

@@ -1,0 +1,24 @@
+"""The choice lists the config declares, in one place.
+
+Config's validation and :func:`ppo_core.config.ppo_config.hp` read them (and through the field specs the CLI's flags
+and the Train form's select boxes), the networks build the activation modules from :data:`ACTIVATIONS`, and
+the README points here. No torch import: config reads this module and must stay cheap to import.
+"""
+
+from __future__ import annotations
+
+#: Hidden-layer activations: the config's name -> the torch.nn module class of that name. Adding one is this
+#: one line plus its test: engine=auto trains it on autograd, engine=fused refuses it, naming it.
+ACTIVATIONS: dict[str, str] = {
+    "relu": "ReLU", "tanh": "Tanh", "elu": "ELU", "gelu": "GELU", "silu": "SiLU", "leaky_relu": "LeakyReLU",
+}
+#: The activations the fused engine has a hand-derived backward for (algorithm/engines/fused.py's
+#: ACTIVATION_DERIVATIVES, which tests/test_engines.py holds this list against): what config validation knows
+#: of the fused engine without building a network. The engine itself still inspects and probes the real modules.
+FUSED_ACTIVATIONS = ("relu", "tanh", "elu", "gelu", "silu", "leaky_relu")
+#: How an update computes its gradients (ppo_core.algorithm.engines): "auto" is "fused" where it can run the network.
+ENGINES = ("auto", "autograd", "fused")
+#: 'sync' steps all envs in this process, 'async' in subprocesses (gymnasium's vector envs).
+VECTOR_MODES = ("sync", "async")
+#: How rewards are normalised before GAE (the trainer, with ppo_core.algorithm.normalization).
+REWARD_MODES = ("standardize_rollout", "scale_returns", "none")

@@ -1,0 +1,56 @@
+"""Where runs live: ``$PPO_LAB_HOME`` or ``./checkpoints``, shared by the CLI and the dashboard."""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+from ppo_core.common.untrusted import quote
+
+HOME_ENV_VAR = "PPO_LAB_HOME"
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
+
+
+class LabHomeError(ValueError):
+    """The lab home is not a folder that can be used (a file of that name, a folder that cannot be made)."""
+
+
+def lab_home() -> Path:
+    """The folder holding the run store and every run's checkpoints (created if missing)."""
+    return make_home(Path(os.environ.get(HOME_ENV_VAR) or Path.cwd() / "checkpoints"))
+
+
+def make_home(path: Path) -> Path:
+    """``path`` resolved and created if missing; LabHomeError in one sentence when it cannot be a lab home."""
+    home = path.expanduser().resolve()
+    if home.exists() and not home.is_dir():
+        raise LabHomeError(f"the lab home {home} is a file, not a folder: set {HOME_ENV_VAR} to a folder "
+                           "(or move the file away)")
+    try:
+        home.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise LabHomeError(f"the lab home {home} cannot be created ({exc.strerror or exc}): set {HOME_ENV_VAR} "
+                           "to a folder you can write") from None
+    return home
+
+
+def check_run_name(name: str) -> str:
+    """Return ``name`` if it is safe as a folder name, else raise ValueError saying what is allowed.
+
+    Run names end up as directories under the lab home, so no separators, no '..', nothing hidden.
+    """
+    if not isinstance(name, str) or not _SAFE_NAME.match(name) or ".." in name:
+        raise ValueError(
+            f"run name {quote(name)} is not allowed: 1-80 characters of letters, digits, '.', '_' or '-', "
+            "starting with a letter or digit, and no '..'"
+        )
+    return name
+
+
+def run_dir(home: Path, name: str) -> Path:
+    """The folder of run ``name`` inside ``home``; never outside it."""
+    path = (home / check_run_name(name)).resolve()
+    if path.parent != home.resolve():
+        raise ValueError(f"run name {quote(name)} would leave {home}")
+    return path

@@ -1,0 +1,25 @@
+"""Whether the fused engine can run the networks a config describes, decided from the config alone.
+
+Validation must answer this on every change of the Train form without torch, and the config layer sits below
+the engines; so the config declares what the fused engine derives (``choices.FUSED_ACTIVATIONS``, no
+LayerNorm) and tests/test_engines.py holds that against the engine's inspection of real modules. At run time
+the engine still inspects the built modules and probes them against autograd (algorithm/engines/guard.py).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from ppo_core.common.choices import ACTIVATIONS, FUSED_ACTIVATIONS
+
+if TYPE_CHECKING:
+    from ppo_core.config.ppo_config import PPOConfig
+
+
+def fused_refusal(cfg: PPOConfig) -> str | None:
+    """Why the fused engine cannot run ``cfg``'s networks, or None when it can."""
+    if cfg.layer_norm:
+        return "it derives Linear layers and activations only, not LayerNorm (layer_norm=true)"
+    if cfg.activation not in FUSED_ACTIVATIONS:
+        return f"it has no hand-derived backward for {ACTIVATIONS[cfg.activation]} (activation={cfg.activation})"
+    return None

@@ -1,0 +1,584 @@
+"""Every hyperparameter, declared once.
+
+Each field of :class:`PPOConfig` carries its type, default, allowed range, group and help text in its
+metadata (see :func:`hp`). That one declaration drives validation (:meth:`PPOConfig.validate`), the CLI
+flags (``--set key=value``) and the dashboard's form, so the three can never disagree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import math
+import numbers
+from collections.abc import Collection, Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, get_args, get_type_hints
+
+import yaml
+
+from ppo_core.common.choices import ACTIVATIONS, ENGINES, REWARD_MODES, VECTOR_MODES
+from ppo_core.common.untrusted import UntrustedTextError, cut, load_file, quote
+from ppo_core.config.engine_fit import fused_refusal
+
+GROUPS = ("environment", "rollout", "optimisation", "loss", "network", "normalisation", "run", "evaluation",
+          "health")
+
+#: Hyperparameters that a running run accepts changes to; applied at the next update.
+LIVE_FIELDS = ("learning_rate", "ent_coef", "clip_coef", "target_kl")
+
+#: Old environment ids accepted for compatibility, and what they now mean.
+ENV_ALIASES = {
+    "LunarLanderContinuous-v2": "LunarLanderContinuous-v3",
+    "LunarLander-v2": "LunarLander-v3",
+    "BipedalWalker-v2": "BipedalWalker-v3",
+}
+
+_TRUE_WORDS = ("true", "1", "yes", "on")
+_FALSE_WORDS = ("false", "0", "no", "off")
+
+#: Hidden-layer width lists ("64,64"): the limits of hidden_size / num_layers, per layer and in count.
+MAX_LAYER_WIDTH, MAX_LAYERS = 4096, 8
+#: Machines whose memory model keeps stores in order, which the workers=2 meeting points rely on (parallel.py).
+X86_MACHINES = ("x86_64", "amd64", "i386", "i686", "x86")
+
+
+class ConfigError(ValueError):
+    """A hyperparameter value that is not allowed; the message names the field, the value and the rule."""
+
+    def __init__(self, field_name: str, value: Any, allowed: str) -> None:
+        self.field_name = field_name
+        self.value = value
+        self.allowed = allowed
+        # Both the name and the value may come from a hostile file: quoted with a bound (ppo_core.common.untrusted).
+        super().__init__(f"{cut(str(field_name))}={quote(value)} is not allowed: {allowed}")
+
+
+def hp(
+    default: Any,
+    help: str,
+    *,
+    group: str,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+    optional: bool = False,
+    layers: bool = False,
+    choices: Collection[str] | None = None,
+) -> Any:
+    """Declare one hyperparameter: its default, help, group and allowed range.
+
+    ``low_open``/``high_open`` make a bound exclusive (gamma lives in (0, 1]); ``optional`` lets the
+    value be ``None`` to switch the feature off (target_kl, max_grad_norm). ``layers`` marks a text field
+    holding hidden-layer widths ("64,64"; lists are accepted and written that way). ``choices`` is a list of
+    ppo_core.common.choices, kept by reference and read at each use, so one registered there is allowed everywhere.
+    """
+    assert group in GROUPS, group
+    meta = {"help": help, "group": group, "low": low, "high": high,
+            "low_open": low_open, "high_open": high_open, "optional": optional, "layers": layers,
+            "choices": choices}
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class PPOConfig:
+    """The complete description of one PPO training run."""
+
+    # environment
+    env_id: str = hp("LunarLanderContinuous-v3", "Gymnasium environment id (Box or Discrete actions).",
+                     group="environment")
+    num_envs: int = hp(16, "Environments stepped in parallel by the vector env.", group="environment",
+                       low=1, high=256)
+    vector_mode: str = hp("sync", "'sync' steps all envs in this process; 'async' in subprocesses.",
+                          group="environment", choices=VECTOR_MODES)
+    workers: int = hp(1, "Processes (cores) one run uses. 2: a second process steps half of the envs and "
+                         "trains the critic, about 1.4x the steps/s with the same numbers; leave 1 when other "
+                         "runs or the dashboard share the machine's cores.", group="environment", low=1, high=2)
+    bootstrap_truncation: bool = hp(True, "At a time-limit truncation, bootstrap from the critic's value "
+                                          "of the final observation instead of treating it as a death.",
+                                    group="environment")
+    # rollout
+    num_steps: int = hp(256, "Steps per environment in each rollout (batch = num_envs * num_steps).",
+                        group="rollout", low=1, high=100_000)
+    gamma: float = hp(0.99, "Discount factor.", group="rollout", low=0.0, high=1.0, low_open=True)
+    gae_lambda: float = hp(0.95, "GAE lambda: bias/variance trade-off of the advantage.", group="rollout",
+                           low=0.0, high=1.0)
+    total_timesteps: int = hp(10_000_000, "Environment steps to train for (all envs together).",
+                              group="rollout", low=1, high=10_000_000_000)
+    # optimisation
+    learning_rate: float = hp(1e-4, "Adam step size (one optimizer shared by actor and critic).",
+                              group="optimisation", low=0.0, high=1.0, low_open=True)
+    anneal_lr: bool = hp(False, "Decay the learning rate linearly to 0 over total_timesteps.",
+                         group="optimisation")
+    update_epochs: int = hp(10, "Passes over each rollout per update.", group="optimisation",
+                            low=1, high=1000)
+    num_minibatches: int = hp(32, "Minibatches each epoch is split into; must divide the batch.",
+                              group="optimisation", low=1, high=100_000)
+    max_grad_norm: float | None = hp(None, "Clip the global gradient norm to this (None: no clipping).",
+                                     group="optimisation", low=0.0, low_open=True, optional=True)
+    target_kl: float | None = hp(None, "Stop the epochs early once approx KL exceeds this (None: never).",
+                                 group="optimisation", low=0.0, low_open=True, optional=True)
+    adam_eps: float = hp(1e-8, "Adam epsilon.", group="optimisation", low=0.0, high=1.0, low_open=True)
+    engine: str = hp(
+        "auto", "How each minibatch's gradients are computed. 'fused': derived by hand from the built modules "
+                "(faster; networks of Linear layers and activations it has a derivative for, no layer_norm). "
+                "'autograd': the modules' own forward and loss.backward() (any network; the reference). "
+                "'auto': fused where it can run the network, else autograd.", group="optimisation",
+        choices=ENGINES)
+    # loss
+    clip_coef: float = hp(0.2, "PPO clip epsilon of the probability ratio.", group="loss",
+                          low=0.0, high=10.0, low_open=True)
+    clip_vloss: bool = hp(False, "Clip the value update around the old value estimate (by clip_coef).",
+                          group="loss")
+    vf_coef: float = hp(0.5, "Weight of the value loss.", group="loss", low=0.0, high=100.0)
+    ent_coef: float = hp(0.001, "Weight of the entropy bonus.", group="loss", low=0.0, high=10.0)
+    norm_adv: bool = hp(True, "Standardize advantages over the rollout batch.", group="loss")
+    # network
+    hidden_size: int = hp(128, "Units in each hidden layer of actor and critic (unless actor_layers / "
+                               "critic_layers list the widths).", group="network", low=1, high=MAX_LAYER_WIDTH)
+    num_layers: int = hp(2, "Hidden layers in actor and critic (unless actor_layers / critic_layers list the "
+                            "widths).", group="network", low=1, high=MAX_LAYERS)
+    actor_layers: str | None = hp(None, "The actor's hidden-layer widths, e.g. 64,64 (none: num_layers layers of "
+                                        "hidden_size).", group="network", optional=True, layers=True)
+    critic_layers: str | None = hp(None, "The critic's hidden-layer widths, e.g. 256,256 (none: num_layers layers "
+                                         "of hidden_size).", group="network", optional=True, layers=True)
+    activation: str = hp("relu", "Hidden-layer activation: the torch.nn module of that name (ReLU, Tanh, ...; "
+                                 "ppo_core/common/choices.py lists them).", group="network", choices=ACTIVATIONS)
+    layer_norm: bool = hp(False, "LayerNorm after each hidden layer's Linear, before the activation (runs on the "
+                                 "autograd engine).", group="network")
+    log_std_init: float = hp(-0.5, "Initial state-independent log std of the Gaussian policy.",
+                             group="network", low=-20.0, high=2.0)
+    ortho_init: bool = hp(False, "Orthogonal initialisation (gain sqrt 2, 0.01 policy head, 1 value head).",
+                          group="network")
+    # normalisation
+    norm_obs: bool = hp(False, "Running mean/std normalisation of observations (saved in checkpoints).",
+                        group="normalisation")
+    obs_clip: float = hp(10.0, "Clip normalised observations to +-this.", group="normalisation",
+                         low=0.0, low_open=True)
+    reward_mode: str = hp("standardize_rollout",
+                          "'standardize_rollout' (the notebook: per-rollout z-score), 'scale_returns' "
+                          "(divide by running std of discounted returns) or 'none'.",
+                          group="normalisation", choices=REWARD_MODES)
+    reward_clip: float = hp(10.0, "With scale_returns, clip scaled rewards to +-this.",
+                            group="normalisation", low=0.0, low_open=True)
+    # run
+    seed: int = hp(0, "Seed for torch, numpy and the environments.", group="run", low=0, high=2**31 - 1)
+    target_return: float | None = hp(None, "Stop once the 100-episode mean return reaches this.",
+                                     group="run", optional=True)
+    best_min_return: float | None = hp(None, "Save best.pt only when the 100-episode mean exceeds this "
+                                             "(None: whenever it improves).", group="run", optional=True)
+    checkpoint_every: int = hp(10, "Write latest.pt every this many updates.", group="run",
+                               low=1, high=1_000_000)
+    checkpoint_history_every: int | None = hp(
+        50_000, "Keep a copy of the policy in history/step_<N>.pt after the update that crosses each multiple of "
+                "this many env steps, to watch the run learn (Replay). 0 or None: keep none. Bounded on disk by "
+                "checkpoint_history_max files (a checkpoint is 0.14-0.46 MB: 20 of the seed preset's are ~9 MB).",
+        group="run", low=0, optional=True)
+    checkpoint_history_max: int = hp(
+        20, "Most history checkpoints kept; beyond it the one whose neighbours lie closest is removed, so the "
+            "kept steps stay spread over the whole run (the first and the newest always stay).",
+        group="run", low=2, high=1000)
+    tensorboard: bool = hp(True, "Also write TensorBoard event files into the run's folder (tb/), so "
+                                 "`tensorboard --logdir <lab home>` shows every run.", group="run")
+    # evaluation
+    eval_every: int | None = hp(
+        None, "Evaluate the deterministic policy after the update that crosses each multiple of this many env "
+              "steps, and at the end: the score curve next to the training curve. Its time is kept out of "
+              "the run's training time. 0 or None: no periodic evaluation.", group="evaluation", low=0,
+        optional=True)
+    eval_episodes: int = hp(10, "Episodes of each periodic evaluation (env seeds eval_seed, eval_seed+1, ...).",
+                            group="evaluation", low=1, high=1000)
+    eval_seed: int = hp(1_000_000, "Env seed of the first episode of each periodic evaluation. The default "
+                                   "makes it the first eval_episodes of the standard evaluation (100 episodes on "
+                                   "env seeds 1,000,000-1,000,099, which training never resets an env with); "
+                                   "stop_when_solved always confirms on the standard evaluation.",
+                        group="evaluation", low=0, high=2**31 - 1001)
+    stop_when_solved: bool = hp(
+        False, "End the run 'completed' once a periodic evaluation reaches the env's solved threshold (its "
+               "spec's reward_threshold, e.g. 200 for LunarLander) and the standard evaluation (100 episodes, env "
+               "seeds 1,000,000-1,000,099; the periodic one itself when eval_episodes=100) agrees; those weights "
+               "are kept as best.pt and final.pt, with that evaluation. Needs eval_every.", group="evaluation")
+    # health
+    health_checks: bool = hp(
+        True, "Watch the update diagnostics for a collapsing run: each signal is reported as a 'health' event; "
+              "a clearly collapsed policy (KL blow-up, action std / entropy gone) ends the run 'diverged'.",
+        group="health")
+    health_max_kl: float = hp(
+        1.0, "Approx KL above this for health_kl_patience updates in a row is a blow-up (fatal). The presets' "
+             "healthy runs: single updates up to 20 (Pendulum), three in a row below 0.51; collapsed runs "
+             "sit at 1e3-1e11.", group="health", low=0.0, low_open=True)
+    health_kl_patience: int = hp(3, "Updates in a row with approx KL above health_max_kl that end the run.",
+                                 group="health", low=1, high=10_000)
+    health_min_action_std: float = hp(
+        1e-3, "A Gaussian policy whose mean action std falls below this has collapsed to a fixed action "
+              "(fatal; 0 turns the check off).", group="health", low=0.0, high=10.0)
+    health_min_entropy: float = hp(
+        1e-3, "A discrete policy whose mean entropy (nats) falls below this has collapsed to a fixed action "
+              "(fatal; 0 turns the check off).", group="health", low=0.0, high=10.0)
+    health_min_explained_variance: float = hp(
+        -1.0, "Explained variance below this for health_ev_patience updates in a row: the critic predicts "
+              "worse than a constant (a warning; early updates are often negative).", group="health",
+        low=-1e9, high=1.0)
+    health_ev_patience: int = hp(
+        50, "Updates in a row below health_min_explained_variance before it is reported (short rollouts without "
+            "an episode end, e.g. CartPole near its cap, dip below -1 for a dozen updates).", group="health",
+        low=1, high=100_000)
+    health_return_drop: float = hp(
+        1.0, "Report a return crash once the 100-episode mean falls below its best by more than this many "
+             "times the run's scale: the larger of (best - first full 100-episode mean) and the spread (std) "
+             "of the returns of that first window. 1: back below where it started (a warning).",
+        group="health", low=0.0, low_open=True, high=1000.0)
+    health_return_min_episodes: int = hp(
+        200, "Episodes a run must have finished before a return crash can be reported (at least 100: the "
+             "first full window).", group="health", low=100, high=1_000_000_000)
+
+    def __post_init__(self) -> None:
+        # PPOConfig(actor_layers=[64, 64]) is natural in Python; keep the one text form ("64,64").
+        for name in ("actor_layers", "critic_layers"):
+            value = getattr(self, name)
+            if isinstance(value, (list, tuple)) and all(_is_width(w) for w in value):
+                object.__setattr__(self, name, format_layers(value))
+
+    # ------------------------------------------------------------------ derived sizes
+    @property
+    def actor_hidden(self) -> tuple[int, ...]:
+        """The actor's hidden-layer widths: actor_layers, or num_layers x hidden_size."""
+        return parse_layers("actor_layers", self.actor_layers) or (self.hidden_size,) * self.num_layers
+
+    @property
+    def critic_hidden(self) -> tuple[int, ...]:
+        """The critic's hidden-layer widths: critic_layers, or num_layers x hidden_size."""
+        return parse_layers("critic_layers", self.critic_layers) or (self.hidden_size,) * self.num_layers
+
+    @property
+    def batch_size(self) -> int:
+        """Transitions collected per rollout."""
+        return self.num_envs * self.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        """Transitions per gradient step."""
+        return self.batch_size // self.num_minibatches
+
+    @property
+    def num_updates(self) -> int:
+        """Rollout + update cycles needed for total_timesteps (at least one)."""
+        return max(1, math.ceil(self.total_timesteps / self.batch_size))
+
+    # ------------------------------------------------------------------ validation
+    def validate(self) -> PPOConfig:
+        """Raise :class:`ConfigError` for the first value that is not allowed; return self.
+
+        Values only: whether the env exists, has spaces we can train on and a solved threshold is
+        :func:`ppo_core.envs.factory.check_config`'s part (it makes an env; config never imports the envs)."""
+        hints = get_type_hints(type(self))
+        for f in fields(self):
+            _check_field(f, hints[f.name], getattr(self, f.name))
+        if self.batch_size % self.num_minibatches:
+            raise ConfigError("num_minibatches", self.num_minibatches,
+                              f"must divide the batch num_envs*num_steps = {self.batch_size} into whole "
+                              "minibatches (divisors near it: "
+                              f"{_near_divisors(self.batch_size, self.num_minibatches)})")
+        self._check_engine()
+        self._check_workers()
+        if self.stop_when_solved and not self.eval_every:
+            raise ConfigError("stop_when_solved", True, "needs eval_every > 0: 'solved' is decided by the "
+                                                        "periodic deterministic evaluation")
+        return self
+
+    def _check_engine(self) -> None:
+        """engine='fused' only where the fused engine can run the network (config/engine_fit.py)."""
+        if self.engine != "fused":
+            return
+        problem = fused_refusal(self)
+        if problem is not None:
+            raise ConfigError("engine", self.engine, f"the fused engine cannot run this network: {problem}; "
+                                                     "use engine='autograd' or 'auto'")
+
+    def _check_workers(self) -> None:
+        """workers=2 splits the envs between two processes (parallel.py); refuse what it cannot split."""
+        if self.workers == 1:
+            return
+        machine = machine_problem()
+        problems = [
+            (self.num_envs < 2, "needs num_envs >= 2 (the envs are split between the two processes)"),
+            (self.vector_mode != "sync", "needs vector_mode='sync' (each process steps its envs itself)"),
+            (machine is not None, machine or ""),
+        ]
+        for broken, rule in problems:
+            if broken:
+                raise ConfigError("workers", self.workers, rule)
+        if self.engine != "fused":
+            problem = fused_refusal(self)
+            if self.engine == "autograd" or problem is not None:
+                why = ("engine='autograd'" if self.engine == "autograd"
+                       else f"engine='auto' runs autograd here: {problem}")
+                raise ConfigError("workers", self.workers,
+                                  f"needs the fused engine ({why}): the second process takes the critic's "
+                                  "hand-derived gradient steps, and the autograd reference clips the gradient "
+                                  "over both networks in one process")
+
+    # ------------------------------------------------------------------ (de)serialisation
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], validate: bool = True) -> PPOConfig:
+        """Build from a mapping; unknown keys and wrongly typed values raise ConfigError."""
+        if not isinstance(data, Mapping):
+            raise ConfigError("config", data, "a mapping of hyperparameter names to values")
+        for key in data:
+            _check_known(key, data[key])
+        hints = get_type_hints(cls)
+        values = {k: coerce(k, hints[k], v) for k, v in data.items()}
+        cfg = cls(**values)
+        return cfg.validate() if validate else cfg
+
+    def replace(self, **changes: Any) -> PPOConfig:
+        """A copy with ``changes`` applied (coerced, not yet validated)."""
+        hints = get_type_hints(type(self))
+        for key in changes:
+            _check_known(key, changes[key])
+        return dataclasses.replace(self, **{k: coerce(k, hints[k], v) for k, v in changes.items()})
+
+    def save(self, path: str | Path) -> None:
+        path = Path(path)
+        text = (yaml.safe_dump(self.to_dict(), sort_keys=False) if path.suffix in (".yaml", ".yml")
+                else json.dumps(self.to_dict(), indent=2))
+        path.write_text(text)
+
+    @classmethod
+    def load(cls, path: str | Path) -> PPOConfig:
+        """Load a JSON or YAML file (by extension); its keys override the defaults."""
+        return cls.from_dict(read_config_file(path))
+
+
+def machine_problem() -> str | None:
+    """Why workers=2 cannot run on this machine (parallel.SharedPartner relies on x86's in-order stores), or None."""
+    import platform
+
+    machine = platform.machine()
+    if machine.lower() in X86_MACHINES:
+        return None
+    return (f"needs an x86 machine: the two processes meet through shared counters that rely on x86's in-order "
+            f"stores, and this one is {machine or 'unknown'}")
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """The raw mapping in a JSON or YAML config file (by extension), not yet coerced or validated.
+
+    Separate from :meth:`PPOConfig.load` so a caller can layer a file over a preset instead of over the
+    defaults (the CLI's ``--preset fast --config tweaks.yaml``).
+    """
+    path = Path(path)
+    try:
+        data = load_file(path, what="the file")  # size, aliases and nesting bounded
+    except UntrustedTextError as exc:
+        raise ConfigError("config", str(path), f"a readable JSON or YAML file ({exc})") from None
+    if not isinstance(data, dict):
+        raise ConfigError("config", str(path), "a mapping of hyperparameter names to values")
+    for key in data:
+        _check_known(key, data[key])
+    return data
+
+
+def _check_known(key: Any, value: Any) -> None:
+    """Unknown keys are typos far more often than not: name the closest real ones."""
+    known = [f.name for f in fields(PPOConfig)]
+    if key in known:
+        return
+    close = difflib.get_close_matches(str(key), known, n=3)
+    hint = f"did you mean {', '.join(close)}? " if close else ""
+    raise ConfigError(str(key), value, f"unknown hyperparameter; {hint}known: {', '.join(sorted(known))}")
+
+
+# ---------------------------------------------------------------------- field introspection
+@dataclass(frozen=True)
+class FieldSpec:
+    """What a form or a CLI needs to know about one hyperparameter."""
+
+    name: str
+    kind: type  # int, float, bool or str
+    default: Any
+    help: str
+    group: str
+    low: float | None
+    high: float | None
+    low_open: bool
+    high_open: bool
+    optional: bool
+    choices: tuple[str, ...] | None
+    live: bool
+    layers: bool = False  # hidden-layer widths as text, "64,64"
+
+    def range_text(self) -> str:
+        """Human-readable allowed values, e.g. '(0, 1]' or one of 'relu', 'tanh'."""
+        if self.choices:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        if self.layers:
+            return LAYERS_TEXT + (" or none" if self.optional else "")
+        if self.kind is bool:
+            return "true or false"
+        if self.low is None and self.high is None:
+            text = {int: "any integer", float: "any number"}.get(self.kind, "non-empty text")
+        else:
+            lo = "-inf" if self.low is None else _fmt(self.low)
+            hi = "inf" if self.high is None else _fmt(self.high)
+            left = "(" if self.low_open or self.low is None else "["
+            right = ")" if self.high_open or self.high is None else "]"
+            text = f"{left}{lo}, {hi}{right}"
+            text = ("an integer in " if self.kind is int else "a number in ") + text
+        return text + (" or none" if self.optional else "")
+
+
+def field_specs() -> list[FieldSpec]:
+    """All hyperparameters in declaration order, for forms and CLIs."""
+    hints = get_type_hints(PPOConfig)
+    return [_spec(f, hints[f.name]) for f in fields(PPOConfig)]
+
+
+def field_spec(name: str) -> FieldSpec:
+    """The spec of hyperparameter ``name``; an unknown name raises ConfigError suggesting close ones."""
+    for spec in field_specs():
+        if spec.name == name:
+            return spec
+    _check_known(name, None)
+    raise AssertionError("unreachable")
+
+
+def _spec(f: dataclasses.Field, hint: Any) -> FieldSpec:
+    m = f.metadata
+    choices = None if m["choices"] is None else tuple(m["choices"])  # read now: a registry may have grown
+    return FieldSpec(f.name, _base_kind(hint), f.default, m["help"], m["group"], m["low"], m["high"],
+                     m["low_open"], m["high_open"], m["optional"], choices, f.name in LIVE_FIELDS, m["layers"])
+
+
+def _base_kind(hint: Any) -> type:
+    args = [a for a in get_args(hint) if a is not type(None)]
+    return args[0] if args else hint
+
+
+def coerce(name: str, hint: Any, value: Any) -> Any:
+    """Turn CLI/form/JSON text into the field's type, or raise ConfigError naming the field."""
+    spec = _spec(next(f for f in fields(PPOConfig) if f.name == name), hint)
+    # A choice spelled like a null word ('none' of reward_mode) is that choice, not a missing value.
+    if spec.choices is not None and isinstance(value, str) and value.strip() in spec.choices:
+        return value.strip()
+    if value is None or (isinstance(value, str) and value.strip().lower() in ("none", "null", "")):
+        if spec.optional:
+            return None
+        raise ConfigError(name, value, f"a value is required ({spec.range_text()})")
+    if spec.layers:
+        return format_layers(parse_layers(name, value))
+    try:
+        if spec.kind is bool:
+            if isinstance(value, bool):
+                return value
+            word = value.strip().lower() if isinstance(value, str) else None
+            if word in _TRUE_WORDS or word in _FALSE_WORDS:
+                return word in _TRUE_WORDS
+            if isinstance(value, int) and value in (0, 1):
+                return bool(value)
+            raise ValueError
+        if spec.kind is int:
+            if isinstance(value, bool):
+                raise ValueError
+            as_float = float(value)
+            if not as_float.is_integer():
+                raise ValueError
+            return int(as_float)
+        if spec.kind is float:
+            if isinstance(value, bool):
+                raise ValueError
+            return float(value)
+        if not isinstance(value, str):  # 5 for env_id is a mistake, not the text "5"
+            raise TypeError
+        return value.strip()
+    except (TypeError, ValueError, OverflowError):
+        raise ConfigError(name, value, spec.range_text()) from None
+
+
+def _check_field(f: dataclasses.Field, hint: Any, value: Any) -> None:
+    spec = _spec(f, hint)
+    if value is None:
+        if not spec.optional:
+            raise ConfigError(f.name, value, f"a value is required ({spec.range_text()})")
+        return
+    if spec.choices is not None:
+        if value not in spec.choices:
+            raise ConfigError(f.name, value, spec.range_text())
+        return
+    if spec.layers:
+        if not isinstance(value, str):
+            raise ConfigError(f.name, value, spec.range_text())
+        parse_layers(f.name, value)
+        return
+    if spec.kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f.name, value, spec.range_text())
+        return
+    if spec.kind in (int, float):
+        # An int field holds an int (16.0 would leak into shapes and range() calls); a float field any real.
+        allowed_types = numbers.Integral if spec.kind is int else numbers.Real
+        ok_type = isinstance(value, allowed_types) and not isinstance(value, bool)
+        if not ok_type or not math.isfinite(value):
+            raise ConfigError(f.name, value, spec.range_text())
+        too_low = spec.low is not None and (value <= spec.low if spec.low_open else value < spec.low)
+        too_high = spec.high is not None and (value >= spec.high if spec.high_open else value > spec.high)
+        if too_low or too_high:
+            raise ConfigError(f.name, value, spec.range_text())
+    elif not isinstance(value, str) or not value.strip():
+        raise ConfigError(f.name, value, "non-empty text")
+
+
+LAYERS_TEXT = (f"hidden-layer widths separated by commas, e.g. 64,64 (1 to {MAX_LAYERS} layers of 1 to "
+               f"{MAX_LAYER_WIDTH} units)")
+
+
+def parse_layers(name: str, value: Any) -> tuple[int, ...]:
+    """Hidden-layer widths from "64,64" (spaces allowed), a list/tuple of ints or one int; () for None.
+
+    Raises ConfigError naming ``name`` for anything else (an empty item, a non-integer, out of range)."""
+    if value is None:
+        return ()
+    if isinstance(value, str):
+        items: list[Any] = [item.strip() for item in value.strip().strip("()[]").split(",")]
+    elif isinstance(value, (list, tuple)):
+        items = list(value)
+    else:
+        items = [value]
+    widths = []
+    for item in items:
+        try:
+            width = float(item) if isinstance(item, str) else item
+            ok = _is_width(width) or (isinstance(width, float) and width.is_integer() and _is_width(int(width)))
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ConfigError(name, value, LAYERS_TEXT)
+        widths.append(int(width))
+    if not 1 <= len(widths) <= MAX_LAYERS:
+        raise ConfigError(name, value, LAYERS_TEXT)
+    return tuple(widths)
+
+
+def format_layers(widths: Any) -> str:
+    """The one text form of a width list: "64,64"."""
+    return ",".join(str(int(w)) for w in widths)
+
+
+def _is_width(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool) and 1 <= value <= MAX_LAYER_WIDTH
+
+
+def _near_divisors(n: int, around: int) -> str:
+    divs = [d for d in range(1, min(n, 4096) + 1) if n % d == 0]
+    divs.sort(key=lambda d: abs(d - around))
+    return ", ".join(str(d) for d in sorted(divs[:4]))
+
+
+def _fmt(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e12 else f"{x:g}"

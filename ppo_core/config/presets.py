@@ -1,0 +1,167 @@
+"""Named starting configurations: the notebook's exact settings, our tuned fast one and small demos.
+
+Presets are plain :class:`~ppo_core.config.ppo_config.PPOConfig` values so the dashboard, the CLI and the benchmarks
+all start from the same numbers; :func:`get_preset` hands out copies so one caller's edits never leak into
+another's run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from ppo_core.config.ppo_config import ConfigError, PPOConfig
+
+# The seed notebook's run_ppo(), field by field. Every value is spelled out (not left to PPOConfig's
+# defaults) so that changing a default can never silently change what "the notebook" means.
+# Two things the notebook does are deliberately not reproduced, because they are bugs rather than settings:
+# it stores the clipped action but the log-prob of the unclipped sample (so an update's first ratio is not
+# 1 wherever an action was clipped), and gym.make_vec's default NEXT_STEP autoreset gives it one "ghost"
+# step after every episode end (the action ignored, reward 0, not done, GAE bootstrapping from the terminal
+# to the reset observation). Ours stores the raw action with its log-prob and uses SAME_STEP; with those
+# two fixes this preset learns faster than the notebook on the same budget (BENCHMARKS.md section 7).
+SEED = PPOConfig(
+    env_id="LunarLanderContinuous-v3",
+    num_envs=16,
+    vector_mode="sync",  # gym.make_vec's default for registered envs
+    bootstrap_truncation=False,  # the notebook treats a time-limit truncation as a death
+    num_steps=256,  # steps_per_rollout 4096 // 16 envs
+    gamma=0.99,
+    gae_lambda=0.95,
+    total_timesteps=10_000_000,
+    learning_rate=1e-4,
+    anneal_lr=False,
+    update_epochs=10,
+    num_minibatches=32,  # minibatch of 4096 // 32 = 128
+    max_grad_norm=None,
+    target_kl=None,
+    adam_eps=1e-8,  # torch.optim.Adam's default
+    clip_coef=0.2,
+    clip_vloss=False,
+    vf_coef=0.5,
+    ent_coef=0.001,
+    norm_adv=True,
+    hidden_size=128,
+    num_layers=2,
+    activation="relu",
+    log_std_init=-0.5,
+    ortho_init=False,
+    norm_obs=False,
+    reward_mode="standardize_rollout",  # rewards z-scored over each rollout before GAE
+    seed=0,
+    target_return=275,  # "Solved" once the 100-episode mean reaches 275
+    best_min_return=225,  # best model saved only above 225
+)
+
+# Tuned for the least wall-clock to a deterministic mean return >= 200 over 100 seeds on a 2-core CPU
+# (trials and numbers in BENCHMARKS.md). Stepping 16 Box2D envs costs more CPU than this update (10 epochs
+# x 8 minibatches of 256 on 64-unit nets), so sample efficiency is the lever: the long horizon below is what
+# turns a hovering agent into a landing one, and observation/return normalisation keep lr 3e-4 stable.
+FAST = SEED.replace(
+    bootstrap_truncation=True,
+    num_steps=128,
+    gamma=0.999,  # the landing bonus comes late; a short horizon teaches hovering
+    gae_lambda=0.98,
+    total_timesteps=1_000_000,
+    learning_rate=3e-4,
+    anneal_lr=True,  # a shrinking step lets the policy settle above 200 instead of wobbling around it
+    update_epochs=10,
+    num_minibatches=8,
+    max_grad_norm=0.5,
+    clip_coef=0.2,
+    ent_coef=0.0,
+    hidden_size=64,
+    activation="tanh",
+    log_std_init=-0.5,
+    ortho_init=True,
+    norm_obs=True,
+    reward_mode="scale_returns",
+    target_return=None,
+    best_min_return=None,
+)
+
+# `fast` on both cores, with a wider critic and smaller minibatches over fewer epochs: the least wall-clock to
+# a landed lander on a 2-core CPU (issue 15; trials and numbers in BENCHMARKS.md section 3). workers=2 learns
+# bit for bit like workers=1 (a second process steps half of the envs and takes the critic's gradient steps),
+# so the learning settings were tuned by env steps to solve, which machine load does not change; the second
+# core then buys the wall-clock. Slow `fast` seeds mostly stall on a plateau just under 200: a 128-unit critic
+# (a better value estimate over the long gamma-0.999 horizon) and minibatches of 128 instead of 256 (more,
+# smaller Adam steps per epoch) get them across it; 5 epochs instead of 10 keep the gradient steps per rollout
+# at `fast`'s 80, so an update costs about what `fast`'s does. Everything else, including the annealed
+# 1M-step budget, is `fast`'s: a user who lets it run to the end gets a settled lander, not a lucky peak.
+FASTEST = FAST.replace(
+    workers=2,
+    num_minibatches=16,
+    update_epochs=5,
+    critic_layers="128,128",
+)
+
+# A quick continuous-control demo: Pendulum learns in about 100k steps (settings after RL Zoo's).
+PENDULUM = PPOConfig(
+    env_id="Pendulum-v1",
+    num_envs=4,
+    num_steps=512,
+    gamma=0.9,
+    gae_lambda=0.95,
+    total_timesteps=150_000,
+    learning_rate=1e-3,
+    update_epochs=10,
+    num_minibatches=32,
+    max_grad_norm=0.5,
+    ent_coef=0.0,
+    hidden_size=64,
+    activation="tanh",
+    log_std_init=0.0,
+    ortho_init=True,
+    norm_obs=True,
+    reward_mode="scale_returns",
+    bootstrap_truncation=True,
+    target_return=-200,
+    checkpoint_history_every=10_000,  # 15 snapshots of a short run, to watch it learn
+)
+
+# A discrete-action demo that reaches the 500-step cap within a minute or two of CPU time.
+CARTPOLE = PPOConfig(
+    env_id="CartPole-v1",
+    num_envs=8,
+    num_steps=32,
+    gamma=0.98,
+    gae_lambda=0.8,
+    total_timesteps=100_000,
+    learning_rate=1e-3,
+    anneal_lr=True,
+    update_epochs=20,
+    num_minibatches=1,
+    max_grad_norm=0.5,
+    ent_coef=0.0,
+    hidden_size=64,
+    activation="tanh",
+    ortho_init=True,
+    norm_obs=False,
+    reward_mode="none",
+    bootstrap_truncation=True,
+    target_return=475,
+    checkpoint_history_every=5_000,  # 20 snapshots of a short run, to watch it learn
+)
+
+#: Every named preset. Treat as read-only; use :func:`get_preset` for a copy you may change.
+PRESETS: dict[str, PPOConfig] = {
+    "seed": SEED,
+    "fast": FAST,
+    "fastest": FASTEST,
+    "pendulum": PENDULUM,
+    "cartpole": CARTPOLE,
+}
+
+
+def preset_names() -> list[str]:
+    """Known preset names, in display order (the notebook's first)."""
+    return list(PRESETS)
+
+
+def get_preset(name: str) -> PPOConfig:
+    """A fresh copy of preset ``name``; an unknown name raises ConfigError listing the known ones."""
+    try:
+        preset = PRESETS[name]
+    except (KeyError, TypeError):
+        raise ConfigError("preset", name, "one of " + ", ".join(repr(n) for n in PRESETS)) from None
+    return dataclasses.replace(preset)

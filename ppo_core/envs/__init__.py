@@ -1,0 +1,2 @@
+"""Environments: making the (vector) envs a config names, reading their spaces, and the envs' solved thresholds.
+"""

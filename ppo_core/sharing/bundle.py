@@ -1,0 +1,551 @@
+"""Agent bundles: one zip that hands a trained agent to someone else, with its score, a video and an ONNX file.
+
+Members (plain names, no folders): ``checkpoint.pt`` (required), ``config.yaml``, ``evaluation.json`` (the
+kept evaluation: seeds, returns, lengths, mean, std, the checkpoint's SHA-256), ``replay.mp4``,
+``policy.onnx`` and ``README.md`` (a model card). :func:`make_bundle` writes one; :func:`read_bundle` unpacks
+an untrusted one member by member: only those names, each size-limited (declared and actual bytes), the
+checkpoint loaded with ``weights_only`` and the evaluation checked against it, nothing written outside the
+destination folder, and either every member appears there or none does.
+
+torch, onnx and gymnasium are imported inside the functions (the CLI imports this module for its --help).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import io
+import json
+import math
+import os
+import shutil
+import stat
+import tempfile
+import zipfile
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from ppo_core.common.atomic import atomic_write, writable_problem
+from ppo_core.common.file_hash import file_sha256
+from ppo_core.common.records import EvaluationRecord
+from ppo_core.common.untrusted import UntrustedTextError, parse_json, parse_yaml, quote, read_text
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.presets import PRESETS
+from ppo_core.envs.names import resolve_env_id
+from ppo_core.sharing.evaluation import EvalResult
+from ppo_core.sharing.kept_evaluations import evaluate_and_keep, kept_evaluation
+from ppo_core.sharing.onnx_export import FORMAT, export_onnx, read_metadata
+from ppo_core.sharing.policy import Policy
+from ppo_core.sharing.replay import play_and_encode
+from ppo_core.sharing.results import evaluation_label, evaluation_sentence, is_standard
+from ppo_core.store.checkpoint import CheckpointError, load_checkpoint
+
+BUNDLE_FORMAT = "ppo-lab-agent-bundle"
+EVALUATION_FORMAT = "ppo-lab-evaluation"
+FORMAT_VERSION = 1
+CHECKPOINT, CONFIG, EVALUATION, VIDEO, ONNX, README = (
+    "checkpoint.pt", "config.yaml", "evaluation.json", "replay.mp4", "policy.onnx", "README.md")
+_MB = 1024 * 1024
+#: The only members a bundle may hold, each with its size limit (unpacked bytes).
+MEMBER_LIMITS: dict[str, int] = {CHECKPOINT: 50 * _MB, CONFIG: _MB // 4, EVALUATION: 4 * _MB,
+                                 VIDEO: 64 * _MB, ONNX: 50 * _MB, README: _MB // 4}
+REQUIRED_MEMBERS = (CHECKPOINT,)
+#: Unpacked bytes of all members together, and the zip file itself.
+MAX_TOTAL_BYTES = 128 * _MB
+MAX_ARCHIVE_BYTES = 128 * _MB
+_CHUNK = 1 << 16
+ProgressFn = Callable[[float, str], None]
+
+
+class BundleError(ValueError):
+    """A bundle that cannot be written or is refused; the message is one sentence saying why."""
+
+
+@dataclass(frozen=True)
+class BundleInfo:
+    """What :func:`read_bundle` unpacked (paths inside the destination folder) and what it says."""
+
+    folder: Path
+    checkpoint: Path
+    env_id: str
+    global_step: int
+    members: tuple[str, ...]
+    config: dict[str, Any] | None = None
+    evaluation: dict[str, Any] | None = None
+    video: Path | None = None
+    onnx: Path | None = None
+    readme: Path | None = None
+
+
+# ============================================================================ writing
+def make_bundle(store: Any, checkpoint_path: Path | str, out_path: Path | str, *, episodes_for_eval: int = 100,
+                video_seeds: Sequence[int] = (0,), video_max_steps: int | None = None, source: str = "cli",
+                progress: ProgressFn | None = None) -> Path:
+    """Write the agent bundle of ``checkpoint_path`` to ``out_path`` (atomically) and return its path.
+
+    The evaluation is the newest kept one of this file's content on env seeds 1,000,000..+episodes_for_eval-1; when
+    there is none it is evaluated and kept in ``store`` first (``source`` is recorded with it). The video
+    plays ``video_seeds`` (one episode each) with the deterministic policy.
+    Raises CheckpointError for a bad checkpoint, BundleError for an unwritable ``out_path``.
+    """
+
+    report = progress or (lambda fraction, message: None)
+    path = Path(checkpoint_path).expanduser().resolve()
+    out = Path(out_path).expanduser()
+    if out.is_dir():
+        raise BundleError(f"{out} is a folder; give the bundle's file name, e.g. {out / 'agent.zip'}")
+    payload = load_checkpoint(path)
+    policy = Policy.from_checkpoint(payload)
+    _check_writable(out)
+    sha = file_sha256(path)
+    report(0.0, "looking for a kept evaluation")
+    row = kept_evaluation(store, path, episodes=episodes_for_eval)
+    if row is None:
+        row = evaluate_and_keep(store, path, episodes=episodes_for_eval, source=source,
+                                progress=lambda done, total: report(0.6 * done / total,
+                                                                    f"evaluating: episode {done}/{total}"))
+    evaluation = evaluation_document(row, sha)
+    with tempfile.TemporaryDirectory(prefix="ppo-lab-bundle-") as scratch:
+        report(0.6, "exporting the ONNX graph")
+        onnx_info = export_onnx(path, Path(scratch) / ONNX)
+        report(0.7, "rendering the replay video")
+        _, video = play_and_encode(policy, list(video_seeds), max_steps=video_max_steps,
+                                   progress=lambda fraction, message: report(0.7 + 0.28 * fraction, message))
+        readme = model_card(payload, evaluation, video_seeds=list(video_seeds), onnx_opset=onnx_info.opset)
+        config_text = _config_yaml(payload["config"])
+        members: list[tuple[str, bytes, int]] = [
+            (README, readme.encode("utf-8"), zipfile.ZIP_DEFLATED),
+            (CHECKPOINT, path.read_bytes(), zipfile.ZIP_DEFLATED),
+            (CONFIG, config_text.encode("utf-8"), zipfile.ZIP_DEFLATED),
+            (EVALUATION, evaluation_json(evaluation).encode("utf-8"), zipfile.ZIP_DEFLATED),
+            (ONNX, onnx_info.path.read_bytes(), zipfile.ZIP_DEFLATED),
+            (VIDEO, video.data, zipfile.ZIP_STORED),  # already compressed
+        ]
+    if hashlib.sha256(members[1][1]).hexdigest() != sha:
+        raise BundleError(f"{path} changed while the bundle was being made (a run still writing it?); try again")
+    stamp = dt.datetime.now(dt.UTC).timetuple()[:6]
+    try:
+        with atomic_write(out) as handle, zipfile.ZipFile(handle, "w") as archive:
+            archive.comment = f"{BUNDLE_FORMAT} {FORMAT_VERSION}".encode()
+            for name, data, method in members:
+                info = zipfile.ZipInfo(name, date_time=stamp)
+                info.compress_type = method
+                info.external_attr = (stat.S_IFREG | 0o644) << 16
+                archive.writestr(info, data)
+    except OSError as exc:
+        raise BundleError(f"cannot write the bundle {out}: {exc.strerror or exc}") from None
+    report(1.0, f"wrote {out.name}")
+    return out
+
+
+def evaluation_document(row: Mapping[str, Any], checkpoint_sha256: str | None) -> dict[str, Any]:
+    """A kept evaluation (a store row) as the JSON a bundle or the demo agent carries."""
+    seed, episodes = int(row["seed"]), len(row["returns"])
+    created = row.get("created")
+    return {
+        "format": EVALUATION_FORMAT, "format_version": FORMAT_VERSION, "env_id": row["env_id"],
+        "global_step": int(row["global_step"]), "checkpoint_sha256": checkpoint_sha256,
+        "deterministic": bool(row["deterministic"]), "seed": seed, "episodes": episodes,
+        "seeds": list(range(seed, seed + episodes)), "returns": list(row["returns"]),
+        "lengths": [int(n) for n in row["lengths"]], "mean": row["mean"], "std": row["std"],
+        "seconds": row.get("seconds"), "source": row.get("source"), "code_version": row.get("code_version"),
+        "created": created,
+        "created_utc": (dt.datetime.fromtimestamp(created, dt.UTC).isoformat(timespec="seconds")
+                        if created is not None else None),
+    }
+
+
+def evaluation_json(evaluation: Mapping[str, Any]) -> str:
+    """The document as JSON text: one key per line, each list on one line (readable, and diffs stay small)."""
+    lines = [f" {json.dumps(key)}: {json.dumps(value, allow_nan=False)}" for key, value in evaluation.items()]
+    return "{\n" + ",\n".join(lines) + "\n}\n"
+
+
+def keep_evaluation_document(store: Any, checkpoint_path: Path | str, evaluation: Mapping[str, Any], *,
+                             checkpoint_kind: str | None = "uploaded", run_id: int | None = None) -> int:
+    """Keep a carried evaluation in ``store`` for the file at ``checkpoint_path`` (matched by its SHA-256).
+
+    Returns the evaluation's id; an identical evaluation already kept for this content is not added twice.
+    """
+
+    sha = file_sha256(checkpoint_path)
+    returns = [float("nan") if r is None else float(r) for r in evaluation["returns"]]
+    for row in store.evaluations(checkpoint_sha256=sha, episodes=len(returns), seed=int(evaluation["seed"]),
+                                 deterministic=bool(evaluation["deterministic"])):
+        if row["returns"] == list(evaluation["returns"]):
+            return int(row["id"])
+    record = EvaluationRecord(
+        env_id=str(evaluation["env_id"]), global_step=int(evaluation["global_step"]), seed=int(evaluation["seed"]),
+        deterministic=bool(evaluation["deterministic"]), returns=returns, lengths=list(evaluation["lengths"]),
+        mean=float(evaluation["mean"]), std=float(evaluation["std"]), seconds=float(evaluation.get("seconds") or 0.0),
+        source=str(evaluation.get("source") or "bundle"), code_version=str(evaluation.get("code_version") or "?"),
+        checkpoint=str(Path(checkpoint_path).resolve()), checkpoint_kind=checkpoint_kind)
+    return store.record_evaluation(record, run_id, sha)
+
+
+def closest_preset(config: Mapping[str, Any]) -> tuple[str, dict[str, tuple[Any, Any]]]:
+    """The preset this config differs least from (same env first) and ``{field: (preset value, value)}``."""
+
+    values = PPOConfig.from_dict(dict(config), validate=False).to_dict()
+    env = resolve_env_id(str(values.get("env_id")))[0]
+    candidates = [n for n, p in PRESETS.items() if resolve_env_id(p.env_id)[0] == env] or list(PRESETS)
+    best: tuple[str, dict[str, tuple[Any, Any]]] | None = None
+    for name in candidates:
+        base = PRESETS[name].to_dict()
+        diffs = {k: (base.get(k), v) for k, v in values.items() if base.get(k) != v}
+        if best is None or len(diffs) < len(best[1]):
+            best = (name, diffs)
+    assert best is not None
+    return best
+
+
+def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, video_seeds: Sequence[int] = (),
+               onnx_opset: int | None = None, title: str | None = None) -> str:
+    """The bundle's README.md: what the agent is, how it was trained, its score, how to load it."""
+
+    config = payload["config"]
+    env_id = str(config.get("env_id"))
+    preset, diffs = closest_preset(config)
+    result = EvalResult.from_episodes([float("nan") if r is None else r for r in evaluation["returns"]],
+                                      evaluation["lengths"], seed=int(evaluation["seed"]),
+                                      deterministic=bool(evaluation["deterministic"]), env_id=env_id)
+    mode = "deterministic" if result.deterministic else "stochastic"
+    differs = ", ".join(f"`{k}={_fmt(v)}` (preset: `{_fmt(p)}`)" for k, (p, v) in diffs.items()) or "nothing"
+    wall = float(payload.get("wall_time") or 0.0)
+    seeds = ", ".join(str(s) for s in video_seeds) or "-"
+    lines = [
+        f"# {title or f'PPO agent for {env_id}'}",
+        "",
+        "| | |",
+        "|---|---|",
+        f"| Environment | `{env_id}` |",
+        f"| Preset it resembles | `{preset}`; differs in: {differs} |",
+        f"| Training | {int(payload['global_step']):,} env steps, {int(payload.get('update') or 0):,} updates, "
+        f"{int(payload.get('episodes') or 0):,} episodes, {_fmt_seconds(wall)} of training |",
+        f"| Result | {_result_text(evaluation, env_id)} |",
+        f"| Evaluation | {result.mean:.2f} ± {result.std:.2f} mean return over {result.episodes} fixed env seeds "
+        f"({result.seed}-{result.seed + result.episodes - 1}, {mode}){_solved_text(result)} |",
+        f"| Evaluated by | `{evaluation.get('source')}` on {evaluation.get('created_utc') or '?'}, "
+        f"code `{evaluation.get('code_version')}` |",
+        f"| Library | ppo_core {payload.get('library_version')} (checkpoint format {payload.get('format_version')}) |",
+        "",
+        "## Files",
+        "",
+        f"- `{CHECKPOINT}`: the PPO Lab checkpoint (weights, observation statistics, config; plain tensors, "
+        "loadable with `torch.load(weights_only=True)`).",
+        f"- `{CONFIG}`: its training configuration.",
+        f"- `{EVALUATION}`: the evaluation above, episode by episode (`seeds`, `returns`, `lengths`).",
+        f"- `{VIDEO}`: the deterministic policy on env seed{'s' if len(video_seeds) != 1 else ''} {seeds}.",
+        f"- `{ONNX}`: the deterministic policy as one ONNX graph (opset {onnx_opset or '?'}), the saved observation "
+        "normalisation and the action rescaling / clipping (Box) or argmax (Discrete) inside it: input `obs` "
+        "float32 [batch, obs_dim]; outputs `action` (float32 [batch, action_dim] for Box, int64 [batch] for "
+        "Discrete: ready for `env.step`) and `value` (float32 [batch], the critic's estimate).",
+        "",
+        "## Load it with ppo_core",
+        "",
+        "```python",
+        "import gymnasium as gym",
+        "from ppo_core import load_policy",
+        "",
+        f'policy = load_policy("{CHECKPOINT}")',
+        f'env = gym.make("{env_id}", render_mode="human")',
+        "obs, _ = env.reset(seed=0)",
+        "done = False",
+        "while not done:",
+        "    obs, reward, terminated, truncated, _ = env.step(policy(obs))",
+        "    done = terminated or truncated",
+        "```",
+        "",
+        f"Re-check the score: `python -m ppo_core eval {CHECKPOINT} --episodes {result.episodes} "
+        f"--seed {result.seed}`.",
+        "",
+        "## Load it with onnxruntime (no torch needed)",
+        "",
+        "```python",
+        "import gymnasium as gym",
+        "import numpy as np",
+        "import onnxruntime as ort",
+        "",
+        f'session = ort.InferenceSession("{ONNX}", providers=["CPUExecutionProvider"])',
+        f'env = gym.make("{env_id}")',
+        "obs, _ = env.reset(seed=0)",
+        "done = False",
+        "while not done:",
+        '    action, value = session.run(None, {"obs": np.asarray([obs], dtype=np.float32)})',
+        "    obs, reward, terminated, truncated, _ = env.step(action[0])",
+        "    done = terminated or truncated",
+        "```",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _result_text(evaluation: Mapping[str, Any], env_id: str) -> str:
+    """The sentence every page says of this evaluation (ppo_core.sharing.results), e.g. "solved at step 196,608: mean
+    201.1 on the standard evaluation"."""
+
+    standard = is_standard(dict(evaluation))
+    text = evaluation_sentence(float(evaluation["mean"]), int(evaluation["global_step"]), env_id, standard=standard)
+    return text if standard else f"{text} ({evaluation_label(dict(evaluation))})"
+
+
+def _solved_text(result: Any) -> str:
+    if result.threshold is None:
+        return ""
+    return f"; solved (mean >= {result.threshold:g}): {'yes' if result.solved else 'no'}"
+
+
+def _fmt(value: Any) -> str:
+    return "none" if value is None else (f"{value:g}" if isinstance(value, float) else str(value))
+
+
+def _fmt_seconds(seconds: float) -> str:
+    return f"{seconds:.1f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
+
+
+def _config_yaml(config: Mapping[str, Any]) -> str:
+
+    return yaml.safe_dump(PPOConfig.from_dict(dict(config), validate=False).to_dict(), sort_keys=False)
+
+
+def _check_writable(out: Path) -> None:
+    """A bad path fails now, before minutes of work."""
+
+    problem = writable_problem(out)
+    if problem is not None:
+        raise BundleError(f"cannot write the bundle {out}: {problem}")
+
+
+# ============================================================================ reading
+def read_bundle(source: bytes | Path | str, dest_folder: Path | str) -> BundleInfo:
+    """Unpack and check an (untrusted) bundle into ``dest_folder``; BundleError (one sentence) if refused.
+
+    Every member is checked before anything is extracted (name, type, declared size) and while it is
+    extracted (actual size, CRC); then the checkpoint (``load_checkpoint``: weights_only, and its weights
+    against its config), the evaluation (its SHA-256, env, step, seeds and mean against the checkpoint and
+    its returns), the config, the video and the ONNX file. Members are unpacked into a hidden staging
+    folder inside ``dest_folder`` and moved into place only when all passed; existing files of the same
+    names are replaced. Nothing is ever written outside ``dest_folder``.
+    """
+    archive = _open_archive(source)
+    with archive:
+        infos = _checked_members(archive)
+        dest = Path(dest_folder)
+        try:
+            dest.mkdir(parents=True, exist_ok=True)
+            staging = Path(tempfile.mkdtemp(prefix=".bundle-", dir=dest))
+        except OSError as exc:
+            raise BundleError(f"cannot unpack into {dest}: {exc.strerror or exc}") from None
+        try:
+            budget = MAX_TOTAL_BYTES
+            for info in infos:
+                budget -= _extract(archive, info, staging / info.filename, budget)
+            found = _validate(staging, [i.filename for i in infos])
+            for info in infos:
+                os.replace(staging / info.filename, dest / info.filename)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+    return _placed(found, dest)
+
+
+def _open_archive(source: bytes | Path | str) -> zipfile.ZipFile:
+    try:
+        if isinstance(source, bytes | bytearray | memoryview):
+            if len(source) > MAX_ARCHIVE_BYTES:
+                raise BundleError(f"the bundle is {len(source) / _MB:.1f} MB; at most "
+                                  f"{MAX_ARCHIVE_BYTES // _MB} MB is accepted")
+            return zipfile.ZipFile(io.BytesIO(bytes(source)))
+        path = Path(source)
+        if not path.is_file():
+            raise BundleError(f"no bundle at {path}")
+        if path.stat().st_size > MAX_ARCHIVE_BYTES:
+            raise BundleError(f"{path} is {path.stat().st_size / _MB:.1f} MB; at most "
+                              f"{MAX_ARCHIVE_BYTES // _MB} MB is accepted")
+        return zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        if isinstance(exc, BundleError):
+            raise
+        raise BundleError(f"the bundle is not a readable zip archive ({exc})") from None
+
+
+def _checked_members(archive: zipfile.ZipFile) -> list[zipfile.ZipInfo]:
+    """Refuse an archive by its directory alone: names, duplicates, links, encryption, declared sizes."""
+    infos, seen, declared = archive.infolist(), set(), 0
+    allowed = ", ".join(MEMBER_LIMITS)
+    if any(i.filename.endswith("/data.pkl") for i in infos):  # torch.save's own zip layout
+        raise BundleError("this is a torch checkpoint file, not an agent bundle: upload it under a .pt name")
+    for info in infos:
+        name = info.filename
+        if "/" in name or "\\" in name or ".." in name or "\x00" in name or name.startswith(".") or ":" in name:
+            raise BundleError(f"the bundle holds a member with a path ({quote(name)}); a bundle holds plain file "
+                              f"names only ({allowed})")
+        if name not in MEMBER_LIMITS:
+            raise BundleError(f"the bundle holds an unexpected member {quote(name)}; a bundle holds only {allowed}")
+        if name in seen:
+            raise BundleError(f"the bundle holds {quote(name)} twice")
+        seen.add(name)
+        kind = stat.S_IFMT(info.external_attr >> 16)  # 0 when the tool wrote permission bits only
+        if kind and kind != stat.S_IFREG or info.is_dir():
+            raise BundleError(f"{quote(name)} in the bundle is not a regular file (a link or a device)")
+        if info.flag_bits & 0x1:
+            raise BundleError(f"{quote(name)} in the bundle is encrypted")
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise BundleError(f"{quote(name)} in the bundle uses an unsupported compression (method "
+                              f"{info.compress_type}); only stored or deflated members are read")
+        limit = MEMBER_LIMITS[name]
+        if info.file_size > limit:
+            raise BundleError(f"{quote(name)} in the bundle unpacks to {info.file_size / _MB:.1f} MB; at most "
+                              f"{_fmt_bytes(limit)} is allowed")
+        declared += info.file_size
+    if declared > MAX_TOTAL_BYTES:
+        raise BundleError(f"the bundle unpacks to {declared / _MB:.1f} MB; at most {MAX_TOTAL_BYTES // _MB} MB "
+                          "is allowed")
+    missing = [n for n in REQUIRED_MEMBERS if n not in seen]
+    if missing:
+        raise BundleError(f"the bundle has no {missing[0]}: not a PPO Lab agent bundle")
+    return infos
+
+
+def _extract(archive: zipfile.ZipFile, info: zipfile.ZipInfo, target: Path, budget: int) -> int:
+    """Stream one member to ``target``, counting the bytes actually produced (a header may lie)."""
+    limit = min(MEMBER_LIMITS[info.filename], budget)
+    written = 0
+    try:
+        with archive.open(info) as src, open(target, "xb") as out:
+            while chunk := src.read(_CHUNK):
+                written += len(chunk)
+                if written > limit:
+                    raise BundleError(f"{quote(info.filename)} in the bundle unpacks to more than {_fmt_bytes(limit)} "
+                                      "(more than its header declares): refused as a zip bomb")
+                out.write(chunk)
+    except BundleError:
+        raise
+    except (zipfile.BadZipFile, EOFError, RuntimeError, NotImplementedError, ValueError, OSError) as exc:
+        raise BundleError(f"{quote(info.filename)} in the bundle is damaged ({type(exc).__name__}: "
+                          f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+    if written != info.file_size:
+        raise BundleError(f"{quote(info.filename)} in the bundle is damaged (it unpacks to {written} bytes, its header "
+                          f"says {info.file_size})")
+    return written
+
+
+def _validate(staging: Path, names: list[str]) -> BundleInfo:
+    """Check the unpacked members' contents; the returned paths are inside ``staging``."""
+
+    checkpoint = staging / CHECKPOINT
+    try:
+        payload = load_checkpoint(checkpoint)
+        Policy.from_checkpoint(payload)  # the weights must fit the config they come with
+    except CheckpointError as exc:
+        raise BundleError(f"{CHECKPOINT} in the bundle is refused: "
+                          f"{str(exc).replace(str(checkpoint), 'the file')}") from None
+    env_id = resolve_env_id(str(payload["config"].get("env_id")))[0]
+    step = int(payload["global_step"])
+    config = _read_config(staging / CONFIG, env_id) if CONFIG in names else None
+    evaluation = (_read_evaluation(staging / EVALUATION, checkpoint, env_id, step) if EVALUATION in names
+                  else None)
+    if VIDEO in names and (staging / VIDEO).read_bytes()[4:8] != b"ftyp":
+        raise BundleError(f"{VIDEO} in the bundle is not an MP4 video")
+    if ONNX in names:
+        _check_onnx(staging / ONNX, env_id)
+    if README in names:
+        try:
+            (staging / README).read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            raise BundleError(f"{README} in the bundle is not UTF-8 text") from None
+    return BundleInfo(staging, checkpoint, env_id, step, tuple(names), config, evaluation,
+                      staging / VIDEO if VIDEO in names else None, staging / ONNX if ONNX in names else None,
+                      staging / README if README in names else None)
+
+
+def _read_config(path: Path, env_id: str) -> dict[str, Any]:
+
+    try:  # aliases refused before loading (a few lines of nested aliases expand to gigabytes), size bounded
+        data = parse_yaml(read_text(path, limit=MEMBER_LIMITS[CONFIG]), what=f"{CONFIG} in the bundle")
+    except UntrustedTextError as exc:
+        raise BundleError(str(exc)) from None
+    if not isinstance(data, dict):
+        raise BundleError(f"{CONFIG} in the bundle is not a mapping of settings")
+    if "env_id" in data and resolve_env_id(str(data["env_id"]))[0] != env_id:
+        raise BundleError(f"{CONFIG} in the bundle is for {quote(data['env_id'])}, its checkpoint for {quote(env_id)}")
+    return data
+
+
+def _read_evaluation(path: Path, checkpoint: Path, env_id: str, step: int) -> dict[str, Any]:
+    """The carried evaluation, refused unless it is of this checkpoint file and adds up."""
+
+    try:
+        data = parse_json(read_text(path, limit=MEMBER_LIMITS[EVALUATION]), what=f"{EVALUATION} in the bundle",
+                          limit=MEMBER_LIMITS[EVALUATION])
+    except UntrustedTextError as exc:
+        raise BundleError(str(exc)) from None
+    problem = _evaluation_problem(data)
+    if problem:
+        raise BundleError(f"{EVALUATION} in the bundle is refused: {problem}")
+    sha = hashlib.sha256(checkpoint.read_bytes()).hexdigest()
+    if data.get("checkpoint_sha256") != sha:
+        raise BundleError(f"{EVALUATION} in the bundle is of another checkpoint (its SHA-256 does not match "
+                          f"{CHECKPOINT}'s)")
+    if resolve_env_id(str(data["env_id"]))[0] != env_id or int(data["global_step"]) != step:
+        raise BundleError(f"{EVALUATION} in the bundle is for {data['env_id']} at step {data['global_step']}, "
+                          f"its checkpoint is {env_id} at step {step}")
+    return data
+
+
+def _evaluation_problem(data: Any) -> str | None:
+    """Why an evaluation document is not one (None if it is)."""
+    if not isinstance(data, dict) or data.get("format") != EVALUATION_FORMAT:
+        return f"not a PPO Lab evaluation (format {EVALUATION_FORMAT!r} missing)"
+    for key, kind in (("env_id", str), ("global_step", int), ("seed", int), ("deterministic", bool),
+                      ("returns", list), ("lengths", list), ("mean", float | int), ("std", float | int)):
+        if not isinstance(data.get(key), kind):
+            return f"{key} is missing or not a {getattr(kind, '__name__', 'number')}"
+    returns, lengths = data["returns"], data["lengths"]
+    if not 1 <= len(returns) <= 1000 or len(lengths) != len(returns):
+        return "it needs 1-1000 returns and one length per return"
+    if not all(r is None or (isinstance(r, float | int) and not isinstance(r, bool)) for r in returns):
+        return "a return is not a number"
+    if not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in lengths):
+        return "a length is not a non-negative integer"
+    seeds = data.get("seeds")
+    if seeds is not None and seeds != list(range(data["seed"], data["seed"] + len(returns))):
+        return "its seeds are not seed, seed+1, ... one per episode"
+    finite = [float(r) for r in returns if r is not None and math.isfinite(r)]
+    if len(finite) == len(returns):
+        mean = sum(finite) / len(finite)
+        std = math.sqrt(sum((r - mean) ** 2 for r in finite) / len(finite))
+        tolerance = 1e-6 * max(1.0, abs(mean))
+        if abs(mean - data["mean"]) > tolerance or abs(std - data["std"]) > 1e-6 * max(1.0, std):
+            return f"its mean {data['mean']} ± {data['std']} is not that of its returns ({mean} ± {std})"
+    return None
+
+
+def _check_onnx(path: Path, env_id: str) -> None:
+    try:
+        import onnx  # noqa: F401 - only to know whether the file can be read here
+    except ImportError:
+        return  # without the onnx package the file is kept as it is, unread
+
+    try:
+        meta = read_metadata(path)
+    except Exception as exc:  # protobuf's DecodeError and onnx's own errors share no narrower base
+        raise BundleError(f"{ONNX} in the bundle is not an ONNX model ({type(exc).__name__})") from None
+    if meta.get("format") != FORMAT or meta.get("env_id") != env_id:
+        raise BundleError(f"{ONNX} in the bundle is not a PPO Lab policy for {env_id}")
+
+
+def _placed(found: BundleInfo, dest: Path) -> BundleInfo:
+    """The same info with paths moved from the staging folder to ``dest``."""
+    def moved(path: Path | None) -> Path | None:
+        return None if path is None else dest / path.name
+
+    return BundleInfo(dest, dest / CHECKPOINT, found.env_id, found.global_step, found.members, found.config,
+                      found.evaluation, moved(found.video), moved(found.onnx), moved(found.readme))
+
+
+def _fmt_bytes(n: int) -> str:
+    return f"{n / _MB:.0f} MB" if n >= _MB else f"{n / 1024:.0f} KB"

@@ -1,0 +1,146 @@
+"""What a run achieved, defined once: the standard evaluation and the one sentence every page and command shows.
+
+The **standard evaluation** is 100 deterministic episodes on env seeds 1,000,000-1,000,099. Training never
+resets an env with those seeds (:func:`training_reset_seed`), the periodic evaluation (``eval_every``) plays
+its first ``eval_episodes`` of them, and ``stop_when_solved`` ends a run only once the standard evaluation of
+the weights it keeps says solved, so "solved" means the same thing on Home, Live, Replay, Checkpoints,
+Compare, Sweeps, in a bundle's model card and from the CLI. Before issue 22 the dashboard's evaluations used
+seeds 0-99 (which training envs may reset with); such kept evaluations still load and show, labelled as the
+older set, but no longer decide "solved".
+
+A run's **result** (:func:`run_result`) is its status and, once its final (else best, else latest)
+checkpoint has a kept standard evaluation, that evaluation: "solved at step 196,608: mean 201.1 on the
+standard evaluation".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ppo_core.common.file_hash import file_sha256
+from ppo_core.envs.solved import solved_threshold
+
+STANDARD_SEED = 1_000_000
+STANDARD_EPISODES = 100
+#: The seeds of "the" evaluation before issue 22 (0-99): shown as such, never as the standard one.
+LEGACY_STANDARD_SEED = 0
+#: Whose kept evaluation stands for a run: the end result first, then the best, then the newest.
+RESULT_KINDS = ("final", "best", "latest")
+ACTIVE = ("queued", "running")
+
+
+def seeds_text(seed: int, episodes: int) -> str:
+    """``env seeds 1,000,000–1,000,099`` (one seed: ``env seed 7``)."""
+    if episodes == 1:
+        return f"env seed {seed:,}"
+    return f"env seeds {seed:,}–{seed + episodes - 1:,}"
+
+
+STANDARD_TEXT = f"the standard evaluation ({STANDARD_EPISODES} deterministic episodes, " \
+                f"{seeds_text(STANDARD_SEED, STANDARD_EPISODES)})"
+
+
+def is_standard(evaluation: Any) -> bool:
+    """Whether an evaluation (a kept row / evaluation document, an EvalResult or an EvaluationRecord) is the
+    standard one."""
+    def get(name: str) -> Any:
+        return evaluation.get(name) if isinstance(evaluation, dict) else getattr(evaluation, name, None)
+
+    episodes = get("episodes")
+    if episodes is None and get("returns") is not None:
+        episodes = len(get("returns"))
+    return (episodes == STANDARD_EPISODES and get("seed") == STANDARD_SEED
+            and bool(get("deterministic") if get("deterministic") is not None else True))
+
+
+def evaluation_label(row: dict[str, Any]) -> str:
+    """What a kept evaluation is, in a few words: "standard", the older 0-99 set, or its own seeds."""
+    episodes = int(row.get("episodes") or len(row.get("returns") or ()))
+    seed = int(row["seed"])
+    if is_standard(row):
+        return "standard evaluation"
+    mode = "" if row.get("deterministic", True) else ", stochastic"
+    older = " (the standard set before issue 22)" if (seed, episodes) == (LEGACY_STANDARD_SEED, 100) else ""
+    return f"{episodes} episodes on {seeds_text(seed, episodes)}{mode}{older}"
+
+
+def training_reset_seed(seed: int, num_envs: int) -> int:
+    """The seed training resets its envs with (env i gets ``seed + i``): ``seed`` itself unless that range would
+    touch the standard evaluation's seeds, then the first seed past them (so no evaluation episode was ever
+    played in training)."""
+    low, high = STANDARD_SEED, STANDARD_SEED + STANDARD_EPISODES
+    if seed < high and seed + num_envs > low:
+        return high
+    return seed
+
+
+def evaluation_sentence(mean: float, step: int, env_id: str, *, standard: bool = True) -> str:
+    """``solved at step 196,608: mean 201.1 on the standard evaluation`` (else "not solved ..." with the
+    threshold; no threshold: just the mean)."""
+    where = "on the standard evaluation" if standard else "on a non-standard evaluation"
+    threshold = solved_threshold(env_id)
+    if threshold is None:
+        return f"mean {mean:.1f} at step {step:,} {where}"
+    if mean >= threshold and standard:
+        return f"solved at step {step:,}: mean {mean:.1f} {where}"
+    return f"not solved at step {step:,}: mean {mean:.1f} {where} (solved: ≥ {threshold:g})"
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """A run's status and what its kept standard evaluation says; ``text`` is the sentence to show."""
+
+    status: str
+    text: str
+    solved: bool | None  # None: no standard evaluation yet, or no threshold for the env
+    mean: float | None
+    std: float | None
+    step: int | None  # of the evaluated checkpoint
+    evaluation: dict[str, Any] | None
+    checkpoint: Path | None
+
+
+def standard_evaluations(store: Any) -> dict[str, dict[str, Any]]:
+    """The newest kept standard evaluation of each checkpoint content (by SHA-256), in one query."""
+    rows = store.evaluations(episodes=STANDARD_EPISODES, seed=STANDARD_SEED, deterministic=True)
+    return {row["checkpoint_sha256"]: row for row in rows if row["checkpoint_sha256"]}
+
+
+def run_result(store: Any, run: dict[str, Any], kept: dict[str, dict[str, Any]] | None = None) -> RunResult:
+    """The result of ``run`` (a store row). ``kept``: :func:`standard_evaluations`, when asking for many runs
+    (else each checkpoint's evaluation is looked up by its hash)."""
+
+    status, step = str(run["status"]), int(run.get("global_step") or 0)
+    files = {c["kind"]: c["path"] for c in store.checkpoints(run["id"]) if c["exists"]}
+    for kind in RESULT_KINDS:
+        path = files.get(kind)
+        sha = file_sha256(path) if path else None
+        if sha is None:
+            continue
+        row = kept.get(sha) if kept is not None else store.latest_evaluation(
+            sha, episodes=STANDARD_EPISODES, seed=STANDARD_SEED, deterministic=True)
+        if row is None or row["mean"] is None:
+            continue
+        sentence = evaluation_sentence(row["mean"], int(row["global_step"]), str(run["env_id"]))
+        threshold = solved_threshold(str(run["env_id"]))
+        if status in ACTIVE:
+            sentence = f"{status} (step {step:,}); {kind}.pt: {sentence}"
+        elif status != "completed":
+            sentence = f"{status}; {sentence}"
+        return RunResult(status, sentence, None if threshold is None else bool(row["mean"] >= threshold),
+                         row["mean"], row["std"], int(row["global_step"]), row, Path(path))
+    if status == "queued":
+        text = "queued: waiting for a free worker"
+    elif status == "running":
+        text = f"running: step {step:,} of {int(run.get('total_timesteps') or 0):,}"
+    else:
+        text = f"{status} at step {step:,}; not evaluated on the standard seeds yet"
+    return RunResult(status, text, None, None, None, None, None, None)
+
+
+def run_results(store: Any, runs: list[dict[str, Any]]) -> dict[int, RunResult]:
+    """:func:`run_result` of many runs with one evaluations query."""
+    kept = standard_evaluations(store)
+    return {run["id"]: run_result(store, run, kept) for run in runs}

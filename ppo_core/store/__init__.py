@@ -1,0 +1,3 @@
+"""What lasts on disk: the SQLite run store, its backups, checkpoint files and their history, and the
+markers that tell which process owns a run.
+"""

@@ -1,0 +1,2 @@
+"""The training loop (the Trainer), its weight loads, and its second worker process (workers=2).
+"""
