@@ -43,6 +43,7 @@ def measure(preset: str, kind: str, updates: int, seed: int) -> dict[str, Any]:
 
     from ppo_core.algorithm import ppo
     from ppo_core.algorithm.buffer import RolloutBatch
+    from ppo_core.algorithm.loss import LossSettings
     from ppo_core.algorithm.networks import build_networks, build_optimizer
     from ppo_core.config.presets import get_preset
     from ppo_core.envs.factory import SpaceSpec
@@ -59,7 +60,7 @@ def measure(preset: str, kind: str, updates: int, seed: int) -> dict[str, Any]:
         actions, log_probs = actor.sample(obs, g)
     values, advantages = torch.randn(n, generator=g), torch.randn(n, generator=g)
     batch = RolloutBatch(obs, actions, log_probs, values, advantages, values + advantages)
-    settings = ppo.LossSettings.from_config(cfg)
+    settings = LossSettings.from_config(cfg)
     generator = torch.Generator().manual_seed(seed + 1)
     if hasattr(ppo, "minibatch_grads"):  # a checkout from before the engines: one hand-derived path
         def update() -> Any:

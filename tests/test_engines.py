@@ -25,6 +25,7 @@ import pytest
 import torch
 from torch import nn
 
+from ppo_core.algorithm import loss as loss_module
 from ppo_core.algorithm.engines import (
     EngineUnsupported,
     Minibatch,
@@ -33,10 +34,9 @@ from ppo_core.algorithm.engines import (
     fused_problem_for,
     make_engine,
 )
-from ppo_core.algorithm.engines import autograd as autograd_engine_module
-from ppo_core.algorithm.engines.autograd import minibatch_loss
 from ppo_core.algorithm.engines.fused import ACTIVATION_DERIVATIVES, compile_mlp
 from ppo_core.algorithm.engines.guard import probe_minibatch
+from ppo_core.algorithm.loss import LossSettings, minibatch_loss
 from ppo_core.algorithm.networks import (
     Critic,
     GaussianActor,
@@ -46,7 +46,6 @@ from ppo_core.algorithm.networks import (
     gaussian_entropy,
     gaussian_log_prob,
 )
-from ppo_core.algorithm.ppo import LossSettings
 from ppo_core.common import choices
 from ppo_core.common.choices import ACTIVATIONS
 from ppo_core.common.records import BaseSink, UpdateRecord
@@ -241,7 +240,7 @@ HEAD_EDITS = {
     "actor without its tanh": (GaussianActor, "forward", _no_tanh, "policy loss"),
     "log std clamped": (GaussianActor, "log_prob_entropy", _clamped_log_std, "differs"),
     "critic scaled": (Critic, "forward", _scaled_critic, "value loss"),
-    "value loss smooth L1": (autograd_engine_module, "value_loss", _smooth_l1_value_loss, "value loss"),
+    "value loss smooth L1": (loss_module, "value_loss", _smooth_l1_value_loss, "value loss"),
 }
 
 

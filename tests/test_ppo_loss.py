@@ -9,8 +9,9 @@ import torch
 
 from ppo_core.algorithm.buffer import RolloutBatch
 from ppo_core.algorithm.engines import make_engine
+from ppo_core.algorithm.loss import LossSettings, clipped_surrogate_loss, value_loss
 from ppo_core.algorithm.networks import build_networks, build_optimizer
-from ppo_core.algorithm.ppo import LossSettings, clipped_surrogate_loss, explained_variance, ppo_update, value_loss
+from ppo_core.algorithm.ppo import explained_variance, ppo_update
 from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.envs.factory import SpaceSpec
 

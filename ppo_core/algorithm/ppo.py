@@ -1,4 +1,5 @@
-"""One PPO update (epochs x minibatches) over a rollout batch, with either engine (ppo_core.algorithm.engines).
+"""One PPO update (epochs x minibatches) over a rollout batch, with either engine (ppo_core.algorithm.engines);
+the loss it minimises is defined in loss.py.
 
 Hot-loop choices, each there because per-op overhead dominates with networks this small on CPU:
 - the rollout batch is permuted once per epoch (one gather per column) and minibatches are then
@@ -23,38 +24,17 @@ from typing import TYPE_CHECKING, Protocol
 import torch
 
 from ppo_core.algorithm.buffer import RolloutBatch
-from ppo_core.algorithm.engines import Engine, Minibatch
-from ppo_core.algorithm.engines.autograd import clipped_surrogate_loss, minibatch_loss, value_loss
+from ppo_core.algorithm.engines import Engine
+from ppo_core.algorithm.loss import LossSettings, Minibatch
 from ppo_core.common.records import DIAGNOSTIC_NAMES
 
 if TYPE_CHECKING:
     from ppo_core.algorithm.networks import FlatAdam
-    from ppo_core.config.ppo_config import PPOConfig
 
-__all__ = ["LossSettings", "UpdateStats", "Partner", "clipped_surrogate_loss", "value_loss", "minibatch_loss",
-           "explained_variance", "ratio_stats", "minibatch_orders", "ppo_update", "update_part"]
+__all__ = ["UpdateStats", "Partner", "explained_variance", "ratio_stats", "minibatch_orders", "ppo_update",
+           "update_part"]
 
 _STAT_NAMES = DIAGNOSTIC_NAMES[:5]  # the minibatch means of an epoch, in the order ppo_update stacks them
-
-
-@dataclass(frozen=True)
-class LossSettings:
-    """The hyperparameters one update needs (live-changeable ones included, as they are at this update)."""
-
-    clip_coef: float
-    ent_coef: float
-    vf_coef: float
-    clip_vloss: bool
-    norm_adv: bool
-    max_grad_norm: float | None
-    target_kl: float | None
-    update_epochs: int
-    num_minibatches: int
-
-    @classmethod
-    def from_config(cls, cfg: PPOConfig) -> LossSettings:
-        return cls(cfg.clip_coef, cfg.ent_coef, cfg.vf_coef, cfg.clip_vloss, cfg.norm_adv, cfg.max_grad_norm,
-                   cfg.target_kl, cfg.update_epochs, cfg.num_minibatches)
 
 
 @dataclass(frozen=True)

@@ -34,9 +34,10 @@ import torch.multiprocessing as mp
 
 from ppo_core.algorithm.buffer import RolloutBatch, RolloutBuffer
 from ppo_core.algorithm.engines import make_engine
+from ppo_core.algorithm.loss import LossSettings
 from ppo_core.algorithm.networks import FlatAdam, bind_to_flat, build_networks, combined_norm
 from ppo_core.algorithm.normalization import ObsNormalizer, ReturnScaler
-from ppo_core.algorithm.ppo import LossSettings, update_part
+from ppo_core.algorithm.ppo import update_part
 from ppo_core.algorithm.rollout import Lockstep, RolloutShard
 from ppo_core.common.processes import ProcessLost
 from ppo_core.config.ppo_config import ConfigError, PPOConfig, machine_problem

@@ -49,9 +49,10 @@ import torch
 from ppo_core.algorithm.buffer import RolloutBatch, RolloutBuffer
 from ppo_core.algorithm.engines import EngineChoice, EngineUnsupported, choose_engine, make_engine
 from ppo_core.algorithm.health import HealthMonitor, HealthSignal
+from ppo_core.algorithm.loss import LossSettings
 from ppo_core.algorithm.networks import build_networks, build_optimizer, num_parameters
 from ppo_core.algorithm.normalization import ObsNormalizer, ReturnScaler
-from ppo_core.algorithm.ppo import LossSettings, UpdateStats, minibatch_orders, ppo_update, update_part
+from ppo_core.algorithm.ppo import UpdateStats, minibatch_orders, ppo_update, update_part
 from ppo_core.algorithm.rollout import RolloutShard, draw_noise
 from ppo_core.common.paths import lab_home
 from ppo_core.common.paths import run_dir as named_run_dir

@@ -1,10 +1,12 @@
 """How a PPO update gets each minibatch's gradients: two engines behind one interface.
 
-- ``autograd`` (engines/autograd.py), the reference: the modules' own forward, ``loss.backward()``,
-  ``torch.nn.utils.clip_grad_norm_``. Runs every network the config can describe.
+- ``autograd`` (engines/autograd.py), the reference: the loss of algorithm/loss.py on the modules' own
+  forward, ``loss.backward()``, ``torch.nn.utils.clip_grad_norm_``. Runs every network the config can describe.
 - ``fused`` (engines/fused.py): the same gradients derived by hand, for the networks it can read: it inspects
-  the built modules (module types, not config names) and refuses anything it has no derivative for.
-  Faster: no autograd graph per minibatch, fewer and bigger ops.
+  the built modules (module types, not config names) and refuses anything it has no derivative for, then
+  compares its whole loss and gradients with autograd's on a probe minibatch of those very modules
+  (engines/guard.py), so an edited head falls back to autograd with the reason. Faster: no autograd graph
+  per minibatch, fewer and bigger ops.
 
 Both write the gradients into the parameters' ``.grad`` (views of ``networks.FlatAdam``'s flat gradient) and
 step the same FlatAdam, so a checkpoint, a resume or a fork does not depend on the engine that ran.
@@ -24,8 +26,9 @@ import torch
 from torch import nn
 
 from ppo_core.algorithm.engines.autograd import AutogradEngine
-from ppo_core.algorithm.engines.base import Engine, Minibatch, MinibatchLosses
+from ppo_core.algorithm.engines.base import Engine, MinibatchLosses
 from ppo_core.algorithm.engines.fused import FusedEngine, fused_problem
+from ppo_core.algorithm.loss import Minibatch
 from ppo_core.algorithm.networks import CategoricalActor, Critic, GaussianActor
 from ppo_core.common import choices
 

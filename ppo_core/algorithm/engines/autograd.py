@@ -1,8 +1,5 @@
-"""The reference engine: the PPO loss written as ordinary torch expressions on the modules' own forward,
-differentiated by ``loss.backward()``, clipped by ``torch.nn.utils.clip_grad_norm_``. Any network runs.
-
-The loss functions here are the definitions the fused engine is tested against (tests/test_engines.py).
-"""
+"""The reference engine: the PPO loss of algorithm/loss.py on the modules' own forward, differentiated by
+``loss.backward()``, clipped by ``torch.nn.utils.clip_grad_norm_``. Any network runs."""
 
 from __future__ import annotations
 
@@ -12,59 +9,12 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from ppo_core.algorithm.engines.base import Engine, Minibatch, MinibatchLosses
+from ppo_core.algorithm.engines.base import Engine, MinibatchLosses
+from ppo_core.algorithm.loss import Minibatch, minibatch_loss, policy_terms, value_term
 
 if TYPE_CHECKING:
+    from ppo_core.algorithm.loss import LossSettings
     from ppo_core.algorithm.networks import FlatAdam
-    from ppo_core.algorithm.ppo import LossSettings
-
-
-def clipped_surrogate_loss(log_ratio: torch.Tensor, advantages: torch.Tensor,
-                           clip_coef: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """PPO's clipped policy loss -mean(min(r A, clip(r, 1-eps, 1+eps) A)) and the ratio r.
-
-    Once the ratio has left the clip range on the side the advantage pushes towards, the clipped term is
-    the minimum and is constant in the parameters, so that sample contributes no gradient.
-    """
-    ratio = torch.exp(log_ratio)
-    unclipped = ratio * advantages
-    clipped = torch.clamp(ratio, 1.0 - clip_coef, 1.0 + clip_coef) * advantages
-    return -torch.minimum(unclipped, clipped).mean(), ratio
-
-
-def value_loss(values: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor,
-               clip_coef: float | None) -> torch.Tensor:
-    """Mean squared error to the returns; with clip_coef, the pessimistic max with a clipped update."""
-    err = (values - returns).square()
-    if clip_coef is None:
-        return err.mean()
-    clipped = old_values + torch.clamp(values - old_values, -clip_coef, clip_coef)
-    return torch.maximum(err, (clipped - returns).square()).mean()
-
-
-def policy_terms(actor: nn.Module, mb: Minibatch, settings: LossSettings
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The actor's part of the loss: clipped surrogate, mean entropy and the log-ratios."""
-    log_probs, entropy = actor.log_prob_entropy(mb.obs, mb.actions)
-    log_ratio = log_probs - mb.old_log_probs
-    pg_loss, _ = clipped_surrogate_loss(log_ratio, mb.advantages, settings.clip_coef)
-    return pg_loss, entropy, log_ratio
-
-
-def value_term(critic: nn.Module, mb: Minibatch, settings: LossSettings) -> torch.Tensor:
-    """The critic's part of the loss (before vf_coef)."""
-    return value_loss(critic(mb.obs), mb.returns, mb.old_values, settings.clip_coef if settings.clip_vloss else None)
-
-
-def minibatch_loss(actor: nn.Module, critic: nn.Module, mb: Minibatch, settings: LossSettings
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The total loss of one minibatch, its detached [policy_loss, value_loss, entropy] and log-ratios."""
-    pg_loss, entropy, log_ratio = policy_terms(actor, mb, settings)
-    v_loss = value_term(critic, mb, settings)
-    loss = pg_loss + settings.vf_coef * v_loss - settings.ent_coef * entropy
-    with torch.no_grad():
-        losses = torch.stack([pg_loss, v_loss, entropy])
-    return loss, losses, log_ratio.detach()
 
 
 class AutogradEngine(Engine):

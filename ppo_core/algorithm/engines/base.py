@@ -10,32 +10,11 @@ from typing import TYPE_CHECKING, ClassVar
 import torch
 from torch import nn
 
+from ppo_core.algorithm.loss import Minibatch
+
 if TYPE_CHECKING:
+    from ppo_core.algorithm.loss import LossSettings
     from ppo_core.algorithm.networks import FlatAdam
-    from ppo_core.algorithm.ppo import LossSettings
-
-
-@dataclass(frozen=True, slots=True)
-class Minibatch:
-    """Rows of a rollout batch for one gradient step. The actor's loss reads obs, actions, old_log_probs and
-    advantages; the critic's obs, returns and old_values. Columns of a network not trained here are None."""
-
-    obs: torch.Tensor  # [B, obs_dim]
-    actions: torch.Tensor | None = None  # [B, action_dim] raw actions, or [B] int64
-    old_log_probs: torch.Tensor | None = None  # [B] under the rollout's policy
-    advantages: torch.Tensor | None = None  # [B], normalised if norm_adv
-    returns: torch.Tensor | None = None  # [B] value targets
-    old_values: torch.Tensor | None = None  # [B] the critic's estimates at rollout time
-
-    def columns(self) -> tuple[torch.Tensor | None, ...]:
-        return (self.obs, self.actions, self.old_log_probs, self.advantages, self.returns, self.old_values)
-
-    def shuffled(self, order: torch.Tensor, size: int) -> list[Minibatch]:
-        """These rows permuted by ``order`` and cut into minibatches of ``size`` rows: one gather per column,
-        then contiguous slices (views)."""
-        parts = [None if t is None else t[order].split(size) for t in self.columns()]
-        count = len(parts[0])
-        return [Minibatch(*(None if p is None else p[i] for p in parts)) for i in range(count)]
 
 
 @dataclass(frozen=True, slots=True)

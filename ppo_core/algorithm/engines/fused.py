@@ -27,13 +27,14 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ppo_core.algorithm.engines.base import Engine, Minibatch, MinibatchLosses
+from ppo_core.algorithm.engines.base import Engine, MinibatchLosses
 from ppo_core.algorithm.engines.guard import disagreement
+from ppo_core.algorithm.loss import Minibatch
 from ppo_core.algorithm.networks import CategoricalActor, Critic, GaussianActor, gaussian_entropy
 
 if TYPE_CHECKING:
+    from ppo_core.algorithm.loss import LossSettings
     from ppo_core.algorithm.networks import FlatAdam
-    from ppo_core.algorithm.ppo import LossSettings
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 _ONE = torch.ones(())

@@ -19,7 +19,8 @@ import torch
 from torch import nn
 
 from ppo_core.algorithm.engines.autograd import AutogradEngine
-from ppo_core.algorithm.engines.base import Engine, Minibatch
+from ppo_core.algorithm.engines.base import Engine
+from ppo_core.algorithm.loss import Minibatch
 from ppo_core.algorithm.networks import FlatAdam
 
 #: Rows of the probe minibatch: enough for both sides of the clip range, cheap next to a run's start.
@@ -30,7 +31,7 @@ GRAD_RTOL, GRAD_ATOL = 1e-4, 1e-6
 
 @dataclass(frozen=True)
 class ProbeSettings:
-    """The loss settings of the probe (duck-typed like ppo.LossSettings: the engines read only these)."""
+    """The loss settings of the probe (duck-typed like loss.LossSettings: the engines read only these)."""
 
     clip_vloss: bool
     clip_coef: float = 0.2
