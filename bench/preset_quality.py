@@ -29,7 +29,7 @@ GOOD_MEAN = 275.0
 
 def markdown(payload: dict[str, Any]) -> str:
     """Per seed the final policy's mean ± std; per (implementation, seeds) mean, IQM, worst, >= 250."""
-    from ppo_core.stats import iqm
+    from ppo_core.sharing.stats import iqm
 
     rows = sorted((r for r in payload["results"] if r.get("end_of_budget")),
                   key=lambda r: (r["impl"], role_of(payload, r["seed"]) != "tuning", r["seed"]))

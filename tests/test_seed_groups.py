@@ -16,8 +16,8 @@ import numpy as np
 import optuna
 import pytest
 
-from ppo_core.config import PPOConfig
-from ppo_core.records import EvaluationRecord
+from ppo_core.common.records import EvaluationRecord
+from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.runs import RunManager
 from ppo_core.search.cli import sweep_main
 from ppo_core.search.optuna_runner import OptunaRunner
@@ -25,8 +25,8 @@ from ppo_core.search.optuna_search import create_study, load_study, study_trials
 from ppo_core.search.records import SweepStore
 from ppo_core.search.seed_groups import GroupReader, SeedRun, aggregate
 from ppo_core.search.spec import parse_sweep
-from ppo_core.stats import iqm
-from ppo_core.store import RunStore
+from ppo_core.sharing.stats import iqm
+from ppo_core.store.run_store import RunStore
 from tests.test_optuna_search import REPO_ROOT, kill_a_sweep_runner_mid_trial, study_file
 
 TrialState = optuna.trial.TrialState

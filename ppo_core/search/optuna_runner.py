@@ -23,12 +23,15 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from ppo_core.records import ACTIVE_STATUSES
+from ppo_core.common.records import ACTIVE_STATUSES
+from ppo_core.envs.solved import solved_threshold
 from ppo_core.search.optuna_search import is_superseded, suggest_params
 from ppo_core.search.records import SweepStore
 from ppo_core.search.seed_groups import ENDED, GroupReader, SeedRun, aggregate, solved_step, spread_text
 from ppo_core.search.spec import OptunaSettings, SweepSpec, describe_params
-from ppo_core.solved import solved_threshold
+from ppo_core.sharing.kept_evaluations import evaluate_and_keep
+from ppo_core.sharing.results import STANDARD_SEED
+from ppo_core.store.liveness import mark_abandoned_runs
 
 POLL_SECONDS = 0.5
 _RESUMABLE = ("stopped", "interrupted")
@@ -311,9 +314,6 @@ class OptunaRunner:
                      f"{what} {value:.1f} ({spread_text(list(values.values()))})")
 
     def _evaluate(self, run_id: int, path: str) -> dict[str, Any]:
-        from ppo_core.kept_evaluations import evaluate_and_keep
-        from ppo_core.results import STANDARD_SEED
-
         # The first eval_episodes of the standard evaluation's seeds (all of it at 100): unseen in training.
         return evaluate_and_keep(self.store, path, episodes=self.settings.eval_episodes, seed=STANDARD_SEED,
                                  source="cli", run_id=run_id, checkpoint_kind="final")
@@ -368,8 +368,6 @@ class OptunaRunner:
         (``superseded``) and its params re-queued so that the next ask takes over the same runs (whole
         groups: see the module docstring). Returns the re-queued trial numbers."""
         import optuna
-
-        from ppo_core.runs.liveness import mark_abandoned_runs
 
         mark_abandoned_runs(self.store)
         requeued = []

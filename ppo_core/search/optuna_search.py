@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ppo_core.config import ConfigError
+from ppo_core.config.ppo_config import ConfigError
 from ppo_core.search.spec import OptunaSettings, RandomParam, SweepSpec
 
 OPTUNA_FILENAME = "optuna.sqlite3"

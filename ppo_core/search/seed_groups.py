@@ -3,7 +3,7 @@
 One seed's luck is not a hyperparameter's merit: a study that scores a trial by one run picks the config
 whose seed happened to land early. With ``seeds: [0, 1, 2]`` every Optuna trial trains one run per seed (a
 seed group, so Compare shows it like any group) and is scored by ``aggregate`` over the seeds' scores
-(``iqm`` by default, ``ppo_core.stats``: robust to one lucky or collapsed seed).
+(``iqm`` by default, ``ppo_core.sharing.stats``: robust to one lucky or collapsed seed).
 
 Intermediate values line up with a single run's: the value at step ``s`` is, per seed, the first stored
 100-episode mean at or after ``s`` (``time_to_solve``: the step it was solved at, else ``s`` itself, i.e.
@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from ppo_core.results import is_standard
-from ppo_core.stats import iqm
+from ppo_core.sharing.results import is_standard
+from ppo_core.sharing.stats import iqm
 
 #: aggregate: name -> function of the seeds' scores (a non-empty list of floats).
 AGGREGATES: dict[str, Callable[[Sequence[float]], float]] = {
