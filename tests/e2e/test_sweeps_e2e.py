@@ -37,8 +37,10 @@ name: e2e-optuna
 method: optuna
 preset: cartpole
 config: {anneal_lr: false, checkpoint_history_every: null}
-budget: 12288
+budget: 8192
 trials: 3
+seeds: [0, 1, 2]        # every trial a seed group, scored by the iqm of its seeds (issue 27)
+aggregate: iqm
 report_every: 2048
 sampler: random
 pruner: {type: median, startup_trials: 1, warmup_steps: 4096}
@@ -94,16 +96,20 @@ def test_an_optuna_study_launched_from_the_page_updates_its_plots_live(page: Pag
     wait_for_chart_points(page, "sweep_history", 0, LIVE_MS)  # a finished trial on the history
     assert_no_exception(page, "the study's results")
     trials = [r for r in run_store.list_runs() if r["name"].startswith("e2e-optuna-t")]
-    assert trials and all(r["env_id"] == "CartPole-v1" for r in trials)  # each trial an ordinary run
+    assert trials and all(r["env_id"] == "CartPole-v1" for r in trials)  # each trial ordinary runs ...
+    assert all(r["group_id"] is not None for r in trials)  # ... a seed group of them
     page.wait_for_function("() => !document.querySelector('.st-key-sweep_stop')", timeout=LIVE_MS, polling=1000)
     wait_until_script_done(page)
     expect(page.get_by_text("Runner finished:").first).to_be_visible(timeout=30_000)
     statuses = {r["name"]: r["status"] for r in run_store.list_runs() if r["name"].startswith("e2e-optuna-t")}
-    assert len(statuses) == 3 and set(statuses.values()) <= {"completed", "pruned"}, statuses
-    if list(statuses.values()).count("completed") >= 2:  # Optuna's importances need two completed trials
+    assert len(statuses) == 9 and set(statuses.values()) <= {"completed", "pruned"}, statuses
+    assert sorted(statuses)[:3] == [f"e2e-optuna-t000-seed{s}" for s in (0, 1, 2)]
+    wait_for_chart_points(page, "sweep_seed_spread", 0, 30_000)  # each seed's score beside the trial's value
+    if list(statuses.values()).count("completed") >= 6:  # Optuna's importances need two completed trials
         wait_for_chart_points(page, "sweep_importances", 0, 30_000)
     print("optuna charts:", {k: chart_points(page, k) for k in ("sweep_history", "sweep_intermediate",
-                                                                "sweep_importances", "sweep_parcoords")})
+                                                                "sweep_seed_spread", "sweep_importances",
+                                                                "sweep_parcoords")})
     screenshot(page, "sweeps-optuna")
 
 
