@@ -49,7 +49,7 @@ QUIET = {"checkpoint_history_every": None}  # no history snapshots: disk and tim
 def _optuna_arm(home: Path, name: str, data: dict[str, Any], step_budget: int | None,
                 result: dict[str, Any]) -> None:
     """One study to its end on its own manager; fills ``result`` (timeline of the best score, steps, wall)."""
-    from ppo_core.runs import RunManager
+    from ppo_core.runs.manager import RunManager
     from ppo_core.search.optuna_search import OptunaRunner, create_study
     from ppo_core.search.records import SweepStore
     from ppo_core.search.spec import parse_sweep
@@ -179,7 +179,7 @@ class SolveWatch:
 def _pbt_arm(home: Path, args: argparse.Namespace, use_pbt: bool, result: dict[str, Any]) -> None:
     from ppo_core.common.records import ACTIVE_STATUSES
     from ppo_core.config.presets import get_preset
-    from ppo_core.runs import RunManager
+    from ppo_core.runs.manager import RunManager
     from ppo_core.search.grid import stop_sweep
     from ppo_core.search.pbt import PBTRunner
     from ppo_core.search.records import SweepStore

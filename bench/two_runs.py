@@ -32,7 +32,7 @@ from ppo_core.common.records import ACTIVE_STATUSES
 from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.config.presets import get_preset
 from ppo_core.envs.factory import check_config
-from ppo_core.runs import RunManager
+from ppo_core.runs.manager import RunManager
 from ppo_core.store.run_store import RunStore
 
 TARGET_RATIO = 0.8

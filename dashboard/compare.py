@@ -22,7 +22,7 @@ import plotly.graph_objects as go
 from dashboard import charts, theme
 from dashboard.forms import FORM_GROUPS, GROUP_TITLES
 from dashboard.series import RunSeries
-from ppo_core.config.ppo_config import field_specs
+from ppo_core.config.form import field_specs
 from ppo_core.sharing import stats
 from ppo_core.sharing.results import STANDARD_EPISODES, STANDARD_SEED
 

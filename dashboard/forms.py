@@ -13,7 +13,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from ppo_core.config.ppo_config import ConfigError, FieldSpec, PPOConfig, field_specs
+from ppo_core.config.form import field_specs
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError, FieldSpec
 
 # The order PPO people think in: what is collected, how it is optimised, the loss, the model, then plumbing.
 FORM_GROUPS = ("rollout", "optimisation", "loss", "network", "normalisation", "environment", "run",

@@ -10,8 +10,8 @@ import streamlit as st
 
 from dashboard import compare, state, theme
 from dashboard.widgets import PAGES, page_header, run_label
-from ppo_core.config.ppo_config import ConfigError
 from ppo_core.config.presets import get_preset
+from ppo_core.config.values import ConfigError
 from ppo_core.sharing.demo import demo_available
 from ppo_core.sharing.results import STANDARD_TEXT, RunResult, run_results
 

@@ -13,8 +13,10 @@ import streamlit as st
 from dashboard import state, theme
 from dashboard.forms import plan_widget
 from dashboard.widgets import PAGES
-from ppo_core.config.ppo_config import LIVE_FIELDS, ConfigError, PPOConfig, coerce, field_spec
-from ppo_core.runs import FORK_FIXED_FIELDS
+from ppo_core.config.form import field_spec
+from ppo_core.config.ppo_config import PPOConfig, coerce
+from ppo_core.config.values import LIVE_FIELDS, ConfigError
+from ppo_core.runs.manager import FORK_FIXED_FIELDS
 
 RESUMABLE = ("stopped", "interrupted")
 # Forks usually train further or differently; these are offered as fields, the rest as name=value lines.

@@ -25,7 +25,7 @@ from dashboard.series import RunSeries
 from ppo_core.common.paths import lab_home
 
 if TYPE_CHECKING:
-    from ppo_core.runs import RunManager
+    from ppo_core.runs.manager import RunManager
     from ppo_core.store.run_store import RunStore
 
 RUN_PARAM = "run"  # the UI contract: a page's run is chosen by ?run=<id>
@@ -48,7 +48,7 @@ def protect_worker_spawns() -> None:
 
 @st.cache_resource(show_spinner="Starting the run manager…")
 def _manager(home: str) -> RunManager:
-    from ppo_core.runs import get_manager  # late: only pages that control runs pay for the import
+    from ppo_core.runs.manager import get_manager
 
     return get_manager(Path(home))
 
@@ -64,7 +64,7 @@ def store() -> RunStore:
     fresh server also runs its recovery: runs a dead server left "running" show as interrupted at once.
     A damaged database file stops the page with one sentence and a Recover button (never a traceback).
     """
-    from ppo_core.store.run_store import StoreDamagedError
+    from ppo_core.store.database import StoreDamagedError
 
     db = manager().store
     try:
@@ -122,7 +122,7 @@ def recovery_notice() -> None:
 def manager() -> RunManager:
     """The process-wide run manager (created on first use, then shared by every session)."""
     from ppo_core.common.paths import LabHomeError
-    from ppo_core.store.run_store import StoreDamagedError, StoreUnavailableError
+    from ppo_core.store.database import StoreDamagedError, StoreUnavailableError
 
     try:
         return _manager(str(home()))

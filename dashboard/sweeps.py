@@ -29,7 +29,7 @@ import plotly.graph_objects as go
 
 from dashboard.theme import PLOTLY_TEMPLATE, run_colour
 from ppo_core.common.untrusted import UntrustedTextError, parse_yaml
-from ppo_core.config.ppo_config import ConfigError
+from ppo_core.config.values import ConfigError
 from ppo_core.search.records import SweepStore
 from ppo_core.search.spec import SweepSpec, parse_sweep
 

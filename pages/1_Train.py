@@ -13,8 +13,9 @@ from dashboard.forms import cli_command, config_problem, derived_sizes, grouped_
 from dashboard.theme import fmt_steps
 from dashboard.widgets import PAGES, field_key, load_form, none_key, page_header, page_setup, render_form
 from ppo_core.common.paths import check_run_name
-from ppo_core.config.ppo_config import ENV_ALIASES, ConfigError, PPOConfig
+from ppo_core.config.ppo_config import ENV_ALIASES, PPOConfig
 from ppo_core.config.presets import PRESETS, get_preset
+from ppo_core.config.values import ConfigError
 
 KNOWN_ENVS = ("LunarLanderContinuous-v3", "LunarLander-v3", "BipedalWalker-v3", "Pendulum-v1",
               "MountainCarContinuous-v0", "CartPole-v1", "Acrobot-v1")

@@ -23,7 +23,7 @@ from dashboard.results_view import other_evaluations, result_badge
 from dashboard.widgets import empty_state, page_header, page_setup, run_picker
 from ppo_core.common.paths import run_dir
 from ppo_core.common.version import code_version
-from ppo_core.config.ppo_config import ConfigError
+from ppo_core.config.values import ConfigError
 from ppo_core.sharing.kept_evaluations import all_kept_evaluations, as_result
 from ppo_core.sharing.results import STANDARD_EPISODES, STANDARD_SEED, STANDARD_TEXT, run_result, seeds_text
 from ppo_core.store.checkpoint import CheckpointError

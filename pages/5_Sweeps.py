@@ -13,14 +13,15 @@ import streamlit as st
 
 from dashboard import charts, state, sweeps, theme
 from dashboard.widgets import PAGES, empty_state, page_header, page_setup
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.solved import solved_threshold
-from ppo_core.runs import RunError
+from ppo_core.runs.manager import RunError
 from ppo_core.search.grid import stop_sweep, sweep_table
 from ppo_core.search.records import SweepStore, runner_alive
 from ppo_core.search.spec import EXECUTOR_NAMES, parse_sweep
 from ppo_core.sharing.results import run_results
-from ppo_core.store.run_store import StoreError
+from ppo_core.store.database import StoreError
 
 REFRESH_SECONDS = 2
 CURVE_WINDOW = 100

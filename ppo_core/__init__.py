@@ -12,7 +12,8 @@ from ppo_core.common.version import __version__
 __all__ = ["PPOConfig", "ConfigError", "train", "load_policy", "__version__"]
 
 if TYPE_CHECKING:
-    from ppo_core.config.ppo_config import ConfigError, PPOConfig
+    from ppo_core.config.ppo_config import PPOConfig
+    from ppo_core.config.values import ConfigError
     from ppo_core.sharing.policy import load_policy
     from ppo_core.training.trainer import train
 

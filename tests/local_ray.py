@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from ppo_core.runs import RunManager
+from ppo_core.runs.manager import RunManager
 
 
 @contextmanager

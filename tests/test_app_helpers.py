@@ -7,7 +7,9 @@ import pytest
 
 from dashboard import charts, forms, theme
 from dashboard.series import RunSeries
-from ppo_core.config.ppo_config import ConfigError, PPOConfig, field_spec, field_specs
+from ppo_core.config.form import field_spec, field_specs
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.solved import solved_threshold
 
 # ---------------------------------------------------------------------- downsampling

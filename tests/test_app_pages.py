@@ -275,7 +275,7 @@ def test_live_fork_explains_a_change_the_checkpoint_cannot_take(home: Path) -> N
                                   "pages/3_Replay.py", "pages/5_Sweeps.py", "pages/6_Compare.py"])
 def test_a_damaged_store_is_one_sentence_and_a_recover_button_on_every_page(home: Path, page: str | None) -> None:
     from ppo_core.store.backup import backup_store
-    from ppo_core.store.run_store import DB_FILENAME
+    from ppo_core.store.database import DB_FILENAME
     from tests.test_store_recovery import damage
 
     run_id = seed_run(home, "kept-run")

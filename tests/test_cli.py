@@ -309,7 +309,8 @@ def test_bundle_writes_an_agent_zip_and_bad_input_is_one_line(home: Path, tiny_r
 
 
 def test_a_damaged_store_is_one_line_and_exit_2_for_list_and_train(tmp_path: Path) -> None:
-    from ppo_core.store.run_store import DB_FILENAME, RunStore
+    from ppo_core.store.database import DB_FILENAME
+    from ppo_core.store.run_store import RunStore
     from tests.test_store_recovery import damage
 
     home = tmp_path / "damaged"

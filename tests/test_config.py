@@ -14,17 +14,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from ppo_core.config.ppo_config import (
-    ENV_ALIASES,
-    GROUPS,
-    LIVE_FIELDS,
-    ConfigError,
-    PPOConfig,
-    coerce,
-    field_spec,
-    field_specs,
-    read_config_file,
-)
+from ppo_core.config.form import field_spec, field_specs
+from ppo_core.config.ppo_config import ENV_ALIASES, GROUPS, PPOConfig, coerce, read_config_file
+from ppo_core.config.values import LIVE_FIELDS, ConfigError
 from ppo_core.envs.factory import check_config
 
 #: The seed notebook as a script, beside the repository (../shared/seed/), never copied into it.

@@ -20,7 +20,7 @@ import pytest
 
 from ppo_core.common.atomic import NoSpaceError, atomic_write, is_no_space
 from ppo_core.config.presets import get_preset
-from ppo_core.runs import RunManager
+from ppo_core.runs.manager import RunManager
 from ppo_core.sharing.video import encode_mp4
 from ppo_core.store.checkpoint import load_checkpoint
 from ppo_core.store.run_store import RunStore

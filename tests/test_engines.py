@@ -26,17 +26,10 @@ import torch
 from torch import nn
 
 from ppo_core.algorithm import loss as loss_module
-from ppo_core.algorithm.engines import (
-    EngineUnsupported,
-    Minibatch,
-    choose_engine,
-    fused_problem,
-    fused_problem_for,
-    make_engine,
-)
-from ppo_core.algorithm.engines.fused import ACTIVATION_DERIVATIVES, compile_mlp
+from ppo_core.algorithm.engines import EngineUnsupported, choose_engine, fused_problem_for, make_engine
+from ppo_core.algorithm.engines.fused import ACTIVATION_DERIVATIVES, compile_mlp, fused_problem
 from ppo_core.algorithm.engines.guard import probe_minibatch
-from ppo_core.algorithm.loss import LossSettings, minibatch_loss
+from ppo_core.algorithm.loss import LossSettings, Minibatch, minibatch_loss
 from ppo_core.algorithm.networks import (
     Critic,
     GaussianActor,
@@ -50,7 +43,9 @@ from ppo_core.common import choices
 from ppo_core.common.choices import ACTIVATIONS
 from ppo_core.common.records import BaseSink, UpdateRecord
 from ppo_core.config.engine_fit import fused_refusal
-from ppo_core.config.ppo_config import ConfigError, PPOConfig, field_spec
+from ppo_core.config.form import field_spec
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import SpaceSpec
 from ppo_core.store.checkpoint import load_checkpoint
 

@@ -9,7 +9,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import check_config, check_env_supported, make_render_env, make_vec_env
 from ppo_core.envs.names import resolve_env_id
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from ppo_core.config.ppo_config import ConfigError
+from ppo_core.config.values import ConfigError
 from ppo_core.sharing.evaluation import POLICY_BATCH_ROWS, EvalResult, evaluate
 
 

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 from ppo_core.sharing.evaluation import evaluate
 from ppo_core.sharing.learning_video import (
     Banner,

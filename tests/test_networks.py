@@ -22,7 +22,8 @@ from ppo_core.algorithm.networks import (
     gaussian_log_prob,
 )
 from ppo_core.common.choices import ACTIVATIONS
-from ppo_core.config.ppo_config import PPOConfig, field_spec
+from ppo_core.config.form import field_spec
+from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.envs.factory import SpaceSpec, to_env_actions
 
 BOX = SpaceSpec(obs_dim=8, discrete=False, action_dim=2, low=(-1.0, -1.0), high=(1.0, 1.0))

@@ -17,8 +17,9 @@ import pytest
 
 from ppo_core.common.processes import process_identity
 from ppo_core.store.backup import BACKUP_DIR, DAMAGED_DIR, list_backups
+from ppo_core.store.database import DB_FILENAME
 from ppo_core.store.liveness import PROCESS_MARKER
-from ppo_core.store.run_store import DB_FILENAME, RunStore
+from ppo_core.store.run_store import RunStore
 from tests.test_store_recovery import damage
 from tests.waiting import wait_until
 
@@ -286,7 +287,7 @@ def test_one_flipped_bit_is_refused_by_eval_bundle_resume_upload_and_replay(
     resumed = run_cli(home, "resume", "a")  # a real process, as a user types it
     assert resumed.returncode == 2 and "cannot resume run 'a'" in resumed.stderr and "is damaged" in resumed.stderr
     assert store.find_run("a")["status"] == "stopped"
-    from ppo_core.runs import RunError, RunManager
+    from ppo_core.runs.manager import RunError, RunManager
 
     manager = RunManager(home, executor="thread")  # the dashboard's Resume button
     try:
@@ -419,7 +420,7 @@ def test_odd_paths_are_one_sentence_and_a_failed_mkdir_leaves_no_run(tmp_path: P
 def test_a_worker_crashing_in_native_code_ends_interrupted_and_resumable(tmp_path: Path) -> None:
     """A dashboard run's worker process dies of SIGSEGV (as a crash in an env's C code would)."""
     from ppo_core.config.presets import get_preset
-    from ppo_core.runs import RunManager
+    from ppo_core.runs.manager import RunManager
 
     manager = RunManager(tmp_path / "lab", executor="process")
     try:
@@ -438,7 +439,7 @@ def test_a_worker_crashing_in_native_code_ends_interrupted_and_resumable(tmp_pat
 
 def test_a_run_the_restored_backup_caught_training_gets_its_folders_ending(tmp_path: Path) -> None:
     from ppo_core.config.presets import get_preset
-    from ppo_core.runs import RunManager
+    from ppo_core.runs.manager import RunManager
     from ppo_core.store.backup import backup_store, recover_store
 
     home = tmp_path / "lab"

@@ -20,8 +20,8 @@ from typing import Any
 import optuna
 import pytest
 
-from ppo_core.config.ppo_config import ConfigError
-from ppo_core.runs import RunManager
+from ppo_core.config.values import ConfigError
+from ppo_core.runs.manager import RunManager
 from ppo_core.search.cli import sweep_main
 from ppo_core.search.optuna_search import (
     OPTUNA_FILENAME,
@@ -309,8 +309,7 @@ def test_the_pruned_study_on_local_ray(ray_manager: RunManager) -> None:
 def test_the_sweeps_page_shows_a_study_and_trains_its_best_again_with_more_seeds(lab_home: Path) -> None:
     from streamlit.testing.v1 import AppTest
 
-    from ppo_core.runs import get_manager
-    from ppo_core.runs.manager import _managers
+    from ppo_core.runs.manager import _managers, get_manager
 
     manager = RunManager(lab_home, max_concurrent=2, executor="thread")
     try:

@@ -21,7 +21,8 @@ import pytest
 import torch
 
 from ppo_core.common.records import BaseSink, UpdateRecord
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 from ppo_core.runs.manager import RunManager
 from ppo_core.store.checkpoint import load_checkpoint
 from ppo_core.training.parallel import START_METHOD_ENV, SecondWorkerError, start_method

@@ -22,8 +22,8 @@ from typing import Any
 
 import pytest
 
-from ppo_core.config.ppo_config import ConfigError
-from ppo_core.runs import RunManager
+from ppo_core.config.values import ConfigError
+from ppo_core.runs.manager import RunManager
 from ppo_core.search.cli import sweep_main
 from ppo_core.search.pbt import EXPLOIT_EVENT, EXPLORE_EVENT, PBTRunner, PBTScheduler, pbt_lineage
 from ppo_core.search.records import SweepStore
@@ -32,7 +32,7 @@ from ppo_core.search.spec import parse_sweep
 from ppo_core.sharing.policy import Policy
 from ppo_core.store.checkpoint import load_checkpoint
 from ppo_core.store.run_store import RunStore
-from ppo_core.training.trainer import parameters_sha256
+from ppo_core.training.checkpointing import parameters_sha256
 from tests.local_ray import local_ray_manager
 
 CARTPOLE = {"anneal_lr": False, "checkpoint_every": 1, "checkpoint_history_every": None}

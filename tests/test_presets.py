@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.config.presets import PRESETS, get_preset, preset_names
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import check_config
 
 #: Long runs that share nothing: each may go to either pytest-xdist worker (tests/conftest.py).

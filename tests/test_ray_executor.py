@@ -22,7 +22,7 @@ import pytest
 ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -r requirements-ray.txt)")
 
 from ppo_core.config.ppo_config import PPOConfig  # noqa: E402
-from ppo_core.runs import RunManager  # noqa: E402
+from ppo_core.runs.manager import RunManager  # noqa: E402
 from ppo_core.runs.ray_executor import (  # noqa: E402
     KILLED_MESSAGE,
     RayExecutor,

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 import torch
 
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 from ppo_core.sharing.evaluation import evaluate
 from ppo_core.sharing.policy import load_policy
 from ppo_core.sharing.replay import EpisodeTrace, action_labels, encode_episodes, play_and_encode, play_episodes

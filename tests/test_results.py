@@ -98,7 +98,7 @@ def test_a_kept_final_evaluation_is_stored_with_the_files_hash(tmp_path: Path) -
     from ppo_core.common.records import CheckpointRecord
     from ppo_core.config.ppo_config import PPOConfig
     from ppo_core.sharing.kept_evaluations import kept_evaluation
-    from ppo_core.store.run_store import StoreSink
+    from ppo_core.store.sink import StoreSink
 
     store = RunStore(tmp_path)
     run_id = store.create_run(PPOConfig(env_id="CartPole-v1"), name="kept")

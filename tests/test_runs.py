@@ -22,9 +22,10 @@ import pytest
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
 
 from ppo_core.common.processes import process_identity
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
-from ppo_core.runs import RunError, RunManager, get_manager
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 from ppo_core.runs.executors import ProcessExecutor
+from ppo_core.runs.manager import RunError, RunManager, get_manager
 from ppo_core.runs.worker import process_main
 from ppo_core.store.run_store import RunStore
 from tests.waiting import HANG_GUARD_S, wait_until

@@ -10,8 +10,9 @@ import gymnasium as gym
 import pytest
 
 from ppo_core.common.records import BaseSink, EvaluationRecord
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.config.presets import get_preset
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import check_config
 from ppo_core.sharing.evaluation import evaluate
 from ppo_core.sharing.policy import load_policy

@@ -18,7 +18,9 @@ from ppo_core.common.records import CheckpointRecord, EpisodeRecord, EvaluationR
 from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.sharing.kept_evaluations import kept_evaluation
 from ppo_core.sharing.results import STANDARD_SEED
-from ppo_core.store.run_store import DB_FILENAME, METRIC_FIELDS, RunStore, StoreError, StoreSink
+from ppo_core.store.database import DB_FILENAME, METRIC_FIELDS, StoreError
+from ppo_core.store.run_store import RunStore
+from ppo_core.store.sink import StoreSink
 
 CONFIG = PPOConfig(env_id="Pendulum-v1", num_envs=2, num_steps=64, num_minibatches=2, update_epochs=2,
                    hidden_size=32, total_timesteps=1024)

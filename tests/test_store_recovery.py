@@ -16,9 +16,11 @@ import pytest
 
 from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.config.presets import get_preset
-from ppo_core.runs import RunManager, execute_run
+from ppo_core.runs.manager import RunManager
+from ppo_core.runs.worker import execute_run
 from ppo_core.store.backup import BACKUP_KEEP, backup_if_due, backup_store, list_backups, recover_store
-from ppo_core.store.run_store import DB_FILENAME, RunStore, StoreDamagedError
+from ppo_core.store.database import DB_FILENAME, StoreDamagedError
+from ppo_core.store.run_store import RunStore
 from tests.waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[1]

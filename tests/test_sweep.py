@@ -14,8 +14,8 @@ from typing import Any
 
 import pytest
 
-from ppo_core.config.ppo_config import ConfigError
-from ppo_core.runs import RunManager
+from ppo_core.config.values import ConfigError
+from ppo_core.runs.manager import RunManager
 from ppo_core.search.cli import sweep_main
 from ppo_core.search.grid import best_run, launch_sweep, stop_sweep, sweep_table, time_to_solve
 from ppo_core.search.records import SweepStore
@@ -257,8 +257,7 @@ def test_nothing_imports_ray_and_a_missing_ray_gives_the_install_hint(tmp_path: 
 def test_sweeps_page_validates_launches_a_runner_shows_results_and_forks_the_best(lab_home: Path) -> None:
     from streamlit.testing.v1 import AppTest
 
-    from ppo_core.runs import get_manager
-    from ppo_core.runs.manager import _managers
+    from ppo_core.runs.manager import _managers, get_manager
 
     # The page's manager (state.manager() -> get_manager) trains the fork; a thread executor keeps it in this
     # process: no worker start-up to wait for, and the test stops it on the way out.

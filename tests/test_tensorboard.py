@@ -31,11 +31,12 @@ from tensorboardX.record_writer import masked_crc32c
 
 from ppo_core.common.records import DIAGNOSTIC_NAMES, BaseSink, UpdateRecord
 from ppo_core.config.ppo_config import PPOConfig
-from ppo_core.runs import execute_run
+from ppo_core.runs.worker import execute_run
 from ppo_core.sharing.tensorboard_sink import TB_DIR, UPDATE_FIELDS
 from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.store.database import METRIC_FIELDS
 from ppo_core.store.history import list_history
-from ppo_core.store.run_store import METRIC_FIELDS, RunStore
+from ppo_core.store.run_store import RunStore
 from tests.waiting import HANG_GUARD_S
 
 pytestmark = pytest.mark.slow  # CLI runs write event files
@@ -278,7 +279,7 @@ def local_ray() -> Iterator[Any]:
 
 @pytest.mark.slow
 def test_a_ray_run_writes_event_files_and_history_into_the_lab_home(local_ray: Any, tmp_path: Path) -> None:
-    from ppo_core.runs import RunManager
+    from ppo_core.runs.manager import RunManager
     from ppo_core.runs.ray_executor import RayExecutor
 
     home = tmp_path / "lab"

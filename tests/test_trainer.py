@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from ppo_core.common.records import BaseSink, EpisodeRecord, UpdateRecord
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 from ppo_core.sharing.evaluation import evaluate
 from ppo_core.sharing.policy import load_policy
 from ppo_core.store.checkpoint import load_checkpoint

@@ -22,7 +22,8 @@ from ppo_core.common.untrusted import (
     quote,
     read_text,
 )
-from ppo_core.config.ppo_config import ConfigError, PPOConfig, read_config_file
+from ppo_core.config.ppo_config import PPOConfig, read_config_file
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import check_config
 from ppo_core.search.spec import load_sweep_file, parse_sweep
 

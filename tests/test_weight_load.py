@@ -21,11 +21,12 @@ import torch
 from ppo_core.common.records import BaseSink, EpisodeRecord, UpdateRecord, WeightLoad
 from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.config.presets import get_preset
-from ppo_core.runs import RunManager
+from ppo_core.runs.manager import RunManager
 from ppo_core.sharing.policy import Policy
 from ppo_core.store.checkpoint import load_checkpoint
 from ppo_core.store.run_store import RunStore
-from ppo_core.training.trainer import Trainer, parameters_sha256
+from ppo_core.training.checkpointing import parameters_sha256
+from ppo_core.training.trainer import Trainer
 
 pytestmark = pytest.mark.slow  # runs in worker processes load weights
 

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Protocol
 import torch
 
 from ppo_core.algorithm.buffer import RolloutBatch
-from ppo_core.algorithm.engines import Engine
+from ppo_core.algorithm.engines.base import Engine
 from ppo_core.algorithm.loss import LossSettings, Minibatch
 from ppo_core.common.records import DIAGNOSTIC_NAMES
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from typing import NoReturn
 
-from ppo_core.config.ppo_config import FieldSpec
+from ppo_core.config.values import FieldSpec
 
 EXIT_OK = 0
 
@@ -41,7 +41,7 @@ def flag_name(spec: FieldSpec) -> str:
     return "--" + spec.name.replace("_", "-")
 
 
-def _metavar(spec: FieldSpec) -> str:
+def metavar(spec: FieldSpec) -> str:
     if spec.choices:
         return "{" + ",".join(spec.choices) + "}"
     return {bool: "BOOL", int: "INT", float: "FLOAT"}.get(spec.kind, "TEXT")

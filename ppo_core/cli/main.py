@@ -26,8 +26,8 @@ from ppo_core.cli.common import (
     RUN_DIR_CHECKPOINTS,
     BadInput,
     OneLineParser,
-    _metavar,
     flag_name,
+    metavar,
 )
 from ppo_core.cli.resume import cmd_resume
 from ppo_core.cli.train import (
@@ -36,8 +36,9 @@ from ppo_core.cli.train import (
 from ppo_core.common.atomic import NoSpaceError
 from ppo_core.common.paths import LabHomeError, lab_home
 from ppo_core.common.untrusted import quote
-from ppo_core.config.ppo_config import ConfigError, field_specs
+from ppo_core.config.form import field_specs
 from ppo_core.config.presets import preset_names
+from ppo_core.config.values import ConfigError
 from ppo_core.search.cli import sweep_main
 from ppo_core.sharing.evaluation import MAX_EPISODES
 from ppo_core.sharing.kept_evaluations import as_result, evaluate_and_keep
@@ -45,8 +46,9 @@ from ppo_core.sharing.policy import load_policy
 from ppo_core.sharing.results import evaluation_label, evaluation_sentence, is_standard, run_results
 from ppo_core.store.backup import store_main
 from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.store.database import StoreError, StoreReadOnlyError
 from ppo_core.store.liveness import mark_abandoned_runs
-from ppo_core.store.run_store import RunStore, StoreError, StoreReadOnlyError
+from ppo_core.store.run_store import RunStore
 
 
 def build_parser(prog: str = "python -m ppo_core") -> argparse.ArgumentParser:
@@ -72,7 +74,7 @@ def build_parser(prog: str = "python -m ppo_core") -> argparse.ArgumentParser:
         groups[spec.group] = group
         flags = [flag_name(spec)] + (["--env"] if spec.name == "env_id" else [])
         help_text = f"{spec.help} Allowed: {spec.range_text()}. Default: {spec.default}."
-        group.add_argument(*flags, dest=f"hp_{spec.name}", metavar=_metavar(spec), default=None,
+        group.add_argument(*flags, dest=f"hp_{spec.name}", metavar=metavar(spec), default=None,
                            help=help_text.replace("%", "%%"),
                            **({"nargs": "?", "const": "true"} if spec.kind is bool else {}))
 

@@ -15,7 +15,7 @@ from ppo_core.cli.common import BadInput
 from ppo_core.cli.train import train_and_report
 from ppo_core.common.paths import lab_home, run_dir
 from ppo_core.common.processes import process_identity
-from ppo_core.runs import RESUMABLE_STATUSES
+from ppo_core.runs.manager import RESUMABLE_STATUSES
 from ppo_core.store.checkpoint import CheckpointError, load_checkpoint
 from ppo_core.store.liveness import mark_abandoned_runs
 from ppo_core.store.run_store import RunStore

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 
 # The seed notebook's run_ppo(), field by field. Every value is spelled out (not left to PPOConfig's
 # defaults) so that changing a default can never silently change what "the notebook" means.

@@ -15,7 +15,8 @@ import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorEnv
 
 from ppo_core.common.untrusted import cut
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.names import resolve_env_id
 from ppo_core.envs.solved import solved_threshold
 

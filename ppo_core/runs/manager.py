@@ -27,7 +27,8 @@ from typing import Any
 from ppo_core.common.paths import check_run_name, lab_home, run_dir
 from ppo_core.common.processes import process_alive, process_identity
 from ppo_core.common.records import ACTIVE_STATUSES
-from ppo_core.config.ppo_config import LIVE_FIELDS, ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import LIVE_FIELDS, ConfigError
 from ppo_core.envs.factory import check_config
 from ppo_core.runs.control import STOP_SHUTDOWN, STOP_USER
 from ppo_core.runs.executors import Executor, RunHandle, make_executor

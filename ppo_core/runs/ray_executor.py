@@ -50,7 +50,8 @@ from ppo_core.runs.control import STOP_NONE, STOP_SHUTDOWN
 from ppo_core.runs.lifecycle import RunLifecycle
 from ppo_core.sharing.tensorboard_sink import TensorBoardSink
 from ppo_core.store.history import history_path, list_history, prune_history
-from ppo_core.store.run_store import RunStore, StoreSink
+from ppo_core.store.run_store import RunStore
+from ppo_core.store.sink import StoreSink
 from ppo_core.training.trainer import Trainer
 
 RAY_MISSING = "the 'ray' executor needs Ray, which is not installed: pip install -r requirements-ray.txt"

@@ -25,8 +25,10 @@ from ppo_core.envs.factory import check_config
 from ppo_core.runs.control import RunWatcher, StoreControl
 from ppo_core.runs.lifecycle import RunLifecycle, ending_of, full_path
 from ppo_core.sharing.tensorboard_sink import TensorBoardSink
+from ppo_core.store.database import StoreError
 from ppo_core.store.liveness import hold_run, release_run, remove_process_marker, write_process_marker
-from ppo_core.store.run_store import RunStore, StoreError, StoreSink
+from ppo_core.store.run_store import RunStore
+from ppo_core.store.sink import StoreSink
 from ppo_core.training.trainer import Trainer
 
 

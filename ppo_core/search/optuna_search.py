@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from ppo_core.common.records import ACTIVE_STATUSES
-from ppo_core.config.ppo_config import ConfigError
+from ppo_core.config.values import ConfigError
 from ppo_core.search.records import SweepStore
 from ppo_core.search.spec import OptunaSettings, RandomParam, SweepSpec, describe_params
 from ppo_core.sharing.kept_evaluations import evaluate_and_keep

@@ -18,9 +18,10 @@ from pathlib import Path
 from typing import Any
 
 from ppo_core.common.processes import process_alive, process_identity
-from ppo_core.config.ppo_config import ConfigError
+from ppo_core.config.values import ConfigError
 from ppo_core.search.spec import SweepSpec, Trial
-from ppo_core.store.run_store import DB_FILENAME, RunStore
+from ppo_core.store.database import DB_FILENAME
+from ppo_core.store.run_store import RunStore
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS sweeps (

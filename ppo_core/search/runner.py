@@ -15,7 +15,7 @@ from collections.abc import Callable
 from typing import Any
 
 from ppo_core.common.records import ACTIVE_STATUSES
-from ppo_core.config.ppo_config import ConfigError
+from ppo_core.config.values import ConfigError
 from ppo_core.search.grid import NOT_STARTED_MESSAGE, best_run, launch_sweep, resume_grid
 from ppo_core.search.optuna_search import OptunaRunner, create_study, load_study, study_exists
 from ppo_core.search.pbt import PBTRunner

@@ -44,8 +44,10 @@ from typing import Any, get_type_hints
 
 from ppo_core.common.paths import check_run_name
 from ppo_core.common.untrusted import UntrustedTextError, load_file
-from ppo_core.config.ppo_config import LIVE_FIELDS, ConfigError, PPOConfig, coerce, field_spec, read_config_file
+from ppo_core.config.form import field_spec
+from ppo_core.config.ppo_config import PPOConfig, coerce, read_config_file
 from ppo_core.config.presets import get_preset
+from ppo_core.config.values import LIVE_FIELDS, ConfigError
 from ppo_core.envs.factory import check_config
 
 EXECUTOR_NAMES = ("process", "thread", "ray")

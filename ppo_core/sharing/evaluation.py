@@ -14,7 +14,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ppo_core.config.ppo_config import ConfigError
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.names import resolve_env_id
 from ppo_core.envs.solved import solved_threshold
 

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from ppo_core.config.ppo_config import ConfigError
+from ppo_core.config.values import ConfigError
 from ppo_core.sharing.evaluation import evaluate
 from ppo_core.sharing.policy import Policy
 from ppo_core.sharing.replay import ProgressFn, play_episodes, play_stream

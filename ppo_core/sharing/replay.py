@@ -17,7 +17,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ppo_core.config.ppo_config import ENV_ALIASES, ConfigError
+from ppo_core.config.ppo_config import ENV_ALIASES
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import make_render_env
 from ppo_core.sharing.evaluation import POLICY_BATCH_ROWS
 from ppo_core.sharing.video import DEFAULT_FPS, encode_mp4

@@ -21,7 +21,7 @@ import imageio_ffmpeg
 import numpy as np
 
 from ppo_core.common.atomic import NoSpaceError, is_no_space
-from ppo_core.config.ppo_config import ConfigError
+from ppo_core.config.values import ConfigError
 
 #: LunarLander's ``metadata["render_fps"]``: one video frame per env step plays the episode in real time.
 DEFAULT_FPS = 50

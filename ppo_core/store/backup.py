@@ -27,10 +27,12 @@ from pathlib import Path
 
 from ppo_core.common.paths import LabHomeError, lab_home
 from ppo_core.common.records import CheckpointRecord
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 from ppo_core.store.checkpoint import CheckpointError, load_checkpoint
+from ppo_core.store.database import DB_FILENAME, StoreDamagedError, StoreError
 from ppo_core.store.liveness import live_runs
-from ppo_core.store.run_store import DB_FILENAME, RunStore, StoreDamagedError, StoreError
+from ppo_core.store.run_store import RunStore
 
 BACKUP_DIR = "_backups"
 DAMAGED_DIR = "_damaged"

@@ -40,7 +40,8 @@ from ppo_core.algorithm.normalization import ObsNormalizer, ReturnScaler
 from ppo_core.algorithm.ppo import update_part
 from ppo_core.algorithm.rollout import Lockstep, RolloutShard
 from ppo_core.common.processes import ProcessLost
-from ppo_core.config.ppo_config import ConfigError, PPOConfig, machine_problem
+from ppo_core.config.ppo_config import PPOConfig, machine_problem
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import SpaceSpec
 from ppo_core.sharing.evaluation import EvalResult, evaluate
 

@@ -32,8 +32,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import hashlib
-import random
 import re
 import time
 import warnings
@@ -58,38 +56,37 @@ from ppo_core.common.paths import lab_home
 from ppo_core.common.paths import run_dir as named_run_dir
 from ppo_core.common.records import (
     CheckpointKind,
-    CheckpointRecord,
     Control,
     EpisodeRecord,
-    EvaluationRecord,
     NullControl,
     RunStatus,
     Sink,
     TrainResult,
     UpdateRecord,
-    WeightLoad,
 )
-from ppo_core.common.version import __version__
-from ppo_core.config.ppo_config import LIVE_FIELDS, ConfigError, PPOConfig, format_layers
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import LIVE_FIELDS, ConfigError
 from ppo_core.envs.factory import check_config
 from ppo_core.envs.names import resolve_env_id
-from ppo_core.sharing.evaluation import EvalResult, evaluate
+from ppo_core.sharing.evaluation import EvalResult
 from ppo_core.sharing.kept_evaluations import record_of
 from ppo_core.sharing.policy import Policy
 from ppo_core.sharing.results import (
-    STANDARD_EPISODES,
-    STANDARD_SEED,
     evaluation_sentence,
-    is_standard,
     seeds_text,
     training_reset_seed,
 )
-from ppo_core.store.checkpoint import FORMAT, FORMAT_VERSION, CheckpointError, load_checkpoint, save_checkpoint
-from ppo_core.store.history import history_path, prune_history
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.training.checkpointing import (
+    RunCheckpoints,
+    parameters_sha256,
+)
 from ppo_core.training.parallel import SecondWorker
+from ppo_core.training.periodic_evaluation import PeriodicEvaluation
+from ppo_core.training.weight_loads import WeightLoads
 
 
-class Trainer:
+class Trainer(RunCheckpoints, WeightLoads, PeriodicEvaluation):
     """One PPO run. Build it, call :meth:`run` once; :meth:`policy` snapshots the current policy."""
 
     def __init__(self, config: PPOConfig, run_dir: Path | str | None, *, sinks: Sequence[Sink] = (),
@@ -317,55 +314,6 @@ class Trainer:
             self._event("health", f"{kind} at update {signal.update}: {signal.describe()}", signal.data())
         return next((s for s in started if s.fatal), None)
 
-    def evaluate_now(self, episodes: int | None = None, seed: int | None = None,
-                     source: str = "training") -> EvaluationRecord:
-        """Evaluate the current deterministic policy on fixed seeds (default: the periodic evaluation's) and
-        report it (``on_evaluation``).
-
-        Its wall time is kept out of :meth:`wall_time` (and so out of sps and time-to-solve) and summed in
-        :attr:`eval_seconds`; the result stays in :attr:`last_evaluation` for the loop's decisions.
-        """
-        cfg = self.config
-        episodes = cfg.eval_episodes if episodes is None else episodes
-        seed = cfg.eval_seed if seed is None else seed
-        started = time.perf_counter()
-        if self._second is not None:  # workers=2: the second process plays half of the episodes meanwhile
-            result = self._second.evaluate_beside(self.policy(), episodes, seed, self.env_id)
-        else:
-            result = evaluate(self.policy(), episodes=episodes, seed=seed, env_id=self.env_id)
-        seconds = time.perf_counter() - started
-        self._session_eval_seconds += seconds
-        record = record_of(result, env_id=self.env_id, global_step=self.global_step, seconds=seconds,
-                           source=source)
-        self.last_evaluation, self.last_evaluation_step = result, self.global_step
-        self._emit("on_evaluation", record)
-        return record
-
-    def _solved_on_standard(self) -> bool:
-        """``stop_when_solved``: whether the weights just evaluated are solved by the standard evaluation.
-
-        A periodic evaluation that is not the standard one (fewer episodes, other seeds) only nominates: the
-        standard evaluation is then run (source ``standard``) and decides, so a run never ends "solved" on a
-        score its final checkpoint would not get on the seeds every page and command shows."""
-        last = self.last_evaluation
-        if last is None or not last.solved:
-            return False
-        if is_standard(last):
-            return True
-        self.evaluate_now(STANDARD_EPISODES, STANDARD_SEED, source="standard")
-        standard = self.last_evaluation
-        assert standard is not None
-        if not standard.solved:
-            self._event("note", f"the periodic evaluation's mean {last.mean:.1f} reached the solved threshold, but "
-                                f"{evaluation_sentence(standard.mean, self.global_step, self.env_id)}: "
-                                "training goes on")
-        return bool(standard.solved)
-
-    @property
-    def eval_seconds(self) -> float:
-        """Seconds spent in periodic evaluations over all sessions of this run (not in wall_time)."""
-        return self._eval_offset + self._session_eval_seconds
-
     # ------------------------------------------------------------------ rollout helpers
     def _record_episodes(self) -> None:
         """Count the rollout's steps and report its finished episodes, step by step in env order (so the
@@ -422,100 +370,6 @@ class Trainer:
         self._event("hparam_change", f"applied at update {self.update + 1}: {text}", {"changes": accepted})
 
     # ------------------------------------------------------------------ weight loads (PBT's in-process exploit)
-    def _take_load(self) -> None:
-        take = getattr(self.control, "take_load", None)  # optional in the Control protocol
-        request = take() if take is not None else None
-        if request is not None:
-            self.load_weights(request)
-
-    def load_weights(self, request: WeightLoad) -> bool:
-        """Continue from another run's checkpoint, at an update boundary: actor, critic, optimiser (moments and
-        step count) and the observation / return statistics come from ``request.checkpoint``; this run's
-        global step, update count, episodes, RNG, best, health state and budget stay its own. Then the live
-        ``request.changes`` are applied and latest.pt is written (a resume continues the loaded weights). The
-        100-episode training mean restarts from the checkpoint's recent episodes, as a fork's would.
-
-        Events: ``weights_loaded`` (data: the request's data, ``request_id``, ``checkpoint_step``,
-        ``checkpoint_update``, ``checkpoint_mean``, ``weights_sha256`` of the weights now in memory) or
-        ``load_rejected`` (``reason``; a checkpoint of another env or network shape, an unreadable file,
-        workers=2 with normalisers), after which training goes on unchanged. Returns whether it loaded."""
-        base = {"checkpoint": str(request.checkpoint), **request.data, "request_id": request.request_id,
-                "changes": dict(request.changes)}
-        try:
-            payload = load_checkpoint(request.checkpoint)
-            self._check_loadable(payload)
-        except (CheckpointError, ConfigError) as exc:
-            return self._load_rejected(request, base, str(exc))
-        except (KeyError, TypeError, AttributeError) as exc:  # a checkpoint dict missing a piece
-            return self._load_rejected(request, base, f"an incomplete checkpoint ({type(exc).__name__}: {exc})")
-        before = self._weight_state()
-        try:
-            self._set_weight_state(payload)
-        except (KeyError, RuntimeError, TypeError, ValueError) as exc:
-            self._set_weight_state(before)
-            first_line = str(exc).splitlines()[0] if str(exc) else ""
-            return self._load_rejected(request, base, f"{type(exc).__name__}: {first_line}")
-        # The 100-episode mean follows the weights, as a fork's does: the donor's recent episodes replace this
-        # run's, which another policy played (else a copied PBT member is ranked, and screened for "solved",
-        # by its old returns until 100 new episodes have pushed them out).
-        self.recent_returns.clear()
-        self.recent_returns.extend(float(r) for r in payload.get("recent_returns") or [])
-        self.last_evaluation_step = None  # the last evaluation no longer describes the weights in memory
-        self.borrowed_returns = len(self.recent_returns)
-        step, mean = int(payload["global_step"]), payload.get("mean_return_100")
-        mean_text = f"{mean:.1f}" if isinstance(mean, (int, float)) else "none yet"
-        self._event("weights_loaded", f"loaded the weights of {Path(request.checkpoint).name} (its step {step:,}, "
-                                      f"100-episode mean {mean_text}) at step {self.global_step:,}",
-                    {**base, "checkpoint_step": step, "checkpoint_update": int(payload["update"]),
-                     "checkpoint_mean": mean, "weights_sha256": parameters_sha256(self.actor, self.critic)})
-        self._apply_live_changes(dict(request.changes))
-        self.save("latest")
-        return True
-
-    def _load_rejected(self, request: WeightLoad, base: dict[str, Any], reason: str) -> bool:
-        self._event("load_rejected", f"did not load {Path(request.checkpoint).name}: {reason}; training goes on "
-                                     "with this run's own weights", {**base, "reason": reason})
-        return False
-
-    def _check_loadable(self, payload: dict[str, Any]) -> None:
-        """ConfigError / CheckpointError unless ``payload``'s weights and statistics fit this trainer."""
-        saved = payload["config"]
-        if resolve_env_id(str(saved.get("env_id")))[0] != self.env_id:
-            raise ConfigError("env_id", self.config.env_id,
-                              f"must match the checkpoint being loaded ({saved.get('env_id')!r})")
-        _check_same_networks(saved, self.config, "being loaded")
-        for side, module in (("actor", self.actor), ("critic", self.critic)):
-            own = {k: tuple(v.shape) for k, v in module.state_dict().items()}
-            theirs = {k: tuple(v.shape) for k, v in payload[side].items()}
-            if own != theirs:
-                raise CheckpointError(f"its {side} has other shapes ({theirs}) than this run's ({own})")
-        if tuple(payload["optimizer"]["exp_avg"].shape) != tuple(self.optimizer.exp_avg.shape):
-            raise CheckpointError("its optimizer state does not match these networks")
-        if self.obs_normalizer is not None and payload.get("obs_rms") is None:
-            raise CheckpointError("it has no observation statistics and this run normalises observations")
-        if self.config.workers > 1 and (self.obs_normalizer is not None or self.return_scaler is not None):
-            raise ConfigError("workers", self.config.workers,
-                              "1 for a live weight load with norm_obs or scale_returns: the second process keeps "
-                              "its own copy of those statistics, which a load cannot reach (fork instead)")
-
-    def _weight_state(self) -> dict[str, Any]:
-        """What a load replaces, copied (to put back if a load fails half-way)."""
-        return {"actor": _cloned(self.actor.state_dict()), "critic": _cloned(self.critic.state_dict()),
-                "optimizer": self.optimizer.state_dict(),
-                "obs_rms": self.obs_normalizer.state_dict() if self.obs_normalizer is not None else None,
-                "return_rms": self.return_scaler.state_dict() if self.return_scaler is not None else None}
-
-    def _set_weight_state(self, state: dict[str, Any]) -> None:
-        # load_state_dict copies into the parameters in place, so they stay views into the optimizer's flat
-        # vector, which with workers=2 is shared with the second process: it trains the loaded critic too.
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.optimizer.eps = self.config.adam_eps  # this run's setting; the moments and step count carry over
-        if self.obs_normalizer is not None:
-            self.obs_normalizer.load_state_dict(state["obs_rms"])
-        if self.return_scaler is not None and state.get("return_rms") is not None:
-            self.return_scaler.load_state_dict(state["return_rms"])
 
     # ------------------------------------------------------------------ statistics
     def wall_time(self) -> float:
@@ -533,90 +387,6 @@ class Trainer:
                       self.global_step, seed=self.config.seed)
 
     # ------------------------------------------------------------------ checkpoints
-    def checkpoint_payload(self) -> dict[str, Any]:
-        """Everything needed to resume this run or replay its policy (see DESIGN.md, Checkpoints)."""
-        return {
-            "format": FORMAT, "format_version": FORMAT_VERSION, "library_version": __version__,
-            "config": self.config.to_dict(), "spaces": self.spec.to_dict(), "engine": self.engine_choice.name,
-            # clones: the parameters are views into one flat vector, and saving a view would save it all
-            "actor": _cloned(self.actor.state_dict()), "critic": _cloned(self.critic.state_dict()),
-            "optimizer": self.optimizer.state_dict(),
-            "obs_rms": self.obs_normalizer.state_dict() if self.obs_normalizer is not None else None,
-            "return_rms": self.return_scaler.state_dict() if self.return_scaler is not None else None,
-            "global_step": self.global_step, "update": self.update, "episodes": self.episodes,
-            "wall_time": self.wall_time(), "best_mean_return": self.best_mean_return,
-            "mean_return_100": self.mean_return_100(), "recent_returns": list(self.recent_returns),
-            "borrowed_returns": self.borrowed_returns,
-            "eval_seconds": self.eval_seconds, "health": self.health.state_dict(),
-            "rng": {"torch": torch.get_rng_state(), "action_generator": self.action_generator.get_state(),
-                    "shuffle_generator": self.shuffle_generator.get_state(),
-                    "numpy": _plain(self.np_rng.bit_generator.state), "python": random.getstate()},
-        }
-
-    def save(self, kind: CheckpointKind, payload: dict[str, Any] | None = None,
-             evaluation: EvaluationRecord | None = None) -> Path:
-        """Write run_dir/<kind>.pt (``payload``: one already taken, to write the same bytes) and tell the sinks
-        (``evaluation``: of exactly these weights, see CheckpointRecord)."""
-        path = save_checkpoint(self.run_dir / f"{kind}.pt", payload or self.checkpoint_payload())
-        if kind == "latest":
-            self._latest_update = self.update
-        mean = None if self.borrowed_returns else self.mean_return_100()  # a borrowed window is not this file's
-        self._emit("on_checkpoint", CheckpointRecord(kind, path, self.global_step, mean, evaluation))
-        return path
-
-    def save_history(self) -> Path:
-        """Keep a copy of the policy in history/step_<N>.pt and thin the history to checkpoint_history_max.
-
-        Not reported through ``on_checkpoint`` (the store keeps one row per run and kind): readers list the
-        files with ``ppo_core.store.history.list_history``.
-        """
-        path = save_checkpoint(history_path(self.run_dir, self.global_step), self.checkpoint_payload())
-        prune_history(self.run_dir, self.config.checkpoint_history_max)
-        return path
-
-    def _checkpoint_after_update(self, mean100: float | None) -> None:
-        if self.update % self.config.checkpoint_every == 0:
-            self.save("latest")
-        floor = self.config.best_min_return
-        improved = (mean100 is not None and not self.borrowed_returns
-                    and (self.best_mean_return is None or mean100 > self.best_mean_return))
-        if improved and (floor is None or mean100 > floor):
-            self.best_mean_return = mean100
-            self.save("best")
-
-    def _restore(self, payload: dict[str, Any]) -> None:
-        saved = payload["config"]
-        # What the saved weights and statistics mean; everything else may change on resume or fork.
-        if resolve_env_id(str(saved.get("env_id")))[0] != self.env_id:
-            raise ConfigError("env_id", self.config.env_id,
-                              f"must match the checkpoint being resumed ({saved.get('env_id')!r})")
-        _check_same_networks(saved, self.config)
-        try:
-            self.actor.load_state_dict(payload["actor"])
-            self.critic.load_state_dict(payload["critic"])
-            self.optimizer.load_state_dict(payload["optimizer"])
-            self.optimizer.eps = self.config.adam_eps  # a fork may change it; the moments carry over
-            if self.obs_normalizer is not None:
-                self.obs_normalizer.load_state_dict(payload["obs_rms"])
-            if self.return_scaler is not None and payload["return_rms"] is not None:
-                self.return_scaler.load_state_dict(payload["return_rms"])
-            rng = payload["rng"]
-            self.action_generator.set_state(rng["action_generator"])
-            self.shuffle_generator.set_state(rng["shuffle_generator"])
-            self.np_rng.bit_generator.state = rng["numpy"]
-        except (KeyError, RuntimeError, TypeError, ValueError) as exc:
-            raise CheckpointError(f"cannot resume from this checkpoint: {type(exc).__name__}: "
-                                  f"{str(exc).splitlines()[0] if str(exc) else ''}") from None
-        self.global_step = int(payload["global_step"])
-        self.update = int(payload["update"])
-        self.episodes = int(payload["episodes"])
-        self._wall_offset = float(payload["wall_time"])
-        self._eval_offset = float(payload.get("eval_seconds") or 0.0)  # absent before periodic evaluation
-        self.health.load_state_dict(payload.get("health"))
-        self.best_mean_return = payload["best_mean_return"]
-        self.recent_returns.extend(float(r) for r in payload["recent_returns"])
-        self.borrowed_returns = int(payload.get("borrowed_returns") or 0)  # absent before issue 22
-        self.resumed_from_step = self.global_step
 
     # ------------------------------------------------------------------ endings and reporting
     def _end(self, status: RunStatus, message: str, *, also: Sequence[CheckpointKind] = ()) -> TrainResult:
@@ -699,33 +469,6 @@ def _choose_engine(cfg: PPOConfig, actor: torch.nn.Module, critic: torch.nn.Modu
     return choice
 
 
-def _check_same_networks(saved: dict[str, Any], cfg: PPOConfig, what: str = "being resumed") -> None:
-    """A resume must build the networks (and the observation statistics) the checkpoint holds. Checkpoints
-    from before actor_layers/critic_layers/layer_norm describe them by hidden_size x num_layers."""
-    old = PPOConfig.from_dict({k: v for k, v in saved.items() if k in cfg.to_dict()}, validate=False)
-    for name in ("norm_obs", "activation", "layer_norm"):
-        if getattr(old, name) != getattr(cfg, name):
-            raise ConfigError(name, getattr(cfg, name), f"must match the checkpoint {what} "
-                                                        f"({getattr(old, name)!r})")
-    for side in ("actor", "critic"):
-        before, now = getattr(old, f"{side}_hidden"), getattr(cfg, f"{side}_hidden")
-        if before != now:
-            explicit = getattr(cfg, f"{side}_layers") is not None or getattr(old, f"{side}_layers") is not None
-            name = (f"{side}_layers" if explicit else "hidden_size" if old.hidden_size != cfg.hidden_size
-                    else "num_layers")
-            raise ConfigError(name, getattr(cfg, name), f"must match the checkpoint {what} (its {side} has "
-                                                        f"hidden layers {format_layers(before)})")
-
-
-def parameters_sha256(*modules: torch.nn.Module) -> str:
-    """SHA-256 of the modules' parameter values (in ``parameters()`` order): equal iff the weights are bit-equal."""
-    digest = hashlib.sha256()
-    for module in modules:
-        for p in module.parameters():
-            digest.update(p.detach().contiguous().numpy().tobytes())
-    return digest.hexdigest()
-
-
 def _crossed(before: int, after: int, every: int | None) -> bool:
     """Whether the steps (before, after] passed a multiple of ``every`` (None or 0: never)."""
     return bool(every) and before // every < after // every
@@ -735,19 +478,6 @@ def _auto_name(cfg: PPOConfig) -> str:
     stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
     env = re.sub(r"[^A-Za-z0-9._-]", "_", resolve_env_id(cfg.env_id)[0])[:50]
     return f"{env}-s{cfg.seed}-{stamp}"
-
-
-def _cloned(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    return {key: value.detach().clone() for key, value in state.items()}
-
-
-def _plain(value: Any) -> Any:
-    """numpy's bit-generator state as plain dicts/ints (loadable with weights_only=True)."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    return value
 
 
 __all__ = ["Trainer", "parameters_sha256", "train"]

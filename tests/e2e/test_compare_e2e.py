@@ -18,7 +18,7 @@ import pytest
 from playwright.sync_api import Page, expect
 
 from ppo_core.config.presets import get_preset
-from ppo_core.runs import execute_run
+from ppo_core.runs.worker import execute_run
 from ppo_core.sharing.kept_evaluations import evaluate_and_keep
 from ppo_core.sharing.results import STANDARD_EPISODES
 from ppo_core.store.run_store import RunStore
