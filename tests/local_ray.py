@@ -20,7 +20,8 @@ def local_ray_manager(home: Path, max_concurrent: int) -> Iterator[RunManager]:
     pytest.importorskip("ray", reason="Ray is not installed (pip install -r requirements-ray.txt)")
     import ray
 
-    from ppo_core.runs.ray_executor import RayExecutor, default_runtime_env, ensure_ray
+    from ppo_core.runs.ray_cluster import default_runtime_env, ensure_ray
+    from ppo_core.runs.ray_executor import RayExecutor
 
     temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # Ray's socket paths must stay short
     starter = threading.Thread(target=ensure_ray, args=("local", default_runtime_env(None)),

@@ -23,14 +23,9 @@ ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -r re
 
 from ppo_core.config.ppo_config import PPOConfig  # noqa: E402
 from ppo_core.runs import RunManager  # noqa: E402
-from ppo_core.runs.ray_executor import (  # noqa: E402
-    KILLED_MESSAGE,
-    RayExecutor,
-    RunActor,
-    default_runtime_env,
-    ensure_ray,
-    sweep_stale_folders,
-)
+from ppo_core.runs.ray_actor import RunActor, sweep_stale_folders  # noqa: E402
+from ppo_core.runs.ray_cluster import default_runtime_env, ensure_ray  # noqa: E402
+from ppo_core.runs.ray_executor import KILLED_MESSAGE, RayExecutor  # noqa: E402
 from ppo_core.search.grid import launch_sweep, sweep_table  # noqa: E402
 from ppo_core.search.records import SweepStore  # noqa: E402
 from ppo_core.search.spec import parse_sweep  # noqa: E402

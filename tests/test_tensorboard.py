@@ -263,7 +263,7 @@ def local_ray() -> Iterator[Any]:
     """A fresh local Ray instance on this machine (as tests/test_ray_executor.py starts it, from a thread that
     ends at once), or a skip when Ray is not installed."""
     ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -r requirements-ray.txt)")
-    from ppo_core.runs.ray_executor import default_runtime_env, ensure_ray
+    from ppo_core.runs.ray_cluster import default_runtime_env, ensure_ray
 
     temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # Ray's socket paths must stay short
     starter = threading.Thread(target=ensure_ray, args=("local", default_runtime_env(None)),

@@ -5,8 +5,9 @@ An executor has one method, ``start(home, run_id)``: it begins executing stored 
 :func:`ppo_core.runs.worker.execute_run`, so everything the run reports flows through the store
 (``StoreSink``) and stop / live changes flow back through it (``StoreControl``); the handle only says how the
 execution ended when execute_run could not (``problem()``: killed, crashed in native code). The "ray"
-executor (runs/ray_executor.py, an optional extra imported only when asked for) trains in an actor that
-need not see this disk, and a bridge thread here writes what it reports into the same store.
+executor (runs/ray_executor.py, an optional extra whose ``ray`` is imported only when asked for) trains in an
+actor (runs/ray_actor.py) that need not see this disk, and a bridge thread here writes what it reports into the
+same store.
 """
 
 from __future__ import annotations

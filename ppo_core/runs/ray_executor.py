@@ -1,369 +1,51 @@
-"""Executor "ray": each run trains in a Ray actor on a cluster, while the manager keeps the books here.
+"""Executor "ray", the manager's side: each run trains in a Ray actor on a cluster, while the books are kept here.
 
 Why an actor plus a bridge thread, rather than ``execute_run`` inside a Ray task: a cluster node need not
-see this machine's disk. So the actor trains into a private temporary folder and queues everything the
-trainer reports (episodes, metrics, events, checkpoint *bytes*, the ending); a bridge thread on the
-manager's side polls it every 0.2 s, writes those records into the same SQLite store as local runs (through
-:class:`~ppo_core.store.run_store.StoreSink`), writes the checkpoint bytes atomically into ``<home>/<run>/``, and hands
-the actor the run's stop flag, pending live changes and weight loads (``RunManager.load_weights``: the
-checkpoint's bytes, written into the actor's folder and loaded at the trainer's next update) on each poll.
-The bridge also writes the run's TensorBoard event files into ``<home>/<run>/tb/`` (a
-:class:`~ppo_core.sharing.tensorboard_sink.TensorBoardSink` beside the StoreSink), and the actor ships each new
-checkpoint-history file (``history/step_<N>.pt``, which the trainer writes without telling its sinks) with its
-poll answer, until the bridge has written it into ``<home>/<run>/history/`` (thinned there with
-``prune_history``, as a local run's). Resume and fork ship the starting checkpoint's bytes to the actor. If
-the actor, its worker process or its node is lost, the poll raises and the run is marked ``interrupted``
-(resumable from its last shipped ``latest.pt``), like a SIGKILLed worker.
+see this machine's disk. So the actor (:class:`~ppo_core.runs.ray_actor.RunActor`) trains into a private
+temporary folder and queues everything the trainer reports (episodes, metrics, events, checkpoint *bytes*,
+the ending); the bridge thread of :class:`RayRunHandle` polls it every 0.2 s, writes those records into the
+same SQLite store as local runs (through :class:`~ppo_core.store.run_store.StoreSink`), writes the checkpoint
+bytes atomically into ``<home>/<run>/``, and hands the actor the run's stop flag, pending live changes and
+weight loads (``RunManager.load_weights``: the checkpoint's bytes, written into the actor's folder and loaded
+at the trainer's next update) on each poll. The bridge also writes the run's TensorBoard event files into
+``<home>/<run>/tb/`` (a :class:`~ppo_core.sharing.tensorboard_sink.TensorBoardSink` beside the StoreSink), and
+the actor ships each new checkpoint-history file (``history/step_<N>.pt``, which the trainer writes without
+telling its sinks) with its poll answer, until the bridge has written it into ``<home>/<run>/history/``
+(thinned there with ``prune_history``, as a local run's). Resume and fork ship the starting checkpoint's
+bytes to the actor. If the actor, its worker process or its node is lost, the poll raises and the run is
+marked ``interrupted`` (resumable from its last shipped ``latest.pt``), like a SIGKILLed worker.
 
-Ray stays optional: this module imports ``ray`` only inside functions, and nothing else in ``ppo_core``
-imports this module at import time. Register it with ``RunManager(executor=RayExecutor(address))``.
+Ray stays optional: ``ray`` is reached only inside functions (through
+:func:`~ppo_core.runs.ray_cluster.require_ray`, which also connects), so importing this module never needs it.
+Register it with ``RunManager(executor=RayExecutor(address))``.
 """
 
 from __future__ import annotations
 
 import os
-import shutil
-import socket
-import sys
-import tempfile
 import threading
 import time
 import traceback
-from collections.abc import Callable, Sequence
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
-from ppo_core.common.atomic import atomic_write
 from ppo_core.common.paths import run_dir
-from ppo_core.common.processes import ProcessLost, process_alive, process_identity
-from ppo_core.common.records import (
-    CheckpointRecord,
-    EpisodeRecord,
-    EvaluationRecord,
-    TrainResult,
-    UpdateRecord,
-    WeightLoad,
-)
+from ppo_core.common.records import CheckpointRecord, EpisodeRecord, EvaluationRecord, TrainResult, UpdateRecord
 from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.runs.control import STOP_NONE, STOP_SHUTDOWN
 from ppo_core.runs.lifecycle import RunLifecycle
+from ppo_core.runs.ray_actor import RunActor, sweep_stale_folders, write_atomically
+from ppo_core.runs.ray_cluster import ensure_ray, require_ray
 from ppo_core.sharing.tensorboard_sink import TensorBoardSink
-from ppo_core.store.history import history_path, list_history, prune_history
+from ppo_core.store.history import history_path, prune_history
 from ppo_core.store.run_store import RunStore, StoreSink
-from ppo_core.training.trainer import Trainer
 
-RAY_MISSING = "the 'ray' executor needs Ray, which is not installed: pip install -r requirements-ray.txt"
 POLL_EVERY_S = 0.2  # the same stop latency as a local run's watcher
 HEARTBEAT_EVERY_S = 2.0
 POLL_TIMEOUT_S = 30.0  # one poll answer; a busy node may be slow, so a timeout alone is not a loss
 LOST_AFTER_S = 120.0  # no answer for this long: the worker is gone for all we can tell (matches STALE_AFTER_S)
-ENDINGS = ("end", "error")  # the last item a run reports
 KILLED_MESSAGE = ("its Ray actor was killed before it could save a checkpoint; resume to continue from the last "
                   "latest.pt")
-
-_init_lock = threading.Lock()
-
-
-def require_ray() -> ModuleType:
-    """The ``ray`` module, or a RuntimeError saying how to install it."""
-    try:
-        import ray
-    except ImportError:
-        raise RuntimeError(RAY_MISSING) from None
-    return ray
-
-
-def project_root() -> Path:
-    """The folder holding the ``ppo_core`` package (put on the workers' PYTHONPATH for a local instance)."""
-    return Path(__file__).resolve().parents[2]
-
-
-def default_runtime_env(address: str | None) -> dict[str, Any]:
-    """How the workers get our code: a local instance shares this disk, so PYTHONPATH is enough; a remote
-    cluster gets the ``ppo_core`` package uploaded (``py_modules``), since no shared filesystem is assumed."""
-    if address in (None, "", "local"):
-        return {"env_vars": {"PYTHONPATH": str(project_root())}}
-    return {"py_modules": [str(project_root() / "ppo_core")]}
-
-
-def ensure_ray(address: str | None = None, runtime_env: dict[str, Any] | None = None, **init_kwargs: Any) -> None:
-    """Connect to the cluster at ``address`` unless Ray is already initialised.
-
-    No address: ``$RAY_ADDRESS`` if set (Ray's own setting, so ``RAY_ADDRESS=ray://head:10001 streamlit run
-    app.py`` points the whole dashboard at a cluster), else a new local instance. An existing connection
-    wins (tests and scripts may call ``ray.init`` themselves with their own options).
-    """
-    ray = require_ray()
-    with _init_lock:
-        if ray.is_initialized():
-            return
-        address = address or os.environ.get("RAY_ADDRESS") or None
-        env = default_runtime_env(address) if runtime_env is None else runtime_env
-        options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, **init_kwargs}
-        if threading.current_thread() is threading.main_thread():
-            ray.init(address=address, runtime_env=env, **options)
-        else:
-            _init_in_keeper_thread(lambda: ray.init(address=address, runtime_env=env, **options))
-
-
-def _init_in_keeper_thread(init: Callable[[], Any]) -> None:
-    """Run ``ray.init`` in a thread that lives as long as the process.
-
-    Why: a local instance's processes (GCS, raylet) share the fate of the *thread* that started them (Linux's
-    parent-death signal fires when that thread ends). Executors start runs from short-lived owner threads
-    (or a Streamlit script thread), so initialising there killed Ray as soon as the first run ended.
-    """
-    ready = threading.Event()
-    failure: list[BaseException] = []
-
-    def keep() -> None:
-        try:
-            init()
-        except BaseException as exc:  # noqa: BLE001 - handed to the caller below
-            failure.append(exc)
-            ready.set()
-            return
-        ready.set()
-        threading.Event().wait()  # never set: this thread (and so the Ray processes) lives until the process exits
-
-    threading.Thread(target=keep, name="ppo-lab-ray-keeper", daemon=True).start()
-    ready.wait()
-    if failure:
-        raise failure[0]
-
-
-def shutdown_ray() -> None:
-    """Disconnect from Ray (and stop the local instance this process started), if connected. For processes
-    that own their Ray session, like the sweep runner; a no-op when Ray was never imported."""
-    ray = sys.modules.get("ray")
-    if ray is not None and ray.is_initialized():
-        ray.shutdown()
-
-
-# ---------------------------------------------------------------------- the remote side
-RAY_FOLDER_PREFIX = "ppo-lab-ray-"
-OWNER_FILE = "owner.json"  # pid + process identity of the actor that owns a folder
-UNOWNED_GRACE_S = 3600.0  # a folder without an owner file (being created, or older code) is left this long
-
-
-def sweep_stale_folders(parent: str | Path | None = None) -> list[str]:
-    """Remove this node's ``ppo-lab-ray-*`` folders whose actor process is gone; return what was removed.
-
-    A killed actor (SIGKILL, a lost node coming back, ``ray.kill``) never runs its own clean-up, so the next
-    actor on the node, and the manager when it finds an actor dead (a task sent to that node), sweep for it.
-    Only folders whose recorded owner is verifiably gone are removed; a live actor's never.
-    """
-    import json
-
-
-    removed = []
-    for folder in Path(parent or tempfile.gettempdir()).glob(f"{RAY_FOLDER_PREFIX}*"):
-        try:
-            owner = json.loads((folder / OWNER_FILE).read_text())
-        except (OSError, ValueError):
-            try:
-                if time.time() - folder.stat().st_mtime < UNOWNED_GRACE_S:
-                    continue
-            except OSError:
-                continue
-            owner = {}
-        if owner and process_alive(owner.get("pid"), owner.get("pid_start")):
-            continue
-        shutil.rmtree(folder, ignore_errors=True)
-        removed.append(str(folder))
-    return removed
-
-
-class RunActor:
-    """Trains one run inside a Ray worker; everything it reports waits in a queue for the manager's polls.
-
-    Plain class (``ray.remote`` is applied in :meth:`RayExecutor.start`) so importing this module never
-    needs Ray. Training runs in a thread so that ``poll`` keeps answering while the trainer works.
-    """
-
-    def __init__(self) -> None:
-        import torch
-
-        torch.set_num_threads(1)  # one core per run, as with local workers
-        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-        self._lock = threading.Lock()
-        self._outbox: list[tuple[Any, ...]] = []
-        self._stop = threading.Event()
-        self._changes: dict[str, Any] = {}
-        self._load: Any = None  # a WeightLoad waiting for the trainer's next update boundary
-        self._loads_seen: set[int] = set()  # request ids already taken (a re-shipped one is not loaded twice)
-        sweep_stale_folders()  # leftovers of actors killed on this node earlier
-        self._folder = Path(tempfile.mkdtemp(prefix=RAY_FOLDER_PREFIX))
-        self._write_owner()
-        self._thread: threading.Thread | None = None
-        self._run_dir: Path | None = None
-
-    def _write_owner(self) -> None:
-        import json
-
-
-        (self._folder / OWNER_FILE).write_text(json.dumps({"pid": os.getpid(),
-                                                             "pid_start": process_identity(os.getpid())}))
-
-    def describe(self) -> dict[str, Any]:
-        """Where this actor runs: pid (+ start identity, computed here, on its own host) and host name."""
-
-        pid = os.getpid()
-        try:
-            node_id = require_ray().get_runtime_context().get_node_id()
-        except Exception:  # noqa: BLE001 - driven outside Ray (tests): no node to sweep later
-            node_id = None
-        return {"pid": pid, "pid_start": process_identity(pid), "host": socket.gethostname(),
-                "node_id": node_id, "folder": str(self._folder)}
-
-    def start(self, config: dict[str, Any], run_name: str, resume_bytes: bytes | None) -> dict[str, Any]:
-        """Begin training ``config`` (from ``resume_bytes``, a checkpoint file's content, if given)."""
-        resume_from = None
-        if resume_bytes is not None:
-            resume_from = self._folder / "resume_from.pt"
-            resume_from.write_bytes(resume_bytes)
-        self._run_dir = self._folder / run_name
-        self._thread = threading.Thread(target=self._train, args=(config, run_name, resume_from),
-                                        name="ppo-lab-ray-train", daemon=True)
-        self._thread.start()
-        return self.describe()
-
-    def poll(self, stop: bool, changes: dict[str, Any], written: Sequence[str] = (),
-             load: dict[str, Any] | None = None) -> list[tuple[Any, ...]]:
-        """Take the manager's stop request, live changes and weight load; return what was reported since the last
-        poll, then
-        a ``("history", file name, global_step, bytes)`` item per history file not yet written by the manager,
-        then the ending if there is one (so the history saved before it arrives first).
-
-        ``written``: the history files the manager has written into the lab home since its last answered
-        poll; they are removed here (the node's disk stays free, and the trainer's own thinning of this folder
-        only ever sees files the manager has not got yet). A lost answer ships the others again.
-
-        ``load``: a weight-load request (``id``, ``bytes`` of the checkpoint, ``changes``, ``data``): the bytes
-        are written into this actor's folder and the trainer loads them at its next update boundary.
-        """
-        if load is not None:
-            self._receive_load(load)
-        with self._lock:
-            if stop:
-                self._stop.set()
-            self._changes.update(changes)
-            out, self._outbox = self._outbox, []
-        history = self._history_items(written)
-        return [i for i in out if i[0] not in ENDINGS] + history + [i for i in out if i[0] in ENDINGS]
-
-    def _receive_load(self, load: dict[str, Any]) -> None:
-
-        request_id = int(load["id"])
-        with self._lock:
-            if request_id in self._loads_seen:
-                return
-            self._loads_seen.add(request_id)
-        path = self._folder / "loads" / f"load-{request_id}.pt"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        write_atomically(path, load["bytes"])
-        with self._lock:
-            self._load = WeightLoad(path, dict(load.get("changes") or {}), request_id, dict(load.get("data") or {}))
-
-    def _take_load(self) -> Any:
-        with self._lock:
-            load, self._load = self._load, None
-        return load
-
-    def _history_items(self, written: Sequence[str]) -> list[tuple[Any, ...]]:
-        if self._run_dir is None:
-            return []
-        for name in written:
-            if Path(name).name == name:  # a bare file name of this run's history folder, nothing else
-                (self._run_dir / "history" / name).unlink(missing_ok=True)
-        items = []
-        for entry in list_history(self._run_dir):  # only complete files: checkpoints are written atomically
-            try:
-                items.append(("history", entry.path.name, entry.global_step, entry.path.read_bytes()))
-            except FileNotFoundError:  # thinned by the trainer meanwhile
-                continue
-        return items
-
-    def close(self) -> None:
-        shutil.rmtree(self._folder, ignore_errors=True)
-
-    # -- called from the training thread
-    def _train(self, config: dict[str, Any], run_name: str, resume_from: Path | None) -> None:
-        try:
-
-            trainer = Trainer(PPOConfig.from_dict(config), self._folder / run_name, sinks=[_QueueSink(self)],
-                              control=_ActorControl(self), resume_from=resume_from)
-            result = trainer.run()
-            self._send(("end", result.status, result.message, result.global_step, result.best_mean_return))
-        except BaseException as exc:  # noqa: BLE001 - reported to the manager, which records it as "failed"
-
-            # A lost process (the second worker) is named as such: the bridge ends the run resumable.
-            name = ProcessLost.__name__ if isinstance(exc, ProcessLost) else type(exc).__name__
-            self._send(("error", name, str(exc), traceback.format_exc()))
-
-    def _send(self, item: tuple[Any, ...]) -> None:
-        with self._lock:
-            if item[0] == "checkpoint":
-                # Only the newest file of a kind matters (the store keeps one row per kind): do not ship stale ones.
-                self._outbox = [i for i in self._outbox if not (i[0] == "checkpoint" and i[1] == item[1])]
-            self._outbox.append(item)
-
-    def _take_changes(self) -> dict[str, Any]:
-        with self._lock:
-            changes, self._changes = self._changes, {}
-        return changes
-
-
-class _QueueSink:
-    """The actor's Sink: turns each report into a picklable item for the manager (checkpoints as bytes)."""
-
-    def __init__(self, actor: RunActor) -> None:
-        self.actor = actor
-
-    def on_start(self, config: dict[str, Any], run_dir: Path, resumed_from_step: int) -> None:
-        self.actor._send(("start", config, resumed_from_step))
-
-    def on_episodes(self, episodes: list[EpisodeRecord]) -> None:
-        self.actor._send(("episodes", list(episodes)))
-
-    def on_update(self, record: UpdateRecord) -> None:
-        self.actor._send(("update", record))
-
-    def on_checkpoint(self, record: CheckpointRecord) -> None:
-        data = Path(record.path).read_bytes()
-        self.actor._send(("checkpoint", record.kind, data, record.global_step, record.mean_return_100,
-                          record.evaluation))
-
-    def on_event(self, kind: str, message: str, global_step: int, data: dict[str, Any]) -> None:
-        self.actor._send(("event", kind, message, global_step, data))
-
-    def on_evaluation(self, record: EvaluationRecord) -> None:
-        self.actor._send(("evaluation", record))
-
-    def on_end(self, result: TrainResult) -> None:
-        pass  # the ending is sent by RunActor._train after run() returns, after every other item
-
-
-class _ActorControl:
-    def __init__(self, actor: RunActor) -> None:
-        self.actor = actor
-
-    def stop_requested(self) -> bool:
-        return self.actor._stop.is_set()
-
-    def take_changes(self) -> dict[str, Any]:
-        return self.actor._take_changes()
-
-    def take_load(self) -> Any:
-        return self.actor._take_load()
-
-
-# ---------------------------------------------------------------------- the manager side
-def write_atomically(path: Path, data: bytes) -> None:
-    """Temp file beside ``path`` + fsync + os.replace: a reader never sees half a checkpoint."""
-    with atomic_write(path) as handle:
-        handle.write(data)
 
 
 class _Sinks:
@@ -464,7 +146,6 @@ class RayRunHandle:
     def kill(self) -> None:
         """End the actor without a checkpoint and record the run as interrupted right here: the caller (a
         manager shutting down) may exit before the bridge thread gets to write it."""
-
         self._killed = True
         actor = self.actor
         if actor is not None:
@@ -480,7 +161,6 @@ class RayRunHandle:
 
     # -- the bridge thread
     def _bridge(self) -> None:
-
         store = RunStore(self.home)
         try:
             self._relay(store)
@@ -496,7 +176,6 @@ class RayRunHandle:
             store.close()
 
     def _relay(self, store: Any) -> None:
-
         ray = require_ray()
         run = store.get_run(self.run_id)
         lifecycle = RunLifecycle(store, self.run_id)
@@ -594,7 +273,6 @@ class RayRunHandle:
         kind = item[0]
         if kind == "start":
             _, config, resumed_from_step = item
-
             PPOConfig.from_dict(config, validate=False).save(folder / "config.json")
             sink.on_start(config, folder, resumed_from_step)
         elif kind == "episodes":
@@ -671,6 +349,7 @@ class RayRunHandle:
             return
         ray = require_ray()
         try:
+            # Late: Ray is an optional extra, imported only once a Ray run needs it (see ray_cluster.require_ray).
             from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
             task = ray.remote(num_cpus=0, max_retries=0)(sweep_stale_folders)
@@ -688,5 +367,4 @@ def make_ray_executor(address: str | None = None, **options: Any) -> RayExecutor
     return RayExecutor(address, **options)
 
 
-__all__ = ["RAY_MISSING", "RayExecutor", "RayRunHandle", "RunActor", "default_runtime_env", "ensure_ray",
-           "make_ray_executor", "require_ray", "shutdown_ray", "sweep_stale_folders", "write_atomically"]
+__all__ = ["KILLED_MESSAGE", "RayExecutor", "RayRunHandle", "make_ray_executor"]

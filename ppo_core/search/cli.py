@@ -17,7 +17,8 @@ from typing import Any, NoReturn
 from ppo_core.common.paths import lab_home
 from ppo_core.config.ppo_config import ConfigError
 from ppo_core.runs import RunManager
-from ppo_core.runs.ray_executor import RayExecutor, shutdown_ray
+from ppo_core.runs.ray_cluster import shutdown_ray
+from ppo_core.runs.ray_executor import RayExecutor
 from ppo_core.search.runner import OUTCOME_EXIT, run_search
 from ppo_core.search.spec import EXECUTOR_NAMES, SweepSpec, describe_params, load_sweep_file
 

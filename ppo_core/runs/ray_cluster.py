@@ -1,0 +1,101 @@
+"""Connecting to Ray: the one place that imports ``ray``, starts or joins a cluster, and disconnects.
+
+Why its own module: the executor (the manager's side, :mod:`ppo_core.runs.ray_executor`), the actor (the
+worker's side, :mod:`ppo_core.runs.ray_actor`), the sweep runner and the tests all need Ray's module, the
+install hint when it is missing, and how the workers get our code, but none of them owns the connection.
+Ray stays optional: ``ray`` is imported only inside :func:`require_ray` (and read from ``sys.modules`` by
+:func:`shutdown_ray`), so importing this module never needs it.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+RAY_MISSING = "the 'ray' executor needs Ray, which is not installed: pip install -r requirements-ray.txt"
+
+_init_lock = threading.Lock()
+
+
+def require_ray() -> ModuleType:
+    """The ``ray`` module, or a RuntimeError saying how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError(RAY_MISSING) from None
+    return ray
+
+
+def project_root() -> Path:
+    """The folder holding the ``ppo_core`` package (put on the workers' PYTHONPATH for a local instance)."""
+    return Path(__file__).resolve().parents[2]
+
+
+def default_runtime_env(address: str | None) -> dict[str, Any]:
+    """How the workers get our code: a local instance shares this disk, so PYTHONPATH is enough; a remote
+    cluster gets the ``ppo_core`` package uploaded (``py_modules``), since no shared filesystem is assumed."""
+    if address in (None, "", "local"):
+        return {"env_vars": {"PYTHONPATH": str(project_root())}}
+    return {"py_modules": [str(project_root() / "ppo_core")]}
+
+
+def ensure_ray(address: str | None = None, runtime_env: dict[str, Any] | None = None, **init_kwargs: Any) -> None:
+    """Connect to the cluster at ``address`` unless Ray is already initialised.
+
+    No address: ``$RAY_ADDRESS`` if set (Ray's own setting, so ``RAY_ADDRESS=ray://head:10001 streamlit run
+    app.py`` points the whole dashboard at a cluster), else a new local instance. An existing connection
+    wins (tests and scripts may call ``ray.init`` themselves with their own options).
+    """
+    ray = require_ray()
+    with _init_lock:
+        if ray.is_initialized():
+            return
+        address = address or os.environ.get("RAY_ADDRESS") or None
+        env = default_runtime_env(address) if runtime_env is None else runtime_env
+        options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, **init_kwargs}
+        if threading.current_thread() is threading.main_thread():
+            ray.init(address=address, runtime_env=env, **options)
+        else:
+            _init_in_keeper_thread(lambda: ray.init(address=address, runtime_env=env, **options))
+
+
+def _init_in_keeper_thread(init: Callable[[], Any]) -> None:
+    """Run ``ray.init`` in a thread that lives as long as the process.
+
+    Why: a local instance's processes (GCS, raylet) share the fate of the *thread* that started them (Linux's
+    parent-death signal fires when that thread ends). Executors start runs from short-lived owner threads
+    (or a Streamlit script thread), so initialising there killed Ray as soon as the first run ended.
+    """
+    ready = threading.Event()
+    failure: list[BaseException] = []
+
+    def keep() -> None:
+        try:
+            init()
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller below
+            failure.append(exc)
+            ready.set()
+            return
+        ready.set()
+        threading.Event().wait()  # never set: this thread (and so the Ray processes) lives until the process exits
+
+    threading.Thread(target=keep, name="ppo-lab-ray-keeper", daemon=True).start()
+    ready.wait()
+    if failure:
+        raise failure[0]
+
+
+def shutdown_ray() -> None:
+    """Disconnect from Ray (and stop the local instance this process started), if connected. For processes
+    that own their Ray session, like the sweep runner; a no-op when Ray was never imported."""
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        ray.shutdown()
+
+
+__all__ = ["RAY_MISSING", "default_runtime_env", "ensure_ray", "project_root", "require_ray", "shutdown_ray"]
