@@ -38,7 +38,7 @@ def differs_text(config_json: str) -> str:
     """``fast; learning_rate=0.001, gamma=0.99``: the preset a config resembles and what it changes."""
     import json
 
-    from ppo_core.sharing.bundle import closest_preset
+    from ppo_core.sharing.model_card import closest_preset
 
     preset, diffs = closest_preset(json.loads(config_json))
     changed = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={'none' if v is None else v}"

@@ -136,7 +136,8 @@ def _exports(path: str, stem: str, key: str) -> None:
 def _prepare_bundle(path: str, key: str, bundles: dict[str, bytes]) -> None:
     import tempfile
 
-    from ppo_core.sharing.bundle import BundleError, make_bundle
+    from ppo_core.sharing.bundle import BundleError
+    from ppo_core.sharing.bundle_writer import make_bundle
 
     bar = st.progress(0.0, text="bundling…")
     try:

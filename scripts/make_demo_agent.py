@@ -82,7 +82,8 @@ def write_demo(out: Path, checkpoint: Path, row: dict[str, Any], seed: int, argv
 
     from ppo_core import __version__
     from ppo_core.common.file_hash import file_sha256
-    from ppo_core.sharing.bundle import closest_preset, evaluation_document, evaluation_json
+    from ppo_core.sharing.bundle_writer import evaluation_document, evaluation_json
+    from ppo_core.sharing.model_card import closest_preset
     from ppo_core.store.checkpoint import load_checkpoint
 
     out.mkdir(parents=True, exist_ok=True)
@@ -144,7 +145,7 @@ def evaluate_file(checkpoint: Path) -> tuple[Any, dict[str, Any]]:
 def reevaluate(out: Path) -> int:
     """Re-record the shipped file's standard evaluation (evaluation.json, the card's Evaluation row)."""
     from ppo_core.common.file_hash import file_sha256
-    from ppo_core.sharing.bundle import evaluation_document, evaluation_json
+    from ppo_core.sharing.bundle_writer import evaluation_document, evaluation_json
 
     checkpoint = out / demo.CHECKPOINT_NAME
     final, row = evaluate_file(checkpoint)

@@ -30,11 +30,11 @@ from ppo_core.sharing.bundle import (
     README,
     VIDEO,
     BundleError,
-    closest_preset,
-    make_bundle,
     read_bundle,
 )
+from ppo_core.sharing.bundle_writer import make_bundle
 from ppo_core.sharing.kept_evaluations import kept_evaluation
+from ppo_core.sharing.model_card import closest_preset
 from ppo_core.sharing.policy import load_policy
 from ppo_core.sharing.replay import play_episodes
 from ppo_core.sharing.results import STANDARD_SEED

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from ppo_core.common.paths import lab_home
-from ppo_core.sharing.bundle import make_bundle
+from ppo_core.sharing.bundle_writer import make_bundle
 from ppo_core.sharing.onnx_export import DEFAULT_OPSET, export_onnx
 from ppo_core.store.run_store import RunStore
 

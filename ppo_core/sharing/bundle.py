@@ -1,47 +1,39 @@
-"""Agent bundles: one zip that hands a trained agent to someone else, with its score, a video and an ONNX file.
+"""Agent bundles, what one is and reading one: the zip's members and limits, and unpacking an untrusted bundle.
 
+A bundle is one zip that hands a trained agent to someone else, with its score, a video and an ONNX file.
 Members (plain names, no folders): ``checkpoint.pt`` (required), ``config.yaml``, ``evaluation.json`` (the
 kept evaluation: seeds, returns, lengths, mean, std, the checkpoint's SHA-256), ``replay.mp4``,
-``policy.onnx`` and ``README.md`` (a model card). :func:`make_bundle` writes one; :func:`read_bundle` unpacks
-an untrusted one member by member: only those names, each size-limited (declared and actual bytes), the
-checkpoint loaded with ``weights_only`` and the evaluation checked against it, nothing written outside the
-destination folder, and either every member appears there or none does.
-
-torch, onnx and gymnasium are imported inside the functions (the CLI imports this module for its --help).
+``policy.onnx`` and ``README.md`` (a model card). This module holds the format (member names, size limits,
+:class:`BundleError`, :class:`BundleInfo`) and :func:`read_bundle`, which unpacks an untrusted bundle member by
+member: only those names, each size-limited (declared and actual bytes), the checkpoint loaded with
+``weights_only`` and the evaluation checked against it, nothing written outside the destination folder, and
+either every member appears there or none does; :func:`keep_evaluation_document` keeps the evaluation a
+bundle (or the demo agent) carries. Writing one is :mod:`ppo_core.sharing.bundle_writer`, its README
+:mod:`ppo_core.sharing.model_card`: why apart, the reader is the part that faces untrusted input, and is
+read (and reviewed) on its own.
 """
 
 from __future__ import annotations
 
-import datetime as dt
 import hashlib
 import io
-import json
 import math
 import os
 import shutil
 import stat
 import tempfile
 import zipfile
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from ppo_core.common.atomic import atomic_write, writable_problem
 from ppo_core.common.file_hash import file_sha256
 from ppo_core.common.records import EvaluationRecord
 from ppo_core.common.untrusted import UntrustedTextError, parse_json, parse_yaml, quote, read_text
-from ppo_core.config.ppo_config import PPOConfig
-from ppo_core.config.presets import PRESETS
 from ppo_core.envs.names import resolve_env_id
-from ppo_core.sharing.evaluation import EvalResult
-from ppo_core.sharing.kept_evaluations import evaluate_and_keep, kept_evaluation
-from ppo_core.sharing.onnx_export import FORMAT, export_onnx, read_metadata
+from ppo_core.sharing.onnx_export import FORMAT, read_metadata
 from ppo_core.sharing.policy import Policy
-from ppo_core.sharing.replay import play_and_encode
-from ppo_core.sharing.results import evaluation_label, evaluation_sentence, is_standard
 from ppo_core.store.checkpoint import CheckpointError, load_checkpoint
 
 BUNDLE_FORMAT = "ppo-lab-agent-bundle"
@@ -58,7 +50,6 @@ REQUIRED_MEMBERS = (CHECKPOINT,)
 MAX_TOTAL_BYTES = 128 * _MB
 MAX_ARCHIVE_BYTES = 128 * _MB
 _CHUNK = 1 << 16
-ProgressFn = Callable[[float, str], None]
 
 
 class BundleError(ValueError):
@@ -80,89 +71,6 @@ class BundleInfo:
     onnx: Path | None = None
     readme: Path | None = None
 
-
-# ============================================================================ writing
-def make_bundle(store: Any, checkpoint_path: Path | str, out_path: Path | str, *, episodes_for_eval: int = 100,
-                video_seeds: Sequence[int] = (0,), video_max_steps: int | None = None, source: str = "cli",
-                progress: ProgressFn | None = None) -> Path:
-    """Write the agent bundle of ``checkpoint_path`` to ``out_path`` (atomically) and return its path.
-
-    The evaluation is the newest kept one of this file's content on env seeds 1,000,000..+episodes_for_eval-1; when
-    there is none it is evaluated and kept in ``store`` first (``source`` is recorded with it). The video
-    plays ``video_seeds`` (one episode each) with the deterministic policy.
-    Raises CheckpointError for a bad checkpoint, BundleError for an unwritable ``out_path``.
-    """
-
-    report = progress or (lambda fraction, message: None)
-    path = Path(checkpoint_path).expanduser().resolve()
-    out = Path(out_path).expanduser()
-    if out.is_dir():
-        raise BundleError(f"{out} is a folder; give the bundle's file name, e.g. {out / 'agent.zip'}")
-    payload = load_checkpoint(path)
-    policy = Policy.from_checkpoint(payload)
-    _check_writable(out)
-    sha = file_sha256(path)
-    report(0.0, "looking for a kept evaluation")
-    row = kept_evaluation(store, path, episodes=episodes_for_eval)
-    if row is None:
-        row = evaluate_and_keep(store, path, episodes=episodes_for_eval, source=source,
-                                progress=lambda done, total: report(0.6 * done / total,
-                                                                    f"evaluating: episode {done}/{total}"))
-    evaluation = evaluation_document(row, sha)
-    with tempfile.TemporaryDirectory(prefix="ppo-lab-bundle-") as scratch:
-        report(0.6, "exporting the ONNX graph")
-        onnx_info = export_onnx(path, Path(scratch) / ONNX)
-        report(0.7, "rendering the replay video")
-        _, video = play_and_encode(policy, list(video_seeds), max_steps=video_max_steps,
-                                   progress=lambda fraction, message: report(0.7 + 0.28 * fraction, message))
-        readme = model_card(payload, evaluation, video_seeds=list(video_seeds), onnx_opset=onnx_info.opset)
-        config_text = _config_yaml(payload["config"])
-        members: list[tuple[str, bytes, int]] = [
-            (README, readme.encode("utf-8"), zipfile.ZIP_DEFLATED),
-            (CHECKPOINT, path.read_bytes(), zipfile.ZIP_DEFLATED),
-            (CONFIG, config_text.encode("utf-8"), zipfile.ZIP_DEFLATED),
-            (EVALUATION, evaluation_json(evaluation).encode("utf-8"), zipfile.ZIP_DEFLATED),
-            (ONNX, onnx_info.path.read_bytes(), zipfile.ZIP_DEFLATED),
-            (VIDEO, video.data, zipfile.ZIP_STORED),  # already compressed
-        ]
-    if hashlib.sha256(members[1][1]).hexdigest() != sha:
-        raise BundleError(f"{path} changed while the bundle was being made (a run still writing it?); try again")
-    stamp = dt.datetime.now(dt.UTC).timetuple()[:6]
-    try:
-        with atomic_write(out) as handle, zipfile.ZipFile(handle, "w") as archive:
-            archive.comment = f"{BUNDLE_FORMAT} {FORMAT_VERSION}".encode()
-            for name, data, method in members:
-                info = zipfile.ZipInfo(name, date_time=stamp)
-                info.compress_type = method
-                info.external_attr = (stat.S_IFREG | 0o644) << 16
-                archive.writestr(info, data)
-    except OSError as exc:
-        raise BundleError(f"cannot write the bundle {out}: {exc.strerror or exc}") from None
-    report(1.0, f"wrote {out.name}")
-    return out
-
-
-def evaluation_document(row: Mapping[str, Any], checkpoint_sha256: str | None) -> dict[str, Any]:
-    """A kept evaluation (a store row) as the JSON a bundle or the demo agent carries."""
-    seed, episodes = int(row["seed"]), len(row["returns"])
-    created = row.get("created")
-    return {
-        "format": EVALUATION_FORMAT, "format_version": FORMAT_VERSION, "env_id": row["env_id"],
-        "global_step": int(row["global_step"]), "checkpoint_sha256": checkpoint_sha256,
-        "deterministic": bool(row["deterministic"]), "seed": seed, "episodes": episodes,
-        "seeds": list(range(seed, seed + episodes)), "returns": list(row["returns"]),
-        "lengths": [int(n) for n in row["lengths"]], "mean": row["mean"], "std": row["std"],
-        "seconds": row.get("seconds"), "source": row.get("source"), "code_version": row.get("code_version"),
-        "created": created,
-        "created_utc": (dt.datetime.fromtimestamp(created, dt.UTC).isoformat(timespec="seconds")
-                        if created is not None else None),
-    }
-
-
-def evaluation_json(evaluation: Mapping[str, Any]) -> str:
-    """The document as JSON text: one key per line, each list on one line (readable, and diffs stay small)."""
-    lines = [f" {json.dumps(key)}: {json.dumps(value, allow_nan=False)}" for key, value in evaluation.items()]
-    return "{\n" + ",\n".join(lines) + "\n}\n"
 
 
 def keep_evaluation_document(store: Any, checkpoint_path: Path | str, evaluation: Mapping[str, Any], *,
@@ -187,140 +95,7 @@ def keep_evaluation_document(store: Any, checkpoint_path: Path | str, evaluation
     return store.record_evaluation(record, run_id, sha)
 
 
-def closest_preset(config: Mapping[str, Any]) -> tuple[str, dict[str, tuple[Any, Any]]]:
-    """The preset this config differs least from (same env first) and ``{field: (preset value, value)}``."""
 
-    values = PPOConfig.from_dict(dict(config), validate=False).to_dict()
-    env = resolve_env_id(str(values.get("env_id")))[0]
-    candidates = [n for n, p in PRESETS.items() if resolve_env_id(p.env_id)[0] == env] or list(PRESETS)
-    best: tuple[str, dict[str, tuple[Any, Any]]] | None = None
-    for name in candidates:
-        base = PRESETS[name].to_dict()
-        diffs = {k: (base.get(k), v) for k, v in values.items() if base.get(k) != v}
-        if best is None or len(diffs) < len(best[1]):
-            best = (name, diffs)
-    assert best is not None
-    return best
-
-
-def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, video_seeds: Sequence[int] = (),
-               onnx_opset: int | None = None, title: str | None = None) -> str:
-    """The bundle's README.md: what the agent is, how it was trained, its score, how to load it."""
-
-    config = payload["config"]
-    env_id = str(config.get("env_id"))
-    preset, diffs = closest_preset(config)
-    result = EvalResult.from_episodes([float("nan") if r is None else r for r in evaluation["returns"]],
-                                      evaluation["lengths"], seed=int(evaluation["seed"]),
-                                      deterministic=bool(evaluation["deterministic"]), env_id=env_id)
-    mode = "deterministic" if result.deterministic else "stochastic"
-    differs = ", ".join(f"`{k}={_fmt(v)}` (preset: `{_fmt(p)}`)" for k, (p, v) in diffs.items()) or "nothing"
-    wall = float(payload.get("wall_time") or 0.0)
-    seeds = ", ".join(str(s) for s in video_seeds) or "-"
-    lines = [
-        f"# {title or f'PPO agent for {env_id}'}",
-        "",
-        "| | |",
-        "|---|---|",
-        f"| Environment | `{env_id}` |",
-        f"| Preset it resembles | `{preset}`; differs in: {differs} |",
-        f"| Training | {int(payload['global_step']):,} env steps, {int(payload.get('update') or 0):,} updates, "
-        f"{int(payload.get('episodes') or 0):,} episodes, {_fmt_seconds(wall)} of training |",
-        f"| Result | {_result_text(evaluation, env_id)} |",
-        f"| Evaluation | {result.mean:.2f} ± {result.std:.2f} mean return over {result.episodes} fixed env seeds "
-        f"({result.seed}-{result.seed + result.episodes - 1}, {mode}){_solved_text(result)} |",
-        f"| Evaluated by | `{evaluation.get('source')}` on {evaluation.get('created_utc') or '?'}, "
-        f"code `{evaluation.get('code_version')}` |",
-        f"| Library | ppo_core {payload.get('library_version')} (checkpoint format {payload.get('format_version')}) |",
-        "",
-        "## Files",
-        "",
-        f"- `{CHECKPOINT}`: the PPO Lab checkpoint (weights, observation statistics, config; plain tensors, "
-        "loadable with `torch.load(weights_only=True)`).",
-        f"- `{CONFIG}`: its training configuration.",
-        f"- `{EVALUATION}`: the evaluation above, episode by episode (`seeds`, `returns`, `lengths`).",
-        f"- `{VIDEO}`: the deterministic policy on env seed{'s' if len(video_seeds) != 1 else ''} {seeds}.",
-        f"- `{ONNX}`: the deterministic policy as one ONNX graph (opset {onnx_opset or '?'}), the saved observation "
-        "normalisation and the action rescaling / clipping (Box) or argmax (Discrete) inside it: input `obs` "
-        "float32 [batch, obs_dim]; outputs `action` (float32 [batch, action_dim] for Box, int64 [batch] for "
-        "Discrete: ready for `env.step`) and `value` (float32 [batch], the critic's estimate).",
-        "",
-        "## Load it with ppo_core",
-        "",
-        "```python",
-        "import gymnasium as gym",
-        "from ppo_core import load_policy",
-        "",
-        f'policy = load_policy("{CHECKPOINT}")',
-        f'env = gym.make("{env_id}", render_mode="human")',
-        "obs, _ = env.reset(seed=0)",
-        "done = False",
-        "while not done:",
-        "    obs, reward, terminated, truncated, _ = env.step(policy(obs))",
-        "    done = terminated or truncated",
-        "```",
-        "",
-        f"Re-check the score: `python -m ppo_core eval {CHECKPOINT} --episodes {result.episodes} "
-        f"--seed {result.seed}`.",
-        "",
-        "## Load it with onnxruntime (no torch needed)",
-        "",
-        "```python",
-        "import gymnasium as gym",
-        "import numpy as np",
-        "import onnxruntime as ort",
-        "",
-        f'session = ort.InferenceSession("{ONNX}", providers=["CPUExecutionProvider"])',
-        f'env = gym.make("{env_id}")',
-        "obs, _ = env.reset(seed=0)",
-        "done = False",
-        "while not done:",
-        '    action, value = session.run(None, {"obs": np.asarray([obs], dtype=np.float32)})',
-        "    obs, reward, terminated, truncated, _ = env.step(action[0])",
-        "    done = terminated or truncated",
-        "```",
-        "",
-    ]
-    return "\n".join(lines)
-
-
-def _result_text(evaluation: Mapping[str, Any], env_id: str) -> str:
-    """The sentence every page says of this evaluation (ppo_core.sharing.results), e.g. "solved at step 196,608: mean
-    201.1 on the standard evaluation"."""
-
-    standard = is_standard(dict(evaluation))
-    text = evaluation_sentence(float(evaluation["mean"]), int(evaluation["global_step"]), env_id, standard=standard)
-    return text if standard else f"{text} ({evaluation_label(dict(evaluation))})"
-
-
-def _solved_text(result: Any) -> str:
-    if result.threshold is None:
-        return ""
-    return f"; solved (mean >= {result.threshold:g}): {'yes' if result.solved else 'no'}"
-
-
-def _fmt(value: Any) -> str:
-    return "none" if value is None else (f"{value:g}" if isinstance(value, float) else str(value))
-
-
-def _fmt_seconds(seconds: float) -> str:
-    return f"{seconds:.1f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
-
-
-def _config_yaml(config: Mapping[str, Any]) -> str:
-
-    return yaml.safe_dump(PPOConfig.from_dict(dict(config), validate=False).to_dict(), sort_keys=False)
-
-
-def _check_writable(out: Path) -> None:
-    """A bad path fails now, before minutes of work."""
-
-    problem = writable_problem(out)
-    if problem is not None:
-        raise BundleError(f"cannot write the bundle {out}: {problem}")
-
-
-# ============================================================================ reading
 def read_bundle(source: bytes | Path | str, dest_folder: Path | str) -> BundleInfo:
     """Unpack and check an (untrusted) bundle into ``dest_folder``; BundleError (one sentence) if refused.
 
