@@ -1,4 +1,4 @@
-"""Small in-process measurements behind the tuning decisions in BENCHMARKS.md.
+"""Small in-process measurements behind the tuning decisions (BENCHMARKS.md, "Probes").
 
     python -m bench.probes env-floor                     # CPU cost of stepping 16 LunarLanders, no learner
     python -m bench.probes split --set num_minibatches=8  # CPU of one rollout vs one update of `fast`

@@ -18,7 +18,8 @@ from ppo_core.config.ppo_config import ConfigError, PPOConfig
 # 1 wherever an action was clipped), and gym.make_vec's default NEXT_STEP autoreset gives it one "ghost"
 # step after every episode end (the action ignored, reward 0, not done, GAE bootstrapping from the terminal
 # to the reset observation). Ours stores the raw action with its log-prob and uses SAME_STEP; with those
-# two fixes this preset learns faster than the notebook on the same budget (BENCHMARKS.md section 7).
+# two fixes this preset learns faster than the notebook on the same budget (BENCHMARKS.md, "Preset quality:
+# `seed` learns like the notebook").
 SEED = PPOConfig(
     env_id="LunarLanderContinuous-v3",
     num_envs=16,
@@ -53,9 +54,10 @@ SEED = PPOConfig(
 )
 
 # Tuned for the least wall-clock to a deterministic mean return >= 200 over 100 seeds on a 2-core CPU
-# (trials and numbers in BENCHMARKS.md). Stepping 16 Box2D envs costs more CPU than this update (10 epochs
-# x 8 minibatches of 256 on 64-unit nets), so sample efficiency is the lever: the long horizon below is what
-# turns a hovering agent into a landing one, and observation/return normalisation keep lr 3e-4 stable.
+# (trials in docs/benchmarks-archive.md §3; the result in BENCHMARKS.md, "Time to solve: `fast` vs
+# Stable-Baselines3"). Stepping 16 Box2D envs costs more CPU than this update (10 epochs x 8 minibatches of 256
+# on 64-unit nets), so sample efficiency is the lever: the long horizon below is what turns a hovering agent into
+# a landing one, and observation/return normalisation keep lr 3e-4 stable.
 FAST = SEED.replace(
     bootstrap_truncation=True,
     num_steps=128,
@@ -80,8 +82,9 @@ FAST = SEED.replace(
 )
 
 # `fast` on both cores, with a wider critic and smaller minibatches over fewer epochs: the least wall-clock to
-# a landed lander on a 2-core CPU (issue 15; trials and numbers in BENCHMARKS.md section 3). workers=2 learns
-# bit for bit like workers=1 (a second process steps half of the envs and takes the critic's gradient steps),
+# a landed lander on a 2-core CPU (issue 15; trials in docs/benchmarks-archive.md §3, the result in BENCHMARKS.md,
+# "Time to solve: `fastest` vs Stable-Baselines3"). workers=2 learns bit for bit like workers=1 (a second
+# process steps half of the envs and takes the critic's gradient steps),
 # so the learning settings were tuned by env steps to solve, which machine load does not change; the second
 # core then buys the wall-clock. Slow `fast` seeds mostly stall on a plateau just under 200: a 128-unit critic
 # (a better value estimate over the long gamma-0.999 horizon) and minibatches of 128 instead of 256 (more,

@@ -147,7 +147,7 @@ class SameStepVectorEnv:
 
     Why: SyncVectorEnv's step is written for every autoreset mode and space (per-env mode checks,
     ``iterate`` over the action space, ``_add_info`` merging per env, ``concatenate``), a visible share of a
-    rollout with envs this cheap (BENCHMARKS.md section 1). This loop does the same for
+    rollout with envs this cheap (docs/benchmarks-archive.md §1). This loop does the same for
     flat Box observations: step each env (its wrappers from gym.make, TimeLimit included, untouched); where
     one ended, keep its last observation in ``info["final_obs"]`` (mask ``info["_final_obs"]``) and reset
     it at once. tests/test_envs.py checks it against SyncVectorEnv step by step (observations, rewards,

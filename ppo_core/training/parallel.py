@@ -68,7 +68,7 @@ class SharedPartner:
 
     Why spinning, not a multiprocessing.Barrier: the meetings are frequent (every vector step in lockstep,
     every minibatch when max_grad_norm clips) and short, and a Barrier's semaphores plus waking a sleeping
-    process cost more than an env step (BENCHMARKS.md). Spinning on a counter answers in about a
+    process cost more than an env step (docs/benchmarks-archive.md §1, §12). Spinning on a counter answers in about a
     microsecond while both processes run; after a short spin the waiter yields its core, so a descheduled
     partner is not starved. Rows alternate with the round's parity, so a side can write round r+1 while the
     other still reads round r (the counters keep them at most one round apart).
@@ -276,7 +276,7 @@ def start_method() -> str:
     """How the second process starts: "fork" where that is safe, else "spawn".
 
     Why fork: a spawned process imports torch and gymnasium again before it can step an env, which costs
-    more than a second of a run that lands in ten (issue 15; BENCHMARKS.md section 3); a forked one starts
+    more than a second of a run that lands in ten (issue 15; BENCHMARKS.md, "Probes": second-start); a forked one starts
     at once with the modules already imported. It is safe here because the fork happens in
     ``Trainer.open_envs`` before any env (Box2D state) exists, the child only touches the tensors it was
     handed (shared memory) and its own envs, and it ends with ``os._exit`` (multiprocessing's fork start),

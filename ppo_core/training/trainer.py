@@ -1,6 +1,6 @@
 """The PPO training loop: rollouts, updates, checkpoints, reporting to sinks, obeying a control.
 
-Speed notes (BENCHMARKS.md has the measurements):
+Speed notes (docs/benchmarks-archive.md §1 and §12 have the measurements):
 - ``torch.set_num_threads(1)``: intra-op threads only add synchronisation to matrices this small, and
   several runs share the cores.
 - the update's gradients come from the engine the config picks (ppo_core.algorithm.engines: the hand-derived
