@@ -20,8 +20,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from ppo_core.cli.main import build_parser
 from ppo_core.cli.main import main as cli_main
+from ppo_core.cli.parser import build_parser
 from ppo_core.common.paths import lab_home
 
 PROG = "ppo-lab"

@@ -8,8 +8,12 @@ continue from, the command says so and starts nothing; a damaged checkpoint is r
 from __future__ import annotations
 
 import argparse
+import os
+import time
 from pathlib import Path
 from typing import Any
+
+import torch
 
 from ppo_core.cli.common import BadInput
 from ppo_core.cli.train import train_and_report
@@ -19,15 +23,6 @@ from ppo_core.runs.manager import RESUMABLE_STATUSES
 from ppo_core.store.checkpoint import CheckpointError, load_checkpoint
 from ppo_core.store.liveness import mark_abandoned_runs
 from ppo_core.store.run_store import RunStore
-
-
-def add_parser(commands: Any) -> None:
-    resume = commands.add_parser(
-        "resume", help="continue a stopped or interrupted run from its last checkpoint (latest.pt)",
-        description="Resume a run of the lab home from its latest.pt (a fork not yet checkpointed: from the "
-                    "checkpoint it was forked from), in this process, with the same curves. Ctrl-C stops cleanly.")
-    resume.add_argument("run", metavar="RUN", help="the run's name (or its id, as `list` shows it)")
-    resume.add_argument("--no-progress", action="store_true", help="no progress bar (for logs)")
 
 
 def find_run(store: Any, arg: str) -> dict[str, Any]:
@@ -59,8 +54,6 @@ def resume_checkpoint(store: Any, run: dict[str, Any]) -> Path:
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
-    import os
-    import time
 
 
     home = lab_home()
@@ -81,7 +74,6 @@ def cmd_resume(args: argparse.Namespace) -> int:
             raise BadInput(f"run {run['name']!r} changed state meanwhile (another process resumed it?); try again")
     finally:
         store.close()
-    import torch
 
     torch.set_num_threads(1)
     return train_and_report(home, run["id"], int(run["total_timesteps"]), progress=not args.no_progress)

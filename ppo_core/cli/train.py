@@ -5,12 +5,16 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import re
 import signal
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 from typing import Any
+
+from tqdm import tqdm
 
 from ppo_core.cli.common import (
     EXIT_ABORTED,
@@ -35,7 +39,6 @@ from ppo_core.config.presets import get_preset
 from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import check_config
 from ppo_core.envs.names import resolve_env_id
-from ppo_core.runs.worker import execute_run
 from ppo_core.store.database import StoreReadOnlyError
 from ppo_core.store.run_store import RunStore
 
@@ -98,7 +101,6 @@ class ProgressSink(BaseSink):
     def on_start(self, config: dict[str, Any], run_dir: Path, resumed_from_step: int) -> None:
         if not self.enabled:
             return
-        from tqdm import tqdm
 
         self.bar = tqdm(total=self.total_steps, initial=resumed_from_step, unit="step", unit_scale=True,
                         dynamic_ncols=True, mininterval=0.5, file=sys.stderr, desc=Path(run_dir).name)
@@ -145,7 +147,6 @@ class HealthReport(BaseSink):
             return
         line = f"health: {message} (step {global_step})"
         self.lines.append(line)
-        from tqdm import tqdm
 
         tqdm.write(line, file=sys.stderr)  # clears and redraws the progress bar around the line
 
@@ -216,13 +217,15 @@ def create_cli_run(cfg: PPOConfig, name: str | None) -> tuple[Path, int]:
 def execute_cli_run(home: Path, run_id: int, control: SignalStopControl, sinks: Sequence[BaseSink]) -> TrainResult:
     """Train the stored run in this process, exactly as a dashboard worker would (same bookkeeping)."""
 
+    # Late, and on purpose: the run's code (torch, the trainer) takes seconds to import, and a mistyped value
+    # or a bad config file is answered before that, in the first fraction of a second.
+    from ppo_core.runs.worker import execute_run
+
     return execute_run(home, run_id, control=control, extra_sinks=tuple(sinks))
 
 
 def auto_run_name(store: Any, cfg: PPOConfig) -> str:
     """``<env>-cli-<UTC time>``, with a counter if a run of that name exists (two CLI runs in one second)."""
-    import re
-    import time
 
     env = re.sub(r"[^A-Za-z0-9._-]+", "_", cfg.env_id).strip("._-") or "run"  # 'ALE/Pong-v5' has a '/'
     base = f"{env}-cli-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"[:76]
@@ -240,7 +243,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise BadInput(str(exc)) from None
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
-    import torch
+
+    import torch  # late: see execute_cli_run
 
     torch.set_num_threads(1)  # one core per run: the dashboard and other runs share the machine
     home, run_id = create_cli_run(cfg, args.name)

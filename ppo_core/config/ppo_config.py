@@ -11,6 +11,7 @@ import dataclasses
 import difflib
 import json
 import math
+import platform
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -356,7 +357,6 @@ _FIELDS = {f.name: f for f in fields(PPOConfig)}
 
 def machine_problem() -> str | None:
     """Why workers=2 cannot run on this machine (parallel.SharedPartner relies on x86's in-order stores), or None."""
-    import platform
 
     machine = platform.machine()
     if machine.lower() in X86_MACHINES:

@@ -13,6 +13,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import psutil
+
 from ppo_core.common.records import Control, WeightLoad
 from ppo_core.store.backup import backup_if_due
 from ppo_core.store.liveness import touch_process_marker
@@ -30,7 +32,6 @@ def owner_description(pid: int | None) -> str:
     (``python -m ppo_core sweep`` or ``ppo_core.sweep``), the dashboard server (streamlit), else "the process"."""
     if pid is None:
         return "the process"
-    import psutil
 
     try:
         argv = psutil.Process(pid).cmdline()

@@ -16,6 +16,8 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+import torch
+
 from ppo_core.common.atomic import NoSpaceError, is_no_space
 from ppo_core.common.paths import run_dir
 from ppo_core.common.processes import process_identity
@@ -53,7 +55,6 @@ def execute_run(
     ``handle_signals``: turn SIGTERM/SIGINT into a clean, checkpointed stop (worker processes; the CLI has
     its own handlers and passes them in as ``control``).
     """
-    import torch
 
     torch.set_num_threads(1)  # one core per run: several runs and the dashboard share the machine
     home = Path(home).resolve()

@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import sqlalchemy.exc
+
 from ppo_core.common.records import ACTIVE_STATUSES
 from ppo_core.config.values import ConfigError
 from ppo_core.search.records import SweepStore
@@ -55,7 +57,6 @@ _storage_lock = threading.Lock()
 @functools.lru_cache(maxsize=8)
 def _storage(url: str) -> Any:
     import optuna
-    import sqlalchemy.exc
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # no INFO line per trial on stderr
     for attempt in range(5):

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+import gymnasium as gym
 import numpy as np
 
 from ppo_core.config.values import ConfigError
@@ -137,7 +138,6 @@ def _run_episodes(
     Plain envs rather than a gymnasium VectorEnv: a VectorEnv autoresets with seeds of its own choosing,
     and here every episode must start from exactly ``seed + i``.
     """
-    import gymnasium as gym
 
 
     # The env checker only re-validates spaces on every step; training disables it too.

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image, ImageDraw, ImageFont
 
 from ppo_core.config.values import ConfigError
 from ppo_core.sharing.evaluation import evaluate
@@ -287,7 +288,6 @@ class Banner:
 
     def __init__(self, text: str, right_text: str = "", *, width: int, frame_height: int = 400,
                  shade: float = 0.6) -> None:
-        from PIL import Image, ImageDraw
 
         self.text, self.height = text, max(16, round(BANNER_HEIGHT * frame_height / 400))
         mask = Image.new("L", (width, self.height), 0)
@@ -311,7 +311,6 @@ class Banner:
 
 def title_card(frame: np.ndarray, heading: str, line: str, small: str = "") -> np.ndarray:
     """``frame`` dimmed to a third, with ``heading`` large and ``line`` below it, centred (a segment's intro)."""
-    from PIL import Image, ImageDraw
 
     height, width = frame.shape[:2]
     image = Image.fromarray(np.ascontiguousarray(frame // 3))
@@ -330,7 +329,6 @@ def title_card(frame: np.ndarray, heading: str, line: str, small: str = "") -> n
 @functools.lru_cache(maxsize=16)
 def _font(size: int) -> Any:
     """A bold sans font at ``size`` pixels: DejaVu Sans if installed, else Pillow's bundled default."""
-    from PIL import ImageFont
 
     for name in _FONT_FILES:
         try:

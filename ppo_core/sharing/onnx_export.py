@@ -30,6 +30,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch
+
 from ppo_core.common.atomic import atomic_write, writable_problem
 from ppo_core.common.version import __version__, code_version
 from ppo_core.sharing.policy import load_policy
@@ -109,7 +112,6 @@ def export_onnx(checkpoint_path: Path | str, out_path: Path | str, *, include_va
 
 def build_model(policy: Any, *, include_value: bool = True, opset: int = DEFAULT_OPSET) -> Any:
     """The checked ``onnx.ModelProto`` of a :class:`~ppo_core.sharing.policy.Policy` (metadata included)."""
-    import torch
 
 
     onnx = _import_onnx()
@@ -144,13 +146,11 @@ def read_metadata(path: Path | str) -> dict[str, str]:
 
 def _policy_graph(policy: Any, include_value: bool) -> Any:
     """The traceable module; a class defined here because torch is imported late."""
-    import torch
 
     class PolicyGraph(torch.nn.Module):
         """Policy.__call__(deterministic=True) (+ Policy.value) as one traceable module."""
 
         def __init__(self, policy: Any, include_value: bool) -> None:
-            import numpy as np
 
             super().__init__()
             self.actor = policy.actor

@@ -22,6 +22,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import stats as sps
 
 #: Fewer runs than this per group and no verdict is given. With 2 seeds a bootstrap has only 3 distinct
 #: resamples per group and P(A > B) takes 5 values, so its "interval" says nothing; 3 is the least at which
@@ -84,7 +85,6 @@ def iqm(x: np.ndarray, axis: int = -1) -> np.ndarray:
 def improvement_probability(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
     """P(X > Y) for X drawn from ``a`` and Y from ``b``, ties counting 1/2: the Mann-Whitney U of ``a``
     divided by n_a n_b (the U statistic itself is scipy's; its p-value is not used)."""
-    from scipy import stats as sps
 
     u = sps.mannwhitneyu(a, b, axis=axis, method="asymptotic").statistic
     return np.asarray(u) / (np.shape(a)[axis] * np.shape(b)[axis])
@@ -104,7 +104,6 @@ def interval_estimate(samples: Sequence[Sequence[float] | np.ndarray], statistic
     point = float(statistic(*arrays, axis=-1))
     if any(len(a) < 2 for a in arrays):
         return Estimate(point, math.nan, math.nan)
-    from scipy import stats as sps
 
     result = sps.bootstrap(arrays, statistic, n_resamples=n_resamples, confidence_level=confidence,
                            method="percentile", vectorized=True, axis=-1, rng=np.random.default_rng(seed))

@@ -41,6 +41,10 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from tensorboardX.proto.event_pb2 import Event, SessionLog
+from tensorboardX.proto.plugin_hparams_pb2 import HParamsPluginData, SessionEndInfo, SessionStartInfo
+from tensorboardX.proto.summary_pb2 import Summary, SummaryMetadata
+
 from ppo_core.common.records import (
     DIAGNOSTIC_NAMES,
     CheckpointRecord,
@@ -256,7 +260,6 @@ def _events_of(item: tuple[Any, ...]) -> list[Any]:
 
 
 def _scalar_events(values: list[tuple[str, Any]], step: int, wall_time: float) -> list[Any]:
-    from tensorboardX.proto.summary_pb2 import Summary
 
     kept = [Summary.Value(tag=tag, simple_value=float(v)) for tag, v in values
             if v is not None and math.isfinite(float(v))]
@@ -265,7 +268,6 @@ def _scalar_events(values: list[tuple[str, Any]], step: int, wall_time: float) -
 
 def _event(*, wall_time: float, step: int = 0, file_version: str | None = None, summary: Any = None,
            session_start: bool = False) -> Any:
-    from tensorboardX.proto.event_pb2 import Event, SessionLog
 
     event = Event(wall_time=wall_time, step=step)
     if file_version is not None:
@@ -278,8 +280,6 @@ def _event(*, wall_time: float, step: int = 0, file_version: str | None = None, 
 
 
 def _hparams_summary(tag: str, **plugin_data: Any) -> Any:
-    from tensorboardX.proto.plugin_hparams_pb2 import HParamsPluginData
-    from tensorboardX.proto.summary_pb2 import Summary, SummaryMetadata
 
     content = HParamsPluginData(version=0, **plugin_data).SerializeToString()
     metadata = SummaryMetadata(plugin_data=SummaryMetadata.PluginData(plugin_name="hparams", content=content))
@@ -288,7 +288,6 @@ def _hparams_summary(tag: str, **plugin_data: Any) -> Any:
 
 def _hparams_event(config: dict[str, Any], step: int) -> Any:
     """The config as the hparams plugin's session start info (None values left out: no type to give them)."""
-    from tensorboardX.proto.plugin_hparams_pb2 import SessionStartInfo
 
     start = SessionStartInfo(start_time_secs=time.time())
     for name, value in config.items():
@@ -303,7 +302,6 @@ def _hparams_event(config: dict[str, Any], step: int) -> Any:
 
 
 def _session_end_event(status: int, wall_time: float) -> Any:
-    from tensorboardX.proto.plugin_hparams_pb2 import SessionEndInfo
 
     summary = _hparams_summary("_hparams_/session_end_info",
                                session_end_info=SessionEndInfo(status=status, end_time_secs=wall_time))

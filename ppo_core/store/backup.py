@@ -24,6 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from urllib.parse import quote
 
 from ppo_core.common.paths import LabHomeError, lab_home
 from ppo_core.common.records import CheckpointRecord
@@ -79,7 +80,6 @@ def quick_check(path: Path) -> list[str]:
     file's content (a disk I/O error, a locked or unopenable file: ``sqlite3.OperationalError``) is raised,
     since only a check that ran can prove damage (issue 21: a removed -wal was taken for damage).
     """
-    from urllib.parse import quote
 
     for option in ("mode=ro", "immutable=1"):  # immutable: a read-only folder without the -shm WAL reads need
         try:

@@ -19,6 +19,7 @@ from contextlib import contextmanager
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote as url_quote
 
 from ppo_core.common.atomic import NoSpaceError, is_no_space
 from ppo_core.common.paths import make_home
@@ -303,13 +304,12 @@ class StoreDatabase:
     def _open_read_only(self) -> None:
         """Open for reading only: ``mode=ro`` (sees the -wal), else ``immutable`` (a read-only folder without
         the -shm SQLite needs; nothing can write there, so nothing changes under it)."""
-        from urllib.parse import quote
 
         stat = self.path.stat()
         key = (str(self.path), stat.st_ino, stat.st_size, stat.st_mtime_ns)  # checked once, as check_integrity does
         problem: Exception | None = None
         for option in ("mode=ro", "immutable=1"):
-            self._uri = f"file:{quote(str(self.path))}?{option}"
+            self._uri = f"file:{url_quote(str(self.path))}?{option}"
             check = "SELECT 'ok' FROM meta LIMIT 1" if key in _checked else "PRAGMA quick_check(3)"
             try:
                 problems = [row[0] for row in self._conn().execute(check)]

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import sqlite3
 import time
@@ -163,7 +164,6 @@ class RunStore(ControlQueue, CurveLog, EvaluationLog):
                 conn.execute(f"DELETE FROM {table} WHERE run_id = ?", (run_id,))
             conn.execute("DELETE FROM runs WHERE id = ?", (run_id,))
         if folder.is_dir():
-            import shutil
 
             shutil.rmtree(folder)
 

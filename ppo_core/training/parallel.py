@@ -22,6 +22,8 @@ from __future__ import annotations
 import os
 import pickle
 import signal
+import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -287,8 +289,6 @@ def start_method() -> str:
     gRPC threads are native, not in ``threading``), or the platform has no fork.
     ``$PPO_LAB_SECOND_WORKER_START`` ("fork" / "spawn") overrides.
     """
-    import sys
-    import threading
 
     chosen = os.environ.get(START_METHOD_ENV, "").strip().lower()
     if chosen in ("fork", "spawn"):

@@ -1,0 +1,103 @@
+"""``python -m ppo_core eval|list|export|bundle``: a checkpoint named by path, run folder or run name, evaluated and
+kept, listed, exported or bundled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from ppo_core.cli import exports as cli_exports
+from ppo_core.cli.common import (
+    EXIT_OK,
+    RUN_DIR_CHECKPOINTS,
+    BadInput,
+)
+from ppo_core.common.paths import lab_home
+from ppo_core.common.untrusted import quote
+from ppo_core.sharing.evaluation import MAX_EPISODES
+from ppo_core.sharing.kept_evaluations import as_result, evaluate_and_keep
+from ppo_core.sharing.policy import load_policy
+from ppo_core.sharing.results import evaluation_label, evaluation_sentence, is_standard
+from ppo_core.store.checkpoint import load_checkpoint
+from ppo_core.store.database import StoreReadOnlyError
+from ppo_core.store.liveness import mark_abandoned_runs
+from ppo_core.store.run_store import RunStore
+
+
+# ---------------------------------------------------------------------------------------------- eval
+def resolve_checkpoint(arg: str) -> Path:
+    """A checkpoint file from a path, a run folder, or a run name under the lab home."""
+    path = Path(arg).expanduser()
+    if not path.exists():
+
+        candidate = lab_home() / arg
+        if candidate.is_dir() and not Path(arg).is_absolute():
+            path = candidate
+    if path.is_dir():
+        for file_name in RUN_DIR_CHECKPOINTS:
+            if (path / file_name).is_file():
+                return (path / file_name).resolve()
+        raise BadInput(f"checkpoint={quote(arg)} is not allowed: the folder holds none of "
+                       f"{', '.join(RUN_DIR_CHECKPOINTS)}")
+    if not path.is_file():
+        raise BadInput(f"checkpoint={quote(arg)} is not allowed: no such file (give a .pt file, a run folder or a "
+                       "run name)")
+    return path.resolve()
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+
+    if not 1 <= args.episodes <= MAX_EPISODES:
+        raise BadInput(f"episodes={args.episodes} is not allowed: an integer in [1, {MAX_EPISODES}]")
+    if not 0 <= args.seed <= 2**31 - 1:
+        raise BadInput(f"seed={args.seed} is not allowed: an integer in [0, {2**31 - 1}]")
+    path = resolve_checkpoint(args.checkpoint)
+
+    torch.set_num_threads(1)
+
+    try:  # loaded here to turn a bad file into one line of bad input (evaluate_and_keep loads its own)
+        policy = load_policy(path)
+    except (ValueError, OSError, KeyError) as exc:  # CheckpointError is a ValueError
+        raise BadInput(f"checkpoint={str(path)!r} is not allowed: {exc}") from None
+    bar = None
+    if not args.no_progress:
+
+        bar = tqdm(total=args.episodes, unit="episode", file=sys.stderr, mininterval=0.5, desc="eval")
+
+    store = RunStore(lab_home())  # kept: the dashboard shows this score without recomputing it
+    if store.read_only:
+        store.close()
+        raise StoreReadOnlyError(store.path)
+    mark_abandoned_runs(store)
+    try:
+        row = evaluate_and_keep(store, path, episodes=args.episodes, seed=args.seed,
+                                deterministic=not args.stochastic, source="cli",
+                                progress=(lambda done, total: bar.update(done - bar.n)) if bar else None)
+    finally:
+        if bar is not None:
+            bar.close()
+        store.close()
+
+    print(f"{policy.env_id} {path}")
+    print(f"{evaluation_label(row)}: "
+          f"{evaluation_sentence(row['mean'], int(row['global_step']), policy.env_id, standard=is_standard(row))}")
+    print(as_result(row).summary())  # the last line, as scripts read it
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------- export, bundle
+def cmd_export_or_bundle(args: argparse.Namespace) -> int:
+    """``export`` / ``bundle`` (ppo_core.cli.exports): a bad checkpoint, path or option is one line of bad input."""
+
+    checkpoint = resolve_checkpoint(args.checkpoint)
+    command = cli_exports.cmd_export if args.command == "export" else cli_exports.cmd_bundle
+    try:
+        load_checkpoint(checkpoint)  # a bad file is refused before any progress bar is drawn
+        return command(args, checkpoint)
+    except ValueError as exc:  # CheckpointError, ExportError, BundleError: one sentence each
+        raise BadInput(str(exc)) from None
