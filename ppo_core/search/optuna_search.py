@@ -20,7 +20,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ppo_core.config.ppo_config import ConfigError
+import sqlalchemy.exc
+
+from ppo_core.config.values import ConfigError
 from ppo_core.search.spec import OptunaSettings, RandomParam, SweepSpec
 
 OPTUNA_FILENAME = "optuna.sqlite3"
@@ -37,7 +39,6 @@ _storage_lock = threading.Lock()
 @functools.lru_cache(maxsize=8)
 def _storage(url: str) -> Any:
     import optuna
-    import sqlalchemy.exc
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # no INFO line per trial on stderr
     for attempt in range(5):
