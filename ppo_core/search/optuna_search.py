@@ -23,7 +23,8 @@ from typing import Any
 import sqlalchemy.exc
 
 from ppo_core.config.values import ConfigError
-from ppo_core.search.spec import OptunaSettings, RandomParam, SweepSpec
+from ppo_core.search.spec import OptunaSettings, SweepSpec
+from ppo_core.search.spec_values import RandomParam
 
 OPTUNA_FILENAME = "optuna.sqlite3"
 

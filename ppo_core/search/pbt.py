@@ -39,7 +39,8 @@ from ppo_core.common.paths import run_dir
 from ppo_core.common.records import ACTIVE_STATUSES
 from ppo_core.runs.manager import FORKED_CHECKPOINT_NAME, RunError
 from ppo_core.search.records import SweepStore
-from ppo_core.search.spec import PBTSettings, RandomParam, SweepSpec, describe_params
+from ppo_core.search.spec import PBTSettings, SweepSpec, describe_params
+from ppo_core.search.spec_values import RandomParam
 from ppo_core.store.checkpoint import load_checkpoint
 from ppo_core.store.run_store import RunStore
 

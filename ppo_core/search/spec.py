@@ -38,21 +38,32 @@ from __future__ import annotations
 
 import difflib
 import itertools
-import math
 import random
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import Any
 
 from ppo_core.common.paths import check_run_name
 from ppo_core.common.untrusted import UntrustedTextError, load_file
 from ppo_core.config.form import field_spec
-from ppo_core.config.ppo_config import PPOConfig, coerce, read_config_file
+from ppo_core.config.ppo_config import PPOConfig, read_config_file
 from ppo_core.config.presets import get_preset
 from ppo_core.config.values import LIVE_FIELDS, ConfigError
-from ppo_core.envs.factory import check_config
 from ppo_core.envs.solved import solved_threshold
+from ppo_core.search.spec_values import (
+    RandomParam,
+    check_envs,
+    check_int,
+    check_number,
+    check_param,
+    check_seeds,
+    check_space_configs,
+    grid_values,
+    space_params,
+    space_points,
+    typed_option,
+)
 
 EXECUTOR_NAMES = ("process", "thread", "ray")
 METHODS = ("grid", "random", "optuna", "pbt")
@@ -93,41 +104,6 @@ MAX_POPULATION = 256
 
 
 # ---------------------------------------------------------------------- the parts of a spec
-@dataclass(frozen=True)
-class RandomParam:
-    """A search dimension: a number range (``log``: uniform in log space) or a list of choices."""
-
-    name: str
-    low: float | None = None
-    high: float | None = None
-    log: bool = False
-    choices: tuple[Any, ...] | None = None
-
-    @property
-    def is_int(self) -> bool:
-        return self.choices is None and field_spec(self.name).kind is int
-
-    def sample(self, rng: random.Random) -> Any:
-        if self.choices is not None:
-            return self.choices[rng.randrange(len(self.choices))]
-        assert self.low is not None and self.high is not None
-        if self.log:
-            value = math.exp(rng.uniform(math.log(self.low), math.log(self.high)))
-        else:
-            value = rng.uniform(self.low, self.high)
-        return self.clip(value)
-
-    def clip(self, value: float) -> Any:
-        """``value`` inside [low, high] (rounded for an int field)."""
-        assert self.low is not None and self.high is not None
-        if self.is_int:
-            return int(min(max(round(value), math.ceil(self.low)), math.floor(self.high)))
-        return float(min(max(value, self.low), self.high))
-
-    def describe(self) -> str:
-        if self.choices is not None:
-            return f"{self.name} in {list(self.choices)}"
-        return f"{self.name} in [{self.low:g}, {self.high:g}]" + (" (log)" if self.log else "")
 
 
 @dataclass(frozen=True)
@@ -271,7 +247,7 @@ def parse_sweep(data: Any, *, default_name: str = "sweep", base_dir: Path | None
     ray_address = data.get("ray_address")
     if ray_address is not None and (not isinstance(ray_address, str) or not ray_address.strip()):
         raise ConfigError("ray_address", ray_address, "a Ray address such as 'ray://head:10001' or 'auto', or null")
-    sample_seed = _int("sample_seed", data.get("sample_seed", 0), low=0, high=2**31 - 1)
+    sample_seed = check_int("sample_seed", data.get("sample_seed", 0), low=0, high=2**31 - 1)
     common = {"name": name, "base": base, "executor": executor, "ray_address": ray_address.strip() if ray_address
               else None, "sample_seed": sample_seed, "preset": preset, "source": data, "method": method}
     if method == "optuna":
@@ -301,11 +277,11 @@ def _only_with(key: str, methods: tuple[str, ...]) -> str:
 
 def _grid_or_random_spec(data: Mapping[str, Any], common: dict[str, Any]) -> SweepSpec:
     base: PPOConfig = common["base"]
-    grid = _grid(data["grid"]) if data.get("grid") is not None else None
-    rand = _space("random", data["random"]) if data.get("random") is not None else None
-    trials_count = _int("trials", data.get("trials", 1 if rand is None else None), low=1, high=MAX_RUNS)
-    seeds = _seeds(data.get("seeds", [base.seed]))
-    max_concurrent = _int("max_concurrent", data.get("max_concurrent", 2), low=1, high=256)
+    grid = grid_values(data["grid"]) if data.get("grid") is not None else None
+    rand = space_params("random", data["random"]) if data.get("random") is not None else None
+    trials_count = check_int("trials", data.get("trials", 1 if rand is None else None), low=1, high=MAX_RUNS)
+    seeds = check_seeds(data.get("seeds", [base.seed]))
+    max_concurrent = check_int("max_concurrent", data.get("max_concurrent", 2), low=1, high=256)
     if grid is not None:
         combos = [dict(zip(grid, values, strict=True)) for values in itertools.product(*grid.values())]
     elif rand is not None:
@@ -321,7 +297,7 @@ def _grid_or_random_spec(data: Mapping[str, Any], common: dict[str, Any]) -> Swe
     for trial in trials:  # every run's config, before anything is queued
         for seed in seeds:
             env_ids.add(base.replace(**trial.params, seed=seed).validate().env_id)
-    _check_envs(base, env_ids)
+    check_envs(base, env_ids)
     return SweepSpec(trials=trials, seeds=tuple(seeds), max_concurrent=max_concurrent, grid=grid, random=rand,
                      **common)
 
@@ -330,15 +306,15 @@ def _optuna_spec(data: Mapping[str, Any], common: dict[str, Any]) -> SweepSpec:
     base: PPOConfig = common["base"]
     if data.get("space") is None:
         raise ConfigError("space", None, "the search space: {param: {low, high, log} or [choices]} (required)")
-    space = _space("space", data["space"])
-    trials = _int("trials", data.get("trials"), low=1, high=MAX_RUNS)
-    seeds = _seeds(data.get("seeds", [base.seed]))
+    space = space_params("space", data["space"])
+    trials = check_int("trials", data.get("trials"), low=1, high=MAX_RUNS)
+    seeds = check_seeds(data.get("seeds", [base.seed]))
     if len(seeds) > MAX_TRIAL_SEEDS or trials * len(seeds) > MAX_RUNS:
         raise ConfigError("seeds", seeds, f"at most {MAX_TRIAL_SEEDS} seeds and {MAX_RUNS} runs per sweep (trials x "
                           f"seeds = {trials} x {len(seeds)})")
-    max_concurrent = _int("max_concurrent", data.get("max_concurrent", 2), low=1, high=256)
-    sampler, sampler_opts = _typed("sampler", data.get("sampler", "tpe"), SAMPLERS, ("startup_trials",))
-    pruner, pruner_opts = _typed("pruner", data.get("pruner", "median"), PRUNERS,
+    max_concurrent = check_int("max_concurrent", data.get("max_concurrent", 2), low=1, high=256)
+    sampler, sampler_opts = typed_option("sampler", data.get("sampler", "tpe"), SAMPLERS, ("startup_trials",))
+    pruner, pruner_opts = typed_option("pruner", data.get("pruner", "median"), PRUNERS,
                                  {"median": ("startup_trials", "warmup_steps"),
                                   "halving": ("min_resource", "reduction_factor"), "none": ()})
     objective = data.get("objective", "train_mean")
@@ -354,7 +330,7 @@ def _optuna_spec(data: Mapping[str, Any], common: dict[str, Any]) -> SweepSpec:
         base = common["base"] = _time_to_solve_base(base, data)
     budget = base.total_timesteps
     default_every = base.eval_every if objective == "time_to_solve" else max(base.batch_size, budget // 10)
-    report_every = _int("report_every", data.get("report_every", default_every), low=1, high=budget)
+    report_every = check_int("report_every", data.get("report_every", default_every), low=1, high=budget)
     direction = data.get("direction", "minimize" if objective == "time_to_solve" else "maximize")
     if direction not in DIRECTIONS:
         raise ConfigError("direction", direction, "maximize or minimize")
@@ -364,19 +340,19 @@ def _optuna_spec(data: Mapping[str, Any], common: dict[str, Any]) -> SweepSpec:
         raise ConfigError("eval_episodes", data["eval_episodes"], "only with objective: eval")
     settings = OptunaSettings(
         space=space, trials=trials, sampler=sampler,
-        sampler_startup=_int("sampler.startup_trials", sampler_opts.get("startup_trials", min(5, trials)), low=0,
+        sampler_startup=check_int("sampler.startup_trials", sampler_opts.get("startup_trials", min(5, trials)), low=0,
                              high=MAX_RUNS),
         pruner=pruner,
-        pruner_startup=_int("pruner.startup_trials",
+        pruner_startup=check_int("pruner.startup_trials",
                             pruner_opts.get("startup_trials", pruner_startup_default(trials)), low=0, high=MAX_RUNS),
-        warmup_steps=_int("pruner.warmup_steps", pruner_opts.get("warmup_steps", 0), low=0, high=budget),
-        min_resource=(_int("pruner.min_resource", pruner_opts["min_resource"], low=1, high=budget)
+        warmup_steps=check_int("pruner.warmup_steps", pruner_opts.get("warmup_steps", 0), low=0, high=budget),
+        min_resource=(check_int("pruner.min_resource", pruner_opts["min_resource"], low=1, high=budget)
                       if pruner_opts.get("min_resource") is not None else None),
-        reduction_factor=_int("pruner.reduction_factor", pruner_opts.get("reduction_factor", 3), low=2, high=100),
+        reduction_factor=check_int("pruner.reduction_factor", pruner_opts.get("reduction_factor", 3), low=2, high=100),
         objective=objective, aggregate=aggregate, direction=direction, enqueue=_enqueue(data.get("enqueue"), space),
-        eval_episodes=_int("eval_episodes", data.get("eval_episodes", 10), low=1, high=1000),
+        eval_episodes=check_int("eval_episodes", data.get("eval_episodes", 10), low=1, high=1000),
         report_every=report_every, sample_seed=common["sample_seed"])
-    _check_space_configs(base.replace(seed=seeds[0]), space, "space")
+    check_space_configs(base.replace(seed=seeds[0]), space, "space")
     return SweepSpec(trials=(), seeds=tuple(seeds), max_concurrent=max_concurrent, optuna=settings, **common)
 
 
@@ -386,7 +362,7 @@ def _enqueue(points: Any, space: dict[str, RandomParam]) -> tuple[dict[str, Any]
     if not isinstance(points, list) or not all(isinstance(p, Mapping) for p in points):
         raise ConfigError("enqueue", points, "a list of mappings, each a value for every dimension of the space "
                           "(the first trials, e.g. the preset's own values)")
-    return _points("enqueue", points, space, complete=True)
+    return space_points("enqueue", points, space, complete=True)
 
 
 def _time_to_solve_base(base: PPOConfig, data: Mapping[str, Any]) -> PPOConfig:
@@ -407,35 +383,35 @@ def _pbt_spec(data: Mapping[str, Any], common: dict[str, Any]) -> SweepSpec:
     for key in data["space"] if isinstance(data["space"], Mapping) else ():
         if key in LIVE_FIELDS:
             continue
-        _check_param(key, data["space"][key])  # an unknown name: its own message, with the close names
+        check_param(key, data["space"][key])  # an unknown name: its own message, with the close names
         raise ConfigError(f"space.{key}", data["space"][key], f"a live-changeable hyperparameter: one of "
                           f"{', '.join(LIVE_FIELDS)} (PBT changes them while its members train)")
-    space = _space("space", data["space"])
-    population = _int("population", data.get("population"), low=2, high=MAX_POPULATION)
-    max_concurrent = _int("max_concurrent", data.get("max_concurrent", population), low=1, high=256)
+    space = space_params("space", data["space"])
+    population = check_int("population", data.get("population"), low=2, high=MAX_POPULATION)
+    max_concurrent = check_int("max_concurrent", data.get("max_concurrent", population), low=1, high=256)
     if max_concurrent < population:
         raise ConfigError("max_concurrent", max_concurrent, f"an integer >= population ({population}): PBT compares "
                           "members training side by side")
     budget = base.total_timesteps
-    interval = _int("interval", data.get("interval"), low=1, high=budget)
+    interval = check_int("interval", data.get("interval"), low=1, high=budget)
     if interval >= budget:
         raise ConfigError("interval", interval, f"fewer env steps than the budget ({budget}): members are compared "
                           "every interval steps")
-    fraction = _number("fraction", data.get("fraction", 0.25), low=0.0, high=0.5, low_open=True)
+    fraction = check_number("fraction", data.get("fraction", 0.25), low=0.0, high=0.5, low_open=True)
     factors = data.get("factors", [0.8, 1.25])
     if (not isinstance(factors, list) or not factors
             or any(isinstance(f, bool) or not isinstance(f, (int, float)) or not 0 < f for f in factors)):
         raise ConfigError("factors", factors, "a non-empty list of positive numbers (e.g. [0.8, 1.25])")
-    resample = _number("resample_probability", data.get("resample_probability", 0.25), low=0.0, high=1.0)
+    resample = check_number("resample_probability", data.get("resample_probability", 0.25), low=0.0, high=1.0)
     init = _pbt_init(data.get("init", "sample"), space, population)
-    seeds = _seeds(data.get("seeds", [base.seed + i for i in range(population)]))
+    seeds = check_seeds(data.get("seeds", [base.seed + i for i in range(population)]))
     if len(seeds) != population:
         raise ConfigError("seeds", seeds, f"one seed per member: {population} distinct seeds (default: "
                           f"{base.seed}..{base.seed + population - 1})")
     settings = PBTSettings(space=space, population=population, interval=interval, fraction=float(fraction),
                            factors=tuple(float(f) for f in factors), resample_probability=float(resample),
                            init=init, sample_seed=common["sample_seed"])
-    _check_space_configs(base, space, "space")
+    check_space_configs(base, space, "space")
     return SweepSpec(trials=(), seeds=tuple(seeds), max_concurrent=max_concurrent, pbt=settings, **common)
 
 
@@ -446,52 +422,7 @@ def _pbt_init(init: Any, space: dict[str, RandomParam], population: int) -> str 
     if not isinstance(init, list) or len(init) != population or not all(isinstance(m, Mapping) for m in init):
         raise ConfigError("init", init, f"sample (each member's values drawn from space), config (every member starts "
                           f"from the base config's values) or a list of {population} mappings, one per member")
-    return _points("init", init, space)
-
-
-def _points(key: str, points: list[Mapping[str, Any]], space: dict[str, RandomParam],
-            complete: bool = False) -> tuple[dict[str, Any], ...]:
-    """Points of the search space given by hand (PBT's ``init``, Optuna's ``enqueue``), each value inside its
-    dimension; ``complete``: every dimension given."""
-    hints = get_type_hints(PPOConfig)
-    members = []
-    for i, values in enumerate(points):
-        member = {}
-        for name, value in values.items():
-            if name not in space:
-                raise ConfigError(f"{key}[{i}].{name}", value, f"one of the space's fields: {', '.join(space)}")
-            value = coerce(str(name), hints[str(name)], value)
-            param = space[name]
-            inside = value in param.choices if param.choices is not None else param.low <= value <= param.high
-            if not inside:
-                raise ConfigError(f"{key}[{i}].{name}", value, f"inside the space: {param.describe()}")
-            member[str(name)] = value
-        missing = [name for name in space if name not in member]
-        if complete and missing:
-            raise ConfigError(f"{key}[{i}]", dict(values), f"a value for every dimension of the space (missing: "
-                              f"{', '.join(missing)})")
-        members.append(member)
-    return tuple(members)
-
-
-def _typed(key: str, value: Any, names: tuple[str, ...],
-           options: tuple[str, ...] | dict[str, tuple[str, ...]]) -> tuple[str, dict[str, Any]]:
-    """``value`` as (type, options): a bare name, or a mapping {type: name, option: value, ...}."""
-    if isinstance(value, str):
-        kind, opts = value, {}
-    elif isinstance(value, Mapping) and "type" in value:
-        kind, opts = value["type"], {k: v for k, v in value.items() if k != "type"}
-    else:
-        raise ConfigError(key, value, f"one of {', '.join(names)}, or {{type: <one of them>, <options>}}")
-    if kind not in names:
-        raise ConfigError(f"{key}.type" if isinstance(value, Mapping) else key, kind, f"one of {', '.join(names)}")
-    allowed = options.get(kind, ()) if isinstance(options, dict) else options
-    for option in opts:
-        if option not in allowed:
-            raise ConfigError(f"{key}.{option}", opts[option],
-                              f"an option of the {kind} {key}: {', '.join(allowed)}" if allowed
-                              else f"no options for {key} {kind}")
-    return kind, dict(opts)
+    return space_points("init", init, space)
 
 
 def _form_config_file(path: Path, root: Path) -> dict[str, Any]:
@@ -525,7 +456,6 @@ def _name(value: Any, default: str) -> str:
 
 
 def _base_config(data: Mapping[str, Any]) -> tuple[PPOConfig, str | None]:
-
     preset = data.get("preset")
     base = get_preset(preset) if preset is not None else PPOConfig()
     overrides = data.get("config") or {}
@@ -541,121 +471,6 @@ def _base_config(data: Mapping[str, Any]) -> tuple[PPOConfig, str | None]:
             raise ConfigError("budget", data["budget"], f"env steps per run: {spec.range_text()}") from None
     base.validate()
     return base, preset
-
-
-def _check_param(name: Any, values: Any) -> None:
-    try:
-        field_spec(str(name))
-    except ConfigError as exc:  # an unknown name: say so with the values given and the closest real names
-        raise ConfigError(str(name), values, exc.allowed) from None
-    if name == "seed":
-        raise ConfigError("seed", None, "not a swept hyperparameter: list the seeds under seeds")
-
-
-def _grid(grid: Any) -> dict[str, list[Any]]:
-    if not isinstance(grid, Mapping) or not grid:
-        raise ConfigError("grid", grid, "a mapping of hyperparameter names to lists of values")
-    hints = get_type_hints(PPOConfig)
-    out: dict[str, list[Any]] = {}
-    for name, values in grid.items():
-        _check_param(name, values)
-        if not isinstance(values, list) or not values:
-            raise ConfigError(f"grid.{name}", values, "a non-empty list of values")
-        out[str(name)] = [coerce(str(name), hints[str(name)], v) for v in values]
-    return out
-
-
-def _space(key: str, space: Any) -> dict[str, RandomParam]:
-    """A search space (``random:`` / ``space:``): ranges inside each field's declared range, or choices."""
-    if not isinstance(space, Mapping) or not space:
-        raise ConfigError(key, space, "a mapping of hyperparameter names to {low, high, log} or [choices]")
-    hints = get_type_hints(PPOConfig)
-    out: dict[str, RandomParam] = {}
-    for name, dist in space.items():
-        _check_param(name, dist)
-        name = str(name)
-        spec = field_spec(name)
-        if isinstance(dist, list):
-            if not dist:
-                raise ConfigError(f"{key}.{name}", dist, "a non-empty list of choices")
-            out[name] = RandomParam(name, choices=tuple(coerce(name, hints[name], v) for v in dist))
-            continue
-        if not isinstance(dist, Mapping) or set(dist) - {"low", "high", "log"} or not {"low", "high"} <= set(dist):
-            raise ConfigError(f"{key}.{name}", dist,
-                              "{low: number, high: number, log: true|false} or a list of choices")
-        if spec.kind not in (int, float):
-            raise ConfigError(f"{key}.{name}", dist, f"a list of choices ({name} is not a number)")
-        low, high = (coerce(name, hints[name], dist[k]) for k in ("low", "high"))
-        log = dist.get("log", False)
-        if not isinstance(log, bool):
-            raise ConfigError(f"{key}.{name}.log", log, "true or false")
-        if low is None or high is None or not low < high:
-            raise ConfigError(f"{key}.{name}", dist, "low < high")
-        if log and low <= 0:
-            raise ConfigError(f"{key}.{name}.low", low, "> 0 with log: true")
-        for end, bound in (("low", low), ("high", high)):  # both ends inside the field's own range
-            _check_in_range(key, name, end, bound)
-        out[name] = RandomParam(name, low=float(low), high=float(high), log=log)
-    return out
-
-
-def _check_in_range(key: str, name: str, end: str, value: float) -> None:
-    spec = field_spec(name)
-    too_low = spec.low is not None and (value <= spec.low if spec.low_open else value < spec.low)
-    too_high = spec.high is not None and (value >= spec.high if spec.high_open else value > spec.high)
-    if too_low or too_high:
-        where = f"{key}.{name}" if key == "random" else f"{key}.{name}.{end}"  # random's kept as it was
-        raise ConfigError(where, value, f"{name} is declared {spec.range_text()}")
-
-
-def _check_space_configs(base: PPOConfig, space: dict[str, RandomParam], key: str) -> None:
-    """Each end and choice of each dimension on the base config (catches e.g. num_minibatches that cannot
-    divide the batch), and the env once."""
-    env_ids = {base.env_id}
-    for param in space.values():
-        values = param.choices if param.choices is not None else (param.clip(param.low), param.clip(param.high))
-        for value in values:
-            try:
-                env_ids.add(base.replace(**{param.name: value}).validate().env_id)
-            except ConfigError as exc:
-                if exc.field_name == param.name:
-                    raise ConfigError(f"{key}.{param.name}", value, exc.allowed) from None
-                raise
-    _check_envs(base, env_ids)
-
-
-def _check_envs(base: PPOConfig, env_ids: set[str]) -> None:
-
-    for env_id in sorted(env_ids):  # making an env is slow: each distinct one once (env_id may be swept too)
-        check_config(base.replace(env_id=env_id))
-
-
-def _int(name: str, value: Any, *, low: int, high: int) -> int:
-    if value is None:
-        raise ConfigError(name, value, f"an integer in [{low}, {high}] (required)")
-    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise ConfigError(name, value, f"an integer in [{low}, {high}]")
-    return value
-
-
-def _number(name: str, value: Any, *, low: float, high: float, low_open: bool = False) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or value > high or (value <= low if low_open else value < low):
-        raise ConfigError(name, value, f"a number in {'(' if low_open else '['}{low:g}, {high:g}]")
-    return float(value)
-
-
-def _seeds(seeds: Any) -> list[int]:
-    if isinstance(seeds, int) and not isinstance(seeds, bool):
-        seeds = [seeds]
-    if not isinstance(seeds, list) or not seeds:
-        raise ConfigError("seeds", seeds, "a non-empty list of integers in [0, 2147483647]")
-    for seed in seeds:
-        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= 2**31 - 1:
-            raise ConfigError("seeds", seeds, "a non-empty list of integers in [0, 2147483647]")
-    if len(set(seeds)) != len(seeds):
-        raise ConfigError("seeds", seeds, "distinct seeds")
-    return list(seeds)
 
 
 def describe_params(params: Mapping[str, Any]) -> str:
