@@ -35,6 +35,7 @@ def test_fastest_round_trips_and_is_a_copy() -> None:
 
 
 def test_time_to_solve_table_reports_worst_and_end_of_budget() -> None:
+    # Plain --seeds: no role is said, so the seeds column reads "-" (held-out / tuning runs fill it).
     from bench.time_to_solve import markdown, preset_workers
 
     assert preset_workers("fastest", []) == 2
@@ -55,8 +56,18 @@ def test_time_to_solve_table_reports_worst_and_end_of_budget() -> None:
                            row("fastest", 2, 163_840, 10.0, 260.0), row("sb3", 0, 327_680, 200.0, None),
                            row("sb3", 1, 458_752, 300.0, None), row("sb3", 2, None, None, None)]}
     text = markdown(payload)
-    assert "| fastest | 1 | yes | 131,072 | 8.0 | 8.0 | 1 | 210.0 | 655,360 | 190.0 |" in text
-    assert "| fastest | 0 | yes | 98,304 | 6.0 | 6.0 | 1 | 210.0 | 655,360 | 250.0 (>= 200) |" in text
-    assert "| fastest | 3/3 | 131,072 | 98,304-163,840 | 8.0 | 10.0 | 6.0-10.0 | 8.0 | 2/3 |" in text
-    assert "| sb3 | 2/3 | 458,752 |" in text and "| sb3 | 2 | no | > 425,984 | - |" in text
-    assert "Ratio SB3 / fastest (medians): wall-clock **37.50x**" in text
+    assert "| fastest | - | 1 | yes | 131,072 | 8.0 | 8.0 | 1 | 210.0 | 655,360 | 190.0 |" in text
+    assert "| fastest | - | 0 | yes | 98,304 | 6.0 | 6.0 | 1 | 210.0 | 655,360 | 250.0 (>= 200) |" in text
+    assert "| fastest | - | 3/3 | 131,072 | 163,840 | 98,304-163,840 | 8.0 | 10.0 | 6.0-10.0 | 8.0 | 2/3 |" in text
+    assert "| sb3 | - | 2/3 | 458,752 |" in text and "| sb3 | - | 2 | no | > 425,984 | - |" in text
+    assert "Ratio SB3 / fastest, seeds (medians): wall-clock **37.50x**" in text
+
+    # The held-out protocol: tuning and held-out seeds in their own rows and ratios (SB3 on a subset).
+    payload["roles"] = {"0": "tuning", "1": "tuning", "2": "held-out"}
+    payload["results"] = [r for r in payload["results"] if (r["impl"], r["seed"]) != ("sb3", 2)]
+    payload["results"].append(row("sb3", 2, 491_520, 320.0, None))
+    text = markdown(payload)
+    assert "| fastest | held-out | 2 | yes | 163,840 |" in text and "| fastest | tuning | 1/1" not in text
+    assert "| fastest | tuning | 2/2 |" in text and "| fastest | held-out | 1/1 | 163,840 |" in text
+    assert "Ratio SB3 / fastest, held-out seeds (medians): wall-clock **32.00x**" in text
+    assert "Ratio SB3 / fastest, tuning seeds (medians): wall-clock" in text
