@@ -218,7 +218,7 @@ def test_many_processes_write_at_once(store: RunStore) -> None:
         worker.start()
     _write_many(str(store.home), ids[0], 100_000)  # and this process too, on the same run as a worker
     for worker in workers:
-        worker.join(60)
+        worker.join(600)  # a spawned worker imports torch first: under a loaded machine's load that takes a minute
         assert worker.exitcode == 0
     assert len(store.metrics(ids[0])) == 80 and len(store.episodes(ids[0])) == 80
     assert [len(store.metrics(i)) for i in ids[1:]] == [40, 40]
