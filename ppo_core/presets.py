@@ -143,6 +143,73 @@ CARTPOLE = PPOConfig(
     checkpoint_history_every=5_000,  # 20 snapshots of a short run, to watch it learn
 )
 
+# MuJoCo (issue 24): RL Baselines3 Zoo's tuned PPO settings (hyperparams/ppo.yml, HalfCheetah-v3 / Hopper-v3; the
+# v5 envs are the same robots and rewards), field by field in our terms: one env, 512 steps per rollout,
+# minibatches of 64 (HalfCheetah) / 32 (Hopper), separate 256x256 ReLU actor and critic, log std -2, no
+# orthogonal init, VecNormalize's observation + return normalisation (clip 10), SB3's timeout bootstrapping.
+# One difference stays: our Gaussian's mean is tanh-squashed (SB3's is not, and clips the action instead).
+HALFCHEETAH = PPOConfig(
+    env_id="HalfCheetah-v5",
+    num_envs=1,
+    num_steps=512,
+    gamma=0.98,
+    gae_lambda=0.92,
+    total_timesteps=1_000_000,
+    learning_rate=2.0633e-05,
+    update_epochs=20,
+    num_minibatches=8,  # 512 / 64
+    max_grad_norm=0.8,
+    clip_coef=0.1,
+    vf_coef=0.58096,
+    ent_coef=0.000401762,
+    actor_layers="256,256",
+    critic_layers="256,256",
+    activation="relu",
+    log_std_init=-2.0,
+    ortho_init=False,
+    norm_obs=True,
+    reward_mode="scale_returns",
+    bootstrap_truncation=True,
+)
+HOPPER = HALFCHEETAH.replace(
+    env_id="Hopper-v5",
+    gamma=0.999,
+    gae_lambda=0.99,
+    learning_rate=9.80828e-05,
+    update_epochs=5,
+    num_minibatches=16,  # 512 / 32
+    max_grad_norm=0.7,
+    clip_coef=0.2,
+    vf_coef=0.835671,
+    ent_coef=0.00229519,
+)
+# BipedalWalker-v3 after RL Zoo (issue 24's numbers): 32 envs x 2048 steps, minibatches of 64, 10 epochs, lr 3e-4,
+# clip 0.18, gamma 0.999, GAE 0.95, normalisation, 5M steps; the rest SB3's defaults (64x64 tanh, orthogonal
+# init, log std 0, gradient norm 0.5, vf 0.5, no entropy bonus).
+BIPEDALWALKER = PPOConfig(
+    env_id="BipedalWalker-v3",
+    num_envs=32,
+    num_steps=2048,
+    gamma=0.999,
+    gae_lambda=0.95,
+    total_timesteps=5_000_000,
+    learning_rate=3e-4,
+    update_epochs=10,
+    num_minibatches=1024,  # 65536 / 64
+    max_grad_norm=0.5,
+    clip_coef=0.18,
+    vf_coef=0.5,
+    ent_coef=0.0,
+    hidden_size=64,
+    num_layers=2,
+    activation="tanh",
+    log_std_init=0.0,
+    ortho_init=True,
+    norm_obs=True,
+    reward_mode="scale_returns",
+    bootstrap_truncation=True,
+)
+
 #: Every named preset. Treat as read-only; use :func:`get_preset` for a copy you may change.
 PRESETS: dict[str, PPOConfig] = {
     "seed": SEED,
@@ -150,6 +217,9 @@ PRESETS: dict[str, PPOConfig] = {
     "fastest": FASTEST,
     "pendulum": PENDULUM,
     "cartpole": CARTPOLE,
+    "halfcheetah": HALFCHEETAH,
+    "hopper": HOPPER,
+    "bipedalwalker": BIPEDALWALKER,
 }
 
 

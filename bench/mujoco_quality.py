@@ -1,0 +1,254 @@
+"""MuJoCo / BipedalWalker quality: our preset vs Stable-Baselines3 with RL Baselines3 Zoo's settings, same seeds.
+
+Both implementations train the same env for the same budget and are evaluated on the same schedule with
+``ppo_core.evaluation.evaluate`` (deterministic, env seeds 1,000,000.., the lab's standard seeds), at the first
+update boundary at or after every ``--eval-every`` env steps and at the end; the clock pauses while evaluating,
+so "training seconds" are training's own. Wall-clock to the same score is the first evaluation at or above a
+score, per run; the table gives the medians and their ratio SB3 / ours.
+
+    nice -n 5 python -m bench.mujoco_quality --env halfcheetah --seeds 0-4 --sb3-seeds 0,1
+
+Jobs run one at a time (a shared 2-core machine), interleaved by seed (ours s0, sb3 s0, ours s1, ...), each in
+a fresh single-thread process; the results file is rewritten after every job, so a session cut short keeps
+what finished. Results: ``bench/results/mujoco_quality-<env>-<stamp>.json`` and a markdown table on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench import common
+from bench.common import (
+    dispatch,
+    emit_result,
+    finish_worker,
+    log,
+    machine_info,
+    median,
+    parse_int_list,
+    quiet_single_thread,
+    save_results,
+    start_worker,
+)
+
+#: RL Baselines3 Zoo, hyperparams/ppo.yml (HalfCheetah-v3, Hopper-v3, BipedalWalker-v3 with issue 24's lr):
+#: (n_envs, PPO kwargs, policy_kwargs); ``normalize: true`` = VecNormalize(gamma=gamma) for all three.
+SB3_ZOO: dict[str, tuple[int, dict[str, Any], dict[str, Any]]] = {
+    "halfcheetah": (1, {"n_steps": 512, "batch_size": 64, "gamma": 0.98, "learning_rate": 2.0633e-05,
+                        "ent_coef": 0.000401762, "clip_range": 0.1, "n_epochs": 20, "gae_lambda": 0.92,
+                        "max_grad_norm": 0.8, "vf_coef": 0.58096},
+                    {"log_std_init": -2, "ortho_init": False, "activation": "relu", "net_arch": [256, 256]}),
+    "hopper": (1, {"n_steps": 512, "batch_size": 32, "gamma": 0.999, "learning_rate": 9.80828e-05,
+                   "ent_coef": 0.00229519, "clip_range": 0.2, "n_epochs": 5, "gae_lambda": 0.99,
+                   "max_grad_norm": 0.7, "vf_coef": 0.835671},
+               {"log_std_init": -2, "ortho_init": False, "activation": "relu", "net_arch": [256, 256]}),
+    "bipedalwalker": (32, {"n_steps": 2048, "batch_size": 64, "gae_lambda": 0.95, "gamma": 0.999, "n_epochs": 10,
+                           "ent_coef": 0.0, "learning_rate": 3e-4, "clip_range": 0.18}, {}),
+}
+#: Scores whose wall-clock is compared (per env), besides each run's final evaluation.
+SCORES = {"halfcheetah": (1000.0, 2000.0, 3000.0, 4000.0, 5000.0), "hopper": (1000.0, 2000.0, 3000.0),
+          "bipedalwalker": (100.0, 200.0, 250.0)}
+
+
+class Tracker:
+    """The evaluation schedule and the training clock (paused while evaluating)."""
+
+    def __init__(self, env_id: str, eval_every: int, episodes: int) -> None:
+        self.env_id, self.eval_every, self.episodes = env_id, eval_every, episodes
+        self.next_eval = eval_every
+        self.started = time.perf_counter()
+        self.eval_total = 0.0
+        self.trace: list[dict[str, float]] = []
+
+    def train_seconds(self) -> float:
+        return time.perf_counter() - self.started - self.eval_total
+
+    def evaluate(self, step: int, policy: Any) -> None:
+        from ppo_core.evaluation import evaluate
+        from ppo_core.results import STANDARD_SEED
+
+        seconds = self.train_seconds()
+        t0 = time.perf_counter()
+        result = evaluate(policy, episodes=self.episodes, seed=STANDARD_SEED, deterministic=True,
+                          num_envs=min(self.episodes, 16))
+        self.eval_total += time.perf_counter() - t0
+        self.trace.append({"global_step": step, "train_seconds": seconds, "mean": result.mean, "std": result.std})
+        log(f"step {step:>9,}  train {seconds:8.1f}s  eval mean {result.mean:9.1f} ± {result.std:7.1f}")
+        self.next_eval = (step // self.eval_every + 1) * self.eval_every
+
+    def maybe(self, step: int, policy_factory: Any) -> None:
+        if step >= self.next_eval:
+            self.evaluate(step, policy_factory())
+
+
+class SB3Policy:
+    """An SB3 model + its frozen VecNormalize observation statistics, as ``evaluate`` calls a policy."""
+
+    def __init__(self, model: Any, vecnorm: Any, env_id: str) -> None:
+        self.model, self.vecnorm, self.env_id = model, vecnorm, env_id
+
+    def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        actions, _ = self.model.predict(self.vecnorm.normalize_obs(obs), deterministic=deterministic)
+        return actions  # predict clips Box actions to the space itself
+
+
+def run_sb3(env: str, seed: int, steps: int, eval_every: int, episodes: int) -> dict[str, Any]:
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from ppo_core.presets import get_preset
+
+    env_id = get_preset(env).env_id
+    n_envs, kwargs, policy_kwargs = SB3_ZOO[env]
+    policy_kwargs = dict(policy_kwargs)
+    if policy_kwargs.pop("activation", None) == "relu":
+        policy_kwargs["activation_fn"] = torch.nn.ReLU
+    tracker = Tracker(env_id, eval_every, episodes)
+    vec = VecNormalize(make_vec_env(env_id, n_envs=n_envs, seed=seed), gamma=kwargs["gamma"])
+
+    class EvalCallback(BaseCallback):
+        def _on_rollout_start(self) -> None:  # right after the previous rollout's train(): an update boundary
+            tracker.maybe(self.num_timesteps, lambda: SB3Policy(self.model, vec, env_id))
+
+        def _on_step(self) -> bool:
+            return True
+
+    model = PPO("MlpPolicy", vec, seed=seed, device="cpu", verbose=0, policy_kwargs=policy_kwargs, **kwargs)
+    model.learn(total_timesteps=steps, callback=EvalCallback())
+    train_seconds = tracker.train_seconds()
+    tracker.evaluate(int(model.num_timesteps), SB3Policy(model, vec, env_id))
+    vec.close()
+    return {"impl": "sb3", "env": env, "seed": seed, "final_step": int(model.num_timesteps),
+            "train_seconds": train_seconds, "trace": tracker.trace,
+            "hyperparameters": {"n_envs": n_envs, **kwargs, "policy_kwargs": SB3_ZOO[env][2]}}
+
+
+def run_ours(env: str, seed: int, steps: int, eval_every: int, episodes: int) -> dict[str, Any]:
+    from ppo_core.presets import get_preset
+    from ppo_core.records import BaseSink, UpdateRecord
+    from ppo_core.trainer import Trainer
+
+    cfg = get_preset(env).replace(seed=seed, total_timesteps=steps, target_return=None, tensorboard=False,
+                                  checkpoint_history_every=0)
+    tracker = Tracker(cfg.env_id, eval_every, episodes)
+    holder: dict[str, Any] = {}
+
+    class EvalSink(BaseSink):
+        def on_update(self, record: UpdateRecord) -> None:
+            if record.global_step < steps:  # the end is evaluated below, after the run
+                tracker.maybe(record.global_step, lambda: holder["trainer"].policy())
+
+    with tempfile.TemporaryDirectory(prefix="mujoco-") as tmp:
+        trainer = Trainer(cfg, Path(tmp), sinks=[EvalSink()])
+        holder["trainer"] = trainer
+        outcome = trainer.run()
+        train_seconds = tracker.train_seconds()
+        tracker.evaluate(outcome.global_step, trainer.policy())
+    return {"impl": "ours", "env": env, "seed": seed, "final_step": outcome.global_step, "status": outcome.status,
+            "train_seconds": train_seconds, "trace": tracker.trace, "engine": trainer.engine_choice.describe(),
+            "hyperparameters": cfg.to_dict()}
+
+
+def worker_main(args: argparse.Namespace) -> None:
+    quiet_single_thread()
+    impl, seed = args.impl, args.seed[0]
+    common.LOG_TAG = f" [{args.env} {impl} s{seed}]"
+    started = time.perf_counter()
+    run = run_sb3 if impl == "sb3" else run_ours
+    result = run(args.env, seed, args.steps, args.eval_every, args.eval_episodes)
+    result["process_seconds"] = time.perf_counter() - started
+    emit_result(result)
+
+
+def orchestrate(args: argparse.Namespace) -> None:
+    sb3_seeds = set(args.sb3_seeds)
+    jobs = [(impl, s) for s in sorted(set(args.seed) | sb3_seeds) for impl in ("ours", "sb3")
+            if (impl == "ours" and s in args.seed) or (impl == "sb3" and s in sb3_seeds)]
+    extra = ["--env", args.env, "--steps", str(args.steps), "--eval-every", str(args.eval_every),
+             "--eval-episodes", str(args.eval_episodes)]
+    log(f"{len(jobs)} jobs, one at a time: {jobs}")
+    payload: dict[str, Any] = {"command": args.command_line, "machine": machine_info(),
+                               "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                               "env": args.env, "steps": args.steps, "eval_every": args.eval_every,
+                               "eval_episodes": args.eval_episodes, "results": []}
+    path = save_results(f"mujoco_quality-{args.env}", payload)
+    for impl, seed in jobs:
+        proc = start_worker("bench.mujoco_quality", ["--impl", impl, "--seeds", str(seed), *extra])
+        try:
+            result = finish_worker(proc, f"{impl} s{seed}")
+        except (RuntimeError, ValueError) as exc:  # one broken run must not lose the others' results
+            result = {"impl": impl, "seed": seed, "error": str(exc), "trace": []}
+        payload["results"].append(result)
+        path.write_text(json.dumps(payload, indent=2))
+        log(f"done {impl} s{seed}: final {result['trace'][-1]['mean'] if result['trace'] else 'failed'}")
+    print(markdown(payload))
+    log(f"results: {path}")
+
+
+def first_reaching(trace: list[dict[str, float]], score: float) -> dict[str, float] | None:
+    return next((p for p in trace if p["mean"] >= score), None)
+
+
+def markdown(payload: dict[str, Any]) -> str:
+    """Per-run final scores and training time, then per score: medians of steps/seconds to reach it, ratio."""
+    results = [r for r in payload["results"] if not r.get("error")]
+    lines = ["| impl | seed | final step | final eval mean ± std | training s | evaluations |",
+             "|---|---|---|---|---|---|"]
+    for r in sorted(results, key=lambda r: (r["impl"], r["seed"])):
+        last = r["trace"][-1]
+        lines.append(f"| {r['impl']} | {r['seed']} | {r['final_step']:,} | {last['mean']:.1f} ± {last['std']:.1f} | "
+                     f"{r['train_seconds']:.0f} | {len(r['trace'])} |")
+    for r in payload["results"]:
+        if r.get("error"):
+            lines.append(f"| {r['impl']} | {r['seed']} | failed: {r['error']} | | | |")
+    lines += ["", "| impl | runs | final mean (median of runs) | final mean ± std over runs |", "|---|---|---|---|"]
+    for impl in ("ours", "sb3"):
+        finals = [r["trace"][-1]["mean"] for r in results if r["impl"] == impl]
+        if finals:
+            lines.append(f"| {impl} | {len(finals)} | {median(finals):.1f} | {np.mean(finals):.1f} ± "
+                         f"{np.std(finals):.1f} |")
+    lines += ["", "| score | ours: reached | ours: median steps / training s | sb3: reached | "
+                  "sb3: median steps / training s | wall-clock ratio SB3 / ours |", "|---|---|---|---|---|---|"]
+    for score in SCORES.get(payload["env"], ()):
+        cells, secs = [], {}
+        for impl in ("ours", "sb3"):
+            runs = [r for r in results if r["impl"] == impl]
+            hits = [first_reaching(r["trace"], score) for r in runs]
+            # a run that never reached the score counts as infinitely slow: a median is finite if most reached it
+            steps = [h["global_step"] if h else math.inf for h in hits]
+            seconds = [h["train_seconds"] if h else math.inf for h in hits]
+            secs[impl] = median(seconds)
+            cells += [f"{sum(h is not None for h in hits)}/{len(runs)}",
+                      f"{median(steps):,.0f} / {median(seconds):.0f}" if runs else "-"]
+        ratio = (f"{secs['sb3'] / secs['ours']:.2f}x" if all(math.isfinite(v) for v in secs.values()) else "-")
+        lines.append(f"| {score:g} | " + " | ".join(cells) + f" | {ratio} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env", choices=sorted(SB3_ZOO), default="halfcheetah", help="the preset (and its env)")
+    parser.add_argument("--impl", choices=("ours", "sb3"), default="ours", help=argparse.SUPPRESS)
+    parser.add_argument("--seeds", dest="seed", type=parse_int_list, default=[0], help="our seeds, e.g. 0-4")
+    parser.add_argument("--sb3-seeds", type=parse_int_list, default=[0], help="SB3's seeds (a subset: it is slow)")
+    parser.add_argument("--steps", type=int, default=1_000_000, help="env steps per run (both implementations)")
+    parser.add_argument("--eval-every", type=int, default=50_000, help="env steps between evaluations")
+    parser.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    dispatch(args, argv, "bench.mujoco_quality", worker_main, orchestrate)
+
+
+if __name__ == "__main__":
+    main()
