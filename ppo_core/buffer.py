@@ -38,13 +38,16 @@ class RolloutBatch:
 class RolloutBuffer:
     """[num_steps, num_envs] storage of one rollout."""
 
-    def __init__(self, num_steps: int, num_envs: int, obs_dim: int, action_dim: int, discrete: bool) -> None:
+    def __init__(self, num_steps: int, num_envs: int, obs_dim: int, action_dim: int, discrete: bool,
+                 noise_dim: int | None = None) -> None:
+        """``action_dim``: numbers per stored action (a Box's components, a MultiDiscrete's components...; unused
+        for Discrete, stored as one int64); ``noise_dim``: sampling noise per action (default action_dim)."""
         shape = (num_steps, num_envs)
         self.obs = torch.zeros(shape + (obs_dim,))
         self.actions = torch.zeros(shape, dtype=torch.int64) if discrete else torch.zeros(shape + (action_dim,))
         # The rollout's sampling noise, drawn before it starts (rollout.draw_noise): standard normal for a
         # Gaussian policy, Gumbel per choice for a categorical one.
-        self.noise = torch.zeros(shape + (action_dim,))
+        self.noise = torch.zeros(shape + (noise_dim or action_dim,))
         self.log_probs = torch.zeros(shape)
         self.values = torch.zeros(shape)
         self.rewards = torch.zeros(shape)  # env reward (already scaled when reward_mode is scale_returns)

@@ -12,7 +12,7 @@ import difflib
 import json
 import math
 import numbers
-from collections.abc import Collection, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_args, get_type_hints
@@ -20,6 +20,7 @@ from typing import Any, get_args, get_type_hints
 import yaml
 
 from ppo_core.choices import ACTIVATIONS, ENGINES, REWARD_MODES, VECTOR_MODES
+from ppo_core.env_options import KWARGS_RULE, MODULES_RULE, parse_kwargs, parse_modules
 from ppo_core.untrusted import UntrustedTextError, cut, load_file, quote
 
 GROUPS = ("environment", "rollout", "optimisation", "loss", "network", "normalisation", "run", "evaluation",
@@ -67,6 +68,8 @@ def hp(
     optional: bool = False,
     layers: bool = False,
     choices: Collection[str] | None = None,
+    parse: Callable[[Any], Any] | None = None,
+    rule: str | None = None,
 ) -> Any:
     """Declare one hyperparameter: its default, help, group and allowed range.
 
@@ -74,11 +77,15 @@ def hp(
     value be ``None`` to switch the feature off (target_kl, max_grad_norm). ``layers`` marks a text field
     holding hidden-layer widths ("64,64"; lists are accepted and written that way). ``choices`` is a list of
     ppo_core.choices, kept by reference and read at each use, so one registered there is allowed everywhere.
+    ``parse`` turns a value (text from the CLI / form, or a file's value) into the field's one form, raising
+    ValueError when it cannot; ``rule`` is then the allowed-values text (env_kwargs, env_modules).
     """
     assert group in GROUPS, group
     meta = {"help": help, "group": group, "low": low, "high": high,
             "low_open": low_open, "high_open": high_open, "optional": optional, "layers": layers,
-            "choices": choices}
+            "choices": choices, "parse": parse, "rule": rule}
+    if isinstance(default, dict):  # a mutable default: each config gets its own copy
+        return field(default_factory=lambda: dict(default), metadata=meta)
     return field(default=default, metadata=meta)
 
 
@@ -87,8 +94,15 @@ class PPOConfig:
     """The complete description of one PPO training run."""
 
     # environment
-    env_id: str = hp("LunarLanderContinuous-v3", "Gymnasium environment id (Box or Discrete actions).",
-                     group="environment")
+    env_id: str = hp("LunarLanderContinuous-v3", "Gymnasium environment id, or a class / registered id in your own "
+                                                 "module as package.module:Name (observations: Box, Discrete, "
+                                                 "Dict, Tuple...; actions: Box, Discrete, MultiDiscrete, "
+                                                 "MultiBinary).", group="environment")
+    env_kwargs: dict = hp({}, "Keyword arguments for the environment (gym.make / the class), e.g. {\"size\": 2}.",
+                          group="environment", parse=parse_kwargs, rule=KWARGS_RULE)
+    env_modules: str | None = hp(None, "Modules imported before the environment is made, comma-separated: a "
+                                       "package that registers its envs on import (like RL Zoo's --gym-packages).",
+                                 group="environment", optional=True, parse=parse_modules, rule=MODULES_RULE)
     num_envs: int = hp(16, "Environments stepped in parallel by the vector env.", group="environment",
                        low=1, high=256)
     vector_mode: str = hp("sync", "'sync' steps all envs in this process; 'async' in subprocesses.",
@@ -416,9 +430,12 @@ class FieldSpec:
     choices: tuple[str, ...] | None
     live: bool
     layers: bool = False  # hidden-layer widths as text, "64,64"
+    rule: str | None = None  # the allowed-values text of a parsed field (env_kwargs, env_modules)
 
     def range_text(self) -> str:
         """Human-readable allowed values, e.g. '(0, 1]' or one of 'relu', 'tanh'."""
+        if self.rule:
+            return self.rule + (" or none" if self.optional else "")
         if self.choices:
             return "one of " + ", ".join(repr(c) for c in self.choices)
         if self.layers:
@@ -455,8 +472,10 @@ def field_spec(name: str) -> FieldSpec:
 def _spec(f: dataclasses.Field, hint: Any) -> FieldSpec:
     m = f.metadata
     choices = None if m["choices"] is None else tuple(m["choices"])  # read now: a registry may have grown
-    return FieldSpec(f.name, _base_kind(hint), f.default, m["help"], m["group"], m["low"], m["high"],
-                     m["low_open"], m["high_open"], m["optional"], choices, f.name in LIVE_FIELDS, m["layers"])
+    default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+    return FieldSpec(f.name, _base_kind(hint), default, m["help"], m["group"], m["low"], m["high"],
+                     m["low_open"], m["high_open"], m["optional"], choices, f.name in LIVE_FIELDS, m["layers"],
+                     m["rule"])
 
 
 def _base_kind(hint: Any) -> type:
@@ -470,10 +489,17 @@ def coerce(name: str, hint: Any, value: Any) -> Any:
     # A choice spelled like a null word ('none' of reward_mode) is that choice, not a missing value.
     if spec.choices is not None and isinstance(value, str) and value.strip() in spec.choices:
         return value.strip()
+    parse = _parser(name)
     if value is None or (isinstance(value, str) and value.strip().lower() in ("none", "null", "")):
         if spec.optional:
             return None
-        raise ConfigError(name, value, f"a value is required ({spec.range_text()})")
+        if parse is None:
+            raise ConfigError(name, value, f"a value is required ({spec.range_text()})")
+    if parse is not None:
+        try:
+            return parse(value)
+        except ValueError:
+            raise ConfigError(name, value, spec.range_text()) from None
     if spec.layers:
         return format_layers(parse_layers(name, value))
     try:
@@ -504,8 +530,18 @@ def coerce(name: str, hint: Any, value: Any) -> Any:
         raise ConfigError(name, value, spec.range_text()) from None
 
 
+def _parser(name: str) -> Callable[[Any], Any] | None:
+    return next(f.metadata["parse"] for f in fields(PPOConfig) if f.name == name)
+
+
 def _check_field(f: dataclasses.Field, hint: Any, value: Any) -> None:
     spec = _spec(f, hint)
+    if f.metadata["parse"] is not None and value is not None:
+        try:
+            f.metadata["parse"](value)
+        except ValueError:
+            raise ConfigError(f.name, value, spec.range_text()) from None
+        return
     if value is None:
         if not spec.optional:
             raise ConfigError(f.name, value, f"a value is required ({spec.range_text()})")

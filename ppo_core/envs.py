@@ -1,7 +1,9 @@
-"""Environment ids, the spaces PPO Lab supports, and vector envs built the way the trainer needs them.
+"""The spaces PPO Lab supports, and vector envs built the way the trainer needs them.
 
-The trainer only ever sees flat float observations and either a 1-D Box or a Discrete action space;
-everything else is refused here, up front, with a ConfigError naming ``env_id``.
+The trainer only ever sees flat float observations (``env_factory.make_env`` flattens Dict / Tuple / Discrete /
+any-shape Box ones) and a Box (any shape, flattened), Discrete, MultiDiscrete or MultiBinary action space;
+everything else is refused here, up front, with a ConfigError naming ``env_id``. Envs are named by the config's
+env_id, env_kwargs and env_modules (``env_factory.EnvSource``).
 """
 
 from __future__ import annotations
@@ -14,18 +16,27 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorEnv
 
-from ppo_core.config import ENV_ALIASES, ConfigError, PPOConfig
-from ppo_core.untrusted import cut
+from ppo_core.config import ConfigError, PPOConfig
+from ppo_core.env_factory import EnvSource, make_env, resolve_env_id
+from ppo_core.spaces import ObsPart, UnsupportedSpace, action_layout, obs_parts
 
-_EXAMPLES = "e.g. LunarLanderContinuous-v3, Pendulum-v1, BipedalWalker-v3, LunarLander-v3, CartPole-v1"
+_EXAMPLES = ("e.g. LunarLanderContinuous-v3, Pendulum-v1, BipedalWalker-v3, CartPole-v1, HalfCheetah-v5, or "
+             "mypkg.envs:MyEnv")
+__all__ = ["EnvSource", "SpaceSpec", "check_config", "check_config_env", "check_env_supported", "make_env",
+           "make_render_env", "make_vec_env", "resolve_env_id", "space_spec", "to_env_actions"]
 
 
 @dataclass(frozen=True)
 class SpaceSpec:
     """What the networks and the action conversion need to know about an env's spaces.
 
-    ``action_dim`` is the number of action components for a Box and the number of choices for a Discrete.
-    ``low``/``high`` are the Box bounds (None for Discrete); ``start`` is Discrete's first action.
+    ``action_dim`` is the actor's output width: the number of action components for a Box (of any shape,
+    flattened), the number of choices for a Discrete, the sum of the choices for a MultiDiscrete, the bits of
+    a MultiBinary. ``low``/``high`` are the Box bounds, flattened (None otherwise); ``start`` is Discrete's
+    first action. Issue 24 added (defaults = what older checkpoints mean): ``kind`` (box, discrete,
+    multi_discrete, multi_binary; "" = box or discrete by ``discrete``), ``action_shape`` (the env's action
+    shape), ``sizes`` / ``starts`` (MultiDiscrete's choices and first values per component) and ``obs_parts``
+    (the raw observation's leaves, spaces.ObsPart; () = a flat Box of obs_dim).
     """
 
     obs_dim: int
@@ -34,6 +45,37 @@ class SpaceSpec:
     low: tuple[float, ...] | None = None
     high: tuple[float, ...] | None = None
     start: int = 0
+    kind: str = ""
+    action_shape: tuple[int, ...] | None = None
+    sizes: tuple[int, ...] = ()
+    starts: tuple[int, ...] = ()
+    obs_parts: tuple[ObsPart, ...] = ()
+
+    @property
+    def action_kind(self) -> str:
+        return self.kind or ("discrete" if self.discrete else "box")
+
+    @property
+    def factored(self) -> bool:
+        """A MultiDiscrete or MultiBinary action: several independent choices (ppo_core.distributions)."""
+        return self.action_kind in ("multi_discrete", "multi_binary")
+
+    @property
+    def action_columns(self) -> int:
+        """Numbers stored per action in the rollout buffer (its raw action's width; 1 for Discrete)."""
+        if self.action_kind == "multi_discrete":
+            return len(self.sizes)
+        return 1 if self.discrete else self.action_dim
+
+    @property
+    def noise_dim(self) -> int:
+        """Sampling noise per action (rollout.draw_noise): N(0,1) per Box component, Gumbel per choice (two per
+        MultiBinary bit: a bit is a choice between 0 and 1)."""
+        return 2 * self.action_dim if self.action_kind == "multi_binary" else self.action_dim
+
+    @property
+    def gumbel_noise(self) -> bool:
+        return self.action_kind != "box"
 
     @property
     def rescales(self) -> bool:
@@ -49,32 +91,35 @@ class SpaceSpec:
         return np.asarray(self.low, dtype=np.float32), np.asarray(self.high, dtype=np.float32), self.rescales
 
     def to_dict(self) -> dict[str, Any]:
-        return {"obs_dim": self.obs_dim, "discrete": self.discrete, "action_dim": self.action_dim,
+        data = {"obs_dim": self.obs_dim, "discrete": self.discrete, "action_dim": self.action_dim,
                 "low": list(self.low) if self.low is not None else None,
                 "high": list(self.high) if self.high is not None else None, "start": self.start}
+        if self.kind:  # written only when set: older readers and files keep their exact form
+            data.update(kind=self.kind, action_shape=list(self.action_shape or ()), sizes=list(self.sizes),
+                        starts=list(self.starts))
+        if self.obs_parts:
+            data["obs_parts"] = [part.to_dict() for part in self.obs_parts]
+        return data
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> SpaceSpec:
         low, high = data.get("low"), data.get("high")
+        shape = data.get("action_shape")
         return cls(int(data["obs_dim"]), bool(data["discrete"]), int(data["action_dim"]),
                    tuple(float(x) for x in low) if low is not None else None,
-                   tuple(float(x) for x in high) if high is not None else None, int(data.get("start", 0)))
+                   tuple(float(x) for x in high) if high is not None else None, int(data.get("start", 0)),
+                   str(data.get("kind", "")), tuple(int(x) for x in shape) if shape is not None else None,
+                   tuple(int(x) for x in data.get("sizes", ())), tuple(int(x) for x in data.get("starts", ())),
+                   tuple(ObsPart.from_dict(p) for p in data.get("obs_parts", ())))
 
 
-def resolve_env_id(env_id: str) -> tuple[str, str | None]:
-    """The id to hand Gymnasium, plus a note to show the user when an old id was mapped to a new one."""
-    target = ENV_ALIASES.get(env_id)
-    if target is None:
-        return env_id, None
-    return target, (f"env_id {env_id!r} is an old name that Gymnasium 1.x no longer registers; "
-                    f"using {target!r} instead")
-
-
-def check_env_supported(env_id: str) -> SpaceSpec:
-    """Raise ConfigError("env_id", ...) unless the env exists and has spaces we can train on; return them."""
-    if not isinstance(env_id, str) or not env_id.strip():
-        raise ConfigError("env_id", env_id, f"a registered Gymnasium environment id ({_EXAMPLES})")
-    return _space_spec(resolve_env_id(env_id)[0], env_id)
+def check_env_supported(env: str | EnvSource | PPOConfig) -> SpaceSpec:
+    """Raise ConfigError (naming env_id, env_kwargs or env_modules) unless the env can be made and has spaces we
+    can train on; return them. ``env``: an id, or a config / EnvSource (with its kwargs and modules)."""
+    source = EnvSource.of(env)
+    if not source.env_id.strip() or source.env_id == "None":
+        raise ConfigError("env_id", source.env_id, f"a registered Gymnasium environment id ({_EXAMPLES})")
+    return _space_spec(source)
 
 
 def check_config(cfg: PPOConfig) -> SpaceSpec:
@@ -86,7 +131,15 @@ def check_config(cfg: PPOConfig) -> SpaceSpec:
 
 def check_config_env(cfg: PPOConfig) -> SpaceSpec:
     """The env half of :func:`check_config` (its values already checked)."""
-    spec = check_env_supported(cfg.env_id)
+    spec = check_env_supported(cfg)
+    if spec.factored and (cfg.engine == "fused" or cfg.workers > 1):
+        from ppo_core.engines import fused_problem_for  # late: torch
+
+        problem = fused_problem_for(cfg.actor_hidden, cfg.critic_hidden, cfg.activation, cfg.layer_norm,
+                                    spec.action_kind)
+        field, value = ("engine", cfg.engine) if cfg.engine == "fused" else ("workers", cfg.workers)
+        raise ConfigError(field, value, f"the fused engine cannot run this network: {problem}; use "
+                                        "engine='autograd' or 'auto' (with workers=1)")
     if cfg.stop_when_solved:
         from ppo_core.solved import solved_threshold
 
@@ -97,36 +150,37 @@ def check_config_env(cfg: PPOConfig) -> SpaceSpec:
 
 
 @functools.lru_cache(maxsize=64)
-def _space_spec(canonical: str, given: str) -> SpaceSpec:
+def _space_spec(source: EnvSource) -> SpaceSpec:
     # Cached: making an env to look at its spaces costs milliseconds, and validation runs often.
+    env = make_env(source, flatten=False)
     try:
-        gym.spec(canonical)
-    except gym.error.Error as exc:
-        raise ConfigError("env_id", given, f"a registered Gymnasium environment id ({_EXAMPLES}); "
-                                           f"Gymnasium says: {cut(str(exc), 200)}") from None
-    try:
-        env = gym.make(canonical, disable_env_checker=True)
-    except Exception as exc:  # a missing optional dependency (mujoco, ale-py...) surfaces here
-        raise ConfigError("env_id", given, f"an environment that can be created here; creating it failed: "
-                                           f"{type(exc).__name__}: {cut(str(exc), 200)}") from None
-    try:
-        return space_spec(env.observation_space, env.action_space, given)
+        return space_spec(env.observation_space, env.action_space, source.env_id)
     finally:
         env.close()
 
 
 def space_spec(observation_space: gym.Space, action_space: gym.Space, env_id: str = "?") -> SpaceSpec:
     """Describe supported spaces, or raise ConfigError("env_id", ...) saying which space is the problem."""
-    obs = observation_space
-    if not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
-        raise ConfigError("env_id", env_id, f"an environment with flat (1-D Box) observations; it has {obs}")
-    act = action_space
-    if isinstance(act, gym.spaces.Discrete):
-        return SpaceSpec(obs.shape[0], True, int(act.n), start=int(act.start))
-    if isinstance(act, gym.spaces.Box) and len(act.shape) == 1:
-        return SpaceSpec(obs.shape[0], False, act.shape[0],
-                         tuple(float(x) for x in act.low), tuple(float(x) for x in act.high))
-    raise ConfigError("env_id", env_id, f"an environment with a 1-D Box or a Discrete action space; it has {act}")
+    obs, act = observation_space, action_space
+    try:
+        parts = obs_parts(obs)
+        layout = action_layout(act)
+    except UnsupportedSpace as exc:
+        raise ConfigError("env_id", env_id, f"an environment with spaces the lab can train on: {exc}") from None
+    flat_box = len(parts) == 1 and parts[0].kind == "box" and len(parts[0].shape) == 1
+    obs_dim = sum(part.width for part in parts)
+    kept_parts = () if flat_box else parts
+    if layout.kind == "discrete":
+        return SpaceSpec(obs_dim, True, int(act.n), start=int(act.start), obs_parts=kept_parts)
+    if layout.kind == "box":
+        flat = len(act.shape) == 1
+        return SpaceSpec(obs_dim, False, int(np.prod(act.shape, dtype=int)),
+                         tuple(float(x) for x in act.low.reshape(-1)),
+                         tuple(float(x) for x in act.high.reshape(-1)), kind="" if flat else "box",
+                         action_shape=None if flat else layout.shape, obs_parts=kept_parts)
+    width = sum(layout.sizes) if layout.kind == "multi_discrete" else int(np.prod(layout.shape, dtype=int))
+    return SpaceSpec(obs_dim, False, width, kind=layout.kind, action_shape=layout.shape, sizes=layout.sizes,
+                     starts=layout.starts, obs_parts=kept_parts)
 
 
 def to_env_actions(actions: np.ndarray, spec: SpaceSpec) -> np.ndarray:
@@ -137,18 +191,18 @@ def to_env_actions(actions: np.ndarray, spec: SpaceSpec) -> np.ndarray:
     """
     if spec.discrete:
         return actions.astype(np.int64) + spec.start
+    if spec.factored:  # MultiDiscrete: indices + each component's start; MultiBinary: the bits
+        rows = actions.shape[0]
+        if spec.action_kind == "multi_discrete":
+            return (actions.astype(np.int64) + np.asarray(spec.starts)).reshape(rows, *(spec.action_shape or ()))
+        return actions.astype(np.int8).reshape(rows, *(spec.action_shape or ()))
     if spec.low is None or spec.high is None:
         return actions
     low, high, rescales = spec._box_arrays
     if rescales:
         actions = low + (actions + 1.0) * 0.5 * (high - low)
-    return np.clip(actions, low, high).astype(np.float32, copy=False)
-
-
-def _make_one(env_id: str) -> gym.Env:
-    # Module-level (not a lambda) so AsyncVectorEnv can pickle it. The passive env checker only
-    # re-validates spaces we already checked and costs time on every step.
-    return gym.make(env_id, disable_env_checker=True)
+    actions = np.clip(actions, low, high).astype(np.float32, copy=False)
+    return actions if spec.action_shape is None else actions.reshape(actions.shape[0], *spec.action_shape)
 
 
 class SameStepVectorEnv:
@@ -209,9 +263,10 @@ def make_vec_env(cfg: PPOConfig, seed: int, num_envs: int | None = None) -> Vect
     the episodes with ``envs.reset(seed=seed)`` (env i gets seed + i). Sync and async give identical
     numbers for the same seed.
     """
-    canonical, _ = resolve_env_id(cfg.env_id)
-    check_env_supported(cfg.env_id)
-    fns = [functools.partial(_make_one, canonical) for _ in range(num_envs or cfg.num_envs)]
+    source = EnvSource.of(cfg)
+    check_env_supported(source)
+    # make_env is module-level and the source picklable, so AsyncVectorEnv's subprocesses can rebuild it
+    fns = [functools.partial(make_env, source) for _ in range(num_envs or cfg.num_envs)]
     if cfg.vector_mode == "async":
         envs = AsyncVectorEnv(fns, shared_memory=True, copy=True, autoreset_mode=AutoresetMode.SAME_STEP)
         envs.action_space.seed(seed)
@@ -220,7 +275,8 @@ def make_vec_env(cfg: PPOConfig, seed: int, num_envs: int | None = None) -> Vect
     return SameStepVectorEnv(fns)
 
 
-def make_render_env(env_id: str) -> gym.Env:
-    """One env rendering rgb_array frames, for replays (old ids are mapped like in training)."""
-    check_env_supported(env_id)
-    return gym.make(resolve_env_id(env_id)[0], render_mode="rgb_array")
+def make_render_env(env: str | EnvSource | PPOConfig) -> gym.Env:
+    """One env rendering rgb_array frames, for replays: the run's own env (its kwargs and modules), flattened
+    like in training (old ids are mapped the same way)."""
+    check_env_supported(env)
+    return make_env(env, render_mode="rgb_array")

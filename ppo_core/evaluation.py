@@ -136,12 +136,11 @@ def _run_episodes(
     Plain envs rather than a gymnasium VectorEnv: a VectorEnv autoresets with seeds of its own choosing,
     and here every episode must start from exactly ``seed + i``.
     """
-    import gymnasium as gym
+    from ppo_core.env_factory import make_env  # late: gymnasium
 
-    from ppo_core.envs import resolve_env_id
-
-    # The env checker only re-validates spaces on every step; training disables it too.
-    envs = [gym.make(resolve_env_id(env_id)[0], disable_env_checker=True) for _ in range(width)]
+    # The run's own env (its env_kwargs and env_modules too) when it is the policy's, made as training makes it.
+    source = getattr(policy, "env_source", None) if env_id == policy.env_id else None
+    envs = [make_env(source or env_id) for _ in range(width)]
     returns = [math.nan] * episodes
     lengths = [0] * episodes
     # Per env: the episode it is playing (None when idle), its latest observation and running totals.

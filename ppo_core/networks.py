@@ -22,6 +22,12 @@ from torch import nn
 from torch.optim.adam import adam as functional_adam
 
 from ppo_core.choices import ACTIVATIONS
+from ppo_core.distributions import (  # noqa: F401 - the categorical maths is re-exported here, where it lived
+    BernoulliActor,
+    MultiCategoricalActor,
+    categorical_entropy,
+    categorical_log_prob,
+)
 
 if TYPE_CHECKING:  # types only: this module must not import config or envs (they sit below the engines)
     from ppo_core.config import PPOConfig
@@ -45,18 +51,6 @@ def gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, actions: torch.
 def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
     """Entropy of a diagonal Gaussian with these log stds (a scalar: the std does not depend on the state)."""
     return (log_std + 0.5 + _HALF_LOG_2PI).sum()
-
-
-def categorical_log_prob(logits: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-    """log softmax(logits)[actions] -> shape [batch]."""
-    log_p = torch.log_softmax(logits, dim=-1)
-    return log_p.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
-
-
-def categorical_entropy(logits: torch.Tensor) -> torch.Tensor:
-    """Entropy of each row's categorical distribution -> shape [batch]."""
-    log_p = torch.log_softmax(logits, dim=-1)
-    return -(log_p.exp() * log_p).sum(-1)
 
 
 # ---------------------------------------------------------------------- networks
@@ -156,7 +150,7 @@ class CategoricalActor(nn.Module):
         return math.nan
 
 
-Actor = GaussianActor | CategoricalActor
+Actor = GaussianActor | CategoricalActor | MultiCategoricalActor | BernoulliActor
 
 
 class Critic(nn.Module):
@@ -176,8 +170,11 @@ def build_networks(spec: SpaceSpec, cfg: PPOConfig) -> tuple[Actor, Critic]:
     Called after the caller seeded torch (the initial weights come from torch's default generator): the
     actor's layers first, then the critic's.
     """
-    if spec.discrete:
-        actor: Actor = CategoricalActor(spec.obs_dim, spec.action_dim, cfg.actor_hidden, cfg.activation,
+    if spec.factored:  # MultiDiscrete / MultiBinary: ppo_core.distributions
+        actor: Actor = factored_actor(spec.action_kind, spec.obs_dim, spec.sizes, spec.action_dim, cfg.actor_hidden,
+                                      cfg.activation, cfg.layer_norm)
+    elif spec.discrete:
+        actor = CategoricalActor(spec.obs_dim, spec.action_dim, cfg.actor_hidden, cfg.activation,
                                         cfg.layer_norm)
     else:
         actor = GaussianActor(spec.obs_dim, spec.action_dim, cfg.actor_hidden, cfg.activation, cfg.log_std_init,
@@ -187,6 +184,16 @@ def build_networks(spec: SpaceSpec, cfg: PPOConfig) -> tuple[Actor, Critic]:
         orthogonal_init(actor.net, head_gain=0.01)
         orthogonal_init(critic.net, head_gain=1.0)
     return actor, critic
+
+
+def factored_actor(kind: str, obs_dim: int, sizes: Sequence[int], bits: int, hidden: Sequence[int],
+                   activation: str, layer_norm: bool = False) -> MultiCategoricalActor | BernoulliActor:
+    """The actor of a MultiDiscrete (``sizes`` = nvec) or MultiBinary (``bits``) action space."""
+    if kind == "multi_discrete":
+        return MultiCategoricalActor(mlp(obs_dim, sum(sizes), hidden, activation, layer_norm), sizes)
+    if kind == "multi_binary":
+        return BernoulliActor(mlp(obs_dim, bits, hidden, activation, layer_norm), bits)
+    raise ValueError(f"no factorised actor for action kind {kind!r}")
 
 
 def num_parameters(module: nn.Module) -> int:

@@ -14,9 +14,10 @@ import torch
 
 from ppo_core.checkpoint import CheckpointError, load_checkpoint
 from ppo_core.config import PPOConfig
-from ppo_core.envs import SpaceSpec, check_env_supported, resolve_env_id, to_env_actions
+from ppo_core.envs import EnvSource, SpaceSpec, check_env_supported, resolve_env_id, to_env_actions
 from ppo_core.networks import Actor, Critic, build_networks
 from ppo_core.normalization import ObsNormalizer
+from ppo_core.spaces import encode_batch
 
 
 class Policy:
@@ -33,16 +34,36 @@ class Policy:
         self.global_step = global_step
         self._generator = torch.Generator().manual_seed(seed)  # for deterministic=False sampling only
 
+    @property
+    def env_source(self) -> EnvSource:
+        """The env this policy was trained on (id, kwargs, modules): what evaluation and replays make."""
+        return EnvSource.of(self.config)
+
     def _obs_tensor(self, obs: Any) -> tuple[torch.Tensor, bool]:
-        arr = np.asarray(obs, dtype=np.float64)
-        single = arr.ndim == 1
-        batch = arr.reshape(1, -1) if single else arr
+        batch, single = self._flat_obs(obs)
         if batch.ndim != 2 or batch.shape[1] != self.spec.obs_dim:
-            raise ValueError(f"obs has shape {arr.shape}; this policy expects ({self.spec.obs_dim},) or "
-                             f"(batch, {self.spec.obs_dim}) for {self.env_id}")
+            raise ValueError(f"obs has shape {np.shape(obs)}; this policy expects ({self.spec.obs_dim},) or "
+                             f"(batch, {self.spec.obs_dim}) for {self.env_id}, or the env's own observations")
         if self.obs_normalizer is not None:
             batch = self.obs_normalizer.normalize(batch)
         return torch.from_numpy(np.ascontiguousarray(batch, dtype=np.float32)), single
+
+    def _flat_obs(self, obs: Any) -> tuple[np.ndarray, bool]:
+        """The flat observation(s) the networks take: already flat ([obs_dim] or [batch, obs_dim], what the
+        lab's own envs give), or the env's raw ones (a Dict / Tuple, a Box of another shape, a Discrete index;
+        one or a batch), encoded as FlattenObservation does."""
+        parts = self.spec.obs_parts
+        if parts:
+            if isinstance(obs, (dict, tuple)) or np.ndim(obs) == 0:
+                return encode_batch(parts, obs)
+            arr = np.asarray(obs)
+            if len(parts) == 1 and parts[0].kind == "box":
+                if arr.shape == parts[0].shape or arr.shape[1:] == parts[0].shape:
+                    return encode_batch(parts, arr)
+            elif not (arr.ndim in (1, 2) and arr.shape[-1] == self.spec.obs_dim):
+                return encode_batch(parts, arr)  # raw indices / bits (a batch whose length is obs_dim reads as flat)
+        arr = np.asarray(obs, dtype=np.float64)
+        return (arr.reshape(1, -1), True) if arr.ndim == 1 else (arr, False)
 
     def __call__(self, obs: Any, deterministic: bool = True) -> np.ndarray | int:
         """Actions for one observation (returns one action: an array, or an int for Discrete) or a batch.
@@ -56,7 +77,7 @@ class Policy:
         actions = to_env_actions(raw.numpy(), self.spec)
         if single:
             return int(actions[0]) if self.spec.discrete else actions[0]
-        return actions
+        return actions  # [batch, *the action space's shape] (Box, MultiDiscrete, MultiBinary), [batch] Discrete
 
     def value(self, obs: Any) -> np.ndarray | float:
         """The critic's estimate (in the scale of the rewards it was trained on) for one obs or a batch."""
@@ -71,7 +92,7 @@ class Policy:
         try:
             config = PPOConfig.from_dict(payload["config"], validate=False)
             spaces = payload.get("spaces")
-            spec = SpaceSpec.from_dict(spaces) if spaces else check_env_supported(config.env_id)
+            spec = SpaceSpec.from_dict(spaces) if spaces else check_env_supported(config)
             with torch.random.fork_rng(devices=[]):  # the throwaway initial weights must not move the caller's RNG
                 actor, critic = build_networks(spec, config)
             actor.load_state_dict(payload["actor"])

@@ -185,7 +185,7 @@ def play_stream(
 
     from ppo_core.envs import make_render_env
 
-    env = make_render_env(policy.env_id)
+    env = make_render_env(getattr(policy, "env_source", None) or policy.env_id)  # the run's own env
     try:
         time_limit = getattr(env.spec, "max_episode_steps", None) or ASSUMED_EPISODE_STEPS
         cap = min(max_steps, time_limit) if max_steps is not None else time_limit
@@ -217,7 +217,8 @@ def _play_one(
     report: Callable[[int], None],
 ) -> Generator[tuple[int, np.ndarray | None], None, EpisodeTrace]:
     """One episode; yields each step's frame (before the action), returns the trace without frames."""
-    discrete = not hasattr(env.action_space, "low")
+    discrete = _is_discrete(env.action_space)  # one index; anything else is shown flattened, one line a part
+    shape = tuple(getattr(env.action_space, "shape", None) or ())
     actions: list[np.ndarray] = []
     values: list[float] = []
     rewards: list[float] = []
@@ -228,7 +229,7 @@ def _play_one(
         batch = _in_evaluation_row(obs, seed)
         action = np.asarray(policy(batch, deterministic=deterministic))[seed % POLICY_BATCH_ROWS]
         values.append(float(np.asarray(policy.value(obs), dtype=np.float64).reshape(-1)[0]))
-        obs, reward, terminated, truncated, _ = env.step(_env_action(action, discrete))
+        obs, reward, terminated, truncated, _ = env.step(_env_action(action, discrete, shape))
         actions.append(action.reshape(()) if discrete else action.reshape(-1))
         rewards.append(float(reward))
         if max_steps is not None and len(rewards) >= max_steps and not terminated:
@@ -258,9 +259,16 @@ def _in_evaluation_row(obs: np.ndarray, seed: int) -> np.ndarray:
     return batch
 
 
-def _env_action(action: np.ndarray, discrete: bool) -> Any:
-    """A Discrete env wants a Python int; a Box env a flat float array."""
-    return int(action.reshape(-1)[0]) if discrete else action.reshape(-1)
+def _env_action(action: np.ndarray, discrete: bool, shape: tuple[int, ...]) -> Any:
+    """A Discrete env wants a Python int; the others an array of the space's shape (Box, MultiDiscrete, ...)."""
+    return int(action.reshape(-1)[0]) if discrete else action.reshape(shape)
+
+
+def _is_discrete(space: Any) -> bool:
+    """A Discrete space (one integer action; MultiDiscrete and MultiBinary have no ``low`` either)."""
+    import gymnasium as gym  # late, like the envs: importing replay stays cheap
+
+    return isinstance(space, gym.spaces.Discrete)
 
 
 def _episode_progress(progress: ProgressFn | None, index: int, count: int, seed: int,
@@ -275,9 +283,10 @@ def _episode_progress(progress: ProgressFn | None, index: int, count: int, seed:
 
 
 def action_labels(env_id: str, action_space: Any) -> tuple[str, ...]:
-    """Names for each action column: known names for known envs, else "a0", "a1", ...; "action" for
-    a Discrete space (its one column holds the chosen action's index)."""
-    if not hasattr(action_space, "low"):
+    """Names for each action column: known names for known envs, else "a0", "a1", ... (a Box of any shape,
+    MultiDiscrete or MultiBinary: one per component, flattened); "action" for a Discrete space (its one
+    column holds the chosen action's index)."""
+    if _is_discrete(action_space):
         return ("action",)
     dims = int(np.prod(action_space.shape))
     family = ENV_ALIASES.get(env_id, env_id).split("-v")[0]

@@ -116,8 +116,8 @@ class Trainer:
         self.obs_normalizer = ObsNormalizer(self.spec.obs_dim, cfg.obs_clip) if cfg.norm_obs else None
         self.return_scaler = (ReturnScaler(cfg.num_envs, cfg.gamma, cfg.reward_clip)
                               if cfg.reward_mode == "scale_returns" else None)
-        self.buffer = RolloutBuffer(cfg.num_steps, cfg.num_envs, self.spec.obs_dim, self.spec.action_dim,
-                                    self.spec.discrete)
+        self.buffer = RolloutBuffer(cfg.num_steps, cfg.num_envs, self.spec.obs_dim, self.spec.action_columns,
+                                    self.spec.discrete, self.spec.noise_dim)
         self.settings = LossSettings.from_config(cfg)
         self.base_learning_rate = cfg.learning_rate
 
@@ -243,7 +243,7 @@ class Trainer:
         """
         cfg, second = self.config, self._second
         assert self._shard.is_open, "call open_envs() first"
-        draw_noise(self.buffer, self.action_generator, self.spec.discrete)
+        draw_noise(self.buffer, self.action_generator, self.spec.gumbel_noise)
         if second is not None:
             second.begin_collect()
         complete = self._shard.collect(self.control.stop_requested)

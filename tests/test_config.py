@@ -329,7 +329,7 @@ def test_field_specs_cover_every_field_in_declaration_order() -> None:
         assert spec.help.strip()
         assert spec.default == getattr(PPOConfig(), spec.name)
         assert spec.live == (spec.name in LIVE_FIELDS)
-        assert spec.kind in (int, float, bool, str)
+        assert spec.kind in (int, float, bool, str, dict)  # dict: env_kwargs (issue 24)
     assert {s.name for s in specs if s.live} == set(LIVE_FIELDS)
 
 

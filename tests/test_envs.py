@@ -13,11 +13,11 @@ from ppo_core.config import ConfigError, PPOConfig
 from ppo_core.envs import check_config, check_env_supported, make_render_env, make_vec_env, resolve_env_id
 
 
-class MultiDiscreteActions(gym.Env):
-    """Flat observations but a MultiDiscrete action space: something the PPO Lab policies cannot drive."""
+class TextActions(gym.Env):
+    """Flat observations but a Text action space: something the PPO Lab policies cannot drive."""
 
     observation_space = gym.spaces.Box(-1.0, 1.0, (3,))
-    action_space = gym.spaces.MultiDiscrete([2, 3])
+    action_space = gym.spaces.Text(5)
 
     def reset(self, *, seed: int | None = None, options: Any = None) -> Any:
         super().reset(seed=seed)
@@ -27,7 +27,15 @@ class MultiDiscreteActions(gym.Env):
         return np.zeros(3, dtype=np.float32), 0.0, True, False, {}
 
 
-gym.register("PPOLabTest/MultiDiscrete-v0", entry_point=MultiDiscreteActions)
+class ImageObservations(TextActions):
+    """Pixels: the pixels issue's (25), refused until it lands."""
+
+    observation_space = gym.spaces.Box(0, 255, (8, 8, 3), dtype=np.uint8)
+    action_space = gym.spaces.Discrete(2)
+
+
+gym.register("PPOLabTest/Text-v0", entry_point=TextActions)
+gym.register("PPOLabTest/Image-v0", entry_point=ImageObservations)
 
 
 def test_old_ids_map_to_the_new_ones_with_a_note() -> None:
@@ -50,8 +58,8 @@ def test_supported_envs(env_id: str, discrete: bool, dims: tuple[int, int]) -> N
 
 
 @pytest.mark.parametrize(("env_id", "reason"), [
-    ("PPOLabTest/MultiDiscrete-v0", "1-D Box or a Discrete action space"),
-    ("Blackjack-v1", "flat (1-D Box) observations"),  # Tuple observations
+    ("PPOLabTest/Text-v0", "its action space is a Text"),
+    ("PPOLabTest/Image-v0", "is an image"),
     ("NoSuchEnv-v0", "registered Gymnasium environment id"),
     ("LunarLanderContinuous-v1", "registered Gymnasium environment id"),
     ("", "non-empty text"),

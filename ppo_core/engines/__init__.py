@@ -28,7 +28,7 @@ from ppo_core import choices
 from ppo_core.engines.autograd import AutogradEngine
 from ppo_core.engines.base import Engine, Minibatch, MinibatchLosses
 from ppo_core.engines.fused import FusedEngine, fused_problem
-from ppo_core.networks import CategoricalActor, Critic, GaussianActor
+from ppo_core.networks import CategoricalActor, Critic, GaussianActor, factored_actor
 
 if TYPE_CHECKING:
     from ppo_core.networks import FlatAdam
@@ -78,14 +78,18 @@ def make_engine(name: str, actor: nn.Module | None, critic: nn.Module | None, op
 
 @functools.lru_cache(maxsize=128)
 def fused_problem_for(actor_hidden: tuple[int, ...], critic_hidden: tuple[int, ...], activation: str,
-                      layer_norm: bool) -> str | None:
+                      layer_norm: bool, action_kind: str | None = None) -> str | None:
     """:func:`fused_problem` for the networks a config describes, without an env: built for stand-in spaces
-    (both actor kinds; what the fused engine can run does not depend on the input and output widths).
+    (both actor kinds, or the actor of ``action_kind`` when the env's is known: a MultiDiscrete / MultiBinary
+    one has a head the fused engine does not derive; what it can run does not depend on the widths).
     Cached: config validation asks on every change of a form."""
     with torch.random.fork_rng(devices=[]):  # throwaway weights must not move the caller's generator
         critic = Critic(3, critic_hidden, activation, layer_norm)
-        for actor in (GaussianActor(3, 2, actor_hidden, activation, 0.0, layer_norm),
-                      CategoricalActor(3, 2, actor_hidden, activation, layer_norm)):
+        actors = (GaussianActor(3, 2, actor_hidden, activation, 0.0, layer_norm),
+                  CategoricalActor(3, 2, actor_hidden, activation, layer_norm))
+        if action_kind in ("multi_discrete", "multi_binary"):
+            actors = (factored_actor(action_kind, 3, (2, 2), 2, actor_hidden, activation, layer_norm),)
+        for actor in actors:
             problem = fused_problem(actor, critic)
             if problem is not None:
                 return problem
