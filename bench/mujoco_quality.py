@@ -81,6 +81,10 @@ class Tracker:
                           num_envs=min(self.episodes, 16))
         self.eval_total += time.perf_counter() - t0
         self.trace.append({"global_step": step, "train_seconds": seconds, "mean": result.mean, "std": result.std})
+        # Every point also goes to a progress file at once: a run the session cuts short still has its curve.
+        common.RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+        with (common.RESULTS_DIR / "mujoco_quality-progress.jsonl").open("a") as handle:
+            handle.write(json.dumps({"tag": common.LOG_TAG.strip(), **self.trace[-1]}) + "\n")
         log(f"step {step:>9,}  train {seconds:8.1f}s  eval mean {result.mean:9.1f} ± {result.std:7.1f}")
         self.next_eval = (step // self.eval_every + 1) * self.eval_every
 

@@ -8,8 +8,13 @@ modules, so it follows whatever network the checkpoint's config describes.
 
 Graph contract (``FORMAT_VERSION`` 1, opset ``DEFAULT_OPSET``):
 
-- input ``obs``: float32 ``[batch, obs_dim]``, batch dynamic;
-- output ``action``: float32 ``[batch, action_dim]`` (Box) or int64 ``[batch]`` (Discrete);
+- input ``obs``: float32 ``[batch, obs_dim]``, batch dynamic; for an env whose observation is not one flat Box
+  (issue 24) one input per part of it instead, named by its key path (a Dict's "position", a nested
+  "sensors.0", a Tuple's "0", or "obs" for a Box of another shape / a Discrete): float32 ``[batch, *shape]`` for a
+  Box, int64 ``[batch, *shape]`` for Discrete / MultiDiscrete / MultiBinary values (``[batch]`` for a Discrete),
+  encoded inside the graph as training's FlattenObservation does (one-hot, concatenated in the space's order);
+- output ``action``: float32 ``[batch, action_dim]`` (Box; ``[batch, *shape]`` for a Box of another shape),
+  int64 ``[batch]`` (Discrete), int64 ``[batch, *shape]`` (MultiDiscrete), int8 ``[batch, *shape]`` (MultiBinary);
 - output ``value`` (unless ``include_value=False``): float32 ``[batch]``, the critic's estimate;
 - ``metadata_props``: ``format``, ``format_version``, ``env_id``, ``global_step``, ``library_version``,
   ``code_version``, ``input_names``, ``output_names`` (comma separated), ``action_space`` (SpaceSpec JSON),
@@ -62,14 +67,17 @@ class ExportInfo:
     output_names: tuple[str, ...]
     obs_normalization: bool
     seconds: float
+    inputs_text: str = ""  # "inputs a float32 [batch, 2], b int64 [batch]" when there are several (issue 24)
+    action_text: str = ""
 
     def summary(self) -> str:
         """One line: what the CLI prints."""
-        action = "int64 [batch]" if self.discrete else f"float32 [batch, {self.action_dim}]"
+        action = self.action_text or ("int64 [batch]" if self.discrete else f"float32 [batch, {self.action_dim}]")
         outputs = f"{ACTION_NAME} {action}" + (f", {VALUE_NAME} float32 [batch]" if VALUE_NAME in self.output_names
                                                else "")
+        inputs = self.inputs_text or f"input {self.input_name} float32 [batch, {self.obs_dim}]"
         return (f"wrote {self.path} ({self.size_bytes / 1024:.1f} KB, opset {self.opset}): {self.env_id} at step "
-                f"{self.global_step:,}; input {self.input_name} float32 [batch, {self.obs_dim}] -> {outputs}")
+                f"{self.global_step:,}; {inputs} -> {outputs}")
 
 
 def export_onnx(checkpoint_path: Path | str, out_path: Path | str, *, include_value: bool = True,
@@ -100,9 +108,31 @@ def export_onnx(checkpoint_path: Path | str, out_path: Path | str, *, include_va
         raise ExportError(f"cannot write the ONNX file {out}: {exc.strerror or exc}") from None
     outputs = (ACTION_NAME, VALUE_NAME) if include_value else (ACTION_NAME,)
     spec = policy.spec
+    inputs = graph_inputs(spec)
+    names = ",".join(name for name, _, _ in inputs)
+    inputs_text = ("inputs " + ", ".join(f"{n} {t} {s}" for n, t, s in inputs)) if spec.obs_parts else ""
     return ExportInfo(out, len(data), opset, policy.env_id, policy.global_step, spec.obs_dim, spec.discrete,
-                      spec.action_dim, INPUT_NAME, outputs, policy.obs_normalizer is not None,
-                      time.perf_counter() - started)
+                      spec.action_dim, names, outputs, policy.obs_normalizer is not None,
+                      time.perf_counter() - started, inputs_text, action_output_text(spec))
+
+
+def graph_inputs(spec: Any) -> list[tuple[str, str, str]]:
+    """(name, element type, shape text) of each input: "obs", or one per observation part (issue 24)."""
+    if not spec.obs_parts:
+        return [(INPUT_NAME, "float32", f"[batch, {spec.obs_dim}]")]
+    return [(p.name, "int64" if p.integer else "float32", "[" + ", ".join(["batch", *map(str, p.shape)]) + "]")
+            for p in spec.obs_parts]
+
+
+def action_output_text(spec: Any) -> str:
+    """The action output's type and shape, for the kinds and shapes issue 24 added ("" = the classic ones)."""
+    shape = "[" + ", ".join(["batch", *map(str, spec.action_shape or ())]) + "]"
+    kind = spec.action_kind
+    if kind == "multi_discrete":
+        return f"int64 {shape}"
+    if kind == "multi_binary":
+        return f"int8 {shape}"
+    return f"float32 {shape}" if spec.action_shape is not None else ""
 
 
 def build_model(policy: Any, *, include_value: bool = True, opset: int = DEFAULT_OPSET) -> Any:
@@ -114,23 +144,30 @@ def build_model(policy: Any, *, include_value: bool = True, opset: int = DEFAULT
 
     onnx = _import_onnx()
     module = _policy_graph(policy, include_value).eval()
-    example = torch.zeros(_TRACE_BATCH, policy.spec.obs_dim, dtype=torch.float32)
+    inputs = graph_inputs(policy.spec)
+    names = [name for name, _, _ in inputs]
+    if policy.spec.obs_parts:
+        examples = tuple(torch.zeros(_TRACE_BATCH, *p.shape, dtype=torch.int64 if p.integer else torch.float32)
+                         for p in policy.spec.obs_parts)
+    else:
+        examples = (torch.zeros(_TRACE_BATCH, policy.spec.obs_dim, dtype=torch.float32),)
     outputs = [ACTION_NAME, VALUE_NAME] if include_value else [ACTION_NAME]
+    batch = torch.export.Dim("batch")
     with _quiet_exporter():
         program = torch.onnx.export(
-            module, (example,), None, input_names=[INPUT_NAME], output_names=outputs, opset_version=opset,
-            dynamo=True, dynamic_shapes={INPUT_NAME: {0: torch.export.Dim("batch")}}, verbose=False)
+            module, examples, None, input_names=names, output_names=outputs, opset_version=opset,
+            dynamo=True, dynamic_shapes=(tuple({0: batch} for _ in examples),), verbose=False)
     model = program.model_proto
     props = {
         "format": FORMAT, "format_version": str(FORMAT_VERSION), "env_id": policy.env_id,
         "global_step": str(policy.global_step), "library_version": __version__, "code_version": code_version(),
-        "input_names": INPUT_NAME, "output_names": ",".join(outputs),
+        "input_names": ",".join(names), "output_names": ",".join(outputs),
         "action_space": json.dumps(policy.spec.to_dict()), "deterministic": "true",
         "obs_normalization": "included" if policy.obs_normalizer is not None else "none",
     }
     onnx.helper.set_model_props(model, props)
     model.doc_string = (f"PPO Lab deterministic policy for {policy.env_id} at step {policy.global_step}: "
-                        f"{INPUT_NAME} float32 [batch, {policy.spec.obs_dim}] -> {', '.join(outputs)}")
+                        f"{', '.join(f'{n} {t} {s}' for n, t, s in inputs)} -> {', '.join(outputs)}")
     onnx.checker.check_model(model, full_check=True)
     return model
 
@@ -165,6 +202,16 @@ def _policy_graph(policy: Any, include_value: bool) -> Any:
                 self.obs_clip = float(norm.clip)
             self.discrete = spec.discrete
             self.start = int(spec.start)
+            self.kind, self.action_shape = spec.action_kind, tuple(spec.action_shape or ())
+            self.parts = spec.obs_parts
+            for i, part in enumerate(self.parts):  # one-hot tables: value == start + arange(n), per component
+                if part.kind in ("discrete", "multi_discrete"):
+                    self.register_buffer(f"choices_{i}", torch.cat([torch.arange(n) + s for n, s in
+                                                                    zip(part.sizes, part.starts, strict=True)]))
+                    self.register_buffer(f"component_{i}", torch.cat([torch.full((n,), j) for j, n in
+                                                                      enumerate(part.sizes)]))
+            if self.kind == "multi_discrete":
+                self.register_buffer("action_starts", torch.tensor(spec.starts, dtype=torch.int64))
             self.bounded = not spec.discrete and spec.low is not None and spec.high is not None
             self.rescales = bool(spec.rescales)
             if self.bounded:
@@ -175,7 +222,20 @@ def _policy_graph(policy: Any, include_value: bool) -> Any:
                 self.register_buffer("high", torch.from_numpy(high))
                 self.register_buffer("span", torch.from_numpy(high - low))
 
-        def forward(self, obs: torch.Tensor) -> Any:
+        def encode(self, inputs: tuple[torch.Tensor, ...]) -> torch.Tensor:
+            """The parts as FlattenObservation encodes them: Box flattened, one-hot per index, concatenated."""
+            columns = []
+            for i, (part, value) in enumerate(zip(self.parts, inputs, strict=True)):
+                rows = value.reshape(value.shape[0], -1)
+                if part.kind in ("discrete", "multi_discrete"):
+                    picked = rows[:, getattr(self, f"component_{i}")]  # each one-hot column's component value
+                    columns.append((picked == getattr(self, f"choices_{i}")).to(torch.float32))
+                else:
+                    columns.append(rows.to(torch.float32))
+            return torch.cat(columns, dim=1)
+
+        def forward(self, *inputs: torch.Tensor) -> Any:
+            obs = self.encode(inputs) if self.parts else inputs[0]
             x = obs
             if self.normalize:
                 z = (obs.to(torch.float64) - self.obs_mean) / self.obs_std
@@ -183,11 +243,17 @@ def _policy_graph(policy: Any, include_value: bool) -> Any:
             raw = self.actor.deterministic(x)
             if self.discrete:
                 action = raw.to(torch.int64) + self.start
+            elif self.kind == "multi_discrete":
+                action = (raw.to(torch.int64) + self.action_starts).reshape(raw.shape[0], *self.action_shape)
+            elif self.kind == "multi_binary":
+                action = raw.to(torch.int8).reshape(raw.shape[0], *self.action_shape)
             elif self.bounded:
                 scaled = self.low + (raw + 1.0) * 0.5 * self.span if self.rescales else raw
                 action = torch.minimum(torch.maximum(scaled, self.low), self.high)
             else:
                 action = raw
+            if self.action_shape and self.kind == "box":
+                action = action.reshape(action.shape[0], *self.action_shape)
             if self.critic is None:
                 return action
             return action, self.critic(x)
