@@ -8,7 +8,9 @@ a :class:`PPOConfig` with :func:`build_config`, which validates on every change.
 
 from __future__ import annotations
 
+import json
 import math
+import shlex
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -46,7 +48,7 @@ CHOSEN_ABOVE = ("env_id",)
 # What an optional field starts at when the user switches its "none" off (only used when the preset has None).
 SUGGESTED_WHEN_ENABLED = {"target_kl": 0.02, "max_grad_norm": 0.5, "target_return": 200.0,
                           "best_min_return": 200.0, "eval_every": 50_000, "actor_layers": "64,64",
-                          "critic_layers": "64,64"}
+                          "critic_layers": "64,64", "env_modules": ""}
 
 WidgetKind = Literal["checkbox", "selectbox", "int", "float", "text"]
 
@@ -95,6 +97,8 @@ class WidgetPlan:
             return float(value)
         if self.kind == "checkbox":
             return bool(value)
+        if self.spec.kind is dict:  # env_kwargs: edited as JSON text
+            return json.dumps(value or {})
         return value
 
 
@@ -158,18 +162,19 @@ def build_config(base: PPOConfig, values: Mapping[str, Any], none_flags: Mapping
     return base.replace(**changes)
 
 
-def config_problem(cfg: PPOConfig, check_env: Callable[[str], str | None] | None = None) -> str | None:
+def config_problem(cfg: PPOConfig, check_env: Callable[[str, str, str | None], str | None] | None = None
+                   ) -> str | None:
     """The message explaining why ``cfg`` cannot be launched, or None when it can.
 
-    ``check_env`` returns a message for an unusable environment id (the page caches it: making an env to
-    inspect its spaces is too slow to repeat on every keystroke).
+    ``check_env(env_id, env_kwargs as JSON, env_modules)`` returns a message for an env that cannot be made or
+    trained (the page caches it: making an env to inspect its spaces is too slow to repeat on every keystroke).
     """
     try:
         cfg.validate()
     except ConfigError as exc:
         return str(exc)
     if check_env is not None:
-        return check_env(cfg.env_id)
+        return check_env(cfg.env_id, json.dumps(cfg.env_kwargs, sort_keys=True), cfg.env_modules)
     return None
 
 
@@ -201,5 +206,7 @@ def cli_command(preset_name: str, preset: PPOConfig, config: PPOConfig, name: st
     for key, value in config.to_dict().items():
         if value != getattr(preset, key):
             text = "none" if value is None else (str(value).lower() if isinstance(value, bool) else f"{value}")
-            parts.append(f"--set {key}={text}")
+            if isinstance(value, dict):  # env_kwargs: JSON, quoted for the shell
+                text = json.dumps(value)
+            parts.append(f"--set {shlex.quote(f'{key}={text}')}" if isinstance(value, dict) else f"--set {key}={text}")
     return " \\\n    ".join(parts)

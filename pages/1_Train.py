@@ -6,6 +6,8 @@ button (which is then disabled) instead of failing after launch.
 
 from __future__ import annotations
 
+import json
+
 import streamlit as st
 
 from dashboard import state
@@ -17,7 +19,7 @@ from ppo_core.paths import check_run_name
 from ppo_core.presets import PRESETS, get_preset
 
 KNOWN_ENVS = ("LunarLanderContinuous-v3", "LunarLander-v3", "BipedalWalker-v3", "Pendulum-v1",
-              "MountainCarContinuous-v0", "CartPole-v1", "Acrobot-v1")
+              "MountainCarContinuous-v0", "CartPole-v1", "Acrobot-v1", "HalfCheetah-v5", "Hopper-v5")
 OTHER_ENV = "other…"
 PRESET_HELP = {
     "seed": "the notebook's settings, exactly",
@@ -25,6 +27,9 @@ PRESET_HELP = {
     "fastest": "the fast preset's learning on both cores (workers=2): the quickest to land on an idle machine",
     "pendulum": "a quick continuous-control demo",
     "cartpole": "a discrete-action demo",
+    "halfcheetah": "MuJoCo HalfCheetah-v5, RL Zoo's tuned settings (1M steps)",
+    "hopper": "MuJoCo Hopper-v5, RL Zoo's tuned settings (1M steps)",
+    "bipedalwalker": "BipedalWalker-v3, RL Zoo's settings (32 envs, 5M steps)",
 }
 
 PLANS = grouped_plans()
@@ -39,17 +44,22 @@ FORM_KEYS = ("preset", "env_choice", "env_other", "run_name", "seed_count",
 
 
 @st.cache_data(show_spinner=False, max_entries=64)
-def env_problem(env_id: str) -> str | None:
-    """Why ``env_id`` cannot be trained, or None. Cached: checking makes the env, too slow per keystroke."""
+def env_check(env_id: str, kwargs_json: str, modules: str | None) -> tuple[str | None, str | None]:
+    """(why the env cannot be trained or None, its spaces as text). Cached: checking makes the env once (a
+    custom one too: its module imported, its kwargs applied), too slow to repeat per keystroke."""
+    from ppo_core.env_factory import EnvSource, spaces_text  # late: gymnasium
+    from ppo_core.envs import check_env_supported
+
+    source = EnvSource.of({"env_id": env_id, "env_kwargs": json.loads(kwargs_json), "env_modules": modules})
     try:
-        from ppo_core.envs import check_env_supported
-    except ImportError:  # the envs module is not installed in this checkout; the launch itself will check
-        return None
-    try:
-        check_env_supported(env_id)
+        check_env_supported(source)
+        return None, spaces_text(source)
     except (ConfigError, ValueError) as exc:
-        return str(exc)
-    return None
+        return str(exc), None
+
+
+def env_problem(env_id: str, kwargs_json: str, modules: str | None) -> str | None:
+    return env_check(env_id, kwargs_json, modules)[0]
 
 
 def apply_preset() -> None:
@@ -88,9 +98,13 @@ with top[0]:
                  help="Loads every field below from the preset.")
 with top[1]:
     env_choice = st.selectbox("environment", [*KNOWN_ENVS, OTHER_ENV], key="env_choice",
-                              help="Any Gymnasium id with a 1-D Box or a Discrete action space.")
+                              help="A Gymnasium id, or your own env (other…): Box, Discrete, Dict, Tuple observations; "
+                                   "Box, Discrete, MultiDiscrete, MultiBinary actions.")
     if env_choice == OTHER_ENV:
-        env_id = st.text_input("environment id", key="env_other", placeholder="e.g. Hopper-v5").strip()
+        env_id = st.text_input("environment id", key="env_other", placeholder="e.g. Hopper-v5 or mypkg.envs:MyEnv",
+                               help="A registered id, or package.module:Name of your own gymnasium.Env class "
+                                    "(its keyword arguments: env_kwargs; a package that registers envs: "
+                                    "env_modules, both under Environment below).").strip()
     else:
         env_id = env_choice
 with top[2]:
@@ -115,6 +129,11 @@ try:
     seeds = seed_list(config.seed, int(seed_count))
 except (ConfigError, ValueError) as exc:
     problem = str(exc)
+
+if config is not None and config.env_id:
+    spaces = env_check(config.env_id, json.dumps(config.env_kwargs, sort_keys=True), config.env_modules)[1]
+    if spaces:
+        st.caption(f"**{config.env_id}** — {spaces}")
 
 st.divider()
 if config is not None:

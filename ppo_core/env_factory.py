@@ -25,11 +25,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
+from gymnasium.spaces.utils import flatdim
 from gymnasium.wrappers import FlattenObservation
 
 from ppo_core.config import ENV_ALIASES, ConfigError
 from ppo_core.env_options import module_list
-from ppo_core.spaces import needs_flattening
+from ppo_core.spaces import ACTION_KINDS, action_layout, describe, needs_flattening
 from ppo_core.untrusted import cut
 
 log = logging.getLogger(__name__)
@@ -173,3 +174,15 @@ def _quiet_mujoco() -> None:
     except ImportError:
         return
     mujoco.set_mju_user_warning(lambda message: log.debug("mujoco: %s", message))
+
+
+def spaces_text(source: EnvSource | Any) -> str:
+    """The env's spaces in one line, as the Train page shows them before launch (it makes the env once)."""
+    env = make_env(source, flatten=False)
+    try:
+        obs, act = env.observation_space, env.action_space
+        flat = "" if not needs_flattening(obs) else f", flattened to {flatdim(obs)} inputs"
+        return (f"observation {describe(obs)}{flat}; action {describe(act)} "
+                f"({ACTION_KINDS[action_layout(act).kind]} policy)")
+    finally:
+        env.close()

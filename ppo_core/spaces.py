@@ -156,6 +156,19 @@ def action_layout(space: gym.Space) -> ActionLayout:
 
 
 def describe(space: gym.Space) -> str:
-    """A short human description of a space (the Train page shows it before launch)."""
-    text = str(space)
+    """A short human description of a space (the Train page shows it before launch): a Box's shape and
+    dtype (its bounds when they are the same everywhere), a Dict's / Tuple's parts; at most 300 characters."""
+    text = _describe(space)
     return text if len(text) <= 300 else text[:297] + "..."
+
+
+def _describe(space: gym.Space) -> str:
+    if isinstance(space, gym.spaces.Dict):
+        return "Dict(" + ", ".join(f"{k}: {_describe(v)}" for k, v in space.spaces.items()) + ")"
+    if isinstance(space, gym.spaces.Tuple):
+        return "Tuple(" + ", ".join(_describe(v) for v in space.spaces) + ")"
+    if isinstance(space, gym.spaces.Box):
+        low, high = np.unique(space.low), np.unique(space.high)
+        bounds = f" in [{low[0]:g}, {high[0]:g}]" if len(low) == 1 and len(high) == 1 else ""
+        return f"Box({tuple(space.shape)}, {space.dtype}{bounds})"
+    return str(space)

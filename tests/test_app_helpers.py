@@ -229,7 +229,7 @@ def test_config_problem_explains_invalid_combination():
     message = forms.config_problem(bad)
     assert message is not None and message.startswith("num_minibatches=7 is not allowed")
     assert forms.config_problem(PPOConfig()) is None
-    assert forms.config_problem(PPOConfig(), check_env=lambda env: f"env_id={env!r} unknown") is not None
+    assert forms.config_problem(PPOConfig(), check_env=lambda env, *_: f"env_id={env!r} unknown") is not None
 
 
 def test_derived_sizes_and_seed_groups():

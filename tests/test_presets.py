@@ -145,6 +145,8 @@ def test_every_preset_trains_with_the_real_engine(name: str, tmp_path: Path) -> 
     from ppo_core.trainer import train
 
     cfg = get_preset(name)
+    if cfg.batch_size > 16_384:  # bipedalwalker's 32 x 2048: fewer steps per env, its minibatch count kept
+        cfg = cfg.replace(num_steps=64)
     cfg = cfg.replace(total_timesteps=2 * cfg.batch_size, target_return=None)
     updates: list[UpdateRecord] = []
 
