@@ -65,27 +65,34 @@ class Tracker:
         self.env_id, self.eval_every, self.episodes = env_id, eval_every, episodes
         self.next_eval = eval_every
         self.started = time.perf_counter()
-        self.eval_total = 0.0
+        self.started_cpu = time.process_time()  # this process's CPU time: robust to the neighbours' load
+        self.eval_total = self.eval_cpu = 0.0
         self.trace: list[dict[str, float]] = []
 
     def train_seconds(self) -> float:
         return time.perf_counter() - self.started - self.eval_total
 
+    def train_cpu_seconds(self) -> float:
+        return time.process_time() - self.started_cpu - self.eval_cpu
+
     def evaluate(self, step: int, policy: Any) -> None:
         from ppo_core.evaluation import evaluate
         from ppo_core.results import STANDARD_SEED
 
-        seconds = self.train_seconds()
-        t0 = time.perf_counter()
+        seconds, cpu = self.train_seconds(), self.train_cpu_seconds()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         result = evaluate(policy, episodes=self.episodes, seed=STANDARD_SEED, deterministic=True,
                           num_envs=min(self.episodes, 16))
         self.eval_total += time.perf_counter() - t0
-        self.trace.append({"global_step": step, "train_seconds": seconds, "mean": result.mean, "std": result.std})
+        self.eval_cpu += time.process_time() - cpu0
+        self.trace.append({"global_step": step, "train_seconds": seconds, "train_cpu_seconds": cpu,
+                           "mean": result.mean, "std": result.std})
         # Every point also goes to a progress file at once: a run the session cuts short still has its curve.
         common.RESULTS_DIR.mkdir(parents=True, exist_ok=True)
         with (common.RESULTS_DIR / "mujoco_quality-progress.jsonl").open("a") as handle:
             handle.write(json.dumps({"tag": common.LOG_TAG.strip(), **self.trace[-1]}) + "\n")
-        log(f"step {step:>9,}  train {seconds:8.1f}s  eval mean {result.mean:9.1f} ± {result.std:7.1f}")
+        log(f"step {step:>9,}  train {seconds:8.1f}s (cpu {cpu:8.1f}s)  eval mean {result.mean:9.1f} ± "
+            f"{result.std:7.1f}")
         self.next_eval = (step // self.eval_every + 1) * self.eval_every
 
     def maybe(self, step: int, policy_factory: Any) -> None:
@@ -222,21 +229,24 @@ def markdown(payload: dict[str, Any]) -> str:
         if finals:
             lines.append(f"| {impl} | {len(finals)} | {median(finals):.1f} | {np.mean(finals):.1f} ± "
                          f"{np.std(finals):.1f} |")
-    lines += ["", "| score | ours: reached | ours: median steps / training s | sb3: reached | "
-                  "sb3: median steps / training s | wall-clock ratio SB3 / ours |", "|---|---|---|---|---|---|"]
+    lines += ["", "| score | ours: reached | ours: median steps / training s / CPU s | sb3: reached | "
+                  "sb3: median steps / training s / CPU s | wall-clock ratio SB3 / ours | CPU-time ratio |",
+              "|---|---|---|---|---|---|---|"]
     for score in SCORES.get(payload["env"], ()):
-        cells, secs = [], {}
+        cells, secs, cpus = [], {}, {}
         for impl in ("ours", "sb3"):
             runs = [r for r in results if r["impl"] == impl]
             hits = [first_reaching(r["trace"], score) for r in runs]
             # a run that never reached the score counts as infinitely slow: a median is finite if most reached it
             steps = [h["global_step"] if h else math.inf for h in hits]
             seconds = [h["train_seconds"] if h else math.inf for h in hits]
-            secs[impl] = median(seconds)
+            cpu = [h.get("train_cpu_seconds", math.nan) if h else math.inf for h in hits]
+            secs[impl], cpus[impl] = median(seconds), median(cpu)
             cells += [f"{sum(h is not None for h in hits)}/{len(runs)}",
-                      f"{median(steps):,.0f} / {median(seconds):.0f}" if runs else "-"]
+                      f"{median(steps):,.0f} / {median(seconds):.0f} / {median(cpu):.0f}" if runs else "-"]
         ratio = (f"{secs['sb3'] / secs['ours']:.2f}x" if all(math.isfinite(v) for v in secs.values()) else "-")
-        lines.append(f"| {score:g} | " + " | ".join(cells) + f" | {ratio} |")
+        cpu_ratio = (f"{cpus['sb3'] / cpus['ours']:.2f}x" if all(math.isfinite(v) for v in cpus.values()) else "-")
+        lines.append(f"| {score:g} | " + " | ".join(cells) + f" | {ratio} | {cpu_ratio} |")
     return "\n".join(lines)
 
 
