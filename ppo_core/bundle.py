@@ -29,6 +29,7 @@ from typing import Any
 
 import yaml
 
+from ppo_core.env_snippets import make_env_lines, onnx_feed
 from ppo_core.untrusted import UntrustedTextError, parse_json, parse_yaml, quote, read_text
 
 BUNDLE_FORMAT = "ppo-lab-agent-bundle"
@@ -242,7 +243,9 @@ def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, vid
         f"- `{ONNX}`: the deterministic policy as one ONNX graph (opset {onnx_opset or '?'}), the saved observation "
         "normalisation and the action rescaling / clipping (Box) or argmax (Discrete) inside it: input `obs` "
         "float32 [batch, obs_dim]; outputs `action` (float32 [batch, action_dim] for Box, int64 [batch] for "
-        "Discrete: ready for `env.step`) and `value` (float32 [batch], the critic's estimate).",
+        "Discrete: ready for `env.step`; MultiDiscrete / MultiBinary: int64 / int8 [batch, *shape]) and `value` "
+        "(float32 [batch], the critic's estimate). An observation that is not one flat Box is one input per part, "
+        "named by its key (as in the snippet below).",
         "",
         "## Load it with ppo_core",
         "",
@@ -251,7 +254,7 @@ def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, vid
         "from ppo_core import load_policy",
         "",
         f'policy = load_policy("{CHECKPOINT}")',
-        f'env = gym.make("{env_id}", render_mode="human")',
+        *make_env_lines(config, render_mode="human"),
         "obs, _ = env.reset(seed=0)",
         "done = False",
         "while not done:",
@@ -270,11 +273,11 @@ def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, vid
         "import onnxruntime as ort",
         "",
         f'session = ort.InferenceSession("{ONNX}", providers=["CPUExecutionProvider"])',
-        f'env = gym.make("{env_id}")',
+        *make_env_lines(config, raw=True),
         "obs, _ = env.reset(seed=0)",
         "done = False",
         "while not done:",
-        '    action, value = session.run(None, {"obs": np.asarray([obs], dtype=np.float32)})',
+        f"    action, value = session.run(None, {onnx_feed(payload.get('spaces'))})",
         "    obs, reward, terminated, truncated, _ = env.step(action[0])",
         "    done = terminated or truncated",
         "```",

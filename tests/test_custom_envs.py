@@ -127,6 +127,11 @@ def test_a_bundle_of_a_custom_env_run_loads_on_another_lab_home(corner, tmp_path
                       video_seeds=(0,), video_max_steps=12)
     info = read_bundle(out, tmp_path / "other_home")
     assert load_policy(info.checkpoint).env_source.env_id == CORNER
+    import zipfile
+
+    card = zipfile.ZipFile(out).read("README.md").decode()
+    assert "make_env({'env_id': 'tests.custom_envs:CornerSeeker', 'env_kwargs': {'size': 3}" in card
+    assert '"goal": np.asarray([obs["goal"]], dtype=np.int64)' in card  # the ONNX graph's named inputs
 
 
 @pytest.mark.parametrize(("env_id", "changes", "act_shape"), [

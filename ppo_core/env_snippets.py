@@ -1,0 +1,42 @@
+"""The code lines a bundle's model card shows for making the run's env and feeding its ONNX graph.
+
+Issue 24's envs need more than ``gym.make(env_id)``: a user's class (``package.module:Name``), keyword arguments
+and modules to import first, and ONNX inputs named after the observation's parts. Kept apart from bundle.py so
+the card stays a template and this stays testable text.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+
+def make_env_lines(config: Mapping[str, Any], render_mode: str | None = None, raw: bool = False) -> list[str]:
+    """``env = ...`` for the run's env: gym.make for a registered id with its kwargs, else the lab's make_env
+    (``raw``: its own observations, not flattened: what the ONNX graph's named inputs take)."""
+    env_id = str(config.get("env_id"))
+    kwargs = dict(config.get("env_kwargs") or {})
+    modules = [m for m in str(config.get("env_modules") or "").split(",") if m]
+    if ":" in env_id or modules:
+        mode = (f', render_mode="{render_mode}"' if render_mode else "") + (", flatten=False" if raw else "")
+        source = {"env_id": env_id, "env_kwargs": kwargs, "env_modules": ",".join(modules) or None}
+        return ["from ppo_core.env_factory import make_env  # the run's own env: its module, kwargs and imports",
+                f"env = make_env({source!r}{mode})"]
+    if render_mode:
+        kwargs["render_mode"] = render_mode
+    args = "".join(f", {key}={value!r}" for key, value in kwargs.items())  # JSON values: their repr is Python
+    return [f'env = gym.make("{env_id}"{args})']
+
+
+def onnx_feed(spaces: Mapping[str, Any] | None) -> str:
+    """The ``session.run`` feed for one observation ``obs``: {"obs": [obs]}, or one entry per named part."""
+    parts = (spaces or {}).get("obs_parts") or []
+    if not parts:
+        return '{"obs": np.asarray([obs], dtype=np.float32)}'
+    entries = []
+    for part in parts:
+        access = "obs" if part["name"] == "obs" else "obs" + "".join(
+            f"[{key}]" if key.isdigit() else f'["{key}"]' for key in part["name"].split("."))
+        dtype = "np.float32" if part["kind"] == "box" else "np.int64"
+        entries.append(f'"{part["name"]}": np.asarray([{access}], dtype={dtype})')
+    return "{" + ", ".join(entries) + "}"
