@@ -108,7 +108,7 @@ def build_parser(prog: str = "python -m ppo_core") -> argparse.ArgumentParser:
 def _metavar(spec: FieldSpec) -> str:
     if spec.choices:
         return "{" + ",".join(spec.choices) + "}"
-    return {bool: "BOOL", int: "INT", float: "FLOAT"}.get(spec.kind, "TEXT")
+    return {bool: "BOOL", int: "INT", float: "FLOAT", dict: "JSON"}.get(spec.kind, "TEXT")
 
 
 # ---------------------------------------------------------------------------------------------- config
