@@ -345,6 +345,8 @@ def replay_figure(episodes: Sequence[ReplayEpisode], *, fps: int = 50, gap_frame
     palette = ("#F58518", "#54A24B", "#B279A2", "#E45756", "#72B7B2", "#EECA3B")  # not the value's blue
     offsets = episode_offsets([len(e.rewards) for e in episodes], gap_frames)
     for k, (episode, offset) in enumerate(zip(episodes, offsets, strict=True)):
+        # integer actions (Discrete, MultiDiscrete, MultiBinary) are choices held for a step: drawn as steps
+        shape = "hv" if np.issubdtype(np.asarray(episode.actions).dtype, np.integer) else "linear"
         actions = np.asarray(episode.actions, dtype=float)
         if actions.ndim == 1:
             actions = actions[:, None]
@@ -352,7 +354,8 @@ def replay_figure(episodes: Sequence[ReplayEpisode], *, fps: int = 50, gap_frame
         for d in range(actions.shape[1]):
             name = action_labels[d] if d < len(action_labels) else f"action[{d}]"
             fig.add_trace(go.Scatter(x=t, y=actions[:, d], mode="lines", name=name, legendgroup=name,
-                                     showlegend=(k == 0), line={"color": palette[d % len(palette)], "width": 1.4}),
+                                     showlegend=(k == 0), line={"color": palette[d % len(palette)], "width": 1.4,
+                                                                    "shape": shape}),
                           row=1, col=1)
         fig.add_trace(go.Scatter(x=t, y=np.asarray(episode.values, dtype=float), mode="lines", name="value",
                                  legendgroup="value", showlegend=(k == 0), line={"color": colour, "width": 1.6}),

@@ -236,7 +236,7 @@ def _play_one(
             truncated = True
         if len(rewards) % PROGRESS_EVERY == 0:
             report(len(rewards))
-    action_dtype = np.int64 if discrete else np.float32
+    action_dtype = np.int64 if discrete or not hasattr(env.action_space, "low") else np.float32  # Multi*: ints
     return EpisodeTrace(
         seed=seed, env_id=policy.env_id, frames=[],
         actions=np.asarray(actions, dtype=action_dtype), values=np.asarray(values, dtype=np.float64),
