@@ -1,7 +1,7 @@
 """MuJoCo / BipedalWalker quality: our preset vs Stable-Baselines3 with RL Baselines3 Zoo's settings, same seeds.
 
 Both implementations train the same env for the same budget and are evaluated on the same schedule with
-``ppo_core.evaluation.evaluate`` (deterministic, env seeds 1,000,000.., the lab's standard seeds), at the first
+``ppo_core.sharing.evaluation.evaluate`` (deterministic, env seeds 1,000,000.., the lab's standard seeds), at the first
 update boundary at or after every ``--eval-every`` env steps and at the end; the clock pauses while evaluating,
 so "training seconds" are training's own. Wall-clock to the same score is the first evaluation at or above a
 score, per run; the table gives the medians and their ratio SB3 / ours.
@@ -76,8 +76,8 @@ class Tracker:
         return time.process_time() - self.started_cpu - self.eval_cpu
 
     def evaluate(self, step: int, policy: Any) -> None:
-        from ppo_core.evaluation import evaluate
-        from ppo_core.results import STANDARD_SEED
+        from ppo_core.sharing.evaluation import evaluate
+        from ppo_core.sharing.results import STANDARD_SEED
 
         seconds, cpu = self.train_seconds(), self.train_cpu_seconds()
         t0, cpu0 = time.perf_counter(), time.process_time()
@@ -118,7 +118,7 @@ def run_sb3(env: str, seed: int, steps: int, eval_every: int, episodes: int) -> 
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from ppo_core.presets import get_preset
+    from ppo_core.config.presets import get_preset
 
     env_id = get_preset(env).env_id
     n_envs, kwargs, policy_kwargs = SB3_ZOO[env]
@@ -146,9 +146,9 @@ def run_sb3(env: str, seed: int, steps: int, eval_every: int, episodes: int) -> 
 
 
 def run_ours(env: str, seed: int, steps: int, eval_every: int, episodes: int) -> dict[str, Any]:
-    from ppo_core.presets import get_preset
-    from ppo_core.records import BaseSink, UpdateRecord
-    from ppo_core.trainer import Trainer
+    from ppo_core.common.records import BaseSink, UpdateRecord
+    from ppo_core.config.presets import get_preset
+    from ppo_core.training.trainer import Trainer
 
     cfg = get_preset(env).replace(seed=seed, total_timesteps=steps, target_return=None, tensorboard=False,
                                   checkpoint_history_every=0)

@@ -14,9 +14,9 @@ from dashboard import state
 from dashboard.forms import cli_command, config_problem, derived_sizes, grouped_plans, seed_list
 from dashboard.theme import fmt_steps
 from dashboard.widgets import PAGES, field_key, load_form, none_key, page_header, page_setup, render_form
-from ppo_core.config import ENV_ALIASES, ConfigError, PPOConfig
-from ppo_core.paths import check_run_name
-from ppo_core.presets import PRESETS, get_preset
+from ppo_core.common.paths import check_run_name
+from ppo_core.config.ppo_config import ENV_ALIASES, ConfigError, PPOConfig
+from ppo_core.config.presets import PRESETS, get_preset
 
 KNOWN_ENVS = ("LunarLanderContinuous-v3", "LunarLander-v3", "BipedalWalker-v3", "Pendulum-v1",
               "MountainCarContinuous-v0", "CartPole-v1", "Acrobot-v1", "HalfCheetah-v5", "Hopper-v5")
@@ -47,8 +47,8 @@ FORM_KEYS = ("preset", "env_choice", "env_other", "run_name", "seed_count",
 def env_check(env_id: str, kwargs_json: str, modules: str | None) -> tuple[str | None, str | None]:
     """(why the env cannot be trained or None, its spaces as text). Cached: checking makes the env once (a
     custom one too: its module imported, its kwargs applied), too slow to repeat per keystroke."""
-    from ppo_core.env_factory import EnvSource, spaces_text  # late: gymnasium
-    from ppo_core.envs import check_env_supported
+    from ppo_core.envs.factory import check_env_supported
+    from ppo_core.envs.maker import EnvSource, spaces_text  # late: gymnasium
 
     source = EnvSource.of({"env_id": env_id, "env_kwargs": json.loads(kwargs_json), "env_modules": modules})
     try:

@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from ppo_core.config import (
+from ppo_core.config.ppo_config import (
     ENV_ALIASES,
     GROUPS,
     LIVE_FIELDS,
@@ -25,7 +25,7 @@ from ppo_core.config import (
     field_specs,
     read_config_file,
 )
-from ppo_core.envs import check_config
+from ppo_core.envs.factory import check_config
 
 #: The seed notebook as a script, beside the repository (../shared/seed/), never copied into it.
 SEED_SCRIPT = Path(__file__).resolve().parents[1].parent / "shared" / "seed" / "seed_ppo.py"
@@ -173,11 +173,12 @@ def test_unknown_env_id_is_a_config_error_naming_env_id() -> None:
     assert str(err).startswith("env_id='NoSuchEnvironment-v0' is not allowed: ")
 
 
-class _MultiBinaryActionEnv(gym.Env):
-    """A real Gymnasium env whose action space (MultiBinary) PPO Lab's policies cannot produce."""
+class _TextActionEnv(gym.Env):
+    """A real Gymnasium env whose action space (Text) PPO Lab's policies cannot produce (MultiBinary, once the
+    example here, trains since issue 24)."""
 
     observation_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
-    action_space = gym.spaces.MultiBinary(4)
+    action_space = gym.spaces.Text(4)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):  # type: ignore[override]
         super().reset(seed=seed)
@@ -187,16 +188,16 @@ class _MultiBinaryActionEnv(gym.Env):
         return np.zeros(3, np.float32), 0.0, True, False, {}
 
 
-UNSUPPORTED_ENV_ID = "PPOLabTest/MultiBinaryAction-v0"
+UNSUPPORTED_ENV_ID = "PPOLabTest/TextAction-v0"
 if UNSUPPORTED_ENV_ID not in gym.registry:
-    gym.register(UNSUPPORTED_ENV_ID, entry_point=_MultiBinaryActionEnv)
+    gym.register(UNSUPPORTED_ENV_ID, entry_point=_TextActionEnv)
 
 
 def test_env_with_unsupported_action_space_is_a_config_error_naming_env_id() -> None:
     err = _error(PPOConfig(env_id=UNSUPPORTED_ENV_ID), check_env=True)
     assert err.field_name == "env_id"
     assert UNSUPPORTED_ENV_ID in str(err)
-    assert "MultiBinary" in str(err)
+    assert "Text" in str(err)
 
 
 @pytest.mark.parametrize("env_id", ["LunarLanderContinuous-v3", "Pendulum-v1", "CartPole-v1"])
@@ -460,7 +461,7 @@ NOTEBOOK_LITERALS: dict[str, Any] = {
 
 
 def test_seed_preset_equals_the_notebook_literals() -> None:
-    from ppo_core.presets import get_preset
+    from ppo_core.config.presets import get_preset
 
     seed = get_preset("seed")
     assert {name: getattr(seed, name) for name in NOTEBOOK_LITERALS} == NOTEBOOK_LITERALS
@@ -602,7 +603,7 @@ def test_notebook_reading_finds_every_literal(notebook: _Notebook) -> None:
 
 
 def test_seed_preset_equals_the_notebook_source(notebook: _Notebook) -> None:
-    from ppo_core.presets import get_preset
+    from ppo_core.config.presets import get_preset
 
     seed = get_preset("seed")
     found = read_notebook_hyperparameters(notebook)
@@ -640,9 +641,10 @@ def test_the_env_check_lives_with_the_envs_and_config_does_not_import_them() -> 
     import subprocess
     import sys
 
-    import ppo_core.config
+    import ppo_core.config.ppo_config
 
-    assert "from ppo_core.envs" not in Path(ppo_core.config.__file__).read_text()  # no config -> envs import
+    config_source = Path(ppo_core.config.ppo_config.__file__).read_text()
+    assert "from ppo_core.envs.factory" not in config_source  # no config -> envs import
     assert check_config(PPOConfig(env_id="CartPole-v1")).discrete
     with pytest.raises(ConfigError, match="^env_id="):
         check_config(PPOConfig(env_id="NoSuchEnvironment-v0"))
@@ -654,8 +656,8 @@ def test_the_env_check_lives_with_the_envs_and_config_does_not_import_them() -> 
     finally:
         gym.registry.pop("PPOLabNoThreshold-v1")
     # Importing and validating a config loads neither the envs (gymnasium) nor torch.
-    code = ("import sys; from ppo_core.config import PPOConfig; PPOConfig().validate(); "
-            "print(sorted(m for m in ('ppo_core.envs', 'gymnasium', 'torch') if m in sys.modules))")
+    code = ("import sys; from ppo_core.config.ppo_config import PPOConfig; PPOConfig().validate(); "
+            "print(sorted(m for m in ('ppo_core.envs.factory', 'gymnasium', 'torch') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parents[1])
     assert out.stdout.strip() == "[]"

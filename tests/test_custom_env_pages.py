@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from ppo_core.store import RunStore
+from ppo_core.store.run_store import RunStore
 from tests.test_app_pages import _field, _launch_button, open_app
 from tests.waiting import wait_until
 

@@ -18,19 +18,21 @@ import numpy as np
 import pytest
 import torch
 
-from ppo_core.bundle import make_bundle, read_bundle
-from ppo_core.config import ConfigError, PPOConfig
-from ppo_core.distributions import BernoulliActor, MultiCategoricalActor
-from ppo_core.env_factory import EnvSource, make_env
-from ppo_core.envs import check_config, check_env_supported
-from ppo_core.evaluation import evaluate
-from ppo_core.networks import mlp
-from ppo_core.onnx_export import export_onnx
-from ppo_core.policy import load_policy
-from ppo_core.replay import play_episodes
-from ppo_core.spaces import encode_batch, leaves, obs_parts
-from ppo_core.store import RunStore
-from ppo_core.trainer import Trainer, train
+from ppo_core.algorithm.distributions import BernoulliActor, MultiCategoricalActor
+from ppo_core.algorithm.engines import fused_problem_for
+from ppo_core.algorithm.networks import mlp
+from ppo_core.config.engine_fit import fused_refusal
+from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.envs.factory import check_config, check_env_supported
+from ppo_core.envs.maker import EnvSource, make_env
+from ppo_core.envs.spaces import encode_batch, leaves, obs_parts
+from ppo_core.sharing.bundle import make_bundle, read_bundle
+from ppo_core.sharing.evaluation import evaluate
+from ppo_core.sharing.onnx_export import export_onnx
+from ppo_core.sharing.policy import load_policy
+from ppo_core.sharing.replay import play_episodes
+from ppo_core.store.run_store import RunStore
+from ppo_core.training.trainer import Trainer, train
 
 REPO = Path(__file__).resolve().parent.parent
 CORNER = "tests.custom_envs:CornerSeeker"
@@ -172,6 +174,10 @@ def test_bad_custom_envs_are_one_sentence_naming_the_field_before_anything_start
 def test_auto_trains_a_multidiscrete_head_on_autograd_and_says_why(tmp_path: Path) -> None:
     trainer = Trainer(corner_config(total_timesteps=64), tmp_path / "run")
     assert trainer.engine_choice.name == "autograd" and "MultiCategoricalActor" in trainer.engine_choice.reason
+    for kind in ("multi_discrete", "multi_binary"):  # config's refusal says what the engine's inspection says
+        cfg = corner_config()
+        assert fused_refusal(cfg, kind) == fused_problem_for(cfg.actor_hidden, cfg.critic_hidden, cfg.activation,
+                                                             cfg.layer_norm, kind)
 
 
 def test_encoding_matches_gymnasiums_flatten_for_nested_spaces() -> None:
@@ -219,8 +225,8 @@ def test_env_kwargs_and_modules_are_bounded_text_like_any_other_input() -> None:
 
 @pytest.mark.slow
 def test_a_short_real_mujoco_run_trains_and_renders_headless(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from ppo_core.envs import make_render_env
-    from ppo_core.presets import get_preset
+    from ppo_core.config.presets import get_preset
+    from ppo_core.envs.factory import make_render_env
 
     monkeypatch.chdir(tmp_path)  # MuJoCo would write MUJOCO_LOG.TXT here if its warnings were not handled
     cfg = get_preset("halfcheetah").replace(total_timesteps=512, update_epochs=2, tensorboard=False)

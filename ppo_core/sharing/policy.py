@@ -1,0 +1,111 @@
+"""A trained policy as a plain callable: observation(s) in, valid env action(s) out.
+
+A Policy owns copies of the weights and a frozen copy of the observation statistics, so it neither
+changes while training goes on nor needs the run's folder: a checkpoint file alone is enough.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ppo_core.algorithm.networks import Actor, Critic, build_networks
+from ppo_core.algorithm.normalization import ObsNormalizer
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.envs.factory import SpaceSpec, check_env_supported, to_env_actions
+from ppo_core.envs.maker import EnvSource
+from ppo_core.envs.names import resolve_env_id
+from ppo_core.envs.spaces import encode_batch
+from ppo_core.store.checkpoint import CheckpointError, load_checkpoint
+
+
+class Policy:
+    """Acts in ``env_id`` the way the trained actor does, with the saved observation normalisation."""
+
+    def __init__(self, actor: Actor, critic: Critic, spec: SpaceSpec, config: PPOConfig,
+                 obs_normalizer: ObsNormalizer | None = None, global_step: int = 0, seed: int = 0) -> None:
+        self.actor = actor.eval()
+        self.critic = critic.eval()
+        self.spec = spec
+        self.config = config
+        self.env_id = resolve_env_id(config.env_id)[0]
+        self.obs_normalizer = obs_normalizer
+        self.global_step = global_step
+        self._generator = torch.Generator().manual_seed(seed)  # for deterministic=False sampling only
+
+    @property
+    def env_source(self) -> EnvSource:
+        """The env this policy was trained on (id, kwargs, modules): what evaluation and replays make."""
+        return EnvSource.of(self.config)
+
+    def _obs_tensor(self, obs: Any) -> tuple[torch.Tensor, bool]:
+        batch, single = self._flat_obs(obs)
+        if batch.ndim != 2 or batch.shape[1] != self.spec.obs_dim:
+            raise ValueError(f"obs has shape {np.shape(obs)}; this policy expects ({self.spec.obs_dim},) or "
+                             f"(batch, {self.spec.obs_dim}) for {self.env_id}, or the env's own observations")
+        if self.obs_normalizer is not None:
+            batch = self.obs_normalizer.normalize(batch)
+        return torch.from_numpy(np.ascontiguousarray(batch, dtype=np.float32)), single
+
+    def _flat_obs(self, obs: Any) -> tuple[np.ndarray, bool]:
+        """The flat observation(s) the networks take: already flat ([obs_dim] or [batch, obs_dim], what the
+        lab's own envs give), or the env's raw ones (a Dict / Tuple, a Box of another shape, a Discrete index;
+        one or a batch), encoded as FlattenObservation does."""
+        parts = self.spec.obs_parts
+        if parts:
+            if isinstance(obs, (dict, tuple)) or np.ndim(obs) == 0:
+                return encode_batch(parts, obs)
+            arr = np.asarray(obs)
+            if len(parts) == 1 and parts[0].kind == "box":
+                if arr.shape == parts[0].shape or arr.shape[1:] == parts[0].shape:
+                    return encode_batch(parts, arr)
+            elif not (arr.ndim in (1, 2) and arr.shape[-1] == self.spec.obs_dim):
+                return encode_batch(parts, arr)  # raw indices / bits (a batch whose length is obs_dim reads as flat)
+        arr = np.asarray(obs, dtype=np.float64)
+        return (arr.reshape(1, -1), True) if arr.ndim == 1 else (arr, False)
+
+    def __call__(self, obs: Any, deterministic: bool = True) -> np.ndarray | int:
+        """Actions for one observation (returns one action: an array, or an int for Discrete) or a batch.
+
+        deterministic=True takes the Gaussian mean / the most likely discrete action; False samples.
+        Box actions come back rescaled to and clipped within the action space's bounds.
+        """
+        obs_t, single = self._obs_tensor(obs)
+        with torch.inference_mode():
+            raw = self.actor.deterministic(obs_t) if deterministic else self.actor.sample(obs_t, self._generator)[0]
+        actions = to_env_actions(raw.numpy(), self.spec)
+        if single:
+            return int(actions[0]) if self.spec.discrete else actions[0]
+        return actions  # [batch, *the action space's shape] (Box, MultiDiscrete, MultiBinary), [batch] Discrete
+
+    def value(self, obs: Any) -> np.ndarray | float:
+        """The critic's estimate (in the scale of the rewards it was trained on) for one obs or a batch."""
+        obs_t, single = self._obs_tensor(obs)
+        with torch.inference_mode():
+            values = self.critic(obs_t).numpy()
+        return float(values[0]) if single else values
+
+    @classmethod
+    def from_checkpoint(cls, payload: dict[str, Any], seed: int = 0) -> Policy:
+        """Build from a loaded checkpoint dict (see checkpoint.load_checkpoint)."""
+        try:
+            config = PPOConfig.from_dict(payload["config"], validate=False)
+            spaces = payload.get("spaces")
+            spec = SpaceSpec.from_dict(spaces) if spaces else check_env_supported(config)
+            with torch.random.fork_rng(devices=[]):  # the throwaway initial weights must not move the caller's RNG
+                actor, critic = build_networks(spec, config)
+            actor.load_state_dict(payload["actor"])
+            critic.load_state_dict(payload["critic"])
+        except (KeyError, RuntimeError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"checkpoint weights do not match its config: {type(exc).__name__}: "
+                                  f"{str(exc).splitlines()[0] if str(exc) else ''}") from None
+        normalizer = ObsNormalizer.from_state_dict(payload["obs_rms"]) if payload.get("obs_rms") else None
+        return cls(actor, critic, spec, config, normalizer, int(payload["global_step"]), seed)
+
+
+def load_policy(path: Path | str, seed: int = 0) -> Policy:
+    """The policy stored in a checkpoint file (latest.pt, best.pt, final.pt); CheckpointError if unreadable."""
+    return Policy.from_checkpoint(load_checkpoint(path), seed=seed)
