@@ -11,6 +11,7 @@ import json
 import os
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -28,7 +29,6 @@ from ppo_core.envs.maker import EnvSource, make_env
 from ppo_core.envs.spaces import encode_batch, leaves, obs_parts
 from ppo_core.sharing.bundle import make_bundle, read_bundle
 from ppo_core.sharing.evaluation import evaluate
-from ppo_core.sharing.onnx_export import export_onnx
 from ppo_core.sharing.policy import load_policy
 from ppo_core.sharing.replay import play_episodes
 from ppo_core.store.run_store import RunStore
@@ -106,14 +106,26 @@ def test_resume_and_fork_rebuild_the_same_env(corner, tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_onnx_takes_each_dict_part_as_a_named_input_and_matches_the_policy(corner, tmp_path: Path) -> None:
+def test_a_bundle_of_a_custom_env_run_holds_a_named_input_onnx_and_loads_elsewhere(corner, tmp_path: Path) -> None:
+    out = make_bundle(corner["store"], corner["checkpoint"], tmp_path / "agent.zip", episodes_for_eval=3,
+                      video_seeds=(0,), video_max_steps=12)
+    info = read_bundle(out, tmp_path / "other_home")
+    assert load_policy(info.checkpoint).env_source.env_id == CORNER
+    with zipfile.ZipFile(out) as bundle:
+        card = bundle.read("README.md").decode()
+        (tmp_path / "policy.onnx").write_bytes(bundle.read("policy.onnx"))
+    onnx_matches_the_policy(tmp_path / "policy.onnx", corner["checkpoint"])
+    assert "make_env({'env_id': 'tests.custom_envs:CornerSeeker', 'env_kwargs': {'size': 3}" in card
+    assert '"goal": np.asarray([obs["goal"]], dtype=np.int64)' in card  # the ONNX graph's named inputs
+
+
+def onnx_matches_the_policy(path: Path, checkpoint: Path) -> None:
+    """The bundle's ONNX takes each Dict part as a named input and acts as the policy does (onnxruntime)."""
     import onnxruntime as ort
 
-    info = export_onnx(corner["checkpoint"], tmp_path / "policy.onnx")
-    assert info.input_name == "goal,position" and "goal int64 [batch]" in info.summary()
-    session = ort.InferenceSession(str(tmp_path / "policy.onnx"), providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["goal", "position"]
-    policy = load_policy(corner["checkpoint"])
+    policy = load_policy(checkpoint)
     env = make_env(policy.env_source, flatten=False)
     observations = [env.reset(seed=seed)[0] for seed in range(6)]
     action, value = session.run(None, {"goal": np.array([o["goal"] for o in observations], dtype=np.int64),
@@ -121,19 +133,6 @@ def test_onnx_takes_each_dict_part_as_a_named_input_and_matches_the_policy(corne
     assert action.dtype == np.int64 and action.shape == (6, 2)
     assert np.array_equal(action, np.stack([policy(o) for o in observations]))
     assert np.allclose(value, [policy.value(o) for o in observations], atol=1e-5)
-
-
-@pytest.mark.slow
-def test_a_bundle_of_a_custom_env_run_loads_on_another_lab_home(corner, tmp_path: Path) -> None:
-    out = make_bundle(corner["store"], corner["checkpoint"], tmp_path / "agent.zip", episodes_for_eval=3,
-                      video_seeds=(0,), video_max_steps=12)
-    info = read_bundle(out, tmp_path / "other_home")
-    assert load_policy(info.checkpoint).env_source.env_id == CORNER
-    import zipfile
-
-    card = zipfile.ZipFile(out).read("README.md").decode()
-    assert "make_env({'env_id': 'tests.custom_envs:CornerSeeker', 'env_kwargs': {'size': 3}" in card
-    assert '"goal": np.asarray([obs["goal"]], dtype=np.int64)' in card  # the ONNX graph's named inputs
 
 
 @pytest.mark.parametrize(("env_id", "changes", "act_shape"), [
