@@ -23,11 +23,13 @@ from ppo_core.algorithm.distributions import BernoulliActor, MultiCategoricalAct
 from ppo_core.algorithm.engines import fused_problem_for
 from ppo_core.algorithm.networks import mlp
 from ppo_core.config.engine_fit import fused_refusal
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import check_config, check_env_supported
 from ppo_core.envs.maker import EnvSource, make_env
 from ppo_core.envs.spaces import encode_batch, leaves, obs_parts
-from ppo_core.sharing.bundle import make_bundle, read_bundle
+from ppo_core.sharing.bundle import read_bundle
+from ppo_core.sharing.bundle_writer import make_bundle
 from ppo_core.sharing.evaluation import evaluate
 from ppo_core.sharing.policy import load_policy
 from ppo_core.sharing.replay import play_episodes

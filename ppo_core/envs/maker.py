@@ -30,7 +30,7 @@ from gymnasium.wrappers import FlattenObservation
 
 from ppo_core.common.untrusted import cut
 from ppo_core.config.env_options import module_list
-from ppo_core.config.ppo_config import ConfigError
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.names import resolve_env_id
 from ppo_core.envs.spaces import ACTION_KINDS, action_layout, describe, needs_flattening
 
@@ -159,10 +159,9 @@ def _registered_entry(env_id: str) -> Any:
 
 @functools.cache
 def _quiet_mujoco() -> None:
-    # Late: only for MuJoCo envs (an optional dependency). Without a handler MuJoCo prints every warning and
-    # appends it to MUJOCO_LOG.TXT in the current folder.
+    # Without a handler MuJoCo prints every warning and appends it to MUJOCO_LOG.TXT in the current folder.
     try:
-        import mujoco
+        import mujoco  # late: MUJOCO_GL must be set first (read at import), and only MuJoCo envs pay its ~0.6 s
     except ImportError:
         return
     mujoco.set_mju_user_warning(lambda message: log.debug("mujoco: %s", message))

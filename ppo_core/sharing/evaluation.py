@@ -14,7 +14,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ppo_core.config.ppo_config import ConfigError
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.maker import make_env
 from ppo_core.envs.solved import solved_threshold
 

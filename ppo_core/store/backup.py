@@ -24,13 +24,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from urllib.parse import quote
 
 from ppo_core.common.paths import LabHomeError, lab_home
 from ppo_core.common.records import CheckpointRecord
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 from ppo_core.store.checkpoint import CheckpointError, load_checkpoint
+from ppo_core.store.database import DB_FILENAME, StoreDamagedError, StoreError
 from ppo_core.store.liveness import live_runs
-from ppo_core.store.run_store import DB_FILENAME, RunStore, StoreDamagedError, StoreError
+from ppo_core.store.run_store import RunStore
 
 BACKUP_DIR = "_backups"
 DAMAGED_DIR = "_damaged"
@@ -77,7 +80,6 @@ def quick_check(path: Path) -> list[str]:
     file's content (a disk I/O error, a locked or unopenable file: ``sqlite3.OperationalError``) is raised,
     since only a check that ran can prove damage (issue 21: a removed -wal was taken for damage).
     """
-    from urllib.parse import quote
 
     for option in ("mode=ro", "immutable=1"):  # immutable: a read-only folder without the -shm WAL reads need
         try:
