@@ -17,7 +17,8 @@ from typing import Any
 from ppo_core.common.records import ACTIVE_STATUSES
 from ppo_core.config.values import ConfigError
 from ppo_core.search.grid import NOT_STARTED_MESSAGE, best_run, launch_sweep, resume_grid
-from ppo_core.search.optuna_search import OptunaRunner, create_study, load_study, study_exists
+from ppo_core.search.optuna_runner import OptunaRunner
+from ppo_core.search.optuna_search import create_study, load_study, study_exists
 from ppo_core.search.pbt import PBTRunner
 from ppo_core.search.records import SweepStore, runner_alive
 from ppo_core.search.spec import SweepSpec
@@ -42,9 +43,7 @@ def run_search(manager: Any, spec: SweepSpec, *, resume: bool = False, interrupt
                 log(f"  resumed {len(resume_grid(manager, sweep_id))} unfinished runs")
             outcome = _wait_for_runs(manager, sweeps, sweep_id, interrupted, log)
             if outcome == "interrupted":
-                for run in sweeps.runs(sweep_id):  # else another manager would adopt and train them after we exit
-                    if run["status"] == "queued":
-                        manager.store.set_status(run["id"], "stopped", NOT_STARTED_MESSAGE, expect=("queued",))
+                _unqueue(manager, sweeps, sweep_id)
                 manager.shutdown()
         elif spec.method == "optuna":
             outcome = _run_optuna(manager, spec, sweep_id, resume, interrupted, log)
@@ -59,6 +58,14 @@ def run_search(manager: Any, spec: SweepSpec, *, resume: bool = False, interrupt
         sweeps.close()
 
 
+def _unqueue(manager: Any, sweeps: SweepStore, sweep_id: int) -> None:
+    """An interrupted sweep's queued runs become stopped (not started): else another manager would adopt and
+    train them after the runner exits. A resume starts them again."""
+    for run in sweeps.runs(sweep_id):
+        if run["status"] == "queued":
+            manager.store.set_status(run["id"], "stopped", NOT_STARTED_MESSAGE, expect=("queued",))
+
+
 def _record(manager: Any, sweeps: SweepStore, spec: SweepSpec) -> int:
     if sweeps.find(spec.name) is not None:
         raise ConfigError("name", spec.name, "a sweep name not used before (choose another, or resume that sweep "
@@ -66,6 +73,8 @@ def _record(manager: Any, sweeps: SweepStore, spec: SweepSpec) -> int:
     if spec.method in ("grid", "random"):
         return launch_sweep(manager, spec)
     first = f"{spec.name}-t000" if spec.method == "optuna" else f"{spec.name}-m0"
+    if spec.method == "optuna" and len(spec.seeds) > 1:
+        first += f"-seed{spec.seeds[0]}"
     if manager.store.find_run(first) is not None:
         raise ConfigError("name", spec.name, f"a sweep name whose run names are free ({first!r} is taken)")
     if spec.method == "optuna":
@@ -92,8 +101,9 @@ def _take_over(sweeps: SweepStore, spec: SweepSpec) -> int:
 def _summary(spec: SweepSpec) -> str:
     if spec.optuna is not None:
         o = spec.optuna
-        return (f"{o.trials} Optuna trials ({o.sampler} sampler, {o.pruner} pruner, objective {o.objective}), "
-                f"{spec.max_concurrent} at a time on {spec.executor}")
+        seeds = f" x seeds {', '.join(map(str, spec.seeds))} ({o.aggregate})" if len(spec.seeds) > 1 else ""
+        return (f"{o.trials} Optuna trials{seeds} ({o.sampler} sampler, {o.pruner} pruner, objective {o.objective}), "
+                f"{spec.max_concurrent} runs at a time on {spec.executor}")
     if spec.pbt is not None:
         return (f"PBT population of {spec.pbt.population}, ranked every {spec.pbt.interval:,} steps, "
                 f"{spec.max_concurrent} at a time on {spec.executor}")
@@ -121,13 +131,13 @@ def _wait_for_runs(manager: Any, sweeps: SweepStore, sweep_id: int, interrupted:
 
 def _run_optuna(manager: Any, spec: SweepSpec, sweep_id: int, resume: bool, interrupted: threading.Event,
                 log: Log) -> str:
-
     study = load_study(manager.home, spec.name, spec) if resume else create_study(manager.home, spec)
     runner = OptunaRunner(manager, spec, sweep_id, study, log=log)
     if resume:
         runner.close_orphans()
     outcome = runner.run(interrupted)
     if outcome == "interrupted":
+        _unqueue(manager, SweepStore(manager.home), sweep_id)  # a seed group's runs still waiting for a slot
         manager.shutdown()  # the runs end interrupted, checkpointed
         runner.close_orphans()  # ... and their trials are closed and re-queued: none is left RUNNING
         runner.drain_evaluations()
