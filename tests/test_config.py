@@ -165,11 +165,12 @@ def test_unknown_env_id_is_a_config_error_naming_env_id() -> None:
     assert str(err).startswith("env_id='NoSuchEnvironment-v0' is not allowed: ")
 
 
-class _MultiBinaryActionEnv(gym.Env):
-    """A real Gymnasium env whose action space (MultiBinary) PPO Lab's policies cannot produce."""
+class _TextActionEnv(gym.Env):
+    """A real Gymnasium env whose action space (Text) PPO Lab's policies cannot produce (MultiBinary, once the
+    example here, trains since issue 24)."""
 
     observation_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
-    action_space = gym.spaces.MultiBinary(4)
+    action_space = gym.spaces.Text(4)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):  # type: ignore[override]
         super().reset(seed=seed)
@@ -179,16 +180,16 @@ class _MultiBinaryActionEnv(gym.Env):
         return np.zeros(3, np.float32), 0.0, True, False, {}
 
 
-UNSUPPORTED_ENV_ID = "PPOLabTest/MultiBinaryAction-v0"
+UNSUPPORTED_ENV_ID = "PPOLabTest/TextAction-v0"
 if UNSUPPORTED_ENV_ID not in gym.registry:
-    gym.register(UNSUPPORTED_ENV_ID, entry_point=_MultiBinaryActionEnv)
+    gym.register(UNSUPPORTED_ENV_ID, entry_point=_TextActionEnv)
 
 
 def test_env_with_unsupported_action_space_is_a_config_error_naming_env_id() -> None:
     err = _error(PPOConfig(env_id=UNSUPPORTED_ENV_ID), check_env=True)
     assert err.field_name == "env_id"
     assert UNSUPPORTED_ENV_ID in str(err)
-    assert "MultiBinary" in str(err)
+    assert "Text" in str(err)
 
 
 @pytest.mark.parametrize("env_id", ["LunarLanderContinuous-v3", "Pendulum-v1", "CartPole-v1"])
@@ -321,7 +322,7 @@ def test_field_specs_cover_every_field_in_declaration_order() -> None:
         assert spec.help.strip()
         assert spec.default == getattr(PPOConfig(), spec.name)
         assert spec.live == (spec.name in LIVE_FIELDS)
-        assert spec.kind in (int, float, bool, str)
+        assert spec.kind in (int, float, bool, str, dict)  # dict: env_kwargs (issue 24)
     assert {s.name for s in specs if s.live} == set(LIVE_FIELDS)
 
 

@@ -44,4 +44,4 @@ def flag_name(spec: FieldSpec) -> str:
 def metavar(spec: FieldSpec) -> str:
     if spec.choices:
         return "{" + ",".join(spec.choices) + "}"
-    return {bool: "BOOL", int: "INT", float: "FLOAT"}.get(spec.kind, "TEXT")
+    return {bool: "BOOL", int: "INT", float: "FLOAT", dict: "JSON"}.get(spec.kind, "TEXT")

@@ -16,8 +16,17 @@ if TYPE_CHECKING:
     from ppo_core.config.ppo_config import PPOConfig
 
 
-def fused_refusal(cfg: PPOConfig) -> str | None:
-    """Why the fused engine cannot run ``cfg``'s networks, or None when it can."""
+#: The actor classes of action kinds whose heads the fused engine does not derive (issue 24: factorised heads,
+#: ppo_core/algorithm/distributions.py); the sentence is the one its module inspection gives.
+FACTORED_ACTORS = {"multi_discrete": "MultiCategoricalActor", "multi_binary": "BernoulliActor"}
+
+
+def fused_refusal(cfg: PPOConfig, action_kind: str | None = None) -> str | None:
+    """Why the fused engine cannot run ``cfg``'s networks, or None when it can. ``action_kind`` (the env's,
+    once known: envs.factory.check_config_env) adds the actor's head."""
+    if action_kind in FACTORED_ACTORS:
+        return (f"the actor is a {FACTORED_ACTORS[action_kind]}; it derives the heads of GaussianActor, "
+                "CategoricalActor only")
     if cfg.layer_norm:
         return "it derives Linear layers and activations only, not LayerNorm (layer_norm=true)"
     if cfg.activation not in FUSED_ACTIVATIONS:

@@ -12,7 +12,7 @@ import difflib
 import json
 import math
 import platform
-from collections.abc import Collection, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_type_hints
@@ -22,6 +22,7 @@ import yaml
 from ppo_core.common.choices import ACTIVATIONS, ENGINES, REWARD_MODES, VECTOR_MODES
 from ppo_core.common.untrusted import UntrustedTextError, load_file
 from ppo_core.config.engine_fit import fused_refusal
+from ppo_core.config.env_options import KWARGS_RULE, MODULES_RULE, parse_kwargs, parse_modules
 from ppo_core.config.values import (
     MAX_LAYER_WIDTH,
     MAX_LAYERS,
@@ -63,6 +64,8 @@ def hp(
     optional: bool = False,
     layers: bool = False,
     choices: Collection[str] | None = None,
+    parse: Callable[[Any], Any] | None = None,
+    rule: str | None = None,
 ) -> Any:
     """Declare one hyperparameter: its default, help, group and allowed range.
 
@@ -70,11 +73,15 @@ def hp(
     value be ``None`` to switch the feature off (target_kl, max_grad_norm). ``layers`` marks a text field
     holding hidden-layer widths ("64,64"; lists are accepted and written that way). ``choices`` is a list of
     ppo_core.common.choices, kept by reference and read at each use, so one registered there is allowed everywhere.
+    ``parse`` turns a value (text from the CLI / form, or a file's value) into the field's one form, raising
+    ValueError when it cannot; ``rule`` is then the allowed-values text (env_kwargs, env_modules).
     """
     assert group in GROUPS, group
     meta = {"help": help, "group": group, "low": low, "high": high,
             "low_open": low_open, "high_open": high_open, "optional": optional, "layers": layers,
-            "choices": choices}
+            "choices": choices, "parse": parse, "rule": rule}
+    if isinstance(default, dict):  # a mutable default: each config gets its own copy
+        return field(default_factory=lambda: dict(default), metadata=meta)
     return field(default=default, metadata=meta)
 
 
@@ -83,8 +90,15 @@ class PPOConfig:
     """The complete description of one PPO training run."""
 
     # environment
-    env_id: str = hp("LunarLanderContinuous-v3", "Gymnasium environment id (Box or Discrete actions).",
-                     group="environment")
+    env_id: str = hp("LunarLanderContinuous-v3", "Gymnasium environment id, or a class / registered id in your own "
+                                                 "module as package.module:Name (observations: Box, Discrete, "
+                                                 "Dict, Tuple...; actions: Box, Discrete, MultiDiscrete, "
+                                                 "MultiBinary).", group="environment")
+    env_kwargs: dict = hp({}, "Keyword arguments for the environment (gym.make / the class), e.g. {\"size\": 2}.",
+                          group="environment", parse=parse_kwargs, rule=KWARGS_RULE)
+    env_modules: str | None = hp(None, "Modules imported before the environment is made, comma-separated: a "
+                                       "package that registers its envs on import (like RL Zoo's --gym-packages).",
+                                 group="environment", optional=True, parse=parse_modules, rule=MODULES_RULE)
     num_envs: int = hp(16, "Environments stepped in parallel by the vector env.", group="environment",
                        low=1, high=256)
     vector_mode: str = hp("sync", "'sync' steps all envs in this process; 'async' in subprocesses.",

@@ -8,7 +8,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any, get_args
 
 from ppo_core.common.untrusted import cut, quote
@@ -59,9 +60,14 @@ class FieldSpec:
     choices: tuple[str, ...] | None
     live: bool
     layers: bool = False  # hidden-layer widths as text, "64,64"
+    rule: str | None = None  # the allowed-values text of a parsed field (env_kwargs, env_modules)
+    # hp()'s parse: a value into the field's one form, ValueError when it cannot (env_kwargs, env_modules)
+    parse: Callable[[Any], Any] | None = field(default=None, compare=False, repr=False)
 
     def range_text(self) -> str:
         """Human-readable allowed values, e.g. '(0, 1]' or one of 'relu', 'tanh'."""
+        if self.rule:
+            return self.rule + (" or none" if self.optional else "")
         if self.choices:
             return "one of " + ", ".join(repr(c) for c in self.choices)
         if self.layers:
@@ -83,8 +89,10 @@ class FieldSpec:
 def spec_of(f: dataclasses.Field, hint: Any) -> FieldSpec:
     m = f.metadata
     choices = None if m["choices"] is None else tuple(m["choices"])  # read now: a registry may have grown
-    return FieldSpec(f.name, base_kind(hint), f.default, m["help"], m["group"], m["low"], m["high"],
-                     m["low_open"], m["high_open"], m["optional"], choices, f.name in LIVE_FIELDS, m["layers"])
+    default = f.default_factory() if f.default is dataclasses.MISSING else f.default  # env_kwargs: a fresh {}
+    return FieldSpec(f.name, base_kind(hint), default, m["help"], m["group"], m["low"], m["high"],
+                     m["low_open"], m["high_open"], m["optional"], choices, f.name in LIVE_FIELDS, m["layers"],
+                     m["rule"], m["parse"])
 
 
 def base_kind(hint: Any) -> type:
@@ -100,7 +108,13 @@ def coerce_to(spec: FieldSpec, value: Any) -> Any:
     if value is None or (isinstance(value, str) and value.strip().lower() in ("none", "null", "")):
         if spec.optional:
             return None
-        raise ConfigError(spec.name, value, f"a value is required ({spec.range_text()})")
+        if spec.parse is None:  # a parsed field decides itself what an empty value means (env_kwargs: {})
+            raise ConfigError(spec.name, value, f"a value is required ({spec.range_text()})")
+    if spec.parse is not None:
+        try:
+            return spec.parse(value)
+        except ValueError:
+            raise ConfigError(spec.name, value, spec.range_text()) from None
     if spec.layers:
         return format_layers(parse_layers(spec.name, value))
     try:
@@ -133,6 +147,12 @@ def coerce_to(spec: FieldSpec, value: Any) -> Any:
 
 def check_field(f: dataclasses.Field, hint: Any, value: Any) -> None:
     spec = spec_of(f, hint)
+    if spec.parse is not None and value is not None:
+        try:
+            spec.parse(value)
+        except ValueError:
+            raise ConfigError(f.name, value, spec.range_text()) from None
+        return
     if value is None:
         if not spec.optional:
             raise ConfigError(f.name, value, f"a value is required ({spec.range_text()})")
