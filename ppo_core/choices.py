@@ -20,3 +20,13 @@ ENGINES = ("auto", "autograd", "fused")
 VECTOR_MODES = ("sync", "async")
 #: How rewards are normalised before GAE (the trainer, with ppo_core.normalization).
 REWARD_MODES = ("standardize_rollout", "scale_returns", "none")
+#: A recurrent layer between the observation and the actor's (and critic's) MLP (ppo_core.recurrent).
+RECURRENT = ("none", "lstm", "gru")
+#: mask_velocity: the observation components that are velocities, zeroed as RL Zoo's *NoVel envs do
+#: (sb3-contrib's MaskVelocityWrapper). Keyed by canonical env id.
+VELOCITY_INDICES: dict[str, tuple[int, ...]] = {
+    "CartPole-v1": (1, 3),  # cart velocity, pole angular velocity
+    "Pendulum-v1": (2,),  # angular velocity
+    "LunarLander-v3": (2, 3, 5),  # x / y velocity, angular velocity
+    "LunarLanderContinuous-v3": (2, 3, 5),
+}

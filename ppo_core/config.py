@@ -19,7 +19,7 @@ from typing import Any, get_args, get_type_hints
 
 import yaml
 
-from ppo_core.choices import ACTIVATIONS, ENGINES, REWARD_MODES, VECTOR_MODES
+from ppo_core.choices import ACTIVATIONS, ENGINES, RECURRENT, REWARD_MODES, VECTOR_MODES, VELOCITY_INDICES
 from ppo_core.untrusted import UntrustedTextError, cut, load_file, quote
 
 GROUPS = ("environment", "rollout", "optimisation", "loss", "network", "normalisation", "run", "evaluation",
@@ -99,6 +99,10 @@ class PPOConfig:
     bootstrap_truncation: bool = hp(True, "At a time-limit truncation, bootstrap from the critic's value "
                                           "of the final observation instead of treating it as a death.",
                                     group="environment")
+    mask_velocity: bool = hp(False, "Zero the velocity components of the observation (CartPole, Pendulum, "
+                                    "LunarLander(Continuous)), as RL Zoo's *NoVel envs: a partially observed "
+                                    "task that needs memory (recurrent). Evaluation and replay rebuild it.",
+                             group="environment")
     # rollout
     num_steps: int = hp(256, "Steps per environment in each rollout (batch = num_envs * num_steps).",
                         group="rollout", low=1, high=100_000)
@@ -148,6 +152,15 @@ class PPOConfig:
                                  "ppo_core/choices.py lists them).", group="network", choices=ACTIVATIONS)
     layer_norm: bool = hp(False, "LayerNorm after each hidden layer's Linear, before the activation (runs on the "
                                  "autograd engine).", group="network")
+    recurrent: str = hp("none", "A recurrent layer (lstm or gru) between the observation and the actor's MLP, "
+                                "trained on whole env sequences with truncated backprop over the rollout "
+                                "(autograd engine, workers=1); 'none': feed-forward.", group="network",
+                        choices=RECURRENT)
+    rnn_hidden_size: int = hp(64, "Units of the recurrent layer (with recurrent).", group="network", low=1,
+                              high=MAX_LAYER_WIDTH)
+    rnn_layers: int = hp(1, "Stacked recurrent layers (with recurrent).", group="network", low=1, high=4)
+    critic_rnn: bool = hp(True, "With recurrent: the critic has its own recurrent layer (false: a feed-forward "
+                                "critic on the observation).", group="network")
     log_std_init: float = hp(-0.5, "Initial state-independent log std of the Gaussian policy.",
                              group="network", low=-20.0, high=2.0)
     ortho_init: bool = hp(False, "Orthogonal initialisation (gain sqrt 2, 0.01 policy head, 1 value head).",
@@ -281,12 +294,35 @@ class PPOConfig:
                               f"must divide the batch num_envs*num_steps = {self.batch_size} into whole "
                               "minibatches (divisors near it: "
                               f"{_near_divisors(self.batch_size, self.num_minibatches)})")
+        self._check_recurrent()
         self._check_engine()
         self._check_workers()
         if self.stop_when_solved and not self.eval_every:
             raise ConfigError("stop_when_solved", True, "needs eval_every > 0: 'solved' is decided by the "
                                                         "periodic deterministic evaluation")
         return self
+
+    def _check_recurrent(self) -> None:
+        """What a recurrent policy (sequence minibatches, ppo_core.sequences) and mask_velocity cannot combine with."""
+        if self.mask_velocity and ENV_ALIASES.get(self.env_id, self.env_id) not in VELOCITY_INDICES:
+            raise ConfigError("mask_velocity", True, "knows the velocities of " + ", ".join(VELOCITY_INDICES)
+                              + f" only, not of {self.env_id}")
+        if self.recurrent == "none":
+            return
+        if self.workers != 1:
+            raise ConfigError("workers", self.workers, f"1 with recurrent={self.recurrent!r}: the second process "
+                                                       "trains the critic with the fused engine, which has no "
+                                                       "recurrent layer")
+        if self.engine == "fused":
+            raise ConfigError("engine", self.engine, f"the fused engine has no hand-derived gradient of a recurrent "
+                                                     f"layer (recurrent={self.recurrent!r}): use 'auto' or "
+                                                     "'autograd'")
+        n_envs, mbs = self.num_envs, self.num_minibatches
+        whole = n_envs % mbs == 0 if mbs <= n_envs else (mbs % n_envs == 0 and self.num_steps % (mbs // n_envs) == 0)
+        if not whole:
+            raise ConfigError("num_minibatches", mbs, f"with recurrent, a minibatch is whole env sequences: a divisor "
+                                                      f"of num_envs={n_envs}, or a multiple of it that divides each "
+                                                      f"env's {self.num_steps} steps into equal pieces")
 
     def _check_engine(self) -> None:
         """engine='fused' only where the fused engine can run the network (it inspects the built modules)."""

@@ -15,6 +15,7 @@ import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorEnv
 
 from ppo_core.config import ENV_ALIASES, ConfigError, PPOConfig
+from ppo_core.partial_obs import maybe_masked
 from ppo_core.untrusted import cut
 
 _EXAMPLES = "e.g. LunarLanderContinuous-v3, Pendulum-v1, BipedalWalker-v3, LunarLander-v3, CartPole-v1"
@@ -145,10 +146,10 @@ def to_env_actions(actions: np.ndarray, spec: SpaceSpec) -> np.ndarray:
     return np.clip(actions, low, high).astype(np.float32, copy=False)
 
 
-def _make_one(env_id: str) -> gym.Env:
+def _make_one(env_id: str, mask_velocity: bool = False) -> gym.Env:
     # Module-level (not a lambda) so AsyncVectorEnv can pickle it. The passive env checker only
     # re-validates spaces we already checked and costs time on every step.
-    return gym.make(env_id, disable_env_checker=True)
+    return maybe_masked(gym.make(env_id, disable_env_checker=True), env_id, mask_velocity)
 
 
 class SameStepVectorEnv:
@@ -211,7 +212,7 @@ def make_vec_env(cfg: PPOConfig, seed: int, num_envs: int | None = None) -> Vect
     """
     canonical, _ = resolve_env_id(cfg.env_id)
     check_env_supported(cfg.env_id)
-    fns = [functools.partial(_make_one, canonical) for _ in range(num_envs or cfg.num_envs)]
+    fns = [functools.partial(_make_one, canonical, cfg.mask_velocity) for _ in range(num_envs or cfg.num_envs)]
     if cfg.vector_mode == "async":
         envs = AsyncVectorEnv(fns, shared_memory=True, copy=True, autoreset_mode=AutoresetMode.SAME_STEP)
         envs.action_space.seed(seed)
@@ -220,7 +221,9 @@ def make_vec_env(cfg: PPOConfig, seed: int, num_envs: int | None = None) -> Vect
     return SameStepVectorEnv(fns)
 
 
-def make_render_env(env_id: str) -> gym.Env:
-    """One env rendering rgb_array frames, for replays (old ids are mapped like in training)."""
+def make_render_env(env_id: str, mask_velocity: bool = False) -> gym.Env:
+    """One env rendering rgb_array frames, for replays (old ids are mapped like in training; the frames show
+    everything, the policy sees what its run saw)."""
     check_env_supported(env_id)
-    return gym.make(resolve_env_id(env_id)[0], render_mode="rgb_array")
+    canonical = resolve_env_id(env_id)[0]
+    return maybe_masked(gym.make(canonical, render_mode="rgb_array"), canonical, mask_velocity)

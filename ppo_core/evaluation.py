@@ -15,6 +15,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from ppo_core.config import ConfigError
+from ppo_core.partial_obs import masks_velocity, maybe_masked
 from ppo_core.solved import solved_threshold
 
 #: Episodes stepped side by side. Batching the policy's forward pass is where the speed comes from;
@@ -141,7 +142,11 @@ def _run_episodes(
     from ppo_core.envs import resolve_env_id
 
     # The env checker only re-validates spaces on every step; training disables it too.
-    envs = [gym.make(resolve_env_id(env_id)[0], disable_env_checker=True) for _ in range(width)]
+    canonical = resolve_env_id(env_id)[0]
+    envs = [maybe_masked(gym.make(canonical, disable_env_checker=True), canonical, masks_velocity(policy))
+            for _ in range(width)]
+    # A recurrent policy's state per env, fresh with each episode it starts (None: a feed-forward policy).
+    states: list[np.ndarray] | None = [policy.initial_state(1)[0]] * width if _recurrent(policy) else None
     returns = [math.nan] * episodes
     lengths = [0] * episodes
     # Per env: the episode it is playing (None when idle), its latest observation and running totals.
@@ -158,6 +163,8 @@ def _run_episodes(
             return
         playing[k] = next_episode
         obs[k], _ = envs[k].reset(seed=seed + next_episode)
+        if states is not None:
+            states[k] = policy.initial_state(1)[0]
         ret[k], steps[k] = 0.0, 0
         next_episode += 1
 
@@ -168,7 +175,8 @@ def _run_episodes(
             active = [k for k in range(width) if playing[k] is not None]
             if not active:
                 break
-            actions = _act_in_fixed_rows(policy, {k: (seed + playing[k], obs[k]) for k in active}, deterministic)
+            actions = _act_in_fixed_rows(policy, {k: (seed + playing[k], obs[k]) for k in active}, deterministic,
+                                         states)
             for k in active:
                 obs[k], reward, terminated, truncated, _ = envs[k].step(_one_action(actions[k]))
                 ret[k] += float(reward)
@@ -187,10 +195,16 @@ def _run_episodes(
     return returns, lengths
 
 
+def _recurrent(policy: Any) -> bool:
+    return bool(getattr(policy, "recurrent", False))
+
+
 def _act_in_fixed_rows(
-    policy: EvaluablePolicy, playing: dict[int, tuple[int, Any]], deterministic: bool
+    policy: EvaluablePolicy, playing: dict[int, tuple[int, Any]], deterministic: bool,
+    states: list[np.ndarray] | None = None,
 ) -> dict[int, np.ndarray]:
-    """Actions for ``{env: (env_seed, obs)}``, each episode's obs in row ``env_seed % POLICY_BATCH_ROWS``.
+    """Actions for ``{env: (env_seed, obs)}``, each episode's obs in row ``env_seed % POLICY_BATCH_ROWS``
+    (with ``states``, a recurrent policy's state per env: read and advanced, in the same rows).
 
     Two episodes wanting the same row (possible when episodes finish at very different speeds) go into
     separate batches; unused rows hold zeros, which cannot affect the other rows' results.
@@ -209,7 +223,15 @@ def _act_in_fixed_rows(
         stacked = np.zeros((POLICY_BATCH_ROWS, *first.shape), dtype=first.dtype)
         for row, k in batch.items():
             stacked[row] = playing[k][1]
-        out = np.asarray(policy(stacked, deterministic=deterministic))
+        if states is None:
+            out = np.asarray(policy(stacked, deterministic=deterministic))
+        else:
+            state = np.zeros((POLICY_BATCH_ROWS, len(states[0])), dtype=np.float32)
+            for row, k in batch.items():
+                state[row] = states[k]
+            out, _, state = policy.step(stacked, state, deterministic=deterministic)
+            for row, k in batch.items():
+                states[k] = state[row]
         for row, k in batch.items():
             actions[k] = out[row]
     return actions

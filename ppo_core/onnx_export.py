@@ -11,6 +11,8 @@ Graph contract (``FORMAT_VERSION`` 1, opset ``DEFAULT_OPSET``):
 - input ``obs``: float32 ``[batch, obs_dim]``, batch dynamic;
 - output ``action``: float32 ``[batch, action_dim]`` (Box) or int64 ``[batch]`` (Discrete);
 - output ``value`` (unless ``include_value=False``): float32 ``[batch]``, the critic's estimate;
+- a recurrent policy (``recurrent``) also takes input ``state`` float32 ``[batch, state_size]`` (zeros where an
+  episode starts) and returns output ``state_out`` (the state to feed with the next observation), last;
 - ``metadata_props``: ``format``, ``format_version``, ``env_id``, ``global_step``, ``library_version``,
   ``code_version``, ``input_names``, ``output_names`` (comma separated), ``action_space`` (SpaceSpec JSON),
   ``obs_normalization`` (``included`` / ``none``).
@@ -38,6 +40,8 @@ DEFAULT_OPSET = 18
 INPUT_NAME = "obs"
 ACTION_NAME = "action"
 VALUE_NAME = "value"
+STATE_NAME = "state"
+STATE_OUT_NAME = "state_out"
 #: Rows of the example input the graph is traced with; 1 would let torch.export specialise the batch to 1.
 _TRACE_BATCH = 4
 
@@ -68,6 +72,8 @@ class ExportInfo:
         action = "int64 [batch]" if self.discrete else f"float32 [batch, {self.action_dim}]"
         outputs = f"{ACTION_NAME} {action}" + (f", {VALUE_NAME} float32 [batch]" if VALUE_NAME in self.output_names
                                                else "")
+        if STATE_OUT_NAME in self.output_names:
+            outputs += f", {STATE_OUT_NAME} float32 [batch, state_size] (feed it back as {STATE_NAME})"
         return (f"wrote {self.path} ({self.size_bytes / 1024:.1f} KB, opset {self.opset}): {self.env_id} at step "
                 f"{self.global_step:,}; input {self.input_name} float32 [batch, {self.obs_dim}] -> {outputs}")
 
@@ -99,6 +105,8 @@ def export_onnx(checkpoint_path: Path | str, out_path: Path | str, *, include_va
     except OSError as exc:
         raise ExportError(f"cannot write the ONNX file {out}: {exc.strerror or exc}") from None
     outputs = (ACTION_NAME, VALUE_NAME) if include_value else (ACTION_NAME,)
+    if policy.recurrent:
+        outputs = (*outputs, STATE_OUT_NAME)
     spec = policy.spec
     return ExportInfo(out, len(data), opset, policy.env_id, policy.global_step, spec.obs_dim, spec.discrete,
                       spec.action_dim, INPUT_NAME, outputs, policy.obs_normalizer is not None,
@@ -114,23 +122,30 @@ def build_model(policy: Any, *, include_value: bool = True, opset: int = DEFAULT
 
     onnx = _import_onnx()
     module = _policy_graph(policy, include_value).eval()
-    example = torch.zeros(_TRACE_BATCH, policy.spec.obs_dim, dtype=torch.float32)
+    recurrent = bool(getattr(policy, "recurrent", False))
+    batch = torch.export.Dim("batch")
+    examples: tuple[Any, ...] = (torch.zeros(_TRACE_BATCH, policy.spec.obs_dim, dtype=torch.float32),)
+    inputs, dynamic = [INPUT_NAME], {INPUT_NAME: {0: batch}}
     outputs = [ACTION_NAME, VALUE_NAME] if include_value else [ACTION_NAME]
+    if recurrent:
+        examples += (torch.zeros(_TRACE_BATCH, policy.state_size, dtype=torch.float32),)
+        inputs, dynamic = [*inputs, STATE_NAME], {**dynamic, STATE_NAME: {0: batch}}
+        outputs = [*outputs, STATE_OUT_NAME]
     with _quiet_exporter():
         program = torch.onnx.export(
-            module, (example,), None, input_names=[INPUT_NAME], output_names=outputs, opset_version=opset,
-            dynamo=True, dynamic_shapes={INPUT_NAME: {0: torch.export.Dim("batch")}}, verbose=False)
+            module, examples, None, input_names=inputs, output_names=outputs, opset_version=opset,
+            dynamo=True, dynamic_shapes=dynamic, verbose=False)
     model = program.model_proto
     props = {
         "format": FORMAT, "format_version": str(FORMAT_VERSION), "env_id": policy.env_id,
         "global_step": str(policy.global_step), "library_version": __version__, "code_version": code_version(),
-        "input_names": INPUT_NAME, "output_names": ",".join(outputs),
+        "input_names": ",".join(inputs), "output_names": ",".join(outputs),
         "action_space": json.dumps(policy.spec.to_dict()), "deterministic": "true",
         "obs_normalization": "included" if policy.obs_normalizer is not None else "none",
     }
     onnx.helper.set_model_props(model, props)
     model.doc_string = (f"PPO Lab deterministic policy for {policy.env_id} at step {policy.global_step}: "
-                        f"{INPUT_NAME} float32 [batch, {policy.spec.obs_dim}] -> {', '.join(outputs)}")
+                        f"{', '.join(inputs)} float32 [batch, {policy.spec.obs_dim}] -> {', '.join(outputs)}")
     onnx.checker.check_model(model, full_check=True)
     return model
 
@@ -146,6 +161,8 @@ def _policy_graph(policy: Any, include_value: bool) -> Any:
     """The traceable module; a class defined here because torch is imported late."""
     import torch
 
+    from ppo_core.recurrent import act_step, critic_head
+
     class PolicyGraph(torch.nn.Module):
         """Policy.__call__(deterministic=True) (+ Policy.value) as one traceable module."""
 
@@ -154,7 +171,10 @@ def _policy_graph(policy: Any, include_value: bool) -> Any:
 
             super().__init__()
             self.actor = policy.actor
-            self.critic = policy.critic if include_value else None
+            self.recurrent = bool(getattr(policy, "recurrent", False))
+            self.include_value = include_value
+            # a recurrent critic carries its part of the state even when its value is left out
+            self.critic = policy.critic if include_value or self.recurrent else None
             spec, norm = policy.spec, policy.obs_normalizer
             self.normalize = norm is not None
             if norm is not None:
@@ -175,12 +195,17 @@ def _policy_graph(policy: Any, include_value: bool) -> Any:
                 self.register_buffer("high", torch.from_numpy(high))
                 self.register_buffer("span", torch.from_numpy(high - low))
 
-        def forward(self, obs: torch.Tensor) -> Any:
+        def forward(self, obs: torch.Tensor, state: torch.Tensor | None = None) -> Any:
             x = obs
             if self.normalize:
                 z = (obs.to(torch.float64) - self.obs_mean) / self.obs_std
                 x = torch.clamp(z, -self.obs_clip, self.obs_clip).to(torch.float32)
-            raw = self.actor.deterministic(x)
+            if self.recurrent:
+                features, critic_in, new_state = act_step(self.actor, self.critic, x, state,
+                                                          torch.zeros_like(obs[:, 0]))
+                raw = self.actor.head.deterministic(features)
+            else:
+                raw = self.actor.deterministic(x)
             if self.discrete:
                 action = raw.to(torch.int64) + self.start
             elif self.bounded:
@@ -188,6 +213,9 @@ def _policy_graph(policy: Any, include_value: bool) -> Any:
                 action = torch.minimum(torch.maximum(scaled, self.low), self.high)
             else:
                 action = raw
+            if self.recurrent:
+                value = critic_head(self.critic)(critic_in)
+                return (action, value, new_state) if self.include_value else (action, new_state)
             if self.critic is None:
                 return action
             return action, self.critic(x)
@@ -224,6 +252,9 @@ def _quiet_exporter() -> Iterator[None]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FutureWarning)
             warnings.simplefilter("ignore", DeprecationWarning)
+            # a recurrent layer's weights list (nn.LSTM._flat_weights) is rebuilt during tracing: harmless
+            warnings.filterwarnings("ignore", message=r"The tensor attributes .*_flat_weights", category=UserWarning)
+            warnings.filterwarnings("ignore", message=r"# The axis name: batch", category=UserWarning)
             yield
     finally:
         logger.setLevel(level)

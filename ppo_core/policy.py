@@ -2,6 +2,10 @@
 
 A Policy owns copies of the weights and a frozen copy of the observation statistics, so it neither
 changes while training goes on nor needs the run's folder: a checkpoint file alone is enough.
+
+A recurrent policy (``policy.recurrent``) acts with a state per row: :meth:`Policy.step` takes and returns it
+explicitly (``initial_state(rows)`` at an episode's start); called plainly, the policy keeps one itself and
+:meth:`Policy.reset` starts a new episode.
 """
 
 from __future__ import annotations
@@ -15,8 +19,9 @@ import torch
 from ppo_core.checkpoint import CheckpointError, load_checkpoint
 from ppo_core.config import PPOConfig
 from ppo_core.envs import SpaceSpec, check_env_supported, resolve_env_id, to_env_actions
-from ppo_core.networks import Actor, Critic, build_networks
+from ppo_core.networks import Actor, Critic
 from ppo_core.normalization import ObsNormalizer
+from ppo_core.recurrent import act_step, build_any_networks, critic_head, is_recurrent, state_sizes
 
 
 class Policy:
@@ -32,6 +37,13 @@ class Policy:
         self.obs_normalizer = obs_normalizer
         self.global_step = global_step
         self._generator = torch.Generator().manual_seed(seed)  # for deterministic=False sampling only
+        self.recurrent = is_recurrent(actor)
+        self.state_size = sum(state_sizes(actor, critic)) if self.recurrent else 0
+        self.actor_state_size = state_sizes(actor, critic)[0] if self.recurrent else 0
+        # A recurrent policy called plainly: the state after the last call, and the one that call started from
+        # (what value() reads, so that policy(obs) then policy.value(obs) describe the same step).
+        self._state: np.ndarray | None = None
+        self._state_before: np.ndarray | None = None
 
     def _obs_tensor(self, obs: Any) -> tuple[torch.Tensor, bool]:
         arr = np.asarray(obs, dtype=np.float64)
@@ -50,6 +62,8 @@ class Policy:
         deterministic=True takes the Gaussian mean / the most likely discrete action; False samples.
         Box actions come back rescaled to and clipped within the action space's bounds.
         """
+        if self.recurrent:
+            return self._call_with_own_state(obs, deterministic)
         obs_t, single = self._obs_tensor(obs)
         with torch.inference_mode():
             raw = self.actor.deterministic(obs_t) if deterministic else self.actor.sample(obs_t, self._generator)[0]
@@ -59,11 +73,52 @@ class Policy:
         return actions
 
     def value(self, obs: Any) -> np.ndarray | float:
-        """The critic's estimate (in the scale of the rewards it was trained on) for one obs or a batch."""
+        """The critic's estimate (in the scale of the rewards it was trained on) for one obs or a batch (a
+        recurrent policy: with the state its last plain call started from)."""
+        if self.recurrent:
+            rows = len(np.atleast_2d(np.asarray(obs)))
+            state = self._state_before if self._state_before is not None and len(self._state_before) == rows \
+                else self.initial_state(rows)
+            values = self.step(obs, state)[1]
+            return float(values[0]) if np.asarray(obs).ndim == 1 else values
         obs_t, single = self._obs_tensor(obs)
         with torch.inference_mode():
             values = self.critic(obs_t).numpy()
         return float(values[0]) if single else values
+
+    # ------------------------------------------------------------------ recurrent policies
+    def initial_state(self, rows: int = 1) -> np.ndarray:
+        """The state of ``rows`` fresh episodes: zeros, float32 [rows, state_size] (0 columns if not recurrent)."""
+        return np.zeros((rows, self.state_size), dtype=np.float32)
+
+    def step(self, obs: Any, state: np.ndarray, deterministic: bool = True
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(env actions, critic values, next state) for a batch of observations [rows, obs_dim] and their state
+        [rows, state_size] (``initial_state`` rows where an episode starts)."""
+        obs_t, _ = self._obs_tensor(np.atleast_2d(np.asarray(obs)))
+        with torch.inference_mode():
+            state_t = torch.as_tensor(np.asarray(state, dtype=np.float32)).reshape(len(obs_t), self.state_size)
+            starts = torch.zeros(len(obs_t))
+            features, critic_in, new_state = act_step(self.actor, self.critic, obs_t, state_t, starts)
+            head = self.actor.head
+            raw = head.deterministic(features) if deterministic else head.sample(features, self._generator)[0]
+            values = critic_head(self.critic)(critic_in)
+        return to_env_actions(raw.numpy(), self.spec), values.numpy(), new_state.numpy()
+
+    def reset(self) -> None:
+        """A recurrent policy called plainly: the next call begins a new episode."""
+        self._state = self._state_before = None
+
+    def _call_with_own_state(self, obs: Any, deterministic: bool) -> np.ndarray | int:
+        single = np.asarray(obs).ndim == 1
+        rows = 1 if single else len(obs)
+        if self._state is None or len(self._state) != rows:
+            self._state = self.initial_state(rows)
+        self._state_before = self._state
+        actions, _, self._state = self.step(obs, self._state, deterministic)
+        if single:
+            return int(actions[0]) if self.spec.discrete else actions[0]
+        return actions
 
     @classmethod
     def from_checkpoint(cls, payload: dict[str, Any], seed: int = 0) -> Policy:
@@ -73,7 +128,7 @@ class Policy:
             spaces = payload.get("spaces")
             spec = SpaceSpec.from_dict(spaces) if spaces else check_env_supported(config.env_id)
             with torch.random.fork_rng(devices=[]):  # the throwaway initial weights must not move the caller's RNG
-                actor, critic = build_networks(spec, config)
+                actor, critic = build_any_networks(spec, config)
             actor.load_state_dict(payload["actor"])
             critic.load_state_dict(payload["critic"])
         except (KeyError, RuntimeError, TypeError, ValueError) as exc:

@@ -26,6 +26,7 @@ from ppo_core.buffer import RolloutBatch
 from ppo_core.engines import Engine, Minibatch
 from ppo_core.engines.autograd import clipped_surrogate_loss, minibatch_loss, value_loss
 from ppo_core.records import DIAGNOSTIC_NAMES
+from ppo_core.sequences import minibatch_units, split_minibatches
 
 if TYPE_CHECKING:
     from ppo_core.config import PPOConfig
@@ -111,7 +112,7 @@ def ppo_update(engine: Engine, batch: RolloutBatch, settings: LossSettings, gene
     Stops early (target-KL) once an epoch's mean approx KL exceeds target_kl, and at once, with
     ``problem`` set, when a loss or a parameter stops being finite.
     """
-    orders = minibatch_orders(batch.size, settings.update_epochs, generator)
+    orders = minibatch_orders(minibatch_units(batch, settings.num_minibatches), settings.update_epochs, generator)
     return update_part(engine, batch, settings, orders)
 
 
@@ -137,13 +138,12 @@ def _run_epochs(engine: Engine, batch: RolloutBatch, settings: LossSettings, ord
                      *((batch.returns, batch.values) if trains_critic else (None,) * 2))
     owned = [trains_actor, trains_critic, trains_actor, trains_actor, trains_actor]
     combine = partner.combined_grad_norm if partner is not None else None
-    mb_size = batch.size // settings.num_minibatches
     no_log_ratios = torch.zeros(batch.size)  # the critic's side of a split update has none
     epoch_means: list[torch.Tensor] = []
     problem = None
     for epoch in range(settings.update_epochs):
         policy, value, entropy, log_ratios = [], [], [], []
-        for mb in rows.shuffled(orders[epoch], mb_size):
+        for mb in split_minibatches(batch, rows, orders[epoch], settings.num_minibatches):
             out = engine.step(mb, settings, combine)
             policy.append(out.policy_loss)
             value.append(out.value_loss)

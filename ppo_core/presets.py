@@ -143,6 +143,54 @@ CARTPOLE = PPOConfig(
     checkpoint_history_every=5_000,  # 20 snapshots of a short run, to watch it learn
 )
 
+# Partially observed tasks (mask_velocity, as RL Zoo's *NoVel envs) for recurrent policies. The settings are RL
+# Zoo's ppo_lstm.yml ones where PPO Lab has them (sb3-contrib's MlpLstmPolicy: an LSTM, then 64x64 tanh MLPs,
+# a critic LSTM of its own, orthogonal init, max_grad_norm 0.5); its clip-range schedule and gSDE are not
+# here. BENCHMARKS.md (issue 26) has what they reach against sb3-contrib's RecurrentPPO on the same seeds.
+_MEMORY = {"mask_velocity": True, "recurrent": "lstm", "rnn_hidden_size": 64, "critic_rnn": True}
+
+CARTPOLE_NOVEL = CARTPOLE.replace(
+    **_MEMORY,
+    checkpoint_history_every=10_000,
+)
+
+PENDULUM_NOVEL = PENDULUM.replace(
+    **_MEMORY,
+    num_envs=4,
+    num_steps=1024,
+    update_epochs=10,
+    num_minibatches=32,  # SB3's batch_size 128: each env's 1024 steps cut into 8 sequences of 128
+    learning_rate=1e-3,
+    gamma=0.9,
+    gae_lambda=0.95,
+    norm_obs=False,
+    reward_mode="none",
+    total_timesteps=100_000,
+)
+
+# LunarLanderContinuous without its velocities (RL Zoo's LunarLanderContinuousNoVel: 16 envs, 1024 steps,
+# batch 64, 4 epochs, gamma 0.999, GAE 0.98, ent_coef 0.01); minibatches of whole env sequences here.
+LANDER_NOVEL = SEED.replace(
+    **_MEMORY,
+    bootstrap_truncation=True,
+    num_envs=16,
+    num_steps=1024,
+    gamma=0.999,
+    gae_lambda=0.98,
+    learning_rate=3e-4,
+    update_epochs=4,
+    num_minibatches=64,  # each env's 1024 steps cut into 4 sequences of 256
+    max_grad_norm=0.5,
+    ent_coef=0.01,
+    hidden_size=64,
+    activation="tanh",
+    log_std_init=0.0,
+    ortho_init=True,
+    total_timesteps=3_000_000,
+    target_return=None,
+    best_min_return=None,
+)
+
 #: Every named preset. Treat as read-only; use :func:`get_preset` for a copy you may change.
 PRESETS: dict[str, PPOConfig] = {
     "seed": SEED,
@@ -150,6 +198,9 @@ PRESETS: dict[str, PPOConfig] = {
     "fastest": FASTEST,
     "pendulum": PENDULUM,
     "cartpole": CARTPOLE,
+    "cartpole_novel": CARTPOLE_NOVEL,
+    "pendulum_novel": PENDULUM_NOVEL,
+    "lander_novel": LANDER_NOVEL,
 }
 
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from ppo_core.config import ENV_ALIASES, ConfigError
 from ppo_core.evaluation import POLICY_BATCH_ROWS
+from ppo_core.partial_obs import masks_velocity
 from ppo_core.video import DEFAULT_FPS, encode_mp4
 
 #: ``progress(fraction in [0, 1], message)``; the Replay page feeds it to st.progress.
@@ -66,6 +67,8 @@ class EpisodeTrace:
     truncated: bool  # stopped by the env's time limit or by max_steps
     deterministic: bool = True
     fps: int = DEFAULT_FPS
+    # (length,) a recurrent policy's actor state norm before each step's action (its memory); None otherwise
+    hidden_norms: np.ndarray | None = None
     total_return: float = field(init=False)
 
     def __post_init__(self) -> None:
@@ -185,7 +188,7 @@ def play_stream(
 
     from ppo_core.envs import make_render_env
 
-    env = make_render_env(policy.env_id)
+    env = make_render_env(policy.env_id, masks_velocity(policy))
     try:
         time_limit = getattr(env.spec, "max_episode_steps", None) or ASSUMED_EPISODE_STEPS
         cap = min(max_steps, time_limit) if max_steps is not None else time_limit
@@ -221,13 +224,23 @@ def _play_one(
     actions: list[np.ndarray] = []
     values: list[float] = []
     rewards: list[float] = []
+    recurrent = bool(getattr(policy, "recurrent", False))
+    state = policy.initial_state(POLICY_BATCH_ROWS) if recurrent else None  # evaluation's rows, fresh
+    norms: list[float] = []
+    row = seed % POLICY_BATCH_ROWS
     obs, _ = env.reset(seed=seed)
     terminated = truncated = False
     while not (terminated or truncated):
         yield index, (np.asarray(env.render(), dtype=np.uint8) if render else None)
         batch = _in_evaluation_row(obs, seed)
-        action = np.asarray(policy(batch, deterministic=deterministic))[seed % POLICY_BATCH_ROWS]
-        values.append(float(np.asarray(policy.value(obs), dtype=np.float64).reshape(-1)[0]))
+        if state is not None:
+            norms.append(float(np.linalg.norm(np.asarray(state[row, :policy.actor_state_size], np.float64))))
+            out, step_values, state = policy.step(batch, state, deterministic=deterministic)
+            action = np.asarray(out)[row]
+            values.append(float(step_values[row]))
+        else:
+            action = np.asarray(policy(batch, deterministic=deterministic))[row]
+            values.append(float(np.asarray(policy.value(obs), dtype=np.float64).reshape(-1)[0]))
         obs, reward, terminated, truncated, _ = env.step(_env_action(action, discrete))
         actions.append(action.reshape(()) if discrete else action.reshape(-1))
         rewards.append(float(reward))
@@ -241,6 +254,7 @@ def _play_one(
         actions=np.asarray(actions, dtype=action_dtype), values=np.asarray(values, dtype=np.float64),
         rewards=np.asarray(rewards, dtype=np.float64), action_labels=(), terminated=bool(terminated),
         truncated=bool(truncated) and not terminated, deterministic=deterministic,
+        hidden_norms=np.asarray(norms, dtype=np.float64) if recurrent else None,
     )
 
 

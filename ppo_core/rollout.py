@@ -30,6 +30,7 @@ from ppo_core.buffer import RolloutBuffer
 from ppo_core.config import PPOConfig
 from ppo_core.envs import SpaceSpec, make_vec_env, to_env_actions
 from ppo_core.normalization import ObsNormalizer, ReturnScaler
+from ppo_core.sequences import RolloutMemory
 
 _TINY = torch.finfo(torch.float32).tiny
 
@@ -76,6 +77,7 @@ class RolloutShard:
         self.obs_normalizer, self.return_scaler = obs_normalizer, return_scaler
         self.step_clock = np.zeros(config.num_steps)  # perf_counter() after each vector step
         self.lockstep: Lockstep | None = None  # set when another process runs the other shard and statistics move
+        self.memory: RolloutMemory | None = None  # a recurrent policy's per-env state (sequences.py), workers=1
         self._envs: Any = None
         # Current (normalised) observations in the rows of this shard's envs, [num_envs, obs_dim]: the
         # forward passes' input at the full shape (the module docstring says why).
@@ -89,6 +91,8 @@ class RolloutShard:
         """Create and reset this shard's envs; env i of the run is reset with seed reset_seed + i."""
         self._envs = make_vec_env(self.config, reset_seed, num_envs=self.count)
         obs, _ = self._envs.reset(seed=reset_seed + self.first)
+        if self.memory is not None:
+            self.memory.reset()
         every_env_obs = None
         if self.lockstep is not None and self.obs_normalizer is not None:
             # the first observations count for the statistics too (slot 1: the parity of "step -1")
@@ -121,7 +125,8 @@ class RolloutShard:
         other shard and moves the statistics with every env's data; it returns False if either side asked to
         stop (polled at the meeting, so both shards end the rollout at the same step)."""
         cfg, buf, lockstep = self.config, self.buffer, self.lockstep
-        actions = self.actor.actions_from_noise(self._obs, buf.noise[t])[cols]
+        actions = (self.actor.actions_from_noise(self._obs, buf.noise[t]) if self.memory is None
+                   else self.memory.act(t, self._obs, buf.noise[t]))[cols]
         buf.store_step(t, self._obs[cols], actions, cols)
         next_obs, rewards, terminated, truncated, info = envs.step(to_env_actions(actions.numpy(), self.spec))
         dones = terminated | truncated
@@ -138,6 +143,8 @@ class RolloutShard:
                 buf.rewards.numpy()[t, cols] = all_train[cols]
         if cfg.bootstrap_truncation:
             self._bootstrap_truncations(t, truncated & ~terminated, info)
+        if self.memory is not None:
+            self.memory.episodes_ended(dones)
         self.step_clock[t] = time.perf_counter()
         self.set_obs(next_obs, every_env_obs)
         return not stop
@@ -169,6 +176,7 @@ class RolloutShard:
         final[idx + self.first] = np.stack([np.asarray(info["final_obs"][i], dtype=np.float64) for i in idx])
         if self.obs_normalizer is not None:
             final = self.obs_normalizer.normalize(final)
-        values = self.critic(torch.from_numpy(np.asarray(final, dtype=np.float32)))  # (in inference mode)
+        value_of = self.critic if self.memory is None else self.memory.final_values  # (in inference mode)
+        values = value_of(torch.from_numpy(np.asarray(final, dtype=np.float32)))
         rows = torch.from_numpy(idx + self.first)
         self.buffer.bootstrap[t, rows] = self.config.gamma * values[rows]

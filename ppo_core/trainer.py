@@ -56,7 +56,7 @@ from ppo_core.evaluation import EvalResult, evaluate
 from ppo_core.health import HealthMonitor, HealthSignal
 from ppo_core.history import history_path, prune_history
 from ppo_core.kept_evaluations import record_of
-from ppo_core.networks import build_networks, build_optimizer, num_parameters
+from ppo_core.networks import build_optimizer, num_parameters
 from ppo_core.normalization import ObsNormalizer, ReturnScaler
 from ppo_core.parallel import SecondWorker
 from ppo_core.paths import lab_home
@@ -76,6 +76,7 @@ from ppo_core.records import (
     UpdateRecord,
     WeightLoad,
 )
+from ppo_core.recurrent import build_any_networks
 from ppo_core.results import (
     STANDARD_EPISODES,
     STANDARD_SEED,
@@ -85,6 +86,7 @@ from ppo_core.results import (
     training_reset_seed,
 )
 from ppo_core.rollout import RolloutShard, draw_noise
+from ppo_core.sequences import RolloutMemory, SequenceBatch, evaluate_sequences
 
 
 class Trainer:
@@ -104,7 +106,7 @@ class Trainer:
         cfg = self.config
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
-            self.actor, self.critic = build_networks(self.spec, cfg)
+            self.actor, self.critic = build_any_networks(self.spec, cfg)
         self.optimizer = build_optimizer(self.actor, self.critic, cfg)
         self.engine_choice = _choose_engine(cfg, self.actor, self.critic)
         self.engine = make_engine(self.engine_choice.name, self.actor, self.critic, self.optimizer)
@@ -145,6 +147,10 @@ class Trainer:
         self._shard = RolloutShard(cfg, self.spec, self.buffer, self.actor, self.critic, 0, own,
                                    obs_normalizer=self.obs_normalizer, return_scaler=self.return_scaler)
         self._second: SecondWorker | None = None
+        # A recurrent policy's per-env state, carried across steps and rollouts, fresh with every episode.
+        self._memory = (RolloutMemory(self.actor, self.critic, cfg.num_steps, cfg.num_envs)
+                        if cfg.recurrent != "none" else None)
+        self._shard.memory = self._memory
         self._ep_returns = np.zeros(cfg.num_envs, dtype=np.float64)
         self._ep_lengths = np.zeros(cfg.num_envs, dtype=np.int64)
         if resume_from is not None:
@@ -251,15 +257,18 @@ class Trainer:
             complete = second.end_collect(stop=not complete) and complete
         if not complete:
             return None
-        if second is None:
+        if self._memory is not None:
+            evaluate_sequences(self.buffer, self._memory)
+        elif second is None:
             self.buffer.evaluate(self.actor, self.critic)
         else:
             second.begin_values()
             self.buffer.evaluate(self.actor, None)
             second.end_values()
         self._record_episodes()
-        return self.buffer.batch(gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
-                                 standardize=cfg.reward_mode == "standardize_rollout")
+        batch = self.buffer.batch(gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
+                                  standardize=cfg.reward_mode == "standardize_rollout")
+        return batch if self._memory is None else SequenceBatch.of(batch, self._memory)
 
     def apply_update(self, batch: RolloutBatch) -> UpdateStats:
         """One PPO update on ``batch`` at the current learning rate; counts it unless it diverged."""
@@ -701,7 +710,8 @@ def _check_same_networks(saved: dict[str, Any], cfg: PPOConfig, what: str = "bei
     """A resume must build the networks (and the observation statistics) the checkpoint holds. Checkpoints
     from before actor_layers/critic_layers/layer_norm describe them by hidden_size x num_layers."""
     old = PPOConfig.from_dict({k: v for k, v in saved.items() if k in cfg.to_dict()}, validate=False)
-    for name in ("norm_obs", "activation", "layer_norm"):
+    rnn = ("rnn_hidden_size", "rnn_layers", "critic_rnn") if cfg.recurrent != "none" else ()
+    for name in ("norm_obs", "activation", "layer_norm", "recurrent", *rnn):
         if getattr(old, name) != getattr(cfg, name):
             raise ConfigError(name, getattr(cfg, name), f"must match the checkpoint {what} "
                                                         f"({getattr(old, name)!r})")

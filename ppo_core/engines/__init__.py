@@ -28,7 +28,9 @@ from ppo_core import choices
 from ppo_core.engines.autograd import AutogradEngine
 from ppo_core.engines.base import Engine, Minibatch, MinibatchLosses
 from ppo_core.engines.fused import FusedEngine, fused_problem
+from ppo_core.engines.sequence import SequenceEngine
 from ppo_core.networks import CategoricalActor, Critic, GaussianActor
+from ppo_core.recurrent import is_recurrent
 
 if TYPE_CHECKING:
     from ppo_core.networks import FlatAdam
@@ -61,7 +63,7 @@ def choose_engine(requested: str, actor: nn.Module, critic: nn.Module) -> Engine
     """
     if requested == "autograd":
         return EngineChoice("autograd", requested)
-    problem = fused_problem(actor, critic)
+    problem = RECURRENT_PROBLEM if is_recurrent(actor) or is_recurrent(critic) else fused_problem(actor, critic)
     if requested == "fused":
         if problem is not None:
             raise EngineUnsupported(problem)
@@ -72,8 +74,15 @@ def choose_engine(requested: str, actor: nn.Module, critic: nn.Module) -> Engine
 
 
 def make_engine(name: str, actor: nn.Module | None, critic: nn.Module | None, optimizer: FlatAdam) -> Engine:
-    """The engine ``name`` over the networks given (None: the other process trains that one, parallel.py)."""
+    """The engine ``name`` over the networks given (None: the other process trains that one, parallel.py);
+    autograd over recurrent networks is the sequence engine (whole env sequences per minibatch)."""
+    if name == "autograd" and (is_recurrent(actor) or is_recurrent(critic)):
+        return SequenceEngine(actor, critic, optimizer)
     return ENGINES[name](actor, critic, optimizer)
+
+
+#: Why engine=auto trains a recurrent policy on autograd (and engine=fused refuses it).
+RECURRENT_PROBLEM = "it has no hand-derived gradient of a recurrent layer (LSTM/GRU)"
 
 
 @functools.lru_cache(maxsize=128)
