@@ -244,6 +244,7 @@ def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, vid
         "float32 [batch, obs_dim]; outputs `action` (float32 [batch, action_dim] for Box, int64 [batch] for "
         "Discrete: ready for `env.step`) and `value` (float32 [batch], the critic's estimate).",
         "",
+        *_memory_lines(config),
         "## Load it with ppo_core",
         "",
         "```python",
@@ -281,6 +282,25 @@ def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, vid
         "",
     ]
     return "\n".join(lines)
+
+
+def _memory_lines(config: Mapping[str, Any]) -> list[str]:
+    """What a recurrent or velocity-masked agent needs from whoever runs it (nothing for the others)."""
+    from ppo_core.choices import VELOCITY_INDICES
+
+    lines = []
+    recurrent = config.get("recurrent") or "none"
+    if recurrent != "none":
+        lines += [f"**A recurrent policy** ({recurrent}, {config.get('rnn_hidden_size')} units): it remembers the "
+                  "episode so far. With ppo_core call `policy.reset()` after every `env.reset()`; with onnxruntime "
+                  "feed input `state` (float32 zeros of shape [1, state_size] at an episode's start) and give "
+                  "each step's output `state_out` back as the next step's `state`.", ""]
+    if config.get("mask_velocity"):
+        indices = list(VELOCITY_INDICES.get(str(config.get("env_id")), ()))
+        lines += [f"**Trained without velocities** (`mask_velocity`): observation components {indices} were "
+                  "zeroed; wrap the env with `ppo_core.partial_obs.MaskVelocity(env, "
+                  f"{tuple(indices)})` (or zero them yourself) before acting.", ""]
+    return lines
 
 
 def _result_text(evaluation: Mapping[str, Any], env_id: str) -> str:

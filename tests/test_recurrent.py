@@ -257,3 +257,17 @@ def test_compare_gives_the_lstm_group_its_verdict_over_the_mlp_group(cue_runs: d
     assert "recurrent" in diff.to_string()
     [sentence] = compare.verdicts(compare.pick_stats(groups, scores, compare.SCORE_EVALUATION, n_resamples=500))
     assert sentence.startswith(f"A (group {members['lstm']}) beats B (group {members['none']})"), sentence
+
+
+@pytest.mark.slow
+def test_an_lstm_agent_bundles_and_its_card_says_how_to_carry_the_state(cue_runs: dict[str, Path],
+                                                                          tmp_path: Path) -> None:
+    from ppo_core.bundle import make_bundle, read_bundle
+    from ppo_core.store import RunStore
+
+    out = make_bundle(RunStore(tmp_path / "home"), cue_runs["lstm"], tmp_path / "agent.zip", episodes_for_eval=10,
+                      video_seeds=(1,))
+    info = read_bundle(out, tmp_path / "unpacked")
+    card = info.readme.read_text()
+    assert "A recurrent policy" in card and "state_out" in card
+    assert info.onnx is not None and evaluate(load_policy(info.checkpoint), episodes=10).mean > 0.8

@@ -1,0 +1,222 @@
+"""Recurrent PPO on partially observed tasks (issue 26) against sb3-contrib's RecurrentPPO, same seeds, same machine.
+
+``cartpole``: CartPole with its velocities masked. Ours (the ``cartpole_novel`` preset, stopping once the
+100-episode training mean reaches 475, as ``python -m ppo_core train --preset cartpole_novel`` does) and
+RecurrentPPO with RL Zoo's ppo_lstm.yml CartPoleNoVel-v1 settings, stopped by the same rule checked at the same
+point (after each update); steps and training wall-clock to 475, and each final policy's standard evaluation.
+The feed-forward baseline (the ``cartpole`` preset, masked) trains its 100,000 steps.
+``pendulum``: Pendulum with its velocity masked, 100,000 steps: ``pendulum_novel`` against RecurrentPPO with RL
+Zoo's PendulumNoVel-v1 settings (gSDE included: it is Zoo's tuned setting), both scored by the lab's standard
+evaluation (100 episodes, env seeds 1,000,000-1,000,099; RecurrentPPO acting through an adapter that carries its
+LSTM state per episode).
+``cost``: steps/s of ``lander_novel`` with its LSTM and with ``recurrent=none`` (the same MLP otherwise),
+alternating, one rollout + update each.
+
+Every measurement runs in its own process (bench.common); results go to bench/results/recurrent-*.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from collections import deque
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from bench import common
+from bench.common import dispatch, emit_result, log, machine_info, median, parse_int_list, quiet_single_thread
+
+TARGET = 475.0
+#: RL Zoo's hyperparams/ppo_lstm.yml (sb3-contrib RecurrentPPO, MlpLstmPolicy defaults: LSTM 256, critic LSTM).
+ZOO = {
+    "cartpole": {"n_envs": 8, "n_steps": 32, "batch_size": 256, "gae_lambda": 0.8, "gamma": 0.98, "n_epochs": 20,
+                 "ent_coef": 0.0, "learning_rate": "lin_0.001", "clip_range": "lin_0.2", "total": 100_000},
+    "pendulum": {"n_envs": 4, "n_steps": 1024, "gae_lambda": 0.95, "gamma": 0.9, "n_epochs": 10, "ent_coef": 0.0,
+                 "learning_rate": 1e-3, "clip_range": 0.2, "use_sde": True, "sde_sample_freq": 4, "total": 100_000},
+}
+ENV_IDS = {"cartpole": "CartPole-v1", "pendulum": "Pendulum-v1"}
+
+
+def _schedule(value: Any) -> Any:
+    if isinstance(value, str) and value.startswith("lin_"):
+        start = float(value[4:])
+        return lambda progress_remaining: progress_remaining * start
+    return value
+
+
+class SB3Recurrent:
+    """RecurrentPPO as what ppo_core.evaluation.evaluate drives: a recurrent policy with a flat state per row."""
+
+    recurrent = True
+
+    def __init__(self, model: Any, env_id: str) -> None:
+        self.model, self.env_id = model, env_id
+        self.config = SimpleNamespace(mask_velocity=True)
+        lstm = model.policy.lstm_actor
+        self.layers, self.hidden = lstm.num_layers, lstm.hidden_size
+        self.state_size = 2 * self.layers * self.hidden
+
+    def initial_state(self, rows: int) -> np.ndarray:
+        return np.zeros((rows, self.state_size), np.float32)
+
+    def step(self, obs: np.ndarray, state: np.ndarray, deterministic: bool = True) -> tuple[Any, Any, np.ndarray]:
+        rows = len(obs)
+        hc = state.reshape(rows, 2, self.layers, self.hidden).transpose(1, 2, 0, 3)
+        actions, (h, c) = self.model.predict(obs, state=(hc[0], hc[1]), episode_start=np.zeros(rows, bool),
+                                             deterministic=deterministic)
+        flat = np.stack([h, c]).transpose(2, 0, 1, 3).reshape(rows, self.state_size)
+        return actions, np.zeros(rows), flat
+
+
+def standard_evaluation(policy: Any) -> float:
+    from ppo_core.evaluation import evaluate
+    from ppo_core.results import STANDARD_EPISODES, STANDARD_SEED
+
+    return evaluate(policy, episodes=STANDARD_EPISODES, seed=STANDARD_SEED, num_envs=16).mean
+
+
+def run_sb3(task: str, seed: int, stop_at_target: bool) -> dict[str, Any]:
+    from sb3_contrib import RecurrentPPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from ppo_core.partial_obs import maybe_masked
+
+    zoo = dict(ZOO[task])
+    env_id, total, n_envs = ENV_IDS[task], zoo.pop("total"), zoo.pop("n_envs")
+    returns: deque[float] = deque(maxlen=100)
+    reached: dict[str, Any] = {}
+    started = time.perf_counter()
+
+    class Tracker(BaseCallback):
+        def _on_step(self) -> bool:
+            for info in self.locals["infos"]:
+                if "episode" in info:
+                    returns.append(float(info["episode"]["r"]))
+            return True
+
+        def _on_rollout_start(self) -> None:  # right after an update: where ours checks target_return
+            if stop_at_target and not reached and len(returns) and np.mean(returns) >= TARGET:
+                reached.update(step=int(self.num_timesteps), seconds=time.perf_counter() - started)
+                self.model._stop = True
+
+        def _on_rollout_end(self) -> None:
+            pass
+
+    class Stop(BaseCallback):
+        def _on_step(self) -> bool:
+            return not getattr(self.model, "_stop", False)
+
+    env = make_vec_env(env_id, n_envs=n_envs, seed=seed, wrapper_class=lambda e: maybe_masked(e, env_id, True))
+    model = RecurrentPPO("MlpLstmPolicy", env, seed=seed, device="cpu", verbose=0,
+                         **{k: _schedule(v) for k, v in zoo.items()})
+    model.learn(total_timesteps=total, callback=[Tracker(), Stop()])
+    seconds = time.perf_counter() - started
+    env.close()
+    return {"impl": "sb3-contrib RecurrentPPO", "task": task, "seed": seed, "reached": reached or None,
+            "final_step": int(model.num_timesteps), "train_seconds": seconds,
+            "mean_100": float(np.mean(returns)) if returns else None,
+            "standard_eval": standard_evaluation(SB3Recurrent(model, env_id)), "hyperparameters": ZOO[task]}
+
+
+def run_ours(preset: str, seed: int, changes: dict[str, Any]) -> dict[str, Any]:
+    from ppo_core.policy import load_policy
+    from ppo_core.presets import get_preset
+    from ppo_core.records import BaseSink, UpdateRecord
+    from ppo_core.trainer import Trainer
+
+    cfg = get_preset(preset).replace(seed=seed, tensorboard=False, checkpoint_history_every=None, **changes)
+    reached: dict[str, Any] = {}
+    sps: list[float] = []
+
+    class Sink(BaseSink):
+        def on_update(self, record: UpdateRecord) -> None:
+            sps.append(record.sps)
+            mean = record.mean_return_100
+            if not reached and mean is not None and mean >= TARGET:
+                reached.update(step=record.global_step, seconds=record.wall_time)
+
+    with tempfile.TemporaryDirectory(prefix="rec-") as tmp:
+        trainer = Trainer(cfg, Path(tmp) / "run", sinks=[Sink()])
+        result = trainer.run()
+        evaluation = standard_evaluation(load_policy(result.final_checkpoint))
+        return {"impl": preset, "task": cfg.env_id, "seed": seed, "reached": reached or None,
+                "final_step": result.global_step, "train_seconds": trainer.wall_time(),
+                "mean_100": trainer.mean_return_100(), "standard_eval": evaluation, "status": result.status,
+                "sps_median": median(sps[1:] or sps), "changes": changes, "hyperparameters": cfg.to_dict()}
+
+
+def worker_main(args: argparse.Namespace) -> None:
+    quiet_single_thread()
+    common.LOG_TAG = f" [{args.impl} s{args.seed[0]}]"
+    seed = args.seed[0]
+    log(f"worker {args.impl} seed {seed}")
+    if args.impl.startswith("sb3-"):
+        result = run_sb3(args.impl[4:], seed, stop_at_target=args.impl == "sb3-cartpole")
+    elif args.impl == "lstm-cost":
+        result = run_ours("lander_novel", seed, {"total_timesteps": 16_384, "eval_every": None})
+    elif args.impl == "mlp-cost":
+        result = run_ours("lander_novel", seed, {"total_timesteps": 16_384, "recurrent": "none"})
+    elif args.impl == "mlp-cartpole":
+        result = run_ours("cartpole", seed, {"mask_velocity": True, "target_return": None})
+    else:
+        result = run_ours(args.impl, seed, {})
+    log(f"done: {result.get('reached')} final step {result['final_step']} eval {result['standard_eval']:.1f}")
+    emit_result(result)
+
+
+JOBS = {
+    "cartpole": ("cartpole_novel", "sb3-cartpole", "mlp-cartpole"),
+    "pendulum": ("pendulum_novel", "sb3-pendulum"),
+    "cost": ("lstm-cost", "mlp-cost"),
+}
+
+
+def orchestrate(args: argparse.Namespace) -> None:
+    payload: dict[str, Any] = {"command": args.command_line, "machine": machine_info(), "results": [],
+                               "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    path = common.save_results(f"recurrent-{args.task}", payload)
+    for seed in args.seed:
+        for impl in JOBS[args.task]:
+            try:
+                result = common.run_worker("bench.recurrent", ["--task", args.task, "--impl", impl,
+                                                               "--seeds", str(seed)])
+            except RuntimeError as exc:  # one broken run must not lose the others
+                result = {"impl": impl, "seed": seed, "error": str(exc)}
+            payload["results"].append(result)
+            path.write_text(__import__("json").dumps(payload, indent=2))
+            log(f"{impl} s{seed}: {result.get('reached')} eval {result.get('standard_eval')}")
+    print(markdown(payload))
+    log(f"results: {path}")
+
+
+def markdown(payload: dict[str, Any]) -> str:
+    lines = ["| impl | seed | steps to 475 | seconds to 475 | final step | 100-ep mean | standard eval | steps/s |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in payload["results"]:
+        if r.get("error"):
+            lines.append(f"| {r['impl']} | {r['seed']} | failed: {r['error']} |||||| ")
+            continue
+        reached = r.get("reached") or {}
+        lines.append(f"| {r['impl']} | {r['seed']} | {reached.get('step', 'not reached')} | "
+                     f"{reached.get('seconds', float('nan')):.0f} | {r['final_step']} | {r.get('mean_100') or 0:.1f} | "
+                     f"{r['standard_eval']:.1f} | {r.get('sps_median', float('nan')):.0f} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", choices=sorted(JOBS), required=True)
+    parser.add_argument("--seeds", dest="seed", type=parse_int_list, default=[0, 1, 2, 3, 4])
+    parser.add_argument("--impl", default="", help="(worker) which implementation to run")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    dispatch(args, argv, "bench.recurrent", worker_main, orchestrate)
+
+
+if __name__ == "__main__":
+    main()
