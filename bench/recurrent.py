@@ -49,7 +49,7 @@ def _schedule(value: Any) -> Any:
 
 
 class SB3Recurrent:
-    """RecurrentPPO as what ppo_core.evaluation.evaluate drives: a recurrent policy with a flat state per row."""
+    """RecurrentPPO as what ppo_core.sharing.evaluation.evaluate drives: a recurrent policy, a flat state per row."""
 
     recurrent = True
 
@@ -73,8 +73,8 @@ class SB3Recurrent:
 
 
 def standard_evaluation(policy: Any) -> float:
-    from ppo_core.evaluation import evaluate
-    from ppo_core.results import STANDARD_EPISODES, STANDARD_SEED
+    from ppo_core.sharing.evaluation import evaluate
+    from ppo_core.sharing.results import STANDARD_EPISODES, STANDARD_SEED
 
     return evaluate(policy, episodes=STANDARD_EPISODES, seed=STANDARD_SEED, num_envs=16).mean
 
@@ -84,7 +84,7 @@ def run_sb3(task: str, seed: int, stop_at_target: bool) -> dict[str, Any]:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
 
-    from ppo_core.partial_obs import maybe_masked
+    from ppo_core.envs.partial_obs import maybe_masked
 
     zoo = dict(ZOO[task])
     env_id, total, n_envs = ENV_IDS[task], zoo.pop("total"), zoo.pop("n_envs")
@@ -124,10 +124,10 @@ def run_sb3(task: str, seed: int, stop_at_target: bool) -> dict[str, Any]:
 
 
 def run_ours(preset: str, seed: int, changes: dict[str, Any]) -> dict[str, Any]:
-    from ppo_core.policy import load_policy
-    from ppo_core.presets import get_preset
-    from ppo_core.records import BaseSink, UpdateRecord
-    from ppo_core.trainer import Trainer
+    from ppo_core.common.records import BaseSink, UpdateRecord
+    from ppo_core.config.presets import get_preset
+    from ppo_core.sharing.policy import load_policy
+    from ppo_core.training.trainer import Trainer
 
     cfg = get_preset(preset).replace(seed=seed, tensorboard=False, checkpoint_history_every=None, **changes)
     reached: dict[str, Any] = {}

@@ -15,19 +15,23 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from ppo_core.config import ConfigError, PPOConfig
-from ppo_core.engines import Minibatch, choose_engine
-from ppo_core.envs import make_vec_env
-from ppo_core.evaluation import evaluate
-from ppo_core.onnx_export import export_onnx
-from ppo_core.partial_obs import MaskVelocity
-from ppo_core.policy import load_policy
-from ppo_core.presets import get_preset
-from ppo_core.records import WeightLoad
-from ppo_core.recurrent import RecurrentCore, build_recurrent_networks
-from ppo_core.replay import play_episodes
-from ppo_core.sequences import SequenceBatch, split_minibatches
-from ppo_core.trainer import Trainer, train
+from dashboard import compare
+from ppo_core.algorithm.engines import choose_engine
+from ppo_core.algorithm.loss import Minibatch
+from ppo_core.algorithm.recurrent import RecurrentCore, build_recurrent_networks
+from ppo_core.algorithm.sequences import SequenceBatch, split_minibatches
+from ppo_core.common.records import WeightLoad
+from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.presets import get_preset
+from ppo_core.envs.factory import check_env_supported, make_vec_env
+from ppo_core.envs.partial_obs import MaskVelocity
+from ppo_core.sharing.bundle import make_bundle, read_bundle
+from ppo_core.sharing.evaluation import evaluate
+from ppo_core.sharing.onnx_export import export_onnx
+from ppo_core.sharing.policy import load_policy
+from ppo_core.sharing.replay import play_episodes
+from ppo_core.store.run_store import RunStore
+from ppo_core.training.trainer import Trainer, train
 from tests.memory_env import register
 
 CUE_STEPS = 6144
@@ -204,8 +208,6 @@ def test_what_cannot_combine_is_refused_naming_the_field() -> None:
 
 
 def make_spec():  # noqa: ANN201 - a SpaceSpec
-    from ppo_core.envs import check_env_supported
-
     return check_env_supported(register())
 
 
@@ -236,8 +238,6 @@ def test_compare_gives_the_lstm_group_its_verdict_over_the_mlp_group(cue_runs: d
                                                                      tmp_path: Path) -> None:
     """Compare's own helpers on real store rows: two seed groups, each run scored by a real evaluation of a
     trained policy (the module's LSTM or MLP, on other env seeds per run), the config diff and the verdict."""
-    from dashboard import compare
-    from ppo_core.store import RunStore
 
     store = RunStore(tmp_path)
     members, scores = {}, {}
@@ -262,8 +262,6 @@ def test_compare_gives_the_lstm_group_its_verdict_over_the_mlp_group(cue_runs: d
 @pytest.mark.slow
 def test_an_lstm_agent_bundles_and_its_card_says_how_to_carry_the_state(cue_runs: dict[str, Path],
                                                                           tmp_path: Path) -> None:
-    from ppo_core.bundle import make_bundle, read_bundle
-    from ppo_core.store import RunStore
 
     out = make_bundle(RunStore(tmp_path / "home"), cue_runs["lstm"], tmp_path / "agent.zip", episodes_for_eval=10,
                       video_seeds=(1,))
