@@ -79,7 +79,7 @@ def standard_evaluation(policy: Any) -> float:
     return evaluate(policy, episodes=STANDARD_EPISODES, seed=STANDARD_SEED, num_envs=16).mean
 
 
-def run_sb3(task: str, seed: int, stop_at_target: bool) -> dict[str, Any]:
+def run_sb3(task: str, seed: int, stop_at_target: bool, budget: int | None = None) -> dict[str, Any]:
     from sb3_contrib import RecurrentPPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -87,7 +87,8 @@ def run_sb3(task: str, seed: int, stop_at_target: bool) -> dict[str, Any]:
     from ppo_core.envs.partial_obs import maybe_masked
 
     zoo = dict(ZOO[task])
-    env_id, total, n_envs = ENV_IDS[task], zoo.pop("total"), zoo.pop("n_envs")
+    env_id, total, n_envs = ENV_IDS[task], budget or zoo.pop("total"), zoo.pop("n_envs")
+    zoo.pop("total", None)
     returns: deque[float] = deque(maxlen=100)
     reached: dict[str, Any] = {}
     started = time.perf_counter()
@@ -119,6 +120,7 @@ def run_sb3(task: str, seed: int, stop_at_target: bool) -> dict[str, Any]:
     env.close()
     return {"impl": "sb3-contrib RecurrentPPO", "task": task, "seed": seed, "reached": reached or None,
             "final_step": int(model.num_timesteps), "train_seconds": seconds,
+            "sps_median": model.num_timesteps / seconds,
             "mean_100": float(np.mean(returns)) if returns else None,
             "standard_eval": standard_evaluation(SB3Recurrent(model, env_id)), "hyperparameters": ZOO[task]}
 
@@ -156,7 +158,7 @@ def worker_main(args: argparse.Namespace) -> None:
     seed = args.seed[0]
     log(f"worker {args.impl} seed {seed}")
     if args.impl.startswith("sb3-"):
-        result = run_sb3(args.impl[4:], seed, stop_at_target=args.impl == "sb3-cartpole")
+        result = run_sb3(args.impl[4:], seed, stop_at_target=args.impl == "sb3-cartpole", budget=args.sb3_steps)
     elif args.impl == "lstm-cost":
         result = run_ours("lander_novel", seed, {"total_timesteps": 16_384, "eval_every": None})
     elif args.impl == "mlp-cost":
@@ -180,11 +182,13 @@ def orchestrate(args: argparse.Namespace) -> None:
     payload: dict[str, Any] = {"command": args.command_line, "machine": machine_info(), "results": [],
                                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     path = common.save_results(f"recurrent-{args.task}", payload)
-    for seed in args.seed:
-        for impl in JOBS[args.task]:
+    impls = [i for i in args.impls.split(",") if i] if args.impls else JOBS[args.task]
+    budget = ["--sb3-steps", str(args.sb3_steps)] if args.sb3_steps else []
+    for impl in impls:  # one implementation over every seed, then the next: the most important first
+        for seed in args.seed:
             try:
                 result = common.run_worker("bench.recurrent", ["--task", args.task, "--impl", impl,
-                                                               "--seeds", str(seed)])
+                                                               "--seeds", str(seed), *budget])
             except RuntimeError as exc:  # one broken run must not lose the others
                 result = {"impl": impl, "seed": seed, "error": str(exc)}
             payload["results"].append(result)
@@ -213,6 +217,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--task", choices=sorted(JOBS), required=True)
     parser.add_argument("--seeds", dest="seed", type=parse_int_list, default=[0, 1, 2, 3, 4])
     parser.add_argument("--impl", default="", help="(worker) which implementation to run")
+    parser.add_argument("--impls", default="", help="comma-separated implementations, in order (default: all)")
+    parser.add_argument("--sb3-steps", type=int, default=None,
+                        help="RecurrentPPO's budget (default: Zoo's 100,000); it runs ~20x slower than ours here")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     dispatch(args, argv, "bench.recurrent", worker_main, orchestrate)
