@@ -21,11 +21,13 @@ from ppo_core.algorithm.loss import Minibatch
 from ppo_core.algorithm.recurrent import RecurrentCore, build_recurrent_networks
 from ppo_core.algorithm.sequences import SequenceBatch, split_minibatches
 from ppo_core.common.records import WeightLoad
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.config.presets import get_preset
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import check_env_supported, make_vec_env
 from ppo_core.envs.partial_obs import MaskVelocity
-from ppo_core.sharing.bundle import make_bundle, read_bundle
+from ppo_core.sharing.bundle import read_bundle
+from ppo_core.sharing.bundle_writer import make_bundle
 from ppo_core.sharing.evaluation import evaluate
 from ppo_core.sharing.onnx_export import export_onnx
 from ppo_core.sharing.policy import load_policy

@@ -15,7 +15,8 @@ import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorEnv
 
 from ppo_core.common.untrusted import cut
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.names import resolve_env_id
 from ppo_core.envs.partial_obs import maybe_masked
 from ppo_core.envs.solved import solved_threshold
@@ -148,7 +149,7 @@ class SameStepVectorEnv:
 
     Why: SyncVectorEnv's step is written for every autoreset mode and space (per-env mode checks,
     ``iterate`` over the action space, ``_add_info`` merging per env, ``concatenate``), a visible share of a
-    rollout with envs this cheap (BENCHMARKS.md section 1). This loop does the same for
+    rollout with envs this cheap (docs/benchmarks-archive.md §1). This loop does the same for
     flat Box observations: step each env (its wrappers from gym.make, TimeLimit included, untouched); where
     one ended, keep its last observation in ``info["final_obs"]`` (mask ``info["_final_obs"]``) and reset
     it at once. tests/test_envs.py checks it against SyncVectorEnv step by step (observations, rewards,

@@ -16,6 +16,8 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+import torch
+
 from ppo_core.common.atomic import NoSpaceError, is_no_space
 from ppo_core.common.paths import run_dir
 from ppo_core.common.processes import process_identity
@@ -25,8 +27,10 @@ from ppo_core.envs.factory import check_config
 from ppo_core.runs.control import RunWatcher, StoreControl
 from ppo_core.runs.lifecycle import RunLifecycle, ending_of, full_path
 from ppo_core.sharing.tensorboard_sink import TensorBoardSink
+from ppo_core.store.database import StoreError
 from ppo_core.store.liveness import hold_run, release_run, remove_process_marker, write_process_marker
-from ppo_core.store.run_store import RunStore, StoreError, StoreSink
+from ppo_core.store.run_store import RunStore
+from ppo_core.store.sink import StoreSink
 from ppo_core.training.trainer import Trainer
 
 
@@ -51,7 +55,6 @@ def execute_run(
     ``handle_signals``: turn SIGTERM/SIGINT into a clean, checkpointed stop (worker processes; the CLI has
     its own handlers and passes them in as ``control``).
     """
-    import torch
 
     torch.set_num_threads(1)  # one core per run: several runs and the dashboard share the machine
     home = Path(home).resolve()

@@ -12,9 +12,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+import gymnasium as gym
 import numpy as np
 
-from ppo_core.config.ppo_config import ConfigError
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.names import resolve_env_id
 from ppo_core.envs.partial_obs import masks_velocity, maybe_masked
 from ppo_core.envs.solved import solved_threshold
@@ -138,7 +139,6 @@ def _run_episodes(
     Plain envs rather than a gymnasium VectorEnv: a VectorEnv autoresets with seeds of its own choosing,
     and here every episode must start from exactly ``seed + i``.
     """
-    import gymnasium as gym
 
 
     # The env checker only re-validates spaces on every step; training disables it too.

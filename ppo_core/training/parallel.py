@@ -22,6 +22,8 @@ from __future__ import annotations
 import os
 import pickle
 import signal
+import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -40,7 +42,8 @@ from ppo_core.algorithm.normalization import ObsNormalizer, ReturnScaler
 from ppo_core.algorithm.ppo import update_part
 from ppo_core.algorithm.rollout import Lockstep, RolloutShard
 from ppo_core.common.processes import ProcessLost
-from ppo_core.config.ppo_config import ConfigError, PPOConfig, machine_problem
+from ppo_core.config.ppo_config import PPOConfig, machine_problem
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import SpaceSpec
 from ppo_core.sharing.evaluation import EvalResult, evaluate
 
@@ -68,7 +71,7 @@ class SharedPartner:
 
     Why spinning, not a multiprocessing.Barrier: the meetings are frequent (every vector step in lockstep,
     every minibatch when max_grad_norm clips) and short, and a Barrier's semaphores plus waking a sleeping
-    process cost more than an env step (BENCHMARKS.md). Spinning on a counter answers in about a
+    process cost more than an env step (docs/benchmarks-archive.md §1, §12). Spinning on a counter answers in about a
     microsecond while both processes run; after a short spin the waiter yields its core, so a descheduled
     partner is not starved. Rows alternate with the round's parity, so a side can write round r+1 while the
     other still reads round r (the counters keep them at most one round apart).
@@ -276,7 +279,7 @@ def start_method() -> str:
     """How the second process starts: "fork" where that is safe, else "spawn".
 
     Why fork: a spawned process imports torch and gymnasium again before it can step an env, which costs
-    more than a second of a run that lands in ten (issue 15; BENCHMARKS.md section 3); a forked one starts
+    more than a second of a run that lands in ten (issue 15; BENCHMARKS.md, "Probes": second-start); a forked one starts
     at once with the modules already imported. It is safe here because the fork happens in
     ``Trainer.open_envs`` before any env (Box2D state) exists, the child only touches the tensors it was
     handed (shared memory) and its own envs, and it ends with ``os._exit`` (multiprocessing's fork start),
@@ -286,8 +289,6 @@ def start_method() -> str:
     gRPC threads are native, not in ``threading``), or the platform has no fork.
     ``$PPO_LAB_SECOND_WORKER_START`` ("fork" / "spawn") overrides.
     """
-    import sys
-    import threading
 
     chosen = os.environ.get(START_METHOD_ENV, "").strip().lower()
     if chosen in ("fork", "spawn"):
