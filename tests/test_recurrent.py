@@ -26,6 +26,7 @@ from ppo_core.config.presets import get_preset
 from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import check_env_supported, make_vec_env
 from ppo_core.envs.partial_obs import MaskVelocity
+from ppo_core.runs.manager import RunManager
 from ppo_core.sharing.bundle import read_bundle
 from ppo_core.sharing.bundle_writer import make_bundle
 from ppo_core.sharing.evaluation import evaluate
@@ -190,6 +191,21 @@ def test_resume_fork_and_weight_load_of_an_lstm_run(tmp_path: Path) -> None:
     assert other.load_weights(WeightLoad(tmp_path / "b" / "final.pt"))
     loaded = load_policy(tmp_path / "b" / "final.pt").actor.core.rnn.weight_hh_l0
     assert torch.equal(other.actor.core.rnn.weight_hh_l0, loaded)
+
+
+def test_a_fork_keeps_the_recurrent_layer_the_checkpoint_was_built_with(tmp_path: Path) -> None:
+    """The Fork form locks FORK_FIXED_FIELDS; the manager refuses a change to one before a worker starts."""
+    manager = RunManager(tmp_path, executor="thread")
+    try:
+        [parent] = manager.launch(cue_config("lstm", total_timesteps=384), name="parent")
+        assert manager.wait(parent, timeout=120)["status"] == "completed"
+        for change in ({"rnn_hidden_size": 8}, {"recurrent": "gru"}, {"critic_rnn": False}):
+            with pytest.raises(ConfigError, match=f"{next(iter(change))}=.* must stay .* in a fork"):
+                manager.fork(parent, "final", change)
+        child = manager.fork(parent, "final", {"total_timesteps": 768})
+        assert manager.wait(child, timeout=120)["global_step"] == 768
+    finally:
+        manager.shutdown(timeout=15)
 
 
 def test_what_cannot_combine_is_refused_naming_the_field() -> None:

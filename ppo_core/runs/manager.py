@@ -41,7 +41,7 @@ JANITOR_EVERY_S = 5.0
 RESUMABLE_STATUSES = ("stopped", "interrupted")
 #: A fork starts from a checkpoint's weights and normalisers, so whatever shapes them must stay as it was.
 FORK_FIXED_FIELDS = ("env_id", "hidden_size", "num_layers", "actor_layers", "critic_layers", "activation",
-                     "layer_norm", "norm_obs")
+                     "layer_norm", "norm_obs", "recurrent", "rnn_hidden_size", "rnn_layers", "critic_rnn")
 FORKED_CHECKPOINT_NAME = "forked_from.pt"
 
 
