@@ -91,7 +91,7 @@ def run_sb3(task: str, seed: int, stop_at_target: bool, budget: int | None = Non
     zoo.pop("total", None)
     returns: deque[float] = deque(maxlen=100)
     reached: dict[str, Any] = {}
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
 
     class Tracker(BaseCallback):
         def _on_step(self) -> bool:
@@ -102,7 +102,8 @@ def run_sb3(task: str, seed: int, stop_at_target: bool, budget: int | None = Non
 
         def _on_rollout_start(self) -> None:  # right after an update: where ours checks target_return
             if stop_at_target and not reached and len(returns) and np.mean(returns) >= TARGET:
-                reached.update(step=int(self.num_timesteps), seconds=time.perf_counter() - started)
+                reached.update(step=int(self.num_timesteps), seconds=time.perf_counter() - started,
+                               cpu_seconds=time.process_time() - cpu_started)
                 self.model._stop = True
 
         def _on_rollout_end(self) -> None:
@@ -116,10 +117,10 @@ def run_sb3(task: str, seed: int, stop_at_target: bool, budget: int | None = Non
     model = RecurrentPPO("MlpLstmPolicy", env, seed=seed, device="cpu", verbose=0,
                          **{k: _schedule(v) for k, v in zoo.items()})
     model.learn(total_timesteps=total, callback=[Tracker(), Stop()])
-    seconds = time.perf_counter() - started
+    seconds, cpu = time.perf_counter() - started, time.process_time() - cpu_started
     env.close()
     return {"impl": "sb3-contrib RecurrentPPO", "task": task, "seed": seed, "reached": reached or None,
-            "final_step": int(model.num_timesteps), "train_seconds": seconds,
+            "final_step": int(model.num_timesteps), "train_seconds": seconds, "cpu_seconds": cpu,
             "sps_median": model.num_timesteps / seconds,
             "mean_100": float(np.mean(returns)) if returns else None,
             "standard_eval": standard_evaluation(SB3Recurrent(model, env_id)), "hyperparameters": ZOO[task]}
@@ -134,20 +135,23 @@ def run_ours(preset: str, seed: int, changes: dict[str, Any]) -> dict[str, Any]:
     cfg = get_preset(preset).replace(seed=seed, tensorboard=False, checkpoint_history_every=None, **changes)
     reached: dict[str, Any] = {}
     sps: list[float] = []
+    cpu_started = time.process_time()
 
     class Sink(BaseSink):
         def on_update(self, record: UpdateRecord) -> None:
             sps.append(record.sps)
             mean = record.mean_return_100
             if not reached and mean is not None and mean >= TARGET:
-                reached.update(step=record.global_step, seconds=record.wall_time)
+                reached.update(step=record.global_step, seconds=record.wall_time,
+                               cpu_seconds=time.process_time() - cpu_started)
 
     with tempfile.TemporaryDirectory(prefix="rec-") as tmp:
         trainer = Trainer(cfg, Path(tmp) / "run", sinks=[Sink()])
         result = trainer.run()
+        cpu = time.process_time() - cpu_started  # start-up included: env creation, engine choice
         evaluation = standard_evaluation(load_policy(result.final_checkpoint))
         return {"impl": preset, "task": cfg.env_id, "seed": seed, "reached": reached or None,
-                "final_step": result.global_step, "train_seconds": trainer.wall_time(),
+                "final_step": result.global_step, "train_seconds": trainer.wall_time(), "cpu_seconds": cpu,
                 "mean_100": trainer.mean_return_100(), "standard_eval": evaluation, "status": result.status,
                 "sps_median": median(sps[1:] or sps), "changes": changes, "hyperparameters": cfg.to_dict()}
 
