@@ -27,6 +27,8 @@ def fused_refusal(cfg: PPOConfig, action_kind: str | None = None) -> str | None:
     if action_kind in FACTORED_ACTORS:
         return (f"the actor is a {FACTORED_ACTORS[action_kind]}; it derives the heads of GaussianActor, "
                 "CategoricalActor only")
+    if cfg.recurrent != "none":  # algorithm/engines/__init__.py's RECURRENT_PROBLEM says the same of built modules
+        return f"it has no hand-derived gradient of a recurrent layer (recurrent={cfg.recurrent})"
     if cfg.layer_norm:
         return "it derives Linear layers and activations only, not LayerNorm (layer_norm=true)"
     if cfg.activation not in FUSED_ACTIVATIONS:

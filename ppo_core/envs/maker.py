@@ -32,6 +32,7 @@ from ppo_core.common.untrusted import cut
 from ppo_core.config.env_options import module_list
 from ppo_core.config.values import ConfigError
 from ppo_core.envs.names import resolve_env_id
+from ppo_core.envs.partial_obs import maybe_masked
 from ppo_core.envs.spaces import ACTION_KINDS, action_layout, describe, needs_flattening
 
 log = logging.getLogger(__name__)
@@ -44,6 +45,7 @@ class EnvSource:
     env_id: str
     kwargs_json: str = "{}"  # sorted-key JSON of env_kwargs
     modules: tuple[str, ...] = ()
+    mask_velocity: bool = False  # the run's partial observability (envs/partial_obs.py), part of the env it sees
 
     @classmethod
     def of(cls, config: Any) -> EnvSource:
@@ -54,7 +56,8 @@ class EnvSource:
             return cls(config)
         get = config.get if isinstance(config, dict) else lambda key, default=None: getattr(config, key, default)
         kwargs = get("env_kwargs") or {}
-        return cls(str(get("env_id")), json.dumps(kwargs, sort_keys=True), module_list(get("env_modules")))
+        return cls(str(get("env_id")), json.dumps(kwargs, sort_keys=True), module_list(get("env_modules")),
+                   bool(get("mask_velocity", False)))
 
     @property
     def kwargs(self) -> dict[str, Any]:
@@ -110,6 +113,7 @@ def make_env(source: EnvSource | Any, *, render_mode: str | None = None, flatten
         env = gym.make(maker, disable_env_checker=True, **kwargs)
     except Exception as exc:  # the env's own constructor (a missing dependency, a bad keyword argument...)
         raise _failed(source, exc) from None
+    env = maybe_masked(env, target, source.mask_velocity)
     if flatten and needs_flattening(env.observation_space):
         env = FlattenObservation(env)
     return env

@@ -137,9 +137,12 @@ def _run_episodes(
     Plain envs rather than a gymnasium VectorEnv: a VectorEnv autoresets with seeds of its own choosing,
     and here every episode must start from exactly ``seed + i``.
     """
-    # The run's own env (its env_kwargs and env_modules too) when it is the policy's, made as training makes it.
+    # The run's own env (its env_kwargs, env_modules and mask_velocity too) when it is the policy's, made as
+    # training makes it.
     source = getattr(policy, "env_source", None) if env_id == policy.env_id else None
     envs = [make_env(source or env_id) for _ in range(width)]
+    # A recurrent policy's state per env, fresh with each episode it starts (None: a feed-forward policy).
+    states: list[np.ndarray] | None = [policy.initial_state(1)[0]] * width if _recurrent(policy) else None
     returns = [math.nan] * episodes
     lengths = [0] * episodes
     # Per env: the episode it is playing (None when idle), its latest observation and running totals.
@@ -156,6 +159,8 @@ def _run_episodes(
             return
         playing[k] = next_episode
         obs[k], _ = envs[k].reset(seed=seed + next_episode)
+        if states is not None:
+            states[k] = policy.initial_state(1)[0]
         ret[k], steps[k] = 0.0, 0
         next_episode += 1
 
@@ -166,7 +171,8 @@ def _run_episodes(
             active = [k for k in range(width) if playing[k] is not None]
             if not active:
                 break
-            actions = _act_in_fixed_rows(policy, {k: (seed + playing[k], obs[k]) for k in active}, deterministic)
+            actions = _act_in_fixed_rows(policy, {k: (seed + playing[k], obs[k]) for k in active}, deterministic,
+                                         states)
             for k in active:
                 obs[k], reward, terminated, truncated, _ = envs[k].step(_one_action(actions[k]))
                 ret[k] += float(reward)
@@ -185,10 +191,16 @@ def _run_episodes(
     return returns, lengths
 
 
+def _recurrent(policy: Any) -> bool:
+    return bool(getattr(policy, "recurrent", False))
+
+
 def _act_in_fixed_rows(
-    policy: EvaluablePolicy, playing: dict[int, tuple[int, Any]], deterministic: bool
+    policy: EvaluablePolicy, playing: dict[int, tuple[int, Any]], deterministic: bool,
+    states: list[np.ndarray] | None = None,
 ) -> dict[int, np.ndarray]:
-    """Actions for ``{env: (env_seed, obs)}``, each episode's obs in row ``env_seed % POLICY_BATCH_ROWS``.
+    """Actions for ``{env: (env_seed, obs)}``, each episode's obs in row ``env_seed % POLICY_BATCH_ROWS``
+    (with ``states``, a recurrent policy's state per env: read and advanced, in the same rows).
 
     Two episodes wanting the same row (possible when episodes finish at very different speeds) go into
     separate batches; unused rows hold zeros, which cannot affect the other rows' results.
@@ -207,7 +219,15 @@ def _act_in_fixed_rows(
         stacked = np.zeros((POLICY_BATCH_ROWS, *first.shape), dtype=first.dtype)
         for row, k in batch.items():
             stacked[row] = playing[k][1]
-        out = np.asarray(policy(stacked, deterministic=deterministic))
+        if states is None:
+            out = np.asarray(policy(stacked, deterministic=deterministic))
+        else:
+            state = np.zeros((POLICY_BATCH_ROWS, len(states[0])), dtype=np.float32)
+            for row, k in batch.items():
+                state[row] = states[k]
+            out, _, state = policy.step(stacked, state, deterministic=deterministic)
+            for row, k in batch.items():
+                states[k] = state[row]
         for row, k in batch.items():
             actions[k] = out[row]
     return actions

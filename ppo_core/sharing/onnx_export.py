@@ -16,6 +16,8 @@ Graph contract (``FORMAT_VERSION`` 1, opset ``DEFAULT_OPSET``):
 - output ``action``: float32 ``[batch, action_dim]`` (Box; ``[batch, *shape]`` for a Box of another shape),
   int64 ``[batch]`` (Discrete), int64 ``[batch, *shape]`` (MultiDiscrete), int8 ``[batch, *shape]`` (MultiBinary);
 - output ``value`` (unless ``include_value=False``): float32 ``[batch]``, the critic's estimate;
+- a recurrent policy (``recurrent``) also takes input ``state`` float32 ``[batch, state_size]`` (zeros where an
+  episode starts) and returns output ``state_out`` (the state to feed with the next observation), last;
 - ``metadata_props``: ``format``, ``format_version``, ``env_id``, ``global_step``, ``library_version``,
   ``code_version``, ``input_names``, ``output_names`` (comma separated), ``action_space`` (SpaceSpec JSON),
   ``obs_normalization`` (``included`` / ``none``).
@@ -38,6 +40,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ppo_core.algorithm.recurrent import act_step, critic_head
 from ppo_core.common.atomic import atomic_write, writable_problem
 from ppo_core.common.version import __version__, code_version
 from ppo_core.sharing.policy import load_policy
@@ -50,6 +53,8 @@ DEFAULT_OPSET = 18
 INPUT_NAME = "obs"
 ACTION_NAME = "action"
 VALUE_NAME = "value"
+STATE_NAME = "state"
+STATE_OUT_NAME = "state_out"
 #: Rows of the example input the graph is traced with; 1 would let torch.export specialise the batch to 1.
 _TRACE_BATCH = 4
 
@@ -83,6 +88,8 @@ class ExportInfo:
         outputs = f"{ACTION_NAME} {action}" + (f", {VALUE_NAME} float32 [batch]" if VALUE_NAME in self.output_names
                                                else "")
         inputs = self.inputs_text or f"input {self.input_name} float32 [batch, {self.obs_dim}]"
+        if STATE_OUT_NAME in self.output_names:
+            outputs += f", {STATE_OUT_NAME} float32 [batch, state_size] (feed it back as {STATE_NAME})"
         return (f"wrote {self.path} ({self.size_bytes / 1024:.1f} KB, opset {self.opset}): {self.env_id} at step "
                 f"{self.global_step:,}; {inputs} -> {outputs}")
 
@@ -112,6 +119,8 @@ def export_onnx(checkpoint_path: Path | str, out_path: Path | str, *, include_va
     except OSError as exc:
         raise ExportError(f"cannot write the ONNX file {out}: {exc.strerror or exc}") from None
     outputs = (ACTION_NAME, VALUE_NAME) if include_value else (ACTION_NAME,)
+    if policy.recurrent:
+        outputs = (*outputs, STATE_OUT_NAME)
     spec = policy.spec
     inputs = graph_inputs(spec)
     names = ",".join(name for name, _, _ in inputs)
@@ -146,14 +155,19 @@ def build_model(policy: Any, *, include_value: bool = True, opset: int = DEFAULT
 
     onnx = _import_onnx()
     module = _policy_graph(policy, include_value).eval()
+    recurrent = bool(getattr(policy, "recurrent", False))
     inputs = graph_inputs(policy.spec)
-    names = [name for name, _, _ in inputs]
     if policy.spec.obs_parts:
         examples = tuple(torch.zeros(_TRACE_BATCH, *p.shape, dtype=torch.int64 if p.integer else torch.float32)
                          for p in policy.spec.obs_parts)
     else:
         examples = (torch.zeros(_TRACE_BATCH, policy.spec.obs_dim, dtype=torch.float32),)
     outputs = [ACTION_NAME, VALUE_NAME] if include_value else [ACTION_NAME]
+    if recurrent:  # the state goes in last and comes out last (the graph contract above)
+        examples += (torch.zeros(_TRACE_BATCH, policy.state_size, dtype=torch.float32),)
+        inputs = [*inputs, (STATE_NAME, "float32", "[batch, state_size]")]
+        outputs = [*outputs, STATE_OUT_NAME]
+    names = [name for name, _, _ in inputs]
     batch = torch.export.Dim("batch")
     with _quiet_exporter():
         program = torch.onnx.export(
@@ -191,7 +205,10 @@ def _policy_graph(policy: Any, include_value: bool) -> Any:
 
             super().__init__()
             self.actor = policy.actor
-            self.critic = policy.critic if include_value else None
+            self.recurrent = bool(getattr(policy, "recurrent", False))
+            self.include_value = include_value
+            # a recurrent critic carries its part of the state even when its value is left out
+            self.critic = policy.critic if include_value or self.recurrent else None
             spec, norm = policy.spec, policy.obs_normalizer
             self.normalize = norm is not None
             if norm is not None:
@@ -235,12 +252,19 @@ def _policy_graph(policy: Any, include_value: bool) -> Any:
             return torch.cat(columns, dim=1)
 
         def forward(self, *inputs: torch.Tensor) -> Any:
-            obs = self.encode(inputs) if self.parts else inputs[0]
+            state = inputs[-1] if self.recurrent else None  # a recurrent policy's state comes last
+            observed = inputs[:-1] if self.recurrent else inputs
+            obs = self.encode(observed) if self.parts else observed[0]
             x = obs
             if self.normalize:
                 z = (obs.to(torch.float64) - self.obs_mean) / self.obs_std
                 x = torch.clamp(z, -self.obs_clip, self.obs_clip).to(torch.float32)
-            raw = self.actor.deterministic(x)
+            if self.recurrent:
+                features, critic_in, new_state = act_step(self.actor, self.critic, x, state,
+                                                          torch.zeros_like(obs[:, 0]))
+                raw = self.actor.head.deterministic(features)
+            else:
+                raw = self.actor.deterministic(x)
             if self.discrete:
                 action = raw.to(torch.int64) + self.start
             elif self.kind == "multi_discrete":
@@ -254,6 +278,9 @@ def _policy_graph(policy: Any, include_value: bool) -> Any:
                 action = raw
             if self.action_shape and self.kind == "box":
                 action = action.reshape(action.shape[0], *self.action_shape)
+            if self.recurrent:
+                value = critic_head(self.critic)(critic_in)
+                return (action, value, new_state) if self.include_value else (action, new_state)
             if self.critic is None:
                 return action
             return action, self.critic(x)
@@ -291,6 +318,8 @@ def _quiet_exporter() -> Iterator[None]:
             warnings.simplefilter("ignore", DeprecationWarning)
             # several named inputs share the one batch dimension on purpose (issue 24's observation parts)
             warnings.filterwarnings("ignore", message="# The axis name", category=UserWarning)
+            # a recurrent layer's weights list (nn.LSTM._flat_weights) is rebuilt during tracing: harmless
+            warnings.filterwarnings("ignore", message=r"The tensor attributes .*_flat_weights", category=UserWarning)
             yield
     finally:
         logger.setLevel(level)

@@ -30,7 +30,8 @@ def check_same_networks(saved: dict[str, Any], cfg: PPOConfig, what: str = "bein
     """A resume must build the networks (and the observation statistics) the checkpoint holds. Checkpoints
     from before actor_layers/critic_layers/layer_norm describe them by hidden_size x num_layers."""
     old = PPOConfig.from_dict({k: v for k, v in saved.items() if k in cfg.to_dict()}, validate=False)
-    for name in ("norm_obs", "activation", "layer_norm"):
+    rnn = ("rnn_hidden_size", "rnn_layers", "critic_rnn") if cfg.recurrent != "none" else ()
+    for name in ("norm_obs", "activation", "layer_norm", "recurrent", *rnn):
         if getattr(old, name) != getattr(cfg, name):
             raise ConfigError(name, getattr(cfg, name), f"must match the checkpoint {what} "
                                                         f"({getattr(old, name)!r})")

@@ -48,10 +48,12 @@ from ppo_core.algorithm.buffer import RolloutBatch, RolloutBuffer
 from ppo_core.algorithm.engines import EngineChoice, EngineUnsupported, choose_engine, make_engine
 from ppo_core.algorithm.health import HealthMonitor, HealthSignal
 from ppo_core.algorithm.loss import LossSettings
-from ppo_core.algorithm.networks import build_networks, build_optimizer, num_parameters
+from ppo_core.algorithm.networks import build_optimizer, num_parameters
 from ppo_core.algorithm.normalization import ObsNormalizer, ReturnScaler
 from ppo_core.algorithm.ppo import UpdateStats, minibatch_orders, ppo_update, update_part
+from ppo_core.algorithm.recurrent import build_any_networks
 from ppo_core.algorithm.rollout import RolloutShard, draw_noise
+from ppo_core.algorithm.sequences import RolloutMemory, SequenceBatch, evaluate_sequences
 from ppo_core.common.paths import lab_home
 from ppo_core.common.paths import run_dir as named_run_dir
 from ppo_core.common.records import (
@@ -103,7 +105,7 @@ class Trainer(RunCheckpoints, WeightLoads, PeriodicEvaluation):
         cfg = self.config
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
-            self.actor, self.critic = build_networks(self.spec, cfg)
+            self.actor, self.critic = build_any_networks(self.spec, cfg)
         self.optimizer = build_optimizer(self.actor, self.critic, cfg)
         self.engine_choice = _choose_engine(cfg, self.actor, self.critic)
         self.engine = make_engine(self.engine_choice.name, self.actor, self.critic, self.optimizer)
@@ -144,6 +146,10 @@ class Trainer(RunCheckpoints, WeightLoads, PeriodicEvaluation):
         self._shard = RolloutShard(cfg, self.spec, self.buffer, self.actor, self.critic, 0, own,
                                    obs_normalizer=self.obs_normalizer, return_scaler=self.return_scaler)
         self._second: SecondWorker | None = None
+        # A recurrent policy's per-env state, carried across steps and rollouts, fresh with every episode.
+        self._memory = (RolloutMemory(self.actor, self.critic, cfg.num_steps, cfg.num_envs)
+                        if cfg.recurrent != "none" else None)
+        self._shard.memory = self._memory
         self._ep_returns = np.zeros(cfg.num_envs, dtype=np.float64)
         self._ep_lengths = np.zeros(cfg.num_envs, dtype=np.int64)
         if resume_from is not None:
@@ -250,15 +256,18 @@ class Trainer(RunCheckpoints, WeightLoads, PeriodicEvaluation):
             complete = second.end_collect(stop=not complete) and complete
         if not complete:
             return None
-        if second is None:
+        if self._memory is not None:
+            evaluate_sequences(self.buffer, self._memory)
+        elif second is None:
             self.buffer.evaluate(self.actor, self.critic)
         else:
             second.begin_values()
             self.buffer.evaluate(self.actor, None)
             second.end_values()
         self._record_episodes()
-        return self.buffer.batch(gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
-                                 standardize=cfg.reward_mode == "standardize_rollout")
+        batch = self.buffer.batch(gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
+                                  standardize=cfg.reward_mode == "standardize_rollout")
+        return batch if self._memory is None else SequenceBatch.of(batch, self._memory)
 
     def apply_update(self, batch: RolloutBatch) -> UpdateStats:
         """One PPO update on ``batch`` at the current learning rate; counts it unless it diverged."""

@@ -28,8 +28,10 @@ from torch import nn
 from ppo_core.algorithm.engines.autograd import AutogradEngine
 from ppo_core.algorithm.engines.base import Engine, MinibatchLosses
 from ppo_core.algorithm.engines.fused import FusedEngine, fused_problem
+from ppo_core.algorithm.engines.sequence import SequenceEngine
 from ppo_core.algorithm.loss import Minibatch
 from ppo_core.algorithm.networks import CategoricalActor, Critic, GaussianActor, factored_actor
+from ppo_core.algorithm.recurrent import is_recurrent
 from ppo_core.common import choices
 
 if TYPE_CHECKING:
@@ -63,7 +65,7 @@ def choose_engine(requested: str, actor: nn.Module, critic: nn.Module) -> Engine
     """
     if requested == "autograd":
         return EngineChoice("autograd", requested)
-    problem = fused_problem(actor, critic)
+    problem = RECURRENT_PROBLEM if is_recurrent(actor) or is_recurrent(critic) else fused_problem(actor, critic)
     if requested == "fused":
         if problem is not None:
             raise EngineUnsupported(problem)
@@ -74,8 +76,15 @@ def choose_engine(requested: str, actor: nn.Module, critic: nn.Module) -> Engine
 
 
 def make_engine(name: str, actor: nn.Module | None, critic: nn.Module | None, optimizer: FlatAdam) -> Engine:
-    """The engine ``name`` over the networks given (None: the other process trains that one, parallel.py)."""
+    """The engine ``name`` over the networks given (None: the other process trains that one, parallel.py);
+    autograd over recurrent networks is the sequence engine (whole env sequences per minibatch)."""
+    if name == "autograd" and (is_recurrent(actor) or is_recurrent(critic)):
+        return SequenceEngine(actor, critic, optimizer)
     return ENGINES[name](actor, critic, optimizer)
+
+
+#: Why engine=auto trains a recurrent policy on autograd (and engine=fused refuses it).
+RECURRENT_PROBLEM = "it has no hand-derived gradient of a recurrent layer (LSTM/GRU)"
 
 
 @functools.lru_cache(maxsize=128)
