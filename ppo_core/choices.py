@@ -19,4 +19,7 @@ ENGINES = ("auto", "autograd", "fused")
 #: 'sync' steps all envs in this process, 'async' in subprocesses (gymnasium's vector envs).
 VECTOR_MODES = ("sync", "async")
 #: How rewards are normalised before GAE (the trainer, with ppo_core.normalization).
-REWARD_MODES = ("standardize_rollout", "scale_returns", "none")
+REWARD_MODES = ("standardize_rollout", "scale_returns", "none", "sign")
+#: What reads the observations before the heads (ppo_core/cnn.py): "auto" is "cnn" for image observations
+#: (a uint8 Box of H x W [x C] pixels), "mlp" (the heads' hidden layers alone) for flat ones.
+ENCODERS = ("auto", "mlp", "cnn")

@@ -19,7 +19,7 @@ from typing import Any, get_args, get_type_hints
 
 import yaml
 
-from ppo_core.choices import ACTIVATIONS, ENGINES, REWARD_MODES, VECTOR_MODES
+from ppo_core.choices import ACTIVATIONS, ENCODERS, ENGINES, REWARD_MODES, VECTOR_MODES
 from ppo_core.untrusted import UntrustedTextError, cut, load_file, quote
 
 GROUPS = ("environment", "rollout", "optimisation", "loss", "network", "normalisation", "run", "evaluation",
@@ -99,6 +99,18 @@ class PPOConfig:
     bootstrap_truncation: bool = hp(True, "At a time-limit truncation, bootstrap from the critic's value "
                                           "of the final observation instead of treating it as a death.",
                                     group="environment")
+    # pixels (ppo_core/pixels.py: Gymnasium's wrappers; image observations only, recorded with the run)
+    frame_skip: int = hp(1, "Image envs: each action is repeated for this many frames (rewards summed, the last two "
+                            "frames max-pooled; Atari: AtariPreprocessing's frame skip on a frameskip=1 env).",
+                         group="environment", low=1, high=16)
+    resize: int | None = hp(None, "Image envs: frames resized to resize x resize pixels (none: kept as they are).",
+                            group="environment", low=8, high=512, optional=True)
+    grayscale: bool = hp(False, "Image envs: frames turned to one grey channel.", group="environment")
+    frame_stack: int = hp(1, "Image envs: the network sees the last this many frames stacked as channels.",
+                          group="environment", low=1, high=16)
+    terminal_on_life_loss: bool = hp(
+        False, "Atari: a lost life ends the advantage estimate there, as if the episode had ended (training only; "
+               "episodes, returns and evaluations are whole games).", group="environment")
     # rollout
     num_steps: int = hp(256, "Steps per environment in each rollout (batch = num_envs * num_steps).",
                         group="rollout", low=1, high=100_000)
@@ -148,6 +160,13 @@ class PPOConfig:
                                  "ppo_core/choices.py lists them).", group="network", choices=ACTIVATIONS)
     layer_norm: bool = hp(False, "LayerNorm after each hidden layer's Linear, before the activation (runs on the "
                                  "autograd engine).", group="network")
+    encoder: str = hp("auto", "What reads the observations: 'cnn' (the Nature DQN encoder: 3 convolutions + a "
+                              "512-unit layer, pixels scaled to [0, 1] inside), 'mlp' (flat observations), 'auto' (cnn "
+                              "for image observations). With cnn the heads' hidden layers are actor_layers / "
+                              "critic_layers only (none: the heads sit on the 512 features, as CleanRL and SB3).",
+                      group="network", choices=ENCODERS)
+    shared_encoder: bool = hp(True, "With the cnn encoder: actor and critic share one (trained by both losses, as "
+                                    "CleanRL and SB3's CnnPolicy); false gives the critic its own.", group="network")
     log_std_init: float = hp(-0.5, "Initial state-independent log std of the Gaussian policy.",
                              group="network", low=-20.0, high=2.0)
     ortho_init: bool = hp(False, "Orthogonal initialisation (gain sqrt 2, 0.01 policy head, 1 value head).",
@@ -294,7 +313,8 @@ class PPOConfig:
             return
         from ppo_core.engines import fused_problem_for  # late: torch; the engines never import config
 
-        problem = fused_problem_for(self.actor_hidden, self.critic_hidden, self.activation, self.layer_norm)
+        problem = fused_problem_for(self.actor_hidden, self.critic_hidden, self.activation, self.layer_norm,
+                                    encoder=self.encoder)
         if problem is not None:
             raise ConfigError("engine", self.engine, f"the fused engine cannot run this network: {problem}; "
                                                      "use engine='autograd' or 'auto'")
@@ -315,7 +335,8 @@ class PPOConfig:
         if self.engine != "fused":
             from ppo_core.engines import fused_problem_for
 
-            problem = fused_problem_for(self.actor_hidden, self.critic_hidden, self.activation, self.layer_norm)
+            problem = fused_problem_for(self.actor_hidden, self.critic_hidden, self.activation, self.layer_norm,
+                                        encoder=self.encoder)
             if self.engine == "autograd" or problem is not None:
                 why = ("engine='autograd'" if self.engine == "autograd"
                        else f"engine='auto' runs autograd here: {problem}")

@@ -6,6 +6,7 @@ everything else is refused here, up front, with a ConfigError naming ``env_id``.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 from typing import Any
@@ -14,7 +15,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorEnv
 
+from ppo_core import pixels
 from ppo_core.config import ENV_ALIASES, ConfigError, PPOConfig
+from ppo_core.pixels import Pipeline
 from ppo_core.untrusted import cut
 
 _EXAMPLES = "e.g. LunarLanderContinuous-v3, Pendulum-v1, BipedalWalker-v3, LunarLander-v3, CartPole-v1"
@@ -26,6 +29,8 @@ class SpaceSpec:
 
     ``action_dim`` is the number of action components for a Box and the number of choices for a Discrete.
     ``low``/``high`` are the Box bounds (None for Discrete); ``start`` is Discrete's first action.
+    ``obs_shape`` is (C, H, W) for image observations (uint8 frames after the run's preprocessing, ppo_core/
+    pixels.py; ``obs_dim`` is then their size), None for flat ones.
     """
 
     obs_dim: int
@@ -34,6 +39,7 @@ class SpaceSpec:
     low: tuple[float, ...] | None = None
     high: tuple[float, ...] | None = None
     start: int = 0
+    obs_shape: tuple[int, ...] | None = None
 
     @property
     def rescales(self) -> bool:
@@ -49,16 +55,20 @@ class SpaceSpec:
         return np.asarray(self.low, dtype=np.float32), np.asarray(self.high, dtype=np.float32), self.rescales
 
     def to_dict(self) -> dict[str, Any]:
-        return {"obs_dim": self.obs_dim, "discrete": self.discrete, "action_dim": self.action_dim,
+        data = {"obs_dim": self.obs_dim, "discrete": self.discrete, "action_dim": self.action_dim,
                 "low": list(self.low) if self.low is not None else None,
                 "high": list(self.high) if self.high is not None else None, "start": self.start}
+        if self.obs_shape is not None:  # absent for flat observations, as in files written before images
+            data["obs_shape"] = list(self.obs_shape)
+        return data
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> SpaceSpec:
-        low, high = data.get("low"), data.get("high")
+        low, high, shape = data.get("low"), data.get("high"), data.get("obs_shape")
         return cls(int(data["obs_dim"]), bool(data["discrete"]), int(data["action_dim"]),
                    tuple(float(x) for x in low) if low is not None else None,
-                   tuple(float(x) for x in high) if high is not None else None, int(data.get("start", 0)))
+                   tuple(float(x) for x in high) if high is not None else None, int(data.get("start", 0)),
+                   tuple(int(n) for n in shape) if shape is not None else None)
 
 
 def resolve_env_id(env_id: str) -> tuple[str, str | None]:
@@ -74,7 +84,14 @@ def check_env_supported(env_id: str) -> SpaceSpec:
     """Raise ConfigError("env_id", ...) unless the env exists and has spaces we can train on; return them."""
     if not isinstance(env_id, str) or not env_id.strip():
         raise ConfigError("env_id", env_id, f"a registered Gymnasium environment id ({_EXAMPLES})")
-    return _space_spec(resolve_env_id(env_id)[0], env_id)
+    return _space_spec(resolve_env_id(env_id)[0], env_id, Pipeline())
+
+
+def env_spec(cfg: PPOConfig) -> SpaceSpec:
+    """The spaces the run's networks see: the env's, after the config's image preprocessing (pixels.py)."""
+    if not isinstance(cfg.env_id, str) or not cfg.env_id.strip():
+        return check_env_supported(cfg.env_id)
+    return _space_spec(resolve_env_id(cfg.env_id)[0], cfg.env_id, Pipeline.of(cfg))
 
 
 def check_config(cfg: PPOConfig) -> SpaceSpec:
@@ -86,7 +103,8 @@ def check_config(cfg: PPOConfig) -> SpaceSpec:
 
 def check_config_env(cfg: PPOConfig) -> SpaceSpec:
     """The env half of :func:`check_config` (its values already checked)."""
-    spec = check_env_supported(cfg.env_id)
+    spec = env_spec(cfg)
+    pixels.check_networks(cfg, spec.obs_shape is not None, cfg.env_id)
     if cfg.stop_when_solved:
         from ppo_core.solved import solved_threshold
 
@@ -97,15 +115,18 @@ def check_config_env(cfg: PPOConfig) -> SpaceSpec:
 
 
 @functools.lru_cache(maxsize=64)
-def _space_spec(canonical: str, given: str) -> SpaceSpec:
+def _space_spec(canonical: str, given: str, pipeline: Pipeline) -> SpaceSpec:
     # Cached: making an env to look at its spaces costs milliseconds, and validation runs often.
     try:
+        pixels.register_envs(canonical)
         gym.spec(canonical)
     except gym.error.Error as exc:
         raise ConfigError("env_id", given, f"a registered Gymnasium environment id ({_EXAMPLES}); "
                                            f"Gymnasium says: {cut(str(exc), 200)}") from None
     try:
-        env = gym.make(canonical, disable_env_checker=True)
+        env = pixels.make_env(canonical, pipeline, given=given)
+    except ConfigError:
+        raise
     except Exception as exc:  # a missing optional dependency (mujoco, ale-py...) surfaces here
         raise ConfigError("env_id", given, f"an environment that can be created here; creating it failed: "
                                            f"{type(exc).__name__}: {cut(str(exc), 200)}") from None
@@ -116,7 +137,16 @@ def _space_spec(canonical: str, given: str) -> SpaceSpec:
 
 
 def space_spec(observation_space: gym.Space, action_space: gym.Space, env_id: str = "?") -> SpaceSpec:
-    """Describe supported spaces, or raise ConfigError("env_id", ...) saying which space is the problem."""
+    """Describe supported spaces, or raise ConfigError("env_id", ...) saying which space is the problem.
+    Image observations are those ``pixels.preprocess`` returns: uint8 (C, H, W)."""
+    image = pixels.image_shape(observation_space)
+    if image is None:
+        return _flat_space_spec(observation_space, action_space, env_id)
+    flat = gym.spaces.Box(0, 255, (int(np.prod(image)),), np.uint8)
+    return dataclasses.replace(_flat_space_spec(flat, action_space, env_id), obs_shape=image)
+
+
+def _flat_space_spec(observation_space: gym.Space, action_space: gym.Space, env_id: str) -> SpaceSpec:
     obs = observation_space
     if not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
         raise ConfigError("env_id", env_id, f"an environment with flat (1-D Box) observations; it has {obs}")
@@ -145,10 +175,17 @@ def to_env_actions(actions: np.ndarray, spec: SpaceSpec) -> np.ndarray:
     return np.clip(actions, low, high).astype(np.float32, copy=False)
 
 
-def _make_one(env_id: str) -> gym.Env:
+def _make_one(env_id: str, pipeline: Pipeline = Pipeline()) -> gym.Env:
     # Module-level (not a lambda) so AsyncVectorEnv can pickle it. The passive env checker only
-    # re-validates spaces we already checked and costs time on every step.
-    return gym.make(env_id, disable_env_checker=True)
+    # re-validates spaces we already checked and costs time on every step (pixels.make_env turns it off).
+    return pixels.make_env(env_id, pipeline)
+
+
+def make_env(env_id: str, config: PPOConfig | None = None, render_mode: str | None = None) -> gym.Env:
+    """One env of ``env_id`` with the image preprocessing of ``config`` (a run's or a policy's), as evaluation
+    and replay play it; old ids are mapped like in training."""
+    check_env_supported(env_id)
+    return pixels.make_env(resolve_env_id(env_id)[0], Pipeline.of(config), render_mode=render_mode, given=env_id)
 
 
 class SameStepVectorEnv:
@@ -184,9 +221,11 @@ class SameStepVectorEnv:
         info: dict[str, Any] = {}
         obs, rewards, terminated, truncated = self._obs, self._rewards, self._terminated, self._truncated
         for i, env in enumerate(self.envs):
-            ob, rewards[i], terminated[i], truncated[i], _ = env.step(actions[i])
+            ob, rewards[i], terminated[i], truncated[i], env_info = env.step(actions[i])
+            if env_info.get(pixels.LIFE_LOSS):  # an Atari life lost mid-game (pixels.LifeLossInfo)
+                info.setdefault(pixels.LIFE_LOSS, np.zeros(self.num_envs, dtype=np.bool_))[i] = True
             if terminated[i] or truncated[i]:
-                if not info:
+                if "final_obs" not in info:
                     info = {"final_obs": np.full(self.num_envs, None, dtype=object),
                             "_final_obs": np.zeros(self.num_envs, dtype=np.bool_)}
                 info["final_obs"][i], info["_final_obs"][i] = ob, True
@@ -210,8 +249,8 @@ def make_vec_env(cfg: PPOConfig, seed: int, num_envs: int | None = None) -> Vect
     numbers for the same seed.
     """
     canonical, _ = resolve_env_id(cfg.env_id)
-    check_env_supported(cfg.env_id)
-    fns = [functools.partial(_make_one, canonical) for _ in range(num_envs or cfg.num_envs)]
+    env_spec(cfg)
+    fns = [functools.partial(_make_one, canonical, Pipeline.of(cfg)) for _ in range(num_envs or cfg.num_envs)]
     if cfg.vector_mode == "async":
         envs = AsyncVectorEnv(fns, shared_memory=True, copy=True, autoreset_mode=AutoresetMode.SAME_STEP)
         envs.action_space.seed(seed)
@@ -220,7 +259,7 @@ def make_vec_env(cfg: PPOConfig, seed: int, num_envs: int | None = None) -> Vect
     return SameStepVectorEnv(fns)
 
 
-def make_render_env(env_id: str) -> gym.Env:
-    """One env rendering rgb_array frames, for replays (old ids are mapped like in training)."""
-    check_env_supported(env_id)
-    return gym.make(resolve_env_id(env_id)[0], render_mode="rgb_array")
+def make_render_env(env_id: str, config: PPOConfig | None = None) -> gym.Env:
+    """One env rendering rgb_array frames, for replays (old ids are mapped like in training), with the image
+    preprocessing of ``config``."""
+    return make_env(env_id, config, render_mode="rgb_array")

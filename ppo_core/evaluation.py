@@ -115,7 +115,9 @@ def evaluate(
 
     import torch  # late: keeps importing this module cheap for the CLI's --help
 
-    with torch.random.fork_rng(devices=[]):
+    from ppo_core.cnn import single_threaded
+
+    with torch.random.fork_rng(devices=[]), single_threaded():
         torch.manual_seed(seed)
         returns, lengths = _run_episodes(policy, env_id, episodes, seed, deterministic,
                                          min(num_envs, episodes), progress)
@@ -136,12 +138,10 @@ def _run_episodes(
     Plain envs rather than a gymnasium VectorEnv: a VectorEnv autoresets with seeds of its own choosing,
     and here every episode must start from exactly ``seed + i``.
     """
-    import gymnasium as gym
+    from ppo_core.envs import make_env
 
-    from ppo_core.envs import resolve_env_id
-
-    # The env checker only re-validates spaces on every step; training disables it too.
-    envs = [gym.make(resolve_env_id(env_id)[0], disable_env_checker=True) for _ in range(width)]
+    # The policy's own image preprocessing (its config's pixel fields), no env checker (as in training).
+    envs = [make_env(env_id, getattr(policy, "config", None)) for _ in range(width)]
     returns = [math.nan] * episodes
     lengths = [0] * episodes
     # Per env: the episode it is playing (None when idle), its latest observation and running totals.

@@ -21,6 +21,7 @@ import torch
 from torch import nn
 from torch.optim.adam import adam as functional_adam
 
+from ppo_core import cnn
 from ppo_core.choices import ACTIVATIONS
 
 if TYPE_CHECKING:  # types only: this module must not import config or envs (they sit below the engines)
@@ -176,16 +177,22 @@ def build_networks(spec: SpaceSpec, cfg: PPOConfig) -> tuple[Actor, Critic]:
     Called after the caller seeded torch (the initial weights come from torch's default generator): the
     actor's layers first, then the critic's.
     """
+    image = spec.obs_shape is not None  # frames: the heads sit on a CNN's features (ppo_core/cnn.py)
+    in_dim = cnn.FEATURES if image else spec.obs_dim
+    # with a CNN only widths listed explicitly (none: the heads sit on its features, as CleanRL and SB3)
+    actor_hidden = cfg.actor_hidden if not image or cfg.actor_layers is not None else ()
+    critic_hidden = cfg.critic_hidden if not image or cfg.critic_layers is not None else ()
     if spec.discrete:
-        actor: Actor = CategoricalActor(spec.obs_dim, spec.action_dim, cfg.actor_hidden, cfg.activation,
-                                        cfg.layer_norm)
+        actor: Actor = CategoricalActor(in_dim, spec.action_dim, actor_hidden, cfg.activation, cfg.layer_norm)
     else:
-        actor = GaussianActor(spec.obs_dim, spec.action_dim, cfg.actor_hidden, cfg.activation, cfg.log_std_init,
+        actor = GaussianActor(in_dim, spec.action_dim, actor_hidden, cfg.activation, cfg.log_std_init,
                               cfg.layer_norm)
-    critic = Critic(spec.obs_dim, cfg.critic_hidden, cfg.activation, cfg.layer_norm)
+    critic = Critic(in_dim, critic_hidden, cfg.activation, cfg.layer_norm)
     if cfg.ortho_init:
         orthogonal_init(actor.net, head_gain=0.01)
         orthogonal_init(critic.net, head_gain=1.0)
+    if image:
+        cnn.attach_encoders(actor, critic, spec.obs_shape, shared=cfg.shared_encoder, ortho_init=cfg.ortho_init)
     return actor, critic
 
 

@@ -8,7 +8,8 @@ modules, so it follows whatever network the checkpoint's config describes.
 
 Graph contract (``FORMAT_VERSION`` 1, opset ``DEFAULT_OPSET``):
 
-- input ``obs``: float32 ``[batch, obs_dim]``, batch dynamic;
+- input ``obs``: float32 ``[batch, obs_dim]``, batch dynamic; for image observations uint8 ``[batch, C, H, W]``:
+  the frames after the run's preprocessing (ppo_core/pixels.py: resized, grey, stacked), scaled inside;
 - output ``action``: float32 ``[batch, action_dim]`` (Box) or int64 ``[batch]`` (Discrete);
 - output ``value`` (unless ``include_value=False``): float32 ``[batch]``, the critic's estimate;
 - ``metadata_props``: ``format``, ``format_version``, ``env_id``, ``global_step``, ``library_version``,
@@ -62,14 +63,16 @@ class ExportInfo:
     output_names: tuple[str, ...]
     obs_normalization: bool
     seconds: float
+    input_type: str | None = None  # e.g. "uint8 [batch, 4, 84, 84]" (None: float32 [batch, obs_dim])
 
     def summary(self) -> str:
         """One line: what the CLI prints."""
         action = "int64 [batch]" if self.discrete else f"float32 [batch, {self.action_dim}]"
         outputs = f"{ACTION_NAME} {action}" + (f", {VALUE_NAME} float32 [batch]" if VALUE_NAME in self.output_names
                                                else "")
+        given = self.input_type or f"float32 [batch, {self.obs_dim}]"
         return (f"wrote {self.path} ({self.size_bytes / 1024:.1f} KB, opset {self.opset}): {self.env_id} at step "
-                f"{self.global_step:,}; input {self.input_name} float32 [batch, {self.obs_dim}] -> {outputs}")
+                f"{self.global_step:,}; input {self.input_name} {given} -> {outputs}")
 
 
 def export_onnx(checkpoint_path: Path | str, out_path: Path | str, *, include_value: bool = True,
@@ -102,7 +105,7 @@ def export_onnx(checkpoint_path: Path | str, out_path: Path | str, *, include_va
     spec = policy.spec
     return ExportInfo(out, len(data), opset, policy.env_id, policy.global_step, spec.obs_dim, spec.discrete,
                       spec.action_dim, INPUT_NAME, outputs, policy.obs_normalizer is not None,
-                      time.perf_counter() - started)
+                      time.perf_counter() - started, input_text(spec))
 
 
 def build_model(policy: Any, *, include_value: bool = True, opset: int = DEFAULT_OPSET) -> Any:
@@ -114,7 +117,7 @@ def build_model(policy: Any, *, include_value: bool = True, opset: int = DEFAULT
 
     onnx = _import_onnx()
     module = _policy_graph(policy, include_value).eval()
-    example = torch.zeros(_TRACE_BATCH, policy.spec.obs_dim, dtype=torch.float32)
+    example = torch.zeros(_TRACE_BATCH, *_input_shape(policy.spec), dtype=_input_dtype(policy.spec))
     outputs = [ACTION_NAME, VALUE_NAME] if include_value else [ACTION_NAME]
     with _quiet_exporter():
         program = torch.onnx.export(
@@ -130,9 +133,25 @@ def build_model(policy: Any, *, include_value: bool = True, opset: int = DEFAULT
     }
     onnx.helper.set_model_props(model, props)
     model.doc_string = (f"PPO Lab deterministic policy for {policy.env_id} at step {policy.global_step}: "
-                        f"{INPUT_NAME} float32 [batch, {policy.spec.obs_dim}] -> {', '.join(outputs)}")
+                        f"{INPUT_NAME} {input_text(policy.spec)} -> {', '.join(outputs)}")
     onnx.checker.check_model(model, full_check=True)
     return model
+
+
+def _input_shape(spec: Any) -> tuple[int, ...]:
+    return tuple(spec.obs_shape) if spec.obs_shape is not None else (spec.obs_dim,)
+
+
+def _input_dtype(spec: Any) -> Any:
+    import torch
+
+    return torch.uint8 if spec.obs_shape is not None else torch.float32
+
+
+def input_text(spec: Any) -> str:
+    """The graph's input as the CLI and the model card name it: 'float32 [batch, 8]', 'uint8 [batch, 4, 84, 84]'."""
+    kind = "uint8" if spec.obs_shape is not None else "float32"
+    return f"{kind} [batch, {', '.join(str(n) for n in _input_shape(spec))}]"
 
 
 def read_metadata(path: Path | str) -> dict[str, str]:

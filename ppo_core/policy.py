@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from ppo_core.checkpoint import CheckpointError, load_checkpoint
+from ppo_core.cnn import image_batch
 from ppo_core.config import PPOConfig
 from ppo_core.envs import SpaceSpec, check_env_supported, resolve_env_id, to_env_actions
 from ppo_core.networks import Actor, Critic, build_networks
@@ -34,6 +35,8 @@ class Policy:
         self._generator = torch.Generator().manual_seed(seed)  # for deterministic=False sampling only
 
     def _obs_tensor(self, obs: Any) -> tuple[torch.Tensor, bool]:
+        if self.spec.obs_shape is not None:  # frames, preprocessed as the run's config says (ppo_core/pixels.py)
+            return image_batch(obs, self.spec.obs_shape, self.env_id)
         arr = np.asarray(obs, dtype=np.float64)
         single = arr.ndim == 1
         batch = arr.reshape(1, -1) if single else arr

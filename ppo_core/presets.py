@@ -143,6 +143,84 @@ CARTPOLE = PPOConfig(
     checkpoint_history_every=5_000,  # 20 snapshots of a short run, to watch it learn
 )
 
+# Atari from pixels after CleanRL's ppo_atari.py (the PPO paper's Atari settings): 8 envs x 128 steps, 4
+# minibatches x 4 epochs, lr 2.5e-4 annealed, clip 0.1, entropy 0.01, value clipping, grad norm 0.5, Adam eps
+# 1e-5, orthogonal init, the Nature CNN shared by actor and critic. Frames: AtariPreprocessing (30 no-ops,
+# frame skip 4 with max-pooling, 84x84 grey), 4 stacked; rewards clipped to their sign for training (episodes
+# report the game's score); a lost life ends the advantage (EpisodicLife), evaluation plays whole games.
+# total_timesteps counts agent steps, as CleanRL's 10M does (x4 frames each). Sticky actions stay at v5's 0.25.
+# A checkpoint holds 1.7M weights plus Adam's moments (~20 MB): 10 history copies, every 1M steps.
+ATARI = PPOConfig(
+    env_id="ALE/Breakout-v5",
+    num_envs=8,
+    num_steps=128,
+    gamma=0.99,
+    gae_lambda=0.95,
+    total_timesteps=10_000_000,
+    learning_rate=2.5e-4,
+    anneal_lr=True,
+    update_epochs=4,
+    num_minibatches=4,
+    max_grad_norm=0.5,
+    adam_eps=1e-5,
+    clip_coef=0.1,
+    clip_vloss=True,
+    vf_coef=0.5,
+    ent_coef=0.01,
+    norm_adv=True,
+    encoder="cnn",
+    shared_encoder=True,
+    ortho_init=True,
+    norm_obs=False,
+    reward_mode="sign",
+    bootstrap_truncation=True,
+    frame_skip=4,
+    resize=84,
+    grayscale=True,
+    frame_stack=4,
+    terminal_on_life_loss=True,
+    checkpoint_history_every=1_000_000,
+    checkpoint_history_max=10,
+)
+
+# CarRacing-v3 from pixels after RL Zoo's CarRacing PPO (ppo.yml): frame skip 2, 64x64 grey, 2 frames stacked,
+# 8 envs x 512 steps, minibatches of 128 x 10 epochs, lr 1e-4 annealed, return scaling (its norm_reward), grad
+# norm 0.5, log std -2, GELU heads of 256 on a shared CNN, 4M steps. Not reproduced: its gSDE exploration
+# (use_sde); ours is the plain state-independent Gaussian. Frame skip max-pools the last two frames
+# (Gymnasium's MaxAndSkipObservation) where RL Zoo's FrameSkip keeps the last.
+CARRACING = PPOConfig(
+    env_id="CarRacing-v3",
+    num_envs=8,
+    num_steps=512,
+    gamma=0.99,
+    gae_lambda=0.95,
+    total_timesteps=4_000_000,
+    learning_rate=1e-4,
+    anneal_lr=True,
+    update_epochs=10,
+    num_minibatches=32,
+    max_grad_norm=0.5,
+    clip_coef=0.2,
+    vf_coef=0.5,
+    ent_coef=0.0,
+    encoder="cnn",
+    shared_encoder=True,
+    actor_layers="256",
+    critic_layers="256",
+    activation="gelu",
+    log_std_init=-2.0,
+    ortho_init=False,
+    norm_obs=False,
+    reward_mode="scale_returns",
+    bootstrap_truncation=True,
+    frame_skip=2,
+    resize=64,
+    grayscale=True,
+    frame_stack=2,
+    checkpoint_history_every=400_000,
+    checkpoint_history_max=10,
+)
+
 #: Every named preset. Treat as read-only; use :func:`get_preset` for a copy you may change.
 PRESETS: dict[str, PPOConfig] = {
     "seed": SEED,
@@ -150,7 +228,11 @@ PRESETS: dict[str, PPOConfig] = {
     "fastest": FASTEST,
     "pendulum": PENDULUM,
     "cartpole": CARTPOLE,
+    "atari": ATARI,
+    "carracing": CARRACING,
 }
+#: The presets that train from pixels (a CNN on autograd: minutes per update budget, not seconds).
+PIXEL_PRESETS = ("atari", "carracing")
 
 
 def preset_names() -> list[str]:

@@ -183,19 +183,24 @@ def play_stream(
 
     import torch  # late: keeps importing this module cheap
 
+    from ppo_core.cnn import single_threaded
     from ppo_core.envs import make_render_env
+    from ppo_core.pixels import Pipeline, game_fps
 
-    env = make_render_env(policy.env_id)
+    config = getattr(policy, "config", None)
+    env = make_render_env(policy.env_id, config)  # the frames the policy saw: its run's preprocessing
     try:
         time_limit = getattr(env.spec, "max_episode_steps", None) or ASSUMED_EPISODE_STEPS
         cap = min(max_steps, time_limit) if max_steps is not None else time_limit
-        fps = int(env.metadata.get("render_fps") or DEFAULT_FPS)
+        # one rendered frame per step: a step of frame_skip game frames plays at the game's own speed
+        fps = max(1, round(game_fps(env, Pipeline.of(config)))) if config is not None else 0
+        fps = fps or int(env.metadata.get("render_fps") or DEFAULT_FPS)
         if fps_out is not None:
             fps_out.append(fps)
         labels = action_labels(policy.env_id, env.action_space)
         for index, seed in enumerate(seeds):
             report = _episode_progress(progress, index, len(seeds), seed, cap)
-            with torch.random.fork_rng(devices=[]):
+            with torch.random.fork_rng(devices=[]), single_threaded():
                 torch.manual_seed(seed)
                 trace = yield from _play_one(policy, env, index, seed, deterministic, render, max_steps, report)
             trace.action_labels, trace.fps = labels, fps

@@ -27,9 +27,11 @@ import torch
 from torch import nn
 
 from ppo_core.buffer import RolloutBuffer
+from ppo_core.cnn import obs_storage
 from ppo_core.config import PPOConfig
 from ppo_core.envs import SpaceSpec, make_vec_env, to_env_actions
 from ppo_core.normalization import ObsNormalizer, ReturnScaler
+from ppo_core.pixels import LIFE_LOSS
 
 _TINY = torch.finfo(torch.float32).tiny
 
@@ -79,7 +81,9 @@ class RolloutShard:
         self._envs: Any = None
         # Current (normalised) observations in the rows of this shard's envs, [num_envs, obs_dim]: the
         # forward passes' input at the full shape (the module docstring says why).
-        self._obs = torch.zeros(config.num_envs, spec.obs_dim)
+        self._obs = obs_storage((config.num_envs,), spec.obs_dim, spec.obs_shape)
+        self._sign_rewards = config.reward_mode == "sign"  # train on sign(reward), as CleanRL's ClipRewardEnv
+        self._life_loss = config.terminal_on_life_loss
 
     @property
     def is_open(self) -> bool:
@@ -126,11 +130,13 @@ class RolloutShard:
         next_obs, rewards, terminated, truncated, info = envs.step(to_env_actions(actions.numpy(), self.spec))
         dones = terminated | truncated
         every_env_obs, stop = None, False
+        life_lost = info.get(LIFE_LOSS) if self._life_loss else None
+        signs = np.sign(rewards) if self._sign_rewards else None
         if lockstep is None:
-            train_rewards = self.return_scaler.scale(rewards, dones) if self.return_scaler else None
-            buf.store_outcome(t, rewards, dones, train_rewards, cols)
+            train_rewards = self.return_scaler.scale(rewards, dones) if self.return_scaler else signs
+            buf.store_outcome(t, rewards, dones, train_rewards, cols, life_lost)
         else:
-            buf.store_outcome(t, rewards, dones, None, cols)
+            buf.store_outcome(t, rewards, dones, signs, cols, life_lost)
             every_env_obs, stop = self._meet(t % 2, next_obs, stop_requested())  # both shards' step t is in
             if self.return_scaler is not None:
                 # every env's reward and done of step t, as a shard over all envs would pass them
@@ -165,10 +171,12 @@ class RolloutShard:
         if not truncated_only.any():
             return
         idx = np.flatnonzero(truncated_only)
-        final = np.zeros((self.config.num_envs, self.spec.obs_dim), dtype=np.float64)  # full shape, see above
-        final[idx + self.first] = np.stack([np.asarray(info["final_obs"][i], dtype=np.float64) for i in idx])
+        final = np.zeros(tuple(self._obs.shape), dtype=np.uint8 if self.spec.obs_shape else np.float64)  # full shape
+        final[idx + self.first] = np.stack([np.asarray(info["final_obs"][i], dtype=final.dtype) for i in idx])
         if self.obs_normalizer is not None:
             final = self.obs_normalizer.normalize(final)
-        values = self.critic(torch.from_numpy(np.asarray(final, dtype=np.float32)))  # (in inference mode)
+        if self.spec.obs_shape is None:
+            final = np.asarray(final, dtype=np.float32)
+        values = self.critic(torch.from_numpy(final))  # (in inference mode)
         rows = torch.from_numpy(idx + self.first)
         self.buffer.bootstrap[t, rows] = self.config.gamma * values[rows]

@@ -117,7 +117,7 @@ class Trainer:
         self.return_scaler = (ReturnScaler(cfg.num_envs, cfg.gamma, cfg.reward_clip)
                               if cfg.reward_mode == "scale_returns" else None)
         self.buffer = RolloutBuffer(cfg.num_steps, cfg.num_envs, self.spec.obs_dim, self.spec.action_dim,
-                                    self.spec.discrete)
+                                    self.spec.discrete, self.spec.obs_shape)
         self.settings = LossSettings.from_config(cfg)
         self.base_learning_rate = cfg.learning_rate
 
@@ -701,7 +701,8 @@ def _check_same_networks(saved: dict[str, Any], cfg: PPOConfig, what: str = "bei
     """A resume must build the networks (and the observation statistics) the checkpoint holds. Checkpoints
     from before actor_layers/critic_layers/layer_norm describe them by hidden_size x num_layers."""
     old = PPOConfig.from_dict({k: v for k, v in saved.items() if k in cfg.to_dict()}, validate=False)
-    for name in ("norm_obs", "activation", "layer_norm"):
+    for name in ("norm_obs", "activation", "layer_norm", "shared_encoder", "frame_skip", "resize", "grayscale",
+                 "frame_stack"):  # the last four: the frames the network was trained on (ppo_core/pixels.py)
         if getattr(old, name) != getattr(cfg, name):
             raise ConfigError(name, getattr(cfg, name), f"must match the checkpoint {what} "
                                                         f"({getattr(old, name)!r})")

@@ -89,7 +89,7 @@ def test_defaults_are_valid_and_validate_returns_self() -> None:
         ({"actor_layers": ""}, "actor_layers='' is not allowed: " + LAYERS),
         ({"reward_mode": None},
          "reward_mode=None is not allowed: a value is required (one of 'standardize_rollout', 'scale_returns', "
-         "'none')"),
+         "'none', 'sign')"),
         ({"vector_mode": "threads"}, "vector_mode='threads' is not allowed: one of 'sync', 'async'"),
         ({"seed": -1}, "seed=-1 is not allowed: an integer in [0, 2147483647]"),
         ({"env_id": ""}, "env_id='' is not allowed: non-empty text"),
@@ -348,7 +348,8 @@ def test_field_specs_cover_every_field_in_declaration_order() -> None:
         ("activation", str, "one of 'relu', 'tanh', 'elu', 'gelu', 'silu', 'leaky_relu'"),
         ("engine", str, "one of 'auto', 'autograd', 'fused'"),
         ("actor_layers", str, LAYERS + " or none"),
-        ("reward_mode", str, "one of 'standardize_rollout', 'scale_returns', 'none'"),
+        ("reward_mode", str, "one of 'standardize_rollout', 'scale_returns', 'none', 'sign'"),
+        ("encoder", str, "one of 'auto', 'mlp', 'cnn'"),
         ("norm_obs", bool, "true or false"),
         ("target_return", float, "any number or none"),
         ("env_id", str, "non-empty text"),

@@ -9,7 +9,7 @@ import pytest
 
 from ppo_core.config import ConfigError, PPOConfig
 from ppo_core.envs import check_config
-from ppo_core.presets import PRESETS, get_preset, preset_names
+from ppo_core.presets import PIXEL_PRESETS, PRESETS, get_preset, preset_names
 
 #: Long runs that share nothing: each may go to either pytest-xdist worker (tests/conftest.py).
 SPREAD_OVER_WORKERS = True
@@ -138,9 +138,10 @@ def test_fast_preset_differs_from_seed_where_it_claims_to() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", preset_names())
+@pytest.mark.parametrize("name", [n for n in preset_names() if n not in PIXEL_PRESETS])
 def test_every_preset_trains_with_the_real_engine(name: str, tmp_path: Path) -> None:
-    """Two real updates on the real env: the preset is accepted end to end, not only by validate()."""
+    """Two real updates on the real env: the preset is accepted end to end, not only by validate(). The pixel
+    presets train (smaller) in tests/test_pixels.py: two of their updates cost minutes of CPU."""
     from ppo_core.records import BaseSink, UpdateRecord
     from ppo_core.trainer import train
 

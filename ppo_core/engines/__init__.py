@@ -34,6 +34,9 @@ if TYPE_CHECKING:
     from ppo_core.networks import FlatAdam
 
 ENGINES: dict[str, type[Engine]] = {"autograd": AutogradEngine, "fused": FusedEngine}
+#: Why a convolutional encoder trains on autograd: the fused engine derives Linear layers and activations only
+#: (and a CNN's time is in its convolutions, which autograd already runs as single big kernels).
+CNN_PROBLEM = "it has no hand-derived backward for the convolutional encoder (encoder='cnn')"
 
 
 @dataclass(frozen=True)
@@ -61,7 +64,8 @@ def choose_engine(requested: str, actor: nn.Module, critic: nn.Module) -> Engine
     """
     if requested == "autograd":
         return EngineChoice("autograd", requested)
-    problem = fused_problem(actor, critic)
+    convolutional = any(isinstance(m, nn.Conv2d) for net in (actor, critic) for m in net.modules())
+    problem = CNN_PROBLEM if convolutional else fused_problem(actor, critic)
     if requested == "fused":
         if problem is not None:
             raise EngineUnsupported(problem)
@@ -78,10 +82,13 @@ def make_engine(name: str, actor: nn.Module | None, critic: nn.Module | None, op
 
 @functools.lru_cache(maxsize=128)
 def fused_problem_for(actor_hidden: tuple[int, ...], critic_hidden: tuple[int, ...], activation: str,
-                      layer_norm: bool) -> str | None:
+                      layer_norm: bool, encoder: str = "mlp") -> str | None:
     """:func:`fused_problem` for the networks a config describes, without an env: built for stand-in spaces
     (both actor kinds; what the fused engine can run does not depend on the input and output widths).
+    ``encoder='cnn'`` has no hand-derived backward ('auto' is decided by the env: the env checks ask again).
     Cached: config validation asks on every change of a form."""
+    if encoder == "cnn":
+        return CNN_PROBLEM
     with torch.random.fork_rng(devices=[]):  # throwaway weights must not move the caller's generator
         critic = Critic(3, critic_hidden, activation, layer_norm)
         for actor in (GaussianActor(3, 2, actor_hidden, activation, 0.0, layer_norm),
@@ -92,5 +99,5 @@ def fused_problem_for(actor_hidden: tuple[int, ...], critic_hidden: tuple[int, .
     return None
 
 
-__all__ = ["ENGINES", "Engine", "EngineChoice", "EngineUnsupported", "Minibatch", "MinibatchLosses",
+__all__ = ["CNN_PROBLEM", "ENGINES", "Engine", "EngineChoice", "EngineUnsupported", "Minibatch", "MinibatchLosses",
            "choose_engine", "fused_problem", "fused_problem_for", "make_engine"]
