@@ -17,7 +17,11 @@ from ppo_core.paths import check_run_name
 from ppo_core.presets import PRESETS, get_preset
 
 KNOWN_ENVS = ("LunarLanderContinuous-v3", "LunarLander-v3", "BipedalWalker-v3", "Pendulum-v1",
-              "MountainCarContinuous-v0", "CartPole-v1", "Acrobot-v1")
+              "MountainCarContinuous-v0", "CartPole-v1", "Acrobot-v1", "ALE/Breakout-v5", "ALE/Pong-v5",
+              "CarRacing-v3")
+#: What the env half of validation reads besides env_id (the frames' preprocessing and what may read them).
+ENV_FIELDS = ("frame_skip", "resize", "grayscale", "frame_stack", "terminal_on_life_loss", "encoder", "norm_obs",
+              "engine", "workers")
 OTHER_ENV = "other…"
 PRESET_HELP = {
     "seed": "the notebook's settings, exactly",
@@ -25,6 +29,8 @@ PRESET_HELP = {
     "fastest": "the fast preset's learning on both cores (workers=2): the quickest to land on an idle machine",
     "pendulum": "a quick continuous-control demo",
     "cartpole": "a discrete-action demo",
+    "atari": "Atari from pixels, after CleanRL's ppo_atari.py (a CNN: slow on a CPU)",
+    "carracing": "CarRacing-v3 from pixels, after RL Zoo (a CNN: slow on a CPU)",
 }
 
 PLANS = grouped_plans()
@@ -39,14 +45,15 @@ FORM_KEYS = ("preset", "env_choice", "env_other", "run_name", "seed_count",
 
 
 @st.cache_data(show_spinner=False, max_entries=64)
-def env_problem(env_id: str) -> str | None:
-    """Why ``env_id`` cannot be trained, or None. Cached: checking makes the env, too slow per keystroke."""
+def env_problem(env_id: str, fields: tuple[tuple[str, object], ...] = ()) -> str | None:
+    """Why ``env_id`` cannot be trained with these ENV_FIELDS values, or None. Cached: checking makes the env,
+    too slow per keystroke."""
     try:
-        from ppo_core.envs import check_env_supported
+        from ppo_core.envs import check_config_env
     except ImportError:  # the envs module is not installed in this checkout; the launch itself will check
         return None
     try:
-        check_env_supported(env_id)
+        check_config_env(PPOConfig(env_id=env_id, **dict(fields)))
     except (ConfigError, ValueError) as exc:
         return str(exc)
     return None
@@ -109,7 +116,8 @@ seeds: list[int] = []
 try:
     config = get_preset(st.session_state["preset"]).replace(env_id=env_id or "", **{
         name: (None if nones.get(name) else value) for name, value in values.items()})
-    problem = config_problem(config, check_env=env_problem)
+    env_fields = tuple((name, getattr(config, name)) for name in ENV_FIELDS)
+    problem = config_problem(config, check_env=lambda env: env_problem(env, env_fields))
     if problem is None and run_name:
         check_run_name(run_name)
     seeds = seed_list(config.seed, int(seed_count))

@@ -216,6 +216,16 @@ def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, vid
     differs = ", ".join(f"`{k}={_fmt(v)}` (preset: `{_fmt(p)}`)" for k, (p, v) in diffs.items()) or "nothing"
     wall = float(payload.get("wall_time") or 0.0)
     seeds = ", ".join(str(s) for s in video_seeds) or "-"
+    # image policies read the frames after the run's preprocessing (ppo_core/pixels.py), built by make_env
+    shape = (payload.get("spaces") or {}).get("obs_shape")
+    obs_input = f"uint8 [batch, {', '.join(str(n) for n in shape)}]" if shape else "float32 [batch, obs_dim]"
+    make = (f'make_env("{env_id}", policy.config, render_mode="human")' if shape
+            else f'gym.make("{env_id}", render_mode="human")')
+    head = ["from ppo_core.envs import make_env"] if shape else ["import gymnasium as gym"]
+    ort_make = f'make_env("{env_id}", PPOConfig.load("{CONFIG}"))' if shape else f'gym.make("{env_id}")'
+    ort_head = ["from ppo_core.config import PPOConfig", "from ppo_core.envs import make_env  # the run's frame "
+                "preprocessing (no torch)"] if shape else ["import gymnasium as gym"]
+    ort_obs = "np.asarray([obs], dtype=np.uint8)" if shape else "np.asarray([obs], dtype=np.float32)"
     lines = [
         f"# {title or f'PPO agent for {env_id}'}",
         "",
@@ -241,17 +251,17 @@ def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, vid
         f"- `{VIDEO}`: the deterministic policy on env seed{'s' if len(video_seeds) != 1 else ''} {seeds}.",
         f"- `{ONNX}`: the deterministic policy as one ONNX graph (opset {onnx_opset or '?'}), the saved observation "
         "normalisation and the action rescaling / clipping (Box) or argmax (Discrete) inside it: input `obs` "
-        "float32 [batch, obs_dim]; outputs `action` (float32 [batch, action_dim] for Box, int64 [batch] for "
+        f"{obs_input}; outputs `action` (float32 [batch, action_dim] for Box, int64 [batch] for "
         "Discrete: ready for `env.step`) and `value` (float32 [batch], the critic's estimate).",
         "",
         "## Load it with ppo_core",
         "",
         "```python",
-        "import gymnasium as gym",
+        *head,
         "from ppo_core import load_policy",
         "",
         f'policy = load_policy("{CHECKPOINT}")',
-        f'env = gym.make("{env_id}", render_mode="human")',
+        f"env = {make}",
         "obs, _ = env.reset(seed=0)",
         "done = False",
         "while not done:",
@@ -265,16 +275,16 @@ def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, vid
         "## Load it with onnxruntime (no torch needed)",
         "",
         "```python",
-        "import gymnasium as gym",
+        *ort_head,
         "import numpy as np",
         "import onnxruntime as ort",
         "",
         f'session = ort.InferenceSession("{ONNX}", providers=["CPUExecutionProvider"])',
-        f'env = gym.make("{env_id}")',
+        f"env = {ort_make}",
         "obs, _ = env.reset(seed=0)",
         "done = False",
         "while not done:",
-        '    action, value = session.run(None, {"obs": np.asarray([obs], dtype=np.float32)})',
+        f'    action, value = session.run(None, {{"obs": {ort_obs}}})',
         "    obs, reward, terminated, truncated, _ = env.step(action[0])",
         "    done = terminated or truncated",
         "```",
