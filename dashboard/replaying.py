@@ -78,13 +78,14 @@ def file_key(path: str | Path) -> tuple[str, float]:
     return str(resolved), resolved.stat().st_mtime
 
 
-def replay_key(path: str | Path, seeds: Sequence[int], deterministic: bool) -> tuple[Any, ...]:
-    return (*file_key(path), tuple(int(s) for s in seeds), bool(deterministic))
+def replay_key(path: str | Path, seeds: Sequence[int], deterministic: bool, view: str = "game") -> tuple[Any, ...]:
+    return (*file_key(path), tuple(int(s) for s in seeds), bool(deterministic), view)
 
 
-def cached_replay(path: str | Path, seeds: Sequence[int], deterministic: bool = True) -> ReplayResult | None:
+def cached_replay(path: str | Path, seeds: Sequence[int], deterministic: bool = True,
+                  view: str = "game") -> ReplayResult | None:
     try:
-        return _replays.get(replay_key(path, seeds, deterministic))
+        return _replays.get(replay_key(path, seeds, deterministic, view))
     except OSError:
         return None
 
@@ -96,12 +97,14 @@ def _quiet_torch() -> None:
 
 
 def render_replay(path: str | Path, seeds: Sequence[int], deterministic: bool = True,
-                  progress: ProgressFn | None = None) -> ReplayResult:
-    """Play one episode per seed with the checkpoint's policy and encode them as one MP4 (cached).
+                  progress: ProgressFn | None = None, view: str = "game") -> ReplayResult:
+    """Play one episode per seed with the checkpoint's policy and encode them as one MP4 (cached); ``view``
+    'network' shows an image policy's preprocessed frames instead of the game's.
 
-    Raises CheckpointError (a ValueError) for an unreadable file and ConfigError for bad seeds.
+    Raises CheckpointError (a ValueError) for an unreadable file and ConfigError for bad seeds or a network
+    view of a flat policy.
     """
-    key = replay_key(path, seeds, deterministic)
+    key = replay_key(path, seeds, deterministic, view)
     hit = _replays.get(key)
     if hit is not None:
         return hit
@@ -113,7 +116,7 @@ def render_replay(path: str | Path, seeds: Sequence[int], deterministic: bool = 
     # Streaming: each frame goes to ffmpeg as it is rendered, so memory stays at a few frames (keeping
     # them all costs 720 kB a step: ~7 GB for ten 1000-step episodes) and encoding overlaps rendering.
     traces, video = play_and_encode(policy, list(seeds), deterministic=deterministic, gap_seconds=GAP_SECONDS,
-                                    progress=progress)
+                                    progress=progress, view=view)
     fps = traces[0].fps
     result = ReplayResult(
         video=video.data,

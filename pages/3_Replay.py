@@ -82,6 +82,9 @@ with pick[4]:
                               help="The Gaussian mean (as evaluated) rather than sampled actions.")
     compare = st.toggle("compare", value=False, key="replay_compare",
                         help="Replay a second checkpoint on the same seeds, side by side.")
+    view = "network" if st.toggle("network's view", value=False, key="replay_network_view",
+                                  help="Image policies: show the stacked, preprocessed frames the network reads "
+                                       "instead of the game's own frames.") else "game"
 
 second: CheckpointOption | None = None
 if compare:
@@ -102,7 +105,8 @@ with buttons:
                              help=f"Make {STANDARD_TEXT}, kept for every page; solved means a mean at the env's "
                                   "solved threshold or above.")
 # The demo link ("watch a trained lander now") plays at once: no Render click on a first visit.
-autoplay = wants_demo and first.kind == "demo" and replaying.cached_replay(first.path, seeds, deterministic) is None
+autoplay = (wants_demo and first.kind == "demo"
+            and replaying.cached_replay(first.path, seeds, deterministic, view) is None)
 
 
 def _progress_bar(label: str) -> Any:
@@ -113,7 +117,7 @@ def _progress_bar(label: str) -> Any:
 def _render(option: CheckpointOption, slot: int) -> replaying.ReplayResult | None:
     bar, report = _progress_bar(f"Rendering {option.label()}")
     try:
-        return replaying.render_replay(option.path, seeds, deterministic, progress=report)
+        return replaying.render_replay(option.path, seeds, deterministic, progress=report, view=view)
     except (ConfigError, ValueError, OSError) as exc:
         st.error(f"Could not replay {option.label()}: {exc}", icon=":material/error:")
         return None
@@ -223,7 +227,7 @@ for slot, (column, option) in enumerate(zip(columns, chosen, strict=True)):
                        f"**Evaluate** keeps the result for every later visit and every page.")
         other_evaluations(all_kept_evaluations(db, option.path), key=f"replay_evaluations_{slot}")
         result = (_render(option, slot) if render_clicked or (autoplay and slot == 0)
-                  else replaying.cached_replay(option.path, seeds, deterministic))
+                  else replaying.cached_replay(option.path, seeds, deterministic, view))
         if result is not None:
             _show_replay(result, option, slot, side_by_side=len(chosen) > 1)
         elif not render_clicked and slot == 0:

@@ -198,6 +198,16 @@ def check_networks(cfg: PPOConfig, image: bool, env_id: str) -> None:
             raise ConfigError(name, getattr(cfg, name), rule)
 
 
+def network_frame(obs: np.ndarray, pipeline: Pipeline, scale: int = 2) -> np.ndarray:
+    """What the CNN reads, as one RGB picture: the stacked frames of a (C, H, W) observation side by side,
+    oldest first (colour when the channels are frame_stack RGB frames, else grey), enlarged ``scale`` times."""
+    channels, height, width = obs.shape
+    colour = not pipeline.grayscale and channels == 3 * pipeline.frame_stack
+    tiles = obs.reshape(channels // 3, 3, height, width) if colour else obs[:, None].repeat(3, axis=1)
+    picture = np.concatenate(list(tiles), axis=2).transpose(1, 2, 0)  # H x (k W) x 3
+    return np.ascontiguousarray(picture.repeat(scale, axis=0).repeat(scale, axis=1), dtype=np.uint8)
+
+
 class LifeLossInfo(gym.Wrapper):
     """Sets ``info["life_loss"]`` on a step that cost a life but did not end the game (ALE's ``info["lives"]``).
 
@@ -242,4 +252,4 @@ def _transformed(env: gym.Env, func: Any, shape: tuple[int, ...]) -> gym.Env:
 
 
 __all__ = ["ATARI_FPS", "LIFE_LOSS", "MIN_SIDE", "LifeLossInfo", "Pipeline", "check_networks", "game_fps",
-           "image_layout", "image_shape", "is_atari", "make_env", "preprocess", "register_envs"]
+           "image_layout", "image_shape", "is_atari", "make_env", "network_frame", "preprocess", "register_envs"]

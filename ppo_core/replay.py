@@ -19,6 +19,7 @@ import numpy as np
 
 from ppo_core.config import ENV_ALIASES, ConfigError
 from ppo_core.evaluation import POLICY_BATCH_ROWS
+from ppo_core.pixels import network_frame
 from ppo_core.video import DEFAULT_FPS, encode_mp4
 
 #: ``progress(fraction in [0, 1], message)``; the Replay page feeds it to st.progress.
@@ -40,6 +41,8 @@ ASSUMED_EPISODE_STEPS = 1000
 #: Seconds between concatenated episodes, shown as the previous episode's dimmed last frame.
 DEFAULT_GAP_SECONDS = 0.5
 MAX_SEED = 2**31 - 1
+#: What a replay's frames show: the env's rgb_array, or (image policies) the frames the network reads.
+VIEWS = ("game", "network")
 
 
 class ReplayPolicy(Protocol):
@@ -96,6 +99,7 @@ def play_episodes(
     render: bool = True,
     max_steps: int | None = None,
     progress: ProgressFn | None = None,
+    view: str = "game",
 ) -> list[EpisodeTrace]:
     """Play one episode per env seed with ``policy`` and record everything the Replay page shows.
 
@@ -104,6 +108,8 @@ def play_episodes(
     replay exactly. Policies that sample from torch's global RNG instead get it seeded with each episode's
     seed inside a forked RNG state, so they are reproducible too and the caller's RNG is untouched.
     ``max_steps`` caps each episode below the env's own time limit (a capped episode is ``truncated``).
+    ``view='network'`` records what an image policy's CNN reads (its stacked, preprocessed frames side by side,
+    ``pixels.network_frame``) instead of the env's rgb_array frames.
     Critic values are in the reward units the run trained on: with reward normalisation (the default
     ``standardize_rollout``) they are not comparable with the env's returns, only with each other.
     """
@@ -111,7 +117,7 @@ def play_episodes(
     _check_max_steps(max_steps)
     traces: list[EpisodeTrace] = []
     frames: list[list[np.ndarray]] = [[] for _ in seeds]
-    for index, frame in play_stream(policy, seeds, deterministic, render, max_steps, progress, traces):
+    for index, frame in play_stream(policy, seeds, deterministic, render, max_steps, progress, traces, view=view):
         if frame is not None:
             frames[index].append(frame)
     for trace, episode_frames in zip(traces, frames, strict=True):
@@ -128,6 +134,7 @@ def play_and_encode(
     max_steps: int | None = None,
     gap_seconds: float = DEFAULT_GAP_SECONDS,
     progress: ProgressFn | None = None,
+    view: str = "game",
 ) -> tuple[list[EpisodeTrace], EncodedVideo]:
     """Play the episodes and encode them into one MP4 at the same time, keeping no frames.
 
@@ -146,7 +153,8 @@ def play_and_encode(
         current, last = -1, None
         # The bar stops short of 1 until ffmpeg has written the last frames too.
         playing = _sub_progress(progress, 0.0, 0.97)
-        for index, frame in play_stream(policy, seeds, deterministic, True, max_steps, playing, traces, fps_box):
+        for index, frame in play_stream(policy, seeds, deterministic, True, max_steps, playing, traces, fps_box,
+                                        view=view):
             if index != current and last is not None:
                 yield from _pause(last, round(gap_seconds * fps_box[0]))
             current, last = index, frame
@@ -175,6 +183,7 @@ def play_stream(
     progress: ProgressFn | None,
     traces: list[EpisodeTrace],
     fps_out: list[int] | None = None,
+    view: str = "game",
 ) -> Iterator[tuple[int, np.ndarray | None]]:
     """Play every episode, yielding ``(episode index, frame or None)`` per step and appending each finished
     episode's trace (without frames) to ``traces``: one generator serves both keeping frames and streaming
@@ -187,7 +196,12 @@ def play_stream(
     from ppo_core.envs import make_render_env
     from ppo_core.pixels import Pipeline, game_fps
 
+    if view not in VIEWS:
+        raise ConfigError("view", view, "one of " + ", ".join(repr(v) for v in VIEWS))
     config = getattr(policy, "config", None)
+    if view == "network" and getattr(getattr(policy, "spec", None), "obs_shape", None) is None:
+        raise ConfigError("view", view, f"shows an image policy's frames; {policy.env_id}'s observations are flat")
+    network = Pipeline.of(config) if view == "network" else None
     env = make_render_env(policy.env_id, config)  # the frames the policy saw: its run's preprocessing
     try:
         time_limit = getattr(env.spec, "max_episode_steps", None) or ASSUMED_EPISODE_STEPS
@@ -202,7 +216,8 @@ def play_stream(
             report = _episode_progress(progress, index, len(seeds), seed, cap)
             with torch.random.fork_rng(devices=[]), single_threaded():
                 torch.manual_seed(seed)
-                trace = yield from _play_one(policy, env, index, seed, deterministic, render, max_steps, report)
+                trace = yield from _play_one(policy, env, index, seed, deterministic, render, max_steps, report,
+                                             network)
             trace.action_labels, trace.fps = labels, fps
             traces.append(trace)
         if progress is not None:
@@ -220,6 +235,7 @@ def _play_one(
     render: bool,
     max_steps: int | None,
     report: Callable[[int], None],
+    network: Any = None,
 ) -> Generator[tuple[int, np.ndarray | None], None, EpisodeTrace]:
     """One episode; yields each step's frame (before the action), returns the trace without frames."""
     discrete = not hasattr(env.action_space, "low")
@@ -229,7 +245,11 @@ def _play_one(
     obs, _ = env.reset(seed=seed)
     terminated = truncated = False
     while not (terminated or truncated):
-        yield index, (np.asarray(env.render(), dtype=np.uint8) if render else None)
+        if not render:
+            yield index, None
+        else:
+            yield index, (np.asarray(env.render(), dtype=np.uint8) if network is None
+                          else network_frame(obs, network))
         batch = _in_evaluation_row(obs, seed)
         action = np.asarray(policy(batch, deterministic=deterministic))[seed % POLICY_BATCH_ROWS]
         values.append(float(np.asarray(policy.value(obs), dtype=np.float64).reshape(-1)[0]))

@@ -98,6 +98,18 @@ def test_images_that_cannot_work_get_one_sentence_naming_the_field(changes: dict
     assert "\n" not in message and "Traceback" not in message
 
 
+def test_the_network_view_of_a_flat_policy_is_one_sentence() -> None:
+    from ppo_core.replay import play_episodes
+
+    class Flat:
+        env_id = "CartPole-v1"
+        config = PPOConfig(env_id="CartPole-v1")
+        spec = None
+
+    with pytest.raises(ConfigError, match="view='network' is not allowed: shows an image policy's frames"):
+        play_episodes(Flat(), [0], view="network")  # type: ignore[arg-type]
+
+
 def test_fused_is_refused_for_the_cnn_before_any_env_is_made() -> None:
     with pytest.raises(ConfigError, match="convolutional encoder"):
         PPOConfig(encoder="cnn", engine="fused").validate()
@@ -189,6 +201,8 @@ def test_replay_shows_the_games_frames_at_its_speed_and_onnx_acts_the_same(atari
     trace = play_episodes(policy, [3], max_steps=40)[0]
     assert trace.frames[0].shape == (210, 160, 3)  # the real rgb_array frames, not the network's 84x84
     assert trace.fps == 15  # the Atari's 60 Hz over a frame skip of 4
+    seen = play_episodes(policy, [3], max_steps=3, view="network")[0].frames[0]
+    assert seen.shape == (168, 672, 3)  # the 4 stacked 84x84 frames side by side, twice the size
     env = make_env(policy.env_id, policy.config)
     frames = [env.reset(seed=5)[0]]
     for _ in range(30):
