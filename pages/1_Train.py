@@ -12,9 +12,9 @@ from dashboard import state
 from dashboard.forms import cli_command, config_problem, derived_sizes, grouped_plans, seed_list
 from dashboard.theme import fmt_steps
 from dashboard.widgets import PAGES, field_key, load_form, none_key, page_header, page_setup, render_form
-from ppo_core.config import ENV_ALIASES, ConfigError, PPOConfig
-from ppo_core.paths import check_run_name
-from ppo_core.presets import PRESETS, get_preset
+from ppo_core.common.paths import check_run_name
+from ppo_core.config.ppo_config import ENV_ALIASES, ConfigError, PPOConfig
+from ppo_core.config.presets import PRESETS, get_preset
 
 KNOWN_ENVS = ("LunarLanderContinuous-v3", "LunarLander-v3", "BipedalWalker-v3", "Pendulum-v1",
               "MountainCarContinuous-v0", "CartPole-v1", "Acrobot-v1", "ALE/Breakout-v5", "ALE/Pong-v5",
@@ -49,7 +49,7 @@ def env_problem(env_id: str, fields: tuple[tuple[str, object], ...] = ()) -> str
     """Why ``env_id`` cannot be trained with these ENV_FIELDS values, or None. Cached: checking makes the env,
     too slow per keystroke."""
     try:
-        from ppo_core.envs import check_config_env
+        from ppo_core.envs.factory import check_config_env
     except ImportError:  # the envs module is not installed in this checkout; the launch itself will check
         return None
     try:

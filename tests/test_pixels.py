@@ -16,14 +16,14 @@ import numpy as np
 import pytest
 import torch
 
-from ppo_core.cnn import NatureCNN, SharedEncoder
-from ppo_core.config import ConfigError, PPOConfig
-from ppo_core.envs import check_config, make_env
-from ppo_core.pixels import Pipeline
-from ppo_core.policy import load_policy
-from ppo_core.presets import get_preset
-from ppo_core.records import BaseSink
-from ppo_core.trainer import Trainer
+from ppo_core.algorithm.cnn import NatureCNN, SharedEncoder
+from ppo_core.common.records import BaseSink
+from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.presets import get_preset
+from ppo_core.envs.factory import check_config, make_env
+from ppo_core.envs.pixels import Pipeline
+from ppo_core.sharing.policy import load_policy
+from ppo_core.training.trainer import Trainer
 
 ATARI = "ALE/Breakout-v5"
 
@@ -99,7 +99,7 @@ def test_images_that_cannot_work_get_one_sentence_naming_the_field(changes: dict
 
 
 def test_the_network_view_of_a_flat_policy_is_one_sentence() -> None:
-    from ppo_core.replay import play_episodes
+    from ppo_core.sharing.replay import play_episodes
 
     class Flat:
         env_id = "CartPole-v1"
@@ -194,8 +194,8 @@ def test_replay_shows_the_games_frames_at_its_speed_and_onnx_acts_the_same(atari
                                                                            tmp_path: Path) -> None:
     import onnxruntime as ort
 
-    from ppo_core.onnx_export import export_onnx
-    from ppo_core.replay import play_episodes
+    from ppo_core.sharing.onnx_export import export_onnx
+    from ppo_core.sharing.replay import play_episodes
 
     policy = load_policy(atari_run["dir"] / "final.pt")
     trace = play_episodes(policy, [3], max_steps=40)[0]

@@ -1,0 +1,34 @@
+"""Whether the fused engine can run the networks a config describes, decided from the config alone.
+
+Validation must answer this on every change of the Train form without torch, and the config layer sits below
+the engines; so the config declares what the fused engine derives (``choices.FUSED_ACTIVATIONS``, no
+LayerNorm) and tests/test_engines.py holds that against the engine's inspection of real modules. At run time
+the engine still inspects the built modules and probes them against autograd (algorithm/engines/guard.py).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from ppo_core.common.choices import ACTIVATIONS, FUSED_ACTIVATIONS
+
+if TYPE_CHECKING:
+    from ppo_core.config.ppo_config import PPOConfig
+
+
+#: Why a convolutional encoder trains on autograd (engines.choose_engine says the same of built modules with a
+#: Conv2d): the fused engine derives Linear layers and activations only, and a CNN's time is in its
+#: convolutions, which autograd already runs as single big kernels.
+CNN_REFUSAL = "it has no hand-derived backward for the convolutional encoder (encoder='cnn')"
+
+
+def fused_refusal(cfg: PPOConfig) -> str | None:
+    """Why the fused engine cannot run ``cfg``'s networks, or None when it can. ``encoder='auto'`` on image
+    observations is decided with the env (envs/pixels.check_networks)."""
+    if cfg.encoder == "cnn":
+        return CNN_REFUSAL
+    if cfg.layer_norm:
+        return "it derives Linear layers and activations only, not LayerNorm (layer_norm=true)"
+    if cfg.activation not in FUSED_ACTIVATIONS:
+        return f"it has no hand-derived backward for {ACTIVATIONS[cfg.activation]} (activation={cfg.activation})"
+    return None
