@@ -4,6 +4,7 @@ PPO ``CnnPolicy`` with the same settings, each a fresh process timed from outsid
     python -m bench.atari_throughput lab --steps 8192        # python -m ppo_core train --preset atari ...
     python -m bench.atari_throughput sb3 --steps 8192        # SB3 PPO CnnPolicy, the same settings
     python -m bench.atari_throughput pair --steps 8192 --rounds 2   # A B A B, the ratio pair by pair
+    python -m bench.atari_throughput pair --env ALE/Pong-v5 ...      # another game (Breakout by default)
 
 Same settings on both sides (CleanRL's ppo_atari.py, which the preset follows): ``ALE/Breakout-v5`` made with
 ``frameskip=1`` (v5's sticky actions 0.25 kept), 30 no-ops, frame skip 4 with max-pooling, 84x84 grey, 4
@@ -32,17 +33,17 @@ from pathlib import Path
 ENV_ID = "ALE/Breakout-v5"
 
 
-def run_lab(steps: int) -> dict[str, float]:
+def run_lab(steps: int, env_id: str = ENV_ID) -> dict[str, float]:
     """The CLI in a child process (what a user runs); its wall time is the measure."""
     with tempfile.TemporaryDirectory(prefix="ppo-lab-atari-bench-") as home:
         started = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "ppo_core", "train", "--preset", "atari", "--env", ENV_ID,
+        subprocess.run([sys.executable, "-m", "ppo_core", "train", "--preset", "atari", "--env", env_id,
                         "--total-timesteps", str(steps), "--set", "checkpoint_history_every=0"],
                        check=True, env={**os.environ, "PPO_LAB_HOME": home}, stdout=subprocess.DEVNULL)
         return {"steps": steps, "wall_seconds": time.perf_counter() - started}
 
 
-def run_sb3(steps: int) -> dict[str, float]:
+def run_sb3(steps: int, env_id: str = ENV_ID) -> dict[str, float]:
     """SB3's PPO CnnPolicy with the preset's settings, in this process."""
     started = time.perf_counter()
     import ale_py
@@ -54,7 +55,7 @@ def run_sb3(steps: int) -> dict[str, float]:
 
     torch.set_num_threads(1)
     gym.register_envs(ale_py)
-    envs = VecFrameStack(make_atari_env(ENV_ID, n_envs=8, seed=0, env_kwargs={"frameskip": 1}), n_stack=4)
+    envs = VecFrameStack(make_atari_env(env_id, n_envs=8, seed=0, env_kwargs={"frameskip": 1}), n_stack=4)
     model = PPO("CnnPolicy", envs, n_steps=128, batch_size=256, n_epochs=4, learning_rate=lambda f: 2.5e-4 * f,
                 clip_range=0.1, clip_range_vf=0.1, ent_coef=0.01, vf_coef=0.5, max_grad_norm=0.5, gamma=0.99,
                 gae_lambda=0.95, device="cpu", seed=0, verbose=0)
@@ -65,23 +66,24 @@ def run_sb3(steps: int) -> dict[str, float]:
     return {"steps": steps, "wall_seconds": done - started, "learn_seconds": done - learning}
 
 
-def pair(steps: int, rounds: int) -> None:
+def pair(steps: int, rounds: int, env_id: str = ENV_ID) -> None:
     """Lab and SB3 in turn, each in a fresh process, ``rounds`` times; the ratio of their rates per round."""
     rows = []
     for r in range(rounds):
         times = {}
         for side in ("lab", "sb3"):
             started = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "bench.atari_throughput", side, "--steps", str(steps)], check=True,
-                           stdout=subprocess.DEVNULL)
+            subprocess.run([sys.executable, "-m", "bench.atari_throughput", side, "--steps", str(steps),
+                            "--env", env_id], check=True, stdout=subprocess.DEVNULL)
             times[side] = time.perf_counter() - started
         ratio = times["sb3"] / times["lab"]
         rows.append({"round": r + 1, **times, "lab_sps": steps / times["lab"], "sb3_sps": steps / times["sb3"],
                      "ratio": ratio})
         print(json.dumps(rows[-1]), flush=True)
     ratios = sorted(row["ratio"] for row in rows)
-    print(f"lab/SB3 steps per second, whole process, {steps} steps: median ratio {ratios[len(ratios) // 2]:.2f} "
-          f"(min {ratios[0]:.2f}, max {ratios[-1]:.2f}) over {rounds} rounds")
+    print(f"{env_id}: lab/SB3 steps per second, whole process, {steps} steps: "
+          f"median ratio {ratios[len(ratios) // 2]:.2f} (min {ratios[0]:.2f}, max {ratios[-1]:.2f})"
+          f" over {rounds} rounds")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -89,13 +91,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("side", choices=("lab", "sb3", "pair"))
     parser.add_argument("--steps", type=int, default=8192)
     parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--env", default=ENV_ID, help="an ALE/...-v5 game id")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     if args.side == "pair":
-        pair(args.steps, args.rounds)
+        pair(args.steps, args.rounds, args.env)
         return
-    result = run_lab(args.steps) if args.side == "lab" else run_sb3(args.steps)
-    print(json.dumps({"side": args.side, **result, "sps": args.steps / result["wall_seconds"]}))
+    result = run_lab(args.steps, args.env) if args.side == "lab" else run_sb3(args.steps, args.env)
+    print(json.dumps({"side": args.side, "env": args.env, **result, "sps": args.steps / result["wall_seconds"]}))
 
 
 if __name__ == "__main__":
