@@ -10,8 +10,8 @@ import streamlit as st
 
 from dashboard import compare, state, theme
 from dashboard.widgets import PAGES, page_header, run_label
-from ppo_core.config.ppo_config import ConfigError
 from ppo_core.config.presets import get_preset
+from ppo_core.config.values import ConfigError
 from ppo_core.sharing.demo import demo_available
 from ppo_core.sharing.results import STANDARD_TEXT, RunResult, run_results
 
@@ -38,7 +38,7 @@ def differs_text(config_json: str) -> str:
     """``fast; learning_rate=0.001, gamma=0.99``: the preset a config resembles and what it changes."""
     import json
 
-    from ppo_core.sharing.bundle import closest_preset
+    from ppo_core.sharing.model_card import closest_preset
 
     preset, diffs = closest_preset(json.loads(config_json))
     changed = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={'none' if v is None else v}"

@@ -18,8 +18,9 @@ import torch
 
 from ppo_core.algorithm.cnn import NatureCNN, SharedEncoder
 from ppo_core.common.records import BaseSink
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.config.presets import get_preset
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import check_config, make_env
 from ppo_core.envs.pixels import Pipeline
 from ppo_core.sharing.policy import load_policy

@@ -17,9 +17,7 @@ CleanRL computes ``hidden`` once.
 
 from __future__ import annotations
 
-import contextlib
 import math
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -118,19 +116,4 @@ def obs_storage(rows: tuple[int, ...], obs_dim: int, obs_shape: tuple[int, ...] 
     return torch.zeros(*rows, *obs_shape, dtype=torch.uint8)
 
 
-@contextlib.contextmanager
-def single_threaded() -> Iterator[None]:
-    """torch on one intra-op thread for the block, as training runs (trainer.py). Why here: evaluation and
-    replay of a CNN policy in the CLI or the dashboard would otherwise run its convolutions on torch's default
-    threads, which on a shared 2-core machine measured 13x slower (0.35 s against 0.027 s for 16 frames),
-    the threads spinning against other processes; an MLP's matrices are too small to be split anyway."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
-__all__ = ["FEATURES", "NatureCNN", "SharedEncoder", "attach_encoders", "image_batch", "obs_storage",
-           "single_threaded"]
+__all__ = ["FEATURES", "NatureCNN", "SharedEncoder", "attach_encoders", "image_batch", "obs_storage"]

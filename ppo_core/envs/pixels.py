@@ -36,7 +36,8 @@ from gymnasium.wrappers import (
     TransformObservation,
 )
 
-from ppo_core.config.ppo_config import ConfigError, PPOConfig
+from ppo_core.config.ppo_config import PPOConfig
+from ppo_core.config.values import ConfigError
 
 #: The Nature CNN's convolutions (8x8 stride 4, 4x4 stride 2, 3x3) need at least this many pixels a side.
 MIN_SIDE = 36
@@ -78,7 +79,7 @@ def register_envs(env_id: str) -> None:
     """Register ale-py's envs before an ``ALE/`` id is looked up. Late: importing ale_py costs a quarter of a
     second, which every other env (and the CLI's --help) should not pay."""
     if is_atari(env_id) and env_id not in gym.registry:
-        import ale_py
+        import ale_py  # late: a quarter of a second, paid only by ALE/ ids
 
         gym.register_envs(ale_py)
 

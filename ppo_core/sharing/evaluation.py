@@ -7,14 +7,16 @@ goes through :func:`evaluate`, so their numbers are comparable: episode ``i`` al
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
-from ppo_core.config.ppo_config import ConfigError
+from ppo_core.config.values import ConfigError
+from ppo_core.envs.factory import make_env
 from ppo_core.envs.solved import solved_threshold
 
 #: Episodes stepped side by side. Batching the policy's forward pass is where the speed comes from;
@@ -114,14 +116,27 @@ def evaluate(
     env_id = env_id or policy.env_id
 
     import torch  # late: keeps importing this module cheap for the CLI's --help
-
-    from ppo_core.algorithm.cnn import single_threaded  # late: torch
-
     with torch.random.fork_rng(devices=[]), single_threaded():
         torch.manual_seed(seed)
         returns, lengths = _run_episodes(policy, env_id, episodes, seed, deterministic,
                                          min(num_envs, episodes), progress)
     return EvalResult.from_episodes(returns, lengths, seed=seed, deterministic=deterministic, env_id=env_id)
+
+
+@contextlib.contextmanager
+def single_threaded() -> Iterator[None]:
+    """torch on one intra-op thread for the block, as training runs (trainer.py). Why: evaluation and replay
+    of a CNN policy in the CLI or the dashboard would otherwise run its convolutions on torch's default
+    threads, which on a shared 2-core machine measured 13x slower (0.35 s against 0.027 s for 16 frames),
+    the threads spinning against other processes; an MLP's matrices are too small to be split anyway."""
+    import torch  # late: keeps importing this module cheap for the CLI's --help (as in evaluate)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _run_episodes(
@@ -138,8 +153,6 @@ def _run_episodes(
     Plain envs rather than a gymnasium VectorEnv: a VectorEnv autoresets with seeds of its own choosing,
     and here every episode must start from exactly ``seed + i``.
     """
-    from ppo_core.envs.factory import make_env  # late: it imports gymnasium (seconds), as torch above
-
     # The policy's own image preprocessing (its config's pixel fields), no env checker (as in training).
     envs = [make_env(env_id, getattr(policy, "config", None)) for _ in range(width)]
     returns = [math.nan] * episodes

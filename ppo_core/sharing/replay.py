@@ -17,10 +17,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ppo_core.config.ppo_config import ENV_ALIASES, ConfigError
+from ppo_core.config.ppo_config import ENV_ALIASES
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import make_render_env
 from ppo_core.envs.pixels import Pipeline, game_fps, network_frame
-from ppo_core.sharing.evaluation import POLICY_BATCH_ROWS
+from ppo_core.sharing.evaluation import POLICY_BATCH_ROWS, single_threaded
 from ppo_core.sharing.video import DEFAULT_FPS, encode_mp4
 
 #: ``progress(fraction in [0, 1], message)``; the Replay page feeds it to st.progress.
@@ -192,8 +193,6 @@ def play_stream(
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame must not look for a display
 
     import torch  # late: keeps importing this module cheap
-
-    from ppo_core.algorithm.cnn import single_threaded  # late: torch, as above
 
     if view not in VIEWS:
         raise ConfigError("view", view, "one of " + ", ".join(repr(v) for v in VIEWS))
