@@ -16,7 +16,9 @@ SB3's AtariWrapper also presses FIRE at reset (FireResetEnv); ours does not (the
 The lab side is the real command (``python -m ppo_core train``: the SQLite store, TensorBoard files and
 checkpoints included, in a throwaway lab home); SB3 runs ``PPO.learn`` with no logger output. Each side reports
 its steps over its whole wall time (start-up, imports and env creation included) and over the training loop
-alone (lab: from the run's first update record's start; SB3: from ``learn`` to its end).
+alone (lab: from the run's first update record's start; SB3: from ``learn`` to its end). On a machine shared
+with other work the wall time measures the CPU share each side got as much as its speed, so each side's CPU
+seconds (user + system, children included) are reported too, and a rate over them.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -66,19 +69,25 @@ def run_sb3(steps: int, env_id: str = ENV_ID) -> dict[str, float]:
     return {"steps": steps, "wall_seconds": done - started, "learn_seconds": done - learning}
 
 
+def _cpu_seconds(who: int) -> float:
+    usage = resource.getrusage(who)
+    return usage.ru_utime + usage.ru_stime
+
+
 def pair(steps: int, rounds: int, env_id: str = ENV_ID) -> None:
     """Lab and SB3 in turn, each in a fresh process, ``rounds`` times; the ratio of their rates per round."""
     rows = []
     for r in range(rounds):
-        times = {}
+        times, cpu = {}, {}
         for side in ("lab", "sb3"):
-            started = time.perf_counter()
+            started, cpu_before = time.perf_counter(), _cpu_seconds(resource.RUSAGE_CHILDREN)
             subprocess.run([sys.executable, "-m", "bench.atari_throughput", side, "--steps", str(steps),
                             "--env", env_id], check=True, stdout=subprocess.DEVNULL)
             times[side] = time.perf_counter() - started
+            cpu[f"{side}_cpu"] = _cpu_seconds(resource.RUSAGE_CHILDREN) - cpu_before
         ratio = times["sb3"] / times["lab"]
-        rows.append({"round": r + 1, **times, "lab_sps": steps / times["lab"], "sb3_sps": steps / times["sb3"],
-                     "ratio": ratio})
+        rows.append({"round": r + 1, **times, **cpu, "lab_sps": steps / times["lab"], "sb3_sps": steps / times["sb3"],
+                     "ratio": ratio, "cpu_ratio": cpu["sb3_cpu"] / cpu["lab_cpu"]})
         print(json.dumps(rows[-1]), flush=True)
     ratios = sorted(row["ratio"] for row in rows)
     print(f"{env_id}: lab/SB3 steps per second, whole process, {steps} steps: "
@@ -98,7 +107,11 @@ def main(argv: list[str] | None = None) -> None:
         pair(args.steps, args.rounds, args.env)
         return
     result = run_lab(args.steps, args.env) if args.side == "lab" else run_sb3(args.steps, args.env)
-    print(json.dumps({"side": args.side, "env": args.env, **result, "sps": args.steps / result["wall_seconds"]}))
+    cpu = _cpu_seconds(resource.RUSAGE_SELF) + _cpu_seconds(resource.RUSAGE_CHILDREN)
+    line = json.dumps({"side": args.side, "env": args.env, **result, "sps": args.steps / result["wall_seconds"],
+                       "cpu_seconds": cpu, "sps_per_cpu_second": args.steps / cpu})
+    print(line)
+    print(line, file=sys.stderr, flush=True)  # pair() keeps stdout quiet; its log (stderr) keeps this line
 
 
 if __name__ == "__main__":
