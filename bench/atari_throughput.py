@@ -27,6 +27,7 @@ import argparse
 import json
 import os
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -89,10 +90,10 @@ def pair(steps: int, rounds: int, env_id: str = ENV_ID) -> None:
         rows.append({"round": r + 1, **times, **cpu, "lab_sps": steps / times["lab"], "sb3_sps": steps / times["sb3"],
                      "ratio": ratio, "cpu_ratio": cpu["sb3_cpu"] / cpu["lab_cpu"]})
         print(json.dumps(rows[-1]), flush=True)
-    ratios = sorted(row["ratio"] for row in rows)
-    print(f"{env_id}: lab/SB3 steps per second, whole process, {steps} steps: "
-          f"median ratio {ratios[len(ratios) // 2]:.2f} (min {ratios[0]:.2f}, max {ratios[-1]:.2f})"
-          f" over {rounds} rounds")
+    for key, what in (("ratio", "wall"), ("cpu_ratio", "CPU")):
+        ratios = [row[key] for row in rows]
+        print(f"{env_id}: lab/SB3 steps per {what} second, whole process, {steps} steps: median ratio "
+              f"{statistics.median(ratios):.2f} (min {min(ratios):.2f}, max {max(ratios):.2f}) over {rounds} rounds")
 
 
 def main(argv: list[str] | None = None) -> None:
