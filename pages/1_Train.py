@@ -20,7 +20,12 @@ from ppo_core.config.presets import PRESETS, get_preset
 from ppo_core.config.values import ConfigError
 
 KNOWN_ENVS = ("LunarLanderContinuous-v3", "LunarLander-v3", "BipedalWalker-v3", "Pendulum-v1",
-              "MountainCarContinuous-v0", "CartPole-v1", "Acrobot-v1", "HalfCheetah-v5", "Hopper-v5")
+              "MountainCarContinuous-v0", "CartPole-v1", "Acrobot-v1", "HalfCheetah-v5", "Hopper-v5",
+              "ALE/Breakout-v5", "ALE/Pong-v5", "CarRacing-v3")
+#: What the env half of validation reads besides the env's name (the frames' preprocessing, the velocity mask
+#: and what may read the observations).
+ENV_FIELDS = ("frame_skip", "resize", "grayscale", "frame_stack", "terminal_on_life_loss", "mask_velocity",
+              "encoder", "recurrent", "norm_obs", "engine", "workers")
 OTHER_ENV = "other…"
 PRESET_HELP = {
     "seed": "the notebook's settings, exactly",
@@ -31,6 +36,8 @@ PRESET_HELP = {
     "halfcheetah": "MuJoCo HalfCheetah-v5, RL Zoo's tuned settings (1M steps)",
     "hopper": "MuJoCo Hopper-v5, RL Zoo's tuned settings (1M steps)",
     "bipedalwalker": "BipedalWalker-v3, RL Zoo's settings (32 envs, 5M steps)",
+    "atari": "Atari from pixels, after CleanRL's ppo_atari.py (a CNN: slow on a CPU)",
+    "carracing": "CarRacing-v3 from pixels, after RL Zoo (a CNN: slow on a CPU)",
 }
 
 PLANS = grouped_plans()
@@ -45,22 +52,25 @@ FORM_KEYS = ("preset", "env_choice", "env_other", "run_name", "seed_count",
 
 
 @st.cache_data(show_spinner=False, max_entries=64)
-def env_check(env_id: str, kwargs_json: str, modules: str | None) -> tuple[str | None, str | None]:
+def env_check(env_id: str, kwargs_json: str, modules: str | None, fields: tuple[tuple[str, object], ...] = ()
+              ) -> tuple[str | None, str | None]:
     """(why the env cannot be trained or None, its spaces as text). Cached: checking makes the env once (a
-    custom one too: its module imported, its kwargs applied), too slow to repeat per keystroke."""
-    from ppo_core.envs.factory import check_env_supported
+    custom one too: its module imported, its kwargs applied; ``fields``: the ENV_FIELDS values), too slow to
+    repeat per keystroke."""
+    from ppo_core.envs.factory import check_config_env
     from ppo_core.envs.maker import EnvSource, spaces_text  # late: gymnasium
 
-    source = EnvSource.of({"env_id": env_id, "env_kwargs": json.loads(kwargs_json), "env_modules": modules})
     try:
-        check_env_supported(source)
-        return None, spaces_text(source)
+        cfg = PPOConfig(env_id=env_id, env_kwargs=json.loads(kwargs_json), env_modules=modules, **dict(fields))
+        check_config_env(cfg)
+        return None, spaces_text(EnvSource.of(cfg))
     except (ConfigError, ValueError) as exc:
         return str(exc), None
 
 
-def env_problem(env_id: str, kwargs_json: str, modules: str | None) -> str | None:
-    return env_check(env_id, kwargs_json, modules)[0]
+def env_problem(env_id: str, kwargs_json: str, modules: str | None,
+                fields: tuple[tuple[str, object], ...] = ()) -> str | None:
+    return env_check(env_id, kwargs_json, modules, fields)[0]
 
 
 def apply_preset() -> None:
@@ -124,7 +134,9 @@ seeds: list[int] = []
 try:
     config = get_preset(st.session_state["preset"]).replace(env_id=env_id or "", **{
         name: (None if nones.get(name) else value) for name, value in values.items()})
-    problem = config_problem(config, check_env=env_problem)
+    env_fields = tuple((name, getattr(config, name)) for name in ENV_FIELDS)
+    problem = config_problem(config, check_env=lambda env, kwargs, modules: env_problem(env, kwargs, modules,
+                                                                                        env_fields))
     if problem is None and run_name:
         check_run_name(run_name)
     seeds = seed_list(config.seed, int(seed_count))
@@ -132,7 +144,9 @@ except (ConfigError, ValueError) as exc:
     problem = str(exc)
 
 if config is not None and config.env_id:
-    spaces = env_check(config.env_id, json.dumps(config.env_kwargs, sort_keys=True), config.env_modules)[1]
+    env_fields = tuple((name, getattr(config, name)) for name in ENV_FIELDS)
+    spaces = env_check(config.env_id, json.dumps(config.env_kwargs, sort_keys=True), config.env_modules,
+                       env_fields)[1]
     if spaces:
         st.caption(f"**{config.env_id}** — {spaces}")
 

@@ -30,9 +30,10 @@ class TextActions(gym.Env):
 
 
 class ImageObservations(TextActions):
-    """Pixels: the pixels issue's (25), refused until it lands."""
+    """An image part of a Dict: the CNN encoder reads whole image observations only, so this is refused."""
 
-    observation_space = gym.spaces.Box(0, 255, (8, 8, 3), dtype=np.uint8)
+    observation_space = gym.spaces.Dict({"camera": gym.spaces.Box(0, 255, (8, 8, 3), dtype=np.uint8),
+                                         "speed": gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)})
     action_space = gym.spaces.Discrete(2)
 
 

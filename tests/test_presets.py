@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from ppo_core.config.ppo_config import PPOConfig
-from ppo_core.config.presets import PRESETS, get_preset, preset_names
+from ppo_core.config.presets import PIXEL_PRESETS, PRESETS, get_preset, preset_names
 from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import check_config
 
@@ -139,9 +139,10 @@ def test_fast_preset_differs_from_seed_where_it_claims_to() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", preset_names())
+@pytest.mark.parametrize("name", [n for n in preset_names() if n not in PIXEL_PRESETS])
 def test_every_preset_trains_with_the_real_engine(name: str, tmp_path: Path) -> None:
-    """Two real updates on the real env: the preset is accepted end to end, not only by validate()."""
+    """Two real updates on the real env: the preset is accepted end to end, not only by validate(). The pixel
+    presets train (smaller) in tests/test_pixels.py: two of their updates cost minutes of CPU."""
     from ppo_core.common.records import BaseSink, UpdateRecord
     from ppo_core.training.trainer import train
 

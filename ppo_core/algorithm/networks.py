@@ -21,6 +21,7 @@ import torch
 from torch import nn
 from torch.optim.adam import adam as functional_adam
 
+from ppo_core.algorithm import cnn
 from ppo_core.algorithm.distributions import (  # noqa: F401 - the categorical maths is re-exported here
     BernoulliActor,
     MultiCategoricalActor,
@@ -170,19 +171,25 @@ def build_networks(spec: SpaceSpec, cfg: PPOConfig) -> tuple[Actor, Critic]:
     Called after the caller seeded torch (the initial weights come from torch's default generator): the
     actor's layers first, then the critic's.
     """
+    image = spec.obs_shape is not None  # frames: the heads sit on a CNN's features (ppo_core/algorithm/cnn.py)
+    in_dim = cnn.FEATURES if image else spec.obs_dim
+    # with a CNN only widths listed explicitly (none: the heads sit on its features, as CleanRL and SB3)
+    actor_hidden = cfg.actor_hidden if not image or cfg.actor_layers is not None else ()
+    critic_hidden = cfg.critic_hidden if not image or cfg.critic_layers is not None else ()
     if spec.factored:  # MultiDiscrete / MultiBinary: ppo_core.algorithm.distributions
-        actor: Actor = factored_actor(spec.action_kind, spec.obs_dim, spec.sizes, spec.action_dim, cfg.actor_hidden,
+        actor: Actor = factored_actor(spec.action_kind, in_dim, spec.sizes, spec.action_dim, actor_hidden,
                                       cfg.activation, cfg.layer_norm)
     elif spec.discrete:
-        actor = CategoricalActor(spec.obs_dim, spec.action_dim, cfg.actor_hidden, cfg.activation,
-                                        cfg.layer_norm)
+        actor = CategoricalActor(in_dim, spec.action_dim, actor_hidden, cfg.activation, cfg.layer_norm)
     else:
-        actor = GaussianActor(spec.obs_dim, spec.action_dim, cfg.actor_hidden, cfg.activation, cfg.log_std_init,
+        actor = GaussianActor(in_dim, spec.action_dim, actor_hidden, cfg.activation, cfg.log_std_init,
                               cfg.layer_norm)
-    critic = Critic(spec.obs_dim, cfg.critic_hidden, cfg.activation, cfg.layer_norm)
+    critic = Critic(in_dim, critic_hidden, cfg.activation, cfg.layer_norm)
     if cfg.ortho_init:
         orthogonal_init(actor.net, head_gain=0.01)
         orthogonal_init(critic.net, head_gain=1.0)
+    if image:
+        cnn.attach_encoders(actor, critic, spec.obs_shape, shared=cfg.shared_encoder, ortho_init=cfg.ortho_init)
     return actor, critic
 
 

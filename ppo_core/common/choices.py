@@ -20,8 +20,6 @@ FUSED_ACTIVATIONS = ("relu", "tanh", "elu", "gelu", "silu", "leaky_relu")
 ENGINES = ("auto", "autograd", "fused")
 #: 'sync' steps all envs in this process, 'async' in subprocesses (gymnasium's vector envs).
 VECTOR_MODES = ("sync", "async")
-#: How rewards are normalised before GAE (the trainer, with ppo_core.algorithm.normalization).
-REWARD_MODES = ("standardize_rollout", "scale_returns", "none")
 #: A recurrent layer between the observation and the actor's (and critic's) MLP (ppo_core.algorithm.recurrent).
 RECURRENT = ("none", "lstm", "gru")
 #: mask_velocity: the observation components that are velocities, zeroed as RL Zoo's *NoVel envs do
@@ -32,3 +30,9 @@ VELOCITY_INDICES: dict[str, tuple[int, ...]] = {
     "LunarLander-v3": (2, 3, 5),  # x / y velocity, angular velocity
     "LunarLanderContinuous-v3": (2, 3, 5),
 }
+#: How rewards are normalised before GAE (the trainer, with ppo_core.algorithm.normalization); 'sign' trains on
+#: sign(reward), as CleanRL's ClipRewardEnv (the episodes keep the env's own rewards).
+REWARD_MODES = ("standardize_rollout", "scale_returns", "none", "sign")
+#: What reads the observations before the heads (ppo_core/algorithm/cnn.py): "auto" is "cnn" for image
+#: observations (a uint8 Box of H x W [x C] pixels), "mlp" (the heads' hidden layers alone) for flat ones.
+ENCODERS = ("auto", "mlp", "cnn")

@@ -19,7 +19,15 @@ from typing import Any, get_type_hints
 
 import yaml
 
-from ppo_core.common.choices import ACTIVATIONS, ENGINES, RECURRENT, REWARD_MODES, VECTOR_MODES, VELOCITY_INDICES
+from ppo_core.common.choices import (
+    ACTIVATIONS,
+    ENCODERS,
+    ENGINES,
+    RECURRENT,
+    REWARD_MODES,
+    VECTOR_MODES,
+    VELOCITY_INDICES,
+)
 from ppo_core.common.untrusted import UntrustedTextError, load_file
 from ppo_core.config.engine_fit import fused_refusal
 from ppo_core.config.env_options import KWARGS_RULE, MODULES_RULE, parse_kwargs, parse_modules
@@ -113,6 +121,18 @@ class PPOConfig:
                                     "LunarLander(Continuous)), as RL Zoo's *NoVel envs: a partially observed "
                                     "task that needs memory (recurrent). Evaluation and replay rebuild it.",
                              group="environment")
+    # pixels (ppo_core/envs/pixels.py: Gymnasium's wrappers; image observations only, recorded with the run)
+    frame_skip: int = hp(1, "Image envs: each action is repeated for this many frames (rewards summed, the last two "
+                            "frames max-pooled; Atari: AtariPreprocessing's frame skip on a frameskip=1 env).",
+                         group="environment", low=1, high=16)
+    resize: int | None = hp(None, "Image envs: frames resized to resize x resize pixels (none: kept as they are).",
+                            group="environment", low=8, high=512, optional=True)
+    grayscale: bool = hp(False, "Image envs: frames turned to one grey channel.", group="environment")
+    frame_stack: int = hp(1, "Image envs: the network sees the last this many frames stacked as channels.",
+                          group="environment", low=1, high=16)
+    terminal_on_life_loss: bool = hp(
+        False, "Atari: a lost life ends the advantage estimate there, as if the episode had ended (training only; "
+               "episodes, returns and evaluations are whole games).", group="environment")
     # rollout
     num_steps: int = hp(256, "Steps per environment in each rollout (batch = num_envs * num_steps).",
                         group="rollout", low=1, high=100_000)
@@ -171,6 +191,13 @@ class PPOConfig:
     rnn_layers: int = hp(1, "Stacked recurrent layers (with recurrent).", group="network", low=1, high=4)
     critic_rnn: bool = hp(True, "With recurrent: the critic has its own recurrent layer (false: a feed-forward "
                                 "critic on the observation).", group="network")
+    encoder: str = hp("auto", "What reads the observations: 'cnn' (the Nature DQN encoder: 3 convolutions + a "
+                              "512-unit layer, pixels scaled to [0, 1] inside), 'mlp' (flat observations), 'auto' (cnn "
+                              "for image observations). With cnn the heads' hidden layers are actor_layers / "
+                              "critic_layers only (none: the heads sit on the 512 features, as CleanRL and SB3).",
+                      group="network", choices=ENCODERS)
+    shared_encoder: bool = hp(True, "With the cnn encoder: actor and critic share one (trained by both losses, as "
+                                    "CleanRL and SB3's CnnPolicy); false gives the critic its own.", group="network")
     log_std_init: float = hp(-0.5, "Initial state-independent log std of the Gaussian policy.",
                              group="network", low=-20.0, high=2.0)
     ortho_init: bool = hp(False, "Orthogonal initialisation (gain sqrt 2, 0.01 policy head, 1 value head).",
@@ -320,6 +347,9 @@ class PPOConfig:
                               + f" only, not of {self.env_id}")
         if self.recurrent == "none":
             return
+        if self.encoder == "cnn":  # the recurrent networks (algorithm/recurrent.py) read flat observations only
+            raise ConfigError("recurrent", self.recurrent, "none with encoder='cnn': a recurrent layer after the "
+                                                           "convolutional encoder is not built yet")
         if self.workers != 1:
             raise ConfigError("workers", self.workers, f"1 with recurrent={self.recurrent!r}: the second process "
                                                        "trains the critic with the fused engine, which has no "

@@ -8,6 +8,7 @@ env_id, env_kwargs and env_modules (``envs.maker.EnvSource``).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 from typing import Any
@@ -19,6 +20,7 @@ from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorEnv
 from ppo_core.config.engine_fit import fused_refusal
 from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.config.values import ConfigError
+from ppo_core.envs import pixels
 from ppo_core.envs.maker import EnvSource, make_env
 from ppo_core.envs.names import resolve_env_id
 from ppo_core.envs.solved import solved_threshold
@@ -40,7 +42,9 @@ class SpaceSpec:
     first action. Issue 24 added (defaults = what older checkpoints mean): ``kind`` (box, discrete,
     multi_discrete, multi_binary; "" = box or discrete by ``discrete``), ``action_shape`` (the env's action
     shape), ``sizes`` / ``starts`` (MultiDiscrete's choices and first values per component) and ``obs_parts``
-    (the raw observation's leaves, spaces.ObsPart; () = a flat Box of obs_dim).
+    (the raw observation's leaves, spaces.ObsPart; () = a flat Box of obs_dim). ``obs_shape`` is (C, H, W)
+    for image observations (uint8 frames after the run's preprocessing, envs/pixels.py; ``obs_dim`` is then
+    their size), None for flat ones.
     """
 
     obs_dim: int
@@ -54,6 +58,7 @@ class SpaceSpec:
     sizes: tuple[int, ...] = ()
     starts: tuple[int, ...] = ()
     obs_parts: tuple[ObsPart, ...] = ()
+    obs_shape: tuple[int, ...] | None = None
 
     @property
     def action_kind(self) -> str:
@@ -103,6 +108,8 @@ class SpaceSpec:
                         starts=list(self.starts))
         if self.obs_parts:
             data["obs_parts"] = [part.to_dict() for part in self.obs_parts]
+        if self.obs_shape is not None:  # absent for flat observations, as in files written before images
+            data["obs_shape"] = list(self.obs_shape)
         return data
 
     @classmethod
@@ -114,7 +121,8 @@ class SpaceSpec:
                    tuple(float(x) for x in high) if high is not None else None, int(data.get("start", 0)),
                    str(data.get("kind", "")), tuple(int(x) for x in shape) if shape is not None else None,
                    tuple(int(x) for x in data.get("sizes", ())), tuple(int(x) for x in data.get("starts", ())),
-                   tuple(ObsPart.from_dict(p) for p in data.get("obs_parts", ())))
+                   tuple(ObsPart.from_dict(p) for p in data.get("obs_parts", ())),
+                   tuple(int(n) for n in data["obs_shape"]) if data.get("obs_shape") is not None else None)
 
 
 def check_env_supported(env: str | EnvSource | PPOConfig) -> SpaceSpec:
@@ -141,6 +149,7 @@ def check_config_env(cfg: PPOConfig) -> SpaceSpec:
         field, value = ("engine", cfg.engine) if cfg.engine == "fused" else ("workers", cfg.workers)
         raise ConfigError(field, value, f"the fused engine cannot run this network: {problem}; use "
                                         "engine='autograd' or 'auto' (with workers=1)")
+    pixels.check_networks(cfg, spec.obs_shape is not None, cfg.env_id)
     if cfg.stop_when_solved:
         if solved_threshold(cfg.env_id) is None:
             raise ConfigError("stop_when_solved", True, f"{cfg.env_id} has no solved threshold (no "
@@ -159,7 +168,12 @@ def _space_spec(source: EnvSource) -> SpaceSpec:
 
 
 def space_spec(observation_space: gym.Space, action_space: gym.Space, env_id: str = "?") -> SpaceSpec:
-    """Describe supported spaces, or raise ConfigError("env_id", ...) saying which space is the problem."""
+    """Describe supported spaces, or raise ConfigError("env_id", ...) saying which space is the problem.
+    Image observations are those ``pixels.preprocess`` returns: uint8 (C, H, W), kept flat in the buffer."""
+    image = pixels.image_shape(observation_space)
+    if image is not None:
+        flat = gym.spaces.Box(0, 255, (int(np.prod(image)),), np.uint8)
+        return dataclasses.replace(space_spec(flat, action_space, env_id), obs_shape=image)
     obs, act = observation_space, action_space
     try:
         parts = obs_parts(obs)
@@ -237,9 +251,11 @@ class SameStepVectorEnv:
         info: dict[str, Any] = {}
         obs, rewards, terminated, truncated = self._obs, self._rewards, self._terminated, self._truncated
         for i, env in enumerate(self.envs):
-            ob, rewards[i], terminated[i], truncated[i], _ = env.step(actions[i])
+            ob, rewards[i], terminated[i], truncated[i], env_info = env.step(actions[i])
+            if env_info.get(pixels.LIFE_LOSS):  # an Atari life lost mid-game (pixels.LifeLossInfo)
+                info.setdefault(pixels.LIFE_LOSS, np.zeros(self.num_envs, dtype=np.bool_))[i] = True
             if terminated[i] or truncated[i]:
-                if not info:
+                if "final_obs" not in info:
                     info = {"final_obs": np.full(self.num_envs, None, dtype=object),
                             "_final_obs": np.zeros(self.num_envs, dtype=np.bool_)}
                 info["final_obs"][i], info["_final_obs"][i] = ob, True

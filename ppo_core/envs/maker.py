@@ -33,6 +33,7 @@ from ppo_core.config.env_options import module_list
 from ppo_core.config.values import ConfigError
 from ppo_core.envs.names import resolve_env_id
 from ppo_core.envs.partial_obs import maybe_masked
+from ppo_core.envs.pixels import Pipeline, image_shape, is_atari, preprocess, register_envs
 from ppo_core.envs.spaces import ACTION_KINDS, action_layout, describe, needs_flattening
 
 log = logging.getLogger(__name__)
@@ -46,6 +47,7 @@ class EnvSource:
     kwargs_json: str = "{}"  # sorted-key JSON of env_kwargs
     modules: tuple[str, ...] = ()
     mask_velocity: bool = False  # the run's partial observability (envs/partial_obs.py), part of the env it sees
+    pipeline: Pipeline = Pipeline()  # the run's image preprocessing (envs/pixels.py): the frames its network saw
 
     @classmethod
     def of(cls, config: Any) -> EnvSource:
@@ -57,7 +59,7 @@ class EnvSource:
         get = config.get if isinstance(config, dict) else lambda key, default=None: getattr(config, key, default)
         kwargs = get("env_kwargs") or {}
         return cls(str(get("env_id")), json.dumps(kwargs, sort_keys=True), module_list(get("env_modules")),
-                   bool(get("mask_velocity", False)))
+                   bool(get("mask_velocity", False)), Pipeline.of(config))
 
     @property
     def kwargs(self) -> dict[str, Any]:
@@ -95,7 +97,10 @@ def make_env(source: EnvSource | Any, *, render_mode: str | None = None, flatten
     source = EnvSource.of(source)
     import_modules(source.modules)
     target = resolve_env_id(source.env_id)[0]
+    register_envs(target)
     kwargs = source.kwargs
+    if is_atari(target):
+        kwargs.setdefault("frameskip", 1)  # AtariPreprocessing skips the frames (frame_skip), max-pooling them
     maker: Any = target
     if ":" in target:
         maker = _entry_point(target, source.env_id)
@@ -113,8 +118,12 @@ def make_env(source: EnvSource | Any, *, render_mode: str | None = None, flatten
         env = gym.make(maker, disable_env_checker=True, **kwargs)
     except Exception as exc:  # the env's own constructor (a missing dependency, a bad keyword argument...)
         raise _failed(source, exc) from None
-    env = maybe_masked(env, target, source.mask_velocity)
-    if flatten and needs_flattening(env.observation_space):
+    try:
+        env = preprocess(maybe_masked(env, target, source.mask_velocity), source.pipeline, source.env_id)
+    except BaseException:
+        env.close()
+        raise
+    if flatten and image_shape(env.observation_space) is None and needs_flattening(env.observation_space):
         env = FlattenObservation(env)
     return env
 
@@ -176,7 +185,10 @@ def spaces_text(source: EnvSource | Any) -> str:
     env = make_env(source, flatten=False)
     try:
         obs, act = env.observation_space, env.action_space
-        flat = "" if not needs_flattening(obs) else f", flattened to {flatdim(obs)} inputs"
+        if image_shape(obs) is not None:  # preprocessed frames, read by the CNN encoder
+            flat = ", frames for the CNN encoder"
+        else:
+            flat = "" if not needs_flattening(obs) else f", flattened to {flatdim(obs)} inputs"
         return (f"observation {describe(obs)}{flat}; action {describe(act)} "
                 f"({ACTION_KINDS[action_layout(act).kind]} policy)")
     finally:

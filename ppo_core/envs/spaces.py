@@ -6,7 +6,8 @@ reshaped, a Discrete one-hot, each part encoded and the parts concatenated in th
 MultiInputPolicy does). The layout of that flat vector is kept as :class:`ObsPart` leaves (in a checkpoint's
 ``spaces``), so a policy can encode raw observations and batches of them without the env
 (:func:`encode_batch`, tested against ``flatten``), and the ONNX graph can take each part as a named input.
-Image parts (uint8 Box of 2+ dimensions) are refused: pixels are issue 25's (a CNN), not an MLP's.
+Image parts (uint8 Box of 2+ dimensions) of a Dict or Tuple are refused: a whole image observation goes to the
+CNN encoder (envs/pixels.py, algorithm/cnn.py), a part of one does not yet.
 
 Actions: Box of any shape (flattened for the Gaussian, reshaped back), Discrete, MultiDiscrete, MultiBinary
 (factorised distributions, ``ppo_core.algorithm.distributions``). :func:`action_layout` describes them.
@@ -72,8 +73,8 @@ def obs_parts(space: gym.Space, name: str = "obs") -> tuple[ObsPart, ...]:
         return tuple(p for i, sub in enumerate(space.spaces) for p in obs_parts(sub, _join(name, str(i))))
     if isinstance(space, gym.spaces.Box):
         if space.dtype == np.uint8 and len(space.shape) >= 2:
-            raise UnsupportedSpace(f"its observation part {name!r} is an image ({space}); image observations need "
-                                   "a CNN, which is the pixels issue's (25), not supported yet")
+            raise UnsupportedSpace(f"its observation part {name!r} is an image ({space}); the CNN encoder reads "
+                                   "whole image observations, not image parts of a Dict or Tuple (not supported yet)")
         return (ObsPart(name, "box", tuple(int(x) for x in space.shape)),)
     if isinstance(space, gym.spaces.Discrete):
         return (ObsPart(name, "discrete", (), (int(space.n),), (int(space.start),)),)

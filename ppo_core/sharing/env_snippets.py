@@ -10,17 +10,32 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+#: Config fields that change the env a policy sees beyond its id and kwargs (envs/maker.py's EnvSource): the
+#: image preprocessing (envs/pixels.py) and the velocity mask (envs/partial_obs.py), at their defaults.
+SEEN_ENV_FIELDS = {"mask_velocity": False, "frame_skip": 1, "resize": None, "grayscale": False, "frame_stack": 1,
+                   "terminal_on_life_loss": False}
+
+
+def uses_lab_maker(config: Mapping[str, Any]) -> bool:
+    """Whether plain ``gym.make`` cannot rebuild the run's env: a user's module, or a wrapper the run applied."""
+    modules = [m for m in str(config.get("env_modules") or "").split(",") if m]
+    seen = any(config.get(name, default) != default for name, default in SEEN_ENV_FIELDS.items())
+    return ":" in str(config.get("env_id")) or bool(modules) or seen
+
 
 def make_env_lines(config: Mapping[str, Any], render_mode: str | None = None, raw: bool = False) -> list[str]:
     """``env = ...`` for the run's env: gym.make for a registered id with its kwargs, else the lab's make_env
-    (``raw``: its own observations, not flattened: what the ONNX graph's named inputs take)."""
+    with what the run applied (``raw``: its own observations, not flattened: what the ONNX graph's named
+    inputs take)."""
     env_id = str(config.get("env_id"))
     kwargs = dict(config.get("env_kwargs") or {})
     modules = [m for m in str(config.get("env_modules") or "").split(",") if m]
-    if ":" in env_id or modules:
+    if uses_lab_maker(config):
         mode = (f', render_mode="{render_mode}"' if render_mode else "") + (", flatten=False" if raw else "")
         source = {"env_id": env_id, "env_kwargs": kwargs, "env_modules": ",".join(modules) or None}
-        return ["from ppo_core.envs.maker import make_env  # the run's own env: its module, kwargs and imports",
+        source.update({name: config[name] for name, default in SEEN_ENV_FIELDS.items()
+                       if config.get(name, default) != default})
+        return ["from ppo_core.envs.maker import make_env  # the run's own env: its module, kwargs, wrappers",
                 f"env = make_env({source!r}{mode})"]
     if render_mode:
         kwargs["render_mode"] = render_mode
@@ -31,6 +46,8 @@ def make_env_lines(config: Mapping[str, Any], render_mode: str | None = None, ra
 def onnx_feed(spaces: Mapping[str, Any] | None) -> str:
     """The ``session.run`` feed for one observation ``obs``: {"obs": [obs]}, or one entry per named part."""
     parts = (spaces or {}).get("obs_parts") or []
+    if (spaces or {}).get("obs_shape"):  # preprocessed frames (C, H, W), as make_env gives them
+        return '{"obs": np.asarray([obs], dtype=np.uint8)}'
     if not parts:
         return '{"obs": np.asarray([obs], dtype=np.float32)}'
     entries = []

@@ -7,8 +7,9 @@ goes through :func:`evaluate`, so their numbers are comparable: episode ``i`` al
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -115,12 +116,27 @@ def evaluate(
     env_id = env_id or policy.env_id
 
     import torch  # late: keeps importing this module cheap for the CLI's --help
-
-    with torch.random.fork_rng(devices=[]):
+    with torch.random.fork_rng(devices=[]), single_threaded():
         torch.manual_seed(seed)
         returns, lengths = _run_episodes(policy, env_id, episodes, seed, deterministic,
                                          min(num_envs, episodes), progress)
     return EvalResult.from_episodes(returns, lengths, seed=seed, deterministic=deterministic, env_id=env_id)
+
+
+@contextlib.contextmanager
+def single_threaded() -> Iterator[None]:
+    """torch on one intra-op thread for the block, as training runs (trainer.py). Why: evaluation and replay
+    of a CNN policy in the CLI or the dashboard would otherwise run its convolutions on torch's default
+    threads, which on a shared 2-core machine measured 13x slower (0.35 s against 0.027 s for 16 frames),
+    the threads spinning against other processes; an MLP's matrices are too small to be split anyway."""
+    import torch  # late: keeps importing this module cheap for the CLI's --help (as in evaluate)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _run_episodes(

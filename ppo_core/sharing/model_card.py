@@ -15,7 +15,7 @@ from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.config.presets import PRESETS
 from ppo_core.envs.names import resolve_env_id
 from ppo_core.sharing.bundle import CHECKPOINT, CONFIG, EVALUATION, ONNX, VIDEO
-from ppo_core.sharing.env_snippets import make_env_lines, onnx_feed
+from ppo_core.sharing.env_snippets import make_env_lines, onnx_feed, uses_lab_maker
 from ppo_core.sharing.evaluation import EvalResult
 from ppo_core.sharing.results import evaluation_label, evaluation_sentence, is_standard
 
@@ -50,6 +50,10 @@ def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, vid
     differs = ", ".join(f"`{k}={_fmt(v)}` (preset: `{_fmt(p)}`)" for k, (p, v) in diffs.items()) or "nothing"
     wall = float(payload.get("wall_time") or 0.0)
     seeds = ", ".join(str(s) for s in video_seeds) or "-"
+    # image policies read the frames after the run's preprocessing (ppo_core/envs/pixels.py), built by make_env
+    shape = (payload.get("spaces") or {}).get("obs_shape")
+    obs_input = f"uint8 [batch, {', '.join(str(n) for n in shape)}]" if shape else "float32 [batch, obs_dim]"
+    head = [] if uses_lab_maker(config) else ["import gymnasium as gym"]
     lines = [
         f"# {title or f'PPO agent for {env_id}'}",
         "",
@@ -75,7 +79,7 @@ def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, vid
         f"- `{VIDEO}`: the deterministic policy on env seed{'s' if len(video_seeds) != 1 else ''} {seeds}.",
         f"- `{ONNX}`: the deterministic policy as one ONNX graph (opset {onnx_opset or '?'}), the saved observation "
         "normalisation and the action rescaling / clipping (Box) or argmax (Discrete) inside it: input `obs` "
-        "float32 [batch, obs_dim]; outputs `action` (float32 [batch, action_dim] for Box, int64 [batch] for "
+        f"{obs_input}; outputs `action` (float32 [batch, action_dim] for Box, int64 [batch] for "
         "Discrete: ready for `env.step`; MultiDiscrete / MultiBinary: int64 / int8 [batch, *shape]) and `value` "
         "(float32 [batch], the critic's estimate). An observation that is not one flat Box is one input per part, "
         "named by its key (as in the snippet below).",
@@ -84,7 +88,7 @@ def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, vid
         "## Load it with ppo_core",
         "",
         "```python",
-        "import gymnasium as gym",
+        *head,
         "from ppo_core import load_policy",
         "",
         f'policy = load_policy("{CHECKPOINT}")',
@@ -102,7 +106,7 @@ def model_card(payload: Mapping[str, Any], evaluation: Mapping[str, Any], *, vid
         "## Load it with onnxruntime (no torch needed)",
         "",
         "```python",
-        "import gymnasium as gym",
+        *head,
         "import numpy as np",
         "import onnxruntime as ort",
         "",

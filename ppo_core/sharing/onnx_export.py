@@ -8,11 +8,13 @@ modules, so it follows whatever network the checkpoint's config describes.
 
 Graph contract (``FORMAT_VERSION`` 1, opset ``DEFAULT_OPSET``):
 
-- input ``obs``: float32 ``[batch, obs_dim]``, batch dynamic; for an env whose observation is not one flat Box
-  (issue 24) one input per part of it instead, named by its key path (a Dict's "position", a nested
-  "sensors.0", a Tuple's "0", or "obs" for a Box of another shape / a Discrete): float32 ``[batch, *shape]`` for a
-  Box, int64 ``[batch, *shape]`` for Discrete / MultiDiscrete / MultiBinary values (``[batch]`` for a Discrete),
-  encoded inside the graph as training's FlattenObservation does (one-hot, concatenated in the space's order);
+- input ``obs``: float32 ``[batch, obs_dim]``, batch dynamic; for image observations uint8 ``[batch, C, H, W]``:
+  the frames after the run's preprocessing (ppo_core/envs/pixels.py: resized, grey, stacked), scaled inside;
+  for an env whose observation is not one flat Box (issue 24) one input per part of it instead, named by its
+  key path (a Dict's "position", a nested "sensors.0", a Tuple's "0", or "obs" for a Box of another shape / a
+  Discrete): float32 ``[batch, *shape]`` for a Box, int64 ``[batch, *shape]`` for Discrete / MultiDiscrete /
+  MultiBinary values (``[batch]`` for a Discrete), encoded inside the graph as training's FlattenObservation
+  does (one-hot, concatenated in the space's order);
 - output ``action``: float32 ``[batch, action_dim]`` (Box; ``[batch, *shape]`` for a Box of another shape),
   int64 ``[batch]`` (Discrete), int64 ``[batch, *shape]`` (MultiDiscrete), int8 ``[batch, *shape]`` (MultiBinary);
 - output ``value`` (unless ``include_value=False``): float32 ``[batch]``, the critic's estimate;
@@ -124,7 +126,8 @@ def export_onnx(checkpoint_path: Path | str, out_path: Path | str, *, include_va
     spec = policy.spec
     inputs = graph_inputs(spec)
     names = ",".join(name for name, _, _ in inputs)
-    inputs_text = ("inputs " + ", ".join(f"{n} {t} {s}" for n, t, s in inputs)) if spec.obs_parts else ""
+    named = spec.obs_parts or spec.obs_shape is not None  # anything but the classic float32 [batch, obs_dim]
+    inputs_text = ("inputs " + ", ".join(f"{n} {t} {s}" for n, t, s in inputs)) if named else ""
     return ExportInfo(out, len(data), opset, policy.env_id, policy.global_step, spec.obs_dim, spec.discrete,
                       spec.action_dim, names, outputs, policy.obs_normalizer is not None,
                       time.perf_counter() - started, inputs_text, action_output_text(spec))
@@ -132,6 +135,8 @@ def export_onnx(checkpoint_path: Path | str, out_path: Path | str, *, include_va
 
 def graph_inputs(spec: Any) -> list[tuple[str, str, str]]:
     """(name, element type, shape text) of each input: "obs", or one per observation part (issue 24)."""
+    if spec.obs_shape is not None:  # preprocessed frames (C, H, W)
+        return [(INPUT_NAME, "uint8", "[" + ", ".join(["batch", *map(str, spec.obs_shape)]) + "]")]
     if not spec.obs_parts:
         return [(INPUT_NAME, "float32", f"[batch, {spec.obs_dim}]")]
     return [(p.name, "int64" if p.integer else "float32", "[" + ", ".join(["batch", *map(str, p.shape)]) + "]")
@@ -157,7 +162,9 @@ def build_model(policy: Any, *, include_value: bool = True, opset: int = DEFAULT
     module = _policy_graph(policy, include_value).eval()
     recurrent = bool(getattr(policy, "recurrent", False))
     inputs = graph_inputs(policy.spec)
-    if policy.spec.obs_parts:
+    if policy.spec.obs_shape is not None:
+        examples: tuple[torch.Tensor, ...] = (torch.zeros(_TRACE_BATCH, *policy.spec.obs_shape, dtype=torch.uint8),)
+    elif policy.spec.obs_parts:
         examples = tuple(torch.zeros(_TRACE_BATCH, *p.shape, dtype=torch.int64 if p.integer else torch.float32)
                          for p in policy.spec.obs_parts)
     else:

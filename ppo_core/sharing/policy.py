@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ppo_core.algorithm.cnn import image_batch
 from ppo_core.algorithm.networks import Actor, Critic
 from ppo_core.algorithm.normalization import ObsNormalizer
 from ppo_core.algorithm.recurrent import act_step, build_any_networks, critic_head, is_recurrent, state_sizes
@@ -54,6 +55,8 @@ class Policy:
         return EnvSource.of(self.config)
 
     def _obs_tensor(self, obs: Any) -> tuple[torch.Tensor, bool]:
+        if self.spec.obs_shape is not None:  # frames, preprocessed as the run's config says (ppo_core/envs/pixels.py)
+            return image_batch(obs, self.spec.obs_shape, self.env_id)
         batch, single = self._flat_obs(obs)
         if batch.ndim != 2 or batch.shape[1] != self.spec.obs_dim:
             raise ValueError(f"obs has shape {np.shape(obs)}; this policy expects ({self.spec.obs_dim},) or "

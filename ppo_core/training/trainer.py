@@ -118,7 +118,7 @@ class Trainer(RunCheckpoints, WeightLoads, PeriodicEvaluation):
         self.return_scaler = (ReturnScaler(cfg.num_envs, cfg.gamma, cfg.reward_clip)
                               if cfg.reward_mode == "scale_returns" else None)
         self.buffer = RolloutBuffer(cfg.num_steps, cfg.num_envs, self.spec.obs_dim, self.spec.action_columns,
-                                    self.spec.discrete, self.spec.noise_dim)
+                                    self.spec.discrete, self.spec.noise_dim, self.spec.obs_shape)
         self.settings = LossSettings.from_config(cfg)
         self.base_learning_rate = cfg.learning_rate
 

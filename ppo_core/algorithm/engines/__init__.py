@@ -33,6 +33,7 @@ from ppo_core.algorithm.loss import Minibatch
 from ppo_core.algorithm.networks import CategoricalActor, Critic, GaussianActor, factored_actor
 from ppo_core.algorithm.recurrent import is_recurrent
 from ppo_core.common import choices
+from ppo_core.config.engine_fit import CNN_REFUSAL
 
 if TYPE_CHECKING:
     from ppo_core.algorithm.networks import FlatAdam
@@ -65,7 +66,13 @@ def choose_engine(requested: str, actor: nn.Module, critic: nn.Module) -> Engine
     """
     if requested == "autograd":
         return EngineChoice("autograd", requested)
-    problem = RECURRENT_PROBLEM if is_recurrent(actor) or is_recurrent(critic) else fused_problem(actor, critic)
+    convolutional = any(isinstance(m, nn.Conv2d) for net in (actor, critic) for m in net.modules())
+    if convolutional:
+        problem: str | None = CNN_REFUSAL
+    elif is_recurrent(actor) or is_recurrent(critic):
+        problem = RECURRENT_PROBLEM
+    else:
+        problem = fused_problem(actor, critic)
     if requested == "fused":
         if problem is not None:
             raise EngineUnsupported(problem)
