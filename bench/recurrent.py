@@ -10,7 +10,7 @@ Zoo's PendulumNoVel-v1 settings (gSDE included: it is Zoo's tuned setting), both
 evaluation (100 episodes, env seeds 1,000,000-1,000,099; RecurrentPPO acting through an adapter that carries its
 LSTM state per episode).
 ``cost``: steps/s of ``lander_novel`` with its LSTM and with ``recurrent=none`` (the same MLP otherwise),
-alternating, one rollout + update each.
+one rollout + update each (every seed of one, then of the other; compare their CPU seconds).
 
 Every measurement runs in its own process (bench.common); results go to bench/results/recurrent-*.json.
 """
@@ -31,10 +31,16 @@ from bench import common
 from bench.common import dispatch, emit_result, log, machine_info, median, parse_int_list, quiet_single_thread
 
 TARGET = 475.0
-#: RL Zoo's hyperparams/ppo_lstm.yml (sb3-contrib RecurrentPPO, MlpLstmPolicy defaults: LSTM 256, critic LSTM).
+#: RL Zoo's hyperparams/ppo_lstm.yml (sb3-contrib RecurrentPPO). CartPoleNoVel as the hub agent
+#: sb3/ppo_lstm-CartPoleNoVel-v1 (500.00 +- 0.00) lists them: observations normalised (VecNormalize, rewards raw),
+#: ReLU, no orthogonal init, LSTM 64 with a critic LSTM, one 64-unit layer each after it. Pendulum: MlpLstmPolicy
+#: defaults (LSTM 256, critic LSTM, tanh), no normalisation.
 ZOO = {
     "cartpole": {"n_envs": 8, "n_steps": 32, "batch_size": 256, "gae_lambda": 0.8, "gamma": 0.98, "n_epochs": 20,
-                 "ent_coef": 0.0, "learning_rate": "lin_0.001", "clip_range": "lin_0.2", "total": 100_000},
+                 "ent_coef": 0.0, "learning_rate": "lin_0.001", "clip_range": "lin_0.2", "total": 100_000,
+                 "normalize": {"norm_obs": True, "norm_reward": False},
+                 "policy_kwargs": {"ortho_init": False, "activation_fn": "ReLU", "lstm_hidden_size": 64,
+                                   "enable_critic_lstm": True, "net_arch": {"pi": [64], "vf": [64]}}},
     "pendulum": {"n_envs": 4, "n_steps": 1024, "gae_lambda": 0.95, "gamma": 0.9, "n_epochs": 10, "ent_coef": 0.0,
                  "learning_rate": 1e-3, "clip_range": 0.2, "use_sde": True, "sde_sample_freq": 4, "total": 100_000},
 }
@@ -53,8 +59,8 @@ class SB3Recurrent:
 
     recurrent = True
 
-    def __init__(self, model: Any, env_id: str) -> None:
-        self.model, self.env_id = model, env_id
+    def __init__(self, model: Any, env_id: str, vecnorm: Any = None) -> None:
+        self.model, self.env_id, self.vecnorm = model, env_id, vecnorm  # vecnorm: its training VecNormalize
         self.config = SimpleNamespace(mask_velocity=True)
         lstm = model.policy.lstm_actor
         self.layers, self.hidden = lstm.num_layers, lstm.hidden_size
@@ -65,6 +71,8 @@ class SB3Recurrent:
 
     def step(self, obs: np.ndarray, state: np.ndarray, deterministic: bool = True) -> tuple[Any, Any, np.ndarray]:
         rows = len(obs)
+        if self.vecnorm is not None:
+            obs = self.vecnorm.normalize_obs(obs)
         hc = state.reshape(rows, 2, self.layers, self.hidden).transpose(1, 2, 0, 3)
         actions, (h, c) = self.model.predict(obs, state=(hc[0], hc[1]), episode_start=np.zeros(rows, bool),
                                              deterministic=deterministic)
@@ -83,12 +91,17 @@ def run_sb3(task: str, seed: int, stop_at_target: bool, budget: int | None = Non
     from sb3_contrib import RecurrentPPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+    from torch import nn
 
     from ppo_core.envs.partial_obs import maybe_masked
 
     zoo = dict(ZOO[task])
     env_id, total, n_envs = ENV_IDS[task], budget or zoo.pop("total"), zoo.pop("n_envs")
     zoo.pop("total", None)
+    normalize, policy_kwargs = zoo.pop("normalize", None), dict(zoo.pop("policy_kwargs", {}))
+    if "activation_fn" in policy_kwargs:
+        policy_kwargs["activation_fn"] = getattr(nn, policy_kwargs["activation_fn"])
     returns: deque[float] = deque(maxlen=100)
     reached: dict[str, Any] = {}
     started, cpu_started = time.perf_counter(), time.process_time()
@@ -114,16 +127,19 @@ def run_sb3(task: str, seed: int, stop_at_target: bool, budget: int | None = Non
             return not getattr(self.model, "_stop", False)
 
     env = make_vec_env(env_id, n_envs=n_envs, seed=seed, wrapper_class=lambda e: maybe_masked(e, env_id, True))
-    model = RecurrentPPO("MlpLstmPolicy", env, seed=seed, device="cpu", verbose=0,
+    if normalize:
+        env = VecNormalize(env, gamma=zoo["gamma"], **normalize)
+    model = RecurrentPPO("MlpLstmPolicy", env, seed=seed, device="cpu", verbose=0, policy_kwargs=policy_kwargs or None,
                          **{k: _schedule(v) for k, v in zoo.items()})
     model.learn(total_timesteps=total, callback=[Tracker(), Stop()])
     seconds, cpu = time.perf_counter() - started, time.process_time() - cpu_started
     env.close()
+    evaluation = standard_evaluation(SB3Recurrent(model, env_id, env if normalize else None))
     return {"impl": "sb3-contrib RecurrentPPO", "task": task, "seed": seed, "reached": reached or None,
             "final_step": int(model.num_timesteps), "train_seconds": seconds, "cpu_seconds": cpu,
             "sps_median": model.num_timesteps / seconds,
             "mean_100": float(np.mean(returns)) if returns else None,
-            "standard_eval": standard_evaluation(SB3Recurrent(model, env_id)), "hyperparameters": ZOO[task]}
+            "standard_eval": evaluation, "hyperparameters": ZOO[task]}
 
 
 def run_ours(preset: str, seed: int, changes: dict[str, Any]) -> dict[str, Any]:
