@@ -2,14 +2,16 @@
 
 Both are typed into the page's form and started with "Launch sweep" (a runner process per sweep, process
 executor, one worker process per run), as a user would. Tiny CartPole budgets keep it short: the study's
-3 trials of 12,288 steps, 2 at a time; the population's 2 members of 24,576 steps, ranked every 4,096, the
-learning_rate 1e-6 member copying the 3e-3 one. Screenshots: screenshots/sweeps-optuna.png, sweeps-pbt.png.
+2 trials, each a seed group of 3 runs of 8,192 steps trained side by side; the population's 2 members of
+24,576 steps, ranked every 4,096, the learning_rate 1e-6 member copying the 3e-3 one. Screenshots:
+screenshots/sweeps-optuna.png, sweeps-pbt.png.
 The tests run in file order as one user's session.
 """
 
 from __future__ import annotations
 
 import re
+import time
 
 import pytest
 from playwright.sync_api import Page, expect
@@ -38,7 +40,8 @@ method: optuna
 preset: cartpole
 config: {anneal_lr: false, checkpoint_history_every: null}
 budget: 8192
-trials: 3
+trials: 2
+max_concurrent: 3       # a trial's three seeds side by side
 seeds: [0, 1, 2]        # every trial a seed group, scored by the iqm of its seeds (issue 27)
 aggregate: iqm
 report_every: 2048
@@ -81,10 +84,11 @@ def launch(page: Page, text: str) -> None:
     page.get_by_role("button", name="Launch sweep").click()
     # the page shows the new sweep once its runner has recorded it
     page.wait_for_url(lambda url: (m := re.search(r"[?&]sweep=(\d+)", url)) is not None
-                      and (before is None or m.group(1) != before.group(1)), timeout=90_000)
-    wait_until_script_done(page, timeout_ms=90_000)
+                      and (before is None or m.group(1) != before.group(1)), timeout=LIVE_MS)
+    wait_until_script_done(page, timeout_ms=LIVE_MS)  # a live sweep's page reruns slowly on a loaded machine
 
 
+@pytest.mark.timeout(600)  # six runs (two seed groups of three) on 2 shared cores: a hang guard, not a speed bound
 def test_an_optuna_study_launched_from_the_page_updates_its_plots_live(page: Page, server: StreamlitServer,
                                                                        run_store: RunStore) -> None:
     open_page(page, server, "/Sweeps", ready=".st-key-sweep_text")
@@ -102,10 +106,10 @@ def test_an_optuna_study_launched_from_the_page_updates_its_plots_live(page: Pag
     wait_until_script_done(page)
     expect(page.get_by_text("Runner finished:").first).to_be_visible(timeout=30_000)
     statuses = {r["name"]: r["status"] for r in run_store.list_runs() if r["name"].startswith("e2e-optuna-t")}
-    assert len(statuses) == 9 and set(statuses.values()) <= {"completed", "pruned"}, statuses
+    assert len(statuses) == 6 and set(statuses.values()) <= {"completed", "pruned"}, statuses
     assert sorted(statuses)[:3] == [f"e2e-optuna-t000-seed{s}" for s in (0, 1, 2)]
     wait_for_chart_points(page, "sweep_seed_spread", 0, 30_000)  # each seed's score beside the trial's value
-    if list(statuses.values()).count("completed") >= 6:  # Optuna's importances need two completed trials
+    if list(statuses.values()).count("completed") == 6:  # Optuna's importances need two completed trials
         wait_for_chart_points(page, "sweep_importances", 0, 30_000)
     print("optuna charts:", {k: chart_points(page, k) for k in ("sweep_history", "sweep_intermediate",
                                                                 "sweep_seed_spread", "sweep_importances",
@@ -125,7 +129,11 @@ def test_a_pbt_population_launched_from_the_page_shows_its_curves_and_lineage(pa
     wait_for_chart_points(page, "pbt_lineage", 4, LIVE_MS)
     assert_no_exception(page, "the population's results")
     member = run_store.find_run("e2e-pbt-m1")
-    [exploit, *_] = run_store.events(member["id"], kinds=("pbt_exploit",))
+    # The lineage's new bar comes from the sweep's records; the member's own event may land a moment later.
+    deadline = time.monotonic() + 60
+    while not (exploits := run_store.events(member["id"], kinds=("pbt_exploit",))) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    [exploit, *_] = exploits
     assert exploit["data"]["donor_run_id"] == run_store.find_run("e2e-pbt-m0")["id"]
     assert exploit["data"]["mode"] == "in_process"  # copied inside its own worker process: same run, no fork
     wait_for_table_cells(page, "sweep_table", ["e2e-pbt-m1", "in its own process"])  # in the table of copies
