@@ -153,9 +153,10 @@ CARTPOLE = PPOConfig(
 # here. BENCHMARKS.md (issue 26) has what they reach against sb3-contrib's RecurrentPPO on the same seeds.
 _MEMORY = {"mask_velocity": True, "recurrent": "lstm", "rnn_hidden_size": 64, "critic_rnn": True}
 
-# Returns scaled (reward_mode scale_returns, as Zoo's VecNormalize would): on raw CartPole returns (~50 at gamma
-# 0.98) the recurrent critic's tanh units saturated within 10 updates and it predicted a constant (explained
-# variance 0.000 for 200 updates; issue 26's notes in BENCHMARKS.md); scaled, it explains 0.6-0.85 by update 30.
+# Returns scaled (reward_mode scale_returns; Zoo's hub agent keeps raw rewards, with ReLU heads): on raw CartPole
+# returns (~50 at gamma 0.98) the recurrent critic's tanh units saturated within 10 updates and it predicted a
+# constant (explained variance 0.000 for 200 updates); scaled, it explains 0.6-0.85 by update 30. It does not yet
+# reach 475 on every seed: BENCHMARKS.md, "Recurrent PPO: CartPole without velocities".
 CARTPOLE_NOVEL = CARTPOLE.replace(
     **_MEMORY,
     reward_mode="scale_returns",
