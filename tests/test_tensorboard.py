@@ -11,6 +11,7 @@ there they must agree.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import struct
@@ -138,7 +139,9 @@ def f32(value: float) -> float:
 
 
 def expected_hparams(config: dict[str, Any]) -> dict[str, Any]:
-    return {k: (v if isinstance(v, bool | str) else float(v)) for k, v in config.items() if v is not None}
+    """The config as the board's hparams: numbers as floats, a mapping (env_kwargs) as its sorted JSON text."""
+    return {k: (v if isinstance(v, bool | str) else json.dumps(v, sort_keys=True) if isinstance(v, dict)
+                else float(v)) for k, v in config.items() if v is not None}
 
 
 def expected_episode_steps(global_steps: list[int]) -> list[int]:

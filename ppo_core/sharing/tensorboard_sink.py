@@ -30,6 +30,7 @@ a warning instead of failing the run.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import queue
@@ -287,7 +288,8 @@ def _hparams_summary(tag: str, **plugin_data: Any) -> Any:
 
 
 def _hparams_event(config: dict[str, Any], step: int) -> Any:
-    """The config as the hparams plugin's session start info (None values left out: no type to give them)."""
+    """The config as the hparams plugin's session start info (None values left out: no type to give them; a
+    mapping such as env_kwargs as its sorted JSON text, what the CLI and the form take)."""
 
     start = SessionStartInfo(start_time_secs=time.time())
     for name, value in config.items():
@@ -297,6 +299,8 @@ def _hparams_event(config: dict[str, Any], step: int) -> Any:
             start.hparams[name].number_value = float(value)
         elif isinstance(value, str):
             start.hparams[name].string_value = value
+        elif isinstance(value, dict):
+            start.hparams[name].string_value = json.dumps(value, sort_keys=True)
     summary = _hparams_summary("_hparams_/session_start_info", session_start_info=start)
     return _event(wall_time=time.time(), step=step, summary=summary)
 
