@@ -147,7 +147,9 @@ def test_every_preset_trains_with_the_real_engine(name: str, tmp_path: Path) -> 
     from ppo_core.training.trainer import train
 
     cfg = get_preset(name)
-    if cfg.batch_size > 16_384:  # bipedalwalker's 32 x 2048: fewer steps per env, its minibatch count kept
+    # bipedalwalker's 32 x 2048 and the recurrent presets (an LSTM steps ~8x slower): fewer steps per env, the
+    # minibatch count kept (it still cuts each env's 64 steps into whole sequences)
+    if cfg.batch_size > 16_384 or cfg.recurrent != "none":
         cfg = cfg.replace(num_steps=64)
     cfg = cfg.replace(total_timesteps=2 * cfg.batch_size, target_return=None)
     updates: list[UpdateRecord] = []
