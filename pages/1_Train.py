@@ -22,8 +22,8 @@ from ppo_core.config.values import ConfigError
 KNOWN_ENVS = ("LunarLanderContinuous-v3", "LunarLander-v3", "BipedalWalker-v3", "Pendulum-v1",
               "MountainCarContinuous-v0", "CartPole-v1", "Acrobot-v1", "HalfCheetah-v5", "Hopper-v5",
               "ALE/Breakout-v5", "ALE/Pong-v5", "CarRacing-v3")
-#: What the env half of validation reads besides the env's name (the frames' preprocessing, the velocity mask
-#: and what may read the observations).
+#: What the env half of validation reads besides the env's name: ppo_core.envs.maker.SHAPING_FIELDS (named here so
+#: the page imports gymnasium only when it checks an env) and what may read the observations.
 ENV_FIELDS = ("frame_skip", "resize", "grayscale", "frame_stack", "terminal_on_life_loss", "mask_velocity",
               "encoder", "recurrent", "norm_obs", "engine", "workers")
 OTHER_ENV = "other…"
@@ -143,8 +143,7 @@ try:
 except (ConfigError, ValueError) as exc:
     problem = str(exc)
 
-if config is not None and config.env_id:
-    env_fields = tuple((name, getattr(config, name)) for name in ENV_FIELDS)
+if config is not None and config.env_id:  # env_fields was made with config, above
     spaces = env_check(config.env_id, json.dumps(config.env_kwargs, sort_keys=True), config.env_modules,
                        env_fields)[1]
     if spaces:

@@ -21,7 +21,7 @@ import json
 import logging
 import os
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import gymnasium as gym
@@ -69,6 +69,11 @@ class EnvSource:
     def custom(self) -> bool:
         """Whether it names the user's own code (a module), not only a registered Gymnasium id."""
         return ":" in self.env_id or bool(self.modules)
+
+
+#: The config fields besides env_id / env_kwargs / env_modules that shape the env a policy sees, at their
+#: defaults: what :meth:`EnvSource.of` reads into ``mask_velocity`` and ``pipeline``.
+SHAPING_FIELDS: dict[str, Any] = {"mask_velocity": False, **{f.name: f.default for f in fields(Pipeline)}}
 
 
 def exception_line(exc: BaseException) -> str:

@@ -10,16 +10,13 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-#: Config fields that change the env a policy sees beyond its id and kwargs (envs/maker.py's EnvSource): the
-#: image preprocessing (envs/pixels.py) and the velocity mask (envs/partial_obs.py), at their defaults.
-SEEN_ENV_FIELDS = {"mask_velocity": False, "frame_skip": 1, "resize": None, "grayscale": False, "frame_stack": 1,
-                   "terminal_on_life_loss": False}
+from ppo_core.envs.maker import SHAPING_FIELDS
 
 
 def uses_lab_maker(config: Mapping[str, Any]) -> bool:
     """Whether plain ``gym.make`` cannot rebuild the run's env: a user's module, or a wrapper the run applied."""
     modules = [m for m in str(config.get("env_modules") or "").split(",") if m]
-    seen = any(config.get(name, default) != default for name, default in SEEN_ENV_FIELDS.items())
+    seen = any(config.get(name, default) != default for name, default in SHAPING_FIELDS.items())
     return ":" in str(config.get("env_id")) or bool(modules) or seen
 
 
@@ -33,7 +30,7 @@ def make_env_lines(config: Mapping[str, Any], render_mode: str | None = None, ra
     if uses_lab_maker(config):
         mode = (f', render_mode="{render_mode}"' if render_mode else "") + (", flatten=False" if raw else "")
         source = {"env_id": env_id, "env_kwargs": kwargs, "env_modules": ",".join(modules) or None}
-        source.update({name: config[name] for name, default in SEEN_ENV_FIELDS.items()
+        source.update({name: config[name] for name, default in SHAPING_FIELDS.items()
                        if config.get(name, default) != default})
         return ["from ppo_core.envs.maker import make_env  # the run's own env: its module, kwargs, wrappers",
                 f"env = make_env({source!r}{mode})"]

@@ -136,8 +136,8 @@ def _memory_lines(config: Mapping[str, Any]) -> list[str]:
     if config.get("mask_velocity"):
         indices = list(VELOCITY_INDICES.get(str(config.get("env_id")), ()))
         lines += [f"**Trained without velocities** (`mask_velocity`): observation components {indices} were "
-                  "zeroed; wrap the env with `ppo_core.envs.partial_obs.MaskVelocity(env, "
-                  f"{tuple(indices)})` (or zero them yourself) before acting.", ""]
+                  "zeroed. The `make_env` lines below rebuild that; an env made another way needs "
+                  f"`ppo_core.envs.partial_obs.MaskVelocity(env, {tuple(indices)})` (or the zeros) before acting.", ""]
     return lines
 
 
