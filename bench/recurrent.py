@@ -1,9 +1,11 @@
 """Recurrent PPO on partially observed tasks (issue 26) against sb3-contrib's RecurrentPPO, same seeds, same machine.
 
-``cartpole``: CartPole with its velocities masked. Ours (the ``cartpole_novel`` preset, stopping once the
-100-episode training mean reaches 475, as ``python -m ppo_core train --preset cartpole_novel`` does) and
-RecurrentPPO with RL Zoo's ppo_lstm.yml CartPoleNoVel-v1 settings, stopped by the same rule checked at the same
-point (after each update); steps and training wall-clock to 475, and each final policy's standard evaluation.
+``cartpole``: CartPole with its velocities masked. Ours (the ``cartpole_novel`` preset, which stops once the
+deterministic policy is solved: every 5,000 steps 10 evaluation episodes, confirmed by the standard 100-episode
+evaluation reaching 475, as ``python -m ppo_core train --preset cartpole_novel`` does) and RecurrentPPO with the
+hub agent's settings (RL Zoo's ppo_lstm.yml CartPoleNoVel-v1), stopped by the same rule at the same points
+(after the update at or past each 5,000 steps; the same evaluation code and seeds); steps, training wall-clock
+(evaluations excluded on both sides) and CPU seconds (everything included) to solved.
 The feed-forward baseline (the ``cartpole`` preset, masked) trains its 100,000 steps.
 ``pendulum``: Pendulum with its velocity masked, 100,000 steps: ``pendulum_novel`` against RecurrentPPO with RL
 Zoo's PendulumNoVel-v1 settings (gSDE included: it is Zoo's tuned setting), both scored by the lab's standard
@@ -31,6 +33,7 @@ from bench import common
 from bench.common import dispatch, emit_result, log, machine_info, median, parse_int_list, quiet_single_thread
 
 TARGET = 475.0
+EVAL_EVERY, EVAL_EPISODES = 5_000, 10  # the cartpole_novel preset's eval_every / eval_episodes
 #: RL Zoo's hyperparams/ppo_lstm.yml (sb3-contrib RecurrentPPO). CartPoleNoVel as the hub agent
 #: sb3/ppo_lstm-CartPoleNoVel-v1 (500.00 +- 0.00) lists them: observations normalised (VecNormalize, rewards raw),
 #: ReLU, no orthogonal init, LSTM 64 with a critic LSTM, one 64-unit layer each after it. Pendulum: MlpLstmPolicy
@@ -87,7 +90,18 @@ def standard_evaluation(policy: Any) -> float:
     return evaluate(policy, episodes=STANDARD_EPISODES, seed=STANDARD_SEED, num_envs=16).mean
 
 
-def run_sb3(task: str, seed: int, stop_at_target: bool, budget: int | None = None) -> dict[str, Any]:
+def solved_by_the_rule(policy: Any) -> bool:
+    """stop_when_solved's rule, for RecurrentPPO: the periodic evaluation (EVAL_EPISODES deterministic episodes
+    from env seed 1,000,000) nominates, the standard evaluation decides; both must reach TARGET."""
+    from ppo_core.sharing.evaluation import evaluate
+    from ppo_core.sharing.results import STANDARD_SEED
+
+    if evaluate(policy, episodes=EVAL_EPISODES, seed=STANDARD_SEED).mean < TARGET:
+        return False
+    return standard_evaluation(policy) >= TARGET
+
+
+def run_sb3(task: str, seed: int, stop_when_solved: bool, budget: int | None = None) -> dict[str, Any]:
     from sb3_contrib import RecurrentPPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -106,6 +120,9 @@ def run_sb3(task: str, seed: int, stop_at_target: bool, budget: int | None = Non
     reached: dict[str, Any] = {}
     started, cpu_started = time.perf_counter(), time.process_time()
 
+    paused = [0.0]  # wall seconds spent in the stopping rule's evaluations (ours leaves them out of wall_time)
+    next_eval = [EVAL_EVERY]
+
     class Tracker(BaseCallback):
         def _on_step(self) -> bool:
             for info in self.locals["infos"]:
@@ -113,14 +130,18 @@ def run_sb3(task: str, seed: int, stop_at_target: bool, budget: int | None = Non
                     returns.append(float(info["episode"]["r"]))
             return True
 
-        def _on_rollout_start(self) -> None:  # right after an update: where ours checks target_return
-            if stop_at_target and not reached and len(returns) and np.mean(returns) >= TARGET:
-                reached.update(step=int(self.num_timesteps), seconds=time.perf_counter() - started,
+        def _on_rollout_start(self) -> None:  # right after an update: where ours evaluates
+            if not stop_when_solved or reached or self.num_timesteps < next_eval[0]:
+                return
+            while next_eval[0] <= self.num_timesteps:
+                next_eval[0] += EVAL_EVERY
+            began = time.perf_counter()
+            solved = solved_by_the_rule(SB3Recurrent(self.model, env_id, self.model.get_env() if normalize else None))
+            paused[0] += time.perf_counter() - began
+            if solved:
+                reached.update(step=int(self.num_timesteps), seconds=time.perf_counter() - started - paused[0],
                                cpu_seconds=time.process_time() - cpu_started)
                 self.model._stop = True
-
-        def _on_rollout_end(self) -> None:
-            pass
 
     class Stop(BaseCallback):
         def _on_step(self) -> bool:
@@ -132,7 +153,7 @@ def run_sb3(task: str, seed: int, stop_at_target: bool, budget: int | None = Non
     model = RecurrentPPO("MlpLstmPolicy", env, seed=seed, device="cpu", verbose=0, policy_kwargs=policy_kwargs or None,
                          **{k: _schedule(v) for k, v in zoo.items()})
     model.learn(total_timesteps=total, callback=[Tracker(), Stop()])
-    seconds, cpu = time.perf_counter() - started, time.process_time() - cpu_started
+    seconds, cpu = time.perf_counter() - started - paused[0], time.process_time() - cpu_started
     env.close()
     evaluation = standard_evaluation(SB3Recurrent(model, env_id, env if normalize else None))
     return {"impl": "sb3-contrib RecurrentPPO", "task": task, "seed": seed, "reached": reached or None,
@@ -143,7 +164,7 @@ def run_sb3(task: str, seed: int, stop_at_target: bool, budget: int | None = Non
 
 
 def run_ours(preset: str, seed: int, changes: dict[str, Any]) -> dict[str, Any]:
-    from ppo_core.common.records import BaseSink, UpdateRecord
+    from ppo_core.common.records import BaseSink, EvaluationRecord, UpdateRecord
     from ppo_core.config.presets import get_preset
     from ppo_core.sharing.policy import load_policy
     from ppo_core.training.trainer import Trainer
@@ -157,8 +178,13 @@ def run_ours(preset: str, seed: int, changes: dict[str, Any]) -> dict[str, Any]:
         def on_update(self, record: UpdateRecord) -> None:
             sps.append(record.sps)
             mean = record.mean_return_100
-            if not reached and mean is not None and mean >= TARGET:
+            if not cfg.stop_when_solved and not reached and mean is not None and mean >= TARGET:
                 reached.update(step=record.global_step, seconds=record.wall_time,
+                               cpu_seconds=time.process_time() - cpu_started)
+
+        def on_evaluation(self, record: EvaluationRecord) -> None:
+            if cfg.stop_when_solved and record.source == "standard" and record.mean >= TARGET:
+                reached.update(step=record.global_step, seconds=trainer.wall_time(),
                                cpu_seconds=time.process_time() - cpu_started)
 
     with tempfile.TemporaryDirectory(prefix="rec-") as tmp:
@@ -178,7 +204,7 @@ def worker_main(args: argparse.Namespace) -> None:
     seed = args.seed[0]
     log(f"worker {args.impl} seed {seed}")
     if args.impl.startswith("sb3-"):
-        result = run_sb3(args.impl[4:], seed, stop_at_target=args.impl == "sb3-cartpole", budget=args.sb3_steps)
+        result = run_sb3(args.impl[4:], seed, stop_when_solved=args.impl == "sb3-cartpole", budget=args.sb3_steps)
     elif args.impl == "lstm-cost":
         result = run_ours("lander_novel", seed, {"total_timesteps": 16_384, "eval_every": None})
     elif args.impl == "mlp-cost":

@@ -129,14 +129,19 @@ def _fork(run: dict[str, Any], config: PPOConfig) -> None:
                    f"{config.checkpoint_every} updates and on stop).")
         return
     kind = st.selectbox("from checkpoint", kinds, key=f"fork_kind.{run_id}")
+    start_step = int(checkpoints[kind]["global_step"] or 0)
+    # A fork continues the checkpoint's step count: from a finished run's final.pt the run's own budget is
+    # already spent, so the form starts at that much again rather than at a value it must refuse.
+    starts = {name: getattr(config, name) for name in FORK_FIELDS}
+    if "total_timesteps" in starts and starts["total_timesteps"] <= start_step:
+        starts["total_timesteps"] = start_step + config.total_timesteps
     values = {}
     for name in FORK_FIELDS:
-        values[name], _ = _number_field(name, getattr(config, name), key=f"fork.{run_id}.{name}")
+        values[name], _ = _number_field(name, starts[name], key=f"fork.{run_id}.{name}")
     extra = st.text_area("other changes", key=f"fork_extra.{run_id}", placeholder="gamma=0.995\nupdate_epochs=5",
                          help="One name=value per line. The network and normalisation must stay as they are.")
     problem = None
     changes: dict[str, Any] = {}
-    start_step = int(checkpoints[kind]["global_step"] or 0)
     try:
         changes = {**_changed(config, values), **_parse_lines(extra, config)}
         forked = config.replace(**changes).validate()

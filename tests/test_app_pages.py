@@ -257,7 +257,10 @@ def test_live_offers_resume_for_a_stopped_run(home: Path) -> None:
 def test_live_fork_explains_a_change_the_checkpoint_cannot_take(home: Path) -> None:
     run_id = seed_run(home, "lander-parent", status="stopped", checkpoint=True)
     at = open_app("pages/2_Live.py", run=run_id)
-    # the parent ran its whole budget, so an unchanged fork would end at once: explained, and refused
+    # the parent ran its whole budget: the form offers that much again, not a budget it would refuse
+    assert at.number_input(key=f"fork.{run_id}.total_timesteps").value == 2 * 3072
+    assert not at.error and not next(b for b in at.button if b.label == "Fork").disabled
+    at.number_input(key=f"fork.{run_id}.total_timesteps").set_value(3072).run()  # a fork that would end at once
     assert any(e.value.startswith("total_timesteps=3072 is not allowed: more than the checkpoint's step")
                for e in at.error)
     assert next(b for b in at.button if b.label == "Fork").disabled

@@ -220,14 +220,22 @@ BIPEDALWALKER = PPOConfig(
 # here. BENCHMARKS.md (issue 26) has what they reach against sb3-contrib's RecurrentPPO on the same seeds.
 _MEMORY = {"mask_velocity": True, "recurrent": "lstm", "rnn_hidden_size": 64, "critic_rnn": True}
 
-# Returns scaled (reward_mode scale_returns; Zoo's hub agent keeps raw rewards, with ReLU heads): on raw CartPole
-# returns (~50 at gamma 0.98) the recurrent critic's tanh units saturated within 10 updates and it predicted a
-# constant (explained variance 0.000 for 200 updates); scaled, it explains 0.6-0.85 by update 30. It does not yet
-# reach 475 on every seed: BENCHMARKS.md, "Recurrent PPO: CartPole without velocities".
+# The hub agent's policy (sb3/ppo_lstm-CartPoleNoVel-v1, 500.00 +- 0.00): observations normalised, raw rewards,
+# ReLU, no orthogonal init, one 64-unit layer after the LSTMs. Judged as the hub agent is, by the deterministic
+# policy: every 5,000 steps 10 evaluation episodes, and once they reach 475 the standard evaluation (100 episodes)
+# confirms and the run stops. The 100-episode training mean of the stochastic policy lags it (250-379 at 150,000
+# steps with tanh and scaled returns, when that was the stopping rule). BENCHMARKS.md, "Recurrent PPO: CartPole
+# without velocities".
 CARTPOLE_NOVEL = CARTPOLE.replace(
     **_MEMORY,
-    reward_mode="scale_returns",
-    total_timesteps=150_000,  # stops at 475 (target_return); the rest is room for a slow seed
+    activation="relu",
+    ortho_init=False,
+    num_layers=1,
+    norm_obs=True,
+    eval_every=5_000,
+    eval_episodes=10,
+    stop_when_solved=True,
+    total_timesteps=150_000,  # a seed solves in 25,000-60,000 steps; the rest is room for a slow one
     checkpoint_history_every=10_000,
 )
 

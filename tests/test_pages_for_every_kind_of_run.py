@@ -1,0 +1,104 @@
+"""Every page serves the new kinds of run (issues 24-26): a pixel policy (Atari), a recurrent one (LSTM on
+CartPole without velocities) and a user's own env with Dict observations and MultiDiscrete actions.
+
+Each run is trained by the CLI (`python -m ppo_core train`, in this process) into a real lab home, as a user's
+headless run is; then the Live page draws it, the Replay page renders its video from the env's frames, and the
+Checkpoints page offers its ONNX export and makes its agent bundle.
+"""
+
+from __future__ import annotations
+
+import io
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from ppo_core.cli.main import main as cli_main
+from ppo_core.store.run_store import RunStore
+from tests.test_app_pages import open_app, texts
+
+#: The CLI flags of each kind's tiny run. Breakout's episodes are cut at 80 frames (an ALE kwarg, through
+#: env_kwargs), so that an untrained policy that never serves replays in 20 steps, not the ALE's 27,000, and the
+#: bundle's 100-episode evaluation takes seconds.
+KINDS: dict[str, list[str]] = {
+    "atari": ["--preset", "atari", "--env", "ALE/Breakout-v5", "--set", 'env_kwargs={"max_num_frames_per_episode": 80}',
+              "--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1",
+              "--total-timesteps", "128"],
+    "lstm": ["--preset", "cartpole_novel", "--num-envs", "2", "--num-steps", "32", "--num-minibatches", "1",
+             "--update-epochs", "1", "--total-timesteps", "128"],
+    "corner": ["--env", "tests.custom_envs:CornerSeeker", "--set", 'env_kwargs={"size": 2}', "--num-envs", "2",
+               "--num-steps", "32", "--num-minibatches", "2", "--update-epochs", "1", "--hidden-size", "8",
+               "--total-timesteps", "128"],
+}
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One lab home holding one finished CLI run of each kind."""
+    home = tmp_path_factory.mktemp("kinds")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("PPO_LAB_HOME", str(home))
+        for name, flags in KINDS.items():
+            assert cli_main(["train", *flags, "--name", name, "--seed", "0"]) == 0, name
+    return home
+
+
+@pytest.fixture
+def home(lab: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    monkeypatch.setenv("PPO_LAB_HOME", str(lab))
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    yield lab
+    from ppo_core.runs.manager import _managers
+
+    manager = _managers.get(lab.resolve())
+    if manager is not None:
+        manager.shutdown(timeout=20)
+
+
+def _run_id(home: Path, name: str) -> int:
+    run = next(r for r in RunStore(home).list_runs() if r["name"] == name)
+    assert run["status"] == "completed", run
+    return int(run["id"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", list(KINDS))
+def test_live_draws_the_run(home: Path, kind: str) -> None:
+    at = open_app("pages/2_Live.py", run=_run_id(home, kind))
+    assert not at.error, [e.value for e in at.error]
+    assert at.get_by_key("reward_plot") is not None and at.get_by_key("diagnostics_plot") is not None
+    assert any(m.label == "episodes" for m in at.metric)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", list(KINDS))
+def test_replay_renders_a_video_of_the_envs_frames(home: Path, kind: str) -> None:
+    at = open_app("pages/3_Replay.py", run=_run_id(home, kind))
+    at.number_input(key="replay_episodes").set_value(1).run()
+    next(b for b in at.button if b.label == "Render replay").click().run()
+    assert not at.exception and not at.error, [e.value for e in at.error]
+    assert len(at.get("video")) == 1 and at.get_by_key("replay_plot_0") is not None
+    assert any(m.label == "seed 0" for m in at.metric)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", list(KINDS))
+def test_checkpoints_offers_the_onnx_export_and_the_agent_bundle(home: Path, kind: str) -> None:
+    run_id = _run_id(home, kind)
+    at = open_app("pages/4_Checkpoints.py", run=run_id)
+    assert any(b.proto.label == "Export ONNX" for b in at.get("download_button")), texts(at)
+    assert any(b.key.startswith(f"prepare_{run_id}_") for b in at.button)  # the page lists every run
+
+
+@pytest.mark.slow
+def test_checkpoints_bundles_a_pixel_agent(home: Path) -> None:
+    """The Atari agent's bundle, from the page (the LSTM's and the custom env's are made in their own tests)."""
+    run_id = _run_id(home, "atari")
+    at = open_app("pages/4_Checkpoints.py", run=run_id)
+    prepare = next(b for b in at.button if b.key.startswith(f"prepare_{run_id}_"))
+    prepare.click().run(timeout=240)  # the bundle plays its 100-episode evaluation first
+    assert not at.exception and not at.error, [e.value for e in at.error]
+    bundle = at.session_state["_agent_bundles"][prepare.key.removeprefix("prepare_")]
+    names = zipfile.ZipFile(io.BytesIO(bundle)).namelist()
+    assert any(n.endswith(".onnx") for n in names) and any(n.endswith(".pt") for n in names), names
