@@ -1,5 +1,5 @@
-"""Every page serves the new kinds of run (issues 24-26): a pixel policy (Atari), a recurrent one (LSTM on
-CartPole without velocities) and a user's own env with Dict observations and MultiDiscrete actions.
+"""Every page serves the new kinds of run (issues 24-26): pixel policies (Atari, CarRacing), a recurrent one
+(LSTM on CartPole without velocities) and a user's own env with Dict observations and MultiDiscrete actions.
 
 Each run is trained by the CLI (`python -m ppo_core train`, in this process) into a real lab home, as a user's
 headless run is; then the Live page draws it, the Replay page renders its video from the env's frames, and the
@@ -12,6 +12,8 @@ import io
 import zipfile
 from pathlib import Path
 
+import numpy as np
+import onnxruntime as ort
 import pytest
 
 from ppo_core.cli.main import main as cli_main
@@ -20,11 +22,13 @@ from tests.test_app_pages import open_app, texts
 
 #: The CLI flags of each kind's tiny run. Breakout's episodes are cut at 80 frames (an ALE kwarg, through
 #: env_kwargs), so that an untrained policy that never serves replays in 20 steps, not the ALE's 27,000, and the
-#: bundle's 100-episode evaluation takes seconds.
+#: bundle's 100-episode evaluation takes seconds; CarRacing's at 40 steps (gym.make's max_episode_steps).
 KINDS: dict[str, list[str]] = {
     "atari": ["--preset", "atari", "--env", "ALE/Breakout-v5", "--set", 'env_kwargs={"max_num_frames_per_episode": 80}',
               "--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1",
               "--total-timesteps", "128"],
+    "carracing": ["--preset", "carracing", "--set", 'env_kwargs={"max_episode_steps": 40}', "--num-envs", "2",
+                  "--num-steps", "32", "--num-minibatches", "2", "--update-epochs", "1", "--total-timesteps", "64"],
     "lstm": ["--preset", "cartpole_novel", "--num-envs", "2", "--num-steps", "32", "--num-minibatches", "1",
              "--update-epochs", "1", "--total-timesteps", "128"],
     "corner": ["--env", "tests.custom_envs:CornerSeeker", "--set", 'env_kwargs={"size": 2}', "--num-envs", "2",
@@ -93,7 +97,8 @@ def test_checkpoints_offers_the_onnx_export_and_the_agent_bundle(home: Path, kin
 
 @pytest.mark.slow
 def test_checkpoints_bundles_a_pixel_agent(home: Path) -> None:
-    """The Atari agent's bundle, from the page (the LSTM's and the custom env's are made in their own tests)."""
+    """The Atari agent's bundle, from the page. (The LSTM's and the custom env's are made in their own tests;
+    CarRacing's takes the same path, and its 100-episode evaluation costs minutes: its ONNX is checked below.)"""
     run_id = _run_id(home, "atari")
     at = open_app("pages/4_Checkpoints.py", run=run_id)
     prepare = next(b for b in at.button if b.key.startswith(f"prepare_{run_id}_"))
@@ -102,3 +107,26 @@ def test_checkpoints_bundles_a_pixel_agent(home: Path) -> None:
     bundle = at.session_state["_agent_bundles"][prepare.key.removeprefix("prepare_")]
     names = zipfile.ZipFile(io.BytesIO(bundle)).namelist()
     assert any(n.endswith(".onnx") for n in names) and any(n.endswith(".pt") for n in names), names
+
+
+@pytest.mark.slow
+def test_the_carracing_onnx_export_drives_like_the_policy_on_real_frames(home: Path, tmp_path: Path) -> None:
+    from ppo_core.envs.maker import make_env
+    from ppo_core.sharing.onnx_export import export_onnx
+    from ppo_core.sharing.policy import load_policy
+
+    checkpoint = home / "carracing" / "final.pt"
+    policy = load_policy(checkpoint)
+    env = make_env(policy.config)  # the run's pipeline: frame skip 2, 64x64 grey, 2 frames stacked
+    frames = [env.reset(seed=3)[0]]
+    for _ in range(12):
+        frames.append(env.step(policy(frames[-1]))[0])
+    env.close()
+    batch = np.stack(frames)
+    assert batch.dtype == np.uint8 and batch.shape == (13, 2, 64, 64)
+    info = export_onnx(checkpoint, tmp_path / "car.onnx")
+    assert "uint8 [batch, 2, 64, 64]" in info.summary()
+    session = ort.InferenceSession(str(tmp_path / "car.onnx"), providers=["CPUExecutionProvider"])
+    actions, values = session.run(None, {"obs": batch})
+    np.testing.assert_allclose(actions, policy(batch), rtol=1e-4, atol=1e-5)  # steer, gas, brake
+    np.testing.assert_allclose(values, policy.value(batch), rtol=1e-4, atol=1e-5)
