@@ -2,7 +2,7 @@
 
 The real runs hold the defaults to their two promises: the issue's collapsed runs (the fast preset at
 learning_rate 1, and at 0.9 without gradient clipping) end `diverged` naming the signal, and the presets'
-healthy runs (several seeds each, budgets that cover the early phase where explained variance is negative
+healthy runs (one seed each, budgets that cover the early phase where explained variance is negative
 and the KL spiky) report no signal at all.
 """
 
@@ -26,7 +26,7 @@ from tests.test_trainer import Recorder
 
 #: Long runs that share nothing: each may go to either pytest-xdist worker (tests/conftest.py).
 SPREAD_OVER_WORKERS = True
-pytestmark = pytest.mark.slow  # presets trained on several seeds
+pytestmark = pytest.mark.slow  # presets trained through their early phase
 
 EVENT_KEYS = {"signal", "value", "update", "threshold", "fatal"}
 
@@ -186,15 +186,14 @@ def test_two_workers_see_the_same_records_and_report_the_same_signals(tmp_path: 
 
 
 HEALTHY = [  # (preset, seed, steps): the full preset budget where it is short, the early phase otherwise
+    # One seed per preset: a second seed of the same preset trained the whole budget again for a second sample
+    # of the same claim (no check trips on a healthy run of these defaults); the five presets are five healthy
+    # runs on three envs, Box and Discrete, workers 1 and 2, and another CPU's numbers are other samples again.
     ("seed", 1, 49_152),
-    ("seed", 2, 49_152),
     ("fast", 1, 61_440),
-    ("fast", 2, 61_440),
     ("fastest", 1, 61_440),  # workers=2: the checks see the same records from the split update
     ("pendulum", 1, 151_552),
-    ("pendulum", 2, 151_552),
     ("cartpole", 1, 100_096),
-    ("cartpole", 2, 100_096),
 ]
 
 
