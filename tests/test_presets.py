@@ -147,10 +147,15 @@ def test_every_preset_trains_with_the_real_engine(name: str, tmp_path: Path) -> 
     from ppo_core.training.trainer import train
 
     cfg = get_preset(name)
-    # bipedalwalker's 32 x 2048 and the recurrent presets (an LSTM steps ~8x slower): fewer steps per env, the
-    # minibatch count kept (it still cuts each env's 64 steps into whole sequences)
-    if cfg.batch_size > 16_384 or cfg.recurrent != "none":
+    # bipedalwalker's 32 x 2048 and the recurrent presets (an LSTM steps ~8x slower): fewer steps per env. A
+    # recurrent preset keeps its minibatch count (it still cuts each env's 64 steps into whole sequences); a
+    # feed-forward one keeps its minibatch size (bipedalwalker's 64: its 1,024 minibatches of a 2,048-step batch
+    # would be 2 samples each, 20,480 gradient steps that test nothing the preset's own size does not)
+    if cfg.recurrent != "none":
         cfg = cfg.replace(num_steps=64)
+    elif cfg.batch_size > 16_384:
+        minibatch_size = cfg.batch_size // cfg.num_minibatches
+        cfg = cfg.replace(num_steps=64, num_minibatches=cfg.num_envs * 64 // minibatch_size)
     cfg = cfg.replace(total_timesteps=2 * cfg.batch_size, target_return=None)
     updates: list[UpdateRecord] = []
 
