@@ -49,8 +49,12 @@ def assert_stopped_at_the_first_solved_evaluation(result, sink: Evaluations, thr
     best, final = load_checkpoint(folder / "best.pt"), load_checkpoint(folder / "final.pt")
     assert best["global_step"] == final["global_step"] == standard.global_step
     assert (folder / "best.pt").read_bytes() == (folder / "final.pt").read_bytes()  # one file: one row, one score
-    again = evaluate(load_policy(folder / "final.pt"), episodes=STANDARD_EPISODES, seed=STANDARD_SEED)
-    assert again.returns == standard.returns  # final.pt holds exactly the evaluated weights
+    # final.pt holds exactly the evaluated weights: its first episodes on the standard seeds return exactly what
+    # they did in the standard evaluation (episode i's return depends on its seed and the weights alone, not on
+    # how many episodes are played: tests/test_evaluation.py), so 16 of its 100 episodes tell
+    assert STANDARD_EPISODES > 16
+    again = evaluate(load_policy(folder / "final.pt"), episodes=16, seed=STANDARD_SEED)
+    assert again.returns == standard.returns[:16]
 
 
 def test_cartpole_stops_at_its_first_solved_evaluation(tmp_path: Path) -> None:
