@@ -228,16 +228,21 @@ def test_a_killed_second_worker_leaves_the_run_interrupted_and_resume_completes_
     assert any(e["kind"] == "resumed" for e in RunStore(home).events(run["id"]))
 
 
-def test_resume_says_so_when_there_is_no_checkpoint_and_starts_nothing(tmp_path: Path) -> None:
+def test_resume_says_so_when_there_is_no_checkpoint_and_starts_nothing(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    from ppo_core.cli.main import main
     from ppo_core.config.presets import get_preset
 
     home = tmp_path / "lab"
     store = RunStore(home)
     run_id = store.create_run(get_preset("cartpole"), "never-saved")
     store.set_status(run_id, "interrupted", "killed before its first checkpoint")
-    refused = run_cli(home, "resume", "never-saved")
-    assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1
-    assert "has no checkpoint to resume from" in refused.stderr and "nothing was started" in refused.stderr
+    monkeypatch.setenv("PPO_LAB_HOME", str(home))
+    capsys.readouterr()
+    assert main(["resume", "never-saved"]) == 2  # the CLI's entry point in this process; ppo-lab's below in its own
+    refused = capsys.readouterr().err
+    assert len(refused.strip().splitlines()) == 1
+    assert "has no checkpoint to resume from" in refused and "nothing was started" in refused
     assert store.get_run(run_id)["status"] == "interrupted"
     missing = subprocess.run([sys.executable, "-m", "ppo_core.cli.lab_command", "resume", "nosuch"], cwd=REPO,
                              env=cli_env(home), capture_output=True, text=True, timeout=120)  # = ppo-lab resume
@@ -383,37 +388,56 @@ def test_a_read_only_store_is_listed_checked_and_shown_and_says_so_once(evaluate
     assert RunStore(home).find_run("a")["status"] == "completed"
 
 
-def test_odd_paths_are_one_sentence_and_a_failed_mkdir_leaves_no_run(tmp_path: Path) -> None:
+def test_odd_paths_are_one_sentence_and_a_failed_mkdir_leaves_no_run(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    from ppo_core.cli.main import main
+
     home_file = tmp_path / "home-is-a-file"
     home_file.write_text("not a folder")
     store_folder = tmp_path / "store-is-a-folder"
     (store_folder / DB_FILENAME).mkdir(parents=True)
+    capsys.readouterr()
     for home, says in ((home_file, "is a file, not a folder"), (store_folder, "is a folder, not a SQLite file")):
+        monkeypatch.setenv("PPO_LAB_HOME", str(home))
         for args in (("list",), ("store", "check"), ("store", "recover"), ("resume", "x")):
-            out = run_cli(home, *args)
-            assert out.returncode == 2 and says in out.stderr, (home, args, out.stderr)
-            assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
+            # the CLI's own entry point, in this process (a traceback would fail the test): a torch import each
+            # saved; the exit code of a real process is the subject of tests/test_cli.py
+            code = main(list(args))
+            err = capsys.readouterr().err
+            assert code == 2 and says in err, (home, args, err)
+            assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
 
     home = tmp_path / "lab"
     RunStore(home).close()
     held = sqlite3.connect(home / DB_FILENAME)  # keeps the -wal and -shm: the store stays writable
     held.execute("SELECT COUNT(*) FROM runs").fetchone()
     home.chmod(0o555)  # but no run folder can be made
-    launch = ("import sys; from ppo_core.config.presets import get_preset\n"
-              "from ppo_core.runs import RunError, RunManager\n"
-              "manager = RunManager(sys.argv[1], executor='thread')\n"
-              "try:\n    manager.launch(get_preset('cartpole'), name='c')\nexcept RunError as exc:\n    print(exc)\n"
-              "manager.shutdown()\n")
+    # One process without root's override for both ways in: the CLI's train, then the dashboard's launch.
+    both = ("import contextlib, io, sys\n"
+            "from ppo_core.cli.main import main\n"
+            "from ppo_core.config.presets import get_preset\n"
+            "from ppo_core.runs import RunError, RunManager\n"
+            "err = io.StringIO()\n"
+            "with contextlib.redirect_stderr(err):\n"
+            "    code = main(['train', '--name', 'b', '--preset', 'cartpole', '--total-timesteps', '512',\n"
+            "                 '--no-progress'])\n"
+            "print('train exit', code, err.getvalue().strip())\n"
+            "manager = RunManager(sys.argv[1], executor='thread')\n"
+            "try:\n    manager.launch(get_preset('cartpole'), name='c')\nexcept RunError as exc:\n"
+            "    print('launch', exc)\n"
+            "manager.shutdown()\n")
     try:
-        refused = run_cli(home, "train", "--name", "b", "--preset", "cartpole", "--total-timesteps", "512",
-                          "--no-progress", prefix=NO_OVERRIDE)
-        launched = subprocess.run([*NO_OVERRIDE, sys.executable, "-c", launch, str(home)], cwd=REPO,
-                                  env=cli_env(home), capture_output=True, text=True, timeout=240)
+        seen = subprocess.run([*NO_OVERRIDE, sys.executable, "-c", both, str(home)], cwd=REPO,
+                              env=cli_env(home), capture_output=True, text=True, timeout=240)
     finally:
         home.chmod(0o755)
         held.close()
-    assert refused.returncode == 2 and "cannot create the run folder" in refused.stderr, refused.stderr
-    assert "cannot create the run folder" in launched.stdout, launched.stdout + launched.stderr  # the dashboard's
+    lines = seen.stdout.splitlines()
+    train_lines = [line for line in lines if line.startswith("train exit ")]
+    assert len(train_lines) == 1, seen.stdout + seen.stderr
+    assert train_lines[0].startswith("train exit 2 error: ") and "cannot create the run folder" in train_lines[0]
+    launch_lines = [line for line in lines if line.startswith("launch ")]  # the dashboard's
+    assert len(launch_lines) == 1 and "cannot create the run folder" in launch_lines[0], seen.stdout + seen.stderr
     assert RunStore(home).find_run("b") is None and RunStore(home).find_run("c") is None  # no "name taken" later
 
 
