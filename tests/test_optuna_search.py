@@ -40,11 +40,14 @@ from tests.waiting import wait_until
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CARTPOLE = {"anneal_lr": False, "checkpoint_every": 1, "checkpoint_history_every": None}
+#: The studies' budget: twice the median pruner's decision at step 3,072 (with anneal_lr off, a trial's first
+#: 3,072 steps do not depend on its budget), and four more reports after it for the completed trial.
+BUDGET = 8192
 TrialState = optuna.trial.TrialState
 
 
 def study_file(**extra: Any) -> dict[str, Any]:
-    return {"name": "opt", "method": "optuna", "preset": "cartpole", "config": dict(CARTPOLE), "budget": 16384,
+    return {"name": "opt", "method": "optuna", "preset": "cartpole", "config": dict(CARTPOLE), "budget": BUDGET,
             "space": {"learning_rate": [3e-3, 1e-6]}, "trials": 2, "report_every": 1024,
             "pruner": {"type": "median", "startup_trials": 1, "warmup_steps": 3000}, "max_concurrent": 1, **extra}
 
@@ -89,7 +92,7 @@ def test_optuna_file_defaults_and_options() -> None:
     ({"enqueue": [{"learning_rate": 0.5}]}, "enqueue[0].learning_rate", "inside the space"),
     ({"space": {"learning_rate": [3e-3], "gamma": [0.99]}, "enqueue": [{"gamma": 0.99}]}, "enqueue[0]",
      "missing: learning_rate"),
-    ({"report_every": 10**9}, "report_every", "an integer in [1, 16384]"),
+    ({"report_every": 10**9}, "report_every", f"an integer in [1, {BUDGET}]"),
     ({"population": 4}, "population", "only with method pbt"),
     ({"grid": {"learning_rate": [1e-3]}}, "grid", "only with method grid"),
     ({"method": "hyperopt"}, "method", "one of grid, random, optuna, pbt"),
@@ -162,7 +165,7 @@ def check_one_completed_one_pruned(manager: RunManager, study: Any, sweep_id: in
     good_run = store.get_run(good.user_attrs["run_id"])
     assert good_run["status"] == "completed" and good.value == good_run["last_mean_return"]
     # intermediate values at every multiple of report_every, read from the run's stored curve
-    assert sorted(good.intermediate_values) == list(range(1024, 16385, 1024))
+    assert sorted(good.intermediate_values) == list(range(1024, BUDGET + 1, 1024))
     metrics = store.metrics(good_run["id"])
     at_3072 = next(m["mean_return_100"] for m in metrics if m["global_step"] >= 3072)
     assert good.intermediate_values[3072] == at_3072
@@ -173,7 +176,7 @@ def check_one_completed_one_pruned(manager: RunManager, study: Any, sweep_id: in
     assert run["message"].startswith("pruned by the median pruner at step 3,072: 100-episode mean ")
     assert "below the median" in run["message"]
     assert bad.intermediate_values[3072] < good.intermediate_values[3072]
-    assert run["global_step"] < 16384  # stopped before its budget ...
+    assert run["global_step"] < BUDGET  # stopped before its budget ...
     latest = load_checkpoint(manager.home / run["name"] / "latest.pt")  # ... with a checkpoint of where it was
     assert latest["global_step"] == run["global_step"] and latest["config"]["learning_rate"] == 1e-6
     assert [e["kind"] for e in store.events(run["id"], kinds=("pruned",))] == ["pruned"]

@@ -27,7 +27,7 @@ from ppo_core.search.seed_groups import GroupReader, SeedRun, aggregate
 from ppo_core.search.spec import parse_sweep
 from ppo_core.sharing.stats import iqm
 from ppo_core.store.run_store import RunStore
-from tests.test_optuna_search import REPO_ROOT, kill_a_sweep_runner_mid_trial, study_file
+from tests.test_optuna_search import BUDGET, REPO_ROOT, kill_a_sweep_runner_mid_trial, study_file
 
 TrialState = optuna.trial.TrialState
 SEEDS = [0, 1, 2]
@@ -69,7 +69,7 @@ def test_each_trial_is_a_seed_group_valued_by_the_iqm_of_its_runs(group_study: d
     # the intermediate value at a step is the aggregate of the seeds' stored means at that step
     at_3072 = [first_mean_at(store, r["id"], 3072) for r in runs]
     assert good.intermediate_values[3072] == pytest.approx(aggregate(at_3072, "iqm"))
-    assert sorted(good.intermediate_values) == list(range(1024, 16385, 1024))
+    assert sorted(good.intermediate_values) == list(range(1024, BUDGET + 1, 1024))
     rows = SweepStore(group_study["home"]).runs(group_study["sweep_id"])
     assert [(r["trial"], r["seed"]) for r in rows][:3] == [(0, s) for s in SEEDS]
 
@@ -80,7 +80,7 @@ def test_pruning_is_on_the_aggregate_and_stops_the_whole_group(group_study: dict
     good, bad = study.get_trials()
     assert bad.state == TrialState.PRUNED
     runs = [store.get_run(i) for i in bad.user_attrs["run_ids"]]
-    assert all(r["status"] == "pruned" and r["global_step"] < 16384 for r in runs)
+    assert all(r["status"] == "pruned" and r["global_step"] < BUDGET for r in runs)
     assert runs[0]["message"].startswith("pruned by the median pruner at step 3,072: iqm of 3 seeds' 100-episode "
                                          "mean ")
     assert bad.intermediate_values[3072] < good.intermediate_values[3072]
