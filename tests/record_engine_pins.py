@@ -1,14 +1,16 @@
-"""Re-record this machine's entry of tests/engine_pins.json: ``python -m tests.record_engine_pins``.
+"""Re-record one entry of tests/engine_pins.json: ``python -m tests.record_engine_pins [ENTRY]``.
 
-Run it after a change that is meant to move the presets' numbers (and say why in the commit), once per torch
-CPU capability this machine has (``ATEN_CPU_CAPABILITY=avx2`` / ``=default`` give the lower ones): it rewrites
-only the entry of the capability it runs under (after a torch upgrade the other entries are stale: re-record
-each on a machine that has it).
+Run it after a change that is meant to move the presets' numbers (and say why in the commit), on the CPU each
+entry was recorded on (the file's "about" says which: ``AVX512`` an Intel Xeon, ``AVX2`` / ``DEFAULT`` an AMD
+EPYC under ``ATEN_CPU_CAPABILITY=avx2`` / ``=default``). ENTRY defaults to torch's capability here; name it when
+the CPU is not the entry's (an AMD EPYC with AVX-512 rounds like the ``AVX2`` entry, not the Intel ``AVX512`` one).
+It rewrites only that entry; after a torch upgrade the others are stale: re-record each on its CPU.
 """
 
 from __future__ import annotations
 
 import json
+import sys
 import tempfile
 from pathlib import Path
 
@@ -21,7 +23,7 @@ PINS_FILE = Path(__file__).with_name("engine_pins.json")
 
 def main() -> None:
     torch.set_num_threads(1)
-    capability = torch.backends.cpu.get_cpu_capability()
+    capability = sys.argv[1] if len(sys.argv) > 1 else torch.backends.cpu.get_cpu_capability()
     entry = {}
     for name in PINS["capabilities"]["AVX512"]:
         with tempfile.TemporaryDirectory(prefix="pins-") as folder:

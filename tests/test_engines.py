@@ -384,13 +384,14 @@ def test_the_same_run_on_either_engine_learns_the_same_numbers_to_float_rounding
 # ---------------------------------------------------------------------------------------------- today's numbers
 # The presets' first updates and final weights (actor, critic, Adam moments) as the engine gave them before
 # the engines were split (recorded with the hand-derived step of commit b2105be, tiny rollouts of each
-# preset's real networks). engine='auto' must still give them. Float rounding depends on the torch build and
-# on the kernels torch dispatches to by CPU (its capability: DEFAULT, AVX2, AVX512; ATEN_CPU_CAPABILITY picks
-# a lower one), so tests/engine_pins.json holds one record per capability, and on a CPU with a record the
-# numbers must be those bit for bit. Measured (issue 19): numpy's dispatch (NPY_DISABLE_CPU_FEATURES=X86_V3) and
-# MKL's (MKL_ENABLE_INSTRUCTIONS=SSE4_2) leave them unchanged; between capabilities the six numbers differ by at
-# most 7.1e-4 relative (the policy loss, a difference of nearly equal terms), so on any CPU they must also be
-# within CROSS_CPU_RTOL of every record: a change of the learning shows up on every machine.
+# preset's real networks). engine='auto' must still give them. Float rounding depends on the torch build and on
+# the kernels the CPU gets, and those are not named by torch's capability alone: MKL takes its AVX-512 matrix
+# kernels on an Intel CPU only, so an AMD EPYC with AVX-512 gives the numbers recorded on an AMD EPYC with AVX2
+# (2026-12-24: the "AVX512" record, from an Intel Xeon, failed bit for bit there). So exact equality is asked only
+# within one machine (the same tiny run twice), and across machines the numbers must be within CROSS_CPU_RTOL of
+# every record in tests/engine_pins.json (samples of three CPUs' rounding; between them the six numbers differ by
+# at most 7.1e-4 relative, the policy loss, a difference of nearly equal terms): a change of the learning shows up
+# on every machine, and no CPU fails for its rounding.
 PINS = json.loads((Path(__file__).with_name("engine_pins.json")).read_text())
 CROSS_CPU_RTOL, CROSS_CPU_ATOL = 1e-2, 1e-7
 TINY = dict(num_envs=4, num_steps=64, total_timesteps=4 * 64 * 3, tensorboard=False, checkpoint_history_every=None)
@@ -425,18 +426,19 @@ def preset_numbers(name: str, folder: Path) -> dict[str, Any]:
 
 
 @pytest.mark.parametrize("name", list(PINS["capabilities"]["AVX512"]))
-def test_the_presets_numbers_are_what_they_were_bit_for_bit_here_and_to_rounding_anywhere(
+def test_the_presets_numbers_are_the_same_bits_twice_here_and_what_they_were_to_rounding_anywhere(
         name: str, tmp_path: Path) -> None:
-    got = preset_numbers(name, tmp_path)
+    got = preset_numbers(name, tmp_path / "first")
+    assert preset_numbers(name, tmp_path / "again") == got  # bit for bit on one machine, weights and Adam included
     numbers = [[float.fromhex(x) for x in row] for row in got["updates"]]
-    for capability, pins in PINS["capabilities"].items():
+    matches = [cpu for cpu, pins in PINS["capabilities"].items() if pins[name] == got]  # which CPU's rounding, if any
+    for cpu, pins in PINS["capabilities"].items():
         recorded = [[float.fromhex(x) for x in row] for row in pins[name]["updates"]]
         assert len(numbers) == len(recorded) == 3
         for row, pinned in zip(numbers, recorded, strict=True):
-            assert row == pytest.approx(pinned, rel=CROSS_CPU_RTOL, abs=CROSS_CPU_ATOL), capability
-    here = torch.backends.cpu.get_cpu_capability()
-    if torch.__version__ == PINS["torch"] and here in PINS["capabilities"]:  # every x86-64 CPU, with this torch
-        assert got == PINS["capabilities"][here][name], f"torch {torch.__version__} on {here}"
+            assert row == pytest.approx(pinned, rel=CROSS_CPU_RTOL, abs=CROSS_CPU_ATOL), (
+                f"{name}: the {cpu} record, torch {torch.__version__} on "
+                f"{torch.backends.cpu.get_cpu_capability()}, bit-equal to {matches or 'no record'}")
 
 
 # ---------------------------------------------------------------------------------------------- no private torch
