@@ -24,7 +24,6 @@ import tempfile
 import time
 from collections import deque
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -63,8 +62,12 @@ class SB3Recurrent:
     recurrent = True
 
     def __init__(self, model: Any, env_id: str, vecnorm: Any = None) -> None:
+        from ppo_core.envs.maker import EnvSource
+
         self.model, self.env_id, self.vecnorm = model, env_id, vecnorm  # vecnorm: its training VecNormalize
-        self.config = SimpleNamespace(mask_velocity=True)
+        # The masked env it trained on: evaluate() makes a policy's env_source (a plain env id would show it the
+        # velocities it never saw; the 2026-12-24 runs scored 24-38 that way after a training mean of 453-486).
+        self.env_source = EnvSource(env_id, mask_velocity=True)
         lstm = model.policy.lstm_actor
         self.layers, self.hidden = lstm.num_layers, lstm.hidden_size
         self.state_size = 2 * self.layers * self.hidden
