@@ -1,5 +1,7 @@
-# Issue 27: re-tune `fastest` with the lab's own seed-robust search (BENCHMARKS.md, "Issue 27").
+# Issue 27: re-tune `fastest` with the lab's own seed-robust search (BENCHMARKS.md, "Held-out seeds").
 # PPO_LAB_HOME=/tmp/lab nice -n 5 python -m ppo_core sweep bench/sweeps/fastest-tts.yaml   (--resume to go on)
+# Each trial trains seeds 0-4 (a seed group) until the standard evaluation says solved; its value is the IQM
+# of their steps to solve (an unsolved seed counts as the whole budget). The first trial is `fastest` itself.
 name: fastest-tts
 method: optuna
 preset: fastest
@@ -7,13 +9,14 @@ config: {workers: 1, tensorboard: false, checkpoint_history_every: null, eval_ev
 seeds: [0, 1, 2, 3, 4]
 aggregate: iqm
 objective: time_to_solve
-trials: 6
-sampler: {type: tpe, startup_trials: 3}
-pruner: {type: median, startup_trials: 2}
+trials: 12
+sampler: {type: tpe, startup_trials: 4}
+pruner: {type: median, startup_trials: 3}
 max_concurrent: 2
 space:
-  learning_rate: {low: 0.00025, high: 0.0005, log: true}
-  gae_lambda: {low: 0.96, high: 0.99}
-  ent_coef: {low: 0.0, high: 0.01}
+  learning_rate: {low: 0.00025, high: 0.0008, log: true}
+  gae_lambda: {low: 0.95, high: 0.99}
+  update_epochs: [5, 8, 10]
+  num_minibatches: [8, 16, 32]
 enqueue:
-  - {learning_rate: 0.0003, gae_lambda: 0.98, ent_coef: 0.0}
+  - {learning_rate: 0.0003, gae_lambda: 0.98, update_epochs: 5, num_minibatches: 16}

@@ -223,9 +223,9 @@ _MEMORY = {"mask_velocity": True, "recurrent": "lstm", "rnn_hidden_size": 64, "c
 # The hub agent's policy (sb3/ppo_lstm-CartPoleNoVel-v1, 500.00 +- 0.00): observations normalised, raw rewards,
 # ReLU, no orthogonal init, one 64-unit layer after the LSTMs. Judged as the hub agent is, by the deterministic
 # policy: every 5,000 steps 10 evaluation episodes, and once they reach 475 the standard evaluation (100 episodes)
-# confirms and the run stops. The 100-episode training mean of the stochastic policy lags it (250-379 at 150,000
-# steps with tanh and scaled returns, when that was the stopping rule). BENCHMARKS.md, "Recurrent PPO: CartPole
-# without velocities".
+# confirms and the run stops. (The 100-episode training mean of the stochastic policy lags it: as the stopping
+# rule, with tanh and scaled returns, no seed stopped in 150,000 steps.) Steps to solve per seed, and RecurrentPPO
+# on the same seeds: BENCHMARKS.md, "Recurrent PPO: CartPole without velocities".
 CARTPOLE_NOVEL = CARTPOLE.replace(
     **_MEMORY,
     activation="relu",
@@ -235,7 +235,7 @@ CARTPOLE_NOVEL = CARTPOLE.replace(
     eval_every=5_000,
     eval_episodes=10,
     stop_when_solved=True,
-    total_timesteps=150_000,  # a seed solves in 25,000-60,000 steps; the rest is room for a slow one
+    total_timesteps=150_000,  # well past the slowest seed measured: room for a slower one
     checkpoint_history_every=10_000,
 )
 
