@@ -45,8 +45,17 @@ class NatureCNN(nn.Module):
         self.dense = nn.Sequential(nn.Linear(flat, FEATURES), nn.ReLU())
         self._last: tuple[torch.Tensor, torch.Tensor, bool, bool] | None = None  # see take_features
 
+    def channels_last(self) -> NatureCNN:
+        """Keep the convolutions' weights channels-last (NHWC), as forward passes its inputs: oneDNN's
+        convolutions, forward and backward, run faster that way on one CPU thread than NCHW (BENCHMARKS.md,
+        "Pixels: Atari throughput"). The same function: only the memory order differs (Flatten still reads C, H,
+        W), and load_state_dict and Adam's moments keep the order. After initialisation: orthogonal_ needs NCHW."""
+        self.convs.to(memory_format=torch.channels_last)
+        return self
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        features = self.dense(self.convs(obs.to(torch.float32) * (1.0 / 255.0)))
+        scaled = (obs.to(torch.float32) * (1.0 / 255.0)).contiguous(memory_format=torch.channels_last)
+        features = self.dense(self.convs(scaled))
         self._last = (obs, features, torch.is_grad_enabled(), torch.is_inference_mode_enabled())
         return features
 
@@ -92,6 +101,8 @@ def attach_encoders(actor: nn.Module, critic: nn.Module, obs_shape: tuple[int, .
                 if isinstance(layer, (nn.Conv2d, nn.Linear)):
                     nn.init.orthogonal_(layer.weight, gain=math.sqrt(2.0))
                     nn.init.zeros_(layer.bias)
+        if isinstance(module, NatureCNN):
+            module.channels_last()
     actor.net = nn.Sequential(encoder, *actor.net)
     critic.net = nn.Sequential(critic_encoder, *critic.net)
 
