@@ -98,7 +98,7 @@ def test_checkpoints_offers_the_onnx_export_and_the_agent_bundle(home: Path, kin
 @pytest.mark.slow
 def test_checkpoints_bundles_a_pixel_agent(home: Path) -> None:
     """The Atari agent's bundle, from the page. (The LSTM's and the custom env's are made in their own tests;
-    CarRacing's takes the same path, and its 100-episode evaluation costs minutes: its ONNX is checked below.)"""
+    CarRacing's below, with a shorter evaluation: its 100 episodes cost minutes on a slow CPU.)"""
     run_id = _run_id(home, "atari")
     at = open_app("pages/4_Checkpoints.py", run=run_id)
     prepare = next(b for b in at.button if b.key.startswith(f"prepare_{run_id}_"))
@@ -130,3 +130,22 @@ def test_the_carracing_onnx_export_drives_like_the_policy_on_real_frames(home: P
     actions, values = session.run(None, {"obs": batch})
     np.testing.assert_allclose(actions, policy(batch), rtol=1e-4, atol=1e-5)  # steer, gas, brake
     np.testing.assert_allclose(values, policy.value(batch), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_a_carracing_bundle_holds_its_pipeline_and_loads_into_another_lab(home: Path, tmp_path: Path) -> None:
+    from ppo_core.sharing.bundle import read_bundle
+    from ppo_core.sharing.bundle_writer import make_bundle
+    from ppo_core.sharing.policy import load_policy
+
+    out = make_bundle(RunStore(home), home / "carracing" / "final.pt", tmp_path / "car.zip", episodes_for_eval=3,
+                      video_seeds=(0,), video_max_steps=12)
+    with zipfile.ZipFile(out) as bundle:
+        names = set(bundle.namelist())
+        card = bundle.read("README.md").decode()
+    assert {"checkpoint.pt", "config.yaml", "evaluation.json", "policy.onnx", "replay.mp4", "README.md"} <= names
+    assert "input `obs` uint8 [batch, 2, 64, 64]" in card  # the stacked grey frames the network sees
+    assert "'frame_skip': 2, 'resize': 64, 'grayscale': True, 'frame_stack': 2" in card  # the card's make_env
+    info = read_bundle(out, tmp_path / "other_home")
+    policy = load_policy(info.checkpoint)
+    assert policy.env_source == load_policy(home / "carracing" / "final.pt").env_source  # the same pipeline
