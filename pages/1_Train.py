@@ -31,6 +31,7 @@ PRESET_HELP = {
     "seed": "the notebook's settings, exactly",
     "fast": "tuned for the least wall-clock to a solved lander on one core",
     "fastest": "the fast preset's learning on both cores (workers=2): the quickest to land on an idle machine",
+    "best": "the best final lander at its 1M-step budget (found by the lab's seed-robust search; both cores)",
     "pendulum": "a quick continuous-control demo",
     "cartpole": "a discrete-action demo",
     "halfcheetah": "MuJoCo HalfCheetah-v5, RL Zoo's tuned settings (1M steps)",

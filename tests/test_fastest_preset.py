@@ -18,13 +18,25 @@ def test_fastest_is_listed_after_fast_and_uses_both_cores() -> None:
     assert check_config(fastest).obs_dim == 8
 
 
-def test_fastest_is_fast_on_two_cores_with_a_wider_critic_and_smaller_minibatches_over_fewer_epochs() -> None:
+def test_fastest_is_fast_on_two_cores_with_a_wider_critic_and_the_settings_its_search_found() -> None:
     fast, fastest = get_preset("fast").to_dict(), get_preset("fastest").to_dict()
     changed = {key: (fast[key], fastest[key]) for key in fast if fast[key] != fastest[key]}
-    assert changed == {"workers": (1, 2), "num_minibatches": (8, 16), "update_epochs": (10, 5),
-                       "critic_layers": (None, "128,128")}
-    # the same number of gradient steps per rollout as fast (what keeps an update's cost at fast's)
-    assert fastest["num_minibatches"] * fastest["update_epochs"] == fast["num_minibatches"] * fast["update_epochs"]
+    # bench/sweeps/fastest-tts.yaml's trial 8 (issue 27), measured on held-out seeds in BENCHMARKS.md
+    assert changed == {"workers": (1, 2), "num_minibatches": (8, 32), "update_epochs": (10, 8),
+                       "critic_layers": (None, "128,128"), "learning_rate": (3e-4, 2.64e-4),
+                       "gae_lambda": (0.98, 0.989)}
+    assert fastest["total_timesteps"] == fast["total_timesteps"] and fastest["anneal_lr"]  # settled at the end
+
+
+def test_best_is_the_searched_final_lander_on_two_cores() -> None:
+    names = preset_names()
+    assert names.index("best") == names.index("fastest") + 1
+    fast, best = get_preset("fast").to_dict(), get_preset("best").to_dict()
+    changed = {key: (fast[key], best[key]) for key in fast if fast[key] != best[key]}
+    # bench/sweeps/best-search.yaml's trial 2 (issue 27), measured on held-out seeds in BENCHMARKS.md
+    assert changed == {"workers": (1, 2), "num_minibatches": (8, 16), "critic_layers": (None, "128,128"),
+                       "learning_rate": (3e-4, 4.2e-4), "ent_coef": (0.0, 0.0026)}
+    assert best["update_epochs"] == fast["update_epochs"] == 10 and best["total_timesteps"] == 1_000_000
 
 
 def test_fastest_round_trips_and_is_a_copy() -> None:

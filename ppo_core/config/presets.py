@@ -82,20 +82,37 @@ FAST = SEED.replace(
     best_min_return=None,
 )
 
-# `fast` on both cores, with a wider critic and smaller minibatches over fewer epochs: the least wall-clock to
-# a landed lander on a 2-core CPU (issue 15; trials in docs/benchmarks-archive.md §3, the result in BENCHMARKS.md,
-# "Time to solve: `fastest` vs Stable-Baselines3"). workers=2 learns bit for bit like workers=1 (a second
-# process steps half of the envs and takes the critic's gradient steps),
-# so the learning settings were tuned by env steps to solve, which machine load does not change; the second
-# core then buys the wall-clock. Slow `fast` seeds mostly stall on a plateau just under 200: a 128-unit critic
-# (a better value estimate over the long gamma-0.999 horizon) and minibatches of 128 instead of 256 (more,
-# smaller Adam steps per epoch) get them across it; 5 epochs instead of 10 keep the gradient steps per rollout
-# at `fast`'s 80, so an update costs about what `fast`'s does. Everything else, including the annealed
-# 1M-step budget, is `fast`'s: a user who lets it run to the end gets a settled lander, not a lucky peak.
+# `fast` on both cores, with a wider critic: the least wall-clock to a landed lander on a 2-core CPU (issue 15).
+# workers=2 learns bit for bit like workers=1 (a second process steps half of the envs and takes the critic's
+# gradient steps), so the learning settings are tuned by env steps to solve, which machine load does not change;
+# the second core then buys the wall-clock. Re-tuned (issue 27) by the lab's own seed-robust search
+# (bench/sweeps/fastest-tts.yaml: Optuna, objective time_to_solve, each trial seeds 0-4 valued by the IQM of
+# their steps to solve; this is its trial 8, picked for the lowest worst seed) and then measured on held-out
+# seeds 100-109: a lower learning rate, a longer GAE horizon and more, smaller Adam steps (8 epochs of 32
+# minibatches of 64) need fewer env steps to land and cost more CPU per step, about the same CPU to solved as
+# the settings before (BENCHMARKS.md, "Held-out seeds"). Everything else, including the annealed 1M-step budget,
+# is `fast`'s: a user who lets it run to the end gets a settled lander, not a lucky peak.
 FASTEST = FAST.replace(
     workers=2,
+    learning_rate=2.64e-4,
+    gae_lambda=0.989,
+    num_minibatches=32,
+    update_epochs=8,
+    critic_layers="128,128",
+)
+
+# The best final lander (issue 27): the settings `fastest` had before its re-tune (its 128-unit critic, 16
+# minibatches) with a larger step (lr 4.2e-4, still annealed to zero), a little entropy (0.0026) and 10 epochs.
+# Found by the lab's own seed-robust search (bench/sweeps/best-search.yaml: Optuna, each trial seeds 0-2 at 1M
+# steps, valued by the IQM of their final policies' deterministic evaluations; its trial 2), then measured on
+# held-out seeds: BENCHMARKS.md, "Held-out seeds". Its number is the final policy at the end of the 1M-step
+# budget, not the time to land; on two cores like `fastest`.
+BEST = FAST.replace(
+    workers=2,
+    learning_rate=4.2e-4,
+    ent_coef=0.0026,
     num_minibatches=16,
-    update_epochs=5,
+    update_epochs=10,
     critic_layers="128,128",
 )
 
@@ -359,6 +376,7 @@ PRESETS: dict[str, PPOConfig] = {
     "seed": SEED,
     "fast": FAST,
     "fastest": FASTEST,
+    "best": BEST,
     "pendulum": PENDULUM,
     "cartpole": CARTPOLE,
     "halfcheetah": HALFCHEETAH,
