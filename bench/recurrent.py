@@ -35,8 +35,9 @@ TARGET = 475.0
 EVAL_EVERY, EVAL_EPISODES = 5_000, 10  # the cartpole_novel preset's eval_every / eval_episodes
 #: RL Zoo's hyperparams/ppo_lstm.yml (sb3-contrib RecurrentPPO). CartPoleNoVel as the hub agent
 #: sb3/ppo_lstm-CartPoleNoVel-v1 (500.00 +- 0.00) lists them: observations normalised (VecNormalize, rewards raw),
-#: ReLU, no orthogonal init, LSTM 64 with a critic LSTM, one 64-unit layer each after it. Pendulum: MlpLstmPolicy
-#: defaults (LSTM 256, critic LSTM, tanh), no normalisation.
+#: ReLU, no orthogonal init, LSTM 64 with a critic LSTM, one 64-unit layer each after it. PendulumNoVel as the hub
+#: agent sb3/ppo_lstm-PendulumNoVel-v1 (-266.92 +- 180.41) lists them: the same policy settings and normalisation,
+#: with gSDE (sde_sample_freq 4).
 ZOO = {
     "cartpole": {"n_envs": 8, "n_steps": 32, "batch_size": 256, "gae_lambda": 0.8, "gamma": 0.98, "n_epochs": 20,
                  "ent_coef": 0.0, "learning_rate": "lin_0.001", "clip_range": "lin_0.2", "total": 100_000,
@@ -44,7 +45,10 @@ ZOO = {
                  "policy_kwargs": {"ortho_init": False, "activation_fn": "ReLU", "lstm_hidden_size": 64,
                                    "enable_critic_lstm": True, "net_arch": {"pi": [64], "vf": [64]}}},
     "pendulum": {"n_envs": 4, "n_steps": 1024, "gae_lambda": 0.95, "gamma": 0.9, "n_epochs": 10, "ent_coef": 0.0,
-                 "learning_rate": 1e-3, "clip_range": 0.2, "use_sde": True, "sde_sample_freq": 4, "total": 100_000},
+                 "learning_rate": 1e-3, "clip_range": 0.2, "use_sde": True, "sde_sample_freq": 4, "total": 100_000,
+                 "normalize": {"norm_obs": True, "norm_reward": False},
+                 "policy_kwargs": {"ortho_init": False, "activation_fn": "ReLU", "lstm_hidden_size": 64,
+                                   "enable_critic_lstm": True, "net_arch": {"pi": [64], "vf": [64]}}},
 }
 ENV_IDS = {"cartpole": "CartPole-v1", "pendulum": "Pendulum-v1"}
 
