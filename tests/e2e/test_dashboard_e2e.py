@@ -44,8 +44,9 @@ DOWNLOAD_BUTTON = 'button:has-text("Download checkpoint")'
 # A run small enough for 2 shared cores yet long enough to still be running when the test stops it:
 # 8 envs x 128 steps = 1024 transitions per update, so updates take well under a second or two, and
 # LunarLander episodes of an untrained lander end (crash) after roughly 60-200 steps, so every update
-# adds finished episodes to the reward chart. The budget is never reached: the Live step presses Stop.
-RUN_SETTINGS = {"total_timesteps": 200_000, "num_envs": 8, "num_steps": 128, "num_minibatches": 8,
+# adds finished episodes to the reward chart. The budget is never reached: the Live step presses Stop (200,000
+# steps were: a quiet AVX-512 machine finished them before the chart had grown three times).
+RUN_SETTINGS = {"total_timesteps": 5_000_000, "num_envs": 8, "num_steps": 128, "num_minibatches": 8,
                 "update_epochs": 4}
 
 
