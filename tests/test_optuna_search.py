@@ -40,9 +40,10 @@ from tests.waiting import wait_until
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CARTPOLE = {"anneal_lr": False, "checkpoint_every": 1, "checkpoint_history_every": None}
-#: The studies' budget: twice the median pruner's decision at step 3,072 (with anneal_lr off, a trial's first
-#: 3,072 steps do not depend on its budget), and four more reports after it for the completed trial.
-BUDGET = 8192
+#: The studies' budget. The median pruner decides at step 3,072 (with anneal_lr off, a trial's first 3,072 steps do
+#: not depend on its budget), but its decision reaches the run while it trains: with 8,192 steps a quiet AVX-512
+#: machine finished the bad trial first (it ended completed, not pruned), so the run keeps room after 3,072.
+BUDGET = 16384
 TrialState = optuna.trial.TrialState
 
 
