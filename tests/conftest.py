@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.page_home import page_lab_home
+
 # Before pygame/gymnasium are imported by any test: render without a display.
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -24,14 +26,7 @@ def lab_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
 def home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
     """The lab home of the dashboard's page tests (AppTest): $PPO_LAB_HOME at a fresh folder, and the run
     manager a page started there shut down afterwards. (Modules with a ``home`` fixture of their own use theirs.)"""
-    monkeypatch.setenv("PPO_LAB_HOME", str(tmp_path))
-    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
-    yield tmp_path
-    from ppo_core.runs.manager import _managers
-
-    manager = _managers.get(tmp_path.resolve())
-    if manager is not None:
-        manager.shutdown(timeout=20)
+    yield from page_lab_home(tmp_path, monkeypatch)
 
 
 @pytest.hookimpl(tryfirst=True)  # before pytest-xdist's own hook turns the groups into its work units

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ import pytest
 
 from ppo_core.cli.main import main as cli_main
 from ppo_core.store.run_store import RunStore
+from tests.page_home import page_lab_home
 from tests.test_app_pages import open_app, texts
 
 #: The CLI flags of each kind's tiny run. Breakout's episodes are cut at 80 frames (an ALE kwarg, through
@@ -49,15 +51,8 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture
-def home(lab: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    monkeypatch.setenv("PPO_LAB_HOME", str(lab))
-    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
-    yield lab
-    from ppo_core.runs.manager import _managers
-
-    manager = _managers.get(lab.resolve())
-    if manager is not None:
-        manager.shutdown(timeout=20)
+def home(lab: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    yield from page_lab_home(lab, monkeypatch)
 
 
 def _run_id(home: Path, name: str) -> int:
