@@ -30,9 +30,12 @@ import numpy as np
 
 from bench import common
 from bench.common import dispatch, emit_result, log, machine_info, median, parse_int_list, quiet_single_thread
+from ppo_core.config.presets import get_preset
 
 TARGET = 475.0
-EVAL_EVERY, EVAL_EPISODES = 5_000, 10  # the cartpole_novel preset's eval_every / eval_episodes
+#: RecurrentPPO is held to the cartpole_novel preset's own evaluation schedule (read from the preset, not copied).
+_NOVEL = get_preset("cartpole_novel")
+EVAL_EVERY, EVAL_EPISODES = _NOVEL.eval_every, _NOVEL.eval_episodes
 #: RL Zoo's hyperparams/ppo_lstm.yml (sb3-contrib RecurrentPPO). CartPoleNoVel as the hub agent
 #: sb3/ppo_lstm-CartPoleNoVel-v1 (500.00 +- 0.00) lists them: observations normalised (VecNormalize, rewards raw),
 #: ReLU, no orthogonal init, LSTM 64 with a critic LSTM, one 64-unit layer each after it. PendulumNoVel as the hub
@@ -172,7 +175,6 @@ def run_sb3(task: str, seed: int, stop_when_solved: bool, budget: int | None = N
 
 def run_ours(preset: str, seed: int, changes: dict[str, Any]) -> dict[str, Any]:
     from ppo_core.common.records import BaseSink, EvaluationRecord, UpdateRecord
-    from ppo_core.config.presets import get_preset
     from ppo_core.sharing.policy import load_policy
     from ppo_core.training.trainer import Trainer
 
