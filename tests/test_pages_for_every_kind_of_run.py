@@ -1,5 +1,6 @@
 """Every page serves the new kinds of run (issues 24-26): pixel policies (Atari, CarRacing), a recurrent one
-(LSTM on CartPole without velocities) and a user's own env with Dict observations and MultiDiscrete actions.
+(LSTM on CartPole without velocities), a MuJoCo robot (HalfCheetah, normalised observations) and a user's own env
+with Dict observations and MultiDiscrete actions.
 
 Each run is trained by the CLI (`python -m ppo_core train`, in this process) into a real lab home, as a user's
 headless run is; then the Live page draws it, the Replay page renders its video from the env's frames, and the
@@ -24,13 +25,16 @@ from tests.test_app_pages import open_app, texts
 
 #: The CLI flags of each kind's tiny run. Breakout's episodes are cut at 80 frames (an ALE kwarg, through
 #: env_kwargs), so that an untrained policy that never serves replays in 20 steps, not the ALE's 27,000, and the
-#: bundle's 100-episode evaluation takes seconds; CarRacing's at 40 steps (gym.make's max_episode_steps).
+#: bundle's 100-episode evaluation takes seconds; CarRacing's and HalfCheetah's at 40 steps (gym.make's
+#: max_episode_steps; HalfCheetah's own 1,000-step episodes would make each replay render 1,000 MuJoCo frames).
 KINDS: dict[str, list[str]] = {
     "atari": ["--preset", "atari", "--env", "ALE/Breakout-v5", "--set", 'env_kwargs={"max_num_frames_per_episode": 80}',
               "--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "1",
               "--total-timesteps", "128"],
     "carracing": ["--preset", "carracing", "--set", 'env_kwargs={"max_episode_steps": 40}', "--num-envs", "2",
                   "--num-steps", "32", "--num-minibatches", "2", "--update-epochs", "1", "--total-timesteps", "64"],
+    "halfcheetah": ["--preset", "halfcheetah", "--set", 'env_kwargs={"max_episode_steps": 40}', "--num-steps", "64",
+                    "--num-minibatches", "2", "--update-epochs", "1", "--total-timesteps", "128"],
     "lstm": ["--preset", "cartpole_novel", "--num-envs", "2", "--num-steps", "32", "--num-minibatches", "1",
              "--update-epochs", "1", "--total-timesteps", "128"],
     "corner": ["--env", "tests.custom_envs:CornerSeeker", "--set", 'env_kwargs={"size": 2}', "--num-envs", "2",
@@ -91,10 +95,11 @@ def test_checkpoints_offers_the_onnx_export_and_the_agent_bundle(home: Path, kin
 
 
 @pytest.mark.slow
-def test_checkpoints_bundles_a_pixel_agent(home: Path) -> None:
-    """The Atari agent's bundle, from the page. (The LSTM's and the custom env's are made in their own tests;
-    CarRacing's below, with a shorter evaluation: its 100 episodes cost minutes on a slow CPU.)"""
-    run_id = _run_id(home, "atari")
+@pytest.mark.parametrize("kind", ["atari", "halfcheetah"])
+def test_checkpoints_bundles_a_pixel_or_mujoco_agent(home: Path, kind: str) -> None:
+    """The Atari and HalfCheetah agents' bundles, from the page. (The LSTM's and the custom env's are made in their
+    own tests; CarRacing's below, with a shorter evaluation: its 100 episodes cost minutes on a slow CPU.)"""
+    run_id = _run_id(home, kind)
     at = open_app("pages/4_Checkpoints.py", run=run_id)
     prepare = next(b for b in at.button if b.key.startswith(f"prepare_{run_id}_"))
     prepare.click().run(timeout=240)  # the bundle plays its 100-episode evaluation first
@@ -144,3 +149,30 @@ def test_a_carracing_bundle_holds_its_pipeline_and_loads_into_another_lab(home: 
     info = read_bundle(out, tmp_path / "other_home")
     policy = load_policy(info.checkpoint)
     assert policy.env_source == load_policy(home / "carracing" / "final.pt").env_source  # the same pipeline
+
+
+@pytest.mark.slow
+def test_the_halfcheetah_onnx_export_carries_the_runs_normalisation(home: Path, tmp_path: Path) -> None:
+    """A MuJoCo run normalises its observations; the exported graph must apply the saved statistics itself,
+    so real HalfCheetah observations give the policy's actions (6 joint torques) and values."""
+    from ppo_core.envs.maker import make_env
+    from ppo_core.sharing.onnx_export import export_onnx
+    from ppo_core.sharing.policy import load_policy
+
+    checkpoint = home / "halfcheetah" / "final.pt"
+    policy = load_policy(checkpoint)
+    assert policy.obs_normalizer is not None
+    env = make_env(policy.config)
+    observations = [env.reset(seed=5)[0]]
+    for _ in range(15):
+        observations.append(env.step(policy(observations[-1]))[0])
+    env.close()
+    batch = np.stack(observations).astype(np.float32)
+    assert batch.shape == (16, 17)
+    info = export_onnx(checkpoint, tmp_path / "cheetah.onnx")
+    assert "HalfCheetah-v5" in info.summary() and "[batch, 17] -> action float32 [batch, 6]" in info.summary()
+    session = ort.InferenceSession(str(tmp_path / "cheetah.onnx"), providers=["CPUExecutionProvider"])
+    actions, values = session.run(None, {"obs": batch})
+    assert actions.shape == (16, 6)
+    np.testing.assert_allclose(actions, policy(batch), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(values, policy.value(batch), rtol=1e-4, atol=1e-5)
