@@ -8,6 +8,9 @@ score, per run; the table gives the medians and their ratio SB3 / ours.
 
     nice -n 5 python -m bench.mujoco_quality --env halfcheetah --seeds 0-4 --sb3-seeds 0,1
 
+``--set KEY=VALUE`` (repeatable, the CLI's syntax) changes our preset for a settings experiment; SB3 keeps RL Zoo's
+settings, and the results file records the changes.
+
 Jobs run one at a time (a shared 2-core machine), interleaved by seed (ours s0, sb3 s0, ours s1, ...), each in
 a fresh single-thread process; the results file is rewritten after every job, so a session cut short keeps
 what finished. Results: ``bench/results/mujoco_quality-<env>-<stamp>.json`` and a markdown table on stdout.
@@ -20,6 +23,7 @@ import json
 import math
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -145,13 +149,15 @@ def run_sb3(env: str, seed: int, steps: int, eval_every: int, episodes: int) -> 
             "hyperparameters": {"n_envs": n_envs, **kwargs, "policy_kwargs": SB3_ZOO[env][2]}}
 
 
-def run_ours(env: str, seed: int, steps: int, eval_every: int, episodes: int) -> dict[str, Any]:
+def run_ours(env: str, seed: int, steps: int, eval_every: int, episodes: int,
+             sets: Sequence[str] = ()) -> dict[str, Any]:
+    from ppo_core.cli.train import parse_sets
     from ppo_core.common.records import BaseSink, UpdateRecord
     from ppo_core.config.presets import get_preset
     from ppo_core.training.trainer import Trainer
 
-    cfg = get_preset(env).replace(seed=seed, total_timesteps=steps, target_return=None, tensorboard=False,
-                                  checkpoint_history_every=0)
+    cfg = get_preset(env).replace(**parse_sets(sets)).replace(
+        seed=seed, total_timesteps=steps, target_return=None, tensorboard=False, checkpoint_history_every=0)
     tracker = Tracker(cfg.env_id, eval_every, episodes)
     holder: dict[str, Any] = {}
 
@@ -166,7 +172,8 @@ def run_ours(env: str, seed: int, steps: int, eval_every: int, episodes: int) ->
         outcome = trainer.run()
         train_seconds = tracker.train_seconds()
         tracker.evaluate(outcome.global_step, trainer.policy())
-    return {"impl": "ours", "env": env, "seed": seed, "final_step": outcome.global_step, "status": outcome.status,
+    return {"impl": "ours", "env": env, "seed": seed, "overrides": list(sets), "final_step": outcome.global_step,
+            "status": outcome.status,
             "train_seconds": train_seconds, "trace": tracker.trace, "engine": trainer.engine_choice.describe(),
             "hyperparameters": cfg.to_dict()}
 
@@ -176,8 +183,10 @@ def worker_main(args: argparse.Namespace) -> None:
     impl, seed = args.impl, args.seed[0]
     common.LOG_TAG = f" [{args.env} {impl} s{seed}]"
     started = time.perf_counter()
-    run = run_sb3 if impl == "sb3" else run_ours
-    result = run(args.env, seed, args.steps, args.eval_every, args.eval_episodes)
+    if impl == "sb3":
+        result = run_sb3(args.env, seed, args.steps, args.eval_every, args.eval_episodes)
+    else:
+        result = run_ours(args.env, seed, args.steps, args.eval_every, args.eval_episodes, args.sets)
     result["process_seconds"] = time.perf_counter() - started
     emit_result(result)
 
@@ -187,12 +196,12 @@ def orchestrate(args: argparse.Namespace) -> None:
     jobs = [(impl, s) for s in sorted(set(args.seed) | sb3_seeds) for impl in ("ours", "sb3")
             if (impl == "ours" and s in args.seed) or (impl == "sb3" and s in sb3_seeds)]
     extra = ["--env", args.env, "--steps", str(args.steps), "--eval-every", str(args.eval_every),
-             "--eval-episodes", str(args.eval_episodes)]
+             "--eval-episodes", str(args.eval_episodes), *(f"--set={item}" for item in args.sets)]
     log(f"{len(jobs)} jobs, one at a time: {jobs}")
     payload: dict[str, Any] = {"command": args.command_line, "machine": machine_info(),
                                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                               "env": args.env, "steps": args.steps, "eval_every": args.eval_every,
-                               "eval_episodes": args.eval_episodes, "results": []}
+                               "env": args.env, "overrides": args.sets, "steps": args.steps,
+                               "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "results": []}
     path = save_results(f"mujoco_quality-{args.env}", payload)
     for impl, seed in jobs:
         proc = start_worker("bench.mujoco_quality", ["--impl", impl, "--seeds", str(seed), *extra])
@@ -259,6 +268,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=1_000_000, help="env steps per run (both implementations)")
     parser.add_argument("--eval-every", type=int, default=50_000, help="env steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation")
+    parser.add_argument("--set", dest="sets", metavar="KEY=VALUE", action="append", default=[],
+                        help="change one of our preset's hyperparameters (ours only; SB3 keeps RL Zoo's), "
+                             "e.g. --set num_steps=2048 for a settings experiment")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     dispatch(args, argv, "bench.mujoco_quality", worker_main, orchestrate)
