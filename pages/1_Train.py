@@ -35,7 +35,7 @@ PRESET_HELP = {
     "pendulum": "a quick continuous-control demo",
     "cartpole": "a discrete-action demo",
     "halfcheetah": "MuJoCo HalfCheetah-v5, RL Zoo's tuned settings (1M steps)",
-    "hopper": "MuJoCo Hopper-v5, RL Zoo's tuned settings (1M steps)",
+    "hopper": "MuJoCo Hopper-v5, CleanRL's settings: hops where RL Zoo's stand still (1M steps)",
     "bipedalwalker": "BipedalWalker-v3, RL Zoo's settings (32 envs, 5M steps)",
     "atari": "Atari from pixels, after CleanRL's ppo_atari.py (a CNN: slow on a CPU)",
     "carracing": "CarRacing-v3 from pixels, after RL Zoo (a CNN: slow on a CPU)",

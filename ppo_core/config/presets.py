@@ -164,10 +164,10 @@ CARTPOLE = PPOConfig(
     checkpoint_history_every=5_000,  # 20 snapshots of a short run, to watch it learn
 )
 
-# MuJoCo (issue 24): RL Baselines3 Zoo's tuned PPO settings (hyperparams/ppo.yml, HalfCheetah-v3 / Hopper-v3; the
-# v5 envs are the same robots and rewards), field by field in our terms: one env, 512 steps per rollout,
-# minibatches of 64 (HalfCheetah) / 32 (Hopper), separate 256x256 ReLU actor and critic, log std -2, no
-# orthogonal init, VecNormalize's observation + return normalisation (clip 10), SB3's timeout bootstrapping.
+# MuJoCo (issue 24): RL Baselines3 Zoo's tuned PPO settings (hyperparams/ppo.yml, HalfCheetah-v3; the v5 env
+# is the same robot and reward), field by field in our terms: one env, 512 steps per rollout, minibatches of
+# 64, separate 256x256 ReLU actor and critic, log std -2, no orthogonal init, VecNormalize's observation +
+# return normalisation (clip 10), SB3's timeout bootstrapping.
 # One difference stays: our Gaussian's mean is tanh-squashed (SB3's is not, and clips the action instead).
 HALFCHEETAH = PPOConfig(
     env_id="HalfCheetah-v5",
@@ -192,17 +192,35 @@ HALFCHEETAH = PPOConfig(
     reward_mode="scale_returns",
     bootstrap_truncation=True,
 )
-HOPPER = HALFCHEETAH.replace(
+# Hopper-v5 takes CleanRL's ppo_continuous_action settings instead: with RL Zoo's Hopper settings both PPO Lab and
+# SB3 stand still at ~1,000 (the healthy reward) through 1M steps on every seed measured, while these hop to
+# ~3,000 (BENCHMARKS.md, issue 24): 2048 steps, minibatches of 64, 10 epochs, lr 3e-4 annealed, GAE 0.95,
+# clipped value loss, 64x64 tanh actor and critic with orthogonal init, log std 0, observation + return
+# normalisation.
+HOPPER = PPOConfig(
     env_id="Hopper-v5",
-    gamma=0.999,
-    gae_lambda=0.99,
-    learning_rate=9.80828e-05,
-    update_epochs=5,
-    num_minibatches=16,  # 512 / 32
-    max_grad_norm=0.7,
+    num_envs=1,
+    num_steps=2048,
+    gamma=0.99,
+    gae_lambda=0.95,
+    total_timesteps=1_000_000,
+    learning_rate=3e-4,
+    anneal_lr=True,
+    update_epochs=10,
+    num_minibatches=32,  # 2048 / 64
+    max_grad_norm=0.5,
     clip_coef=0.2,
-    vf_coef=0.835671,
-    ent_coef=0.00229519,
+    clip_vloss=True,
+    vf_coef=0.5,
+    ent_coef=0.0,
+    actor_layers="64,64",
+    critic_layers="64,64",
+    activation="tanh",
+    log_std_init=0.0,
+    ortho_init=True,
+    norm_obs=True,
+    reward_mode="scale_returns",
+    bootstrap_truncation=True,
 )
 # BipedalWalker-v3 after RL Zoo (issue 24's numbers): 32 envs x 2048 steps, minibatches of 64, 10 epochs, lr 3e-4,
 # clip 0.18, gamma 0.999, GAE 0.95, normalisation, 5M steps; the rest SB3's defaults (64x64 tanh, orthogonal
