@@ -11,6 +11,9 @@ score, per run; the table gives the medians and their ratio SB3 / ours.
 ``--set KEY=VALUE`` (repeatable, the CLI's syntax) changes our preset for a settings experiment; SB3 keeps RL Zoo's
 settings, and the results file records the changes.
 
+``--merge FILE[:ours|:sb3] ...`` prints one table over results files of separate runs (more seeds later, or one
+side's runs with other settings).
+
 Jobs run one at a time (a shared 2-core machine), interleaved by seed (ours s0, sb3 s0, ours s1, ...), each in
 a fresh single-thread process; the results file is rewritten after every job, so a session cut short keeps
 what finished. Results: ``bench/results/mujoco_quality-<env>-<stamp>.json`` and a markdown table on stdout.
@@ -216,14 +219,52 @@ def orchestrate(args: argparse.Namespace) -> None:
     log(f"results: {path}")
 
 
+def merge(specs: Sequence[str]) -> dict[str, Any]:
+    """Several results files as one payload, for one table over seeds measured in separate runs of this bench.
+
+    Each spec is ``FILE`` (all its runs) or ``FILE:ours`` / ``FILE:sb3`` (one side's). Files of different envs,
+    budgets or evaluation schedules are refused: their traces do not line up."""
+    payload: dict[str, Any] | None = None
+    for spec in specs:
+        name, _, impl = spec.rpartition(":") if spec.endswith((":ours", ":sb3")) else (spec, "", "")
+        data = json.loads(Path(name).read_text())
+        shape = {key: data[key] for key in ("env", "steps", "eval_every", "eval_episodes")}
+        if payload is None:
+            payload = {**shape, "command": "merged: " + " ".join(specs), "results": []}
+        elif any(payload[key] != value for key, value in shape.items()):
+            raise SystemExit(f"{name}: measures {shape}, not {({k: payload[k] for k in shape})}; merge files of "
+                             "one env, budget and evaluation schedule")
+        payload["results"] += [r for r in data["results"] if not impl or r["impl"] == impl]
+    if payload is None:
+        raise SystemExit("--merge needs at least one results file")
+    return payload
+
+
+def trace_table(payload: dict[str, Any]) -> str:
+    """Each run's evaluation means along its schedule, its final mean ± std, and its training / CPU seconds."""
+    results = sorted((r for r in payload["results"] if not r.get("error")), key=lambda r: (r["impl"], r["seed"]))
+    if not results:
+        return ""
+    points = max(len(r["trace"]) for r in results)
+    steps = [f"{(i + 1) * payload['eval_every'] / 1000:g}k" for i in range(points - 1)]
+    lines = ["| run | " + " | ".join(steps) + " | final | training s / CPU s |",
+             "|---" * (points + 2) + "|"]
+    for r in results:
+        *along, last = r["trace"]
+        cells = [f"{p['mean']:,.0f}" for p in along] + [""] * (points - 1 - len(along))
+        lines.append(f"| {r['impl']} s{r['seed']} | " + " | ".join(cells) + f" | **{last['mean']:,.1f} ± "
+                     f"{last['std']:,.1f}** | {last['train_seconds']:,.0f} / {last.get('train_cpu_seconds', 0):,.0f} |")
+    return "\n".join(lines)
+
+
 def first_reaching(trace: list[dict[str, float]], score: float) -> dict[str, float] | None:
     return next((p for p in trace if p["mean"] >= score), None)
 
 
 def markdown(payload: dict[str, Any]) -> str:
-    """Per-run final scores and training time, then per score: medians of steps/seconds to reach it, ratio."""
+    """Per-run traces, final scores and training time, then per score: medians of steps/seconds to reach it, ratio."""
     results = [r for r in payload["results"] if not r.get("error")]
-    lines = ["| impl | seed | final step | final eval mean ± std | training s | evaluations |",
+    lines = [trace_table(payload), "","| impl | seed | final step | final eval mean ± std | training s | evaluations |",
              "|---|---|---|---|---|---|"]
     for r in sorted(results, key=lambda r: (r["impl"], r["seed"])):
         last = r["trace"][-1]
@@ -271,8 +312,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--set", dest="sets", metavar="KEY=VALUE", action="append", default=[],
                         help="change one of our preset's hyperparameters (ours only; SB3 keeps RL Zoo's), "
                              "e.g. --set num_steps=2048 for a settings experiment")
+    parser.add_argument("--merge", nargs="+", metavar="FILE[:ours|:sb3]",
+                        help="print one table over results files of separate runs (same env and schedule)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.merge:
+        print(markdown(merge(args.merge)))
+        return
     dispatch(args, argv, "bench.mujoco_quality", worker_main, orchestrate)
 
 
