@@ -246,7 +246,8 @@ def trace_table(payload: dict[str, Any]) -> str:
     if not results:
         return ""
     points = max(len(r["trace"]) for r in results)
-    steps = [f"{(i + 1) * payload['eval_every'] / 1000:g}k" for i in range(points - 1)]
+    at = [(i + 1) * payload["eval_every"] for i in range(points - 1)]
+    steps = [f"{n / 1e6:g}M" if n >= 1_000_000 else f"{n / 1000:g}k" for n in at]
     lines = ["| run | " + " | ".join(steps) + " | final | training s / CPU s |",
              "|---" * (points + 2) + "|"]
     for r in results:
