@@ -176,9 +176,8 @@ def run_ours(env: str, seed: int, steps: int, eval_every: int, episodes: int,
         train_seconds = tracker.train_seconds()
         tracker.evaluate(outcome.global_step, trainer.policy())
     return {"impl": "ours", "env": env, "seed": seed, "overrides": list(sets), "final_step": outcome.global_step,
-            "status": outcome.status,
-            "train_seconds": train_seconds, "trace": tracker.trace, "engine": trainer.engine_choice.describe(),
-            "hyperparameters": cfg.to_dict()}
+            "status": outcome.status, "train_seconds": train_seconds, "trace": tracker.trace,
+            "engine": trainer.engine_choice.describe(), "hyperparameters": cfg.to_dict()}
 
 
 def worker_main(args: argparse.Namespace) -> None:
@@ -265,7 +264,8 @@ def first_reaching(trace: list[dict[str, float]], score: float) -> dict[str, flo
 def markdown(payload: dict[str, Any]) -> str:
     """Per-run traces, final scores and training time, then per score: medians of steps/seconds to reach it, ratio."""
     results = [r for r in payload["results"] if not r.get("error")]
-    lines = [trace_table(payload), "","| impl | seed | final step | final eval mean ± std | training s | evaluations |",
+    lines = [trace_table(payload), "",
+             "| impl | seed | final step | final eval mean ± std | training s | evaluations |",
              "|---|---|---|---|---|---|"]
     for r in sorted(results, key=lambda r: (r["impl"], r["seed"])):
         last = r["trace"][-1]
