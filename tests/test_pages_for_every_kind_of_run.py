@@ -13,6 +13,7 @@ import io
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnxruntime as ort
@@ -109,25 +110,36 @@ def test_checkpoints_bundles_a_pixel_or_mujoco_agent(home: Path, kind: str) -> N
     assert any(n.endswith(".onnx") for n in names) and any(n.endswith(".pt") for n in names), names
 
 
+def _observations_of_its_own_play(policy: Any, seed: int, steps: int) -> np.ndarray:
+    """What the run's own env pipeline (``make_env`` of its config) shows the policy over ``steps`` of its play."""
+    from ppo_core.envs.maker import make_env
+
+    env = make_env(policy.config)
+    observations = [env.reset(seed=seed)[0]]
+    for _ in range(steps):
+        observations.append(env.step(policy(observations[-1]))[0])
+    env.close()
+    return np.stack(observations)
+
+
+def _onnx_outputs(onnx_path: Path, batch: np.ndarray) -> list[np.ndarray]:
+    """The exported graph's actions and values for ``batch``, run by onnxruntime."""
+    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    return session.run(None, {"obs": batch})
+
+
 @pytest.mark.slow
 def test_the_carracing_onnx_export_drives_like_the_policy_on_real_frames(home: Path, tmp_path: Path) -> None:
-    from ppo_core.envs.maker import make_env
     from ppo_core.sharing.onnx_export import export_onnx
     from ppo_core.sharing.policy import load_policy
 
     checkpoint = home / "carracing" / "final.pt"
     policy = load_policy(checkpoint)
-    env = make_env(policy.config)  # the run's pipeline: frame skip 2, 64x64 grey, 2 frames stacked
-    frames = [env.reset(seed=3)[0]]
-    for _ in range(12):
-        frames.append(env.step(policy(frames[-1]))[0])
-    env.close()
-    batch = np.stack(frames)
+    batch = _observations_of_its_own_play(policy, seed=3, steps=12)  # frame skip 2, 64x64 grey, 2 frames stacked
     assert batch.dtype == np.uint8 and batch.shape == (13, 2, 64, 64)
     info = export_onnx(checkpoint, tmp_path / "car.onnx")
     assert "uint8 [batch, 2, 64, 64]" in info.summary()
-    session = ort.InferenceSession(str(tmp_path / "car.onnx"), providers=["CPUExecutionProvider"])
-    actions, values = session.run(None, {"obs": batch})
+    actions, values = _onnx_outputs(tmp_path / "car.onnx", batch)
     np.testing.assert_allclose(actions, policy(batch), rtol=1e-4, atol=1e-5)  # steer, gas, brake
     np.testing.assert_allclose(values, policy.value(batch), rtol=1e-4, atol=1e-5)
 
@@ -155,24 +167,17 @@ def test_a_carracing_bundle_holds_its_pipeline_and_loads_into_another_lab(home: 
 def test_the_halfcheetah_onnx_export_carries_the_runs_normalisation(home: Path, tmp_path: Path) -> None:
     """A MuJoCo run normalises its observations; the exported graph must apply the saved statistics itself,
     so real HalfCheetah observations give the policy's actions (6 joint torques) and values."""
-    from ppo_core.envs.maker import make_env
     from ppo_core.sharing.onnx_export import export_onnx
     from ppo_core.sharing.policy import load_policy
 
     checkpoint = home / "halfcheetah" / "final.pt"
     policy = load_policy(checkpoint)
     assert policy.obs_normalizer is not None
-    env = make_env(policy.config)
-    observations = [env.reset(seed=5)[0]]
-    for _ in range(15):
-        observations.append(env.step(policy(observations[-1]))[0])
-    env.close()
-    batch = np.stack(observations).astype(np.float32)
+    batch = _observations_of_its_own_play(policy, seed=5, steps=15).astype(np.float32)
     assert batch.shape == (16, 17)
     info = export_onnx(checkpoint, tmp_path / "cheetah.onnx")
     assert "HalfCheetah-v5" in info.summary() and "[batch, 17] -> action float32 [batch, 6]" in info.summary()
-    session = ort.InferenceSession(str(tmp_path / "cheetah.onnx"), providers=["CPUExecutionProvider"])
-    actions, values = session.run(None, {"obs": batch})
+    actions, values = _onnx_outputs(tmp_path / "cheetah.onnx", batch)
     assert actions.shape == (16, 6)
     np.testing.assert_allclose(actions, policy(batch), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(values, policy.value(batch), rtol=1e-4, atol=1e-5)
