@@ -1,4 +1,5 @@
-"""MuJoCo / BipedalWalker quality: our preset vs Stable-Baselines3 with RL Baselines3 Zoo's settings, same seeds.
+"""MuJoCo / BipedalWalker / MinAtar quality: our preset vs Stable-Baselines3 with RL Baselines3 Zoo's settings
+(MinAtar, which RL Zoo does not cover: the `minatar` preset's own settings on MinAtar's network), same seeds.
 
 Both implementations train the same env for the same budget and are evaluated on the same schedule with
 ``ppo_core.sharing.evaluation.evaluate`` (deterministic, env seeds 1,000,000.., the lab's standard seeds), at the first
@@ -7,6 +8,13 @@ so "training seconds" are training's own. Wall-clock to the same score is the fi
 score, per run; the table gives the medians and their ratio SB3 / ours.
 
     nice -n 5 python -m bench.mujoco_quality --env halfcheetah --seeds 0-4 --sb3-seeds 0,1
+    python -m bench.mujoco_quality --env minatar-breakout --seeds 0 --sb3-seeds 0 --eval-every 100000
+
+The MinAtar keys (``minatar-breakout``, ``minatar-spaceinvaders``, ``minatar-asterix``) train the `minatar`
+preset on that game; SB3 trains a CnnPolicy whose features extractor is MinAtar's body (the lab's grid CNN:
+one 3x3 convolution of 16, 128 units), shared by linear actor and critic heads as the preset's, on the lab's own
+env (uint8 0/255 channel-first grids, episode cap), with the preset's PPO settings (its value clipping is SB3's
+``clip_range_vf``; a linear learning-rate schedule as the preset's annealing).
 
 ``--set KEY=VALUE`` (repeatable, the CLI's syntax) changes our preset for a settings experiment; SB3 keeps RL Zoo's
 settings, and the results file records the changes.
@@ -60,9 +68,33 @@ SB3_ZOO: dict[str, tuple[int, dict[str, Any], dict[str, Any]]] = {
     "bipedalwalker": (32, {"n_steps": 2048, "batch_size": 64, "gae_lambda": 0.95, "gamma": 0.999, "n_epochs": 10,
                            "ent_coef": 0.0, "learning_rate": 3e-4, "clip_range": 0.18}, {}),
 }
+#: The MinAtar games compared (bench key -> MinAtar's Gymnasium id), each trained with the `minatar` preset.
+MINATAR_GAMES = {"minatar-breakout": "MinAtar/Breakout-v1", "minatar-spaceinvaders": "MinAtar/SpaceInvaders-v1",
+                 "minatar-asterix": "MinAtar/Asterix-v1"}
 #: Scores whose wall-clock is compared (per env), besides each run's final evaluation.
 SCORES = {"halfcheetah": (1000.0, 2000.0, 3000.0, 4000.0, 5000.0), "hopper": (1000.0, 2000.0, 3000.0),
-          "bipedalwalker": (100.0, 200.0, 250.0)}
+          "bipedalwalker": (100.0, 200.0, 250.0), "minatar-breakout": (5.0, 10.0),
+          "minatar-spaceinvaders": (20.0, 50.0), "minatar-asterix": (5.0, 10.0)}
+
+
+def our_preset(env: str) -> Any:
+    """The preset a bench key trains (a MinAtar key: the `minatar` preset on that game)."""
+    from ppo_core.config.presets import get_preset
+
+    if env in MINATAR_GAMES:
+        return get_preset("minatar").replace(env_id=MINATAR_GAMES[env])
+    return get_preset(env)
+
+
+def sb3_minatar_settings(cfg: Any) -> tuple[int, dict[str, Any]]:
+    """SB3's PPO arguments equal to the `minatar` preset's (n_envs, kwargs): the same rollout, batch, epochs,
+    losses and schedule, so the two implementations differ in code, not in settings."""
+    batch = cfg.num_envs * cfg.num_steps // cfg.num_minibatches
+    return cfg.num_envs, {"n_steps": cfg.num_steps, "batch_size": batch, "n_epochs": cfg.update_epochs,
+                          "gamma": cfg.gamma, "gae_lambda": cfg.gae_lambda, "clip_range": cfg.clip_coef,
+                          "clip_range_vf": cfg.clip_coef if cfg.clip_vloss else None, "ent_coef": cfg.ent_coef,
+                          "vf_coef": cfg.vf_coef, "max_grad_norm": cfg.max_grad_norm,
+                          "learning_rate": cfg.learning_rate, "normalize_advantage": cfg.norm_adv}
 
 
 class Tracker:
@@ -110,57 +142,104 @@ class Tracker:
 class SB3Policy:
     """An SB3 model + its frozen VecNormalize observation statistics, as ``evaluate`` calls a policy."""
 
-    def __init__(self, model: Any, vecnorm: Any, env_id: str) -> None:
+    def __init__(self, model: Any, vecnorm: Any, env_id: str, env_source: Any = None) -> None:
         self.model, self.vecnorm, self.env_id = model, vecnorm, env_id
+        self.env_source = env_source  # evaluation makes this env (the lab's MinAtar frames), as training did
 
     def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        actions, _ = self.model.predict(self.vecnorm.normalize_obs(obs), deterministic=deterministic)
+        seen = obs if self.vecnorm is None else self.vecnorm.normalize_obs(obs)
+        actions, _ = self.model.predict(seen, deterministic=deterministic)
         return actions  # predict clips Box actions to the space itself
 
 
-def run_sb3(env: str, seed: int, steps: int, eval_every: int, episodes: int) -> dict[str, Any]:
+def sb3_grid_cnn() -> type:
+    """MinAtar's network body as an SB3 features extractor: the lab's GridCNN layers (scaled by SB3's own
+    ``normalize_images``), so both sides train the same network."""
     import torch
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+    from ppo_core.algorithm.cnn import GRID_FEATURES
+
+    class GridExtractor(BaseFeaturesExtractor):
+        def __init__(self, observation_space: Any) -> None:
+            super().__init__(observation_space, GRID_FEATURES)
+            channels, height, width = observation_space.shape
+            self.body = torch.nn.Sequential(
+                torch.nn.Conv2d(channels, 16, 3, stride=1), torch.nn.ReLU(), torch.nn.Flatten(),
+                torch.nn.Linear(16 * (height - 2) * (width - 2), GRID_FEATURES), torch.nn.ReLU())
+
+        def forward(self, observations: torch.Tensor) -> torch.Tensor:
+            return self.body(observations)
+
+    return GridExtractor
+
+
+def sb3_setup(env: str, seed: int) -> dict[str, Any]:
+    """What SB3 trains for a bench key: its vec env, the env's source for evaluation (MinAtar: the lab's frames),
+    the policy class and kwargs, PPO's kwargs, and those settings as JSON for the results file."""
+    import torch
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from ppo_core.config.presets import get_preset
+    from ppo_core.envs.maker import EnvSource, make_env
 
-    env_id = get_preset(env).env_id
+    cfg = our_preset(env)
+    if env in MINATAR_GAMES:
+        source = EnvSource.of(cfg)
+        n_envs, kwargs = sb3_minatar_settings(cfg)
+        rate = kwargs["learning_rate"]
+        return {"vec": make_vec_env(lambda: make_env(source), n_envs=n_envs, seed=seed), "source": source,
+                "policy": "CnnPolicy", "recorded": {"n_envs": n_envs, **kwargs, "policy": "MinAtar body, shared"},
+                "kwargs": {**kwargs, "learning_rate": lambda remaining: rate * remaining},  # the preset's annealing
+                "policy_kwargs": {"features_extractor_class": sb3_grid_cnn(), "net_arch": [],
+                                  "share_features_extractor": True}}
     n_envs, kwargs, policy_kwargs = SB3_ZOO[env]
     policy_kwargs = dict(policy_kwargs)
     if policy_kwargs.pop("activation", None) == "relu":
         policy_kwargs["activation_fn"] = torch.nn.ReLU
+    vec = VecNormalize(make_vec_env(cfg.env_id, n_envs=n_envs, seed=seed), gamma=kwargs["gamma"])
+    return {"vec": vec, "source": None, "policy": "MlpPolicy", "kwargs": kwargs, "policy_kwargs": policy_kwargs,
+            "recorded": {"n_envs": n_envs, **kwargs, "policy_kwargs": SB3_ZOO[env][2]}}
+
+
+def run_sb3(env: str, seed: int, steps: int, eval_every: int, episodes: int) -> dict[str, Any]:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    env_id = our_preset(env).env_id
+    setup = sb3_setup(env, seed)
+    vec, source = setup["vec"], setup["source"]
+    vecnorm = vec if isinstance(vec, VecNormalize) else None
     tracker = Tracker(env_id, eval_every, episodes)
-    vec = VecNormalize(make_vec_env(env_id, n_envs=n_envs, seed=seed), gamma=kwargs["gamma"])
 
     class EvalCallback(BaseCallback):
         def _on_rollout_start(self) -> None:  # right after the previous rollout's train(): an update boundary
-            tracker.maybe(self.num_timesteps, lambda: SB3Policy(self.model, vec, env_id))
+            tracker.maybe(self.num_timesteps, lambda: SB3Policy(self.model, vecnorm, env_id, source))
 
         def _on_step(self) -> bool:
             return True
 
-    model = PPO("MlpPolicy", vec, seed=seed, device="cpu", verbose=0, policy_kwargs=policy_kwargs, **kwargs)
+    model = PPO(setup["policy"], vec, seed=seed, device="cpu", verbose=0, policy_kwargs=setup["policy_kwargs"],
+                **setup["kwargs"])
     model.learn(total_timesteps=steps, callback=EvalCallback())
     train_seconds = tracker.train_seconds()
-    tracker.evaluate(int(model.num_timesteps), SB3Policy(model, vec, env_id))
+    tracker.evaluate(int(model.num_timesteps), SB3Policy(model, vecnorm, env_id, source))
     vec.close()
     return {"impl": "sb3", "env": env, "seed": seed, "final_step": int(model.num_timesteps),
-            "train_seconds": train_seconds, "trace": tracker.trace,
-            "hyperparameters": {"n_envs": n_envs, **kwargs, "policy_kwargs": SB3_ZOO[env][2]}}
+            "train_seconds": train_seconds, "trace": tracker.trace, "hyperparameters": setup["recorded"]}
 
 
 def run_ours(env: str, seed: int, steps: int, eval_every: int, episodes: int,
              sets: Sequence[str] = ()) -> dict[str, Any]:
     from ppo_core.cli.train import parse_sets
     from ppo_core.common.records import BaseSink, UpdateRecord
-    from ppo_core.config.presets import get_preset
     from ppo_core.training.trainer import Trainer
 
-    cfg = get_preset(env).replace(**parse_sets(sets)).replace(
+    cfg = our_preset(env).replace(**parse_sets(sets)).replace(
         seed=seed, total_timesteps=steps, target_return=None, tensorboard=False, checkpoint_history_every=0)
+    if env in MINATAR_GAMES:  # this bench evaluates both sides itself: the run's own evaluations would cost ours only
+        cfg = cfg.replace(eval_every=0, deliver="final")
     tracker = Tracker(cfg.env_id, eval_every, episodes)
     holder: dict[str, Any] = {}
 
@@ -303,7 +382,8 @@ def markdown(payload: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--env", choices=sorted(SB3_ZOO), default="halfcheetah", help="the preset (and its env)")
+    parser.add_argument("--env", choices=sorted([*SB3_ZOO, *MINATAR_GAMES]), default="halfcheetah",
+                        help="the preset (and its env), or a MinAtar game (the minatar preset)")
     parser.add_argument("--impl", choices=("ours", "sb3"), default="ours", help=argparse.SUPPRESS)
     parser.add_argument("--seeds", dest="seed", type=parse_int_list, default=[0], help="our seeds, e.g. 0-4")
     parser.add_argument("--sb3-seeds", type=parse_int_list, default=[0], help="SB3's seeds (a subset: it is slow)")
