@@ -114,14 +114,16 @@ class Tracker:
     def train_cpu_seconds(self) -> float:
         return time.process_time() - self.started_cpu - self.eval_cpu
 
-    def evaluate(self, step: int, policy: Any) -> None:
+    def evaluate(self, step: int, policy: Any, episodes: int | None = None) -> None:
+        """Evaluate on the standard seeds (``episodes``, default the schedule's: the final one may be longer)."""
         from ppo_core.sharing.evaluation import evaluate
         from ppo_core.sharing.results import STANDARD_SEED
 
+        episodes = episodes or self.episodes
         seconds, cpu = self.train_seconds(), self.train_cpu_seconds()
         t0, cpu0 = time.perf_counter(), time.process_time()
-        result = evaluate(policy, episodes=self.episodes, seed=STANDARD_SEED, deterministic=True,
-                          num_envs=min(self.episodes, 16))
+        result = evaluate(policy, episodes=episodes, seed=STANDARD_SEED, deterministic=True,
+                          num_envs=min(episodes, 16))
         self.eval_total += time.perf_counter() - t0
         self.eval_cpu += time.process_time() - cpu0
         self.trace.append({"global_step": step, "train_seconds": seconds, "train_cpu_seconds": cpu,
@@ -202,7 +204,8 @@ def sb3_setup(env: str, seed: int) -> dict[str, Any]:
             "recorded": {"n_envs": n_envs, **kwargs, "policy_kwargs": SB3_ZOO[env][2]}}
 
 
-def run_sb3(env: str, seed: int, steps: int, eval_every: int, episodes: int) -> dict[str, Any]:
+def run_sb3(env: str, seed: int, steps: int, eval_every: int, episodes: int,
+            final_episodes: int | None = None) -> dict[str, Any]:
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecNormalize
@@ -224,14 +227,14 @@ def run_sb3(env: str, seed: int, steps: int, eval_every: int, episodes: int) -> 
                 **setup["kwargs"])
     model.learn(total_timesteps=steps, callback=EvalCallback())
     train_seconds = tracker.train_seconds()
-    tracker.evaluate(int(model.num_timesteps), SB3Policy(model, vecnorm, env_id, source))
+    tracker.evaluate(int(model.num_timesteps), SB3Policy(model, vecnorm, env_id, source), final_episodes)
     vec.close()
     return {"impl": "sb3", "env": env, "seed": seed, "final_step": int(model.num_timesteps),
             "train_seconds": train_seconds, "trace": tracker.trace, "hyperparameters": setup["recorded"]}
 
 
 def run_ours(env: str, seed: int, steps: int, eval_every: int, episodes: int,
-             sets: Sequence[str] = ()) -> dict[str, Any]:
+             sets: Sequence[str] = (), final_episodes: int | None = None) -> dict[str, Any]:
     from ppo_core.cli.train import parse_sets
     from ppo_core.common.records import BaseSink, UpdateRecord
     from ppo_core.training.trainer import Trainer
@@ -253,7 +256,7 @@ def run_ours(env: str, seed: int, steps: int, eval_every: int, episodes: int,
         holder["trainer"] = trainer
         outcome = trainer.run()
         train_seconds = tracker.train_seconds()
-        tracker.evaluate(outcome.global_step, trainer.policy())
+        tracker.evaluate(outcome.global_step, trainer.policy(), final_episodes)
     return {"impl": "ours", "env": env, "seed": seed, "overrides": list(sets), "final_step": outcome.global_step,
             "status": outcome.status, "train_seconds": train_seconds, "trace": tracker.trace,
             "engine": trainer.engine_choice.describe(), "hyperparameters": cfg.to_dict()}
@@ -265,9 +268,10 @@ def worker_main(args: argparse.Namespace) -> None:
     common.LOG_TAG = f" [{args.env} {impl} s{seed}]"
     started = time.perf_counter()
     if impl == "sb3":
-        result = run_sb3(args.env, seed, args.steps, args.eval_every, args.eval_episodes)
+        result = run_sb3(args.env, seed, args.steps, args.eval_every, args.eval_episodes, args.final_episodes)
     else:
-        result = run_ours(args.env, seed, args.steps, args.eval_every, args.eval_episodes, args.sets)
+        result = run_ours(args.env, seed, args.steps, args.eval_every, args.eval_episodes, args.sets,
+                          args.final_episodes)
     result["process_seconds"] = time.perf_counter() - started
     emit_result(result)
 
@@ -278,11 +282,14 @@ def orchestrate(args: argparse.Namespace) -> None:
             if (impl == "ours" and s in args.seed) or (impl == "sb3" and s in sb3_seeds)]
     extra = ["--env", args.env, "--steps", str(args.steps), "--eval-every", str(args.eval_every),
              "--eval-episodes", str(args.eval_episodes), *(f"--set={item}" for item in args.sets)]
+    if args.final_episodes:
+        extra += ["--final-episodes", str(args.final_episodes)]
     log(f"{len(jobs)} jobs, one at a time: {jobs}")
     payload: dict[str, Any] = {"command": args.command_line, "machine": machine_info(),
                                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                                "env": args.env, "overrides": args.sets, "steps": args.steps,
-                               "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "results": []}
+                               "eval_every": args.eval_every, "eval_episodes": args.eval_episodes,
+                               "final_episodes": args.final_episodes or args.eval_episodes, "results": []}
     path = save_results(f"mujoco_quality-{args.env}", payload)
     for impl, seed in jobs:
         proc = start_worker("bench.mujoco_quality", ["--impl", impl, "--seeds", str(seed), *extra])
@@ -390,6 +397,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=1_000_000, help="env steps per run (both implementations)")
     parser.add_argument("--eval-every", type=int, default=50_000, help="env steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation")
+    parser.add_argument("--final-episodes", type=int, default=None,
+                        help="episodes of the evaluation at the end (default: --eval-episodes; 100 is the standard)")
     parser.add_argument("--set", dest="sets", metavar="KEY=VALUE", action="append", default=[],
                         help="change one of our preset's hyperparameters (ours only; SB3 keeps RL Zoo's), "
                              "e.g. --set num_steps=2048 for a settings experiment")
