@@ -6,6 +6,11 @@ its exit (the cluster's own start-up is not counted; each run's actor start-up i
 CartPole-v1, seeds 0..3, ``--steps`` env steps each, max_concurrent 4 (Ray queues what does not fit).
 
     python -m bench.ray_scaling --steps 20000
+    python -m bench.ray_scaling --steps 10000 --busy 1 --worker-niceness 15   # Ray's own default priority
+
+``--worker-niceness`` sets the nodes' ``RAY_worker_niceness`` (default: the lab's, 0; Ray's own is 15);
+``--busy N`` keeps N busy-loop processes at normal priority running through both arms, as a machine doing
+something else (a dashboard, a local run, another test).
 """
 
 from __future__ import annotations
@@ -27,8 +32,11 @@ def sweep_seconds(nodes: int, steps: int) -> float:
     """Wall-clock seconds of the sweep on a fresh cluster of ``nodes`` worker nodes x 1 CPU."""
     from ray.cluster_utils import Cluster
 
+    from ppo_core.runs.ray_cluster import WORKER_PRIORITY_ENV
+
     temp = tempfile.mkdtemp(prefix="rs-", dir="/tmp")
     os.environ["RAY_TMPDIR"] = temp  # Ray's socket paths short, its "current cluster" file out of /tmp/ray
+    os.environ.setdefault(*WORKER_PRIORITY_ENV)  # the nodes' workers at our priority (ray_cluster.py)
     cluster = Cluster(initialize_head=False)
     try:
         cluster.add_node(num_cpus=0, node_ip_address="127.0.0.1", include_dashboard=False)
@@ -77,13 +85,24 @@ def _timeline(home: Path) -> list[str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20_000, help="env steps per run")
+    parser.add_argument("--worker-niceness", type=int, default=None,
+                        help="the nodes' RAY_worker_niceness (default: the lab's, 0; Ray's own default is 15)")
+    parser.add_argument("--busy", type=int, default=0, help="busy-loop processes running beside the sweeps")
     args = parser.parse_args()
-    load = os.getloadavg()[0]
-    one = sweep_seconds(1, args.steps)
-    two = sweep_seconds(2, args.steps)
-    print(f"4 runs x {args.steps:,} steps: 1 node x 1 CPU {one:.1f} s, 2 nodes x 1 CPU {two:.1f} s, "
-          f"ratio {two / one:.2f}x (load average at start {load:.1f}, end {os.getloadavg()[0]:.1f}, "
-          f"{os.cpu_count()} cores)")
+    if args.worker_niceness is not None:
+        os.environ["RAY_worker_niceness"] = str(args.worker_niceness)
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.busy)]
+    try:
+        load = os.getloadavg()[0]
+        one = sweep_seconds(1, args.steps)
+        two = sweep_seconds(2, args.steps)
+    finally:
+        for proc in busy:
+            proc.kill()
+    niceness = os.environ.get("RAY_worker_niceness", "0")
+    print(f"4 runs x {args.steps:,} steps, worker niceness {niceness}, {args.busy} busy process(es): 1 node x 1 CPU "
+          f"{one:.1f} s, 2 nodes x 1 CPU {two:.1f} s, ratio {two / one:.2f}x (load average at start {load:.1f}, "
+          f"end {os.getloadavg()[0]:.1f}, {os.cpu_count()} cores)")
 
 
 if __name__ == "__main__":

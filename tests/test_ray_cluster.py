@@ -25,6 +25,7 @@ ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -r re
 
 from ray.cluster_utils import Cluster  # noqa: E402 - after the skip
 
+from ppo_core.runs.ray_cluster import WORKER_PRIORITY_ENV  # noqa: E402
 from ppo_core.runs.ray_executor import RETRY_EVENT  # noqa: E402
 from ppo_core.search.grid import sweep_table  # noqa: E402
 from ppo_core.search.records import SweepStore  # noqa: E402
@@ -48,6 +49,7 @@ def cluster() -> Iterator[dict[str, Any]]:
     temp = tempfile.mkdtemp(prefix="rc-", dir="/tmp")
     patch = pytest.MonkeyPatch()
     patch.setenv("RAY_TMPDIR", temp)
+    patch.setenv(*WORKER_PRIORITY_ENV)  # its nodes' workers at our priority, as a local instance's
     made = Cluster(initialize_head=False)
     try:
         made.add_node(num_cpus=0, node_ip_address="127.0.0.1", include_dashboard=False)
@@ -152,7 +154,11 @@ def test_removing_a_worker_node_mid_sweep_resumes_its_runs_on_the_other_and_the_
         run = store.get_run(run_id)
         assert len(events) == 1, events  # resumed once
         data = events[0]["data"]
-        assert data["node"].startswith(node_prefix(doomed)) and events[0]["created"] >= removed_at
+        assert events[0]["created"] >= removed_at
+        if data["node"] is None:  # placed on node_b but lost before its actor reported in: nothing trained yet
+            assert data["reached_step"] == data["resume_step"] == data["steps_lost"] == 0, data
+        else:
+            assert data["node"].startswith(node_prefix(doomed)), data
         assert 0 <= data["steps_lost"] <= CHECKPOINT_INTERVAL, data  # only the steps since the last latest.pt
         assert data["resume_step"] % CHECKPOINT_INTERVAL == 0  # a latest.pt's step (0: lost before its first)
         assert not run["node"].startswith(node_prefix(doomed))  # finished on the live node

@@ -30,7 +30,7 @@ from ray.cluster_utils import Cluster  # noqa: E402 - after the skip
 
 from ppo_core.config.ppo_config import PPOConfig  # noqa: E402
 from ppo_core.runs.manager import RunManager  # noqa: E402
-from ppo_core.runs.ray_cluster import default_runtime_env, ensure_ray  # noqa: E402
+from ppo_core.runs.ray_cluster import WORKER_PRIORITY_ENV, default_runtime_env, ensure_ray  # noqa: E402
 from ppo_core.runs.ray_executor import RayExecutor  # noqa: E402
 from ppo_core.runs.ray_reattach import GONE_MESSAGE, read_record  # noqa: E402
 from ppo_core.search.records import SweepStore  # noqa: E402
@@ -75,6 +75,7 @@ def cluster() -> Iterator[str]:
     temp = tempfile.mkdtemp(prefix="rd-", dir="/tmp")  # Ray's socket paths must stay short
     patch = pytest.MonkeyPatch()
     patch.setenv("RAY_TMPDIR", temp)
+    patch.setenv(*WORKER_PRIORITY_ENV)  # its nodes' workers at our priority, as a local instance's
     # Ray's switch for one-machine clusters keeps a driver's addresses on the loopback (else it turns
     # 127.0.0.1 into this machine's outward IP, where nothing listens): the subprocesses get it in their
     # environment (child_env); this process imported Ray already, so the constant it read is set here.

@@ -141,6 +141,9 @@ def test_a_killed_worker_marks_the_run_interrupted_and_resumable(manager: RunMan
     store = manager.store
     wait_until(lambda: any(c["kind"] == "latest" for c in store.checkpoints(run_id)), "a latest checkpoint")
     pid = running_on_ray(store, run_id)["pid"]
+    # The lab's local instance runs its workers at this process's priority, as a local run's (Ray's own default,
+    # nice 15, starved Ray runs on a machine doing anything else).
+    assert os.getpriority(os.PRIO_PROCESS, pid) == os.getpriority(os.PRIO_PROCESS, 0)
     folder = Path(manager._handles[run_id].actor_info["folder"])
     assert folder.is_dir() and (folder / "owner.json").is_file()
     os.kill(pid, signal.SIGKILL)  # the Ray worker process dies without a word, as on a lost node

@@ -21,6 +21,13 @@ RAY_MISSING = "the 'ray' executor needs Ray, which is not installed: pip install
 
 _init_lock = threading.Lock()
 
+#: Ray's setting (read by every Ray process it starts, from the environment) that a node the lab starts
+#: itself gets: a local instance here, and the tests' and benches' clusters. Ray starts its workers at nice 15,
+#: so on a machine doing anything else (the dashboard, a local run, another test) a Ray run got a sliver of a
+#: core where the process executor's run gets a full one (BENCHMARKS.md, "Ray workers' priority"); 0 keeps
+#: them at the priority of the process that starts them. A user's own ``ray start`` can set it the same way.
+WORKER_PRIORITY_ENV = ("RAY_worker_niceness", "0")
+
 
 def require_ray() -> ModuleType:
     """The ``ray`` module, or a RuntimeError saying how to install it."""
@@ -58,6 +65,7 @@ def ensure_ray(address: str | None = None, runtime_env: dict[str, Any] | None = 
         address = address or os.environ.get("RAY_ADDRESS") or None
         env = default_runtime_env(address) if runtime_env is None else runtime_env
         options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, **init_kwargs}
+        os.environ.setdefault(*WORKER_PRIORITY_ENV)  # a new local instance's nodes read it; a cluster's have theirs
         if threading.current_thread() is threading.main_thread():
             ray.init(address=address, runtime_env=env, **options)
         else:
