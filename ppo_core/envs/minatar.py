@@ -73,7 +73,8 @@ class GridFrames(gym.ObservationWrapper):
         return super().reset(**kwargs)
 
     def observation(self, observation: np.ndarray) -> np.ndarray:
-        return np.ascontiguousarray(np.moveaxis(observation, -1, 0), dtype=np.uint8) * np.uint8(255)
+        # transpose + a C-order astype: np.moveaxis's axis checks cost ~3x the copy itself at this size, every step
+        return observation.transpose(2, 0, 1).astype(np.uint8, order="C") * np.uint8(255)
 
 
 class GridPicture(gym.Wrapper):
