@@ -21,7 +21,7 @@ FUSED_ACTIVATIONS = ("relu", "tanh", "elu", "gelu", "silu", "leaky_relu")
 ENGINES = ("auto", "autograd", "fused")
 #: 'sync' steps all envs in this process, 'async' in subprocesses (gymnasium's vector envs).
 VECTOR_MODES = ("sync", "async")
-#: Which checkpoint a run hands over (the trainer's delivery, ppo_core/training/delivery.py): the last update's
+#: Which checkpoint a run hands over (the trainer's delivery, ppo_core/training/evaluations.py): the last update's
 #: weights, or the ones whose periodic evaluation scored best.
 DELIVER_CHOICES = ("final", "best_eval")
 #: Weights & Biases logging of a run (ppo_core/sharing/wandb_sink.py): none, files in the run folder for a later

@@ -55,7 +55,7 @@ SEED = PPOConfig(
     best_min_return=225,  # best model saved only above 225
 )
 
-# What the presets with a budget hand over (ppo_core/training/delivery.py): the weights whose periodic evaluation on
+# What the presets with a budget hand over (ppo_core/training/evaluations.py): the weights whose periodic evaluation on
 # their own seeds scored best, measured at the end on the standard seeds. A run shorter than eval_every evaluates
 # nothing and delivers final.pt. The cost of the evaluations is in BENCHMARKS.md ("Delivered checkpoint").
 DELIVER_BEST = {"deliver": "best_eval", "eval_seed": SELECTION_SEED}

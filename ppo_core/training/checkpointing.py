@@ -78,16 +78,11 @@ class RunCheckpoints:
             "format": FORMAT, "format_version": FORMAT_VERSION, "library_version": __version__,
             "config": self.config.to_dict(), "spaces": self.spec.to_dict(), "engine": self.engine_choice.name,
             # clones: the parameters are views into one flat vector, and saving a view would save it all
-            "actor": cloned_state(self.actor.state_dict()), "critic": cloned_state(self.critic.state_dict()),
-            "optimizer": self.optimizer.state_dict(),
-            "obs_rms": self.obs_normalizer.state_dict() if self.obs_normalizer is not None else None,
-            "return_rms": self.return_scaler.state_dict() if self.return_scaler is not None else None,
-            "value_rms": self.value_normalizer.state_dict() if self.value_normalizer is not None else None,
-            "adaptive_lr": self.adaptive_lr,
+            **self.weight_state(), "adaptive_lr": self.adaptive_lr,
             "global_step": self.global_step, "update": self.update, "episodes": self.episodes,
             "wall_time": self.wall_time(), "best_mean_return": self.best_mean_return,
             "mean_return_100": self.mean_return_100(), "recent_returns": list(self.recent_returns),
-            "borrowed_returns": self.borrowed_returns, "selection": self.selection,
+            "borrowed_returns": self.borrowed_returns, "selection": self.evaluations.selection,
             "eval_seconds": self.eval_seconds, "health": self.health.state_dict(),
             "rng": {"torch": torch.get_rng_state(), "action_generator": self.action_generator.get_state(),
                     "shuffle_generator": self.shuffle_generator.get_state(),
@@ -118,7 +113,7 @@ class RunCheckpoints:
     def _checkpoint_after_update(self, mean100: float | None) -> None:
         # deliver='best_eval': best.pt is the best periodic evaluation's weights. Chosen before latest.pt is written,
         # so a resume from it knows this choice too.
-        selected = self._improves_selection()
+        selected = self.evaluations.improves_selection(self.global_step)
         if self.update % self.config.checkpoint_every == 0:
             self.save("latest")
         floor = self.config.best_min_return
@@ -126,10 +121,10 @@ class RunCheckpoints:
                     and (self.best_mean_return is None or mean100 > self.best_mean_return))
         if improved and (floor is None or mean100 > floor):
             self.best_mean_return = mean100
-            if not self.delivering:
+            if not self.evaluations.delivering:
                 self.save("best")
-        if selected:
-            self._save_selected()
+        if selected:  # best.pt of the selection just made, keeping its periodic evaluation as the file's
+            self.save("best", None, self.evaluations.kept_record(self.global_step, "best"))
 
     def _restore(self, payload: dict[str, Any]) -> None:
         saved = payload["config"]
@@ -139,16 +134,7 @@ class RunCheckpoints:
                               f"must match the checkpoint being resumed ({saved.get('env_id')!r})")
         check_same_networks(saved, self.config)
         try:
-            self.actor.load_state_dict(payload["actor"])
-            self.critic.load_state_dict(payload["critic"])
-            self.optimizer.load_state_dict(payload["optimizer"])
-            self.optimizer.eps = self.config.adam_eps  # a fork may change it; the moments carry over
-            if self.obs_normalizer is not None:
-                self.obs_normalizer.load_state_dict(payload["obs_rms"])
-            if self.return_scaler is not None and payload["return_rms"] is not None:
-                self.return_scaler.load_state_dict(payload["return_rms"])
-            if self.value_normalizer is not None:  # absent before normalize_value, which must match (above)
-                self.value_normalizer.load_state_dict(payload["value_rms"])
+            self.set_weight_state(payload)
             if payload.get("adaptive_lr") is not None:  # absent from checkpoints of older versions
                 self.adaptive_lr = float(payload["adaptive_lr"])
             rng = payload["rng"]
@@ -162,10 +148,33 @@ class RunCheckpoints:
         self.update = int(payload["update"])
         self.episodes = int(payload["episodes"])
         self._wall_offset = float(payload["wall_time"])
-        self._eval_offset = float(payload.get("eval_seconds") or 0.0)  # absent before periodic evaluation
+        self.evaluations.offset_seconds = float(payload.get("eval_seconds") or 0.0)  # absent before evaluations
         self.health.load_state_dict(payload.get("health"))
         self.best_mean_return = payload["best_mean_return"]
         self.recent_returns.extend(float(r) for r in payload["recent_returns"])
-        self.selection = payload.get("selection")  # absent before deliver='best_eval'
+        self.evaluations.selection = payload.get("selection")  # absent before deliver='best_eval'
         self.borrowed_returns = int(payload.get("borrowed_returns") or 0)  # absent from checkpoints of older versions
         self.resumed_from_step = self.global_step
+
+    def weight_state(self) -> dict[str, Any]:
+        """The weights and the statistics that give them meaning (observations, returns, values), copied: what a
+        checkpoint saves, a resume restores and a weight load replaces (and puts back if it fails half-way)."""
+        return {"actor": cloned_state(self.actor.state_dict()), "critic": cloned_state(self.critic.state_dict()),
+                "optimizer": self.optimizer.state_dict(),
+                "obs_rms": self.obs_normalizer.state_dict() if self.obs_normalizer is not None else None,
+                "return_rms": self.return_scaler.state_dict() if self.return_scaler is not None else None,
+                "value_rms": self.value_normalizer.state_dict() if self.value_normalizer is not None else None}
+
+    def set_weight_state(self, state: dict[str, Any]) -> None:
+        # load_state_dict copies into the parameters in place, so they stay views into the optimizer's flat
+        # vector, which with workers=2 is shared with the second process: it trains the loaded critic too.
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.optimizer.eps = self.config.adam_eps  # this run's setting; the moments and step count carry over
+        if self.obs_normalizer is not None:
+            self.obs_normalizer.load_state_dict(state["obs_rms"])
+        if self.return_scaler is not None and state.get("return_rms") is not None:
+            self.return_scaler.load_state_dict(state["return_rms"])
+        if self.value_normalizer is not None:  # normalize_value matches (check_same_networks): the donor has them
+            self.value_normalizer.load_state_dict(state["value_rms"])

@@ -70,8 +70,6 @@ from ppo_core.config.env_aliases import current_env_id, resolve_env_id
 from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.config.values import LIVE_FIELDS, ConfigError
 from ppo_core.envs.factory import check_config
-from ppo_core.sharing.evaluation import EvalResult
-from ppo_core.sharing.kept_evaluations import record_of
 from ppo_core.sharing.policy import Policy
 from ppo_core.sharing.results import (
     evaluation_sentence,
@@ -83,14 +81,13 @@ from ppo_core.training.checkpointing import (
     RunCheckpoints,
     parameters_sha256,
 )
-from ppo_core.training.delivery import Delivery, selection_of
 from ppo_core.training.engine_choice import engine_for
+from ppo_core.training.evaluations import RunEvaluations
 from ppo_core.training.parallel import SecondWorker
-from ppo_core.training.periodic_evaluation import PeriodicEvaluation
 from ppo_core.training.weight_loads import WeightLoads
 
 
-class Trainer(RunCheckpoints, WeightLoads, PeriodicEvaluation, Delivery):
+class Trainer(RunCheckpoints, WeightLoads):
     """One PPO run. Build it, call :meth:`run` once; :meth:`policy` snapshots the current policy."""
 
     def __init__(self, config: PPOConfig, run_dir: Path | str | None, *, sinks: Sequence[Sink] = (),
@@ -139,16 +136,11 @@ class Trainer(RunCheckpoints, WeightLoads, PeriodicEvaluation, Delivery):
         self.resumed_from_step = 0
         self._wall_offset = 0.0  # wall time of earlier sessions of this run (evaluations excluded)
         self._session_start = time.perf_counter()
-        self._eval_offset = 0.0  # evaluation seconds of earlier sessions
-        self._session_eval_seconds = 0.0  # evaluation seconds of this session (kept out of wall_time)
         self._startup_seconds: float | None = None  # open_envs of this session, reported on its first record
         self._last_record_wall = 0.0  # wall_time() of the previous UpdateRecord: sps counts from there
         self.health = HealthMonitor(self.config)
-        self.last_evaluation: EvalResult | None = None  # the newest periodic evaluation (for stop rules)
-        self.last_evaluation_step: int | None = None
-        # deliver='best_eval': the best periodic evaluation so far (delivery.selection_of), best.pt's weights
-        self.selection: dict[str, Any] | None = None
-        self.last_periodic: tuple[EvalResult, int] | None = None  # the newest periodic evaluation and its step
+        # The periodic and standard evaluations, their clock and the checkpoint they choose (evaluations.py).
+        self.evaluations = RunEvaluations(lambda: self.config, self.env_id, self.run_dir, self._emit, self._event)
         self._latest_update: int | None = None  # the update latest.pt was written at in this session
         # Envs [0, own) are stepped here; with workers=2 the rest by a second process (parallel.py).
         own = cfg.num_envs if cfg.workers == 1 else cfg.num_envs // 2
@@ -166,14 +158,14 @@ class Trainer(RunCheckpoints, WeightLoads, PeriodicEvaluation, Delivery):
             if not Path(resume_from).resolve().is_relative_to(self.run_dir.resolve()):  # a fork, not a resume
                 self.borrowed_returns = len(self.recent_returns)
                 self.best_mean_return = None  # the parent's best is the parent's
-                self.selection = None
+                self.evaluations.selection = None
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> TrainResult:
         """Train until total_timesteps, target_return, a stop request or divergence."""
         cfg = self.config
         self._session_start = time.perf_counter()
-        self._session_eval_seconds = 0.0
+        self.evaluations.session_seconds = 0.0
         self._emit("on_start", cfg.to_dict(), self.run_dir, self.resumed_from_step)
         if self.alias_note:
             warnings.warn(self.alias_note, stacklevel=2)
@@ -210,10 +202,11 @@ class Trainer(RunCheckpoints, WeightLoads, PeriodicEvaluation, Delivery):
                 if fatal is not None:
                     return self._health_diverged(fatal)
                 # Reports first, decisions after: an evaluation is emitted before anything that may use it
-                # (self.last_evaluation is there for a stop rule on the evaluated score).
+                # (self.evaluations.last is there for a stop rule on the evaluated score).
                 if _crossed(steps_before, self.global_step, cfg.eval_every):
                     self.evaluate_now()
-                    if cfg.stop_when_solved and self._solved_on_standard():
+                    if cfg.stop_when_solved and self.evaluations.solved_on_standard(self.policy(), self.global_step,
+                                                                                    self._second):
                         return self._solved()
                 self._checkpoint_after_update(mean100)
                 if _crossed(steps_before, self.global_step, cfg.checkpoint_history_every):
@@ -343,7 +336,7 @@ class Trainer(RunCheckpoints, WeightLoads, PeriodicEvaluation, Delivery):
         records do not depend on which process stepped which env), stamped with the step's wall time."""
         num_envs, start_step = self.config.num_envs, self.global_step
         rewards, dones = self.buffer.raw_rewards.numpy(), self.buffer.dones.numpy() > 0.5
-        offset = self._wall_offset - self._session_start - self._session_eval_seconds
+        offset = self._wall_offset - self._session_start - self.evaluations.session_seconds
         for t in range(self.config.num_steps):
             self._ep_returns += rewards[t]
             self._ep_lengths += 1
@@ -402,7 +395,22 @@ class Trainer(RunCheckpoints, WeightLoads, PeriodicEvaluation, Delivery):
     # ------------------------------------------------------------------ statistics
     def wall_time(self) -> float:
         """Seconds of training over all sessions of this run (periodic evaluations excluded)."""
-        return self._wall_offset + (time.perf_counter() - self._session_start) - self._session_eval_seconds
+        return self._wall_offset + (time.perf_counter() - self._session_start) - self.evaluations.session_seconds
+
+    def evaluate_now(self, episodes: int | None = None, seed: int | None = None, source: str = "training") -> Any:
+        """Evaluate the current deterministic policy now (default: the periodic evaluation's episodes and seeds),
+        reported and kept out of :meth:`wall_time` (evaluations.py)."""
+        return self.evaluations.evaluate(self.policy(), self.global_step, self._second, episodes, seed, source)
+
+    @property
+    def eval_seconds(self) -> float:
+        """Seconds spent in evaluations over all sessions of this run (not in wall_time)."""
+        return self.evaluations.seconds
+
+    @property
+    def selection(self) -> dict[str, Any] | None:
+        """deliver='best_eval': what best.pt was chosen by (its periodic evaluation), None before a choice."""
+        return self.evaluations.selection
 
     def mean_return_100(self) -> float | None:
         """The notebook's rule: the mean of the last min(100, n) episode returns (None before the first)."""
@@ -421,30 +429,29 @@ class Trainer(RunCheckpoints, WeightLoads, PeriodicEvaluation, Delivery):
         """Write latest.pt, final.pt (and ``also``) from one payload, so they are the same bytes, and keep the
         evaluation of exactly these weights (if one was just made) as final.pt's."""
         # deliver='best_eval' before its first periodic evaluation: nothing was chosen, nor is at the end
-        nothing_chosen = self.delivering and self.selection is None
-        if (status == "completed" and self.config.eval_every and self.last_evaluation_step != self.global_step
+        evaluations = self.evaluations
+        nothing_chosen = evaluations.delivering and evaluations.selection is None
+        if (status == "completed" and self.config.eval_every and not evaluations.evaluated(self.global_step)
                 and not nothing_chosen):
             self.evaluate_now()  # the end of the score curve (a stop request is obeyed at once instead)
-        if self._improves_selection() and "best" not in also:
+        if evaluations.improves_selection(self.global_step) and "best" not in also:
             also = (*also, "best")  # the end's evaluation won: best.pt is final.pt's bytes, with its evaluation
         payload = self.checkpoint_payload()
         for kind in (*also, "latest"):
             self.save(kind, payload)
-        evaluated = None
-        if self.last_evaluation is not None and self.last_evaluation_step == self.global_step:
-            # these very weights were just evaluated: the store keeps those numbers as final.pt's
-            evaluated = record_of(self.last_evaluation, env_id=self.env_id, global_step=self.global_step,
-                                  seconds=0.0, source="final", checkpoint_kind="final")
-        final = self.save("final", payload, evaluated)
+        # these very weights just evaluated: the store keeps those numbers as final.pt's
+        final = self.save("final", payload, evaluations.kept_record(self.global_step, "final"))
         delivered, path = self._deliver(status)
         return self._result(status, message + delivered, final, path)
 
+    def _deliver(self, status: RunStatus) -> tuple[str, Path | None]:
+        return self.evaluations.deliver(status, self.global_step, self._second)
+
     def _solved(self) -> TrainResult:
         """``stop_when_solved``: the weights the standard evaluation solved become best.pt and final.pt."""
-        result = self.last_evaluation
+        result = self.evaluations.last
         assert result is not None
-        if self.delivering and self.last_periodic is not None:
-            self.selection = selection_of(*self.last_periodic)  # the solved weights are delivered, whatever won
+        self.evaluations.choose_solved()
         return self._end("completed", f"{evaluation_sentence(result.mean, self.global_step, self.env_id)} "
                                       f"(± {result.std:.1f}, {seeds_text(result.seed, result.episodes)})",
                          also=("best",))

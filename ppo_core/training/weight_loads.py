@@ -13,7 +13,7 @@ from ppo_core.common.records import (
 from ppo_core.config.env_aliases import current_env_id
 from ppo_core.config.values import ConfigError
 from ppo_core.store.checkpoint import CheckpointError, load_checkpoint
-from ppo_core.training.checkpointing import check_same_networks, cloned_state, parameters_sha256
+from ppo_core.training.checkpointing import check_same_networks, parameters_sha256
 
 
 class WeightLoads:
@@ -46,11 +46,11 @@ class WeightLoads:
             return self._load_rejected(request, base, str(exc))
         except (KeyError, TypeError, AttributeError) as exc:  # a checkpoint dict missing a piece
             return self._load_rejected(request, base, f"an incomplete checkpoint ({type(exc).__name__}: {exc})")
-        before = self._weight_state()
+        before = self.weight_state()
         try:
-            self._set_weight_state(payload)
+            self.set_weight_state(payload)
         except (KeyError, RuntimeError, TypeError, ValueError) as exc:
-            self._set_weight_state(before)
+            self.set_weight_state(before)
             first_line = str(exc).splitlines()[0] if str(exc) else ""
             return self._load_rejected(request, base, f"{type(exc).__name__}: {first_line}")
         # The 100-episode mean follows the weights, as a fork's does: the donor's recent episodes replace this
@@ -58,7 +58,7 @@ class WeightLoads:
         # by its old returns until 100 new episodes have pushed them out).
         self.recent_returns.clear()
         self.recent_returns.extend(float(r) for r in payload.get("recent_returns") or [])
-        self.last_evaluation_step = None  # the last evaluation no longer describes the weights in memory
+        self.evaluations.last_step = None  # the last evaluation no longer describes the weights in memory
         self.borrowed_returns = len(self.recent_returns)
         step, mean = int(payload["global_step"]), payload.get("mean_return_100")
         mean_text = f"{mean:.1f}" if isinstance(mean, (int, float)) else "none yet"
@@ -95,25 +95,3 @@ class WeightLoads:
             raise ConfigError("workers", self.config.workers,
                               "1 for a live weight load with norm_obs or scale_returns: the second process keeps "
                               "its own copy of those statistics, which a load cannot reach (fork instead)")
-
-    def _weight_state(self) -> dict[str, Any]:
-        """What a load replaces, copied (to put back if a load fails half-way)."""
-        return {"actor": cloned_state(self.actor.state_dict()), "critic": cloned_state(self.critic.state_dict()),
-                "optimizer": self.optimizer.state_dict(),
-                "obs_rms": self.obs_normalizer.state_dict() if self.obs_normalizer is not None else None,
-                "return_rms": self.return_scaler.state_dict() if self.return_scaler is not None else None,
-                "value_rms": self.value_normalizer.state_dict() if self.value_normalizer is not None else None}
-
-    def _set_weight_state(self, state: dict[str, Any]) -> None:
-        # load_state_dict copies into the parameters in place, so they stay views into the optimizer's flat
-        # vector, which with workers=2 is shared with the second process: it trains the loaded critic too.
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.optimizer.eps = self.config.adam_eps  # this run's setting; the moments and step count carry over
-        if self.obs_normalizer is not None:
-            self.obs_normalizer.load_state_dict(state["obs_rms"])
-        if self.return_scaler is not None and state.get("return_rms") is not None:
-            self.return_scaler.load_state_dict(state["return_rms"])
-        if self.value_normalizer is not None:  # normalize_value matches (check_same_networks): the donor has them
-            self.value_normalizer.load_state_dict(state["value_rms"])
