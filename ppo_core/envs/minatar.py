@@ -73,7 +73,8 @@ class GridFrames(gym.ObservationWrapper):
         return super().reset(**kwargs)
 
     def observation(self, observation: np.ndarray) -> np.ndarray:
-        # transpose + a C-order astype: np.moveaxis's axis checks cost ~3x the copy itself at this size, every step
+        # transpose + a C-order astype: np.moveaxis's axis checks cost more than the copy itself at this size, and
+        # this runs every step (BENCHMARKS.md, "MinAtar vs SB3 at 1M steps")
         return observation.transpose(2, 0, 1).astype(np.uint8, order="C") * np.uint8(255)
 
 
