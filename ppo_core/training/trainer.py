@@ -60,6 +60,7 @@ from ppo_core.common.records import (
     CheckpointKind,
     Control,
     EpisodeRecord,
+    EvaluationRecord,
     NullControl,
     RunStatus,
     Sink,
@@ -397,7 +398,8 @@ class Trainer(RunCheckpoints, WeightLoads):
         """Seconds of training over all sessions of this run (periodic evaluations excluded)."""
         return self._wall_offset + (time.perf_counter() - self._session_start) - self.evaluations.session_seconds
 
-    def evaluate_now(self, episodes: int | None = None, seed: int | None = None, source: str = "training") -> Any:
+    def evaluate_now(self, episodes: int | None = None, seed: int | None = None,
+                     source: str = "training") -> EvaluationRecord:
         """Evaluate the current deterministic policy now (default: the periodic evaluation's episodes and seeds),
         reported and kept out of :meth:`wall_time` (evaluations.py)."""
         return self.evaluations.evaluate(self.policy(), self.global_step, self._second, episodes, seed, source)
