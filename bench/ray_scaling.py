@@ -24,6 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from ppo_core.runs.ray_cluster import WORKER_PRIORITY_ENV
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "{env_id: CartPole-v1, num_envs: 4, num_steps: 128, num_minibatches: 4, update_epochs: 4}"
 
@@ -31,8 +33,6 @@ CONFIG = "{env_id: CartPole-v1, num_envs: 4, num_steps: 128, num_minibatches: 4,
 def sweep_seconds(nodes: int, steps: int) -> float:
     """Wall-clock seconds of the sweep on a fresh cluster of ``nodes`` worker nodes x 1 CPU."""
     from ray.cluster_utils import Cluster
-
-    from ppo_core.runs.ray_cluster import WORKER_PRIORITY_ENV
 
     temp = tempfile.mkdtemp(prefix="rs-", dir="/tmp")
     os.environ["RAY_TMPDIR"] = temp  # Ray's socket paths short, its "current cluster" file out of /tmp/ray
@@ -90,7 +90,7 @@ def main() -> None:
     parser.add_argument("--busy", type=int, default=0, help="busy-loop processes running beside the sweeps")
     args = parser.parse_args()
     if args.worker_niceness is not None:
-        os.environ["RAY_worker_niceness"] = str(args.worker_niceness)
+        os.environ[WORKER_PRIORITY_ENV[0]] = str(args.worker_niceness)
     busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.busy)]
     try:
         load = os.getloadavg()[0]
@@ -99,7 +99,7 @@ def main() -> None:
     finally:
         for proc in busy:
             proc.kill()
-    niceness = os.environ.get("RAY_worker_niceness", "0")
+    niceness = os.environ.get(*WORKER_PRIORITY_ENV)
     print(f"4 runs x {args.steps:,} steps, worker niceness {niceness}, {args.busy} busy process(es): 1 node x 1 CPU "
           f"{one:.1f} s, 2 nodes x 1 CPU {two:.1f} s, ratio {two / one:.2f}x (load average at start {load:.1f}, "
           f"end {os.getloadavg()[0]:.1f}, {os.cpu_count()} cores)")

@@ -84,13 +84,7 @@ class RunEvaluations:
         cfg = self._config()
         episodes = cfg.eval_episodes if episodes is None else episodes
         seed = cfg.eval_seed if seed is None else seed
-        started = time.perf_counter()
-        if second is not None:
-            result = second.evaluate_beside(policy, episodes, seed, self.env_id)
-        else:
-            result = evaluate(policy, episodes=episodes, seed=seed, env_id=self.env_id)
-        seconds = time.perf_counter() - started
-        self.session_seconds += seconds
+        result, seconds = self._play(policy, episodes, seed, second)
         record = record_of(result, env_id=self.env_id, global_step=step, seconds=seconds, source=source)
         self.last, self.last_step = result, step
         if source == "training":
@@ -98,9 +92,9 @@ class RunEvaluations:
         self._emit("on_evaluation", record)
         return record
 
-    def solved_on_standard(self, policy: Policy, step: int, second: SecondWorker | None) -> bool:
-        """``stop_when_solved``: whether the weights just evaluated (``policy``, of ``step``) are solved by the
-        standard evaluation.
+    def solved_on_standard(self, policy: Callable[[], Policy], step: int, second: SecondWorker | None) -> bool:
+        """``stop_when_solved``: whether the weights just evaluated (of ``step``; ``policy`` snapshots them, called
+        only if the standard evaluation has to be run) are solved by the standard evaluation.
 
         A periodic evaluation that is not the standard one (fewer episodes, other seeds) only nominates: the
         standard evaluation is then run (source ``standard``) and decides, so a run never ends "solved" on a
@@ -110,7 +104,7 @@ class RunEvaluations:
             return False
         if is_standard(last):
             return True
-        self.evaluate(policy, step, second, STANDARD_EPISODES, STANDARD_SEED, source="standard")
+        self.evaluate(policy(), step, second, STANDARD_EPISODES, STANDARD_SEED, source="standard")
         standard = self.last
         assert standard is not None
         if not standard.solved:
@@ -179,17 +173,22 @@ class RunEvaluations:
         last = self.last
         if last is not None and self.last_step == chosen_step == step and is_standard(last):
             return last  # the solved weights: best.pt and final.pt are one payload, kept with this evaluation
-        started = time.perf_counter()
-        policy = load_policy(path)
-        if second is not None:  # workers=2: the second process plays half of the episodes meanwhile
-            result = second.evaluate_beside(policy, STANDARD_EPISODES, STANDARD_SEED, self.env_id)
-        else:
-            result = evaluate(policy, episodes=STANDARD_EPISODES, seed=STANDARD_SEED, env_id=self.env_id)
-        seconds = time.perf_counter() - started
-        self.session_seconds += seconds
+        result, seconds = self._play(load_policy(path), STANDARD_EPISODES, STANDARD_SEED, second)
         self._emit("on_evaluation", record_of(result, env_id=self.env_id, global_step=chosen_step, seconds=seconds,
                                               source="delivered", checkpoint=path, checkpoint_kind="best"))
         return result
+
+    def _play(self, policy: Policy, episodes: int, seed: int, second: SecondWorker | None) -> tuple[EvalResult, float]:
+        """Play the episodes (with workers=2 the second process plays half of them meanwhile) and add their wall
+        time to the evaluation clock; the result and those seconds."""
+        started = time.perf_counter()
+        if second is not None:
+            result = second.evaluate_beside(policy, episodes, seed, self.env_id)
+        else:
+            result = evaluate(policy, episodes=episodes, seed=seed, env_id=self.env_id)
+        seconds = time.perf_counter() - started
+        self.session_seconds += seconds
+        return result, seconds
 
 
 __all__ = ["UNEVALUATED_ENDINGS", "RunEvaluations", "selection_of"]

@@ -206,7 +206,7 @@ class Trainer(RunCheckpoints, WeightLoads):
                 # (self.evaluations.last is there for a stop rule on the evaluated score).
                 if _crossed(steps_before, self.global_step, cfg.eval_every):
                     self.evaluate_now()
-                    if cfg.stop_when_solved and self.evaluations.solved_on_standard(self.policy(), self.global_step,
+                    if cfg.stop_when_solved and self.evaluations.solved_on_standard(self.policy, self.global_step,
                                                                                     self._second):
                         return self._solved()
                 self._checkpoint_after_update(mean100)
