@@ -32,7 +32,7 @@ from ppo_core.search.spec import parse_sweep
 from ppo_core.sharing.policy import Policy
 from ppo_core.store.checkpoint import load_checkpoint
 from ppo_core.store.run_store import RunStore
-from ppo_core.training.checkpointing import parameters_sha256
+from ppo_core.training.weights import parameters_sha256
 from tests.local_ray import local_ray_manager
 
 CARTPOLE = {"anneal_lr": False, "checkpoint_every": 1, "checkpoint_history_every": None}

@@ -101,7 +101,7 @@ def test_the_state_is_carried_between_steps_and_reset_where_an_episode_starts(tm
     trainer = Trainer(cue_config("lstm", num_envs=2, num_steps=7, num_minibatches=1), tmp_path / "run")
     trainer.open_envs()
     try:
-        memory = trainer._memory
+        memory = trainer.rollouts.memory
         batch = trainer.collect_rollout()
         first_states = memory.states.clone()
         assert batch is not None

@@ -19,6 +19,7 @@ is FlatAdam's per-network formula, while the autograd reference clips over both 
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pickle
 import signal
@@ -37,9 +38,9 @@ import torch.multiprocessing as mp
 from ppo_core.algorithm.buffer import RolloutBatch, RolloutBuffer
 from ppo_core.algorithm.engines import make_engine
 from ppo_core.algorithm.loss import LossSettings
-from ppo_core.algorithm.networks import FlatAdam, bind_to_flat, build_networks, combined_norm
+from ppo_core.algorithm.networks import FlatAdam, bind_to_flat, build_networks, combined_norm, num_parameters
 from ppo_core.algorithm.normalization import ObsNormalizer, ReturnScaler
-from ppo_core.algorithm.ppo import update_part
+from ppo_core.algorithm.ppo import UpdateResult, minibatch_orders, update_part
 from ppo_core.algorithm.rollout import Lockstep, RolloutShard
 from ppo_core.common.processes import ProcessLost
 from ppo_core.config.ppo_config import PPOConfig, machine_problem
@@ -202,6 +203,21 @@ class SecondWorker:
 
     def end_update(self) -> CriticResult:
         return self._receive()
+
+    def split_update(self, engine_name: str, actor: torch.nn.Module, optimizer: FlatAdam, batch: RolloutBatch,
+                     settings: LossSettings, shuffle_generator: torch.Generator) -> UpdateResult:
+        """ppo_update with the critic's gradient steps here, in the second process, the actor's in the caller's:
+        the same minibatch orders on both sides, the critic's value loss and any problem merged into one result."""
+        orders = minibatch_orders(batch.size, settings.update_epochs, shuffle_generator)
+        self.begin_update(settings, optimizer, orders)
+        actor_part = optimizer.part(0, num_parameters(actor))
+        engine = make_engine(engine_name, actor, None, actor_part)
+        try:
+            stats = update_part(engine, batch, settings, orders, self.partner)
+        finally:
+            critic = self.end_update()
+        optimizer.steps = actor_part.steps
+        return dataclasses.replace(stats, value_loss=critic.value_loss, problem=stats.problem or critic.problem)
 
     # ------------------------------------------------------------------ evaluations
     def evaluate_beside(self, policy: Any, episodes: int, seed: int, env_id: str) -> Any:

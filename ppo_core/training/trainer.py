@@ -1,17 +1,5 @@
-"""The PPO training loop: rollouts, updates, checkpoints, reporting to sinks, obeying a control.
-
-Speed notes (docs/benchmarks-archive.md §1 and §12 have the measurements):
-- ``torch.set_num_threads(1)``: intra-op threads only add synchronisation to matrices this small, and
-  several runs share the cores.
-- the update's gradients come from the engine the config picks (ppo_core.algorithm.engines: the hand-derived
-  ``fused`` one wherever it can run the networks); denormal floats are flushed during updates (ppo.py).
-- rollout inference in ``torch.inference_mode`` with the trainer's own generator; per vector step only the
-  actor's forward and the sampling run, log-probs and values come from one batched pass per rollout
-  (buffer.RolloutBuffer.evaluate); observations reach torch through ``torch.from_numpy`` and land in
-  preallocated buffers (buffer.py).
-- per-env bookkeeping (episode returns/lengths) is numpy over the vector, no per-env Python loop.
-- envs.SameStepVectorEnv (Gymnasium's SAME_STEP autoreset without SyncVectorEnv's generality) and no
-  passive env checker (envs.py).
+"""The PPO training loop: rollouts, updates, checkpoints, reporting to sinks, obeying a control (why it is fast:
+docs/DESIGN.md, "The loop's speed").
 
 The engine that runs is reported at the start of every session (an ``engine`` event, data ``{"engine",
 "requested", "reason"}``), saved in checkpoints (key ``engine``) and named at the end of the result's message.
@@ -31,7 +19,6 @@ generator the trainer owns and saves in checkpoints, so runs are repeatable and 
 from __future__ import annotations
 
 import copy
-import dataclasses
 import re
 import time
 import warnings
@@ -44,16 +31,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from ppo_core.algorithm.buffer import RolloutBatch, RolloutBuffer
+from ppo_core.algorithm.buffer import RolloutBatch
 from ppo_core.algorithm.engines import make_engine
 from ppo_core.algorithm.health import HealthMonitor, HealthSignal
 from ppo_core.algorithm.loss import LossSettings
-from ppo_core.algorithm.networks import GSDEActor, build_optimizer, num_parameters
+from ppo_core.algorithm.networks import build_optimizer
 from ppo_core.algorithm.normalization import ObsNormalizer, ReturnScaler, ValueNormalizer
-from ppo_core.algorithm.ppo import UpdateResult, kl_adaptive_lr, minibatch_orders, ppo_update, update_part
+from ppo_core.algorithm.ppo import UpdateResult, kl_adaptive_lr, ppo_update
 from ppo_core.algorithm.recurrent import build_any_networks
-from ppo_core.algorithm.rollout import RolloutShard, draw_noise, hold_noise
-from ppo_core.algorithm.sequences import RolloutMemory, SequenceBatch, evaluate_sequences
 from ppo_core.common.paths import lab_home
 from ppo_core.common.paths import run_dir as named_run_dir
 from ppo_core.common.records import (
@@ -66,10 +51,12 @@ from ppo_core.common.records import (
     Sink,
     TrainResult,
     UpdateRecord,
+    WeightLoad,
 )
 from ppo_core.config.env_aliases import current_env_id, resolve_env_id
+from ppo_core.config.live_changes import apply_live_changes
 from ppo_core.config.ppo_config import PPOConfig
-from ppo_core.config.values import LIVE_FIELDS, ConfigError
+from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import check_config
 from ppo_core.sharing.policy import Policy
 from ppo_core.sharing.results import (
@@ -77,19 +64,22 @@ from ppo_core.sharing.results import (
     seeds_text,
     training_reset_seed,
 )
-from ppo_core.store.checkpoint import load_checkpoint
-from ppo_core.training.checkpointing import (
-    RunCheckpoints,
-    parameters_sha256,
-)
+from ppo_core.store.checkpoint import CheckpointError, load_checkpoint
+from ppo_core.training.checkpointing import CheckpointFiles, payload_header, rng_state
 from ppo_core.training.engine_choice import engine_for
 from ppo_core.training.evaluations import RunEvaluations
-from ppo_core.training.parallel import SecondWorker
-from ppo_core.training.weight_loads import WeightLoads
+from ppo_core.training.rollouts import RolloutCollector
+from ppo_core.training.weight_loads import WeightLoader
+from ppo_core.training.weights import NetworkWeights, check_same_networks, parameters_sha256
 
 
-class Trainer(RunCheckpoints, WeightLoads):
-    """One PPO run. Build it, call :meth:`run` once; :meth:`policy` snapshots the current policy."""
+class Trainer:
+    """One PPO run. Build it, call :meth:`run` once; :meth:`policy` snapshots the current policy.
+
+    Its parts, each given what it reads: ``rollouts`` (envs, rollouts, ended episodes), ``weights`` (networks,
+    optimiser, statistics), ``checkpoints`` (the files), ``loader`` (PBT's weight loads), ``evaluations``
+    (periodic and standard evaluations, the delivered checkpoint). Counters, RNGs and the loop are its own.
+    """
 
     def __init__(self, config: PPOConfig, run_dir: Path | str | None, *, sinks: Sequence[Sink] = (),
                  control: Control | None = None, resume_from: Path | str | None = None) -> None:
@@ -118,10 +108,14 @@ class Trainer(RunCheckpoints, WeightLoads):
         self.return_scaler = (ReturnScaler(cfg.num_envs, cfg.gamma, cfg.reward_clip)
                               if cfg.reward_mode == "scale_returns" else None)
         self.value_normalizer = ValueNormalizer() if cfg.normalize_value else None
-        self._sde = isinstance(self.actor, GSDEActor)  # its noise: an exploration matrix per env, held for steps
-        self.buffer = RolloutBuffer(cfg.num_steps, cfg.num_envs, self.spec.obs_dim, self.spec.action_columns,
-                                    self.spec.discrete, self.actor.noise_dim if self._sde else self.spec.noise_dim,
-                                    self.spec.obs_shape)
+        self.weights = NetworkWeights(self.actor, self.critic, self.optimizer, self.obs_normalizer,
+                                      self.return_scaler, self.value_normalizer, lambda: self.config)
+        self.checkpoints = CheckpointFiles(self.run_dir, self._emit)
+        self.loader = WeightLoader(self.weights, self.env_id, lambda: self.config, self._event)
+        self.rollouts = RolloutCollector(cfg, self.spec, self.actor, self.critic, self.optimizer,
+                                         self.action_generator, self.obs_normalizer, self.return_scaler,
+                                         self.value_normalizer)
+        self.buffer = self.rollouts.buffer
         self.settings = LossSettings.from_config(cfg)
         self.base_learning_rate = cfg.learning_rate
         self.adaptive_lr = cfg.learning_rate  # lr_schedule='kl_adaptive': moved after each update, checkpointed
@@ -142,18 +136,6 @@ class Trainer(RunCheckpoints, WeightLoads):
         self.health = HealthMonitor(self.config)
         # The periodic and standard evaluations, their clock and the checkpoint they choose (evaluations.py).
         self.evaluations = RunEvaluations(lambda: self.config, self.env_id, self.run_dir, self._emit, self._event)
-        self._latest_update: int | None = None  # the update latest.pt was written at in this session
-        # Envs [0, own) are stepped here; with workers=2 the rest by a second process (parallel.py).
-        own = cfg.num_envs if cfg.workers == 1 else cfg.num_envs // 2
-        self._shard = RolloutShard(cfg, self.spec, self.buffer, self.actor, self.critic, 0, own,
-                                   obs_normalizer=self.obs_normalizer, return_scaler=self.return_scaler)
-        self._second: SecondWorker | None = None
-        # A recurrent policy's per-env state, carried across steps and rollouts, fresh with every episode.
-        self._memory = (RolloutMemory(self.actor, self.critic, cfg.num_steps, cfg.num_envs)
-                        if cfg.recurrent != "none" else None)
-        self._shard.memory = self._memory
-        self._ep_returns = np.zeros(cfg.num_envs, dtype=np.float64)
-        self._ep_lengths = np.zeros(cfg.num_envs, dtype=np.int64)
         if resume_from is not None:
             self._restore(load_checkpoint(resume_from))
             if not Path(resume_from).resolve().is_relative_to(self.run_dir.resolve()):  # a fork, not a resume
@@ -207,7 +189,7 @@ class Trainer(RunCheckpoints, WeightLoads):
                 if _crossed(steps_before, self.global_step, cfg.eval_every):
                     self.evaluate_now()
                     if cfg.stop_when_solved and self.evaluations.solved_on_standard(self.policy, self.global_step,
-                                                                                    self._second):
+                                                                                    self.rollouts.second):
                         return self._solved()
                 self._checkpoint_after_update(mean100)
                 if _crossed(steps_before, self.global_step, cfg.checkpoint_history_every):
@@ -222,27 +204,13 @@ class Trainer(RunCheckpoints, WeightLoads):
     def open_envs(self) -> None:
         """Create and reset the envs (first session: seed = cfg.seed; after a resume: a fresh seed); with
         workers=2 start the second process, which resets its share of them."""
-        if self._shard.is_open:
+        if self.rollouts.is_open:
             return
         reset_seed = self.config.seed if self.update == 0 else int(self.np_rng.integers(2**31 - 1))
-        reset_seed = training_reset_seed(reset_seed, self.config.num_envs)  # never the standard evaluation's
-        if self.config.workers > 1:
-            self._second = SecondWorker(self.config, self.spec, self.buffer, self.optimizer,
-                                        num_parameters(self.actor), self._shard.count, reset_seed,
-                                        self.obs_normalizer, self.return_scaler)
-            self._shard.lockstep = self._second.lockstep
-        self._shard.open(reset_seed)
-        if self._second is not None:
-            self._second.wait_ready()
-        self._ep_returns[:] = 0.0
-        self._ep_lengths[:] = 0
+        self.rollouts.open(training_reset_seed(reset_seed, self.config.num_envs))  # never the standard evaluation's
 
     def close_envs(self) -> None:
-        self._shard.close()
-        self._shard.lockstep = None
-        if self._second is not None:
-            self._second.close()
-            self._second = None
+        self.rollouts.close()
 
     def collect_rollout(self) -> RolloutBatch | None:
         """Step the envs num_steps times; None if a stop was requested (polled before every vector step).
@@ -250,59 +218,24 @@ class Trainer(RunCheckpoints, WeightLoads):
         A stopped rollout is dropped whole: the run's steps, episodes and checkpoint stay those of its last
         update (a resume starts fresh episodes anyway, the envs' physics cannot be saved).
         """
-        cfg, second = self.config, self._second
-        assert self._shard.is_open, "call open_envs() first"
-        draw_noise(self.buffer, self.action_generator, self.spec.gumbel_noise)
-        if self._sde:
-            hold_noise(self.buffer.noise, cfg.sde_sample_freq)
-        if second is not None:
-            second.begin_collect()
-        complete = self._shard.collect(self.control.stop_requested)
-        if second is not None:
-            complete = second.end_collect(stop=not complete) and complete
-        if not complete:
+        if not self.rollouts.collect(self.control.stop_requested):
             return None
-        if self._memory is not None:
-            evaluate_sequences(self.buffer, self._memory)
-        elif second is None:
-            self.buffer.evaluate(self.actor, self.critic)
-        else:
-            second.begin_values()
-            self.buffer.evaluate(self.actor, None)
-            second.end_values()
         self._record_episodes()
-        batch = self.buffer.batch(gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
-                                  standardize=cfg.reward_mode == "standardize_rollout")
-        if self.value_normalizer is not None:  # the update trains the critic on these targets, standardised
-            self.value_normalizer.update(batch.returns, self.critic)
-        return batch if self._memory is None else SequenceBatch.of(batch, self._memory)
+        return self.rollouts.batch()
 
     def apply_update(self, batch: RolloutBatch) -> UpdateResult:
         """One PPO update on ``batch`` at the current learning rate; counts it unless it diverged."""
         self.optimizer.lr = self.current_learning_rate()
-        if self._second is None:
-            stats = ppo_update(self.engine, batch, self.settings, self.shuffle_generator)
-        else:
-            stats = self._split_update(batch, self._second)
+        second = self.rollouts.second  # workers=2: the critic's gradient steps there (parallel.py says why)
+        stats = (ppo_update(self.engine, batch, self.settings, self.shuffle_generator) if second is None else
+                 second.split_update(self.engine_choice.name, self.actor, self.optimizer, batch, self.settings,
+                                     self.shuffle_generator))
         if stats.problem is None:
             self.update += 1
             if self.config.lr_schedule == "kl_adaptive":
                 self.adaptive_lr = kl_adaptive_lr(self.adaptive_lr, stats.approx_kl, self.config.kl_threshold,
                                                   self.base_learning_rate)
         return stats
-
-    def _split_update(self, batch: RolloutBatch, second: SecondWorker) -> UpdateResult:
-        """ppo_update with the critic's gradient steps in the second process (parallel.py says why)."""
-        orders = minibatch_orders(batch.size, self.settings.update_epochs, self.shuffle_generator)
-        second.begin_update(self.settings, self.optimizer, orders)
-        actor_part = self.optimizer.part(0, num_parameters(self.actor))
-        engine = make_engine(self.engine_choice.name, self.actor, None, actor_part)
-        try:
-            stats = update_part(engine, batch, self.settings, orders, second.partner)
-        finally:
-            critic = second.end_update()
-        self.optimizer.steps = actor_part.steps
-        return dataclasses.replace(stats, value_loss=critic.value_loss, problem=stats.problem or critic.problem)
 
     def _update_record(self, stats: UpdateResult, learning_rate: float, steps: int, rollout_seconds: float,
                        seconds: float) -> UpdateRecord:
@@ -322,7 +255,7 @@ class Trainer(RunCheckpoints, WeightLoads):
             learning_rate=learning_rate, action_std=self.actor.action_std(), sps=steps / max(elapsed, 1e-9),
             mean_return_100=self.mean_return_100(), extra=extra)
 
-    # ------------------------------------------------------------------ health and evaluation
+    # ------------------------------------------------------------------ health and episodes
     def _check_health(self, record: UpdateRecord) -> HealthSignal | None:
         """Report each health signal that started at this update; return the first fatal one."""
         started = self.health.observe(record, self.recent_returns, self.episodes)
@@ -331,31 +264,22 @@ class Trainer(RunCheckpoints, WeightLoads):
             self._event("health", f"{kind} at update {signal.update}: {signal.describe()}", signal.data())
         return next((s for s in started if s.fatal), None)
 
-    # ------------------------------------------------------------------ rollout helpers
     def _record_episodes(self) -> None:
-        """Count the rollout's steps and report its finished episodes, step by step in env order (so the
-        records do not depend on which process stepped which env), stamped with the step's wall time."""
+        """Count the rollout's steps and report its finished episodes, step by step in env order, stamped with
+        the step's wall time."""
         num_envs, start_step = self.config.num_envs, self.global_step
-        rewards, dones = self.buffer.raw_rewards.numpy(), self.buffer.dones.numpy() > 0.5
         offset = self._wall_offset - self._session_start - self.evaluations.session_seconds
-        for t in range(self.config.num_steps):
-            self._ep_returns += rewards[t]
-            self._ep_lengths += 1
+        for t, clock, ended in self.rollouts.finished_episodes():
             self.global_step = start_step + (t + 1) * num_envs
-            if not dones[t].any():
-                continue
-            now = offset + float(self._shard.step_clock[t])
             records = []
-            for i in np.flatnonzero(dones[t]):  # loops over finished episodes only (rare), not over envs
-                ret = float(self._ep_returns[i])
-                records.append(EpisodeRecord(self.episodes, self.global_step, now, ret, int(self._ep_lengths[i])))
+            for ret, length in ended:
+                records.append(EpisodeRecord(self.episodes, self.global_step, offset + clock, ret, length))
                 if self.borrowed_returns and len(self.recent_returns) == self.recent_returns.maxlen:
                     self.borrowed_returns -= 1  # the oldest, a borrowed one, drops out
                 self.recent_returns.append(ret)
                 self.episodes += 1
-            self._ep_returns[dones[t]] = 0.0
-            self._ep_lengths[dones[t]] = 0
             self._emit("on_episodes", records)
+        self.global_step = start_step + self.config.num_steps * num_envs
 
     # ------------------------------------------------------------------ schedule and live changes
     def current_learning_rate(self) -> float:
@@ -371,18 +295,9 @@ class Trainer(RunCheckpoints, WeightLoads):
     def _apply_live_changes(self, changes: dict[str, float | None]) -> None:
         if not changes:
             return
-        accepted: dict[str, float | None] = {}
-        for name, value in changes.items():
-            try:
-                if name not in LIVE_FIELDS:
-                    raise ConfigError(name, value, "not changeable during a run; live fields: "
-                                                   + ", ".join(LIVE_FIELDS))
-                candidate = self.config.replace(**{name: value}).validate()
-            except ConfigError as exc:
-                self._event("hparam_rejected", str(exc), {"field": name, "value": value})
-                continue
-            accepted[name] = getattr(candidate, name)
-            self.config = candidate
+        self.config, accepted, rejected = apply_live_changes(self.config, changes)
+        for name, value, problem in rejected:
+            self._event("hparam_rejected", str(problem), {"field": name, "value": value})
         if not accepted:
             return
         self.settings = LossSettings.from_config(self.config)
@@ -392,6 +307,29 @@ class Trainer(RunCheckpoints, WeightLoads):
         self._event("hparam_change", f"applied at update {self.update + 1}: {text}", {"changes": accepted})
 
     # ------------------------------------------------------------------ weight loads (PBT's in-process exploit)
+    def _take_load(self) -> None:
+        take = getattr(self.control, "take_load", None)  # optional in the Control protocol
+        request = take() if take is not None else None
+        if request is not None:
+            self.load_weights(request)
+
+    def load_weights(self, request: WeightLoad) -> bool:
+        """Continue from another run's checkpoint at an update boundary (weight_loads.py takes its weights in, or
+        refuses it and training goes on); this run's step, updates, episodes, RNG, best, health and budget stay
+        its own. Then ``request.changes`` apply and latest.pt is written. Returns whether it loaded."""
+        payload = self.loader.load(request)
+        if payload is None:
+            return False
+        # The donor's recent episodes replace this run's, which another policy played (else a copied PBT member
+        # is ranked, and screened for "solved", by its old returns until 100 new episodes push them out).
+        self.recent_returns.clear()
+        self.recent_returns.extend(float(r) for r in payload.get("recent_returns") or [])
+        self.borrowed_returns = len(self.recent_returns)
+        self.evaluations.last_step = None  # the last evaluation no longer describes the weights in memory
+        self.loader.report(request, payload, self.global_step)
+        self._apply_live_changes(dict(request.changes))
+        self.save("latest")
+        return True
 
     # ------------------------------------------------------------------ statistics
     def wall_time(self) -> float:
@@ -402,7 +340,7 @@ class Trainer(RunCheckpoints, WeightLoads):
                      source: str = "training") -> EvaluationRecord:
         """Evaluate the current deterministic policy now (default: the periodic evaluation's episodes and seeds),
         reported and kept out of :meth:`wall_time` (evaluations.py)."""
-        return self.evaluations.evaluate(self.policy(), self.global_step, self._second, episodes, seed, source)
+        return self.evaluations.evaluate(self.policy(), self.global_step, self.rollouts.second, episodes, seed, source)
 
     @property
     def eval_seconds(self) -> float:
@@ -425,6 +363,72 @@ class Trainer(RunCheckpoints, WeightLoads):
                       self.global_step, seed=self.config.seed)
 
     # ------------------------------------------------------------------ checkpoints
+    def checkpoint_payload(self) -> dict[str, Any]:
+        """Everything needed to resume this run or replay its policy (see DESIGN.md, Checkpoints)."""
+        return {
+            **payload_header(self.config, self.spec, self.engine_choice.name), **self.weights.state(),
+            "adaptive_lr": self.adaptive_lr, "global_step": self.global_step, "update": self.update,
+            "episodes": self.episodes, "wall_time": self.wall_time(), "best_mean_return": self.best_mean_return,
+            "mean_return_100": self.mean_return_100(), "recent_returns": list(self.recent_returns),
+            "borrowed_returns": self.borrowed_returns, "selection": self.evaluations.selection,
+            "eval_seconds": self.eval_seconds, "health": self.health.state_dict(),
+            "rng": rng_state(self.action_generator, self.shuffle_generator, self.np_rng),
+        }
+
+    def save(self, kind: CheckpointKind, payload: dict[str, Any] | None = None,
+             evaluation: EvaluationRecord | None = None) -> Path:
+        """Write run_dir/<kind>.pt (``payload``: one already taken, to write the same bytes)."""
+        mean = None if self.borrowed_returns else self.mean_return_100()  # a borrowed window is not this file's
+        return self.checkpoints.write(kind, payload or self.checkpoint_payload(), mean, evaluation)
+
+    def save_history(self) -> Path:
+        """Keep a copy of the policy in history/step_<N>.pt (checkpoint_history_max of them)."""
+        return self.checkpoints.write_history(self.checkpoint_payload(), self.config.checkpoint_history_max)
+
+    def _checkpoint_after_update(self, mean100: float | None) -> None:
+        # deliver='best_eval': best.pt is the best periodic evaluation's weights. Chosen before latest.pt is written,
+        # so a resume from it knows this choice too.
+        selected = self.evaluations.improves_selection(self.global_step)
+        if self.update % self.config.checkpoint_every == 0:
+            self.save("latest")
+        floor = self.config.best_min_return
+        improved = (mean100 is not None and not self.borrowed_returns
+                    and (self.best_mean_return is None or mean100 > self.best_mean_return))
+        if improved and (floor is None or mean100 > floor):
+            self.best_mean_return = mean100
+            if not self.evaluations.delivering:
+                self.save("best")
+        if selected:  # best.pt of the selection just made, keeping its periodic evaluation as the file's
+            self.save("best", None, self.evaluations.kept_record(self.global_step, "best"))
+
+    def _restore(self, payload: dict[str, Any]) -> None:
+        """A resume's (or fork's) start: the payload's weights, RNG states and counters, after checking that
+        they mean the same env and networks; everything else may change on resume or fork."""
+        saved = payload["config"]
+        if current_env_id(str(saved.get("env_id"))) != self.env_id:
+            raise ConfigError("env_id", self.config.env_id,
+                              f"must match the checkpoint being resumed ({saved.get('env_id')!r})")
+        check_same_networks(saved, self.config)
+        try:
+            self.weights.load(payload)
+            if payload.get("adaptive_lr") is not None:  # absent from checkpoints of older versions
+                self.adaptive_lr = float(payload["adaptive_lr"])
+            rng = payload["rng"]
+            self.action_generator.set_state(rng["action_generator"])
+            self.shuffle_generator.set_state(rng["shuffle_generator"])
+            self.np_rng.bit_generator.state = rng["numpy"]
+        except (KeyError, RuntimeError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"cannot resume from this checkpoint: {type(exc).__name__}: "
+                                  f"{str(exc).splitlines()[0] if str(exc) else ''}") from None
+        self.global_step, self.update = int(payload["global_step"]), int(payload["update"])
+        self.episodes, self._wall_offset = int(payload["episodes"]), float(payload["wall_time"])
+        self.evaluations.offset_seconds = float(payload.get("eval_seconds") or 0.0)  # absent before evaluations
+        self.health.load_state_dict(payload.get("health"))
+        self.best_mean_return = payload["best_mean_return"]
+        self.recent_returns.extend(float(r) for r in payload["recent_returns"])
+        self.evaluations.selection = payload.get("selection")  # absent before deliver='best_eval'
+        self.borrowed_returns = int(payload.get("borrowed_returns") or 0)  # absent from checkpoints of older versions
+        self.resumed_from_step = self.global_step
 
     # ------------------------------------------------------------------ endings and reporting
     def _end(self, status: RunStatus, message: str, *, also: Sequence[CheckpointKind] = ()) -> TrainResult:
@@ -443,11 +447,8 @@ class Trainer(RunCheckpoints, WeightLoads):
             self.save(kind, payload)
         # these very weights just evaluated: the store keeps those numbers as final.pt's
         final = self.save("final", payload, evaluations.kept_record(self.global_step, "final"))
-        delivered, path = self._deliver(status)
+        delivered, path = self.evaluations.deliver(status, self.global_step, self.rollouts.second)
         return self._result(status, message + delivered, final, path)
-
-    def _deliver(self, status: RunStatus) -> tuple[str, Path | None]:
-        return self.evaluations.deliver(status, self.global_step, self._second)
 
     def _solved(self) -> TrainResult:
         """``stop_when_solved``: the weights the standard evaluation solved become best.pt and final.pt."""
@@ -463,8 +464,8 @@ class Trainer(RunCheckpoints, WeightLoads):
         message = (f"diverged at update {self.update + 1} (step {self.global_step}): {problem}; "
                    f"the last good checkpoint is kept. Try a lower learning_rate (now "
                    f"{self.current_learning_rate():g}), max_grad_norm, or norm_obs")
-        delivered, path = self._deliver("diverged")  # reported before the ending, which stays the last event
-        self._event("diverged", message)
+        delivered, path = self.evaluations.deliver("diverged", self.global_step, self.rollouts.second)
+        self._event("diverged", message)  # after the delivery's: the ending stays the last event
         latest = self.run_dir / "latest.pt"
         return self._result("diverged", message + delivered, latest if latest.exists() else None, path)
 
@@ -473,14 +474,14 @@ class Trainer(RunCheckpoints, WeightLoads):
         what it does: the CLI prints it); latest.pt stays the last periodic checkpoint and best.pt the best
         mean, the ones to fork from."""
         final = self.save("final")
+        at = self.checkpoints.latest_update
         kept = ("no latest.pt yet" if not (self.run_dir / "latest.pt").exists()
-                else f"latest.pt is from update {self._latest_update}" if self._latest_update is not None
-                else "latest.pt is from an earlier session")
+                else f"latest.pt is from update {at}" if at is not None else "latest.pt is from an earlier session")
         message = (f"diverged at update {signal.update} (step {signal.global_step}): {signal.describe()}; final.pt "
                    f"holds the collapsed policy, {kept}. Try a lower learning_rate (now "
                    f"{self.base_learning_rate:g}), max_grad_norm, or norm_obs")
-        delivered, path = self._deliver("diverged")  # reported before the ending, which stays the last event
-        self._event("diverged", message, signal.data())
+        delivered, path = self.evaluations.deliver("diverged", self.global_step, self.rollouts.second)
+        self._event("diverged", message, signal.data())  # after the delivery's: the ending stays the last event
         return self._result("diverged", message + delivered, final, path)
 
     def _result(self, status: RunStatus, message: str, final: Path | None,
