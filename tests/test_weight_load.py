@@ -25,8 +25,8 @@ from ppo_core.runs.manager import RunManager
 from ppo_core.sharing.policy import Policy
 from ppo_core.store.checkpoint import load_checkpoint
 from ppo_core.store.run_store import RunStore
-from ppo_core.training.weights import parameters_sha256
 from ppo_core.training.trainer import Trainer
+from ppo_core.training.weights import parameters_sha256
 
 pytestmark = pytest.mark.slow  # runs in worker processes load weights
 
