@@ -411,3 +411,13 @@ def test_resume_starts_a_run_that_never_wrote_a_latest_pt_from_step_0_saying_so(
     assert (run["status"], run["global_step"], run["attempt"]) == ("completed", EARLY.total_timesteps, 2)
     assert steps_of(store, run_id) == [BATCH * u for u in range(1, 9)]  # one history, not two from step 0
     assert_board_matches_store(store, run_id, read_board(tmp_path / "early"))
+
+
+def test_the_store_and_list_commands_answer_without_loading_torch() -> None:
+    """torch takes seconds to import: ``store`` (check, backup, recover, its usage line) and ``list`` only read
+    the store and copy files, so they must not pay it (a checkpoint's tensors are loaded where one is read)."""
+    probe = "import sys; import ppo_core.store.backup, ppo_core.cli.listing; print('torch' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "False"

@@ -11,8 +11,6 @@ samples it resamples each one independently, i.e. stratified by group, as rliabl
 does across runs of one task. Intervals are percentile intervals (rliable's default): BCa is undefined
 (NaN) when a resampled statistic is constant, which is common here (every CartPole seed scoring 500, or
 two groups that do not overlap). Every function is seeded, so the same scores always give the same numbers.
-scipy is imported inside the functions: ``scipy.stats`` takes ~1 s to import, and the Home page imports this
-module (through ``dashboard.compare``) only for its "Compare selected" link.
 """
 
 from __future__ import annotations
@@ -77,8 +75,6 @@ def mean(x: np.ndarray, axis: int = -1) -> np.ndarray:
 
 def iqm(x: np.ndarray, axis: int = -1) -> np.ndarray:
     """Interquartile mean: the mean of the middle 50% of the scores (``scipy.stats.trim_mean(x, 0.25)``)."""
-    from scipy import stats as sps  # late (here and below): see the module docstring
-
     return sps.trim_mean(x, IQM_TRIM, axis=axis)
 
 

@@ -30,8 +30,6 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from ppo_core.common.atomic import atomic_write
 from ppo_core.common.zip_directory import directory_problem, format_size, read_directory
 
@@ -56,6 +54,8 @@ def save_checkpoint(path: Path | str, payload: Mapping[str, Any]) -> Path:
     path = Path(path)
     data = {key: value for key, value in payload.items() if key != DIGEST_KEY}
     data[DIGEST_KEY] = content_sha256(data)
+    import torch  # late: the processes that only list, check and copy checkpoint files never load torch (seconds)
+
     with atomic_write(path) as handle:
         torch.save(data, handle)
     return path
@@ -65,6 +65,7 @@ def content_sha256(payload: Mapping[str, Any]) -> str:
     """SHA-256 over a payload's content: every tensor's dtype, shape and bytes, every other value's repr,
     in order (a loaded payload hashes as the saved one did; the digest key itself is left out)."""
     digest = hashlib.sha256()
+    import torch  # late, see save_checkpoint
 
     def walk(value: Any) -> None:
         if isinstance(value, torch.Tensor):
@@ -160,6 +161,8 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
     problem = _crc_problem(path)
     if problem is not None:
         raise CheckpointError(f"{path} is damaged ({problem}): use another checkpoint of the run or a sound copy")
+    import torch  # late, see save_checkpoint
+
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
@@ -240,6 +243,8 @@ def _first_line(exc: BaseException) -> str:
 
 
 def _describe_foreign(data: Any) -> str:
+    import torch  # late, see save_checkpoint
+
     if isinstance(data, Mapping):
         keys = list(data)[:4]
         if keys and all(isinstance(v, torch.Tensor) for v in data.values()):
