@@ -46,8 +46,7 @@ def sweep_seconds(nodes: int, steps: int) -> float:
         sweep = Path(temp) / "scaling.yaml"
         sweep.write_text(f"name: scaling\nexecutor: ray\nmax_concurrent: 4\nbudget: {steps}\nseeds: [0, 1, 2, 3]\n"
                          f"config: {CONFIG}\n")
-        env = {**os.environ, "PPO_LAB_HOME": str(Path(temp) / "lab"), "PYTHONPATH": str(ROOT),
-               "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}  # keep the driver's addresses on the loopback too
+        env = {**os.environ, "PPO_LAB_HOME": str(Path(temp) / "lab"), "PYTHONPATH": str(ROOT)}
         env.pop("RAY_ADDRESS", None)
         started = time.perf_counter()
         done = subprocess.run([sys.executable, "-m", "ppo_core", "sweep", str(sweep), "--ray-address",

@@ -25,7 +25,7 @@ ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -r re
 
 from ray.cluster_utils import Cluster  # noqa: E402 - after the skip
 
-from ppo_core.runs.ray_cluster import WORKER_PRIORITY_ENV  # noqa: E402
+from ppo_core.runs.ray_cluster import OUTWARD_IP_SWITCH, WORKER_PRIORITY_ENV  # noqa: E402
 from ppo_core.runs.ray_executor import RETRY_EVENT  # noqa: E402
 from ppo_core.search.grid import sweep_table  # noqa: E402
 from ppo_core.search.records import SweepStore  # noqa: E402
@@ -73,11 +73,11 @@ def write_sweep(folder: Path, name: str, seeds: int, budget: int) -> Path:
 
 
 def start_sweep(tmp_path: Path, sweep_file: Path, address: str) -> subprocess.Popen[bytes]:
-    # Ray turns a 127.0.0.1 address into this machine's outward IP, where nothing of this cluster listens; its
-    # own switch for one-machine clusters keeps the driver's addresses on the loopback too.
-    env = {**os.environ, "PPO_LAB_HOME": str(tmp_path / "lab"), "PYTHONPATH": str(ROOT),
-           "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
-    env.pop("RAY_ADDRESS", None)
+    # No RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER: the driver finds the head answering on the loopback only and keeps
+    # its addresses there itself (ray_cluster.loopback_only); else it would dial the outward IP for ever.
+    env = {**os.environ, "PPO_LAB_HOME": str(tmp_path / "lab"), "PYTHONPATH": str(ROOT)}
+    for name in ("RAY_ADDRESS", OUTWARD_IP_SWITCH):
+        env.pop(name, None)
     log = (tmp_path / "sweep.log").open("wb")
     return subprocess.Popen([sys.executable, "-m", "ppo_core", "sweep", str(sweep_file), "--executor", "ray",
                              "--ray-address", address], cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)

@@ -30,7 +30,12 @@ from ray.cluster_utils import Cluster  # noqa: E402 - after the skip
 
 from ppo_core.config.ppo_config import PPOConfig  # noqa: E402
 from ppo_core.runs.manager import RunManager  # noqa: E402
-from ppo_core.runs.ray_cluster import WORKER_PRIORITY_ENV, default_runtime_env, ensure_ray  # noqa: E402
+from ppo_core.runs.ray_cluster import (  # noqa: E402
+    OUTWARD_IP_SWITCH,
+    WORKER_PRIORITY_ENV,
+    default_runtime_env,
+    ensure_ray,
+)
 from ppo_core.runs.ray_executor import RayExecutor  # noqa: E402
 from ppo_core.runs.ray_reattach import GONE_MESSAGE, read_record  # noqa: E402
 from ppo_core.search.records import SweepStore  # noqa: E402
@@ -76,10 +81,13 @@ def cluster() -> Iterator[str]:
     patch = pytest.MonkeyPatch()
     patch.setenv("RAY_TMPDIR", temp)
     patch.setenv(*WORKER_PRIORITY_ENV)  # its nodes' workers at our priority, as a local instance's
-    # Ray's switch for one-machine clusters keeps a driver's addresses on the loopback (else it turns
-    # 127.0.0.1 into this machine's outward IP, where nothing listens): the subprocesses get it in their
-    # environment (child_env); this process imported Ray already, so the constant it read is set here.
-    patch.setattr(ray._private.ray_constants, "ENABLE_RAY_CLUSTER", False)
+    # ensure_ray turns Ray's outward-IP switch off itself for this loopback-only head (ray_cluster.py), here
+    # in this process, whose Ray read it at import, and for the subprocesses, which inherit the variable; put
+    # back after the module.
+    constants = ray._private.ray_constants
+    patch.setattr(constants, "ENABLE_RAY_CLUSTER", constants.ENABLE_RAY_CLUSTER)
+    patch.setenv(OUTWARD_IP_SWITCH, "1")
+    patch.delenv(OUTWARD_IP_SWITCH)
     patch.delenv("RAY_ADDRESS", raising=False)
     made = Cluster(initialize_head=False)
     try:
@@ -89,7 +97,7 @@ def cluster() -> Iterator[str]:
         starter = threading.Thread(target=ensure_ray, args=(made.address, default_runtime_env(made.address)))
         starter.start()
         starter.join()
-        assert ray.is_initialized()
+        assert ray.is_initialized() and os.environ[OUTWARD_IP_SWITCH] == "0"
         yield made.address
     finally:
         ray.shutdown()
@@ -99,7 +107,7 @@ def cluster() -> Iterator[str]:
 
 
 def child_env(home: Path) -> dict[str, str]:
-    env = {**os.environ, "PPO_LAB_HOME": str(home), "PYTHONPATH": str(ROOT), "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+    env = {**os.environ, "PPO_LAB_HOME": str(home), "PYTHONPATH": str(ROOT)}
     env.pop("RAY_ADDRESS", None)
     return env
 

@@ -10,6 +10,7 @@ Ray stays optional: ``ray`` is imported only inside :func:`require_ray` (and rea
 from __future__ import annotations
 
 import os
+import socket
 import sys
 import threading
 from collections.abc import Callable
@@ -27,6 +28,11 @@ _init_lock = threading.Lock()
 #: core where the process executor's run gets a full one (BENCHMARKS.md, "Ray workers' priority"); 0 keeps
 #: them at the priority of the process that starts them. A user's own ``ray start`` can set it the same way.
 WORKER_PRIORITY_ENV = ("RAY_worker_niceness", "0")
+
+#: Ray's switch for one-machine clusters. On (Linux's default), a driver turns a 127.0.0.1 / localhost address
+#: into this machine's outward IP before dialling it; a head bound to the loopback only (``ray start --head
+#: --node-ip-address 127.0.0.1``) does not listen there, and the driver waits for ever.
+OUTWARD_IP_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 
 
 def require_ray() -> ModuleType:
@@ -66,10 +72,48 @@ def ensure_ray(address: str | None = None, runtime_env: dict[str, Any] | None = 
         env = default_runtime_env(address) if runtime_env is None else runtime_env
         options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, **init_kwargs}
         os.environ.setdefault(*WORKER_PRIORITY_ENV)  # a new local instance's nodes read it; a cluster's have theirs
+        if OUTWARD_IP_SWITCH not in os.environ and loopback_only(address):
+            keep_driver_on_loopback(ray)
         if threading.current_thread() is threading.main_thread():
             ray.init(address=address, runtime_env=env, **options)
         else:
             _init_in_keeper_thread(lambda: ray.init(address=address, runtime_env=env, **options))
+
+
+def loopback_only(address: str | None) -> bool:
+    """Whether ``address`` names a head on this machine's loopback that does not answer on the machine's outward
+    IP (where Ray would dial it)."""
+    host, _, port = (address or "").rpartition(":")
+    if host not in ("127.0.0.1", "localhost") or not port.isdigit():
+        return False
+    return _answers("127.0.0.1", int(port)) and not _answers(_outward_ip(), int(port))
+
+
+def keep_driver_on_loopback(ray: ModuleType) -> None:
+    """Ray's switch off for this process and the ones it starts. Ray reads the variable once, at its import,
+    so an imported Ray's constant is set as well (where this Ray version has it)."""
+    os.environ[OUTWARD_IP_SWITCH] = "0"
+    constants = getattr(getattr(ray, "_private", None), "ray_constants", None)
+    if hasattr(constants, "ENABLE_RAY_CLUSTER"):
+        constants.ENABLE_RAY_CLUSTER = False
+
+
+def _answers(host: str, port: int) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=2):
+            return True
+    except OSError:
+        return False
+
+
+def _outward_ip() -> str:
+    """This machine's address towards the network, found as Ray finds it (a UDP socket's own: nothing is sent)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.connect(("10.255.255.255", 1))
+            return probe.getsockname()[0]
+        except OSError:
+            return "127.0.0.1"
 
 
 def _init_in_keeper_thread(init: Callable[[], Any]) -> None:
