@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -300,6 +301,28 @@ def test_sweep_main_bad_input_is_one_line_and_exit_2(tmp_path: Path, lab_home: P
     assert sweep_main([str(good), "--dry-run"]) == 0
     assert "trial 0: learning_rate=0.001 x seeds 0" in capsys.readouterr().out
     assert not RunStore(lab_home).list_runs()  # nothing was queued by any of these
+
+
+def test_a_ray_address_where_no_cluster_answers_is_one_line_and_exit_2(tmp_path: Path, lab_home: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch,
+                                                                      capsys: pytest.CaptureFixture) -> None:
+    """Ray itself dials an address where nothing listens for ever (printing its own low-level warnings): the
+    sweep says so in one line, naming the setting, before anything is recorded."""
+    pytest.importorskip("ray", reason="Ray is not installed (pip install -r requirements-ray.txt)")
+    with socket.socket() as probe:  # a port nothing listens on once this closes
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps(sweep(grid={"learning_rate": [1e-3]})))
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    assert sweep_main([str(good), "--executor", "ray", "--ray-address", f"127.0.0.1:{port}"]) == 2
+    assert capsys.readouterr().err == (f"error: ray_address='127.0.0.1:{port}' is not allowed: no Ray cluster "
+                                       f"answers at 127.0.0.1:{port} (nothing listens on port {port} there): start "
+                                       "one with `ray start --head`, or give the address it printed\n")
+    monkeypatch.setenv("RAY_ADDRESS", f"localhost:{port}")
+    assert sweep_main([str(good), "--executor", "ray"]) == 2
+    assert capsys.readouterr().err.startswith(f"error: RAY_ADDRESS='localhost:{port}' is not allowed: no Ray")
+    assert not RunStore(lab_home).list_runs()
 
 
 # ---------------------------------------------------------------------------------------------- Ray stays optional

@@ -8,6 +8,7 @@ Exit codes: 0 every run completed (or was stopped / pruned), 1 some failed / div
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -17,7 +18,7 @@ from typing import Any, NoReturn
 from ppo_core.common.paths import lab_home
 from ppo_core.config.values import ConfigError
 from ppo_core.runs.manager import RunManager
-from ppo_core.runs.ray_cluster import shutdown_ray
+from ppo_core.runs.ray_cluster import shutdown_ray, unreachable
 from ppo_core.runs.ray_executor import RayExecutor
 from ppo_core.search.runner import OUTCOME_EXIT, run_search
 from ppo_core.search.spec import EXECUTOR_NAMES, SweepSpec, describe_params, load_sweep_file
@@ -31,9 +32,14 @@ def make_executor(name: str, ray_address: str | None = None, retries: int = 0) -
     if name == "ray":
 
         try:
-            return RayExecutor(ray_address, retries=retries)
+            executor = RayExecutor(ray_address, retries=retries)
         except RuntimeError as exc:
             raise ConfigError("executor", name, str(exc)) from None
+        given = ray_address or os.environ.get("RAY_ADDRESS")
+        problem = unreachable(given)
+        if problem is not None:  # before anything is recorded or started
+            raise ConfigError("ray_address" if ray_address else "RAY_ADDRESS", given, problem)
+        return executor
     if name not in EXECUTOR_NAMES:
         raise ConfigError("executor", name, f"one of {', '.join(EXECUTOR_NAMES)}")
     return name
