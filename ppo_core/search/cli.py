@@ -27,10 +27,9 @@ EXIT_OK, EXIT_RUNS_FAILED, EXIT_BAD_INPUT, EXIT_ABORTED = 0, 1, 2, 130
 
 
 def make_executor(name: str, ray_address: str | None = None, retries: int = 0) -> Any:
-    """The executor object for ``name``; "ray" needs Ray installed (ConfigError with the install hint).
-    ``retries``: the sweep's, for runs lost with their Ray worker or node."""
+    """The executor object for ``name``; "ray" needs Ray installed (ConfigError with the install hint) and a
+    given address where a cluster answers. ``retries``: the sweep's, for runs lost with their Ray worker or node."""
     if name == "ray":
-
         try:
             executor = RayExecutor(ray_address, retries=retries)
         except RuntimeError as exc:
@@ -110,7 +109,6 @@ def dry_run_lines(spec: SweepSpec) -> list[str]:
 
 
 def _run(spec: SweepSpec, executor: Any, *, resume: bool = False) -> int:
-
     manager = RunManager(lab_home(), max_concurrent=spec.max_concurrent, executor=executor)
     interrupted = threading.Event()
     previous: dict[int, Any] = {}
@@ -132,7 +130,6 @@ def _run(spec: SweepSpec, executor: Any, *, resume: bool = False) -> int:
     finally:
         manager.shutdown()
         if spec.executor == "ray":
-
             shutdown_ray()  # this process owns its Ray session: end it (and a local instance) cleanly now
         for sig, handler in previous.items():
             signal.signal(sig, handler)
