@@ -109,8 +109,9 @@ _LOOPBACK = ("127.0.0.1", "localhost")
 
 
 def _host_port(address: str | None) -> tuple[str | None, int]:
+    """A ``host:port`` address's parts; (None, 0) for anything else (Ray's own forms, IPv6), left to Ray."""
     host, _, port = (address or "").rpartition(":")
-    if not host or "://" in host or not port.isdigit():
+    if not host or ":" in host or "/" in host or not port.isdigit():
         return None, 0
     return host, int(port)
 
