@@ -56,7 +56,6 @@ from ppo_core.common.records import (
 from ppo_core.config.env_aliases import current_env_id, resolve_env_id
 from ppo_core.config.live_changes import apply_live_changes
 from ppo_core.config.ppo_config import PPOConfig
-from ppo_core.config.values import ConfigError
 from ppo_core.envs.factory import check_config
 from ppo_core.sharing.policy import Policy
 from ppo_core.sharing.results import (
@@ -404,11 +403,7 @@ class Trainer:
     def _restore(self, payload: dict[str, Any]) -> None:
         """A resume's (or fork's) start: the payload's weights, RNG states and counters, after checking that
         they mean the same env and networks; everything else may change on resume or fork."""
-        saved = payload["config"]
-        if current_env_id(str(saved.get("env_id"))) != self.env_id:
-            raise ConfigError("env_id", self.config.env_id,
-                              f"must match the checkpoint being resumed ({saved.get('env_id')!r})")
-        check_same_networks(saved, self.config)
+        check_same_networks(payload["config"], self.config, self.env_id)
         try:
             self.weights.load(payload)
             if payload.get("adaptive_lr") is not None:  # absent from checkpoints of older versions

@@ -9,7 +9,6 @@ from pathlib import Path
 from typing import Any
 
 from ppo_core.common.records import WeightLoad
-from ppo_core.config.env_aliases import current_env_id
 from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.config.values import ConfigError
 from ppo_core.store.checkpoint import CheckpointError, load_checkpoint
@@ -66,10 +65,8 @@ class WeightLoader:
 
     def _check_loadable(self, payload: dict[str, Any]) -> None:
         """ConfigError / CheckpointError unless ``payload``'s weights and statistics fit this trainer."""
-        cfg, saved = self._config(), payload["config"]
-        if current_env_id(str(saved.get("env_id"))) != self.env_id:
-            raise ConfigError("env_id", cfg.env_id, f"must match the checkpoint being loaded ({saved.get('env_id')!r})")
-        check_same_networks(saved, cfg, "being loaded")
+        cfg = self._config()
+        check_same_networks(payload["config"], cfg, self.env_id, "being loaded")
         self.weights.check_fits(payload)
         if cfg.workers > 1 and (self.weights.obs_normalizer is not None or self.weights.return_scaler is not None):
             raise ConfigError("workers", cfg.workers,

@@ -12,14 +12,18 @@ from typing import Any
 import torch
 
 from ppo_core.algorithm.normalization import ObsNormalizer, ReturnScaler, ValueNormalizer
+from ppo_core.config.env_aliases import current_env_id
 from ppo_core.config.ppo_config import PPOConfig
 from ppo_core.config.values import ConfigError, format_layers
 from ppo_core.store.checkpoint import CheckpointError
 
 
-def check_same_networks(saved: dict[str, Any], cfg: PPOConfig, what: str = "being resumed") -> None:
-    """A resume must build the networks (and the observation statistics) the checkpoint holds. Checkpoints
-    from before actor_layers/critic_layers/layer_norm describe them by hidden_size x num_layers."""
+def check_same_networks(saved: dict[str, Any], cfg: PPOConfig, env_id: str, what: str = "being resumed") -> None:
+    """A resume (or a weight load) must be of the same env, resolved (``env_id``), and build the networks (and the
+    observation statistics) the checkpoint holds. Checkpoints from before actor_layers/critic_layers/layer_norm
+    describe them by hidden_size x num_layers."""
+    if current_env_id(str(saved.get("env_id"))) != env_id:
+        raise ConfigError("env_id", cfg.env_id, f"must match the checkpoint {what} ({saved.get('env_id')!r})")
     old = PPOConfig.from_dict({k: v for k, v in saved.items() if k in cfg.to_dict()}, validate=False)
     rnn = ("rnn_hidden_size", "rnn_layers", "critic_rnn") if cfg.recurrent != "none" else ()
     # the pixel fields: the frames the network was trained on (ppo_core/envs/pixels.py)
