@@ -74,7 +74,7 @@ def write_sweep(folder: Path, name: str, seeds: int, budget: int) -> Path:
 
 def start_sweep(tmp_path: Path, sweep_file: Path, address: str) -> subprocess.Popen[bytes]:
     # No RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER: the driver finds the head answering on the loopback only and keeps
-    # its addresses there itself (ray_cluster.loopback_only); else it would dial the outward IP for ever.
+    # its addresses there itself (ray_cluster.head_reach); else it would dial the outward IP for ever.
     env = {**os.environ, "PPO_LAB_HOME": str(tmp_path / "lab"), "PYTHONPATH": str(ROOT)}
     for name in ("RAY_ADDRESS", OUTWARD_IP_SWITCH):
         env.pop(name, None)

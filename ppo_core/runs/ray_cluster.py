@@ -72,10 +72,10 @@ def ensure_ray(address: str | None = None, runtime_env: dict[str, Any] | None = 
         env = default_runtime_env(address) if runtime_env is None else runtime_env
         options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, **init_kwargs}
         os.environ.setdefault(*WORKER_PRIORITY_ENV)  # a new local instance's nodes read it; a cluster's have theirs
-        problem = unreachable(address)
-        if problem is not None:
-            raise RuntimeError(problem)
-        if OUTWARD_IP_SWITCH not in os.environ and loopback_only(address):
+        reach = head_reach(address)
+        if reach is not None and not any(reach):
+            raise RuntimeError(_unreachable_text(address))
+        if reach == (True, False) and OUTWARD_IP_SWITCH not in os.environ:  # a head on the loopback only
             keep_driver_on_loopback(ray)
         if threading.current_thread() is threading.main_thread():
             ray.init(address=address, runtime_env=env, **options)
@@ -83,26 +83,27 @@ def ensure_ray(address: str | None = None, runtime_env: dict[str, Any] | None = 
             _init_in_keeper_thread(lambda: ray.init(address=address, runtime_env=env, **options))
 
 
-def unreachable(address: str | None) -> str | None:
-    """What is wrong with a head's ``host:port`` address where nothing answers, in one sentence; None when
-    something does, or for what Ray resolves itself (none, "auto", "local", a ``ray://`` client address). Ray
-    would retry such an address for ever, printing only its own low-level warnings."""
+def head_reach(address: str | None) -> tuple[bool, bool] | None:
+    """Whether a head answers at a ``host:port`` address as given, and where Ray will dial it (a loopback host on
+    this machine's outward IP); None for what Ray resolves itself (none, "auto", "local", ``ray://``, IPv6)."""
     host, port = _host_port(address)
     if host is None:
         return None
-    if _answers(host, port) or (host in _LOOPBACK and _answers(_outward_ip(), port)):
-        return None
+    given = _answers(host, port)
+    return given, _answers(_outward_ip(), port) if host in _LOOPBACK else given
+
+
+def unreachable(address: str | None) -> str | None:
+    """What is wrong with an address where no head answers, in one sentence (None: one does, or Ray resolves
+    it itself). Ray would retry such an address for ever, printing only its own low-level warnings."""
+    reach = head_reach(address)
+    return _unreachable_text(address) if reach is not None and not any(reach) else None
+
+
+def _unreachable_text(address: str | None) -> str:
+    port = _host_port(address)[1]
     return (f"no Ray cluster answers at {address} (nothing listens on port {port} there): start one with "
             "`ray start --head`, or give the address it printed")
-
-
-def loopback_only(address: str | None) -> bool:
-    """Whether ``address`` names a head on this machine's loopback that does not answer on the machine's outward
-    IP (where Ray would dial it)."""
-    host, port = _host_port(address)
-    if host not in _LOOPBACK:
-        return False
-    return _answers("127.0.0.1", port) and not _answers(_outward_ip(), port)
 
 
 _LOOPBACK = ("127.0.0.1", "localhost")
